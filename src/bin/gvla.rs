@@ -1,0 +1,166 @@
+//! `gvla`: tools around the policy (predict; bench).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use clap::{Parser, Subcommand};
+use image::RgbImage;
+
+use gated_vla::demo;
+use gated_vla::model::{Checkpoint, OpenVla};
+use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig};
+
+#[derive(Parser)]
+#[command(name = "gvla", version, about = "OpenVLA with gated VLA-Cache: tools")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Predict actions for consecutive frames of one episode; one JSON object per frame.
+    Predict(PredictArgs),
+}
+
+#[derive(clap::Args)]
+struct ModelArgs {
+    /// Checkpoint directory (Hugging Face layout). Default: the embedded demo checkpoint.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Key of norm_stats used to un-normalize actions (default: the only key).
+    #[arg(long)]
+    unnorm_key: Option<String>,
+    /// Compute dtype; bf16 weights are converted at load.
+    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+    dtype: DType,
+    /// Center-crop 0.9 of the image area before resizing (the LIBERO convention).
+    #[arg(long)]
+    center_crop: bool,
+}
+
+#[derive(clap::Args)]
+struct CacheArgs {
+    /// full, vla_cache or gated.
+    #[arg(long, default_value = "full")]
+    mode: CacheMode,
+    /// θ_m: the gate drops the cache when the previous step's margin is below it.
+    #[arg(long, default_value_t = 0.65)]
+    margin_threshold: f32,
+    #[arg(long, default_value_t = 0.996)]
+    similarity_threshold: f32,
+    #[arg(long, default_value_t = 120)]
+    max_reused_patches: usize,
+    #[arg(long, default_value_t = 120)]
+    task_relevant_patches: usize,
+    /// LLM layer whose attention ranks task relevance (default: 15/32 of the depth).
+    #[arg(long)]
+    attention_layer: Option<usize>,
+    /// Comma-separated layers where reuse applies (default: [2,6,9,11]/32 of the depth).
+    #[arg(long, value_delimiter = ',')]
+    reuse_layers: Option<Vec<usize>>,
+    #[arg(long, default_value_t = 0.55)]
+    growth_smoothing: f32,
+}
+
+impl CacheArgs {
+    fn config(&self) -> CacheConfig {
+        CacheConfig {
+            mode: self.mode,
+            margin_threshold: self.margin_threshold,
+            similarity_threshold: self.similarity_threshold,
+            max_reused_patches: self.max_reused_patches,
+            task_relevant_patches: self.task_relevant_patches,
+            attention_layer: self.attention_layer,
+            reuse_layers: self.reuse_layers.clone(),
+            growth_smoothing: self.growth_smoothing,
+        }
+    }
+}
+
+#[derive(clap::Args)]
+struct PredictArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    #[command(flatten)]
+    cache: CacheArgs,
+    /// The task (default with the demo checkpoint: its demo instruction).
+    #[arg(long)]
+    instruction: Option<String>,
+    /// Consecutive frames of one episode (default with the demo checkpoint: its demo frames).
+    images: Vec<PathBuf>,
+}
+
+fn parse_dtype(s: &str) -> Result<DType, String> {
+    match s {
+        "f32" => Ok(DType::F32),
+        "f16" => Ok(DType::F16),
+        other => Err(format!("unsupported dtype {other:?} (expected f32 or f16)")),
+    }
+}
+
+fn load_engine(model: &ModelArgs, cache: CacheConfig) -> Result<Engine> {
+    let dir = match &model.checkpoint {
+        Some(dir) => dir.clone(),
+        None => demo::checkpoint_dir()?,
+    };
+    let ckpt = Checkpoint::open(&dir)?;
+    let vla = OpenVla::load(&ckpt, model.dtype, &Device::Cpu)?;
+    tracing::info!(checkpoint = %dir.display(), dtype = ?model.dtype, "loaded");
+    Engine::new(
+        vla,
+        &ckpt,
+        EngineConfig {
+            cache,
+            center_crop: model.center_crop,
+            unnorm_key: model.unnorm_key.clone(),
+        },
+    )
+}
+
+fn read_image(path: &PathBuf) -> Result<RgbImage> {
+    let img = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    Ok(img.to_rgb8())
+}
+
+fn predict(args: PredictArgs) -> Result<()> {
+    let demo = args.model.checkpoint.is_none();
+    let instruction = match (&args.instruction, demo) {
+        (Some(text), _) => text.clone(),
+        (None, true) => demo::DEMO_INSTRUCTION.to_string(),
+        (None, false) => bail!("--instruction is required with --checkpoint"),
+    };
+    let frames = match (args.images.is_empty(), demo) {
+        (false, _) => args.images.iter().map(read_image).collect::<Result<Vec<_>>>()?,
+        (true, true) => demo::frames()?,
+        (true, false) => bail!("no IMAGE given"),
+    };
+    let mut engine = load_engine(&args.model, args.cache.config())?;
+    for frame in &frames {
+        let report = engine.step(frame, &instruction)?;
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Predict(args) => predict(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,11 @@
+//! Gated VLA-Cache: an OpenVLA-family policy served fast, with the paper's key/value reuse
+//! for static, task-irrelevant patches and a confidence gate that drops the cache.
+//!
+//! Data flows one way: frame -> [`preprocess`] -> [`policy`] plan -> [`model`] forward ->
+//! [`action`] -> report.
+
+pub mod action;
+pub mod demo;
+pub mod model;
+pub mod policy;
+pub mod preprocess;

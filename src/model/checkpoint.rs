@@ -1,0 +1,106 @@
+//! A Hugging Face snapshot directory of an OpenVLA checkpoint.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use candle_nn::VarBuilder;
+use serde::Deserialize;
+
+use super::config::{DatasetStatistics, OpenVlaConfig};
+
+/// What a snapshot directory holds, validated but not yet loaded.
+pub struct Checkpoint {
+    pub dir: PathBuf,
+    pub config: OpenVlaConfig,
+    pub weight_files: Vec<PathBuf>,
+    pub tokenizer_file: PathBuf,
+    /// `config.json`'s `norm_stats`, overridden key by key by `dataset_statistics.json`.
+    pub norm_stats: BTreeMap<String, DatasetStatistics>,
+    /// Per-tower normalization from `preprocessor_config.json`, when present.
+    pub preprocessor: Option<PreprocessorConfig>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct PreprocessorConfig {
+    pub means: Vec<[f32; 3]>,
+    pub stds: Vec<[f32; 3]>,
+}
+
+#[derive(Deserialize)]
+struct ShardIndex {
+    weight_map: BTreeMap<String, String>,
+}
+
+impl Checkpoint {
+    pub fn open(dir: &Path) -> Result<Self> {
+        if !dir.is_dir() {
+            bail!("checkpoint directory {} does not exist", dir.display());
+        }
+        let config = OpenVlaConfig::from_file(&dir.join("config.json"))?;
+        let weight_files = find_weight_files(dir)?;
+        let tokenizer_file = dir.join("tokenizer.json");
+        if !tokenizer_file.is_file() {
+            bail!("missing {}", tokenizer_file.display());
+        }
+        let mut norm_stats = config.norm_stats.clone();
+        let stats_file = dir.join("dataset_statistics.json");
+        if stats_file.is_file() {
+            let overrides: BTreeMap<String, DatasetStatistics> = read_json(&stats_file)?;
+            norm_stats.extend(overrides);
+        }
+        let pre_file = dir.join("preprocessor_config.json");
+        let preprocessor = pre_file
+            .is_file()
+            .then(|| read_json::<PreprocessorConfig>(&pre_file))
+            .transpose()?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            config,
+            weight_files,
+            tokenizer_file,
+            norm_stats,
+            preprocessor,
+        })
+    }
+
+    /// Memory-mapped weights, converted to `dtype` tensor by tensor as they are read.
+    pub fn var_builder(&self, dtype: DType, device: &Device) -> Result<VarBuilder<'static>> {
+        // SAFETY: the files are memory-mapped read-only; they must not change while loaded.
+        unsafe { VarBuilder::from_mmaped_safetensors(&self.weight_files, dtype, device) }
+            .with_context(|| format!("cannot map the safetensors of {}", self.dir.display()))
+    }
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let de = &mut serde_json::Deserializer::from_str(&text);
+    serde_path_to_error::deserialize(de)
+        .map_err(|e| anyhow::anyhow!("{}: key `{}`: {}", path.display(), e.path(), e.inner()))
+}
+
+/// `model.safetensors`, or the shards listed by `model.safetensors.index.json`.
+fn find_weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let index = dir.join("model.safetensors.index.json");
+    if index.is_file() {
+        let index: ShardIndex = read_json(&index)?;
+        let shards: BTreeSet<&String> = index.weight_map.values().collect();
+        let files: Vec<PathBuf> = shards.into_iter().map(|s| dir.join(s)).collect();
+        if let Some(missing) = files.iter().find(|f| !f.is_file()) {
+            bail!(
+                "missing shard {} (listed in model.safetensors.index.json)",
+                missing.display()
+            );
+        }
+        return Ok(files);
+    }
+    let single = dir.join("model.safetensors");
+    if single.is_file() {
+        return Ok(vec![single]);
+    }
+    bail!(
+        "no weights in {}: expected model.safetensors or model.safetensors.index.json with shards",
+        dir.display()
+    )
+}

@@ -1,0 +1,436 @@
+//! A Llama decoder built for token-level K/V reuse.
+//!
+//! Unlike candle-transformers' Llama, the caller owns a preallocated K/V store indexed by
+//! absolute position, chooses which positions are computed at each layer (the rest keep the
+//! K/V already in the store), and gets RoPE at the true positions of non-contiguous rows.
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::{embedding, linear_no_bias, rms_norm, Embedding, Linear, RmsNorm, VarBuilder};
+
+use super::config::TextConfig;
+
+/// Preallocated per-layer keys and values, `[1, kv_heads, capacity, head_dim]`, row = position.
+pub struct KvStore {
+    keys: Vec<Tensor>,
+    values: Vec<Tensor>,
+    capacity: usize,
+}
+
+impl KvStore {
+    pub fn new(cfg: &TextConfig, capacity: usize, dtype: DType, device: &Device) -> Result<Self> {
+        let shape = (1, cfg.num_kv_heads(), capacity, cfg.head_dim());
+        let alloc = || {
+            (0..cfg.num_hidden_layers)
+                .map(|_| Tensor::zeros(shape, dtype, device))
+                .collect::<Result<Vec<_>>>()
+        };
+        Ok(Self {
+            keys: alloc()?,
+            values: alloc()?,
+            capacity,
+        })
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Bytes held by the store (it never grows after allocation).
+    pub fn size_in_bytes(&self) -> usize {
+        self.keys
+            .iter()
+            .chain(&self.values)
+            .map(|t| t.elem_count() * t.dtype().size_in_bytes())
+            .sum()
+    }
+}
+
+/// Where a layer writes its computed rows in the store.
+enum KvWrite {
+    /// A contiguous run of positions starting here.
+    Run(usize),
+    /// Scattered positions, as an index broadcast to `[1, kv_heads, n, head_dim]`.
+    Scatter(Tensor),
+}
+
+/// Which rows a pass computes, and what it returns.
+pub struct LlamaPass<'a> {
+    /// Input embeddings `[n, hidden]`, one row per entry of `positions`.
+    pub embeddings: &'a Tensor,
+    /// Absolute positions of the input rows, strictly ascending.
+    pub positions: &'a [u32],
+    /// Positions computed at each layer, each a subset of the layer before's (`None`: all rows
+    /// everywhere). A position absent at a layer keeps the K/V already stored there.
+    pub layer_positions: Option<&'a [Vec<u32>]>,
+    /// Rows attend over store positions `0..kv_len`.
+    pub kv_len: usize,
+    /// Causal by absolute position, or fully bidirectional (OpenVLA-OFT).
+    pub causal: bool,
+    /// Positions whose logits are returned; they must be computed at the last layer.
+    pub logits_at: &'a [u32],
+    /// Query positions whose head-mean attention probabilities are returned at each layer.
+    pub attention_rows: Option<&'a [u32]>,
+}
+
+/// Head-mean attention probabilities of chosen query rows at one layer.
+pub struct LayerAttention {
+    /// Query positions of the rows of `probs` (those of the requested rows computed here).
+    pub positions: Vec<u32>,
+    /// `[rows, kv_len]`, f32.
+    pub probs: Tensor,
+}
+
+pub struct LlamaOutput {
+    /// `[logits_at.len(), vocab]`, f32.
+    pub logits: Tensor,
+    /// One entry per layer when attention rows were requested.
+    pub attention: Vec<LayerAttention>,
+}
+
+struct RotaryTable {
+    cos: Tensor,
+    sin: Tensor,
+}
+
+impl RotaryTable {
+    fn new(cfg: &TextConfig, dtype: DType, device: &Device) -> Result<Self> {
+        let half = cfg.head_dim() / 2;
+        // Computed in f32, as Hugging Face's LlamaRotaryEmbedding does.
+        let inv_freq: Vec<f32> = (0..half)
+            .map(|i| 1.0 / (cfg.rope_theta as f32).powf((2 * i) as f32 / cfg.head_dim() as f32))
+            .collect();
+        let max = cfg.max_position_embeddings;
+        let mut cos = Vec::with_capacity(max * half);
+        let mut sin = Vec::with_capacity(max * half);
+        for pos in 0..max {
+            for f in &inv_freq {
+                let angle = pos as f32 * f;
+                cos.push(angle.cos());
+                sin.push(angle.sin());
+            }
+        }
+        Ok(Self {
+            cos: Tensor::from_vec(cos, (max, half), device)?.to_dtype(dtype)?,
+            sin: Tensor::from_vec(sin, (max, half), device)?.to_dtype(dtype)?,
+        })
+    }
+}
+
+/// Per-layer-rows quantities shared by every layer that computes the same rows.
+struct RowContext {
+    positions: Vec<u32>,
+    cos: Tensor,
+    sin: Tensor,
+    mask: Option<Tensor>,
+    write: KvWrite,
+    /// Indices (into `positions`) of the requested attention rows, and their positions.
+    attention_pick: Option<(Tensor, Vec<u32>)>,
+}
+
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    num_heads: usize,
+    num_kv_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+        let (d, hd) = (cfg.hidden_size, cfg.head_dim());
+        let kv_dim = cfg.num_kv_heads() * hd;
+        Ok(Self {
+            q_proj: linear_no_bias(d, cfg.num_attention_heads * hd, vb.pp("q_proj"))?,
+            k_proj: linear_no_bias(d, kv_dim, vb.pp("k_proj"))?,
+            v_proj: linear_no_bias(d, kv_dim, vb.pp("v_proj"))?,
+            o_proj: linear_no_bias(cfg.num_attention_heads * hd, d, vb.pp("o_proj"))?,
+            num_heads: cfg.num_attention_heads,
+            num_kv_heads: cfg.num_kv_heads(),
+            head_dim: hd,
+        })
+    }
+
+    fn heads(&self, xs: &Tensor, num_heads: usize) -> Result<Tensor> {
+        let n = xs.dim(0)?;
+        xs.reshape((1, n, num_heads, self.head_dim))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    /// Returns the attention output `[n, hidden]` and, if asked, head-mean probabilities.
+    fn forward(
+        &self,
+        xs: &Tensor,
+        rows: &RowContext,
+        kv_len: usize,
+        keys: &Tensor,
+        values: &Tensor,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let n = xs.dim(0)?;
+        let q = self.heads(&self.q_proj.forward(xs)?, self.num_heads)?;
+        let k = self.heads(&self.k_proj.forward(xs)?, self.num_kv_heads)?;
+        let v = self.heads(&self.v_proj.forward(xs)?, self.num_kv_heads)?;
+        let q = candle_nn::rotary_emb::rope(&q, &rows.cos, &rows.sin)?;
+        let k = candle_nn::rotary_emb::rope(&k, &rows.cos, &rows.sin)?;
+        match &rows.write {
+            KvWrite::Run(start) => {
+                keys.slice_set(&k, 2, *start)?;
+                values.slice_set(&v, 2, *start)?;
+            }
+            KvWrite::Scatter(index) => {
+                keys.scatter_set(index, &k, 2)?;
+                values.scatter_set(index, &v, 2)?;
+            }
+        }
+        let all_keys = keys.narrow(2, 0, kv_len)?;
+        let all_values = values.narrow(2, 0, kv_len)?;
+        // Grouped-query attention without copying K/V: fold the query heads of a group into rows.
+        let group = self.num_heads / self.num_kv_heads;
+        let q = q.reshape((1, self.num_kv_heads, group * n, self.head_dim))?;
+        let scale = (self.head_dim as f64).powf(-0.5);
+        let scores = (q.matmul(&all_keys.t()?)? * scale)?
+            .reshape((1, self.num_heads, n, kv_len))?
+            .to_dtype(DType::F32)?;
+        let scores = match &rows.mask {
+            Some(mask) => scores.broadcast_add(mask)?,
+            None => scores,
+        };
+        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let head_mean = match &rows.attention_pick {
+            Some((pick, _)) => Some(probs.mean(1)?.squeeze(0)?.index_select(pick, 0)?),
+            None => None,
+        };
+        let probs = probs
+            .to_dtype(xs.dtype())?
+            .reshape((1, self.num_kv_heads, group * n, kv_len))?;
+        let out = probs
+            .matmul(&all_values)?
+            .reshape((1, self.num_heads, n, self.head_dim))?
+            .transpose(1, 2)?
+            .reshape((n, self.num_heads * self.head_dim))?;
+        Ok((self.o_proj.forward(&out)?, head_mean))
+    }
+}
+
+struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+impl Mlp {
+    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+        let (d, m) = (cfg.hidden_size, cfg.intermediate_size);
+        Ok(Self {
+            gate_proj: linear_no_bias(d, m, vb.pp("gate_proj"))?,
+            up_proj: linear_no_bias(d, m, vb.pp("up_proj"))?,
+            down_proj: linear_no_bias(m, d, vb.pp("down_proj"))?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let gate = self.gate_proj.forward(xs)?.silu()?;
+        self.down_proj.forward(&(gate * self.up_proj.forward(xs)?)?)
+    }
+}
+
+struct DecoderLayer {
+    input_layernorm: RmsNorm,
+    self_attn: Attention,
+    post_attention_layernorm: RmsNorm,
+    mlp: Mlp,
+}
+
+impl DecoderLayer {
+    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+        let (d, eps) = (cfg.hidden_size, cfg.rms_norm_eps);
+        Ok(Self {
+            input_layernorm: rms_norm(d, eps, vb.pp("input_layernorm"))?,
+            self_attn: Attention::new(cfg, vb.pp("self_attn"))?,
+            post_attention_layernorm: rms_norm(d, eps, vb.pp("post_attention_layernorm"))?,
+            mlp: Mlp::new(cfg, vb.pp("mlp"))?,
+        })
+    }
+}
+
+pub struct Llama {
+    embed_tokens: Embedding,
+    layers: Vec<DecoderLayer>,
+    norm: RmsNorm,
+    lm_head: Linear,
+    rotary: RotaryTable,
+    cfg: TextConfig,
+}
+
+impl Llama {
+    /// `vb` points at `language_model`.
+    pub fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+        let model = vb.pp("model");
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| DecoderLayer::new(cfg, model.pp(format!("layers.{i}"))))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            embed_tokens: embedding(cfg.vocab_size, cfg.hidden_size, model.pp("embed_tokens"))?,
+            layers,
+            norm: rms_norm(cfg.hidden_size, cfg.rms_norm_eps, model.pp("norm"))?,
+            lm_head: linear_no_bias(cfg.hidden_size, cfg.vocab_size, vb.pp("lm_head"))?,
+            rotary: RotaryTable::new(cfg, vb.dtype(), vb.device())?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &TextConfig {
+        &self.cfg
+    }
+
+    /// Input embeddings `[ids.len(), hidden]`.
+    pub fn embed(&self, ids: &[u32]) -> Result<Tensor> {
+        let ids = Tensor::new(ids, self.embed_tokens.embeddings().device())?;
+        self.embed_tokens.forward(&ids)
+    }
+
+    pub fn forward(&self, pass: &LlamaPass, store: &KvStore) -> Result<LlamaOutput> {
+        let device = pass.embeddings.device();
+        let max_pos = pass.positions.last().copied().unwrap_or(0) as usize;
+        if pass.kv_len > store.capacity || max_pos >= pass.kv_len {
+            candle_core::bail!(
+                "pass needs K/V positions up to {} (kv_len {}), store holds {}",
+                max_pos,
+                pass.kv_len,
+                store.capacity
+            );
+        }
+        let mut hidden = pass.embeddings.clone();
+        let mut rows = self.row_context(pass.positions.to_vec(), pass, device)?;
+        let mut attention = Vec::new();
+        for (l, layer) in self.layers.iter().enumerate() {
+            if let Some(planned) = pass.layer_positions.map(|p| &p[l]) {
+                if planned.len() != rows.positions.len() {
+                    let keep = subset_indices(&rows.positions, planned)?;
+                    hidden = hidden.index_select(&Tensor::new(keep, device)?, 0)?;
+                    rows = self.row_context(planned.clone(), pass, device)?;
+                }
+            }
+            let residual = hidden.clone();
+            let normed = layer.input_layernorm.forward(&hidden)?;
+            let (attn_out, probs) = layer.self_attn.forward(
+                &normed,
+                &rows,
+                pass.kv_len,
+                &store.keys[l],
+                &store.values[l],
+            )?;
+            if let (Some(probs), Some((_, positions))) = (probs, &rows.attention_pick) {
+                attention.push(LayerAttention {
+                    positions: positions.clone(),
+                    probs,
+                });
+            }
+            hidden = (residual + attn_out)?;
+            let mlp_out = layer
+                .mlp
+                .forward(&layer.post_attention_layernorm.forward(&hidden)?)?;
+            hidden = (hidden + mlp_out)?;
+        }
+        let pick = subset_indices(&rows.positions, pass.logits_at)?;
+        let last = hidden.index_select(&Tensor::new(pick, device)?, 0)?;
+        let logits = self
+            .lm_head
+            .forward(&self.norm.forward(&last)?)?
+            .to_dtype(DType::F32)?;
+        Ok(LlamaOutput { logits, attention })
+    }
+
+    fn row_context(&self, positions: Vec<u32>, pass: &LlamaPass, device: &Device) -> Result<RowContext> {
+        let n = positions.len();
+        let index = Tensor::new(positions.as_slice(), device)?;
+        let cos = self.rotary.cos.index_select(&index, 0)?;
+        let sin = self.rotary.sin.index_select(&index, 0)?;
+        let first = positions[0] as usize;
+        let contiguous = positions.last().map(|&p| p as usize) == Some(first + n - 1);
+        let write = if contiguous {
+            KvWrite::Run(first)
+        } else {
+            let shape = (1, self.cfg.num_kv_heads(), n, self.cfg.head_dim());
+            KvWrite::Scatter(index.reshape((1, 1, n, 1))?.broadcast_as(shape)?.contiguous()?)
+        };
+        let mask = causal_mask(&positions, pass.kv_len, pass.causal, device)?;
+        let attention_pick = match pass.attention_rows {
+            Some(wanted) => {
+                let present: Vec<u32> = wanted
+                    .iter()
+                    .copied()
+                    .filter(|p| positions.binary_search(p).is_ok())
+                    .collect();
+                let pick = subset_indices(&positions, &present)?;
+                Some((Tensor::new(pick, device)?, present))
+            }
+            None => None,
+        };
+        Ok(RowContext {
+            positions,
+            cos,
+            sin,
+            mask,
+            write,
+            attention_pick,
+        })
+    }
+}
+
+/// `[n, kv_len]` additive mask: a row at position p sees keys at positions <= p.
+fn causal_mask(positions: &[u32], kv_len: usize, causal: bool, device: &Device) -> Result<Option<Tensor>> {
+    if !causal || positions.iter().all(|&p| p as usize + 1 >= kv_len) {
+        return Ok(None);
+    }
+    let mask: Vec<f32> = positions
+        .iter()
+        .flat_map(|&p| (0..kv_len).map(move |j| if j <= p as usize { 0.0 } else { f32::NEG_INFINITY }))
+        .collect();
+    Ok(Some(Tensor::from_vec(mask, (positions.len(), kv_len), device)?))
+}
+
+/// Indices into `all` (ascending) of each element of `subset` (ascending).
+fn subset_indices(all: &[u32], subset: &[u32]) -> Result<Vec<u32>> {
+    subset
+        .iter()
+        .map(|p| {
+            all.binary_search(p)
+                .map(|i| i as u32)
+                .map_err(|_| candle_core::Error::Msg(format!("position {p} is not computed at this layer")))
+        })
+        .collect()
+}
+
+/// Softmax over the whole vocabulary: top-1 minus top-2 probability of one logits row.
+pub fn top2_margin(logits: &[f32]) -> f32 {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let (mut p1, mut p2, mut sum) = (0f64, 0f64, 0f64);
+    for &x in logits {
+        let e = ((x - max) as f64).exp();
+        sum += e;
+        if e > p1 {
+            p2 = p1;
+            p1 = e;
+        } else if e > p2 {
+            p2 = e;
+        }
+    }
+    ((p1 - p2) / sum) as f32
+}
+
+/// Greedy choice over all logits (first index on ties, as torch.argmax).
+pub fn argmax(logits: &[f32]) -> u32 {
+    let mut best = 0;
+    for (i, &x) in logits.iter().enumerate() {
+        if x > logits[best] {
+            best = i;
+        }
+    }
+    best as u32
+}
+

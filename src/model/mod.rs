@@ -1,0 +1,151 @@
+//! OpenVLA (Prismatic) in candle: vision towers, projector, Llama, prompt, and loading.
+
+pub mod checkpoint;
+pub mod config;
+pub mod llama;
+pub mod projector;
+pub mod prompt;
+pub mod vit;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Module, Tensor};
+use image::RgbImage;
+
+use crate::preprocess::normalized_pixels;
+pub use checkpoint::Checkpoint;
+pub use config::{OpenVlaConfig, VisionTowerConfig};
+pub use llama::{KvStore, Llama, LlamaOutput, LlamaPass};
+use projector::Projector;
+pub use prompt::PromptTokenizer;
+use vit::VisionTransformer;
+
+/// A vision tower with the normalization its pixels get.
+struct Tower {
+    vit: VisionTransformer,
+    mean: [f32; 3],
+    std: [f32; 3],
+}
+
+pub struct OpenVla {
+    pub config: OpenVlaConfig,
+    towers: Vec<Tower>,
+    projector: Projector,
+    pub llm: Llama,
+    pub tokenizer: PromptTokenizer,
+    dtype: DType,
+    device: Device,
+}
+
+impl OpenVla {
+    /// Loads every tensor inference needs (converted to `dtype`); errors name the tensor.
+    pub fn load(ckpt: &Checkpoint, dtype: DType, device: &Device) -> Result<Self> {
+        let config = ckpt.config.clone();
+        let vb = ckpt.var_builder(dtype, device)?;
+        let tower_cfgs = config.vision_towers()?;
+        let names = ["featurizer", "fused_featurizer"];
+        let mut towers = Vec::new();
+        for (i, cfg) in tower_cfgs.iter().enumerate() {
+            let vit = VisionTransformer::new(cfg, vb.pp("vision_backbone").pp(names[i]))
+                .with_context(|| format!("{}: vision tower {:?}", ckpt.dir.display(), cfg.timm_id))?;
+            let (mean, std) = match &ckpt.preprocessor {
+                Some(pre) if pre.means.len() == tower_cfgs.len() && pre.stds.len() == tower_cfgs.len() => {
+                    (pre.means[i], pre.stds[i])
+                }
+                Some(_) => bail!(
+                    "{}: preprocessor_config.json has means/stds for a different number of towers",
+                    ckpt.dir.display()
+                ),
+                None => (cfg.image_mean, cfg.image_std),
+            };
+            towers.push(Tower { vit, mean, std });
+        }
+        let first = &tower_cfgs[0];
+        if let Some(other) = tower_cfgs
+            .iter()
+            .find(|t| t.image_size != first.image_size || t.num_patches() != first.num_patches())
+        {
+            bail!(
+                "vision towers {:?} and {:?} disagree on image size or patch grid",
+                first.timm_id,
+                other.timm_id
+            );
+        }
+        let vision_dim = tower_cfgs.iter().map(|t| t.embed_dim).sum();
+        let llm_dim = config.text_config.hidden_size;
+        let projector = Projector::new(vision_dim, llm_dim, config.use_fused_vision_backbone, vb.pp("projector"))
+            .with_context(|| format!("{}: projector", ckpt.dir.display()))?;
+        let llm = Llama::new(&config.text_config, vb.pp("language_model"))
+            .with_context(|| format!("{}: language model", ckpt.dir.display()))?;
+        let tokenizer = PromptTokenizer::from_file(&ckpt.tokenizer_file)?;
+        if config.base_vocab_size() < config.n_action_bins {
+            bail!(
+                "text_config.vocab_size {} minus pad_to_multiple_of {} leaves fewer ids than n_action_bins {}",
+                config.text_config.vocab_size,
+                config.pad_to_multiple_of,
+                config.n_action_bins
+            );
+        }
+        Ok(Self {
+            config,
+            towers,
+            projector,
+            llm,
+            tokenizer,
+            dtype,
+            device: device.clone(),
+        })
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    pub fn tower_configs(&self) -> Vec<&VisionTowerConfig> {
+        self.towers.iter().map(|t| t.vit.config()).collect()
+    }
+
+    /// The side of the square frame the towers take.
+    pub fn image_size(&self) -> u32 {
+        self.towers[0].vit.config().image_size as u32
+    }
+
+    pub fn patch_size(&self) -> usize {
+        self.towers[0].vit.config().patch_size
+    }
+
+    pub fn num_patches(&self) -> usize {
+        self.towers[0].vit.config().num_patches()
+    }
+
+    /// Per-tower patch features of a prepared frame, concatenated: `[patches, sum of D]`.
+    pub fn vision_features(&self, frame: &RgbImage) -> Result<Vec<Tensor>> {
+        self.towers
+            .iter()
+            .map(|tower| {
+                let pixels = normalized_pixels(frame, tower.mean, tower.std, self.dtype, &self.device)?;
+                Ok(tower.vit.forward(&pixels)?.squeeze(0)?)
+            })
+            .collect()
+    }
+
+    /// Projected patch embeddings `[patches, hidden]` of a prepared frame.
+    pub fn patch_embeddings(&self, frame: &RgbImage) -> Result<Tensor> {
+        let features = Tensor::cat(&self.vision_features(frame)?, 1)?;
+        Ok(self.projector.forward(&features)?)
+    }
+
+    /// `[BOS] + patch embeddings + embeddings of prompt_ids[1..]`, one row per position.
+    pub fn prompt_embeddings(&self, patches: &Tensor, prompt_ids: &[u32]) -> Result<Tensor> {
+        let text = self.llm.embed(prompt_ids)?;
+        let rest = prompt_ids.len() - 1;
+        Ok(Tensor::cat(&[text.narrow(0, 0, 1)?, patches.clone(), text.narrow(0, 1, rest)?], 0)?)
+    }
+
+    pub fn projector_macs_per_row(&self) -> u64 {
+        self.projector.macs_per_row()
+    }
+}

@@ -1,0 +1,11 @@
+//! What to reuse and when: the three VLA-Cache stages, the margin gate, the FLOPs count,
+//! and the engine that runs one control step.
+
+pub mod engine;
+pub mod flops;
+pub mod gate;
+pub mod layer_schedule;
+pub mod static_patches;
+pub mod task_relevance;
+
+pub use engine::{CacheConfig, CacheMode, CacheState, Engine, EngineConfig, Latency, StepReport};
