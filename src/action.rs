@@ -28,10 +28,18 @@ impl ActionDecoder {
             Some(k) => bail!("unknown unnorm_key {k:?}; this checkpoint has: {}", keys()),
             None if norm_stats.len() == 1 => norm_stats.keys().next().cloned().unwrap_or_default(),
             None if norm_stats.is_empty() => bail!("the checkpoint has no norm_stats"),
-            None => bail!("several datasets in norm_stats, choose an unnorm_key: {}", keys()),
+            None => bail!(
+                "several datasets in norm_stats, choose an unnorm_key: {}",
+                keys()
+            ),
         };
         let stats = norm_stats[&key].action.clone();
-        if stats.q01.len() != stats.q99.len() || stats.mask.as_ref().is_some_and(|m| m.len() != stats.q01.len()) {
+        if stats.q01.len() != stats.q99.len()
+            || stats
+                .mask
+                .as_ref()
+                .is_some_and(|m| m.len() != stats.q01.len())
+        {
             bail!("norm_stats[{key:?}].action: q01, q99 and mask differ in length");
         }
         let bins = config.n_action_bins;
@@ -65,7 +73,11 @@ impl ActionDecoder {
             .enumerate()
             .map(|(i, &t)| {
                 let a = self.normalized(t);
-                let masked = self.stats.mask.as_ref().is_none_or(|m| m.get(i).copied().unwrap_or(false));
+                let masked = self
+                    .stats
+                    .mask
+                    .as_ref()
+                    .is_none_or(|m| m.get(i).copied().unwrap_or(false));
                 match (masked, self.stats.q01.get(i), self.stats.q99.get(i)) {
                     (true, Some(lo), Some(hi)) => 0.5 * (a + 1.0) * (hi - lo) + lo,
                     _ => a,

@@ -8,12 +8,30 @@ use anyhow::{Context, Result};
 use image::RgbImage;
 
 const FILES: [(&str, &[u8]); 6] = [
-    ("config.json", include_bytes!("../tests/fixtures/tiny-sharded/config.json")),
-    ("model.safetensors.index.json", include_bytes!("../tests/fixtures/tiny-sharded/model.safetensors.index.json")),
-    ("model-00001-of-00002.safetensors", include_bytes!("../tests/fixtures/tiny-sharded/model-00001-of-00002.safetensors")),
-    ("model-00002-of-00002.safetensors", include_bytes!("../tests/fixtures/tiny-sharded/model-00002-of-00002.safetensors")),
-    ("tokenizer.json", include_bytes!("../tests/fixtures/tiny-sharded/tokenizer.json")),
-    ("preprocessor_config.json", include_bytes!("../tests/fixtures/tiny-sharded/preprocessor_config.json")),
+    (
+        "config.json",
+        include_bytes!("../tests/fixtures/tiny-sharded/config.json"),
+    ),
+    (
+        "model.safetensors.index.json",
+        include_bytes!("../tests/fixtures/tiny-sharded/model.safetensors.index.json"),
+    ),
+    (
+        "model-00001-of-00002.safetensors",
+        include_bytes!("../tests/fixtures/tiny-sharded/model-00001-of-00002.safetensors"),
+    ),
+    (
+        "model-00002-of-00002.safetensors",
+        include_bytes!("../tests/fixtures/tiny-sharded/model-00002-of-00002.safetensors"),
+    ),
+    (
+        "tokenizer.json",
+        include_bytes!("../tests/fixtures/tiny-sharded/tokenizer.json"),
+    ),
+    (
+        "preprocessor_config.json",
+        include_bytes!("../tests/fixtures/tiny-sharded/preprocessor_config.json"),
+    ),
 ];
 
 const FRAMES: [&[u8]; 6] = [
@@ -34,10 +52,13 @@ pub fn checkpoint_dir() -> Result<PathBuf> {
     for (name, bytes) in FILES {
         let path = dir.join(name);
         if std::fs::metadata(&path).map(|m| m.len() as usize).ok() != Some(bytes.len()) {
-            std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            std::fs::create_dir_all(&dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
             let tmp = dir.join(format!(".{name}.{}", std::process::id()));
-            std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-            std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
+            std::fs::write(&tmp, bytes)
+                .with_context(|| format!("cannot write {}", tmp.display()))?;
+            std::fs::rename(&tmp, &path)
+                .with_context(|| format!("cannot write {}", path.display()))?;
         }
     }
     Ok(dir)

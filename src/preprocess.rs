@@ -18,7 +18,8 @@ pub fn prepare_frame(frame: &RgbImage, size: u32, center_crop: bool) -> Result<R
     if (w, h) == (size, size) && !center_crop {
         return Ok(frame.clone());
     }
-    let mut options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::CatmullRom));
+    let mut options =
+        ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::CatmullRom));
     if center_crop {
         let side = CENTER_CROP_AREA.sqrt();
         let (cw, ch) = (w as f64 * side, h as f64 * side);

@@ -133,7 +133,11 @@ fn predict(args: PredictArgs) -> Result<()> {
         (None, false) => bail!("--instruction is required with --checkpoint"),
     };
     let frames = match (args.images.is_empty(), demo) {
-        (false, _) => args.images.iter().map(read_image).collect::<Result<Vec<_>>>()?,
+        (false, _) => args
+            .images
+            .iter()
+            .map(read_image)
+            .collect::<Result<Vec<_>>>()?,
         (true, true) => demo::frames()?,
         (true, false) => bail!("no IMAGE given"),
     };

@@ -270,13 +270,24 @@ impl VisionTowerConfig {
     fn validate(&self) -> Result<()> {
         let id = &self.timm_id;
         if self.depth < 2 {
-            bail!("vision tower {id:?}: depth {} < 2 (features come from the second-to-last block)", self.depth);
+            bail!(
+                "vision tower {id:?}: depth {} < 2 (features come from the second-to-last block)",
+                self.depth
+            );
         }
         if self.embed_dim % self.num_heads != 0 {
-            bail!("vision tower {id:?}: embed_dim {} is not a multiple of num_heads {}", self.embed_dim, self.num_heads);
+            bail!(
+                "vision tower {id:?}: embed_dim {} is not a multiple of num_heads {}",
+                self.embed_dim,
+                self.num_heads
+            );
         }
         if self.patch_size == 0 || self.image_size % self.patch_size != 0 {
-            bail!("vision tower {id:?}: image_size {} is not a multiple of patch_size {}", self.image_size, self.patch_size);
+            bail!(
+                "vision tower {id:?}: image_size {} is not a multiple of patch_size {}",
+                self.image_size,
+                self.patch_size
+            );
         }
         Ok(())
     }
@@ -292,14 +303,17 @@ impl OpenVlaConfig {
 
     pub fn from_json(text: &str) -> Result<Self> {
         let de = &mut serde_json::Deserializer::from_str(text);
-        let config: Self = serde_path_to_error::deserialize(de).map_err(|e| {
-            anyhow::anyhow!("key `{}`: {}", e.path(), e.inner())
-        })?;
+        let config: Self = serde_path_to_error::deserialize(de)
+            .map_err(|e| anyhow::anyhow!("key `{}`: {}", e.path(), e.inner()))?;
         config.text_config.validate().context("text_config")?;
         if config.timm_model_ids.is_empty() {
             bail!("key `timm_model_ids`: empty list");
         }
-        let expected_towers = if config.use_fused_vision_backbone { 2 } else { 1 };
+        let expected_towers = if config.use_fused_vision_backbone {
+            2
+        } else {
+            1
+        };
         if config.timm_model_ids.len() != expected_towers {
             bail!(
                 "key `timm_model_ids`: {} ids, but use_fused_vision_backbone={} needs {}",

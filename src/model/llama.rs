@@ -202,9 +202,10 @@ impl Attention {
             Some((pick, _)) => Some(probs.mean(1)?.squeeze(0)?.index_select(pick, 0)?),
             None => None,
         };
-        let probs = probs
-            .to_dtype(xs.dtype())?
-            .reshape((1, self.num_kv_heads, group * n, kv_len))?;
+        let probs =
+            probs
+                .to_dtype(xs.dtype())?
+                .reshape((1, self.num_kv_heads, group * n, kv_len))?;
         let out = probs
             .matmul(&all_values)?
             .reshape((1, self.num_heads, n, self.head_dim))?
@@ -345,7 +346,12 @@ impl Llama {
         Ok(LlamaOutput { logits, attention })
     }
 
-    fn row_context(&self, positions: Vec<u32>, pass: &LlamaPass, device: &Device) -> Result<RowContext> {
+    fn row_context(
+        &self,
+        positions: Vec<u32>,
+        pass: &LlamaPass,
+        device: &Device,
+    ) -> Result<RowContext> {
         let n = positions.len();
         let index = Tensor::new(positions.as_slice(), device)?;
         let cos = self.rotary.cos.index_select(&index, 0)?;
@@ -356,7 +362,12 @@ impl Llama {
             KvWrite::Run(first)
         } else {
             let shape = (1, self.cfg.num_kv_heads(), n, self.cfg.head_dim());
-            KvWrite::Scatter(index.reshape((1, 1, n, 1))?.broadcast_as(shape)?.contiguous()?)
+            KvWrite::Scatter(
+                index
+                    .reshape((1, 1, n, 1))?
+                    .broadcast_as(shape)?
+                    .contiguous()?,
+            )
         };
         let mask = causal_mask(&positions, pass.kv_len, pass.causal, device)?;
         let attention_pick = match pass.attention_rows {
@@ -383,15 +394,32 @@ impl Llama {
 }
 
 /// `[n, kv_len]` additive mask: a row at position p sees keys at positions <= p.
-fn causal_mask(positions: &[u32], kv_len: usize, causal: bool, device: &Device) -> Result<Option<Tensor>> {
+fn causal_mask(
+    positions: &[u32],
+    kv_len: usize,
+    causal: bool,
+    device: &Device,
+) -> Result<Option<Tensor>> {
     if !causal || positions.iter().all(|&p| p as usize + 1 >= kv_len) {
         return Ok(None);
     }
     let mask: Vec<f32> = positions
         .iter()
-        .flat_map(|&p| (0..kv_len).map(move |j| if j <= p as usize { 0.0 } else { f32::NEG_INFINITY }))
+        .flat_map(|&p| {
+            (0..kv_len).map(move |j| {
+                if j <= p as usize {
+                    0.0
+                } else {
+                    f32::NEG_INFINITY
+                }
+            })
+        })
         .collect();
-    Ok(Some(Tensor::from_vec(mask, (positions.len(), kv_len), device)?))
+    Ok(Some(Tensor::from_vec(
+        mask,
+        (positions.len(), kv_len),
+        device,
+    )?))
 }
 
 /// Indices into `all` (ascending) of each element of `subset` (ascending).
@@ -399,9 +427,9 @@ fn subset_indices(all: &[u32], subset: &[u32]) -> Result<Vec<u32>> {
     subset
         .iter()
         .map(|p| {
-            all.binary_search(p)
-                .map(|i| i as u32)
-                .map_err(|_| candle_core::Error::Msg(format!("position {p} is not computed at this layer")))
+            all.binary_search(p).map(|i| i as u32).map_err(|_| {
+                candle_core::Error::Msg(format!("position {p} is not computed at this layer"))
+            })
         })
         .collect()
 }
@@ -433,4 +461,3 @@ pub fn argmax(logits: &[f32]) -> u32 {
     }
     best as u32
 }
-

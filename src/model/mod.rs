@@ -46,9 +46,14 @@ impl OpenVla {
         let mut towers = Vec::new();
         for (i, cfg) in tower_cfgs.iter().enumerate() {
             let vit = VisionTransformer::new(cfg, vb.pp("vision_backbone").pp(names[i]))
-                .with_context(|| format!("{}: vision tower {:?}", ckpt.dir.display(), cfg.timm_id))?;
+                .with_context(|| {
+                    format!("{}: vision tower {:?}", ckpt.dir.display(), cfg.timm_id)
+                })?;
             let (mean, std) = match &ckpt.preprocessor {
-                Some(pre) if pre.means.len() == tower_cfgs.len() && pre.stds.len() == tower_cfgs.len() => {
+                Some(pre)
+                    if pre.means.len() == tower_cfgs.len()
+                        && pre.stds.len() == tower_cfgs.len() =>
+                {
                     (pre.means[i], pre.stds[i])
                 }
                 Some(_) => bail!(
@@ -72,8 +77,13 @@ impl OpenVla {
         }
         let vision_dim = tower_cfgs.iter().map(|t| t.embed_dim).sum();
         let llm_dim = config.text_config.hidden_size;
-        let projector = Projector::new(vision_dim, llm_dim, config.use_fused_vision_backbone, vb.pp("projector"))
-            .with_context(|| format!("{}: projector", ckpt.dir.display()))?;
+        let projector = Projector::new(
+            vision_dim,
+            llm_dim,
+            config.use_fused_vision_backbone,
+            vb.pp("projector"),
+        )
+        .with_context(|| format!("{}: projector", ckpt.dir.display()))?;
         let llm = Llama::new(&config.text_config, vb.pp("language_model"))
             .with_context(|| format!("{}: language model", ckpt.dir.display()))?;
         let tokenizer = PromptTokenizer::from_file(&ckpt.tokenizer_file)?;
@@ -126,7 +136,8 @@ impl OpenVla {
         self.towers
             .iter()
             .map(|tower| {
-                let pixels = normalized_pixels(frame, tower.mean, tower.std, self.dtype, &self.device)?;
+                let pixels =
+                    normalized_pixels(frame, tower.mean, tower.std, self.dtype, &self.device)?;
                 Ok(tower.vit.forward(&pixels)?.squeeze(0)?)
             })
             .collect()
@@ -142,7 +153,14 @@ impl OpenVla {
     pub fn prompt_embeddings(&self, patches: &Tensor, prompt_ids: &[u32]) -> Result<Tensor> {
         let text = self.llm.embed(prompt_ids)?;
         let rest = prompt_ids.len() - 1;
-        Ok(Tensor::cat(&[text.narrow(0, 0, 1)?, patches.clone(), text.narrow(0, 1, rest)?], 0)?)
+        Ok(Tensor::cat(
+            &[
+                text.narrow(0, 0, 1)?,
+                patches.clone(),
+                text.narrow(0, 1, rest)?,
+            ],
+            0,
+        )?)
     }
 
     pub fn projector_macs_per_row(&self) -> u64 {

@@ -21,7 +21,10 @@ impl PromptTokenizer {
         let Some(space_id) = tokenizer.token_to_id(SPACE_PIECE) else {
             bail!("{}: the vocabulary has no bare \"▁\" token", path.display());
         };
-        Ok(Self { tokenizer, space_id })
+        Ok(Self {
+            tokenizer,
+            space_id,
+        })
     }
 
     pub fn space_id(&self) -> u32 {
@@ -39,7 +42,13 @@ impl PromptTokenizer {
             .encode(prompt, true)
             .map_err(|e| anyhow!("cannot tokenize the prompt: {e}"))?;
         let mut ids: Vec<u32> = vec![BOS_ID];
-        ids.extend(encoding.get_ids().iter().copied().skip_while(|&id| id == BOS_ID));
+        ids.extend(
+            encoding
+                .get_ids()
+                .iter()
+                .copied()
+                .skip_while(|&id| id == BOS_ID),
+        );
         if ids.last() != Some(&self.space_id) {
             ids.push(self.space_id);
         }

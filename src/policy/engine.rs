@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 use super::flops::CostModel;
 use super::gate::MarginGate;
 use super::layer_schedule::{
-    default_attention_layer, default_reuse_layers, dropped_per_layer, layer_entropies, reuse_proportions,
+    default_attention_layer, default_reuse_layers, dropped_per_layer, layer_entropies,
+    reuse_proportions,
 };
 use super::static_patches::static_patches;
 use super::task_relevance::{relevance_scores, task_relevant_patches};
@@ -126,6 +127,8 @@ pub struct StepReport {
     pub static_patches: usize,
     pub task_relevant_patches: usize,
     pub reused_patches: usize,
+    /// Row-major indices of the reused patches (those dropped at the last reuse layer).
+    pub reused_patch_ids: Vec<usize>,
     /// Share of the image patches not computed at each LLM layer.
     pub layer_reuse: Vec<f32>,
     /// VLA-Cache convention (LLM prefill), this step and a full step.
@@ -182,7 +185,11 @@ pub struct Engine {
 
 impl Engine {
     pub fn new(model: OpenVla, ckpt: &Checkpoint, config: EngineConfig) -> Result<Self> {
-        let decoder = ActionDecoder::new(&model.config, &ckpt.norm_stats, config.unnorm_key.as_deref())?;
+        let decoder = ActionDecoder::new(
+            &model.config,
+            &ckpt.norm_stats,
+            config.unnorm_key.as_deref(),
+        )?;
         let cost = CostModel {
             text: model.config.text_config.clone(),
             towers: model.tower_configs().into_iter().cloned().collect(),
@@ -228,8 +235,13 @@ impl Engine {
     /// Validates and applies new knobs; they take effect from the next step on.
     pub fn set_cache_config(&mut self, cache: CacheConfig) -> Result<()> {
         let depth = self.model.config.text_config.num_hidden_layers;
-        let attention_layer = cache.attention_layer.unwrap_or_else(|| default_attention_layer(depth));
-        let reuse_layers = cache.reuse_layers.clone().unwrap_or_else(|| default_reuse_layers(depth));
+        let attention_layer = cache
+            .attention_layer
+            .unwrap_or_else(|| default_attention_layer(depth));
+        let reuse_layers = cache
+            .reuse_layers
+            .clone()
+            .unwrap_or_else(|| default_reuse_layers(depth));
         if attention_layer >= depth {
             bail!("attention_layer {attention_layer} is not a layer of this {depth}-layer LLM");
         }
@@ -237,13 +249,22 @@ impl Engine {
             bail!("reuse layer {bad} is outside 1..{depth}");
         }
         if !(0.0..=1.0).contains(&cache.similarity_threshold) {
-            bail!("similarity_threshold {} is outside [0, 1]", cache.similarity_threshold);
+            bail!(
+                "similarity_threshold {} is outside [0, 1]",
+                cache.similarity_threshold
+            );
         }
         if !(0.0..=1.0).contains(&cache.growth_smoothing) {
-            bail!("growth_smoothing {} is outside [0, 1]", cache.growth_smoothing);
+            bail!(
+                "growth_smoothing {} is outside [0, 1]",
+                cache.growth_smoothing
+            );
         }
         if !cache.margin_threshold.is_finite() || cache.margin_threshold < 0.0 {
-            bail!("margin_threshold {} must be a finite number >= 0", cache.margin_threshold);
+            bail!(
+                "margin_threshold {} must be a finite number >= 0",
+                cache.margin_threshold
+            );
         }
         // A mode without a cache leaves nothing the next cached step could trust.
         if cache.mode == CacheMode::Full {
@@ -291,7 +312,14 @@ impl Engine {
             self.episode.as_mut().context("no episode")?.previous = Some(next);
         }
         let t_summary = Instant::now();
-        let report = self.report(plan, &layer_positions, prompt_len, token_ids, token_margins, margin);
+        let report = self.report(
+            plan,
+            &layer_positions,
+            prompt_len,
+            token_ids,
+            token_margins,
+            margin,
+        );
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         let latency = Latency {
             preprocess: ms(start, t_pre),
@@ -327,7 +355,12 @@ impl Engine {
                     cfg.max_position_embeddings
                 );
             }
-            self.store = Some(KvStore::new(cfg, capacity, self.model.dtype(), self.model.device())?);
+            self.store = Some(KvStore::new(
+                cfg,
+                capacity,
+                self.model.dtype(),
+                self.model.device(),
+            )?);
         }
         self.episodes_started += 1;
         self.episode = Some(Episode {
@@ -405,7 +438,11 @@ impl Engine {
             .collect()
     }
 
-    fn prefill(&mut self, embeddings: &candle_core::Tensor, layer_positions: &[Vec<u32>]) -> Result<LlamaOutput> {
+    fn prefill(
+        &mut self,
+        embeddings: &candle_core::Tensor,
+        layer_positions: &[Vec<u32>],
+    ) -> Result<LlamaOutput> {
         let prompt_len = embeddings.dim(0)?;
         let positions: Vec<u32> = (0..prompt_len as u32).collect();
         let want_attention = self.cache.mode != CacheMode::Full;
@@ -458,7 +495,12 @@ impl Engine {
     }
 
     /// Keeps what stages 2 and 3 of the next step need.
-    fn summarize(&self, frame: RgbImage, margin: f32, prefill: &LlamaOutput) -> Result<PreviousStep> {
+    fn summarize(
+        &self,
+        frame: RgbImage,
+        margin: f32,
+        prefill: &LlamaOutput,
+    ) -> Result<PreviousStep> {
         let num_patches = self.model.num_patches();
         let attention = prefill
             .attention
@@ -503,7 +545,12 @@ impl Engine {
             static_patches: plan.static_patches,
             task_relevant_patches: plan.task_relevant_patches,
             reused_patches: plan.dropped.last().map_or(0, Vec::len),
-            layer_reuse: plan.dropped.iter().map(|d| d.len() as f32 / num_patches).collect(),
+            reused_patch_ids: plan.dropped.last().cloned().unwrap_or_default(),
+            layer_reuse: plan
+                .dropped
+                .iter()
+                .map(|d| d.len() as f32 / num_patches)
+                .collect(),
             tflops: self.cost.paper_tflops(&computed),
             tflops_full: self.cost.paper_tflops(&full),
             tflops_complete: self.cost.complete_tflops(&computed, prompt_len, new_tokens),

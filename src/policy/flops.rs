@@ -17,7 +17,10 @@ impl CostModel {
     /// VLA-Cache's convention: LLM prefill only, per layer 4nd² + 2n²d + 3ndm, n = tokens
     /// computed at that layer.
     pub fn paper_tflops(&self, computed_per_layer: &[usize]) -> f64 {
-        let (d, m) = (self.text.hidden_size as f64, self.text.intermediate_size as f64);
+        let (d, m) = (
+            self.text.hidden_size as f64,
+            self.text.intermediate_size as f64,
+        );
         computed_per_layer
             .iter()
             .map(|&n| {
@@ -30,7 +33,12 @@ impl CostModel {
 
     /// Everything a step runs: vision towers (all but the unused last block), projector,
     /// prefill with attention over the full-length K/V, lm_head, and the decode steps.
-    pub fn complete_tflops(&self, computed_per_layer: &[usize], prompt_len: usize, new_tokens: usize) -> f64 {
+    pub fn complete_tflops(
+        &self,
+        computed_per_layer: &[usize],
+        prompt_len: usize,
+        new_tokens: usize,
+    ) -> f64 {
         let vision: f64 = self.towers.iter().map(|t| self.tower_macs(t)).sum();
         let projector = (self.projector_macs_per_row * self.num_patches as u64) as f64;
         let prefill: f64 = computed_per_layer

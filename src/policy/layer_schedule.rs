@@ -73,7 +73,12 @@ pub fn default_reuse_layers(depth: usize) -> Vec<usize> {
 ///
 /// At each reuse layer k = max(1, floor(reuse[l] |R|)); the dropped set only grows, and
 /// layers after the last reuse layer keep its set.
-pub fn dropped_per_layer(reuse: &[f32], reuse_layers: &[usize], reusable: usize, depth: usize) -> Vec<usize> {
+pub fn dropped_per_layer(
+    reuse: &[f32],
+    reuse_layers: &[usize],
+    reusable: usize,
+    depth: usize,
+) -> Vec<usize> {
     let mut dropped = 0usize;
     (0..depth)
         .map(|l| {
@@ -85,4 +90,40 @@ pub fn dropped_per_layer(reuse: &[f32], reuse_layers: &[usize], reusable: usize,
             dropped
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_layers_scale_with_depth() {
+        assert_eq!(default_reuse_layers(32), vec![2, 6, 9, 11]);
+        assert_eq!(default_attention_layer(32), 15);
+        assert_eq!(default_reuse_layers(8), vec![1, 2, 3]);
+        assert_eq!(default_attention_layer(8), 4);
+        assert_eq!(default_reuse_layers(4), vec![1]);
+        assert_eq!(default_attention_layer(4), 2);
+    }
+
+    #[test]
+    fn reuse_is_one_minus_normalized_entropy_with_damped_growth() {
+        let reuse = reuse_proportions(&[2.0, 1.0, 0.0, 2.0], 0.5);
+        // 1 - h = [0, 0.5, 1, 0]; upward steps halved: 0, 0.25, 0.625, 0.
+        let expected = [0.0, 0.25, 0.625, 0.0];
+        for (r, e) in reuse.iter().zip(expected) {
+            assert!((r - e).abs() < 1e-6, "{reuse:?}");
+        }
+    }
+
+    #[test]
+    fn dropped_set_only_grows_and_holds_after_the_last_reuse_layer() {
+        let reuse = [0.0, 0.0, 0.8, 0.0, 0.2, 0.0, 0.5, 0.0];
+        let dropped = dropped_per_layer(&reuse, &[2, 4, 6], 10, 8);
+        assert_eq!(dropped, vec![0, 0, 8, 8, 8, 8, 8, 8]);
+        // At least one patch is dropped at a reuse layer when any is reusable ...
+        assert_eq!(dropped_per_layer(&[0.0; 4], &[1], 5, 4), vec![0, 1, 1, 1]);
+        // ... and none when nothing is.
+        assert_eq!(dropped_per_layer(&[1.0; 4], &[1], 0, 4), vec![0; 4]);
+    }
 }

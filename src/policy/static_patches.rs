@@ -57,3 +57,44 @@ pub fn static_patches(
     patches.truncate(max);
     patches
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn textured(seed: u8) -> RgbImage {
+        RgbImage::from_fn(56, 56, |x, y| {
+            image::Rgb([(x * 4) as u8 ^ seed, (y * 4) as u8, 128])
+        })
+    }
+
+    #[test]
+    fn changed_patches_are_not_static_and_order_is_most_similar_first() {
+        let previous = textured(0);
+        let mut current = previous.clone();
+        // Brighten patch (1, 2) a lot and patch (3, 3) a little.
+        for (x, y, px) in current.enumerate_pixels_mut() {
+            if (14..28).contains(&x) && (28..42).contains(&y) {
+                px[0] = 255 - px[0];
+            }
+            if x >= 42 && y >= 42 {
+                px[2] = 129;
+            }
+        }
+        let sims = patch_similarities(&previous, &current, 14);
+        assert_eq!(sims.len(), 16);
+        let statics = static_patches(&previous, &current, 14, 0.996, 16);
+        let ids: Vec<usize> = statics.iter().map(|p| p.index).collect();
+        assert!(!ids.contains(&(2 * 4 + 1)));
+        assert!(
+            ids.contains(&15),
+            "a slight change stays above the threshold"
+        );
+        assert_eq!(
+            *ids.last().unwrap(),
+            15,
+            "the least similar static patch comes last"
+        );
+        assert_eq!(static_patches(&previous, &current, 14, 0.996, 3).len(), 3);
+    }
+}

@@ -25,7 +25,10 @@ pub fn relevance_scores(
     }
     let mut scores = vec![0f32; num_patches];
     for row in &text_rows {
-        for (s, &a) in scores.iter_mut().zip(&row[patch_start..patch_start + num_patches]) {
+        for (s, &a) in scores
+            .iter_mut()
+            .zip(&row[patch_start..patch_start + num_patches])
+        {
             *s += a;
         }
     }

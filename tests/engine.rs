@@ -1,0 +1,199 @@
+//! The gated VLA-Cache engine on the golden fixtures: exact where it must be exact, and it
+//! saves the compute its schedule says.
+
+mod common;
+
+use common::*;
+use gated_vla::policy::static_patches::static_patches;
+use gated_vla::policy::{CacheConfig, CacheMode, CacheState, StepReport};
+use image::RgbImage;
+
+const VARIANT: &str = "tiny-sharded";
+
+fn run(cache: CacheConfig, frames: &[RgbImage], instruction: &str) -> Vec<StepReport> {
+    let mut engine = engine(VARIANT, cache);
+    frames
+        .iter()
+        .map(|f| engine.step(f, instruction).unwrap())
+        .collect()
+}
+
+fn tokens(reports: &[StepReport]) -> Vec<Vec<u32>> {
+    reports.iter().map(|r| r.token_ids.clone()).collect()
+}
+
+#[test]
+fn repeated_frame_reuses_patches_and_decodes_the_full_tokens() {
+    let reference = reference(VARIANT);
+    let all = frames(&reference);
+    // Frame 3 repeats frame 2; the first step of the episode is a full (cold) one.
+    let episode = [all[2].clone(), all[3].clone()];
+    let cached = run(mode(CacheMode::VlaCache), &episode, &reference.instruction);
+    assert_eq!(cached[0].cache_state, CacheState::Cold);
+    assert_eq!(cached[1].cache_state, CacheState::Reused);
+    assert!(
+        cached[1].reused_patches > 0,
+        "a repeated frame must reuse patches"
+    );
+    assert!(cached[1].tflops < cached[1].tflops_full);
+    assert_eq!(cached[1].token_ids, reference.steps[3].token_ids);
+    assert!((cached[1].margin - reference.steps[3].margin).abs() < 1e-3);
+}
+
+#[test]
+fn gate_above_one_is_full_inference_and_gate_at_zero_is_vla_cache() {
+    let reference = reference(VARIANT);
+    let frames = frames(&reference);
+    let full = run(mode(CacheMode::Full), &frames, &reference.instruction);
+    let vla_cache = run(mode(CacheMode::VlaCache), &frames, &reference.instruction);
+    let always = CacheConfig {
+        margin_threshold: 1.01,
+        ..mode(CacheMode::Gated)
+    };
+    let never = CacheConfig {
+        margin_threshold: 0.0,
+        ..mode(CacheMode::Gated)
+    };
+    let gated_always = run(always, &frames, &reference.instruction);
+    let gated_never = run(never, &frames, &reference.instruction);
+    assert_eq!(tokens(&gated_always), tokens(&full));
+    assert!(gated_always[1..]
+        .iter()
+        .all(|r| r.gate_fired && r.cache_state == CacheState::Invalidated));
+    assert!(gated_always
+        .iter()
+        .all(|r| r.reused_patches == 0 && r.tflops == r.tflops_full));
+    assert_eq!(tokens(&gated_never), tokens(&vla_cache));
+    assert!(gated_never.iter().all(|r| !r.gate_fired));
+    for (a, b) in gated_never.iter().zip(&vla_cache) {
+        assert_eq!(a.reused_patch_ids, b.reused_patch_ids);
+        assert_eq!(a.tflops, b.tflops);
+    }
+    // The moving object makes blind caching drift on this model: the comparison has teeth.
+    assert_ne!(tokens(&vla_cache), tokens(&full));
+}
+
+#[test]
+fn only_static_task_irrelevant_patches_are_reused() {
+    let reference = reference(VARIANT);
+    let frames = frames(&reference);
+    let cache = mode(CacheMode::VlaCache);
+    let reports = run(cache.clone(), &frames, &reference.instruction);
+    let mut reused_any = false;
+    for (i, report) in reports.iter().enumerate().skip(1) {
+        let statics: Vec<usize> = static_patches(
+            &frames[i - 1],
+            &frames[i],
+            14,
+            cache.similarity_threshold,
+            cache.max_reused_patches,
+        )
+        .iter()
+        .map(|p| p.index)
+        .collect();
+        assert_eq!(report.static_patches, statics.len());
+        assert!(
+            report.reused_patch_ids.iter().all(|p| statics.contains(p)),
+            "frame {i}"
+        );
+        reused_any |= report.reused_patches > 0;
+    }
+    assert!(reused_any);
+}
+
+#[test]
+fn changed_instruction_starts_a_cold_episode() {
+    let reference = reference(VARIANT);
+    let frames = frames(&reference);
+    let mut engine = engine(VARIANT, mode(CacheMode::VlaCache));
+    let first = engine.step(&frames[0], &reference.instruction).unwrap();
+    let second = engine.step(&frames[1], &reference.instruction).unwrap();
+    let other = engine
+        .step(&frames[2], "push the blue block to the left")
+        .unwrap();
+    assert_eq!(
+        (first.episode, first.step, first.cache_state),
+        (0, 0, CacheState::Cold)
+    );
+    assert_eq!(
+        (second.episode, second.step, second.cache_state),
+        (0, 1, CacheState::Reused)
+    );
+    assert_eq!(
+        (other.episode, other.step, other.cache_state),
+        (1, 0, CacheState::Cold)
+    );
+    assert_eq!(other.reused_patches, 0);
+    engine.reset();
+    let after_reset = engine
+        .step(&frames[3], "push the blue block to the left")
+        .unwrap();
+    assert_eq!(
+        (
+            after_reset.episode,
+            after_reset.step,
+            after_reset.cache_state
+        ),
+        (2, 0, CacheState::Cold)
+    );
+}
+
+#[test]
+fn no_reusable_patch_reuses_nothing_and_matches_full() {
+    let reference = reference(VARIANT);
+    let frames = frames(&reference);
+    // Every patch changes: an inverted frame shares no static patch with the original.
+    let mut inverted = frames[0].clone();
+    image::imageops::invert(&mut inverted);
+    let episode = [frames[0].clone(), inverted];
+    let cached = run(mode(CacheMode::VlaCache), &episode, &reference.instruction);
+    let full = run(mode(CacheMode::Full), &episode, &reference.instruction);
+    assert_eq!(cached[1].static_patches, 0);
+    assert_eq!(cached[1].reused_patches, 0);
+    assert_eq!(cached[1].tflops, cached[1].tflops_full);
+    assert_eq!(tokens(&cached), tokens(&full));
+    // Static patches exist, but all are task-relevant: nothing is reusable either.
+    let all_relevant = CacheConfig {
+        task_relevant_patches: 256,
+        ..mode(CacheMode::VlaCache)
+    };
+    let repeated = [frames[2].clone(), frames[3].clone()];
+    let cached = run(all_relevant, &repeated, &reference.instruction);
+    assert!(cached[1].static_patches > 0);
+    assert_eq!(cached[1].reused_patches, 0);
+}
+
+#[test]
+fn reused_step_saves_the_flops_its_schedule_says() {
+    let reference = reference(VARIANT);
+    let frames = frames(&reference);
+    let reports = run(
+        mode(CacheMode::VlaCache),
+        &frames[..3],
+        &reference.instruction,
+    );
+    let (d, m) = (64.0, 128.0);
+    let layer = |n: f64| 4.0 * n * d * d + 2.0 * n * n * d + 3.0 * n * d * m;
+    for report in &reports[1..] {
+        assert!(report.reused_patches > 0);
+        let prompt_len = reference.input_ids.len() + 256;
+        let expected_saving: f64 = report
+            .layer_reuse
+            .iter()
+            .map(|share| {
+                let dropped = (share * 256.0).round() as f64;
+                layer(prompt_len as f64) - layer(prompt_len as f64 - dropped)
+            })
+            .sum::<f64>()
+            / 1e12;
+        let saving = report.tflops_full - report.tflops;
+        assert!(
+            (saving - expected_saving).abs() < 1e-12,
+            "saved {saving}, schedule says {expected_saving}"
+        );
+        // The dropped set only grows with depth, and layer 0 computes everything.
+        assert_eq!(report.layer_reuse[0], 0.0);
+        assert!(report.layer_reuse.windows(2).all(|w| w[1] >= w[0]));
+        assert!(report.tflops_complete < report.tflops_complete_full);
+    }
+}
