@@ -43,6 +43,9 @@ const FRAMES: [&[u8]; 6] = [
     include_bytes!("../tests/fixtures/frames/frame_005.png"),
 ];
 
+/// The demo's Llama-like BPE tokenizer, also used by random-weight benchmark checkpoints.
+pub const TOKENIZER_JSON: &[u8] = include_bytes!("../tests/fixtures/tiny-sharded/tokenizer.json");
+
 pub const DEMO_INSTRUCTION: &str = "Pick up the Red block and place it in the bowl";
 
 /// Writes the demo checkpoint (if not there yet) and returns its directory.

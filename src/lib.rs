@@ -5,7 +5,9 @@
 //! [`action`] -> report.
 
 pub mod action;
+pub mod bench;
 pub mod demo;
 pub mod model;
 pub mod policy;
 pub mod preprocess;
+pub mod synthetic;

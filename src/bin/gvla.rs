@@ -8,7 +8,9 @@ use candle_core::{DType, Device};
 use clap::{Parser, Subcommand};
 use image::RgbImage;
 
+use gated_vla::bench::BenchOptions;
 use gated_vla::demo;
+use gated_vla::model::random_checkpoint;
 use gated_vla::model::{Checkpoint, OpenVla};
 use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig};
 
@@ -23,6 +25,35 @@ struct Cli {
 enum Command {
     /// Predict actions for consecutive frames of one episode; one JSON object per frame.
     Predict(PredictArgs),
+    /// Benchmark full, vla_cache and gated on a synthetic episode; prints a table, writes JSON.
+    Bench(BenchArgs),
+}
+
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// Checkpoint directory; without it, a random-weight checkpoint of --preset is written.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Random-weight preset: tiny (the fixtures' shape) or mid (LLM 8 x 1024, two 4-layer towers).
+    #[arg(long, default_value = "mid")]
+    preset: String,
+    #[arg(long)]
+    unnorm_key: Option<String>,
+    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+    dtype: DType,
+    #[arg(long, default_value_t = 60)]
+    frames: usize,
+    /// Modes to compare (full is the baseline of the ratios).
+    #[arg(long, value_delimiter = ',', default_value = "full,vla_cache,gated")]
+    modes: Vec<CacheMode>,
+    #[command(flatten)]
+    cache: CacheKnobs,
+    /// After the timed episode, run this many more vla_cache/gated steps and compare RSS.
+    #[arg(long, default_value_t = 0)]
+    memory_steps: usize,
+    /// Write the table as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -42,10 +73,7 @@ struct ModelArgs {
 }
 
 #[derive(clap::Args)]
-struct CacheArgs {
-    /// full, vla_cache or gated.
-    #[arg(long, default_value = "full")]
-    mode: CacheMode,
+struct CacheKnobs {
     /// θ_m: the gate drops the cache when the previous step's margin is below it.
     #[arg(long, default_value_t = 0.65)]
     margin_threshold: f32,
@@ -65,10 +93,10 @@ struct CacheArgs {
     growth_smoothing: f32,
 }
 
-impl CacheArgs {
-    fn config(&self) -> CacheConfig {
+impl CacheKnobs {
+    fn config(&self, mode: CacheMode) -> CacheConfig {
         CacheConfig {
-            mode: self.mode,
+            mode,
             margin_threshold: self.margin_threshold,
             similarity_threshold: self.similarity_threshold,
             max_reused_patches: self.max_reused_patches,
@@ -84,8 +112,11 @@ impl CacheArgs {
 struct PredictArgs {
     #[command(flatten)]
     model: ModelArgs,
+    /// full, vla_cache or gated.
+    #[arg(long, default_value = "full")]
+    mode: CacheMode,
     #[command(flatten)]
-    cache: CacheArgs,
+    cache: CacheKnobs,
     /// The task (default with the demo checkpoint: its demo instruction).
     #[arg(long)]
     instruction: Option<String>,
@@ -141,10 +172,41 @@ fn predict(args: PredictArgs) -> Result<()> {
         (true, true) => demo::frames()?,
         (true, false) => bail!("no IMAGE given"),
     };
-    let mut engine = load_engine(&args.model, args.cache.config())?;
+    let mut engine = load_engine(&args.model, args.cache.config(args.mode))?;
     for frame in &frames {
         let report = engine.step(frame, &instruction)?;
         println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(())
+}
+
+fn bench(args: BenchArgs) -> Result<()> {
+    let dir = match &args.checkpoint {
+        Some(dir) => dir.clone(),
+        None => {
+            let preset = random_checkpoint::preset(&args.preset)?;
+            let dir = std::env::temp_dir().join(format!("gated-vla-bench-{}", preset.name));
+            if !dir.join("config.json").is_file() {
+                tracing::info!(dir = %dir.display(), "writing a random-weight {} checkpoint", preset.name);
+                random_checkpoint::write_random_checkpoint(&dir, preset, demo::TOKENIZER_JSON, 42)?;
+            }
+            dir
+        }
+    };
+    let options = BenchOptions {
+        frames: args.frames,
+        modes: args.modes.clone(),
+        cache: args.cache.config(CacheMode::Full),
+        dtype: args.dtype,
+        unnorm_key: args.unnorm_key.clone(),
+        instruction: demo::DEMO_INSTRUCTION.to_string(),
+        memory_steps: args.memory_steps,
+    };
+    let report = gated_vla::bench::run(&dir, &options)?;
+    print!("{}", gated_vla::bench::markdown(&report));
+    if let Some(out) = &args.out {
+        std::fs::write(out, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("cannot write {}", out.display()))?;
     }
     Ok(())
 }
@@ -159,6 +221,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Predict(args) => predict(args),
+        Command::Bench(args) => bench(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -5,6 +5,7 @@ pub mod config;
 pub mod llama;
 pub mod projector;
 pub mod prompt;
+pub mod random_checkpoint;
 pub mod vit;
 
 use anyhow::{bail, Context, Result};

@@ -1,0 +1,229 @@
+//! `gvla bench`: every mode on the same synthetic episode, interleaved frame by frame so that
+//! the ratios to full are measured under the same machine load.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use candle_core::{DType, Device};
+use serde::Serialize;
+
+use crate::model::{Checkpoint, OpenVla};
+use crate::policy::static_patches::static_patches;
+use crate::policy::{CacheConfig, CacheMode, Engine, EngineConfig, StepReport};
+use crate::preprocess::prepare_frame;
+use crate::synthetic::SyntheticEpisode;
+
+pub struct BenchOptions {
+    pub frames: usize,
+    pub modes: Vec<CacheMode>,
+    pub cache: CacheConfig,
+    pub dtype: DType,
+    pub unnorm_key: Option<String>,
+    pub instruction: String,
+    pub memory_steps: usize,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ModeResult {
+    pub mode: CacheMode,
+    pub steps: usize,
+    pub median_step_ms: f64,
+    pub median_prefill_ms: f64,
+    pub median_selection_ms: f64,
+    /// Selection (stages 1-3 and the gate) as a share of the median step.
+    pub selection_share: f64,
+    pub tflops: f64,
+    pub tflops_complete: f64,
+    pub gate_rate: f64,
+    pub mean_reused_patches: f64,
+    pub token_agreement_with_full: f64,
+    /// Ratios to full, measured in the same run.
+    pub step_time_ratio: f64,
+    pub prefill_time_ratio: f64,
+    pub tflops_ratio: f64,
+    pub tflops_complete_ratio: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct MemoryCheck {
+    pub steps: usize,
+    pub rss_mb_after_10_percent: f64,
+    pub rss_mb_at_end: f64,
+    pub kv_store_mb: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct BenchReport {
+    pub checkpoint: String,
+    pub dtype: String,
+    pub threads: usize,
+    pub frames: usize,
+    pub margin_threshold: f32,
+    /// Share of patches whose cosine similarity to the previous frame is >= the threshold.
+    pub mean_static_share: f64,
+    pub modes: Vec<ModeResult>,
+    pub peak_rss_mb: f64,
+    pub memory: Option<MemoryCheck>,
+}
+
+/// `VmRSS` and `VmHWM` of this process, in MB.
+pub fn rss_mb() -> (f64, f64) {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let field = |name: &str| {
+        status
+            .lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|kb| kb.parse::<f64>().ok())
+            .map_or(f64::NAN, |kb| kb / 1024.0)
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values.get(values.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn mean(values: impl Iterator<Item = f64>) -> f64 {
+    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    sum / n.max(1) as f64
+}
+
+pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
+    let ckpt = Checkpoint::open(checkpoint)?;
+    let mut engines = options
+        .modes
+        .iter()
+        .map(|&mode| {
+            let model = OpenVla::load(&ckpt, options.dtype, &Device::Cpu)?;
+            let cache = CacheConfig {
+                mode,
+                ..options.cache.clone()
+            };
+            let config = EngineConfig {
+                cache,
+                center_crop: false,
+                unnorm_key: options.unnorm_key.clone(),
+            };
+            Engine::new(model, &ckpt, config)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let episode = SyntheticEpisode::new(320, 240, options.frames, 7);
+    let progress = indicatif::ProgressBar::new((options.frames * engines.len()) as u64);
+    let mut reports: Vec<Vec<StepReport>> = vec![Vec::new(); engines.len()];
+    let mut static_shares = Vec::new();
+    let mut previous = None;
+    for t in 0..options.frames {
+        let frame = episode.frame(t);
+        let size = engines[0].model().image_size();
+        let prepared = prepare_frame(&frame, size, false)?;
+        if let Some(prev) = &previous {
+            let n = static_patches(prev, &prepared, engines[0].model().patch_size(), options.cache.similarity_threshold, usize::MAX).len();
+            static_shares.push(n as f64 / engines[0].model().num_patches() as f64);
+        }
+        previous = Some(prepared);
+        for (engine, out) in engines.iter_mut().zip(reports.iter_mut()) {
+            out.push(engine.step(&frame, &options.instruction)?);
+            progress.inc(1);
+        }
+    }
+    progress.finish_and_clear();
+    let full_index = options.modes.iter().position(|&m| m == CacheMode::Full);
+    let summaries: Vec<ModeResult> = options
+        .modes
+        .iter()
+        .zip(&reports)
+        .map(|(&mode, steps)| summarize(mode, steps, full_index.map(|i| &reports[i][..])))
+        .collect();
+    let memory = if options.memory_steps > 0 {
+        let engine = engines.last_mut().context("no engine")?;
+        Some(memory_check(engine, &episode, options)?)
+    } else {
+        None
+    };
+    Ok(BenchReport {
+        checkpoint: checkpoint.display().to_string(),
+        dtype: format!("{:?}", options.dtype).to_lowercase(),
+        threads: candle_core::utils::get_num_threads(),
+        frames: options.frames,
+        margin_threshold: options.cache.margin_threshold,
+        mean_static_share: mean(static_shares.into_iter()),
+        modes: summaries,
+        peak_rss_mb: rss_mb().1,
+        memory,
+    })
+}
+
+fn summarize(mode: CacheMode, steps: &[StepReport], full: Option<&[StepReport]>) -> ModeResult {
+    let step_ms = median(steps.iter().map(|r| r.latency_ms.total).collect());
+    let prefill_ms = median(steps.iter().map(|r| r.latency_ms.prefill).collect());
+    let selection_ms = median(steps.iter().map(|r| r.latency_ms.selection).collect());
+    let tflops = mean(steps.iter().map(|r| r.tflops));
+    let tflops_complete = mean(steps.iter().map(|r| r.tflops_complete));
+    let ratio = |ours: f64, f: &dyn Fn(&[StepReport]) -> f64| full.map_or(f64::NAN, |full| ours / f(full));
+    let agreement = full.map_or(f64::NAN, |full| {
+        mean(steps.iter().zip(full).map(|(a, b)| f64::from(u8::from(a.token_ids == b.token_ids))))
+    });
+    ModeResult {
+        mode,
+        steps: steps.len(),
+        median_step_ms: step_ms,
+        median_prefill_ms: prefill_ms,
+        median_selection_ms: selection_ms,
+        selection_share: selection_ms / step_ms,
+        tflops,
+        tflops_complete,
+        gate_rate: mean(steps.iter().map(|r| f64::from(u8::from(r.gate_fired)))),
+        mean_reused_patches: mean(steps.iter().map(|r| r.reused_patches as f64)),
+        token_agreement_with_full: agreement,
+        step_time_ratio: ratio(step_ms, &|f| median(f.iter().map(|r| r.latency_ms.total).collect())),
+        prefill_time_ratio: ratio(prefill_ms, &|f| median(f.iter().map(|r| r.latency_ms.prefill).collect())),
+        tflops_ratio: ratio(tflops, &|f| mean(f.iter().map(|r| r.tflops))),
+        tflops_complete_ratio: ratio(tflops_complete, &|f| mean(f.iter().map(|r| r.tflops_complete))),
+    }
+}
+
+fn memory_check(engine: &mut Engine, episode: &SyntheticEpisode, options: &BenchOptions) -> Result<MemoryCheck> {
+    let progress = indicatif::ProgressBar::new(options.memory_steps as u64);
+    let mut early = f64::NAN;
+    for i in 0..options.memory_steps {
+        engine.step(&episode.frame(i % episode.frames), &options.instruction)?;
+        if i + 1 == options.memory_steps / 10 {
+            early = rss_mb().0;
+        }
+        progress.inc(1);
+    }
+    progress.finish_and_clear();
+    Ok(MemoryCheck {
+        steps: options.memory_steps,
+        rss_mb_after_10_percent: early,
+        rss_mb_at_end: rss_mb().0,
+        kv_store_mb: engine.kv_store_bytes() as f64 / 1e6,
+    })
+}
+
+/// The table as markdown.
+pub fn markdown(report: &BenchReport) -> String {
+    let mut s = format!(
+        "checkpoint `{}`, {} x {} threads, {} frames, mean static share {:.2}, θ_m {}, peak RSS {:.0} MB\n\n",
+        report.checkpoint, report.dtype, report.threads, report.frames, report.mean_static_share, report.margin_threshold, report.peak_rss_mb
+    );
+    s.push_str("| mode | median step ms | prefill ms | selection ms (share) | TFLOPs (paper) | TFLOPs (complete) | gate rate | reused patches | agreement | step time / full | prefill time / full | TFLOPs / full | complete / full |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    for m in &report.modes {
+        s.push_str(&format!(
+            "| {} | {:.1} | {:.1} | {:.2} ({:.2}%) | {:.4} | {:.4} | {:.2} | {:.1} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+            m.mode.as_str(), m.median_step_ms, m.median_prefill_ms, m.median_selection_ms, 100.0 * m.selection_share,
+            m.tflops, m.tflops_complete, m.gate_rate, m.mean_reused_patches, m.token_agreement_with_full,
+            m.step_time_ratio, m.prefill_time_ratio, m.tflops_ratio, m.tflops_complete_ratio
+        ));
+    }
+    if let Some(mem) = &report.memory {
+        s.push_str(&format!(
+            "\nmemory over {} steps: RSS {:.1} MB after 10%, {:.1} MB at the end; K/V store {:.2} MB\n",
+            mem.steps, mem.rss_mb_after_10_percent, mem.rss_mb_at_end, mem.kv_store_mb
+        ));
+    }
+    s
+}

@@ -1,0 +1,216 @@
+//! Random-weight checkpoints in the published OpenVLA layout, for benchmarks at shapes no
+//! fixture can ship (weights seeded, so every run benchmarks the same model).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use serde_json::json;
+
+use crate::synthetic::SplitMix;
+
+/// A vision tower shape: (timm id, embed_dim, depth, heads, mlp, registers, class token, LayerScale).
+struct TowerShape {
+    id: &'static str,
+    dim: usize,
+    depth: usize,
+    heads: usize,
+    mlp: usize,
+    registers: usize,
+    class_token: bool,
+    layer_scale: bool,
+}
+
+pub struct ModelPreset {
+    pub name: &'static str,
+    towers: [TowerShape; 2],
+    hidden: usize,
+    ffn: usize,
+    layers: usize,
+    heads: usize,
+    vocab: usize,
+}
+
+const fn towers(dim: usize, depth: usize, heads: usize, mlp: usize) -> [TowerShape; 2] {
+    [
+        TowerShape {
+            id: "random_vit_dinov2_reg4",
+            dim,
+            depth,
+            heads,
+            mlp,
+            registers: 4,
+            class_token: true,
+            layer_scale: true,
+        },
+        TowerShape {
+            id: "random_vit_siglip",
+            dim,
+            depth,
+            heads,
+            mlp,
+            registers: 0,
+            class_token: false,
+            layer_scale: false,
+        },
+    ]
+}
+
+/// `tiny`: the fixtures' size; `mid`: LLM 8 layers x 1024 and two 4-layer towers.
+pub const PRESETS: [ModelPreset; 2] = [
+    ModelPreset {
+        name: "tiny",
+        towers: towers(32, 3, 2, 64),
+        hidden: 64,
+        ffn: 128,
+        layers: 4,
+        heads: 4,
+        vocab: 576,
+    },
+    ModelPreset {
+        name: "mid",
+        towers: towers(512, 4, 8, 2048),
+        hidden: 1024,
+        ffn: 2816,
+        layers: 8,
+        heads: 16,
+        vocab: 32064,
+    },
+];
+
+pub fn preset(name: &str) -> Result<&'static ModelPreset> {
+    match PRESETS.iter().find(|p| p.name == name) {
+        Some(p) => Ok(p),
+        None => bail!(
+            "unknown preset {name:?} (known: {})",
+            PRESETS.iter().map(|p| p.name).collect::<Vec<_>>().join(", ")
+        ),
+    }
+}
+
+struct Weights {
+    rng: SplitMix,
+    tensors: HashMap<String, Tensor>,
+}
+
+impl Weights {
+    fn normal(&mut self, name: String, shape: &[usize], std: f32) -> Result<()> {
+        let n = shape.iter().product();
+        let data: Vec<f32> = (0..n).map(|_| self.rng.normal() * std).collect();
+        self.tensors.insert(name, Tensor::from_vec(data, shape, &Device::Cpu)?);
+        Ok(())
+    }
+
+    fn constant(&mut self, name: String, shape: &[usize], value: f32) -> Result<()> {
+        let t = Tensor::full(value, shape, &Device::Cpu)?;
+        self.tensors.insert(name, t);
+        Ok(())
+    }
+
+    /// A Linear with fan-in scaled weights (and a zero bias).
+    fn linear(&mut self, prefix: &str, inp: usize, out: usize, bias: bool) -> Result<()> {
+        self.normal(format!("{prefix}.weight"), &[out, inp], (inp as f32).powf(-0.5))?;
+        if bias {
+            self.constant(format!("{prefix}.bias"), &[out], 0.0)?;
+        }
+        Ok(())
+    }
+
+    fn layer_norm(&mut self, prefix: &str, dim: usize) -> Result<()> {
+        self.constant(format!("{prefix}.weight"), &[dim], 1.0)?;
+        self.constant(format!("{prefix}.bias"), &[dim], 0.0)
+    }
+
+    fn tower(&mut self, prefix: &str, t: &TowerShape) -> Result<()> {
+        let p = 14;
+        self.normal(format!("{prefix}.patch_embed.proj.weight"), &[t.dim, 3, p, p], (588f32).powf(-0.5))?;
+        self.constant(format!("{prefix}.patch_embed.proj.bias"), &[t.dim], 0.0)?;
+        self.normal(format!("{prefix}.pos_embed"), &[1, 256, t.dim], 0.5)?;
+        if t.class_token {
+            self.normal(format!("{prefix}.cls_token"), &[1, 1, t.dim], 0.5)?;
+        }
+        if t.registers > 0 {
+            self.normal(format!("{prefix}.reg_token"), &[1, t.registers, t.dim], 0.5)?;
+        }
+        for i in 0..t.depth {
+            let b = format!("{prefix}.blocks.{i}");
+            self.layer_norm(&format!("{b}.norm1"), t.dim)?;
+            self.linear(&format!("{b}.attn.qkv"), t.dim, 3 * t.dim, true)?;
+            self.linear(&format!("{b}.attn.proj"), t.dim, t.dim, true)?;
+            self.layer_norm(&format!("{b}.norm2"), t.dim)?;
+            self.linear(&format!("{b}.mlp.fc1"), t.dim, t.mlp, true)?;
+            self.linear(&format!("{b}.mlp.fc2"), t.mlp, t.dim, true)?;
+            if t.layer_scale {
+                self.constant(format!("{b}.ls1.scale_factor"), &[t.dim], 0.5)?;
+                self.constant(format!("{b}.ls2.scale_factor"), &[t.dim], 0.5)?;
+            }
+        }
+        self.layer_norm(&format!("{prefix}.norm"), t.dim)
+    }
+}
+
+/// Writes `config.json`, `model.safetensors` and `tokenizer.json` for `preset` into `dir`.
+pub fn write_random_checkpoint(dir: &Path, preset: &ModelPreset, tokenizer_json: &[u8], seed: u64) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut w = Weights {
+        rng: SplitMix::new(seed),
+        tensors: HashMap::new(),
+    };
+    let names = ["vision_backbone.featurizer", "vision_backbone.fused_featurizer"];
+    for (name, tower) in names.iter().zip(&preset.towers) {
+        w.tower(name, tower)?;
+    }
+    let vision_dim: usize = preset.towers.iter().map(|t| t.dim).sum();
+    let d = preset.hidden;
+    w.linear("projector.fc1", vision_dim, 4 * vision_dim, true)?;
+    w.linear("projector.fc2", 4 * vision_dim, d, true)?;
+    w.linear("projector.fc3", d, d, true)?;
+    w.normal("language_model.model.embed_tokens.weight".into(), &[preset.vocab, d], 1.0)?;
+    for i in 0..preset.layers {
+        let l = format!("language_model.model.layers.{i}");
+        for proj in ["q_proj", "k_proj", "v_proj", "o_proj"] {
+            w.linear(&format!("{l}.self_attn.{proj}"), d, d, false)?;
+        }
+        w.linear(&format!("{l}.mlp.gate_proj"), d, preset.ffn, false)?;
+        w.linear(&format!("{l}.mlp.up_proj"), d, preset.ffn, false)?;
+        w.linear(&format!("{l}.mlp.down_proj"), preset.ffn, d, false)?;
+        w.constant(format!("{l}.input_layernorm.weight"), &[d], 1.0)?;
+        w.constant(format!("{l}.post_attention_layernorm.weight"), &[d], 1.0)?;
+    }
+    w.constant("language_model.model.norm.weight".into(), &[d], 1.0)?;
+    // Peaked logits (std ~3.5), so margins spread as a trained model's do.
+    w.normal("language_model.lm_head.weight".into(), &[preset.vocab, d], 3.5 / (d as f32).sqrt())?;
+    candle_core::safetensors::save(&w.tensors, dir.join("model.safetensors"))?;
+
+    let vision_configs: Vec<_> = preset
+        .towers
+        .iter()
+        .map(|t| {
+            json!({"embed_dim": t.dim, "depth": t.depth, "num_heads": t.heads, "mlp_hidden_dim": t.mlp,
+                   "patch_size": 14, "image_size": 224, "num_reg_tokens": t.registers,
+                   "class_token": t.class_token, "layer_scale": t.layer_scale, "act_layer": "gelu"})
+        })
+        .collect();
+    let config = json!({
+        "architectures": ["OpenVLAForActionPrediction"],
+        "model_type": "openvla",
+        "arch_specifier": "no-align+fused-gelu-mlp",
+        "timm_model_ids": preset.towers.iter().map(|t| t.id).collect::<Vec<_>>(),
+        "image_sizes": [224, 224],
+        "use_fused_vision_backbone": true,
+        "n_action_bins": 256,
+        "pad_to_multiple_of": 64,
+        "norm_stats": {"synthetic": {"action": {
+            "q01": [-0.05, -0.05, -0.05, -0.2, -0.2, -0.2, 0.0],
+            "q99": [0.05, 0.05, 0.05, 0.2, 0.2, 0.2, 1.0],
+            "mask": [true, true, true, true, true, true, false]}}},
+        "text_config": {"model_type": "llama", "vocab_size": preset.vocab, "hidden_size": d,
+                        "intermediate_size": preset.ffn, "num_hidden_layers": preset.layers,
+                        "num_attention_heads": preset.heads, "max_position_embeddings": 2048},
+        "vision_configs": vision_configs,
+    });
+    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&config)?)?;
+    std::fs::write(dir.join("tokenizer.json"), tokenizer_json)?;
+    Ok(())
+}
