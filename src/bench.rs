@@ -119,7 +119,14 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         let size = engines[0].model().image_size();
         let prepared = prepare_frame(&frame, size, false)?;
         if let Some(prev) = &previous {
-            let n = static_patches(prev, &prepared, engines[0].model().patch_size(), options.cache.similarity_threshold, usize::MAX).len();
+            let n = static_patches(
+                prev,
+                &prepared,
+                engines[0].model().patch_size(),
+                options.cache.similarity_threshold,
+                usize::MAX,
+            )
+            .len();
             static_shares.push(n as f64 / engines[0].model().num_patches() as f64);
         }
         previous = Some(prepared);
@@ -161,9 +168,15 @@ fn summarize(mode: CacheMode, steps: &[StepReport], full: Option<&[StepReport]>)
     let selection_ms = median(steps.iter().map(|r| r.latency_ms.selection).collect());
     let tflops = mean(steps.iter().map(|r| r.tflops));
     let tflops_complete = mean(steps.iter().map(|r| r.tflops_complete));
-    let ratio = |ours: f64, f: &dyn Fn(&[StepReport]) -> f64| full.map_or(f64::NAN, |full| ours / f(full));
+    let ratio =
+        |ours: f64, f: &dyn Fn(&[StepReport]) -> f64| full.map_or(f64::NAN, |full| ours / f(full));
     let agreement = full.map_or(f64::NAN, |full| {
-        mean(steps.iter().zip(full).map(|(a, b)| f64::from(u8::from(a.token_ids == b.token_ids))))
+        mean(
+            steps
+                .iter()
+                .zip(full)
+                .map(|(a, b)| f64::from(u8::from(a.token_ids == b.token_ids))),
+        )
     });
     ModeResult {
         mode,
@@ -177,14 +190,24 @@ fn summarize(mode: CacheMode, steps: &[StepReport], full: Option<&[StepReport]>)
         gate_rate: mean(steps.iter().map(|r| f64::from(u8::from(r.gate_fired)))),
         mean_reused_patches: mean(steps.iter().map(|r| r.reused_patches as f64)),
         token_agreement_with_full: agreement,
-        step_time_ratio: ratio(step_ms, &|f| median(f.iter().map(|r| r.latency_ms.total).collect())),
-        prefill_time_ratio: ratio(prefill_ms, &|f| median(f.iter().map(|r| r.latency_ms.prefill).collect())),
+        step_time_ratio: ratio(step_ms, &|f| {
+            median(f.iter().map(|r| r.latency_ms.total).collect())
+        }),
+        prefill_time_ratio: ratio(prefill_ms, &|f| {
+            median(f.iter().map(|r| r.latency_ms.prefill).collect())
+        }),
         tflops_ratio: ratio(tflops, &|f| mean(f.iter().map(|r| r.tflops))),
-        tflops_complete_ratio: ratio(tflops_complete, &|f| mean(f.iter().map(|r| r.tflops_complete))),
+        tflops_complete_ratio: ratio(tflops_complete, &|f| {
+            mean(f.iter().map(|r| r.tflops_complete))
+        }),
     }
 }
 
-fn memory_check(engine: &mut Engine, episode: &SyntheticEpisode, options: &BenchOptions) -> Result<MemoryCheck> {
+fn memory_check(
+    engine: &mut Engine,
+    episode: &SyntheticEpisode,
+    options: &BenchOptions,
+) -> Result<MemoryCheck> {
     let progress = indicatif::ProgressBar::new(options.memory_steps as u64);
     let mut early = f64::NAN;
     for i in 0..options.memory_steps {

@@ -75,11 +75,20 @@ impl SyntheticEpisode {
             (grip.0, grip.1 + h * 0.1)
         };
         let angle = 3.0 * progress * std::f32::consts::TAU;
-        let ball = (w * (0.72 + 0.15 * angle.cos()), h * (0.72 + 0.15 * angle.sin()));
+        let ball = (
+            w * (0.72 + 0.15 * angle.cos()),
+            h * (0.72 + 0.15 * angle.sin()),
+        );
         fill_rect(&mut img, block, (w * 0.16, h * 0.16), [200, 30, 30], true);
         fill_rect(&mut img, ball, (w * 0.2, h * 0.26), [40, 160, 60], true);
         // The arm is striped, so every patch it covers changes as it moves.
-        fill_rect(&mut img, (grip.0, grip.1 / 2.0), (w * 0.24, grip.1), [90, 90, 100], true);
+        fill_rect(
+            &mut img,
+            (grip.0, grip.1 / 2.0),
+            (w * 0.24, grip.1),
+            [90, 90, 100],
+            true,
+        );
         fill_rect(&mut img, grip, (w * 0.2, h * 0.06), [40, 40, 50], false);
         let mut rng = SplitMix::new(self.seed ^ (t as u64).wrapping_mul(0x2545_F491_4F6C_DD1D));
         for px in img.pixels_mut() {
@@ -92,14 +101,24 @@ impl SyntheticEpisode {
     }
 }
 
-fn fill_rect(img: &mut RgbImage, center: (f32, f32), size: (f32, f32), color: [u8; 3], striped: bool) {
+fn fill_rect(
+    img: &mut RgbImage,
+    center: (f32, f32),
+    size: (f32, f32),
+    color: [u8; 3],
+    striped: bool,
+) {
     let x0 = (center.0 - size.0 / 2.0).max(0.0) as u32;
     let y0 = (center.1 - size.1 / 2.0).max(0.0) as u32;
     let x1 = ((center.0 + size.0 / 2.0) as u32).min(img.width());
     let y1 = ((center.1 + size.1 / 2.0) as u32).min(img.height());
     for y in y0..y1 {
         for x in x0..x1 {
-            let shade = if striped && ((x - x0) + y) / 6 % 2 == 0 { 50 } else { 0 };
+            let shade = if striped && ((x - x0) + y) / 6 % 2 == 0 {
+                50
+            } else {
+                0
+            };
             img.put_pixel(x, y, Rgb(color.map(|c| c.saturating_add(shade))));
         }
     }

@@ -84,7 +84,11 @@ pub fn preset(name: &str) -> Result<&'static ModelPreset> {
         Some(p) => Ok(p),
         None => bail!(
             "unknown preset {name:?} (known: {})",
-            PRESETS.iter().map(|p| p.name).collect::<Vec<_>>().join(", ")
+            PRESETS
+                .iter()
+                .map(|p| p.name)
+                .collect::<Vec<_>>()
+                .join(", ")
         ),
     }
 }
@@ -98,7 +102,8 @@ impl Weights {
     fn normal(&mut self, name: String, shape: &[usize], std: f32) -> Result<()> {
         let n = shape.iter().product();
         let data: Vec<f32> = (0..n).map(|_| self.rng.normal() * std).collect();
-        self.tensors.insert(name, Tensor::from_vec(data, shape, &Device::Cpu)?);
+        self.tensors
+            .insert(name, Tensor::from_vec(data, shape, &Device::Cpu)?);
         Ok(())
     }
 
@@ -110,7 +115,11 @@ impl Weights {
 
     /// A Linear with fan-in scaled weights (and a zero bias).
     fn linear(&mut self, prefix: &str, inp: usize, out: usize, bias: bool) -> Result<()> {
-        self.normal(format!("{prefix}.weight"), &[out, inp], (inp as f32).powf(-0.5))?;
+        self.normal(
+            format!("{prefix}.weight"),
+            &[out, inp],
+            (inp as f32).powf(-0.5),
+        )?;
         if bias {
             self.constant(format!("{prefix}.bias"), &[out], 0.0)?;
         }
@@ -124,7 +133,11 @@ impl Weights {
 
     fn tower(&mut self, prefix: &str, t: &TowerShape) -> Result<()> {
         let p = 14;
-        self.normal(format!("{prefix}.patch_embed.proj.weight"), &[t.dim, 3, p, p], (588f32).powf(-0.5))?;
+        self.normal(
+            format!("{prefix}.patch_embed.proj.weight"),
+            &[t.dim, 3, p, p],
+            (588f32).powf(-0.5),
+        )?;
         self.constant(format!("{prefix}.patch_embed.proj.bias"), &[t.dim], 0.0)?;
         self.normal(format!("{prefix}.pos_embed"), &[1, 256, t.dim], 0.5)?;
         if t.class_token {
@@ -151,13 +164,21 @@ impl Weights {
 }
 
 /// Writes `config.json`, `model.safetensors` and `tokenizer.json` for `preset` into `dir`.
-pub fn write_random_checkpoint(dir: &Path, preset: &ModelPreset, tokenizer_json: &[u8], seed: u64) -> Result<()> {
+pub fn write_random_checkpoint(
+    dir: &Path,
+    preset: &ModelPreset,
+    tokenizer_json: &[u8],
+    seed: u64,
+) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut w = Weights {
         rng: SplitMix::new(seed),
         tensors: HashMap::new(),
     };
-    let names = ["vision_backbone.featurizer", "vision_backbone.fused_featurizer"];
+    let names = [
+        "vision_backbone.featurizer",
+        "vision_backbone.fused_featurizer",
+    ];
     for (name, tower) in names.iter().zip(&preset.towers) {
         w.tower(name, tower)?;
     }
@@ -166,7 +187,11 @@ pub fn write_random_checkpoint(dir: &Path, preset: &ModelPreset, tokenizer_json:
     w.linear("projector.fc1", vision_dim, 4 * vision_dim, true)?;
     w.linear("projector.fc2", 4 * vision_dim, d, true)?;
     w.linear("projector.fc3", d, d, true)?;
-    w.normal("language_model.model.embed_tokens.weight".into(), &[preset.vocab, d], 1.0)?;
+    w.normal(
+        "language_model.model.embed_tokens.weight".into(),
+        &[preset.vocab, d],
+        1.0,
+    )?;
     for i in 0..preset.layers {
         let l = format!("language_model.model.layers.{i}");
         for proj in ["q_proj", "k_proj", "v_proj", "o_proj"] {
@@ -180,7 +205,11 @@ pub fn write_random_checkpoint(dir: &Path, preset: &ModelPreset, tokenizer_json:
     }
     w.constant("language_model.model.norm.weight".into(), &[d], 1.0)?;
     // Peaked logits (std ~3.5), so margins spread as a trained model's do.
-    w.normal("language_model.lm_head.weight".into(), &[preset.vocab, d], 3.5 / (d as f32).sqrt())?;
+    w.normal(
+        "language_model.lm_head.weight".into(),
+        &[preset.vocab, d],
+        3.5 / (d as f32).sqrt(),
+    )?;
     candle_core::safetensors::save(&w.tensors, dir.join("model.safetensors"))?;
 
     let vision_configs: Vec<_> = preset
@@ -210,7 +239,10 @@ pub fn write_random_checkpoint(dir: &Path, preset: &ModelPreset, tokenizer_json:
                         "num_attention_heads": preset.heads, "max_position_embeddings": 2048},
         "vision_configs": vision_configs,
     });
-    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&config)?)?;
+    std::fs::write(
+        dir.join("config.json"),
+        serde_json::to_string_pretty(&config)?,
+    )?;
     std::fs::write(dir.join("tokenizer.json"), tokenizer_json)?;
     Ok(())
 }
