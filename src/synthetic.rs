@@ -114,7 +114,7 @@ fn fill_rect(
     let y1 = ((center.1 + size.1 / 2.0) as u32).min(img.height());
     for y in y0..y1 {
         for x in x0..x1 {
-            let shade = if striped && ((x - x0) + y) / 6 % 2 == 0 {
+            let shade = if striped && (((x - x0) + y) / 6).is_multiple_of(2) {
                 50
             } else {
                 0

@@ -168,3 +168,33 @@ fn f16_compute_stays_close_to_reference() {
     let err = relative_error(&patches, &expected["projector"]);
     assert!(err < 2e-2, "f16 projector output: relative error {err}");
 }
+
+#[test]
+fn f16_weights_load_and_compute_in_f32() {
+    let dir = tempfile::tempdir().unwrap();
+    let source = fixtures().join("tiny-gqa");
+    for name in [
+        "config.json",
+        "tokenizer.json",
+        "preprocessor_config.json",
+        "dataset_statistics.json",
+    ] {
+        std::fs::copy(source.join(name), dir.path().join(name)).unwrap();
+    }
+    let tensors =
+        candle_core::safetensors::load(source.join("model.safetensors"), &Device::Cpu).unwrap();
+    let halved: std::collections::HashMap<String, Tensor> = tensors
+        .into_iter()
+        .map(|(k, v)| (k, v.to_dtype(DType::F16).unwrap()))
+        .collect();
+    candle_core::safetensors::save(&halved, dir.path().join("model.safetensors")).unwrap();
+    let ckpt = gated_vla::model::Checkpoint::open(dir.path()).unwrap();
+    let model = gated_vla::model::OpenVla::load(&ckpt, DType::F32, &Device::Cpu).unwrap();
+    let reference = reference("tiny-gqa");
+    let patches = model.patch_embeddings(&frames(&reference)[0]).unwrap();
+    let err = relative_error(&patches, &intermediates("tiny-gqa")["projector"]);
+    assert!(
+        err < 1e-2,
+        "f16-stored weights: projector relative error {err}"
+    );
+}

@@ -94,14 +94,14 @@ impl TextConfig {
     }
 
     fn validate(&self) -> Result<()> {
-        if self.hidden_size % self.num_attention_heads != 0 {
+        if !self.hidden_size.is_multiple_of(self.num_attention_heads) {
             bail!(
                 "text_config.hidden_size {} is not a multiple of text_config.num_attention_heads {}",
                 self.hidden_size,
                 self.num_attention_heads
             );
         }
-        if self.num_attention_heads % self.num_kv_heads() != 0 {
+        if !self.num_attention_heads.is_multiple_of(self.num_kv_heads()) {
             bail!(
                 "text_config.num_attention_heads {} is not a multiple of text_config.num_key_value_heads {}",
                 self.num_attention_heads,
@@ -275,14 +275,14 @@ impl VisionTowerConfig {
                 self.depth
             );
         }
-        if self.embed_dim % self.num_heads != 0 {
+        if !self.embed_dim.is_multiple_of(self.num_heads) {
             bail!(
                 "vision tower {id:?}: embed_dim {} is not a multiple of num_heads {}",
                 self.embed_dim,
                 self.num_heads
             );
         }
-        if self.patch_size == 0 || self.image_size % self.patch_size != 0 {
+        if self.patch_size == 0 || !self.image_size.is_multiple_of(self.patch_size) {
             bail!(
                 "vision tower {id:?}: image_size {} is not a multiple of patch_size {}",
                 self.image_size,
