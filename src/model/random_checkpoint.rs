@@ -204,11 +204,11 @@ pub fn write_random_checkpoint(
         w.constant(format!("{l}.post_attention_layernorm.weight"), &[d], 1.0)?;
     }
     w.constant("language_model.model.norm.weight".into(), &[d], 1.0)?;
-    // Peaked logits (std ~3.5), so margins spread as a trained model's do.
+    // Peaked logits (std ~8), so margins spread over (0, 1) as a trained model's do.
     w.normal(
         "language_model.lm_head.weight".into(),
         &[preset.vocab, d],
-        3.5 / (d as f32).sqrt(),
+        8.0 / (d as f32).sqrt(),
     )?;
     candle_core::safetensors::save(&w.tensors, dir.join("model.safetensors"))?;
 
