@@ -199,7 +199,7 @@ impl Attention {
         };
         let probs = candle_nn::ops::softmax_last_dim(&scores)?;
         let head_mean = match &rows.attention_pick {
-            Some((pick, _)) => Some(probs.mean(1)?.squeeze(0)?.index_select(pick, 0)?),
+            Some((pick, _)) => Some(head_mean(&probs)?.index_select(pick, 0)?),
             None => None,
         };
         let probs =
@@ -391,6 +391,13 @@ impl Llama {
             attention_pick,
         })
     }
+}
+
+/// Mean over heads of `[1, heads, n, kv_len]` probabilities, as one vectorized matmul.
+fn head_mean(probs: &Tensor) -> Result<Tensor> {
+    let (_, heads, n, kv_len) = probs.dims4()?;
+    let weights = Tensor::full(1f32 / heads as f32, (1, heads), probs.device())?;
+    weights.matmul(&probs.reshape((heads, n * kv_len))?)?.reshape((n, kv_len))
 }
 
 /// `[n, kv_len]` additive mask: a row at position p sees keys at positions <= p.
