@@ -186,7 +186,8 @@ fn bench(args: BenchArgs) -> Result<()> {
         None => {
             let preset = random_checkpoint::preset(&args.preset)?;
             // Named by preset and seed; bump the suffix when the generator changes.
-            let dir = std::env::temp_dir().join(format!("gated-vla-bench-{}-seed42-v2", preset.name));
+            let dir =
+                std::env::temp_dir().join(format!("gated-vla-bench-{}-seed42-v2", preset.name));
             if !dir.join("config.json").is_file() {
                 tracing::info!(dir = %dir.display(), "writing a random-weight {} checkpoint", preset.name);
                 random_checkpoint::write_random_checkpoint(&dir, preset, demo::TOKENIZER_JSON, 42)?;

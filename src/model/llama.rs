@@ -397,7 +397,9 @@ impl Llama {
 fn head_mean(probs: &Tensor) -> Result<Tensor> {
     let (_, heads, n, kv_len) = probs.dims4()?;
     let weights = Tensor::full(1f32 / heads as f32, (1, heads), probs.device())?;
-    weights.matmul(&probs.reshape((heads, n * kv_len))?)?.reshape((n, kv_len))
+    weights
+        .matmul(&probs.reshape((heads, n * kv_len))?)?
+        .reshape((n, kv_len))
 }
 
 /// `[n, kv_len]` additive mask: a row at position p sees keys at positions <= p.
