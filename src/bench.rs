@@ -37,7 +37,7 @@ pub struct ModeResult {
     pub gate_rate: f64,
     pub mean_reused_patches: f64,
     pub token_agreement_with_full: f64,
-    /// Ratios to full, measured in the same run.
+    /// Ratios to full: times as the median of per-frame ratios, TFLOPs as ratios of means.
     pub step_time_ratio: f64,
     pub prefill_time_ratio: f64,
     pub tflops_ratio: f64,
@@ -190,17 +190,31 @@ fn summarize(mode: CacheMode, steps: &[StepReport], full: Option<&[StepReport]>)
         gate_rate: mean(steps.iter().map(|r| f64::from(u8::from(r.gate_fired)))),
         mean_reused_patches: mean(steps.iter().map(|r| r.reused_patches as f64)),
         token_agreement_with_full: agreement,
-        step_time_ratio: ratio(step_ms, &|f| {
-            median(f.iter().map(|r| r.latency_ms.total).collect())
-        }),
-        prefill_time_ratio: ratio(prefill_ms, &|f| {
-            median(f.iter().map(|r| r.latency_ms.prefill).collect())
-        }),
+        step_time_ratio: paired_ratio(steps, full, |r| r.latency_ms.total),
+        prefill_time_ratio: paired_ratio(steps, full, |r| r.latency_ms.prefill),
         tflops_ratio: ratio(tflops, &|f| mean(f.iter().map(|r| r.tflops))),
         tflops_complete_ratio: ratio(tflops_complete, &|f| {
             mean(f.iter().map(|r| r.tflops_complete))
         }),
     }
+}
+
+/// Median over frames of this mode's time over full's on the same frame: the modes ran
+/// back to back on each frame, so load that comes and goes touches both sides of a ratio.
+fn paired_ratio(
+    steps: &[StepReport],
+    full: Option<&[StepReport]>,
+    time: impl Fn(&StepReport) -> f64,
+) -> f64 {
+    full.map_or(f64::NAN, |full| {
+        median(
+            steps
+                .iter()
+                .zip(full)
+                .map(|(a, b)| time(a) / time(b))
+                .collect(),
+        )
+    })
 }
 
 fn memory_check(
