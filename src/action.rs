@@ -12,6 +12,8 @@ pub struct ActionDecoder {
     base_vocab: i64,
     bin_centers: Vec<f64>,
     stats: ActionStatistics,
+    /// OpenVLA-OFT adds 1e-8 to (q99 - q01) when un-normalizing.
+    range_epsilon: f64,
     pub unnorm_key: String,
 }
 
@@ -51,8 +53,17 @@ impl ActionDecoder {
             base_vocab: config.base_vocab_size() as i64,
             bin_centers,
             stats,
+            range_epsilon: 0.0,
             unnorm_key: key,
         })
+    }
+
+    /// OpenVLA-OFT's form of the un-normalization.
+    pub fn with_oft_epsilon(self) -> Self {
+        Self {
+            range_epsilon: 1e-8,
+            ..self
+        }
     }
 
     pub fn action_dim(&self) -> usize {
@@ -66,20 +77,25 @@ impl ActionDecoder {
         self.bin_centers[idx as usize]
     }
 
-    /// `a' = 0.5 (a + 1) (q99 - q01) + q01` where the mask is set, `a` elsewhere.
+    /// De-tokenizes and un-normalizes one action's tokens.
     pub fn decode(&self, tokens: &[u32]) -> Vec<f64> {
-        tokens
-            .iter()
+        self.unnormalize(tokens.iter().map(|&t| self.normalized(t)))
+    }
+
+    /// `a' = 0.5 (a + 1) (q99 - q01) + q01` where the mask is set, `a` elsewhere.
+    pub fn unnormalize(&self, normalized: impl Iterator<Item = f64>) -> Vec<f64> {
+        normalized
             .enumerate()
-            .map(|(i, &t)| {
-                let a = self.normalized(t);
+            .map(|(i, a)| {
                 let masked = self
                     .stats
                     .mask
                     .as_ref()
                     .is_none_or(|m| m.get(i).copied().unwrap_or(false));
                 match (masked, self.stats.q01.get(i), self.stats.q99.get(i)) {
-                    (true, Some(lo), Some(hi)) => 0.5 * (a + 1.0) * (hi - lo) + lo,
+                    (true, Some(lo), Some(hi)) => {
+                        0.5 * (a + 1.0) * (hi - lo + self.range_epsilon) + lo
+                    }
                     _ => a,
                 }
             })

@@ -129,6 +129,7 @@ fn intermediates_match_reference_in_f32() {
                     causal: true,
                     logits_at: &last,
                     attention_rows: None,
+                    hidden_at: &[],
                 },
                 &store,
             )

@@ -12,6 +12,7 @@ use gated_vla::bench::BenchOptions;
 use gated_vla::demo;
 use gated_vla::model::random_checkpoint;
 use gated_vla::model::{Checkpoint, OpenVla};
+use gated_vla::policy::engine::Observation;
 use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig};
 
 #[derive(Parser)]
@@ -74,15 +75,18 @@ struct ModelArgs {
 
 #[derive(clap::Args)]
 struct CacheKnobs {
-    /// θ_m: the gate drops the cache when the previous step's margin is below it.
-    #[arg(long, default_value_t = 0.65)]
-    margin_threshold: f32,
+    /// θ_m: the gate drops the cache when the previous step's margin is below it
+    /// (default 0.65; 0.50 for OpenVLA-OFT checkpoints).
+    #[arg(long)]
+    margin_threshold: Option<f32>,
     #[arg(long, default_value_t = 0.996)]
     similarity_threshold: f32,
-    #[arg(long, default_value_t = 120)]
-    max_reused_patches: usize,
-    #[arg(long, default_value_t = 120)]
-    task_relevant_patches: usize,
+    /// Static patches reused at most, per image (default 120; 150 for OpenVLA-OFT).
+    #[arg(long)]
+    max_reused_patches: Option<usize>,
+    /// Task-relevant patches kept computed, per image (default 120; 100 for OpenVLA-OFT).
+    #[arg(long)]
+    task_relevant_patches: Option<usize>,
     /// LLM layer whose attention ranks task relevance (default: 15/32 of the depth).
     #[arg(long)]
     attention_layer: Option<usize>,
@@ -94,13 +98,23 @@ struct CacheKnobs {
 }
 
 impl CacheKnobs {
-    fn config(&self, mode: CacheMode) -> CacheConfig {
+    /// The knobs given, over the defaults of the model family.
+    fn config(&self, mode: CacheMode, oft: bool) -> CacheConfig {
+        let defaults = if oft {
+            CacheConfig::oft_default()
+        } else {
+            CacheConfig::default()
+        };
         CacheConfig {
             mode,
-            margin_threshold: self.margin_threshold,
+            margin_threshold: self.margin_threshold.unwrap_or(defaults.margin_threshold),
             similarity_threshold: self.similarity_threshold,
-            max_reused_patches: self.max_reused_patches,
-            task_relevant_patches: self.task_relevant_patches,
+            max_reused_patches: self
+                .max_reused_patches
+                .unwrap_or(defaults.max_reused_patches),
+            task_relevant_patches: self
+                .task_relevant_patches
+                .unwrap_or(defaults.task_relevant_patches),
             attention_layer: self.attention_layer,
             reuse_layers: self.reuse_layers.clone(),
             growth_smoothing: self.growth_smoothing,
@@ -120,6 +134,13 @@ struct PredictArgs {
     /// The task (default with the demo checkpoint: its demo instruction).
     #[arg(long)]
     instruction: Option<String>,
+    /// OpenVLA-OFT: the wrist image of each frame, in order (repeat the flag).
+    #[arg(long)]
+    wrist: Vec<PathBuf>,
+    /// OpenVLA-OFT: raw proprio of each frame as comma-separated numbers (repeat the flag,
+    /// or give it once for every frame).
+    #[arg(long, allow_hyphen_values = true)]
+    proprio: Vec<String>,
     /// Consecutive frames of one episode (default with the demo checkpoint: its demo frames).
     images: Vec<PathBuf>,
 }
@@ -132,12 +153,13 @@ fn parse_dtype(s: &str) -> Result<DType, String> {
     }
 }
 
-fn load_engine(model: &ModelArgs, cache: CacheConfig) -> Result<Engine> {
+fn load_engine(model: &ModelArgs, knobs: &CacheKnobs, mode: CacheMode) -> Result<Engine> {
     let dir = match &model.checkpoint {
         Some(dir) => dir.clone(),
         None => demo::checkpoint_dir()?,
     };
     let ckpt = Checkpoint::open(&dir)?;
+    let cache = knobs.config(mode, ckpt.oft.is_some());
     let vla = OpenVla::load(&ckpt, model.dtype, &Device::Cpu)?;
     tracing::info!(checkpoint = %dir.display(), dtype = ?model.dtype, "loaded");
     Engine::new(
@@ -172,12 +194,52 @@ fn predict(args: PredictArgs) -> Result<()> {
         (true, true) => demo::frames()?,
         (true, false) => bail!("no IMAGE given"),
     };
-    let mut engine = load_engine(&args.model, args.cache.config(args.mode))?;
-    for frame in &frames {
-        let report = engine.step(frame, &instruction)?;
+    let mut engine = load_engine(&args.model, &args.cache, args.mode)?;
+    let wrists = args
+        .wrist
+        .iter()
+        .map(read_image)
+        .collect::<Result<Vec<_>>>()?;
+    let proprio = args
+        .proprio
+        .iter()
+        .map(|csv| parse_numbers(csv))
+        .collect::<Result<Vec<_>>>()?;
+    if !wrists.is_empty() && wrists.len() != frames.len() {
+        bail!(
+            "{} --wrist images for {} frames",
+            wrists.len(),
+            frames.len()
+        );
+    }
+    if proprio.len() > 1 && proprio.len() != frames.len() {
+        bail!(
+            "{} --proprio vectors for {} frames (give one, or one per frame)",
+            proprio.len(),
+            frames.len()
+        );
+    }
+    for (i, frame) in frames.iter().enumerate() {
+        let mut images = vec![frame.clone()];
+        images.extend(wrists.get(i).cloned());
+        let observation = Observation {
+            images: &images,
+            proprio: proprio.get(i).or(proprio.first()).map(Vec::as_slice),
+        };
+        let report = engine.step_observation(&observation, &instruction)?;
         println!("{}", serde_json::to_string(&report)?);
     }
     Ok(())
+}
+
+fn parse_numbers(csv: &str) -> Result<Vec<f64>> {
+    csv.split(',')
+        .map(|v| {
+            v.trim()
+                .parse::<f64>()
+                .with_context(|| format!("--proprio: {v:?} is not a number"))
+        })
+        .collect()
 }
 
 fn bench(args: BenchArgs) -> Result<()> {
@@ -198,7 +260,7 @@ fn bench(args: BenchArgs) -> Result<()> {
     let options = BenchOptions {
         frames: args.frames,
         modes: args.modes.clone(),
-        cache: args.cache.config(CacheMode::Full),
+        cache: args.cache.config(CacheMode::Full, false),
         dtype: args.dtype,
         unnorm_key: args.unnorm_key.clone(),
         instruction: demo::DEMO_INSTRUCTION.to_string(),

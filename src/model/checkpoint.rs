@@ -9,6 +9,7 @@ use candle_nn::VarBuilder;
 use serde::Deserialize;
 
 use super::config::{DatasetStatistics, OpenVlaConfig};
+use super::oft::OftConfig;
 
 /// What a snapshot directory holds, validated but not yet loaded.
 pub struct Checkpoint {
@@ -20,6 +21,8 @@ pub struct Checkpoint {
     pub norm_stats: BTreeMap<String, DatasetStatistics>,
     /// Per-tower normalization from `preprocessor_config.json`, when present.
     pub preprocessor: Option<PreprocessorConfig>,
+    /// `oft_config.json`: present for OpenVLA-OFT checkpoints.
+    pub oft: Option<OftConfig>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -55,6 +58,11 @@ impl Checkpoint {
             .is_file()
             .then(|| read_json::<PreprocessorConfig>(&pre_file))
             .transpose()?;
+        let oft_file = dir.join("oft_config.json");
+        let oft = oft_file
+            .is_file()
+            .then(|| read_json::<OftConfig>(&oft_file))
+            .transpose()?;
         Ok(Self {
             dir: dir.to_path_buf(),
             config,
@@ -62,6 +70,7 @@ impl Checkpoint {
             tokenizer_file,
             norm_stats,
             preprocessor,
+            oft,
         })
     }
 

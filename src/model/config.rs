@@ -124,6 +124,9 @@ impl TextConfig {
 #[derive(Debug, Clone, Deserialize)]
 pub struct DatasetStatistics {
     pub action: ActionStatistics,
+    /// Proprioception statistics (OpenVLA-OFT normalizes its proprio input with them).
+    #[serde(default)]
+    pub proprio: Option<ActionStatistics>,
 }
 
 #[derive(Debug, Clone, Deserialize)]

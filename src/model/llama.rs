@@ -70,6 +70,8 @@ pub struct LlamaPass<'a> {
     pub logits_at: &'a [u32],
     /// Query positions whose head-mean attention probabilities are returned at each layer.
     pub attention_rows: Option<&'a [u32]>,
+    /// Positions whose final (normed) hidden states are returned, for OFT's regression head.
+    pub hidden_at: &'a [u32],
 }
 
 /// Head-mean attention probabilities of chosen query rows at one layer.
@@ -85,7 +87,11 @@ pub struct LlamaOutput {
     pub logits: Tensor,
     /// One entry per layer when attention rows were requested.
     pub attention: Vec<LayerAttention>,
+    /// `[hidden_at.len(), hidden]` final hidden states after the last norm.
+    pub hidden: Tensor,
 }
+
+const MIN_ROPE_POSITIONS: usize = 4096;
 
 struct RotaryTable {
     cos: Tensor,
@@ -99,7 +105,9 @@ impl RotaryTable {
         let inv_freq: Vec<f32> = (0..half)
             .map(|i| 1.0 / (cfg.rope_theta as f32).powf((2 * i) as f32 / cfg.head_dim() as f32))
             .collect();
-        let max = cfg.max_position_embeddings;
+        // Hugging Face computes RoPE at any position, whatever max_position_embeddings says
+        // (OpenVLA-OFT's sequences run past a small config's limit): cover at least 4096.
+        let max = cfg.max_position_embeddings.max(MIN_ROPE_POSITIONS);
         let mut cos = Vec::with_capacity(max * half);
         let mut sin = Vec::with_capacity(max * half);
         for pos in 0..max {
@@ -297,7 +305,10 @@ impl Llama {
     pub fn forward(&self, pass: &LlamaPass, store: &KvStore) -> Result<LlamaOutput> {
         let device = pass.embeddings.device();
         let max_pos = pass.positions.last().copied().unwrap_or(0) as usize;
-        if pass.kv_len > store.capacity || max_pos >= pass.kv_len {
+        if pass.kv_len > store.capacity
+            || max_pos >= pass.kv_len
+            || max_pos >= self.rotary.cos.dim(0)?
+        {
             candle_core::bail!(
                 "pass needs K/V positions up to {} (kv_len {}), store holds {}",
                 max_pos,
@@ -337,13 +348,24 @@ impl Llama {
                 .forward(&layer.post_attention_layernorm.forward(&hidden)?)?;
             hidden = (hidden + mlp_out)?;
         }
-        let pick = subset_indices(&rows.positions, pass.logits_at)?;
-        let last = hidden.index_select(&Tensor::new(pick, device)?, 0)?;
+        let pick = |at: &[u32]| -> Result<Tensor> {
+            if at.is_empty() {
+                return Tensor::zeros((0, self.cfg.hidden_size), hidden.dtype(), device);
+            }
+            let rows = subset_indices(&rows.positions, at)?;
+            self.norm
+                .forward(&hidden.index_select(&Tensor::new(rows, device)?, 0)?)
+        };
         let logits = self
             .lm_head
-            .forward(&self.norm.forward(&last)?)?
+            .forward(&pick(pass.logits_at)?)?
             .to_dtype(DType::F32)?;
-        Ok(LlamaOutput { logits, attention })
+        let hidden = pick(pass.hidden_at)?;
+        Ok(LlamaOutput {
+            logits,
+            attention,
+            hidden,
+        })
     }
 
     fn row_context(

@@ -3,6 +3,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod llama;
+pub mod oft;
 pub mod projector;
 pub mod prompt;
 pub mod random_checkpoint;
@@ -16,6 +17,7 @@ use crate::preprocess::normalized_pixels;
 pub use checkpoint::Checkpoint;
 pub use config::{OpenVlaConfig, VisionTowerConfig};
 pub use llama::{KvStore, Llama, LlamaOutput, LlamaPass};
+use oft::OftModules;
 use projector::Projector;
 pub use prompt::PromptTokenizer;
 use vit::VisionTransformer;
@@ -33,6 +35,8 @@ pub struct OpenVla {
     projector: Projector,
     pub llm: Llama,
     pub tokenizer: PromptTokenizer,
+    /// The proprio projector and action head of an OpenVLA-OFT checkpoint.
+    pub oft: Option<OftModules>,
     dtype: DType,
     device: Device,
 }
@@ -88,6 +92,11 @@ impl OpenVla {
         let llm = Llama::new(&config.text_config, vb.pp("language_model"))
             .with_context(|| format!("{}: language model", ckpt.dir.display()))?;
         let tokenizer = PromptTokenizer::from_file(&ckpt.tokenizer_file)?;
+        let oft = ckpt
+            .oft
+            .clone()
+            .map(|cfg| OftModules::load(&ckpt.dir, cfg, llm_dim, dtype, device))
+            .transpose()?;
         if config.base_vocab_size() < config.n_action_bins {
             bail!(
                 "text_config.vocab_size {} minus pad_to_multiple_of {} leaves fewer ids than n_action_bins {}",
@@ -102,6 +111,7 @@ impl OpenVla {
             projector,
             llm,
             tokenizer,
+            oft,
             dtype,
             device: device.clone(),
         })
@@ -162,6 +172,17 @@ impl OpenVla {
             ],
             0,
         )?)
+    }
+
+    /// OFT's projected proprio row `[1, hidden]` from a normalized proprio vector.
+    pub fn proprio_embedding(&self, normalized: &[f32]) -> Result<Tensor> {
+        let Some(projector) = self.oft.as_ref().and_then(|o| o.proprio.as_ref()) else {
+            bail!("this checkpoint has no proprio projector");
+        };
+        let xs = Tensor::new(normalized, &self.device)?
+            .unsqueeze(0)?
+            .to_dtype(self.dtype)?;
+        Ok(projector.forward(&xs)?)
     }
 
     pub fn projector_macs_per_row(&self) -> u64 {

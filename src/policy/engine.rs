@@ -4,6 +4,7 @@
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use candle_core::Tensor;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
@@ -17,6 +18,7 @@ use super::static_patches::static_patches;
 use super::task_relevance::{relevance_scores, task_relevant_patches};
 use crate::action::ActionDecoder;
 use crate::model::llama::{argmax, top2_margin, LlamaOutput};
+use crate::model::oft::{OftConfig, PLACEHOLDER_TOKEN_ID, STOP_TOKEN_ID};
 use crate::model::{Checkpoint, KvStore, LlamaPass, OpenVla};
 use crate::preprocess::prepare_frame;
 
@@ -94,6 +96,27 @@ impl Default for CacheConfig {
     }
 }
 
+impl CacheConfig {
+    /// The gated paper's OpenVLA-OFT settings: θ_m 0.50, per image 150 static and 100
+    /// task-relevant patches.
+    pub fn oft_default() -> Self {
+        Self {
+            margin_threshold: 0.5,
+            max_reused_patches: 150,
+            task_relevant_patches: 100,
+            ..Self::default()
+        }
+    }
+}
+
+/// What the policy sees at one control step.
+pub struct Observation<'a> {
+    /// The camera images, in the checkpoint's order (OFT: third-person, then wrist).
+    pub images: &'a [RgbImage],
+    /// Raw proprioception (OFT checkpoints that use it).
+    pub proprio: Option<&'a [f64]>,
+}
+
 #[derive(Debug, Clone, Default)]
 pub struct EngineConfig {
     pub cache: CacheConfig,
@@ -117,7 +140,10 @@ pub struct StepReport {
     pub episode: u64,
     pub step: u64,
     pub token_ids: Vec<u32>,
+    /// The action to execute now (the first of the chunk for OpenVLA-OFT).
     pub action: Vec<f64>,
+    /// OpenVLA-OFT's whole action chunk (one row per control tick); OpenVLA's single action.
+    pub action_chunk: Vec<Vec<f64>>,
     pub margin: f32,
     pub token_margins: Vec<f32>,
     pub margin_threshold: f32,
@@ -143,20 +169,48 @@ pub struct StepReport {
 
 /// What the next step needs from this one.
 struct PreviousStep {
-    frame: RgbImage,
+    frames: Vec<RgbImage>,
     margin: f32,
-    /// Stage 2 input: text-to-patch attention at the attention layer.
-    relevance: Vec<f32>,
+    /// Stage 2 input, per image: text-to-patch attention at the attention layer.
+    relevance: Vec<Vec<f32>>,
     /// Stage 3 input: per-layer reuse proportions.
     reuse: Vec<f32>,
+}
+
+/// Where each kind of row sits in the LLM sequence.
+#[derive(Debug, Clone, Copy)]
+struct SequenceLayout {
+    images: usize,
+    patches_per_image: usize,
+    /// First text row (after BOS, the patches and OFT's proprio row).
+    text_start: usize,
+    /// One past the last prompt row.
+    prompt_end: usize,
+    /// OFT's action placeholder rows, starting at `prompt_end`.
+    action_rows: usize,
+    /// Rows of the sequence the prefill computes.
+    len: usize,
+}
+
+impl SequenceLayout {
+    fn patch_position(&self, image: usize, patch: usize) -> usize {
+        1 + image * self.patches_per_image + patch
+    }
+
+    fn patch_of(&self, position: usize) -> Option<(usize, usize)> {
+        let p = position.checked_sub(1)?;
+        (p < self.images * self.patches_per_image)
+            .then(|| (p / self.patches_per_image, p % self.patches_per_image))
+    }
 }
 
 struct Episode {
     index: u64,
     step: u64,
     instruction: String,
-    input_size: (u32, u32),
+    input_sizes: Vec<(u32, u32)>,
     prompt_ids: Vec<u32>,
+    layout: SequenceLayout,
     previous: Option<PreviousStep>,
 }
 
@@ -166,13 +220,23 @@ struct Plan {
     gate_fired: bool,
     static_patches: usize,
     task_relevant_patches: usize,
-    /// Patches (ascending) not computed at each layer.
+    /// Positions (ascending) not computed at each layer.
     dropped: Vec<Vec<usize>>,
+}
+
+/// Tokens, margins and hidden states of the action positions.
+struct Decoded {
+    token_ids: Vec<u32>,
+    token_margins: Vec<f32>,
+    /// OFT's L1 head output, normalized, one row per chunk step.
+    regressed: Option<Vec<Vec<f32>>>,
 }
 
 pub struct Engine {
     model: OpenVla,
     decoder: ActionDecoder,
+    /// OFT's proprio normalization: q01, q99 and mask.
+    proprio_stats: Option<(Vec<f64>, Vec<f64>, Vec<bool>)>,
     cost: CostModel,
     cache: CacheConfig,
     attention_layer: usize,
@@ -190,15 +254,41 @@ impl Engine {
             &ckpt.norm_stats,
             config.unnorm_key.as_deref(),
         )?;
+        let oft = model.oft.as_ref().map(|o| &o.config);
+        let decoder = if oft.is_some() {
+            decoder.with_oft_epsilon()
+        } else {
+            decoder
+        };
+        let proprio_stats = match oft {
+            Some(cfg) if cfg.use_proprio => {
+                let stats = ckpt.norm_stats[&decoder.unnorm_key]
+                    .proprio
+                    .as_ref()
+                    .with_context(|| {
+                        format!(
+                            "norm_stats[{:?}] has no proprio statistics",
+                            decoder.unnorm_key
+                        )
+                    })?;
+                let mask = stats
+                    .mask
+                    .clone()
+                    .unwrap_or_else(|| vec![true; stats.q01.len()]);
+                Some((stats.q01.clone(), stats.q99.clone(), mask))
+            }
+            _ => None,
+        };
         let cost = CostModel {
             text: model.config.text_config.clone(),
             towers: model.tower_configs().into_iter().cloned().collect(),
             projector_macs_per_row: model.projector_macs_per_row(),
-            num_patches: model.num_patches(),
+            num_patches: model.num_patches() * oft.map_or(1, |o| o.num_images_in_input),
         };
         let mut engine = Self {
             model,
             decoder,
+            proprio_stats,
             cost,
             cache: CacheConfig::default(),
             attention_layer: 0,
@@ -230,6 +320,15 @@ impl Engine {
 
     pub fn kv_store_bytes(&self) -> usize {
         self.store.as_ref().map_or(0, KvStore::size_in_bytes)
+    }
+
+    fn oft(&self) -> Option<&OftConfig> {
+        self.model.oft.as_ref().map(|o| &o.config)
+    }
+
+    /// Images per observation: 1 for OpenVLA, OFT's `num_images_in_input`.
+    pub fn images_per_observation(&self) -> usize {
+        self.oft().map_or(1, |o| o.num_images_in_input)
     }
 
     /// Validates and applies new knobs; they take effect from the next step on.
@@ -283,45 +382,60 @@ impl Engine {
         self.episode = None;
     }
 
-    /// Runs one control step on a frame of the current episode.
+    /// Runs one control step of a single-camera policy.
     pub fn step(&mut self, frame: &RgbImage, instruction: &str) -> Result<StepReport> {
+        let observation = Observation {
+            images: std::slice::from_ref(frame),
+            proprio: None,
+        };
+        self.step_observation(&observation, instruction)
+    }
+
+    /// Runs one control step on an observation of the current episode.
+    pub fn step_observation(
+        &mut self,
+        observation: &Observation,
+        instruction: &str,
+    ) -> Result<StepReport> {
         let start = Instant::now();
-        self.ensure_episode(instruction, frame.dimensions())?;
+        self.check_observation(observation)?;
+        let sizes = observation
+            .images
+            .iter()
+            .map(RgbImage::dimensions)
+            .collect();
+        self.ensure_episode(instruction, sizes)?;
         let size = self.model.image_size();
-        let prepared = prepare_frame(frame, size, self.center_crop)?;
+        let prepared = observation
+            .images
+            .iter()
+            .map(|img| prepare_frame(img, size, self.center_crop))
+            .collect::<Result<Vec<_>>>()?;
         let t_pre = Instant::now();
         let ep = self.episode.as_mut().context("no episode")?;
         // Taken now: if anything below fails, the next step starts cold rather than trust a
         // half-written K/V store.
         let previous = ep.previous.take();
-        let prompt_ids = ep.prompt_ids.clone();
-        let patches = self.model.patch_embeddings(&prepared)?;
-        let embeddings = self.model.prompt_embeddings(&patches, &prompt_ids)?;
+        let (prompt_ids, layout) = (ep.prompt_ids.clone(), ep.layout);
+        let embeddings =
+            self.sequence_embeddings(&prepared, observation.proprio, &prompt_ids, &layout)?;
         let t_vision = Instant::now();
-        let plan = self.plan(&prepared, previous.as_ref());
+        let plan = self.plan(&prepared, previous.as_ref(), &layout);
         let t_plan = Instant::now();
-        let prompt_len = embeddings.dim(0)?;
-        let layer_positions = self.layer_positions(&plan, prompt_len);
-        let prefill = self.prefill(&embeddings, &layer_positions)?;
+        let layer_positions = layer_positions(&plan, layout.len);
+        let prefill = self.prefill(&embeddings, &layer_positions, &layout)?;
         let t_prefill = Instant::now();
-        let (token_ids, token_margins) = self.decode(&prefill, prompt_len)?;
+        let decoded = self.decode(&prefill, &layout)?;
         let t_decode = Instant::now();
-        let margin = token_margins.iter().sum::<f32>() / token_margins.len() as f32;
+        let margin = decoded.token_margins.iter().sum::<f32>() / decoded.token_margins.len() as f32;
         if self.cache.mode != CacheMode::Full {
-            let next = self.summarize(prepared, margin, &prefill)?;
+            let next = self.summarize(prepared, margin, &prefill, &layout)?;
             self.episode.as_mut().context("no episode")?.previous = Some(next);
         }
         let t_summary = Instant::now();
-        let report = self.report(
-            plan,
-            &layer_positions,
-            prompt_len,
-            token_ids,
-            token_margins,
-            margin,
-        );
+        let mut report = self.report(plan, &layer_positions, &layout, decoded, margin);
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-        let latency = Latency {
+        report.latency_ms = Latency {
             preprocess: ms(start, t_pre),
             vision: ms(t_pre, t_vision),
             selection: ms(t_vision, t_plan) + ms(t_decode, t_summary),
@@ -329,32 +443,67 @@ impl Engine {
             decode: ms(t_prefill, t_decode),
             total: ms(start, Instant::now()),
         };
-        let ep = self.episode.as_mut().context("no episode")?;
-        ep.step += 1;
-        Ok(StepReport {
-            latency_ms: latency,
-            ..report
-        })
+        self.episode.as_mut().context("no episode")?.step += 1;
+        Ok(report)
     }
 
-    fn ensure_episode(&mut self, instruction: &str, input_size: (u32, u32)) -> Result<()> {
+    fn check_observation(&self, observation: &Observation) -> Result<()> {
+        let images = self.images_per_observation();
+        if observation.images.len() != images {
+            bail!(
+                "this checkpoint takes {images} image(s) per step, got {}",
+                observation.images.len()
+            );
+        }
+        if let Some((q01, _, _)) = &self.proprio_stats {
+            match observation.proprio {
+                Some(p) if p.len() == q01.len() => {}
+                Some(p) => bail!(
+                    "proprio has {} values, the checkpoint expects {}",
+                    p.len(),
+                    q01.len()
+                ),
+                None => bail!(
+                    "this checkpoint needs a proprio vector of {} values",
+                    q01.len()
+                ),
+            }
+        }
+        Ok(())
+    }
+
+    fn ensure_episode(&mut self, instruction: &str, input_sizes: Vec<(u32, u32)>) -> Result<()> {
         let same = self
             .episode
             .as_ref()
-            .is_some_and(|ep| ep.instruction == instruction && ep.input_size == input_size);
+            .is_some_and(|ep| ep.instruction == instruction && ep.input_sizes == input_sizes);
         if same {
             return Ok(());
         }
         let prompt_ids = self.model.tokenizer.encode(instruction)?;
-        let capacity = prompt_ids.len() + self.model.num_patches() + self.decoder.action_dim();
+        let images = self.images_per_observation();
+        let patches = self.model.num_patches();
+        let text_start = 1 + images * patches + usize::from(self.proprio_stats.is_some());
+        let prompt_end = text_start + prompt_ids.len() - 1;
+        let action_rows = self.oft().map_or(0, OftConfig::action_positions);
+        // OFT adds its placeholders and a stop token; OpenVLA decodes its tokens after the prompt.
+        let len = prompt_end + if action_rows > 0 { action_rows + 1 } else { 0 };
+        let layout = SequenceLayout {
+            images,
+            patches_per_image: patches,
+            text_start,
+            prompt_end,
+            action_rows,
+            len,
+        };
+        let capacity = len
+            + if action_rows > 0 {
+                0
+            } else {
+                self.decoder.action_dim()
+            };
         if self.store.as_ref().is_none_or(|s| s.capacity() < capacity) {
             let cfg = &self.model.config.text_config;
-            if capacity > cfg.max_position_embeddings {
-                bail!(
-                    "the prompt needs {capacity} positions, more than max_position_embeddings {}",
-                    cfg.max_position_embeddings
-                );
-            }
             self.store = Some(KvStore::new(
                 cfg,
                 capacity,
@@ -367,11 +516,56 @@ impl Engine {
             index: self.episodes_started - 1,
             step: 0,
             instruction: instruction.to_string(),
-            input_size,
+            input_sizes,
             prompt_ids,
+            layout,
             previous: None,
         });
         Ok(())
+    }
+
+    /// `[BOS] + patches of every image (+ proprio) + text (+ OFT's zeroed placeholders + stop)`.
+    fn sequence_embeddings(
+        &self,
+        frames: &[RgbImage],
+        proprio: Option<&[f64]>,
+        prompt_ids: &[u32],
+        layout: &SequenceLayout,
+    ) -> Result<Tensor> {
+        let mut rows = frames
+            .iter()
+            .map(|f| self.model.patch_embeddings(f))
+            .collect::<Result<Vec<_>>>()?;
+        if let (Some((q01, q99, mask)), Some(raw)) = (&self.proprio_stats, proprio) {
+            // OFT: clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1) where the mask is set.
+            let normalized: Vec<f32> = raw
+                .iter()
+                .enumerate()
+                .map(|(i, &x)| {
+                    let scaled = if mask.get(i).copied().unwrap_or(true) {
+                        2.0 * (x - q01[i]) / (q99[i] - q01[i] + 1e-8) - 1.0
+                    } else {
+                        x
+                    };
+                    scaled.clamp(-1.0, 1.0) as f32
+                })
+                .collect();
+            rows.push(self.model.proprio_embedding(&normalized)?);
+        }
+        let prefix = Tensor::cat(&rows, 0)?;
+        let prompt = self.model.prompt_embeddings(&prefix, prompt_ids)?;
+        if layout.action_rows == 0 {
+            return Ok(prompt);
+        }
+        let hidden = self.model.config.text_config.hidden_size;
+        let placeholders = self
+            .model
+            .llm
+            .embed(&[PLACEHOLDER_TOKEN_ID])?
+            .zeros_like()?
+            .broadcast_as((layout.action_rows, hidden))?;
+        let stop = self.model.llm.embed(&[STOP_TOKEN_ID])?;
+        Ok(Tensor::cat(&[prompt, placeholders.contiguous()?, stop], 0)?)
     }
 
     fn full_plan(&self, cache_state: CacheState, gate_fired: bool) -> Plan {
@@ -385,8 +579,13 @@ impl Engine {
         }
     }
 
-    /// Stages 1-3 and the gate.
-    fn plan(&self, frame: &RgbImage, previous: Option<&PreviousStep>) -> Plan {
+    /// Stages 1-3 and the gate; stages 1 and 2 run per image.
+    fn plan(
+        &self,
+        frames: &[RgbImage],
+        previous: Option<&PreviousStep>,
+        layout: &SequenceLayout,
+    ) -> Plan {
         let previous = match (self.cache.mode, previous) {
             (CacheMode::Full, _) => return self.full_plan(CacheState::Disabled, false),
             (_, None) => return self.full_plan(CacheState::Cold, false),
@@ -400,71 +599,93 @@ impl Engine {
                 prev
             }
         };
-        let statics = static_patches(
-            &previous.frame,
-            frame,
-            self.model.patch_size(),
-            self.cache.similarity_threshold,
-            self.cache.max_reused_patches,
-        );
-        let relevant = task_relevant_patches(&previous.relevance, self.cache.task_relevant_patches);
-        let mut reusable: Vec<usize> = statics
-            .iter()
-            .map(|p| p.index)
-            .filter(|i| !relevant.contains(i))
-            .collect();
+        let (mut statics, mut relevant) = (0, 0);
+        let mut reusable = Vec::new();
+        for (image, (frame, before)) in frames.iter().zip(&previous.frames).enumerate() {
+            let static_ids = static_patches(
+                before,
+                frame,
+                self.model.patch_size(),
+                self.cache.similarity_threshold,
+                self.cache.max_reused_patches,
+            );
+            let relevant_ids =
+                task_relevant_patches(&previous.relevance[image], self.cache.task_relevant_patches);
+            statics += static_ids.len();
+            relevant += relevant_ids.len();
+            reusable.extend(
+                static_ids
+                    .iter()
+                    .filter(|p| !relevant_ids.contains(&p.index))
+                    .map(|p| layout.patch_position(image, p.index)),
+            );
+        }
         reusable.sort_unstable();
         let depth = self.model.config.text_config.num_hidden_layers;
         let counts = dropped_per_layer(&previous.reuse, &self.reuse_layers, reusable.len(), depth);
+        let mut dropped: Vec<Vec<usize>> = counts.iter().map(|&k| reusable[..k].to_vec()).collect();
+        dropped.iter_mut().for_each(|d| d.sort_unstable());
         Plan {
             cache_state: CacheState::Reused,
             gate_fired: false,
-            static_patches: statics.len(),
-            task_relevant_patches: relevant.len(),
-            dropped: counts.iter().map(|&k| reusable[..k].to_vec()).collect(),
+            static_patches: statics,
+            task_relevant_patches: relevant,
+            dropped,
         }
-    }
-
-    /// Positions computed at each layer: the prompt minus that layer's dropped patches.
-    fn layer_positions(&self, plan: &Plan, prompt_len: usize) -> Vec<Vec<u32>> {
-        plan.dropped
-            .iter()
-            .map(|dropped| {
-                // Patch i sits at position 1 + i, after BOS.
-                (0..prompt_len as u32)
-                    .filter(|&p| p == 0 || dropped.binary_search(&(p as usize - 1)).is_err())
-                    .collect()
-            })
-            .collect()
     }
 
     fn prefill(
         &mut self,
-        embeddings: &candle_core::Tensor,
+        embeddings: &Tensor,
         layer_positions: &[Vec<u32>],
+        layout: &SequenceLayout,
     ) -> Result<LlamaOutput> {
-        let prompt_len = embeddings.dim(0)?;
-        let positions: Vec<u32> = (0..prompt_len as u32).collect();
+        let positions: Vec<u32> = (0..layout.len as u32).collect();
         let want_attention = self.cache.mode != CacheMode::Full;
-        let last = [prompt_len as u32 - 1];
+        let oft = layout.action_rows > 0;
+        // Each action is read from the row before it (next-token logits), and so is OFT's
+        // regression head, which sees the same rows' hidden states.
+        let last_prompt = layout.prompt_end as u32 - 1;
+        let logits_at: Vec<u32> =
+            (last_prompt..last_prompt + layout.action_rows.max(1) as u32).collect();
+        let l1 = self.model.oft.as_ref().is_some_and(|o| o.l1_head.is_some());
+        let hidden_at: &[u32] = if l1 { &logits_at } else { &[] };
         let pass = LlamaPass {
             embeddings,
             positions: &positions,
             layer_positions: Some(layer_positions),
-            kv_len: prompt_len,
-            causal: true,
-            logits_at: &last,
+            kv_len: layout.len,
+            causal: !oft,
+            logits_at: &logits_at,
             attention_rows: want_attention.then_some(positions.as_slice()),
+            hidden_at,
         };
         let store = self.store.as_ref().context("no K/V store")?;
         Ok(self.model.llm.forward(&pass, store)?)
     }
 
-    /// Greedy decoding of the action tokens; the store keeps the prompt, decode rows are
-    /// overwritten by the next step (the crop back to the prompt).
-    fn decode(&self, prefill: &LlamaOutput, prompt_len: usize) -> Result<(Vec<u32>, Vec<f32>)> {
+    /// OpenVLA: greedy decoding with the K/V store (decode rows are overwritten by the next
+    /// step: the crop back to the prompt). OFT: every action position from the one pass.
+    fn decode(&self, prefill: &LlamaOutput, layout: &SequenceLayout) -> Result<Decoded> {
+        let rows = prefill.logits.to_vec2::<f32>()?;
+        if layout.action_rows > 0 {
+            let regressed = match self.model.oft.as_ref().and_then(|o| o.l1_head.as_ref()) {
+                Some(head) => Some(
+                    head.forward(&prefill.hidden)?
+                        .to_dtype(candle_core::DType::F32)?
+                        .to_vec2::<f32>()?,
+                ),
+                None => None,
+            };
+            return Ok(Decoded {
+                token_ids: rows.iter().map(|r| argmax(r)).collect(),
+                token_margins: rows.iter().map(|r| top2_margin(r)).collect(),
+                regressed,
+            });
+        }
         let store = self.store.as_ref().context("no K/V store")?;
-        let mut logits = prefill.logits.squeeze(0)?.to_vec1::<f32>()?;
+        let prompt_len = layout.len;
+        let mut logits = rows.into_iter().next().context("no logits")?;
         let n = self.decoder.action_dim();
         let mut tokens = Vec::with_capacity(n);
         let mut margins = Vec::with_capacity(n);
@@ -486,30 +707,44 @@ impl Engine {
                     causal: true,
                     logits_at: &position,
                     attention_rows: None,
+                    hidden_at: &[],
                 },
                 store,
             )?;
             logits = out.logits.squeeze(0)?.to_vec1::<f32>()?;
         }
-        Ok((tokens, margins))
+        Ok(Decoded {
+            token_ids: tokens,
+            token_margins: margins,
+            regressed: None,
+        })
     }
 
     /// Keeps what stages 2 and 3 of the next step need.
     fn summarize(
         &self,
-        frame: RgbImage,
+        frames: Vec<RgbImage>,
         margin: f32,
         prefill: &LlamaOutput,
+        layout: &SequenceLayout,
     ) -> Result<PreviousStep> {
-        let num_patches = self.model.num_patches();
         let attention = prefill
             .attention
             .get(self.attention_layer)
             .context("the prefill returned no attention")?;
-        let relevance = relevance_scores(attention, 1, num_patches, 1 + num_patches)?;
+        let relevance = (0..layout.images)
+            .map(|image| {
+                relevance_scores(
+                    attention,
+                    layout.patch_position(image, 0),
+                    layout.patches_per_image,
+                    layout.text_start..layout.prompt_end,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
         let entropies = layer_entropies(&prefill.attention)?;
         Ok(PreviousStep {
-            frame,
+            frames,
             margin,
             relevance,
             reuse: reuse_proportions(&entropies, self.cache.growth_smoothing),
@@ -520,42 +755,86 @@ impl Engine {
         &self,
         plan: Plan,
         layer_positions: &[Vec<u32>],
-        prompt_len: usize,
-        token_ids: Vec<u32>,
-        token_margins: Vec<f32>,
+        layout: &SequenceLayout,
+        decoded: Decoded,
         margin: f32,
     ) -> StepReport {
         let depth = layer_positions.len();
         let computed: Vec<usize> = layer_positions.iter().map(Vec::len).collect();
-        let full = vec![prompt_len; depth];
-        let new_tokens = token_ids.len();
-        let num_patches = self.model.num_patches() as f32;
+        let full = vec![layout.len; depth];
+        let oft = layout.action_rows > 0;
+        // OpenVLA decodes all but its first token one by one; OFT reads its chunk from one pass.
+        let (logit_rows, decode_steps) = if oft {
+            (layout.action_rows, 0)
+        } else {
+            (1, decoded.token_ids.len() - 1)
+        };
+        let action_chunk = match &decoded.regressed {
+            Some(rows) => rows
+                .iter()
+                .map(|r| self.decoder.unnormalize(r.iter().map(|&a| a as f64)))
+                .collect(),
+            None => decoded
+                .token_ids
+                .chunks(self.decoder.action_dim())
+                .map(|tokens| self.decoder.decode(tokens))
+                .collect::<Vec<_>>(),
+        };
+        let total_patches = (layout.images * layout.patches_per_image) as f32;
         let ep = self.episode.as_ref();
+        let reused: Vec<usize> = plan.dropped.last().cloned().unwrap_or_default();
         StepReport {
             episode: ep.map_or(0, |e| e.index),
             step: ep.map_or(0, |e| e.step),
-            action: self.decoder.decode(&token_ids),
-            token_ids,
+            action: action_chunk.first().cloned().unwrap_or_default(),
+            action_chunk,
+            token_ids: decoded.token_ids,
             margin,
-            token_margins,
+            token_margins: decoded.token_margins,
             margin_threshold: self.cache.margin_threshold,
             mode: self.cache.mode,
             gate_fired: plan.gate_fired,
             cache_state: plan.cache_state,
             static_patches: plan.static_patches,
             task_relevant_patches: plan.task_relevant_patches,
-            reused_patches: plan.dropped.last().map_or(0, Vec::len),
-            reused_patch_ids: plan.dropped.last().cloned().unwrap_or_default(),
+            reused_patches: reused.len(),
+            reused_patch_ids: reused
+                .iter()
+                .filter_map(|&p| layout.patch_of(p))
+                .map(|(image, patch)| image * layout.patches_per_image + patch)
+                .collect(),
             layer_reuse: plan
                 .dropped
                 .iter()
-                .map(|d| d.len() as f32 / num_patches)
+                .map(|d| d.len() as f32 / total_patches)
                 .collect(),
             tflops: self.cost.paper_tflops(&computed),
             tflops_full: self.cost.paper_tflops(&full),
-            tflops_complete: self.cost.complete_tflops(&computed, prompt_len, new_tokens),
-            tflops_complete_full: self.cost.complete_tflops(&full, prompt_len, new_tokens),
+            tflops_complete: self.cost.complete_tflops(
+                &computed,
+                layout.len,
+                logit_rows,
+                decode_steps,
+            ),
+            tflops_complete_full: self.cost.complete_tflops(
+                &full,
+                layout.len,
+                logit_rows,
+                decode_steps,
+            ),
             latency_ms: Latency::default(),
         }
     }
+}
+
+/// Positions computed at each layer: the sequence minus that layer's dropped patches.
+fn layer_positions(plan: &Plan, len: usize) -> Vec<Vec<u32>> {
+    plan.dropped
+        .iter()
+        .map(|dropped| {
+            (0..len as u32)
+                .filter(|&p| dropped.binary_search(&(p as usize)).is_err())
+                .collect()
+        })
+        .collect()
 }

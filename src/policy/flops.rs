@@ -8,6 +8,7 @@ pub struct CostModel {
     pub text: TextConfig,
     pub towers: Vec<VisionTowerConfig>,
     pub projector_macs_per_row: u64,
+    /// Image patches per step, over all images.
     pub num_patches: usize,
 }
 
@@ -32,27 +33,36 @@ impl CostModel {
     }
 
     /// Everything a step runs: vision towers (all but the unused last block), projector,
-    /// prefill with attention over the full-length K/V, lm_head, and the decode steps.
+    /// prefill with attention over the full-length K/V, lm_head on `logit_rows`, and
+    /// `decode_steps` one-token steps.
     pub fn complete_tflops(
         &self,
         computed_per_layer: &[usize],
         prompt_len: usize,
-        new_tokens: usize,
+        logit_rows: usize,
+        decode_steps: usize,
     ) -> f64 {
-        let vision: f64 = self.towers.iter().map(|t| self.tower_macs(t)).sum();
+        let vision: f64 =
+            self.towers.iter().map(|t| self.tower_macs(t)).sum::<f64>() * self.images() as f64;
         let projector = (self.projector_macs_per_row * self.num_patches as u64) as f64;
         let prefill: f64 = computed_per_layer
             .iter()
             .map(|&n| self.llm_layer_macs(n, prompt_len))
             .sum();
         let lm_head = (self.text.hidden_size * self.text.vocab_size) as f64;
-        let decode: f64 = (1..new_tokens)
+        let decode: f64 = (1..=decode_steps)
             .map(|i| {
                 let kv_len = prompt_len + i;
                 self.text.num_hidden_layers as f64 * self.llm_layer_macs(1, kv_len) + lm_head
             })
             .sum();
-        (vision + projector + prefill + lm_head + decode) / TERA
+        (vision + projector + prefill + logit_rows as f64 * lm_head + decode) / TERA
+    }
+
+    /// Images per step (OpenVLA-OFT feeds two).
+    fn images(&self) -> usize {
+        let per_image = self.towers.first().map_or(1, |t| t.num_patches());
+        (self.num_patches / per_image.max(1)).max(1)
     }
 
     fn llm_layer_macs(&self, n: usize, kv_len: usize) -> f64 {

@@ -5,19 +5,19 @@ use anyhow::{bail, Result};
 use crate::model::llama::LayerAttention;
 
 /// Mean over text query rows of head-mean attention to each patch column.
-/// `patch_start` is the position of the first patch; text rows are those at or after `text_start`.
+/// `patch_start` is the position of the first patch of the image; `text` the prompt's rows.
 pub fn relevance_scores(
     attention: &LayerAttention,
     patch_start: usize,
     num_patches: usize,
-    text_start: usize,
+    text: std::ops::Range<usize>,
 ) -> Result<Vec<f32>> {
     let probs = attention.probs.to_vec2::<f32>()?;
     let text_rows: Vec<&Vec<f32>> = attention
         .positions
         .iter()
         .zip(&probs)
-        .filter(|(&p, _)| p as usize >= text_start)
+        .filter(|(&p, _)| text.contains(&(p as usize)))
         .map(|(_, row)| row)
         .collect();
     if text_rows.is_empty() {
