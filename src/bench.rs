@@ -8,6 +8,7 @@ use candle_core::{DType, Device};
 use serde::Serialize;
 
 use crate::model::{Checkpoint, OpenVla};
+use crate::policy::engine::Observation;
 use crate::policy::static_patches::static_patches;
 use crate::policy::{CacheConfig, CacheMode, Engine, EngineConfig, StepReport};
 use crate::preprocess::prepare_frame;
@@ -66,6 +67,13 @@ pub struct BenchReport {
     pub memory: Option<MemoryCheck>,
 }
 
+/// A smooth 8-D joint trajectory for checkpoints that take proprio.
+fn synthetic_proprio(t: usize) -> Vec<f64> {
+    (0..8)
+        .map(|j| (0.05 * t as f64 + j as f64).sin() * 0.5)
+        .collect()
+}
+
 /// `VmRSS` and `VmHWM` of this process, in MB.
 pub fn rss_mb() -> (f64, f64) {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
@@ -110,6 +118,9 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         })
         .collect::<Result<Vec<_>>>()?;
     let episode = SyntheticEpisode::new(320, 240, options.frames, 7);
+    // OpenVLA-OFT's second camera: the wrist view sees its own scene move.
+    let wrist = SyntheticEpisode::new(320, 240, options.frames, 11);
+    let images = engines[0].images_per_observation();
     let progress = indicatif::ProgressBar::new((options.frames * engines.len()) as u64);
     let mut reports: Vec<Vec<StepReport>> = vec![Vec::new(); engines.len()];
     let mut static_shares = Vec::new();
@@ -130,8 +141,14 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
             static_shares.push(n as f64 / engines[0].model().num_patches() as f64);
         }
         previous = Some(prepared);
+        let observed = [frame, wrist.frame(t)];
+        let proprio = synthetic_proprio(t);
+        let observation = Observation {
+            images: &observed[..images],
+            proprio: engines[0].needs_proprio().then_some(proprio.as_slice()),
+        };
         for (engine, out) in engines.iter_mut().zip(reports.iter_mut()) {
-            out.push(engine.step(&frame, &options.instruction)?);
+            out.push(engine.step_observation(&observation, &options.instruction)?);
             progress.inc(1);
         }
     }
@@ -224,8 +241,16 @@ fn memory_check(
 ) -> Result<MemoryCheck> {
     let progress = indicatif::ProgressBar::new(options.memory_steps as u64);
     let mut early = f64::NAN;
+    let images = engine.images_per_observation();
     for i in 0..options.memory_steps {
-        engine.step(&episode.frame(i % episode.frames), &options.instruction)?;
+        let t = i % episode.frames;
+        let observed = [episode.frame(t), episode.frame((t + 1) % episode.frames)];
+        let proprio = synthetic_proprio(t);
+        let observation = Observation {
+            images: &observed[..images],
+            proprio: engine.needs_proprio().then_some(proprio.as_slice()),
+        };
+        engine.step_observation(&observation, &options.instruction)?;
         if i + 1 == options.memory_steps / 10 {
             early = rss_mb().0;
         }

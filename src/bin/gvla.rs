@@ -35,7 +35,8 @@ struct BenchArgs {
     /// Checkpoint directory; without it, a random-weight checkpoint of --preset is written.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
-    /// Random-weight preset: tiny (the fixtures' shape) or mid (LLM 8 x 1024, two 4-layer towers).
+    /// Random-weight preset: tiny (the fixtures' shape), mid (LLM 8 x 1024, two 4-layer
+    /// towers) or oft-mid (mid as OpenVLA-OFT: two cameras, proprio, L1 head).
     #[arg(long, default_value = "mid")]
     preset: String,
     #[arg(long)]
@@ -260,7 +261,9 @@ fn bench(args: BenchArgs) -> Result<()> {
     let options = BenchOptions {
         frames: args.frames,
         modes: args.modes.clone(),
-        cache: args.cache.config(CacheMode::Full, false),
+        cache: args
+            .cache
+            .config(CacheMode::Full, dir.join("oft_config.json").is_file()),
         dtype: args.dtype,
         unnorm_key: args.unnorm_key.clone(),
         instruction: demo::DEMO_INSTRUCTION.to_string(),

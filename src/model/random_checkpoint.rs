@@ -24,6 +24,8 @@ struct TowerShape {
 
 pub struct ModelPreset {
     pub name: &'static str,
+    /// OpenVLA-OFT: two images, proprio, L1-regression head over chunks of 8.
+    oft: bool,
     towers: [TowerShape; 2],
     hidden: usize,
     ffn: usize,
@@ -57,10 +59,12 @@ const fn towers(dim: usize, depth: usize, heads: usize, mlp: usize) -> [TowerSha
     ]
 }
 
-/// `tiny`: the fixtures' size; `mid`: LLM 8 layers x 1024 and two 4-layer towers.
-pub const PRESETS: [ModelPreset; 2] = [
+/// `tiny`: the fixtures' size; `mid`: LLM 8 layers x 1024 and two 4-layer towers; `oft-mid`:
+/// `mid` as an OpenVLA-OFT checkpoint.
+pub const PRESETS: [ModelPreset; 3] = [
     ModelPreset {
         name: "tiny",
+        oft: false,
         towers: towers(32, 3, 2, 64),
         hidden: 64,
         ffn: 128,
@@ -70,6 +74,17 @@ pub const PRESETS: [ModelPreset; 2] = [
     },
     ModelPreset {
         name: "mid",
+        oft: false,
+        towers: towers(512, 4, 8, 2048),
+        hidden: 1024,
+        ffn: 2816,
+        layers: 8,
+        heads: 16,
+        vocab: 32064,
+    },
+    ModelPreset {
+        name: "oft-mid",
+        oft: true,
         towers: towers(512, 4, 8, 2048),
         hidden: 1024,
         ffn: 2816,
@@ -78,6 +93,10 @@ pub const PRESETS: [ModelPreset; 2] = [
         vocab: 32064,
     },
 ];
+
+const OFT_CHUNK: usize = 8;
+const ACTION_DIM: usize = 7;
+const PROPRIO_DIM: usize = 8;
 
 pub fn preset(name: &str) -> Result<&'static ModelPreset> {
     match PRESETS.iter().find(|p| p.name == name) {
@@ -124,6 +143,11 @@ impl Weights {
             self.constant(format!("{prefix}.bias"), &[out], 0.0)?;
         }
         Ok(())
+    }
+
+    fn save(self, path: &Path) -> Result<()> {
+        candle_core::safetensors::save(&self.tensors, path)
+            .with_context(|| format!("cannot write {}", path.display()))
     }
 
     fn layer_norm(&mut self, prefix: &str, dim: usize) -> Result<()> {
@@ -210,7 +234,10 @@ pub fn write_random_checkpoint(
         &[preset.vocab, d],
         8.0 / (d as f32).sqrt(),
     )?;
-    candle_core::safetensors::save(&w.tensors, dir.join("model.safetensors"))?;
+    w.save(&dir.join("model.safetensors"))?;
+    if preset.oft {
+        write_oft_heads(dir, d, seed)?;
+    }
 
     let vision_configs: Vec<_> = preset
         .towers
@@ -230,10 +257,12 @@ pub fn write_random_checkpoint(
         "use_fused_vision_backbone": true,
         "n_action_bins": 256,
         "pad_to_multiple_of": 64,
-        "norm_stats": {"synthetic": {"action": {
-            "q01": [-0.05, -0.05, -0.05, -0.2, -0.2, -0.2, 0.0],
-            "q99": [0.05, 0.05, 0.05, 0.2, 0.2, 0.2, 1.0],
-            "mask": [true, true, true, true, true, true, false]}}},
+        "norm_stats": {"synthetic": {
+            "action": {
+                "q01": [-0.05, -0.05, -0.05, -0.2, -0.2, -0.2, 0.0],
+                "q99": [0.05, 0.05, 0.05, 0.2, 0.2, 0.2, 1.0],
+                "mask": [true, true, true, true, true, true, false]},
+            "proprio": {"q01": vec![-1.0; PROPRIO_DIM], "q99": vec![1.0; PROPRIO_DIM]}}},
         "text_config": {"model_type": "llama", "vocab_size": preset.vocab, "hidden_size": d,
                         "intermediate_size": preset.ffn, "num_hidden_layers": preset.layers,
                         "num_attention_heads": preset.heads, "max_position_embeddings": 2048},
@@ -244,5 +273,36 @@ pub fn write_random_checkpoint(
         serde_json::to_string_pretty(&config)?,
     )?;
     std::fs::write(dir.join("tokenizer.json"), tokenizer_json)?;
+    Ok(())
+}
+
+/// `oft_config.json`, the proprio projector and the L1-regression head, named as OFT's.
+fn write_oft_heads(dir: &Path, d: usize, seed: u64) -> Result<()> {
+    let mut proprio = Weights {
+        rng: SplitMix::new(seed ^ 1),
+        tensors: HashMap::new(),
+    };
+    proprio.linear("fc1", PROPRIO_DIM, d, true)?;
+    proprio.linear("fc2", d, d, true)?;
+    proprio.save(&dir.join("proprio_projector.safetensors"))?;
+    let mut head = Weights {
+        rng: SplitMix::new(seed ^ 2),
+        tensors: HashMap::new(),
+    };
+    head.layer_norm("model.layer_norm1", d * ACTION_DIM)?;
+    head.linear("model.fc1", d * ACTION_DIM, d, true)?;
+    for i in 0..2 {
+        head.layer_norm(&format!("model.mlp_resnet_blocks.{i}.ffn.0"), d)?;
+        head.linear(&format!("model.mlp_resnet_blocks.{i}.ffn.1"), d, d, true)?;
+    }
+    head.layer_norm("model.layer_norm2", d)?;
+    head.linear("model.fc2", d, ACTION_DIM, true)?;
+    head.save(&dir.join("action_head.safetensors"))?;
+    let config = json!({"num_images_in_input": 2, "chunk_size": OFT_CHUNK, "action_dim": ACTION_DIM,
+                        "proprio_dim": PROPRIO_DIM, "use_proprio": true, "action_head": "l1_regression"});
+    std::fs::write(
+        dir.join("oft_config.json"),
+        serde_json::to_string_pretty(&config)?,
+    )?;
     Ok(())
 }

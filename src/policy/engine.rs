@@ -331,6 +331,11 @@ impl Engine {
         self.oft().map_or(1, |o| o.num_images_in_input)
     }
 
+    /// Whether each observation must carry proprio (OFT checkpoints that use it).
+    pub fn needs_proprio(&self) -> bool {
+        self.proprio_stats.is_some()
+    }
+
     /// Validates and applies new knobs; they take effect from the next step on.
     pub fn set_cache_config(&mut self, cache: CacheConfig) -> Result<()> {
         let depth = self.model.config.text_config.num_hidden_layers;
