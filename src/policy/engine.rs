@@ -628,8 +628,8 @@ impl Engine {
         reusable.sort_unstable();
         let depth = self.model.config.text_config.num_hidden_layers;
         let counts = dropped_per_layer(&previous.reuse, &self.reuse_layers, reusable.len(), depth);
-        let mut dropped: Vec<Vec<usize>> = counts.iter().map(|&k| reusable[..k].to_vec()).collect();
-        dropped.iter_mut().for_each(|d| d.sort_unstable());
+        // Prefixes of the ascending reusable set: every layer's dropped set is ascending.
+        let dropped = counts.iter().map(|&k| reusable[..k].to_vec()).collect();
         Plan {
             cache_state: CacheState::Reused,
             gate_fired: false,
