@@ -7,5 +7,7 @@
 pub mod action;
 pub mod demo;
 pub mod model;
+pub mod msgs;
+pub mod node;
 pub mod policy;
 pub mod preprocess;

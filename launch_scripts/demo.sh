@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The demo: gated_vla_node on the embedded demo model (params/demo.yaml) and an rclpy test
+# publisher that streams the demo episode with an instruction and prints the actions and
+# diagnostics. Sets up the venv and the message package on first use, like the tests.
+#   launch_scripts/demo.sh                      # on your ROS network (ROS_DOMAIN_ID honored)
+#   tests/ros/netns.sh launch_scripts/demo.sh   # isolated in a private network namespace
+set -euo pipefail
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+cd "$ROOT"
+export ROS_VENV=${ROS_VENV:-$ROOT/.venv-ros}
+if [ ! -x "$ROS_VENV/bin/python" ]; then
+    python3 -m venv "$ROS_VENV"
+fi
+if ! cmp -s tests/ros/requirements.txt "$ROS_VENV/.gated_vla_requirements"; then
+    "$ROS_VENV/bin/pip" install --quiet --disable-pip-version-check -r tests/ros/requirements.txt
+    cp tests/ros/requirements.txt "$ROS_VENV/.gated_vla_requirements"
+fi
+[ -d build/gated_vla_msgs/install ] || launch_scripts/build_msgs.sh
+cargo build --release --quiet --bin gated_vla_node
+NODE=${CARGO_TARGET_DIR:-$ROOT/target}/release/gated_vla_node
+
+"$NODE" --ros-args --params-file params/demo.yaml &
+NODE_PID=$!
+trap 'kill -INT $NODE_PID 2>/dev/null; wait $NODE_PID' EXIT
+# shellcheck disable=SC1091
+. launch_scripts/env.sh
+python launch_scripts/demo_publisher.py "$@"

@@ -1,0 +1,16 @@
+# OpenVLA-7B fine-tuned on LIBERO (e.g. openvla/openvla-7b-finetuned-libero-spatial),
+# gated VLA-Cache at the paper's θ_m = 0.65. Point `checkpoint` at the snapshot directory
+# (or override it: -p checkpoint:=/path/to/snapshot).
+/**:
+  ros__parameters:
+    checkpoint: /models/openvla-7b-finetuned-libero-spatial
+    unnorm_key: libero_spatial
+    dtype: f16                # 7B in f32 needs ~30 GB of memory
+    center_crop: true         # LIBERO evaluation crops 0.9 of the area
+    cache_mode: gated
+    margin_threshold: 0.65
+    similarity_threshold: 0.996
+    max_reused_patches: 120
+    task_relevant_patches: 120
+    growth_smoothing: 0.55
+    stale_image_timeout: 30.0 # s: a 7B step on CPU takes seconds

@@ -1,0 +1,16 @@
+# OpenVLA-OFT on LIBERO (e.g. moojink/openvla-7b-oft-finetuned-libero-spatial), gated
+# VLA-Cache at θ_m = 0.50: OFT's parallel decoding gives lower margins than the
+# autoregressive model. Point `checkpoint` at the snapshot directory.
+/**:
+  ros__parameters:
+    checkpoint: /models/openvla-7b-oft-finetuned-libero-spatial
+    unnorm_key: libero_spatial
+    dtype: f16
+    center_crop: true
+    cache_mode: gated
+    margin_threshold: 0.50
+    similarity_threshold: 0.996
+    max_reused_patches: 120
+    task_relevant_patches: 120
+    growth_smoothing: 0.55
+    stale_image_timeout: 30.0

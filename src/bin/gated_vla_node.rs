@@ -1,0 +1,55 @@
+//! `gated_vla_node`: the policy between a camera and an arm controller, as a ROS 2 node.
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+use gated_vla::node::{self, args::split_args, params::SPECS};
+
+fn parameter_help() -> String {
+    let mut text = String::from(
+        "ROS arguments (after --ros-args): -p NAME:=VALUE, --params-file FILE, -r FROM:=TO \
+         (also __node:=NAME, __ns:=/NS), --log-level LEVEL. ROS_DOMAIN_ID selects the domain.\n\n\
+         Parameters (* : changes live, from the next step on):\n",
+    );
+    for spec in SPECS {
+        let live = if spec.when == node::params::When::Live { "*" } else { " " };
+        text.push_str(&format!("  {live} {:<28} {}\n", spec.name, spec.description));
+    }
+    text.push_str(
+        "\nTopics: /camera/image_raw (sensor_msgs/Image), /camera/image_raw/compressed, \
+         /vla/instruction (std_msgs/String) in; /vla/action, /vla/cache_diagnostics \
+         (gated_vla_msgs), /diagnostics out; service ~/reset (std_srvs/Trigger).",
+    );
+    text
+}
+
+#[derive(Parser)]
+#[command(
+    name = "gated_vla_node",
+    version,
+    about = "OpenVLA with gated VLA-Cache as a ROS 2 node",
+    after_help = parameter_help()
+)]
+struct Cli {}
+
+fn main() -> ExitCode {
+    let argv: Vec<String> = std::env::args().skip(1).collect();
+    let (own, ros) = match split_args(&argv) {
+        Ok(split) => split,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            return ExitCode::from(2);
+        }
+    };
+    Cli::parse_from(std::iter::once("gated_vla_node".to_string()).chain(own));
+    node::logging::init(ros.log_level.as_deref());
+    match node::run(ros) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

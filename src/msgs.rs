@@ -1,0 +1,154 @@
+//! The ROS 2 message types the node speaks, as plain serde structs in CDR field order.
+//!
+//! Field order and widths follow the `.msg` definitions exactly (CDR has no field names):
+//! `std_msgs`, `sensor_msgs`, `diagnostic_msgs`, `std_srvs/Trigger` and our own
+//! `gated_vla_msgs` (`msg/Action.msg`, `msg/CacheDiagnostics.msg`). Shared by the node and
+//! by anything that reads recorded topics.
+
+use serde::{Deserialize, Serialize};
+
+/// builtin_interfaces/msg/Time.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Time {
+    pub sec: i32,
+    pub nanosec: u32,
+}
+
+impl Time {
+    /// Nanoseconds since the epoch; negative stamps count backwards.
+    pub fn as_nanos(&self) -> i64 {
+        self.sec as i64 * 1_000_000_000 + self.nanosec as i64
+    }
+
+    pub fn is_zero(&self) -> bool {
+        self.sec == 0 && self.nanosec == 0
+    }
+
+    /// The current wall-clock time (ROS' system time).
+    pub fn now() -> Self {
+        let since = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default();
+        Self {
+            sec: i32::try_from(since.as_secs()).unwrap_or(i32::MAX),
+            nanosec: since.subsec_nanos(),
+        }
+    }
+}
+
+/// std_msgs/msg/Header.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Header {
+    pub stamp: Time,
+    pub frame_id: String,
+}
+
+/// std_msgs/msg/String.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StringMsg {
+    pub data: String,
+}
+
+/// sensor_msgs/msg/Image.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Image {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub encoding: String,
+    pub is_bigendian: u8,
+    /// Bytes per row, padding included.
+    pub step: u32,
+    #[serde(with = "serde_bytes")]
+    pub data: Vec<u8>,
+}
+
+/// sensor_msgs/msg/CompressedImage.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CompressedImage {
+    pub header: Header,
+    /// "jpeg", "png", or image_transport's "rgb8; jpeg compressed bgr8" style.
+    pub format: String,
+    #[serde(with = "serde_bytes")]
+    pub data: Vec<u8>,
+}
+
+/// diagnostic_msgs/msg/KeyValue.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct KeyValue {
+    pub key: String,
+    pub value: String,
+}
+
+/// diagnostic_msgs/msg/DiagnosticStatus.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DiagnosticStatus {
+    /// OK = 0, WARN = 1, ERROR = 2, STALE = 3.
+    pub level: u8,
+    pub name: String,
+    pub message: String,
+    pub hardware_id: String,
+    pub values: Vec<KeyValue>,
+}
+
+impl DiagnosticStatus {
+    pub const OK: u8 = 0;
+    pub const WARN: u8 = 1;
+    pub const ERROR: u8 = 2;
+}
+
+/// diagnostic_msgs/msg/DiagnosticArray.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DiagnosticArray {
+    pub header: Header,
+    pub status: Vec<DiagnosticStatus>,
+}
+
+/// std_srvs/srv/Trigger request. An empty ROS message still carries one byte on the wire.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TriggerRequest {
+    pub structure_needs_at_least_one_member: u8,
+}
+
+/// std_srvs/srv/Trigger response.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TriggerResponse {
+    pub success: bool,
+    pub message: String,
+}
+
+/// gated_vla_msgs/msg/Action.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Action {
+    /// Stamp and frame_id of the image the action was computed from.
+    pub header: Header,
+    /// x, y, z, roll, pitch, yaw, gripper; un-normalized.
+    pub action: [f64; 7],
+    pub token_ids: [u32; 7],
+    pub margin: f32,
+    pub step: u64,
+    pub episode: u64,
+}
+
+/// gated_vla_msgs/msg/CacheDiagnostics.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CacheDiagnostics {
+    pub header: Header,
+    pub step: u64,
+    pub episode: u64,
+    pub mode: String,
+    pub margin: f32,
+    pub margin_threshold: f32,
+    pub gate_fired: bool,
+    pub cache_state: String,
+    pub static_patches: u32,
+    pub task_relevant_patches: u32,
+    pub reused_patches: u32,
+    pub layer_reuse: Vec<f32>,
+    pub tflops: f64,
+    pub tflops_full: f64,
+    pub latency_ms: f32,
+    pub dropped_frames: u32,
+    pub rejected_frames: u32,
+    pub last_error: String,
+}

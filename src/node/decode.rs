@@ -1,0 +1,255 @@
+//! sensor_msgs Image / CompressedImage -> `image::RgbImage`, with a clear error for every
+//! way a message can be malformed.
+
+use std::io::Cursor;
+
+use image::{ImageFormat, ImageReader, RgbImage};
+use thiserror::Error;
+
+use crate::msgs::{CompressedImage, Image};
+
+#[derive(Debug, Error, PartialEq)]
+pub enum DecodeError {
+    #[error("zero-sized image ({width}x{height})")]
+    ZeroSize { width: u32, height: u32 },
+    #[error("image {width}x{height} exceeds max_image_pixels {max}")]
+    TooLarge { width: u32, height: u32, max: u64 },
+    #[error("unsupported encoding {0:?} (expected rgb8, bgr8, rgba8, bgra8 or mono8)")]
+    UnknownEncoding(String),
+    #[error("step {step} is less than width {width} x {channels} bytes per pixel")]
+    StepTooSmall { step: u32, width: u32, channels: u32 },
+    #[error("image data has {len} bytes, less than step {step} x height {height}")]
+    DataTooShort { len: usize, step: u32, height: u32 },
+    #[error("unsupported compressed format {0:?} (expected jpeg or png)")]
+    UnknownFormat(String),
+    #[error("corrupt {format} data: {reason}")]
+    Corrupt { format: &'static str, reason: String },
+}
+
+fn check_size(width: u32, height: u32, max_pixels: u64) -> Result<(), DecodeError> {
+    if width == 0 || height == 0 {
+        return Err(DecodeError::ZeroSize { width, height });
+    }
+    if width as u64 * height as u64 > max_pixels {
+        return Err(DecodeError::TooLarge {
+            width,
+            height,
+            max: max_pixels,
+        });
+    }
+    Ok(())
+}
+
+/// Decodes a raw image; rows may be padded (`step` > width x bytes per pixel).
+pub fn decode_image(msg: &Image, max_pixels: u64) -> Result<RgbImage, DecodeError> {
+    let (width, height) = (msg.width, msg.height);
+    check_size(width, height, max_pixels)?;
+    // Source channel index of R, G, B for each encoding.
+    let (channels, order): (u32, [usize; 3]) = match msg.encoding.as_str() {
+        "rgb8" => (3, [0, 1, 2]),
+        "bgr8" => (3, [2, 1, 0]),
+        "rgba8" => (4, [0, 1, 2]),
+        "bgra8" => (4, [2, 1, 0]),
+        "mono8" | "8UC1" => (1, [0, 0, 0]),
+        other => return Err(DecodeError::UnknownEncoding(other.to_string())),
+    };
+    let row_bytes = width as u64 * channels as u64;
+    if (msg.step as u64) < row_bytes {
+        return Err(DecodeError::StepTooSmall {
+            step: msg.step,
+            width,
+            channels,
+        });
+    }
+    if (msg.data.len() as u64) < msg.step as u64 * height as u64 {
+        return Err(DecodeError::DataTooShort {
+            len: msg.data.len(),
+            step: msg.step,
+            height,
+        });
+    }
+    let (step, row_bytes, c) = (msg.step as usize, row_bytes as usize, channels as usize);
+    let mut out = Vec::with_capacity(width as usize * height as usize * 3);
+    for row in msg.data.chunks_exact(step).take(height as usize) {
+        let row = &row[..row_bytes];
+        if order == [0, 1, 2] && c == 3 {
+            out.extend_from_slice(row);
+        } else {
+            for px in row.chunks_exact(c) {
+                out.extend_from_slice(&[px[order[0]], px[order[1]], px[order[2]]]);
+            }
+        }
+    }
+    // The buffer holds exactly width x height x 3 bytes by construction.
+    RgbImage::from_raw(width, height, out).ok_or(DecodeError::DataTooShort {
+        len: msg.data.len(),
+        step: msg.step,
+        height,
+    })
+}
+
+/// The compressed format named by a CompressedImage `format` field: "jpeg", "png", or
+/// image_transport's "bgr8; jpeg compressed bgr8" style.
+fn compressed_format(format: &str) -> Result<(ImageFormat, &'static str), DecodeError> {
+    let lower = format.to_ascii_lowercase();
+    let name = lower.rsplit(';').next().unwrap_or("").trim();
+    let kind = name.split_whitespace().next().unwrap_or("");
+    match kind {
+        "jpeg" | "jpg" => Ok((ImageFormat::Jpeg, "jpeg")),
+        "png" => Ok((ImageFormat::Png, "png")),
+        _ => Err(DecodeError::UnknownFormat(format.to_string())),
+    }
+}
+
+/// Decodes a jpeg or png CompressedImage; the size is checked before pixels are decoded.
+pub fn decode_compressed(msg: &CompressedImage, max_pixels: u64) -> Result<RgbImage, DecodeError> {
+    let (format, name) = compressed_format(&msg.format)?;
+    let corrupt = |e: image::ImageError| DecodeError::Corrupt {
+        format: name,
+        reason: e.to_string(),
+    };
+    let reader = || ImageReader::with_format(Cursor::new(&msg.data[..]), format);
+    let (width, height) = reader().into_dimensions().map_err(corrupt)?;
+    check_size(width, height, max_pixels)?;
+    let mut reader = reader();
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(width);
+    limits.max_image_height = Some(height);
+    reader.limits(limits);
+    Ok(reader.decode().map_err(corrupt)?.to_rgb8())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MAX: u64 = 1 << 24;
+
+    fn raw(width: u32, height: u32, encoding: &str, step: u32, data: Vec<u8>) -> Image {
+        Image {
+            width,
+            height,
+            encoding: encoding.into(),
+            step,
+            data,
+            ..Default::default()
+        }
+    }
+
+    /// A 3x2 test picture: pixel (x, y) has R = 10x + y, G = 100 + x, B = 200 + y.
+    fn expected() -> RgbImage {
+        RgbImage::from_fn(3, 2, |x, y| image::Rgb([(10 * x + y) as u8, (100 + x) as u8, (200 + y) as u8]))
+    }
+
+    /// The picture in `channels`-byte pixels built by `px`, with `pad` bytes after each row.
+    fn encode(channels: u32, pad: u32, px: impl Fn([u8; 3]) -> Vec<u8>) -> (u32, Vec<u8>) {
+        let img = expected();
+        let mut data = Vec::new();
+        for y in 0..2 {
+            for x in 0..3 {
+                data.extend(px(img.get_pixel(x, y).0));
+            }
+            data.extend(std::iter::repeat_n(0xEE, pad as usize));
+        }
+        (3 * channels + pad, data)
+    }
+
+    #[test]
+    fn color_encodings_with_row_padding() {
+        let cases: [(&str, u32, fn([u8; 3]) -> Vec<u8>); 4] = [
+            ("rgb8", 3, |[r, g, b]| vec![r, g, b]),
+            ("bgr8", 3, |[r, g, b]| vec![b, g, r]),
+            ("rgba8", 4, |[r, g, b]| vec![r, g, b, 7]),
+            ("bgra8", 4, |[r, g, b]| vec![b, g, r, 7]),
+        ];
+        for (encoding, channels, px) in cases {
+            for pad in [0, 5] {
+                let (step, data) = encode(channels, pad, px);
+                let got = decode_image(&raw(3, 2, encoding, step, data), MAX).unwrap();
+                assert_eq!(got, expected(), "{encoding} pad {pad}");
+            }
+        }
+    }
+
+    #[test]
+    fn mono8_replicates_the_gray_level() {
+        let data = vec![1, 2, 3, 0, 4, 5, 6, 0];
+        let got = decode_image(&raw(3, 2, "mono8", 4, data), MAX).unwrap();
+        assert_eq!(got.get_pixel(2, 1).0, [6, 6, 6]);
+        assert_eq!(got.get_pixel(0, 0).0, [1, 1, 1]);
+    }
+
+    #[test]
+    fn bad_raw_images_are_refused() {
+        let short = raw(3, 2, "rgb8", 9, vec![0; 17]);
+        assert_eq!(
+            decode_image(&short, MAX),
+            Err(DecodeError::DataTooShort {
+                len: 17,
+                step: 9,
+                height: 2
+            })
+        );
+        let narrow = raw(3, 2, "rgb8", 8, vec![0; 16]);
+        assert!(matches!(decode_image(&narrow, MAX), Err(DecodeError::StepTooSmall { .. })));
+        let unknown = raw(3, 2, "yuv422", 6, vec![0; 12]);
+        assert_eq!(
+            decode_image(&unknown, MAX).unwrap_err().to_string(),
+            "unsupported encoding \"yuv422\" (expected rgb8, bgr8, rgba8, bgra8 or mono8)"
+        );
+        let empty = raw(0, 2, "rgb8", 0, vec![]);
+        assert_eq!(decode_image(&empty, MAX), Err(DecodeError::ZeroSize { width: 0, height: 2 }));
+        let big = raw(3840, 2160, "rgb8", 3840 * 3, vec![]);
+        assert!(matches!(decode_image(&big, 1920 * 1080), Err(DecodeError::TooLarge { .. })));
+    }
+
+    fn compressed(format: &str, img: &RgbImage, as_format: ImageFormat) -> CompressedImage {
+        let mut data = Vec::new();
+        img.write_to(&mut Cursor::new(&mut data), as_format).unwrap();
+        CompressedImage {
+            format: format.into(),
+            data,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn png_round_trips_exactly() {
+        let msg = compressed("png", &expected(), ImageFormat::Png);
+        assert_eq!(decode_compressed(&msg, MAX).unwrap(), expected());
+        let transport = compressed("rgb8; png compressed rgb8", &expected(), ImageFormat::Png);
+        assert_eq!(decode_compressed(&transport, MAX).unwrap(), expected());
+    }
+
+    #[test]
+    fn jpeg_decodes_close_to_the_source() {
+        let flat = RgbImage::from_pixel(16, 16, image::Rgb([200, 40, 90]));
+        let msg = compressed("jpeg", &flat, ImageFormat::Jpeg);
+        let got = decode_compressed(&msg, MAX).unwrap();
+        assert_eq!(got.dimensions(), (16, 16));
+        for (a, b) in got.get_pixel(8, 8).0.iter().zip([200u8, 40, 90]) {
+            assert!(a.abs_diff(b) <= 4, "{:?}", got.get_pixel(8, 8));
+        }
+    }
+
+    #[test]
+    fn bad_compressed_images_are_refused() {
+        let mut msg = compressed("jpeg", &RgbImage::new(16, 16), ImageFormat::Jpeg);
+        msg.data.truncate(msg.data.len() / 3);
+        msg.data[2..6].copy_from_slice(&[0, 0, 0, 0]);
+        let err = decode_compressed(&msg, MAX).unwrap_err();
+        assert!(matches!(err, DecodeError::Corrupt { format: "jpeg", .. }), "{err}");
+        let mut tiff = msg.clone();
+        tiff.format = "tiff".into();
+        assert_eq!(decode_compressed(&tiff, MAX), Err(DecodeError::UnknownFormat("tiff".into())));
+        let big = compressed("png", &RgbImage::new(400, 300), ImageFormat::Png);
+        assert_eq!(
+            decode_compressed(&big, 1000),
+            Err(DecodeError::TooLarge {
+                width: 400,
+                height: 300,
+                max: 1000
+            })
+        );
+    }
+}

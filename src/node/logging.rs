@@ -1,0 +1,85 @@
+//! `tracing` to stderr and to /rosout: a layer that forwards this crate's events to the
+//! node's rosout publisher once the node exists.
+
+use std::fmt::Write as _;
+use std::sync::{Mutex, OnceLock};
+
+use ros2_client::builtin_interfaces::Time;
+use ros2_client::log::LogLevel;
+use ros2_client::rosout::{NodeLoggingHandle, RosoutRaw};
+use tracing::field::{Field, Visit};
+use tracing::{Event, Level, Subscriber};
+use tracing_subscriber::filter::{EnvFilter, LevelFilter};
+use tracing_subscriber::layer::{Context, SubscriberExt};
+use tracing_subscriber::util::SubscriberInitExt;
+use tracing_subscriber::{Layer, Registry};
+
+static ROSOUT: OnceLock<Mutex<NodeLoggingHandle>> = OnceLock::new();
+
+/// From now on, this crate's log events also go to /rosout.
+pub fn attach_rosout(handle: NodeLoggingHandle) {
+    if ROSOUT.set(Mutex::new(handle)).is_err() {
+        tracing::warn!("rosout is already attached");
+    }
+}
+
+#[derive(Default)]
+struct Message(String);
+
+impl Visit for Message {
+    fn record_debug(&mut self, field: &Field, value: &dyn std::fmt::Debug) {
+        let sep = if self.0.is_empty() { "" } else { " " };
+        if field.name() == "message" {
+            let _ = write!(self.0, "{sep}{value:?}");
+        } else {
+            let _ = write!(self.0, "{sep}{}={value:?}", field.name());
+        }
+    }
+}
+
+struct RosoutLayer;
+
+impl<S: Subscriber> Layer<S> for RosoutLayer {
+    fn on_event(&self, event: &Event<'_>, _ctx: Context<'_, S>) {
+        let meta = event.metadata();
+        // ros2-client logs while it publishes to rosout: only our own events go there.
+        if !meta.target().starts_with("gated_vla") {
+            return;
+        }
+        let Some(handle) = ROSOUT.get() else {
+            return;
+        };
+        let level = match *meta.level() {
+            Level::ERROR => LogLevel::Error,
+            Level::WARN => LogLevel::Warn,
+            Level::INFO => LogLevel::Info,
+            _ => LogLevel::Debug,
+        };
+        let mut message = Message::default();
+        event.record(&mut message);
+        let Ok(handle) = handle.lock() else {
+            return;
+        };
+        handle.rosout_raw(
+            Time::now(),
+            level,
+            handle.base_name(),
+            &message.0,
+            meta.file().unwrap_or(""),
+            meta.module_path().unwrap_or(""),
+            meta.line().unwrap_or(0),
+        );
+    }
+}
+
+/// stderr with `RUST_LOG` (or `--log-level`) filtering, plus /rosout at info and above.
+pub fn init(log_level: Option<&str>) {
+    let default = format!("{},ros2_client=warn,rustdds=error", log_level.unwrap_or("info"));
+    let filter = std::env::var("RUST_LOG")
+        .ok()
+        .and_then(|v| EnvFilter::try_new(v).ok())
+        .unwrap_or_else(|| EnvFilter::new(default));
+    let stderr = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_filter(filter);
+    let rosout = RosoutLayer.with_filter(LevelFilter::INFO);
+    Registry::default().with(stderr).with(rosout).init();
+}

@@ -1,0 +1,321 @@
+//! `gated_vla_node`: the policy as a ROS 2 node on ros2-client / RustDDS.
+//!
+//! ROS wiring only. DDS callbacks put the latest frame in a one-slot inbox and return; a
+//! worker thread decodes it, runs the [`Engine`](crate::policy::Engine) and publishes
+//! `/vla/action` and `/vla/cache_diagnostics`; a 1 Hz task publishes `/diagnostics`.
+
+pub mod args;
+pub mod decode;
+pub mod logging;
+pub mod params;
+pub mod worker;
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Context as _, Result};
+use futures::{pin_mut, FutureExt, StreamExt};
+use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::{
+    Context, ContextOptions, Message, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue,
+    QosProfile, ServiceMapping, ServiceTypeName, Subscription,
+};
+
+use crate::demo;
+use crate::model::{Checkpoint, OpenVla};
+use crate::msgs;
+use crate::policy::{Engine, EngineConfig};
+use args::{read_params_file, Names, ParamSource, RosArgs};
+use params::{Reliability, Settings, When};
+use worker::{Fault, Frame, Outputs, Shared, Worker};
+
+pub const DEFAULT_NODE_NAME: &str = "gated_vla_node";
+
+impl Message for msgs::TriggerRequest {}
+impl Message for msgs::TriggerResponse {}
+
+/// The parameter values the node starts with: defaults, then parameters files, then `-p`.
+pub fn startup_parameters(ros: &RosArgs, fqn: &str) -> Result<(Settings, BTreeMap<String, ParameterValue>)> {
+    let mut settings = Settings::default();
+    let mut values: BTreeMap<String, ParameterValue> =
+        params::SPECS.iter().map(|s| (s.name.to_string(), (s.default)())).collect();
+    // As in rcl: parameters files in order, then `-p` in order, so `-p` wins.
+    let mut assignments = Vec::new();
+    for source in &ros.params {
+        if let ParamSource::File(path) = source {
+            assignments.extend(read_params_file(path, fqn)?);
+        }
+    }
+    for source in &ros.params {
+        if let ParamSource::Single(a) = source {
+            assignments.push(a.clone());
+        }
+    }
+    for a in assignments {
+        let Some(declared) = values.get(&a.name) else {
+            tracing::warn!(origin = %a.origin, "ignoring unknown parameter {:?}", a.name);
+            continue;
+        };
+        let value = params::coerce(declared, a.value);
+        settings
+            .apply(&a.name, &value)
+            .map_err(|reason| anyhow::anyhow!("{}: {reason}", a.origin))?;
+        values.insert(a.name, value);
+    }
+    Ok((settings, values))
+}
+
+/// `ROS_DOMAIN_ID`, which ros2-client does not read by itself.
+pub fn domain_id() -> Result<u16> {
+    match std::env::var("ROS_DOMAIN_ID") {
+        Err(_) => Ok(0),
+        Ok(v) if v.trim().is_empty() => Ok(0),
+        Ok(v) => match v.trim().parse::<u16>() {
+            Ok(d) if d <= 232 => Ok(d),
+            _ => bail!("ROS_DOMAIN_ID {v:?} is not a domain id in 0..=232"),
+        },
+    }
+}
+
+fn load_engine(settings: &Settings) -> Result<Engine> {
+    let dir = match &settings.checkpoint {
+        Some(dir) => dir.clone(),
+        None => demo::checkpoint_dir()?,
+    };
+    let ckpt = Checkpoint::open(&dir)?;
+    let vla = OpenVla::load(&ckpt, settings.dtype, &candle_core::Device::Cpu)
+        .with_context(|| format!("cannot load the model from {}", dir.display()))?;
+    tracing::info!(checkpoint = %dir.display(), dtype = ?settings.dtype, "model loaded");
+    Engine::new(
+        vla,
+        &ckpt,
+        EngineConfig {
+            cache: settings.cache.clone(),
+            center_crop: settings.center_crop,
+            unnorm_key: settings.unnorm_key.clone(),
+        },
+    )
+}
+
+fn subscription_qos(reliability: Reliability, depth: usize, transient_local: bool) -> QosProfile {
+    let qos = QosProfile::subscription_default().history(History::KeepLast { depth });
+    let qos = match reliability {
+        Reliability::BestEffort => qos.reliability_best_effort(),
+        Reliability::Reliable => qos.reliability_reliable(WhenFull::DEFAULT),
+    };
+    qos.durability(if transient_local {
+        Durability::TransientLocal
+    } else {
+        Durability::Volatile
+    })
+}
+
+fn publisher_qos() -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::DEFAULT)
+        .history(History::KeepLast { depth: 10 })
+}
+
+fn ros_name(names: &Names, name: &str) -> Result<Name> {
+    let resolved = names.resolve(name);
+    Name::parse(&resolved).map_err(|e| anyhow::anyhow!("bad name {resolved:?} (from {name:?}): {e:?}"))
+}
+
+/// Declares every parameter with its start-up value; the validator refuses bad values and
+/// changes to start-up-only parameters, the set action hands good ones to the worker.
+fn node_options(values: &BTreeMap<String, ParameterValue>, shared: &Arc<Shared>, started: &Arc<AtomicBool>) -> NodeOptions {
+    let mut options = NodeOptions::new().enable_rosout(true).start_parameter_services(true);
+    for (name, value) in values {
+        options = options.declare_parameter(name, value.clone());
+    }
+    let (check, is_started) = (Arc::clone(shared), Arc::clone(started));
+    let apply = Arc::clone(shared);
+    options
+        .parameter_validator(Box::new(move |name, value| {
+            let Some(spec) = params::spec(name) else {
+                return Ok(()); // use_sim_time and the like: the store's own rules apply.
+            };
+            if spec.when == When::Startup && is_started.load(Ordering::SeqCst) {
+                return Err(format!("{name} is read at start-up only; restart the node to change it"));
+            }
+            check.check_setting(name, value)
+        }))
+        .parameter_set_action(Box::new(move |name, value| {
+            if params::spec(name).is_none() {
+                return Ok(());
+            }
+            apply.apply_setting(name, value)?;
+            tracing::info!("parameter {name} = {value:?}");
+            Ok(())
+        }))
+}
+
+async fn forward_frames<M: serde::de::DeserializeOwned + 'static>(sub: &Subscription<M>, shared: &Shared, wrap: fn(M) -> Frame) {
+    let stream = sub.async_stream();
+    pin_mut!(stream);
+    while let Some(item) = stream.next().await {
+        match item {
+            Ok((msg, _info)) => shared.offer_frame(wrap(msg)),
+            Err(e) => shared.fault(Fault::Undecodable, format!("undecodable image message: {e:?}")),
+        }
+    }
+}
+
+/// Runs the node until Ctrl-C (SIGINT) or SIGTERM.
+pub fn run(ros: RosArgs) -> Result<()> {
+    let names = Names::new(DEFAULT_NODE_NAME, &ros);
+    let fqn = names.fully_qualified_node();
+    let (mut settings, values) = startup_parameters(&ros, &fqn)?;
+    let domain = domain_id()?;
+    let engine = load_engine(&settings)?;
+    settings.depth = Some(engine.model().config.text_config.num_hidden_layers);
+    let shared = Arc::new(Shared::new(settings.clone()));
+    let started = Arc::new(AtomicBool::new(false));
+
+    let context = Context::with_options(ContextOptions::new().domain_id(domain))
+        .map_err(|e| anyhow::anyhow!("cannot create the DDS participant on domain {domain}: {e:?}"))?;
+    let node_name = NodeName::new(&names.namespace, &names.node)
+        .map_err(|e| anyhow::anyhow!("bad node name {fqn:?}: {e:?}"))?;
+    let mut node = context
+        .new_node(node_name, node_options(&values, &shared, &started))
+        .map_err(|e| anyhow::anyhow!("cannot create node {fqn}: {e:?}"))?;
+    logging::attach_rosout(node.logging_handle());
+
+    let image_qos = subscription_qos(settings.image_reliability, settings.image_depth, false);
+    let instruction_qos =
+        subscription_qos(settings.instruction_reliability, 10, settings.instruction_transient_local);
+    let topic = |node: &Node, name: &str, pkg: &str, ty: &str, qos: &QosProfile| -> Result<ros2_client::dds::rustdds::Topic> {
+        let ros = ros_name(&names, name)?;
+        node.create_topic(&ros, MessageTypeName::new(pkg, ty), qos)
+            .map_err(|e| anyhow::anyhow!("cannot create topic {ros}: {e:?}"))
+    };
+    let create = |what: &str| {
+        let what = what.to_string();
+        move |e: ros2_client::ros2::CreateError| anyhow::anyhow!("cannot create {what}: {e:?}")
+    };
+    let t = topic(&node, "/camera/image_raw", "sensor_msgs", "Image", &image_qos)?;
+    let image_sub = node.create_subscription::<msgs::Image>(&t, Some(image_qos.clone())).map_err(create("image subscription"))?;
+    let t = topic(&node, "/camera/image_raw/compressed", "sensor_msgs", "CompressedImage", &image_qos)?;
+    let compressed_sub = node
+        .create_subscription::<msgs::CompressedImage>(&t, Some(image_qos.clone()))
+        .map_err(create("compressed image subscription"))?;
+    let t = topic(&node, "/vla/instruction", "std_msgs", "String", &instruction_qos)?;
+    let instruction_sub = node
+        .create_subscription::<msgs::StringMsg>(&t, Some(instruction_qos.clone()))
+        .map_err(create("instruction subscription"))?;
+    let out_qos = publisher_qos();
+    let t = topic(&node, "/vla/action", "gated_vla_msgs", "Action", &out_qos)?;
+    let action_pub = node.create_publisher::<msgs::Action>(&t, None).map_err(create("action publisher"))?;
+    let t = topic(&node, "/vla/cache_diagnostics", "gated_vla_msgs", "CacheDiagnostics", &out_qos)?;
+    let cache_pub = node.create_publisher::<msgs::CacheDiagnostics>(&t, None).map_err(create("diagnostics publisher"))?;
+    let t = topic(&node, "/diagnostics", "diagnostic_msgs", "DiagnosticArray", &out_qos)?;
+    let diag_pub = node.create_publisher::<msgs::DiagnosticArray>(&t, None).map_err(create("/diagnostics publisher"))?;
+    let service_qos = publisher_qos();
+    let reset_server = node
+        .create_server::<msgs::TriggerRequest, msgs::TriggerResponse>(
+            ServiceMapping::Enhanced,
+            &ros_name(&names, "~/reset")?,
+            &ServiceTypeName::new("std_srvs", "Trigger"),
+            service_qos.clone(),
+            service_qos,
+        )
+        .map_err(create("the reset service"))?;
+    let spinner = node.spinner().map_err(create("the spinner"))?;
+    started.store(true, Ordering::SeqCst);
+
+    let (stop_tx, stop_rx) = smol::channel::bounded::<()>(1);
+    ctrlc::set_handler(move || {
+        let _ = stop_tx.try_send(());
+    })
+    .context("cannot install the Ctrl-C handler")?;
+
+    let worker = Worker::new(
+        engine,
+        Arc::clone(&shared),
+        Outputs {
+            action: action_pub,
+            diagnostics: cache_pub,
+        },
+    );
+    let worker = std::thread::Builder::new()
+        .name("inference".into())
+        .spawn(move || worker.run())
+        .context("cannot start the inference thread")?;
+    tracing::info!(
+        node = %fqn,
+        domain,
+        image = %names.resolve("/camera/image_raw"),
+        instruction = %names.resolve("/vla/instruction"),
+        "ready"
+    );
+
+    let instructions = async {
+        let stream = instruction_sub.async_stream();
+        pin_mut!(stream);
+        while let Some(item) = stream.next().await {
+            match item {
+                Ok((msg, _)) => shared.offer_instruction(msg.data),
+                Err(e) => shared.fault(Fault::Undecodable, format!("undecodable instruction: {e:?}")),
+            }
+        }
+    };
+    let resets = async {
+        let stream = reset_server.receive_request_stream();
+        pin_mut!(stream);
+        while let Some(item) = stream.next().await {
+            match item {
+                Ok((id, _)) => {
+                    shared.request_reset();
+                    let response = msgs::TriggerResponse {
+                        success: true,
+                        message: "the next frame starts a new episode".into(),
+                    };
+                    if let Err(e) = reset_server.async_send_response(id, response).await {
+                        tracing::warn!("cannot answer ~/reset: {e:?}");
+                    }
+                }
+                Err(e) => tracing::warn!("bad ~/reset request: {e:?}"),
+            }
+        }
+    };
+    let diagnostics = async {
+        let mut had_publishers = false;
+        loop {
+            smol::Timer::after(Duration::from_secs(1)).await;
+            if let Err(e) = diag_pub.publish(shared.diagnostic_array(&fqn)) {
+                tracing::warn!("cannot publish /diagnostics: {e:?}");
+            }
+            let publishers = image_sub.get_publisher_count(&node) + compressed_sub.get_publisher_count(&node);
+            if had_publishers && publishers == 0 {
+                shared.fault(Fault::PublisherLost, "every image publisher is gone".into());
+            } else if !had_publishers && publishers > 0 {
+                tracing::info!(publishers, "image publisher(s) matched");
+            }
+            had_publishers = publishers > 0;
+        }
+    };
+    let all = futures::future::join5(
+        forward_frames(&image_sub, &shared, Frame::Raw),
+        forward_frames(&compressed_sub, &shared, Frame::Compressed),
+        instructions,
+        resets,
+        diagnostics,
+    );
+    let result = smol::block_on(async {
+        futures::select! {
+            r = spinner.spin().fuse() => r.map_err(|e| anyhow::anyhow!("the spinner stopped: {e:?}")),
+            _ = all.fuse() => Ok(()),
+            _ = stop_rx.recv().fuse() => {
+                tracing::info!("shutting down");
+                Ok(())
+            }
+        }
+    });
+    shared.shutdown();
+    if worker.join().is_err() {
+        tracing::error!("the inference thread panicked");
+    }
+    result
+}

@@ -1,0 +1,457 @@
+//! The node's parameters: names, descriptions, ranges, defaults, and the typed settings
+//! they make. Every value, from the command line or from `ros2 param set`, goes through
+//! [`Settings::apply`], so a bad one is refused with a reason and the old one stays.
+
+use std::path::PathBuf;
+
+use candle_core::DType;
+use ros2_client::ParameterValue;
+
+use crate::policy::CacheConfig;
+
+/// What may change while the node runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum When {
+    /// From the next step on.
+    Live,
+    /// Read at start-up only; a later set is refused.
+    Startup,
+}
+
+pub struct Spec {
+    pub name: &'static str,
+    pub description: &'static str,
+    pub when: When,
+    pub default: fn() -> ParameterValue,
+}
+
+/// Frames above this are refused before decoding: 1920x1080.
+pub const DEFAULT_MAX_IMAGE_PIXELS: i64 = 1920 * 1080;
+
+pub const SPECS: &[Spec] = &[
+    Spec {
+        name: "margin_threshold",
+        description: "θ_m in [0, 1]: the gate drops the cache when the previous step's margin is below it",
+        when: When::Live,
+        default: || ParameterValue::Double(0.65),
+    },
+    Spec {
+        name: "cache_mode",
+        description: "full | vla_cache | gated",
+        when: When::Live,
+        default: || ParameterValue::String("gated".into()),
+    },
+    Spec {
+        name: "similarity_threshold",
+        description: "in [0, 1]: patch cosine similarity above which a patch counts as static",
+        when: When::Live,
+        default: || ParameterValue::Double(0.996),
+    },
+    Spec {
+        name: "max_reused_patches",
+        description: "in [0, 4096]: at most this many patches reuse the cache per step",
+        when: When::Live,
+        default: || ParameterValue::Integer(120),
+    },
+    Spec {
+        name: "task_relevant_patches",
+        description: "in [0, 4096]: the most attended patches, never reused",
+        when: When::Live,
+        default: || ParameterValue::Integer(120),
+    },
+    Spec {
+        name: "attention_layer",
+        description: "LLM layer whose attention ranks task relevance; -1: 15/32 of the depth",
+        when: When::Live,
+        default: || ParameterValue::Integer(-1),
+    },
+    Spec {
+        name: "reuse_layers",
+        description: "LLM layers (1..depth) where reuse applies; []: [2,6,9,11]/32 of the depth",
+        when: When::Live,
+        default: || ParameterValue::IntegerArray(vec![]),
+    },
+    Spec {
+        name: "growth_smoothing",
+        description: "in [0, 1]: smoothing of the per-layer reuse proportions",
+        when: When::Live,
+        default: || ParameterValue::Double(0.55),
+    },
+    Spec {
+        name: "checkpoint",
+        description: "OpenVLA checkpoint directory (Hugging Face layout); empty: the embedded demo model",
+        when: When::Startup,
+        default: || ParameterValue::String(String::new()),
+    },
+    Spec {
+        name: "unnorm_key",
+        description: "norm_stats key that un-normalizes actions; empty: the checkpoint's only key",
+        when: When::Startup,
+        default: || ParameterValue::String(String::new()),
+    },
+    Spec {
+        name: "dtype",
+        description: "f32 | f16: compute dtype",
+        when: When::Startup,
+        default: || ParameterValue::String("f32".into()),
+    },
+    Spec {
+        name: "center_crop",
+        description: "center-crop 0.9 of the image area before resizing (the LIBERO convention)",
+        when: When::Startup,
+        default: || ParameterValue::Boolean(false),
+    },
+    Spec {
+        name: "stale_image_timeout",
+        description: "seconds in [0, 3600]: no action from a frame older than this; 0: no limit",
+        when: When::Live,
+        default: || ParameterValue::Double(1.0),
+    },
+    Spec {
+        name: "action_low",
+        description: "7 lower bounds the action is clipped to; []: no clipping",
+        when: When::Live,
+        default: || ParameterValue::DoubleArray(vec![]),
+    },
+    Spec {
+        name: "action_high",
+        description: "7 upper bounds the action is clipped to; []: no clipping",
+        when: When::Live,
+        default: || ParameterValue::DoubleArray(vec![]),
+    },
+    Spec {
+        name: "max_image_pixels",
+        description: "in [1, 100000000]: frames with more pixels are refused before decoding",
+        when: When::Live,
+        default: || ParameterValue::Integer(DEFAULT_MAX_IMAGE_PIXELS),
+    },
+    Spec {
+        name: "image_qos_reliability",
+        description: "best_effort | reliable: the image subscriptions (sensor data: best_effort)",
+        when: When::Startup,
+        default: || ParameterValue::String("best_effort".into()),
+    },
+    Spec {
+        name: "image_qos_depth",
+        description: "in [1, 100]: keep-last depth of the image subscriptions",
+        when: When::Startup,
+        default: || ParameterValue::Integer(1),
+    },
+    Spec {
+        name: "instruction_qos_reliability",
+        description: "best_effort | reliable: the instruction subscription",
+        when: When::Startup,
+        default: || ParameterValue::String("reliable".into()),
+    },
+    Spec {
+        name: "instruction_qos_durability",
+        description: "volatile | transient_local: the instruction subscription",
+        when: When::Startup,
+        default: || ParameterValue::String("volatile".into()),
+    },
+];
+
+pub fn spec(name: &str) -> Option<&'static Spec> {
+    SPECS.iter().find(|s| s.name == name)
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reliability {
+    BestEffort,
+    Reliable,
+}
+
+/// Everything the parameters decide, typed.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub cache: CacheConfig,
+    pub checkpoint: Option<PathBuf>,
+    pub unnorm_key: Option<String>,
+    pub dtype: DType,
+    pub center_crop: bool,
+    pub stale_image_timeout: f64,
+    pub action_low: Option<[f64; 7]>,
+    pub action_high: Option<[f64; 7]>,
+    pub max_image_pixels: u64,
+    pub image_reliability: Reliability,
+    pub image_depth: usize,
+    pub instruction_reliability: Reliability,
+    pub instruction_transient_local: bool,
+    /// LLM depth, once a model is loaded: layer parameters are checked against it.
+    pub depth: Option<usize>,
+}
+
+fn type_name(v: &ParameterValue) -> &'static str {
+    match v {
+        ParameterValue::NotSet => "not set",
+        ParameterValue::Boolean(_) => "bool",
+        ParameterValue::Integer(_) => "integer",
+        ParameterValue::Double(_) => "double",
+        ParameterValue::String(_) => "string",
+        ParameterValue::ByteArray(_) => "byte array",
+        ParameterValue::BooleanArray(_) => "bool array",
+        ParameterValue::IntegerArray(_) => "integer array",
+        ParameterValue::DoubleArray(_) => "double array",
+        ParameterValue::StringArray(_) => "string array",
+    }
+}
+
+fn wrong_type(name: &str, want: &str, got: &ParameterValue) -> String {
+    format!("{name} must be a {want}, got a {}", type_name(got))
+}
+
+fn double(name: &str, v: &ParameterValue, lo: f64, hi: f64) -> Result<f64, String> {
+    match v {
+        ParameterValue::Double(d) if d.is_finite() && (lo..=hi).contains(d) => Ok(*d),
+        ParameterValue::Double(d) => Err(format!("{name} {d} is outside [{lo}, {hi}]")),
+        other => Err(wrong_type(name, "double", other)),
+    }
+}
+
+fn integer(name: &str, v: &ParameterValue, lo: i64, hi: i64) -> Result<i64, String> {
+    match v {
+        ParameterValue::Integer(i) if (lo..=hi).contains(i) => Ok(*i),
+        ParameterValue::Integer(i) => Err(format!("{name} {i} is outside [{lo}, {hi}]")),
+        other => Err(wrong_type(name, "integer", other)),
+    }
+}
+
+fn string<'a>(name: &str, v: &'a ParameterValue) -> Result<&'a str, String> {
+    match v {
+        ParameterValue::String(s) => Ok(s),
+        other => Err(wrong_type(name, "string", other)),
+    }
+}
+
+fn reliability(name: &str, v: &ParameterValue) -> Result<Reliability, String> {
+    match string(name, v)? {
+        "best_effort" => Ok(Reliability::BestEffort),
+        "reliable" => Ok(Reliability::Reliable),
+        other => Err(format!("{name} {other:?} is not best_effort or reliable")),
+    }
+}
+
+fn bounds(name: &str, v: &ParameterValue) -> Result<Option<[f64; 7]>, String> {
+    let values: Vec<f64> = match v {
+        ParameterValue::DoubleArray(d) => d.clone(),
+        ParameterValue::IntegerArray(i) => i.iter().map(|&x| x as f64).collect(),
+        // An empty YAML list carries no type.
+        ParameterValue::StringArray(s) if s.is_empty() => vec![],
+        other => return Err(wrong_type(name, "double array", other)),
+    };
+    match values.len() {
+        0 => Ok(None),
+        7 if values.iter().all(|x| x.is_finite()) => Ok(Some(values.try_into().unwrap_or([0.0; 7]))),
+        7 => Err(format!("{name} must hold finite numbers")),
+        n => Err(format!("{name} must hold 7 values (x, y, z, roll, pitch, yaw, gripper) or none, got {n}")),
+    }
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        let mut s = Self {
+            cache: CacheConfig::default(),
+            checkpoint: None,
+            unnorm_key: None,
+            dtype: DType::F32,
+            center_crop: false,
+            stale_image_timeout: 0.0,
+            action_low: None,
+            action_high: None,
+            max_image_pixels: 0,
+            image_reliability: Reliability::BestEffort,
+            image_depth: 1,
+            instruction_reliability: Reliability::Reliable,
+            instruction_transient_local: false,
+            depth: None,
+        };
+        for spec in SPECS {
+            s.apply(spec.name, &(spec.default)()).unwrap_or_else(|e| panic!("default of {}: {e}", spec.name));
+        }
+        s
+    }
+}
+
+impl Settings {
+    /// Checks one value and applies it; on error nothing changes.
+    pub fn apply(&mut self, name: &str, value: &ParameterValue) -> Result<(), String> {
+        let mut next = self.clone();
+        next.apply_unchecked(name, value)?;
+        if let (Some(lo), Some(hi)) = (next.action_low, next.action_high) {
+            if let Some(i) = (0..7).find(|&i| lo[i] > hi[i]) {
+                return Err(format!("action_low[{i}] {} is above action_high[{i}] {}", lo[i], hi[i]));
+            }
+        }
+        if let Some(depth) = next.depth {
+            if let Some(l) = next.cache.attention_layer.filter(|&l| l >= depth) {
+                return Err(format!("attention_layer {l} is not a layer of this {depth}-layer LLM"));
+            }
+            if let Some(&l) = next.cache.reuse_layers.iter().flatten().find(|&&l| l == 0 || l >= depth) {
+                return Err(format!("reuse layer {l} is outside 1..{depth}"));
+            }
+        }
+        *self = next;
+        Ok(())
+    }
+
+    fn apply_unchecked(&mut self, name: &str, v: &ParameterValue) -> Result<(), String> {
+        let c = &mut self.cache;
+        match name {
+            "margin_threshold" => c.margin_threshold = double(name, v, 0.0, 1.0)? as f32,
+            "cache_mode" => c.mode = string(name, v)?.parse().map_err(|e: anyhow::Error| e.to_string())?,
+            "similarity_threshold" => c.similarity_threshold = double(name, v, 0.0, 1.0)? as f32,
+            "max_reused_patches" => c.max_reused_patches = integer(name, v, 0, 4096)? as usize,
+            "task_relevant_patches" => c.task_relevant_patches = integer(name, v, 0, 4096)? as usize,
+            "attention_layer" => {
+                c.attention_layer = usize::try_from(integer(name, v, -1, 1 << 16)?).ok();
+            }
+            "reuse_layers" => {
+                let layers = match v {
+                    ParameterValue::IntegerArray(l) => l.clone(),
+                    ParameterValue::StringArray(s) if s.is_empty() => vec![],
+                    other => return Err(wrong_type(name, "integer array", other)),
+                };
+                if let Some(bad) = layers.iter().find(|&&l| l < 1) {
+                    return Err(format!("reuse layer {bad} must be >= 1"));
+                }
+                c.reuse_layers = (!layers.is_empty()).then(|| layers.iter().map(|&l| l as usize).collect());
+            }
+            "growth_smoothing" => c.growth_smoothing = double(name, v, 0.0, 1.0)? as f32,
+            "checkpoint" => {
+                let s = string(name, v)?;
+                self.checkpoint = (!s.is_empty()).then(|| PathBuf::from(s));
+            }
+            "unnorm_key" => {
+                let s = string(name, v)?;
+                self.unnorm_key = (!s.is_empty()).then(|| s.to_string());
+            }
+            "dtype" => {
+                self.dtype = match string(name, v)? {
+                    "f32" => DType::F32,
+                    "f16" => DType::F16,
+                    other => return Err(format!("dtype {other:?} is not f32 or f16")),
+                }
+            }
+            "center_crop" => match v {
+                ParameterValue::Boolean(b) => self.center_crop = *b,
+                other => return Err(wrong_type(name, "bool", other)),
+            },
+            "stale_image_timeout" => self.stale_image_timeout = double(name, v, 0.0, 3600.0)?,
+            "action_low" => self.action_low = bounds(name, v)?,
+            "action_high" => self.action_high = bounds(name, v)?,
+            "max_image_pixels" => self.max_image_pixels = integer(name, v, 1, 100_000_000)? as u64,
+            "image_qos_reliability" => self.image_reliability = reliability(name, v)?,
+            "image_qos_depth" => self.image_depth = integer(name, v, 1, 100)? as usize,
+            "instruction_qos_reliability" => self.instruction_reliability = reliability(name, v)?,
+            "instruction_qos_durability" => {
+                self.instruction_transient_local = match string(name, v)? {
+                    "volatile" => false,
+                    "transient_local" => true,
+                    other => return Err(format!("{name} {other:?} is not volatile or transient_local")),
+                }
+            }
+            other => return Err(format!("unknown parameter {other:?}")),
+        }
+        Ok(())
+    }
+
+    /// Clips an action to `action_low` / `action_high`.
+    pub fn clip(&self, action: &mut [f64; 7]) {
+        for (i, a) in action.iter_mut().enumerate() {
+            if let Some(lo) = self.action_low {
+                *a = a.max(lo[i]);
+            }
+            if let Some(hi) = self.action_high {
+                *a = a.min(hi[i]);
+            }
+        }
+    }
+}
+
+/// A start-up value in the declared type: ROS tools write `1` for a double, `[]` for any
+/// list; the declared type wins where that loses nothing.
+pub fn coerce(declared: &ParameterValue, value: ParameterValue) -> ParameterValue {
+    match (declared, value) {
+        (ParameterValue::Double(_), ParameterValue::Integer(i)) => ParameterValue::Double(i as f64),
+        (ParameterValue::DoubleArray(_), ParameterValue::IntegerArray(v)) => {
+            ParameterValue::DoubleArray(v.into_iter().map(|i| i as f64).collect())
+        }
+        (ParameterValue::DoubleArray(_), ParameterValue::StringArray(v)) if v.is_empty() => {
+            ParameterValue::DoubleArray(vec![])
+        }
+        (ParameterValue::IntegerArray(_), ParameterValue::StringArray(v)) if v.is_empty() => {
+            ParameterValue::IntegerArray(vec![])
+        }
+        (_, value) => value,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::CacheMode;
+
+    #[test]
+    fn defaults_match_the_issue() {
+        let s = Settings::default();
+        assert_eq!(s.cache.margin_threshold, 0.65);
+        assert_eq!(s.cache.mode, CacheMode::Gated);
+        assert_eq!(s.checkpoint, None);
+        assert_eq!(s.image_reliability, Reliability::BestEffort);
+        assert_eq!(s.image_depth, 1);
+        assert_eq!(s.instruction_reliability, Reliability::Reliable);
+    }
+
+    #[test]
+    fn bad_values_are_refused_and_the_old_one_stays() {
+        let mut s = Settings::default();
+        let err = s.apply("margin_threshold", &ParameterValue::Double(1.5)).unwrap_err();
+        assert_eq!(err, "margin_threshold 1.5 is outside [0, 1]");
+        let err = s.apply("margin_threshold", &ParameterValue::String("x".into())).unwrap_err();
+        assert_eq!(err, "margin_threshold must be a double, got a string");
+        assert_eq!(s.cache.margin_threshold, 0.65);
+        assert!(s.apply("cache_mode", &ParameterValue::String("lru".into())).is_err());
+        s.apply("cache_mode", &ParameterValue::String("full".into())).unwrap();
+        assert_eq!(s.cache.mode, CacheMode::Full);
+        assert!(s.apply("action_low", &ParameterValue::DoubleArray(vec![0.0; 6])).is_err());
+        s.apply("action_high", &ParameterValue::DoubleArray(vec![0.0; 7])).unwrap();
+        let err = s.apply("action_low", &ParameterValue::DoubleArray(vec![1.0; 7])).unwrap_err();
+        assert!(err.contains("above action_high"), "{err}");
+        assert_eq!(s.action_low, None);
+        assert!(s.apply("no_such", &ParameterValue::Integer(1)).is_err());
+    }
+
+    #[test]
+    fn layers_are_checked_against_the_model_depth() {
+        let mut s = Settings {
+            depth: Some(4),
+            ..Settings::default()
+        };
+        assert!(s.apply("attention_layer", &ParameterValue::Integer(4)).is_err());
+        s.apply("attention_layer", &ParameterValue::Integer(3)).unwrap();
+        assert_eq!(s.cache.attention_layer, Some(3));
+        s.apply("attention_layer", &ParameterValue::Integer(-1)).unwrap();
+        assert_eq!(s.cache.attention_layer, None);
+        assert!(s.apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 4])).is_err());
+        s.apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 3])).unwrap();
+        assert_eq!(s.cache.reuse_layers, Some(vec![1, 3]));
+    }
+
+    #[test]
+    fn clipping_and_coercion() {
+        let mut s = Settings::default();
+        s.apply("action_low", &ParameterValue::IntegerArray(vec![-1; 7])).unwrap();
+        s.apply("action_high", &ParameterValue::DoubleArray(vec![0.5; 7])).unwrap();
+        let mut a = [-2.0, 0.0, 1.0, 0.2, -0.9, 3.0, 0.5];
+        s.clip(&mut a);
+        assert_eq!(a, [-1.0, 0.0, 0.5, 0.2, -0.9, 0.5, 0.5]);
+        assert_eq!(
+            coerce(&ParameterValue::Double(0.0), ParameterValue::Integer(1)),
+            ParameterValue::Double(1.0)
+        );
+        assert_eq!(
+            coerce(&ParameterValue::IntegerArray(vec![]), ParameterValue::StringArray(vec![])),
+            ParameterValue::IntegerArray(vec![])
+        );
+    }
+}

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The ROS 2 interop tests with real rclpy from PyPI:
+#   1. a venv ($ROS_VENV, default .venv-ros) with tests/ros/requirements.txt,
+#   2. the gated_vla_msgs Python package built from msg/ (launch_scripts/build_msgs.sh),
+#   3. cargo build of gated_vla_node and gvla,
+#   4. pytest inside a private network namespace (tests/ros/netns.sh).
+# Extra arguments go to pytest, e.g. tests/ros/run.sh -k faults.
+# GATED_VLA_LOAD_SECONDS sets the 30 Hz load test's length (default 20 s).
+set -euo pipefail
+ROOT=$(cd "$(dirname "$0")/../.." && pwd)
+cd "$ROOT"
+export ROS_VENV=${ROS_VENV:-$ROOT/.venv-ros}
+
+if [ ! -x "$ROS_VENV/bin/python" ]; then
+    python3 -m venv "$ROS_VENV"
+fi
+STAMP=$ROS_VENV/.gated_vla_requirements
+if ! cmp -s tests/ros/requirements.txt "$STAMP"; then
+    "$ROS_VENV/bin/pip" install --quiet --disable-pip-version-check -r tests/ros/requirements.txt
+    cp tests/ros/requirements.txt "$STAMP"
+fi
+
+launch_scripts/build_msgs.sh
+cargo build --bin gated_vla_node --bin gvla
+
+# shellcheck disable=SC2016
+exec tests/ros/netns.sh bash -c '. launch_scripts/env.sh && exec python -m pytest tests/ros -v -p no:cacheprovider "$@"' _ "$@"

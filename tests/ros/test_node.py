@@ -1,0 +1,244 @@
+"""gated_vla_node driven by real rclpy over DDS: actions, parameters, reset, faults."""
+
+import io
+import json
+import subprocess
+import time
+
+import numpy as np
+from PIL import Image as PILImage
+
+from conftest import DEMO_INSTRUCTION, GVLA_BIN, Harness, demo_frames
+
+
+def gvla_predict(*args):
+    out = subprocess.run([str(GVLA_BIN), "predict", *args], check=True, capture_output=True, text=True)
+    return [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
+
+
+def encode(rgb, fmt, **kwargs):
+    buf = io.BytesIO()
+    PILImage.fromarray(rgb).save(buf, format=fmt, **kwargs)
+    return buf.getvalue()
+
+
+def test_tokens_equal_gvla_predict_and_stamps_carry_over(start_node, harness):
+    expected = gvla_predict("--mode", "gated", "--margin-threshold", "0.65")
+    node = start_node()
+    h = harness()
+    h.wait_matched()
+    h.instruct()
+    frames = demo_frames()
+    assert len(frames) == len(expected)
+    for i, (rgb, want) in enumerate(zip(frames, expected)):
+        stamp = time.time_ns()
+        _, action = h.send_and_wait(Harness.image(rgb, stamp, frame_id=f"cam{i}"))
+        assert Harness.stamp_of(action) == stamp
+        assert action.header.frame_id == f"cam{i}"
+        assert list(action.token_ids) == want["token_ids"], f"frame {i}"
+        assert np.allclose(action.action, want["action"], rtol=1e-6, atol=1e-9)
+        assert action.step == want["step"] == i
+        _, diag = h.wait_for(h.cache, stamp)
+        assert diag.mode == "gated" and diag.cache_state == want["cache_state"]
+        assert diag.step == i and abs(diag.margin - want["margin"]) < 1e-6
+        assert diag.reused_patches == want["reused_patches"]
+        assert diag.latency_ms > 0
+    kv = h.last_diagnostics(after_ns=time.time_ns())
+    assert kv["actions_published"] == str(len(frames))
+    assert kv["mode"] == "gated" and kv["instruction"] == DEMO_INSTRUCTION
+    assert node.alive()
+
+
+def test_every_encoding_gives_the_same_tokens(start_node, harness):
+    """rgb8, bgr8, rgba8, bgra8 with row padding and png all decode to the same pixels; mono8
+    and jpeg decode to something else but still act. Each is a cold step after ~/reset."""
+    start_node()
+    h = harness()
+    h.wait_matched()
+    h.instruct()
+    rgb = demo_frames()[0]
+    results = {}
+    variants = [("rgb8", 0), ("bgr8", 3), ("rgba8", 0), ("bgra8", 5), ("mono8", 1)]
+    for enc, pad in variants:
+        assert h.reset().success
+        _, a = h.send_and_wait(Harness.image(rgb, time.time_ns(), encoding=enc, pad=pad))
+        assert a.step == 0
+        results[enc] = list(a.token_ids)
+    for fmt, data in [("png", encode(rgb, "PNG")), ("jpeg", encode(rgb, "JPEG", quality=95))]:
+        assert h.reset().success
+        _, a = h.send_and_wait(Harness.compressed(data, fmt, time.time_ns()))
+        results[fmt] = list(a.token_ids)
+    for enc in ["bgr8", "rgba8", "bgra8", "png"]:
+        assert results[enc] == results["rgb8"], enc
+    episodes = {a.episode for _, a in h.actions}
+    assert len(episodes) == len(h.actions), "each reset starts a new episode"
+
+
+def test_parameters_set_refuse_and_switch_live(start_node, harness):
+    start_node()
+    h = harness()
+    h.wait_matched()
+    h.instruct()
+    rgb = demo_frames()
+    h.send_and_wait(Harness.image(rgb[0], time.time_ns()))
+
+    (ok,) = h.set_params(margin_threshold=0.5)
+    assert ok.successful, ok.reason
+    stamp = time.time_ns()
+    h.send_and_wait(Harness.image(rgb[1], stamp))
+    _, diag = h.wait_for(h.cache, stamp)
+    assert abs(diag.margin_threshold - 0.5) < 1e-6
+
+    (bad,) = h.set_params(margin_threshold=1.5)
+    assert not bad.successful and "outside [0, 1]" in bad.reason, bad.reason
+    (wrong,) = h.set_params(margin_threshold="high")
+    assert not wrong.successful
+    (mode,) = h.set_params(cache_mode="lru")
+    assert not mode.successful and "unknown cache mode" in mode.reason, mode.reason
+    (ro,) = h.set_params(checkpoint="/elsewhere")
+    assert not ro.successful and "start-up only" in ro.reason, ro.reason
+    assert h.get_param("margin_threshold") == 0.5
+    assert h.get_param("cache_mode") == "gated"
+
+    (full,) = h.set_params(cache_mode="full")
+    assert full.successful, full.reason
+    stamp = time.time_ns()
+    h.send_and_wait(Harness.image(rgb[2], stamp))
+    _, diag = h.wait_for(h.cache, stamp)
+    assert diag.mode == "full" and diag.cache_state == "disabled"
+    (back,) = h.set_params(cache_mode="vla_cache")
+    assert back.successful
+    for frame in rgb[3:5]:
+        stamp = time.time_ns()
+        h.send_and_wait(Harness.image(frame, stamp))
+    _, diag = h.wait_for(h.cache, stamp)
+    assert diag.mode == "vla_cache" and diag.cache_state == "reused"
+
+
+def test_reset_and_new_instruction_start_new_episodes(start_node, harness):
+    start_node()
+    h = harness()
+    h.wait_matched()
+    h.instruct()
+    rgb = demo_frames()
+    steps = [h.send_and_wait(Harness.image(f, time.time_ns()))[1] for f in rgb[:3]]
+    assert [a.step for a in steps] == [0, 1, 2]
+    assert len({a.episode for a in steps}) == 1
+    answer = h.reset()
+    assert answer.success and "new episode" in answer.message
+    _, after = h.send_and_wait(Harness.image(rgb[3], time.time_ns()))
+    assert after.step == 0 and after.episode == steps[0].episode + 1
+    h.instruct("put the bowl on the plate")
+    _, other = h.send_and_wait(Harness.image(rgb[4], time.time_ns()))
+    assert other.step == 0 and other.episode == after.episode + 1
+    _, cache = h.wait_for(h.cache, Harness.stamp_of(other))
+    assert cache.cache_state == "cold"
+
+
+def test_faults_are_counted_reported_and_survived(start_node, harness):
+    node = start_node("-p", "stale_image_timeout:=2.0")
+    h = harness()
+    h.wait_matched()
+    rgb = demo_frames()[0]
+
+    # Frames before any instruction are counted, not acted on.
+    h.image_pub.publish(Harness.image(rgb, time.time_ns()))
+    h.instruct("")
+    h.instruct()
+    kv = h.last_diagnostics(after_ns=time.time_ns() + 1_100_000_000)
+    assert kv["instructions_rejected"] == "1" and "empty instruction" in kv["last_error"]
+    assert int(kv["frames_without_instruction"]) >= 1
+
+    short = Harness.image(rgb, time.time_ns())
+    short.data = short.data[: len(short.data) // 2]
+    unknown = Harness.image(rgb, time.time_ns())
+    unknown.encoding = "yuv422"
+    zero = Harness.image(rgb, time.time_ns())
+    zero.width = zero.height = zero.step = 0
+    zero.data = []
+    mid = np.full((2160, 3840, 3), 90, np.uint8)
+    big = Harness.compressed(encode(mid, "PNG"), "png", time.time_ns())
+    corrupt_bytes = bytearray(encode(rgb, "JPEG"))
+    corrupt_bytes[2:40] = bytes(38)
+    corrupt = Harness.compressed(bytes(corrupt_bytes[: len(corrupt_bytes) // 2]), "jpeg", time.time_ns())
+    cases = [
+        (short, h.image_pub, "less than step"),
+        (unknown, h.image_pub, "unsupported encoding"),
+        (zero, h.image_pub, "zero-sized"),
+        (big, h.compressed_pub, "exceeds max_image_pixels"),
+        (corrupt, h.compressed_pub, "corrupt jpeg"),
+    ]
+    rejected = 0
+    for msg, pub, text in cases:
+        pub.publish(msg)
+        rejected += 1
+        stamp = time.time_ns()
+        h.send_and_wait(Harness.image(rgb, stamp))
+        _, diag = h.wait_for(h.cache, stamp)
+        assert diag.rejected_frames == rejected, (text, diag.last_error)
+        assert text in diag.last_error, diag.last_error
+        assert node.alive()
+
+    # A raw 4K frame (25 MB): best effort over UDP may lose it, so try a few times.
+    raw4k = Harness.image(mid, time.time_ns())
+    for _ in range(5):
+        h.image_pub.publish(raw4k)
+        if int(h.last_diagnostics(time.time_ns())["frames_rejected"]) > rejected:
+            break
+    kv = h.last_diagnostics(time.time_ns())
+    assert int(kv["frames_rejected"]) == rejected + 1, kv
+    assert "3840x2160 exceeds max_image_pixels" in kv["last_error"]
+
+    # A frame older than stale_image_timeout gives no action.
+    old = time.time_ns() - 5_000_000_000
+    h.image_pub.publish(Harness.image(rgb, old))
+    h.spin_until(lambda: False, 0.5)
+    assert h.wait_for(h.actions, old, timeout=0.5) is None
+    kv = h.last_diagnostics(time.time_ns())
+    assert kv["frames_stale"] == "1" and "stale_image_timeout" in kv["last_error"]
+
+    # The image publisher goes away and comes back.
+    h.node.destroy_publisher(h.image_pub)
+    h.node.destroy_publisher(h.compressed_pub)
+    kv = h.last_diagnostics(time.time_ns() + 1_500_000_000)
+    assert kv["image_publishers_lost"] == "1" and "image publisher" in kv["last_error"], kv
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image
+
+    h.image_pub = h.node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
+    assert h.spin_until(lambda: h.image_pub.get_subscription_count() > 0, 10)
+    _, action = h.send_and_wait(Harness.image(rgb, time.time_ns()))
+    assert node.alive()
+    assert "image publisher(s) matched" in node.text()
+    assert "frame rejected" in node.text(), "faults are logged"
+
+
+def test_command_line_params_file_and_remaps(start_node, harness, tmp_path):
+    params = tmp_path / "p.yaml"
+    params.write_text(
+        "/**:\n  ros__parameters:\n    cache_mode: vla_cache\n    margin_threshold: 0.3\n"
+        "/arm/vla:\n  ros__parameters:\n    similarity_threshold: 0.99\n"
+    )
+    start_node(
+        "-p", "margin_threshold:=0.5", "--params-file", str(params),
+        "-r", "__node:=vla", "-r", "__ns:=/arm", "-r", "/camera/image_raw:=/cam/color",
+    )
+    h = harness(node_fqn="/arm/vla", image_topic="/cam/color")
+    h.wait_matched()
+    assert h.get_param("margin_threshold") == 0.5, "-p wins over the params file"
+    assert h.get_param("cache_mode") == "vla_cache"
+    assert abs(h.get_param("similarity_threshold") - 0.99) < 1e-12
+    h.instruct()
+    stamp = time.time_ns()
+    h.send_and_wait(Harness.image(demo_frames()[0], stamp))
+    _, diag = h.wait_for(h.cache, stamp)
+    assert diag.mode == "vla_cache" and abs(diag.margin_threshold - 0.5) < 1e-6
+    assert h.reset().success
+    names = dict(h.node.get_node_names_and_namespaces())
+    assert names.get("vla") == "/arm"
+
+
+def test_bad_start_up_values_exit_with_a_reason(start_node):
+    node = start_node("-p", "margin_threshold:=7.0", wait=False)
+    assert node.proc.wait(60) != 0
+    assert "margin_threshold 7 is outside [0, 1]" in node.text(), node.text()
