@@ -11,3 +11,4 @@ pub mod msgs;
 pub mod node;
 pub mod policy;
 pub mod preprocess;
+pub mod replay;

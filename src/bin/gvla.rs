@@ -1,4 +1,4 @@
-//! `gvla`: tools around the policy (predict; bench).
+//! `gvla`: tools around the policy (predict; bench; replay).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -23,6 +23,9 @@ struct Cli {
 enum Command {
     /// Predict actions for consecutive frames of one episode; one JSON object per frame.
     Predict(PredictArgs),
+    /// Replay a recorded bag with full inference, VLA-Cache and the gate at each θ_m, and
+    /// report agreement with full, compute and gating (report.json/md, plots, an output bag).
+    Replay(ReplayArgs),
 }
 
 #[derive(clap::Args)]
@@ -93,6 +96,40 @@ struct PredictArgs {
     images: Vec<PathBuf>,
 }
 
+#[derive(clap::Args)]
+struct ReplayArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    #[command(flatten)]
+    cache: CacheArgs,
+    /// A rosbag2 directory (with metadata.yaml, MCAP storage) or a bare .mcap file.
+    #[arg(long)]
+    bag: PathBuf,
+    /// Modes to compare; full always runs, as the reference.
+    #[arg(long, value_delimiter = ',', default_value = "full,vla_cache,gated")]
+    modes: Vec<CacheMode>,
+    /// θ_m values for the gated runs.
+    #[arg(long, value_delimiter = ',', default_value = "0.3,0.5,0.65,0.8,0.95")]
+    thresholds: Vec<f32>,
+    /// The gating trace shows the gated run with the θ_m nearest to this.
+    #[arg(long, default_value_t = 0.65)]
+    trace_threshold: f32,
+    /// sensor_msgs Image or CompressedImage topic (default: the bag's only one).
+    #[arg(long)]
+    image_topic: Option<String>,
+    /// std_msgs/String topic; each change of its text starts a new episode.
+    #[arg(long, default_value = "/vla/instruction")]
+    instruction_topic: String,
+    /// Instruction for frames before the bag's first one (or for a bag without any).
+    #[arg(long)]
+    instruction: Option<String>,
+    #[arg(long, default_value_t = 4096 * 4096)]
+    max_image_pixels: u64,
+    /// Output directory.
+    #[arg(long, default_value = "replay-out")]
+    out: PathBuf,
+}
+
 fn parse_dtype(s: &str) -> Result<DType, String> {
     match s {
         "f32" => Ok(DType::F32),
@@ -145,6 +182,58 @@ fn predict(args: PredictArgs) -> Result<()> {
     Ok(())
 }
 
+fn replay(args: ReplayArgs) -> Result<()> {
+    let mut engine = load_engine(&args.model, args.cache.config())?;
+    let opts = gated_vla::replay::ReplayOptions {
+        bag: args.bag,
+        out: args.out,
+        modes: args.modes,
+        thresholds: args.thresholds,
+        trace_threshold: args.trace_threshold,
+        image_topic: args.image_topic,
+        instruction_topic: args.instruction_topic,
+        instruction: args.instruction,
+        max_image_pixels: args.max_image_pixels,
+        cache: args.cache.config(),
+    };
+    let outcome = gated_vla::replay::replay(&mut engine, &opts)?;
+    let report = &outcome.report;
+    for run in &report.runs {
+        eprintln!(
+            "{:>14}: {} steps, token agreement {:.1}%, TFLOPs {:.3} of full (complete {:.3}), gate rate {:.1}%",
+            run.name,
+            run.steps,
+            100.0 * run.token_agreement,
+            run.tflops.ratio_to_full,
+            run.tflops_complete.ratio_to_full,
+            100.0 * run.gate_rate
+        );
+    }
+    if let Some(t) = &outcome.timing {
+        eprintln!(
+            "{} frames in {:.2} s: {:.1} frames/s, {:.1}% of the time outside inference",
+            t.frames_replayed,
+            t.total_s,
+            t.frames_per_s,
+            100.0 * t.share_outside_inference
+        );
+    }
+    eprintln!(
+        "wrote {} ({})",
+        opts.out.join("report.md").display(),
+        report.status
+    );
+    match outcome.fault {
+        Some(fault) => Err(anyhow::Error::new(fault).context(format!(
+            "the bag stopped the replay after {} frames; the {} report is in {}",
+            report.frames_replayed,
+            report.status,
+            opts.out.display()
+        ))),
+        None => Ok(()),
+    }
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -155,6 +244,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Predict(args) => predict(args),
+        Command::Replay(args) => replay(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,470 @@
+//! Reading recorded camera frames and instructions from a rosbag2 bag (a directory with
+//! `metadata.yaml`) or a bare `.mcap` file: MCAP storage, CDR payloads.
+//!
+//! Messages are taken in file order (the order the recorder wrote them). Faults are typed so
+//! that replay can stop, say what went wrong and where, and still report what came before.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use byteorder::{BigEndian, LittleEndian};
+use image::RgbImage;
+use memmap2::Mmap;
+use serde::Deserialize;
+use thiserror::Error;
+use yaml_rust2::YamlLoader;
+
+use crate::msgs::{CompressedImage, Header, Image, StringMsg};
+use crate::node::decode::{decode_compressed, decode_image, DecodeError};
+
+pub const IMAGE_TYPE: &str = "sensor_msgs/msg/Image";
+pub const COMPRESSED_TYPE: &str = "sensor_msgs/msg/CompressedImage";
+pub const STRING_TYPE: &str = "std_msgs/msg/String";
+
+/// Everything that can be wrong with a bag, each with what is needed to say so plainly.
+#[derive(Debug, Error)]
+pub enum BagError {
+    #[error("cannot open bag {path}: {reason}")]
+    Open { path: PathBuf, reason: String },
+    #[error("{path}: storage {storage:?} is not supported (only mcap; convert sqlite3 bags with `rosbags-convert` or record with `--storage mcap`)")]
+    UnsupportedStorage { path: PathBuf, storage: String },
+    #[error("{file}: damaged or truncated MCAP after {messages} messages: {reason}")]
+    Corrupt {
+        file: PathBuf,
+        messages: u64,
+        reason: String,
+    },
+    #[error("no image topic in the bag (looked for {wanted}); topics: {topics}")]
+    NoImageTopic { wanted: String, topics: String },
+    #[error("several image topics ({0}): choose one with --image-topic")]
+    AmbiguousImageTopic(String),
+    #[error("no instruction: topic {topic} is not in the bag and --instruction is not given")]
+    NoInstruction { topic: String },
+    #[error("message {index} on {topic} has type {found:?}, expected {expected}")]
+    WrongType {
+        topic: String,
+        index: u64,
+        found: String,
+        expected: String,
+    },
+    #[error("message {index} on {topic} ({msgtype}): bad CDR payload: {reason}")]
+    Cdr {
+        topic: String,
+        index: u64,
+        msgtype: String,
+        reason: String,
+    },
+    #[error("image {index} on {topic}: {source}")]
+    Decode {
+        topic: String,
+        index: u64,
+        #[source]
+        source: DecodeError,
+    },
+}
+
+impl BagError {
+    /// A short stable name for reports.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Open { .. } => "open",
+            Self::UnsupportedStorage { .. } => "unsupported_storage",
+            Self::Corrupt { .. } => "corrupt_or_truncated",
+            Self::NoImageTopic { .. } => "no_image_topic",
+            Self::AmbiguousImageTopic(_) => "ambiguous_image_topic",
+            Self::NoInstruction { .. } => "no_instruction",
+            Self::WrongType { .. } => "wrong_message_type",
+            Self::Cdr { .. } => "bad_cdr",
+            Self::Decode {
+                source: DecodeError::UnknownFormat(_),
+                ..
+            } => "unknown_compression",
+            Self::Decode { .. } => "bad_image",
+        }
+    }
+}
+
+/// One topic as the bag declares it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TopicInfo {
+    pub topic: String,
+    pub msgtype: String,
+    pub count: u64,
+}
+
+/// The storage files of a bag, in order.
+#[derive(Debug, Clone)]
+pub struct Bag {
+    pub path: PathBuf,
+    pub files: Vec<PathBuf>,
+}
+
+impl Bag {
+    /// A rosbag2 directory (its `metadata.yaml` names the files) or a bare `.mcap` file.
+    pub fn open(path: &Path) -> Result<Self, BagError> {
+        let open_err = |reason: String| BagError::Open {
+            path: path.to_path_buf(),
+            reason,
+        };
+        if path.is_file() {
+            if path.extension().is_some_and(|e| e == "db3") {
+                return Err(BagError::UnsupportedStorage {
+                    path: path.to_path_buf(),
+                    storage: "sqlite3".into(),
+                });
+            }
+            return Ok(Self {
+                path: path.to_path_buf(),
+                files: vec![path.to_path_buf()],
+            });
+        }
+        let meta_path = path.join("metadata.yaml");
+        let text = std::fs::read_to_string(&meta_path)
+            .map_err(|e| open_err(format!("not an .mcap file, and {}: {e}", meta_path.display())))?;
+        let docs = YamlLoader::load_from_str(&text).map_err(|e| open_err(format!("metadata.yaml: {e}")))?;
+        let info = docs
+            .first()
+            .map(|d| &d["rosbag2_bagfile_information"])
+            .filter(|i| !i.is_badvalue())
+            .ok_or_else(|| open_err("metadata.yaml has no rosbag2_bagfile_information".into()))?;
+        let storage = info["storage_identifier"].as_str().unwrap_or("");
+        if storage != "mcap" {
+            return Err(BagError::UnsupportedStorage {
+                path: path.to_path_buf(),
+                storage: storage.to_string(),
+            });
+        }
+        let files: Vec<PathBuf> = info["relative_file_paths"]
+            .as_vec()
+            .map(|v| v.iter().filter_map(|f| f.as_str()).map(|f| path.join(f)).collect())
+            .unwrap_or_default();
+        if files.is_empty() {
+            return Err(open_err("metadata.yaml lists no relative_file_paths".into()));
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            files,
+        })
+    }
+
+    fn map(file: &Path) -> Result<Mmap, BagError> {
+        let open_err = |e: std::io::Error| BagError::Open {
+            path: file.to_path_buf(),
+            reason: e.to_string(),
+        };
+        let f = File::open(file).map_err(open_err)?;
+        // SAFETY: the map is read-only and lives only while this file is read; a bag changed
+        // by another process meanwhile is outside what replay supports.
+        unsafe { Mmap::map(&f) }.map_err(open_err)
+    }
+
+    /// Calls `visit` with every message in file order; stops at the first damaged record
+    /// (returned as `Err`) or when `visit` returns `Ok(false)`.
+    pub fn for_each_message(
+        &self,
+        mut visit: impl FnMut(&mcap::Message) -> Result<bool, BagError>,
+    ) -> Result<(), BagError> {
+        let mut messages = 0u64;
+        for file in &self.files {
+            let map = Self::map(file)?;
+            let corrupt = |messages, e: mcap::McapError| BagError::Corrupt {
+                file: file.clone(),
+                messages,
+                reason: e.to_string(),
+            };
+            let stream = mcap::MessageStream::new(&map).map_err(|e| corrupt(messages, e))?;
+            for message in stream {
+                let message = message.map_err(|e| corrupt(messages, e))?;
+                messages += 1;
+                if !visit(&message)? {
+                    return Ok(());
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The topics with their types and message counts, as far as the bag can be read, and
+    /// the fault that ended the scan early, if any.
+    pub fn scan(&self) -> (Vec<TopicInfo>, Option<BagError>) {
+        let mut topics: Vec<TopicInfo> = Vec::new();
+        let result = self.for_each_message(|m| {
+            let msgtype = schema_name(m);
+            match topics
+                .iter_mut()
+                .find(|t| t.topic == m.channel.topic && t.msgtype == msgtype)
+            {
+                Some(t) => t.count += 1,
+                None => topics.push(TopicInfo {
+                    topic: m.channel.topic.clone(),
+                    msgtype: msgtype.to_string(),
+                    count: 1,
+                }),
+            }
+            Ok(true)
+        });
+        (topics, result.err())
+    }
+}
+
+fn schema_name<'a>(m: &'a mcap::Message) -> &'a str {
+    m.channel.schema.as_ref().map_or("", |s| s.name.as_str())
+}
+
+/// Decodes a CDR payload (4-byte encapsulation header, then the body).
+pub fn from_cdr<'de, T: Deserialize<'de>>(data: &'de [u8]) -> Result<T, String> {
+    let (header, body) = data.split_at_checked(4).ok_or("shorter than the CDR header")?;
+    let decoded = match header[..2] {
+        [0x00, 0x01] | [0x00, 0x03] => cdr_encoding::from_bytes::<T, LittleEndian>(body),
+        [0x00, 0x00] | [0x00, 0x02] => cdr_encoding::from_bytes::<T, BigEndian>(body),
+        _ => return Err(format!("unknown CDR encapsulation {:02x}{:02x}", header[0], header[1])),
+    };
+    decoded.map(|(value, _)| value).map_err(|e| e.to_string())
+}
+
+/// Encodes a message as little-endian CDR with its encapsulation header.
+pub fn to_cdr<T: serde::Serialize>(value: &T) -> Result<Vec<u8>> {
+    let body = cdr_encoding::to_vec::<T, LittleEndian>(value).context("CDR encoding failed")?;
+    let mut out = Vec::with_capacity(body.len() + 4);
+    out.extend_from_slice(&[0x00, 0x01, 0x00, 0x00]);
+    out.extend_from_slice(&body);
+    Ok(out)
+}
+
+/// Which topics replay reads.
+#[derive(Debug, Clone)]
+pub struct Topics {
+    pub image: String,
+    pub image_type: String,
+    /// `None`: the bag has no instruction topic; the fixed `--instruction` applies throughout.
+    pub instruction: Option<String>,
+}
+
+/// Picks the image topic (the one asked for, else the only Image/CompressedImage topic) and
+/// checks the instruction topic.
+pub fn choose_topics(
+    topics: &[TopicInfo],
+    image_topic: Option<&str>,
+    instruction_topic: &str,
+    have_fixed_instruction: bool,
+) -> Result<Topics, BagError> {
+    let is_image = |t: &TopicInfo| t.msgtype == IMAGE_TYPE || t.msgtype == COMPRESSED_TYPE;
+    let listing = || {
+        let all: Vec<String> = topics.iter().map(|t| format!("{} [{}]", t.topic, t.msgtype)).collect();
+        if all.is_empty() {
+            "none".to_string()
+        } else {
+            all.join(", ")
+        }
+    };
+    let image = match image_topic {
+        Some(name) => {
+            let mut on_topic = topics.iter().filter(|t| t.topic == name);
+            let first = on_topic.next().ok_or_else(|| BagError::NoImageTopic {
+                wanted: name.to_string(),
+                topics: listing(),
+            })?;
+            // The first type recorded on the topic decides; a later connection of another
+            // type is reported where its first message comes.
+            if !is_image(first) {
+                return Err(BagError::WrongType {
+                    topic: name.to_string(),
+                    index: 0,
+                    found: first.msgtype.clone(),
+                    expected: format!("{IMAGE_TYPE} or {COMPRESSED_TYPE}"),
+                });
+            }
+            first.clone()
+        }
+        None => {
+            let images: Vec<&TopicInfo> = topics.iter().filter(|t| is_image(t)).collect();
+            match images.as_slice() {
+                [one] => (*one).clone(),
+                [] => {
+                    return Err(BagError::NoImageTopic {
+                        wanted: format!("any {IMAGE_TYPE} or {COMPRESSED_TYPE} topic"),
+                        topics: listing(),
+                    })
+                }
+                many => {
+                    let names: Vec<&str> = many.iter().map(|t| t.topic.as_str()).collect();
+                    return Err(BagError::AmbiguousImageTopic(names.join(", ")));
+                }
+            }
+        }
+    };
+    let instruction = match topics.iter().find(|t| t.topic == instruction_topic) {
+        Some(t) if t.msgtype != STRING_TYPE => {
+            return Err(BagError::WrongType {
+                topic: t.topic.clone(),
+                index: 0,
+                found: t.msgtype.clone(),
+                expected: STRING_TYPE.into(),
+            })
+        }
+        Some(t) => Some(t.topic.clone()),
+        None if have_fixed_instruction => None,
+        None => {
+            return Err(BagError::NoInstruction {
+                topic: instruction_topic.to_string(),
+            })
+        }
+    };
+    Ok(Topics {
+        image: image.topic,
+        image_type: image.msgtype,
+        instruction,
+    })
+}
+
+/// One decoded camera frame.
+pub struct Frame {
+    /// Index among the image topic's messages.
+    pub index: u64,
+    pub log_time: u64,
+    pub header: Header,
+    pub image: RgbImage,
+}
+
+/// What replay sees, in bag order.
+pub enum Event {
+    Instruction(String),
+    Frame(Frame),
+}
+
+/// Streams the chosen topics as decoded events; `visit` returns `Ok(false)` to stop.
+/// Time spent inside `visit` is the caller's; the rest is reading and decoding.
+pub fn for_each_event(
+    bag: &Bag,
+    topics: &Topics,
+    max_pixels: u64,
+    mut visit: impl FnMut(Event) -> Result<bool, BagError>,
+) -> Result<(), BagError> {
+    let mut image_index = 0u64;
+    let mut instruction_index = 0u64;
+    bag.for_each_message(|m| {
+        let topic = m.channel.topic.as_str();
+        let msgtype = schema_name(m);
+        if topic == topics.image {
+            let index = image_index;
+            image_index += 1;
+            let cdr_err = |reason| BagError::Cdr {
+                topic: topic.to_string(),
+                index,
+                msgtype: msgtype.to_string(),
+                reason,
+            };
+            let decode_err = |source| BagError::Decode {
+                topic: topic.to_string(),
+                index,
+                source,
+            };
+            if msgtype != topics.image_type {
+                return Err(BagError::WrongType {
+                    topic: topic.to_string(),
+                    index,
+                    found: msgtype.to_string(),
+                    expected: topics.image_type.clone(),
+                });
+            }
+            // choose_topics admits only the two image types.
+            let (header, image) = if msgtype == IMAGE_TYPE {
+                let msg: Image = from_cdr(&m.data).map_err(cdr_err)?;
+                let image = decode_image(&msg, max_pixels).map_err(decode_err)?;
+                (msg.header, image)
+            } else {
+                let msg: CompressedImage = from_cdr(&m.data).map_err(cdr_err)?;
+                let image = decode_compressed(&msg, max_pixels).map_err(decode_err)?;
+                (msg.header, image)
+            };
+            visit(Event::Frame(Frame {
+                index,
+                log_time: m.log_time,
+                header,
+                image,
+            }))
+        } else if topics.instruction.as_deref() == Some(topic) {
+            let index = instruction_index;
+            instruction_index += 1;
+            if msgtype != STRING_TYPE {
+                return Err(BagError::WrongType {
+                    topic: topic.to_string(),
+                    index,
+                    found: msgtype.to_string(),
+                    expected: STRING_TYPE.into(),
+                });
+            }
+            let msg: StringMsg = from_cdr(&m.data).map_err(|reason| BagError::Cdr {
+                topic: topic.to_string(),
+                index,
+                msgtype: msgtype.to_string(),
+                reason,
+            })?;
+            visit(Event::Instruction(msg.data))
+        } else {
+            Ok(true)
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cdr_round_trip_and_bad_headers() {
+        let msg = StringMsg {
+            data: "pick up the cup".into(),
+        };
+        let bytes = to_cdr(&msg).unwrap();
+        assert_eq!(&bytes[..4], &[0, 1, 0, 0]);
+        assert_eq!(from_cdr::<StringMsg>(&bytes).unwrap(), msg);
+        assert!(from_cdr::<StringMsg>(&bytes[..2]).unwrap_err().contains("shorter"));
+        let mut odd = bytes.clone();
+        odd[1] = 0x7f;
+        assert!(from_cdr::<StringMsg>(&odd).unwrap_err().contains("encapsulation"));
+        assert!(from_cdr::<StringMsg>(&bytes[..9]).is_err());
+    }
+
+    fn topic(name: &str, msgtype: &str) -> TopicInfo {
+        TopicInfo {
+            topic: name.into(),
+            msgtype: msgtype.into(),
+            count: 1,
+        }
+    }
+
+    #[test]
+    fn topic_choice() {
+        let both = [
+            topic("/cam", IMAGE_TYPE),
+            topic("/cam/compressed", COMPRESSED_TYPE),
+            topic("/vla/instruction", STRING_TYPE),
+        ];
+        assert!(matches!(
+            choose_topics(&both, None, "/vla/instruction", false),
+            Err(BagError::AmbiguousImageTopic(_))
+        ));
+        let t = choose_topics(&both, Some("/cam/compressed"), "/vla/instruction", false).unwrap();
+        assert_eq!(
+            (t.image.as_str(), t.image_type.as_str()),
+            ("/cam/compressed", COMPRESSED_TYPE)
+        );
+        assert_eq!(t.instruction.as_deref(), Some("/vla/instruction"));
+        let wrong = choose_topics(&both, Some("/vla/instruction"), "/vla/instruction", false).unwrap_err();
+        assert_eq!(wrong.kind(), "wrong_message_type");
+        let none = choose_topics(&both[2..], None, "/vla/instruction", false).unwrap_err();
+        assert_eq!(none.kind(), "no_image_topic");
+        assert!(
+            none.to_string().contains("/vla/instruction [std_msgs/msg/String]"),
+            "{none}"
+        );
+        let no_text = choose_topics(&both[..1], None, "/vla/instruction", false).unwrap_err();
+        assert_eq!(no_text.kind(), "no_instruction");
+        assert!(choose_topics(&both[..1], None, "/vla/instruction", true)
+            .unwrap()
+            .instruction
+            .is_none());
+    }
+}

@@ -1,0 +1,369 @@
+//! The three pictures of a replay, each as PNG and SVG: the gating trace per episode
+//! (margin over steps, θ_m, gate events), threshold sensitivity (agreement and compute
+//! against θ_m) and the accuracy-compute scatter of the runs.
+
+use std::path::{Path, PathBuf};
+use std::sync::Once;
+
+use anyhow::{anyhow, Context, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use super::report::{EpisodeInfo, RunResult, RunSummary};
+use crate::policy::CacheMode;
+
+const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+const SANS: &str = "sans-serif";
+
+/// Most episodes drawn in the gating trace; the caption says when some are left out.
+pub const MAX_TRACE_EPISODES: usize = 8;
+
+const FULL_COLOR: RGBColor = RGBColor(150, 150, 150);
+const GATED_COLOR: RGBColor = RGBColor(31, 119, 180);
+const GATE_COLOR: RGBColor = RGBColor(214, 39, 40);
+const COMPUTE_COLOR: RGBColor = RGBColor(255, 127, 14);
+const COMPLETE_COLOR: RGBColor = RGBColor(44, 160, 44);
+const CACHE_COLOR: RGBColor = RGBColor(148, 103, 189);
+
+/// One figure of a run, as a share.
+type Figure = fn(&RunSummary) -> f64;
+
+type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
+
+fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        // The font is embedded and known to parse; a failure would only lose the labels.
+        if plotters::style::register_font(SANS, FontStyle::Normal, FONT).is_err() {
+            tracing::warn!("the embedded plot font did not load; plots will have no text");
+        }
+    });
+}
+
+/// Draws with `draw` into `<stem>.svg` and `<stem>.png`; returns both paths.
+macro_rules! render {
+    ($out:expr, $stem:expr, $size:expr, $draw:ident, $($arg:expr),*) => {{
+        let (w, h): (u32, u32) = $size;
+        let svg = $out.join(format!("{}.svg", $stem));
+        {
+            let root = SVGBackend::new(&svg, (w, h)).into_drawing_area();
+            $draw(&root, $($arg),*).map_err(|e| anyhow!("{}: {e}", svg.display()))?;
+            root.present().map_err(|e| anyhow!("{}: {e}", svg.display()))?;
+        }
+        let png = $out.join(format!("{}.png", $stem));
+        let mut buf = vec![0u8; w as usize * h as usize * 3];
+        {
+            let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+            $draw(&root, $($arg),*).map_err(|e| anyhow!("{}: {e}", png.display()))?;
+            root.present().map_err(|e| anyhow!("{}: {e}", png.display()))?;
+        }
+        image::RgbImage::from_raw(w, h, buf)
+            .context("plot buffer size")?
+            .save(&png)
+            .with_context(|| format!("cannot write {}", png.display()))?;
+        Ok::<[PathBuf; 2], anyhow::Error>([png, svg])
+    }};
+}
+
+/// The gated run whose θ_m is nearest to `trace_threshold`.
+pub fn trace_run(runs: &[RunResult], trace_threshold: f32) -> Option<&RunResult> {
+    runs.iter().filter(|r| r.spec.mode == CacheMode::Gated).min_by(|a, b| {
+        let d = |r: &RunResult| (r.spec.margin_threshold.unwrap_or(0.0) - trace_threshold).abs();
+        d(a).total_cmp(&d(b))
+    })
+}
+
+fn gating_trace<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    episodes: &[EpisodeInfo],
+    full: &RunResult,
+    gated: Option<&RunResult>,
+) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let title = match gated {
+        Some(g) => format!(
+            "Gating trace: margin per step, gated θ_m = {}",
+            g.spec.margin_threshold.unwrap_or(0.0)
+        ),
+        None => "Margin per step (no gated run)".to_string(),
+    };
+    let more = episodes.len().saturating_sub(MAX_TRACE_EPISODES);
+    let title = if more > 0 {
+        format!("{title} (first {MAX_TRACE_EPISODES} episodes; {more} more in steps.jsonl)")
+    } else {
+        title
+    };
+    let area = root.titled(&title, (SANS, 22))?;
+    let shown = &episodes[..episodes.len().min(MAX_TRACE_EPISODES)];
+    let panels = area.split_evenly((shown.len().max(1), 1));
+    let theta = gated.and_then(|g| g.spec.margin_threshold).unwrap_or(0.0);
+    let threshold = theta as f64;
+    // Headroom above the highest possible margin (1) for the legend.
+    let y_max = 1.4f64.max(threshold + 0.1);
+    for (i, (panel, ep)) in panels.iter().zip(shown).enumerate() {
+        let of = |run: &RunResult| -> Vec<(f64, f64, bool)> {
+            run.steps
+                .iter()
+                .filter(|s| s.episode == ep.index)
+                .map(|s| (s.step as f64, s.margin as f64, s.gate_fired))
+                .collect()
+        };
+        let full_pts = of(full);
+        let x_max = (full_pts.len().max(2) - 1) as f64;
+        let mut chart = ChartBuilder::on(panel)
+            .caption(format!("episode {}: \"{}\"", ep.index, ep.instruction), (SANS, 16))
+            .margin(10)
+            .x_label_area_size(32)
+            .y_label_area_size(52)
+            .build_cartesian_2d(-0.3f64..x_max + 0.3, 0f64..y_max)?;
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .y_desc("margin")
+            .x_labels(full_pts.len().clamp(2, 20))
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_label_formatter(&|y| format!("{y:.1}"))
+            .light_line_style(TRANSPARENT)
+            .label_style((SANS, 13))
+            .draw()?;
+        chart
+            .draw_series(LineSeries::new(
+                full_pts.iter().map(|&(x, y, _)| (x, y)),
+                FULL_COLOR.stroke_width(2),
+            ))?
+            .label("full (reference)")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], FULL_COLOR.stroke_width(2)));
+        if let Some(g) = gated {
+            let pts = of(g);
+            chart
+                .draw_series(LineSeries::new(
+                    pts.iter().map(|&(x, y, _)| (x, y)),
+                    GATED_COLOR.stroke_width(2),
+                ))?
+                .label("gated")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GATED_COLOR.stroke_width(2)));
+            chart.draw_series(
+                pts.iter()
+                    .map(|&(x, y, _)| Circle::new((x, y), 3, GATED_COLOR.filled())),
+            )?;
+            chart
+                .draw_series(DashedLineSeries::new(
+                    [(-0.3, threshold), (x_max + 0.3, threshold)],
+                    8,
+                    5,
+                    GATE_COLOR.stroke_width(1),
+                ))?
+                .label(format!("θ_m = {theta}"))
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GATE_COLOR.stroke_width(1)));
+            chart
+                .draw_series(
+                    pts.iter()
+                        .filter(|p| p.2)
+                        .map(|&(x, y, _)| TriangleMarker::new((x, y), 8, GATE_COLOR.filled())),
+                )?
+                .label("gate fired: cache dropped, step ran in full")
+                .legend(|(x, y)| TriangleMarker::new((x + 10, y), 6, GATE_COLOR.filled()));
+        }
+        if i == 0 {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .label_font((SANS, 13))
+                .background_style(WHITE.mix(0.9))
+                .border_style(BLACK.mix(0.4))
+                .draw()?;
+        }
+    }
+    Ok(())
+}
+
+fn threshold_sensitivity<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, summaries: &[RunSummary]) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let gated: Vec<&RunSummary> = summaries.iter().filter(|s| s.mode == CacheMode::Gated).collect();
+    let xs: Vec<f64> = gated.iter().filter_map(|s| s.margin_threshold).map(f64::from).collect();
+    let lo = xs.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let (lo, hi) = if lo.is_finite() {
+        (lo - 0.05, hi + 0.05)
+    } else {
+        (0.0, 1.0)
+    };
+    let mut chart = ChartBuilder::on(root)
+        .caption("Threshold sensitivity: gated runs against θ_m", (SANS, 22))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(lo..hi, 0f64..105f64)?;
+    chart
+        .configure_mesh()
+        .x_desc("θ_m (margin threshold)")
+        .y_desc("% (agreement with full; TFLOPs of full)")
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .light_line_style(TRANSPARENT)
+        .label_style((SANS, 14))
+        .draw()?;
+    let pct = |f: fn(&RunSummary) -> f64| -> Vec<(f64, f64)> {
+        gated
+            .iter()
+            .filter_map(|s| s.margin_threshold.map(|t| (t as f64, 100.0 * f(s))))
+            .collect()
+    };
+    let series: [(&str, RGBColor, Figure); 3] = [
+        ("token agreement with full", GATED_COLOR, |s| s.token_agreement),
+        ("TFLOPs, prefill (VLA-Cache convention)", COMPUTE_COLOR, |s| {
+            s.tflops.ratio_to_full
+        }),
+        ("TFLOPs, complete step", COMPLETE_COLOR, |s| {
+            s.tflops_complete.ratio_to_full
+        }),
+    ];
+    for (label, color, f) in series {
+        let pts = pct(f);
+        chart
+            .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
+            .label(label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, color.filled())))?;
+    }
+    if let Some(vc) = summaries.iter().find(|s| s.mode == CacheMode::VlaCache) {
+        for (label, value, color) in [
+            ("vla_cache (no gate): agreement", vc.token_agreement, GATED_COLOR),
+            (
+                "vla_cache (no gate): TFLOPs prefill",
+                vc.tflops.ratio_to_full,
+                COMPUTE_COLOR,
+            ),
+        ] {
+            chart
+                .draw_series(DashedLineSeries::new(
+                    [(lo, 100.0 * value), (hi, 100.0 * value)],
+                    6,
+                    6,
+                    color.mix(0.6).stroke_width(1),
+                ))?
+                .label(label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.mix(0.6).stroke_width(1)));
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .label_font((SANS, 13))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.4))
+        .draw()?;
+    Ok(())
+}
+
+fn accuracy_compute<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, summaries: &[RunSummary]) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let pts: Vec<(f64, f64, &RunSummary)> = summaries
+        .iter()
+        .map(|s| (100.0 * s.tflops.ratio_to_full, 100.0 * s.token_agreement, s))
+        .collect();
+    let x_lo = pts.iter().map(|p| p.0).fold(100.0, f64::min);
+    let y_lo = pts.iter().map(|p| p.1).fold(100.0, f64::min);
+    let x_lo = (x_lo - 10.0).max(0.0);
+    let y_lo = (y_lo - 10.0).max(0.0);
+    let mut chart = ChartBuilder::on(root)
+        .caption("Accuracy against compute: each run against full inference", (SANS, 22))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x_lo..103f64, y_lo..104f64)?;
+    chart
+        .configure_mesh()
+        .x_desc("TFLOPs per step, % of full (prefill, VLA-Cache convention)")
+        .y_desc("token agreement with full, %")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .light_line_style(TRANSPARENT)
+        .label_style((SANS, 14))
+        .draw()?;
+    // Runs at the same spot (e.g. full and gated runs whose gate always fires) share one
+    // point and one label.
+    let mut spots: Vec<(f64, f64, CacheMode, Vec<String>)> = Vec::new();
+    for &(x, y, s) in &pts {
+        let label = match s.margin_threshold {
+            Some(t) => format!("gated θ_m={t}"),
+            None => s.name.clone(),
+        };
+        match spots
+            .iter_mut()
+            .find(|p| (p.0 - x).abs() < 0.05 && (p.1 - y).abs() < 0.05)
+        {
+            Some(spot) => spot.3.push(label),
+            None => spots.push((x, y, s.mode, vec![label])),
+        }
+    }
+    for (x, y, mode, labels) in spots {
+        let color = match mode {
+            CacheMode::Full => FULL_COLOR,
+            CacheMode::VlaCache => CACHE_COLOR,
+            CacheMode::Gated => GATED_COLOR,
+        };
+        // Labels to the left near the right edge, so they stay inside the plot.
+        let dx = if x > 90.0 {
+            -8 - 7 * labels.join(", ").chars().count() as i32
+        } else {
+            10
+        };
+        chart.draw_series(std::iter::once(
+            EmptyElement::at((x, y))
+                + Circle::new((0, 0), 6, color.filled())
+                + Text::new(labels.join(", "), (dx, -18), (SANS, 13)),
+        ))?;
+    }
+    Ok(())
+}
+
+/// Writes the three plots (PNG and SVG) into `out`; returns the paths written.
+pub fn write(
+    out: &Path,
+    episodes: &[EpisodeInfo],
+    runs: &[RunResult],
+    summaries: &[RunSummary],
+    trace_threshold: f32,
+) -> Result<Vec<PathBuf>> {
+    register_font();
+    let full = runs
+        .iter()
+        .find(|r| r.spec.mode == CacheMode::Full)
+        .context("no full run to plot against")?;
+    let gated = trace_run(runs, trace_threshold);
+    let shown = episodes.len().clamp(1, MAX_TRACE_EPISODES) as u32;
+    let mut paths = Vec::new();
+    paths.extend(render!(
+        out,
+        "gating_trace",
+        (1100, 60 + 260 * shown),
+        gating_trace,
+        episodes,
+        full,
+        gated
+    )?);
+    paths.extend(render!(
+        out,
+        "threshold_sensitivity",
+        (1000, 620),
+        threshold_sensitivity,
+        summaries
+    )?);
+    paths.extend(render!(
+        out,
+        "accuracy_compute",
+        (1000, 620),
+        accuracy_compute,
+        summaries
+    )?);
+    Ok(paths)
+}

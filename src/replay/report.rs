@@ -1,0 +1,510 @@
+//! The figures of a replay: per run (mode and θ_m) agreement with full inference, compute,
+//! gating and margins; written as report.json, report.md and steps.jsonl, all free of
+//! wall-clock times so that the same bag gives byte-identical files. Latencies go to
+//! timing.json.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use crate::msgs::Time;
+use crate::policy::{CacheMode, CacheState, Latency};
+
+/// One configuration replayed over the whole bag.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunSpec {
+    pub mode: CacheMode,
+    /// θ_m; only the gated mode uses it.
+    pub margin_threshold: Option<f32>,
+}
+
+impl RunSpec {
+    /// A name usable in ROS topic names: `full`, `vla_cache`, `gated_0_65`.
+    pub fn name(&self) -> String {
+        match self.margin_threshold {
+            Some(t) => format!("{}_{}", self.mode.as_str(), format!("{t}").replace(['.', '-'], "_")),
+            None => self.mode.as_str().to_string(),
+        }
+    }
+}
+
+/// What one step did, without its latency.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepRecord {
+    pub run: String,
+    /// Index of the frame among the image topic's messages.
+    pub frame: u64,
+    pub log_time: u64,
+    pub stamp: Time,
+    pub frame_id: String,
+    pub episode: u64,
+    pub step: u64,
+    pub token_ids: Vec<u32>,
+    pub action: Vec<f64>,
+    pub margin: f32,
+    pub gate_fired: bool,
+    pub cache_state: CacheState,
+    pub static_patches: usize,
+    pub task_relevant_patches: usize,
+    pub reused_patches: usize,
+    /// Share of the image patches not computed at each LLM layer.
+    pub layer_reuse: Vec<f32>,
+    pub tflops: f64,
+    pub tflops_full: f64,
+    pub tflops_complete: f64,
+    pub tflops_complete_full: f64,
+}
+
+/// A run's steps and measured latencies.
+#[derive(Debug, Clone)]
+pub struct RunResult {
+    pub spec: RunSpec,
+    pub steps: Vec<StepRecord>,
+    pub latencies: Vec<Latency>,
+    pub wall_s: f64,
+    pub inference_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeInfo {
+    pub index: u64,
+    pub instruction: String,
+    pub first_frame: u64,
+    pub steps: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct FaultInfo {
+    pub kind: String,
+    pub message: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Compute {
+    pub mean: f64,
+    pub full_mean: f64,
+    pub ratio_to_full: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MarginStats {
+    pub mean: f64,
+    pub std: f64,
+    pub min: f64,
+    pub p10: f64,
+    pub median: f64,
+    pub max: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    pub name: String,
+    pub mode: CacheMode,
+    pub margin_threshold: Option<f32>,
+    pub steps: usize,
+    pub episodes: usize,
+    /// Share of steps where the gate dropped the cache.
+    pub gate_rate: f64,
+    pub gate_events: usize,
+    /// Share of steps that consulted the previous step's K/V.
+    pub reuse_rate: f64,
+    pub mean_reused_patches: f64,
+    /// VLA-Cache convention (LLM prefill).
+    pub tflops: Compute,
+    /// Everything a step runs (vision, projector, prefill, decode).
+    pub tflops_complete: Compute,
+    /// Share of steps whose action tokens all equal full inference's on the same frame.
+    pub token_agreement: f64,
+    pub steps_agreeing: usize,
+    /// Mean |action - full's action| per dimension (x, y, z, roll, pitch, yaw, gripper).
+    pub action_mad: Vec<f64>,
+    pub margin: MarginStats,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub bag: String,
+    /// "complete", "partial" (a fault stopped the replay; figures cover what came before)
+    /// or "failed" (nothing could be replayed).
+    pub status: &'static str,
+    pub fault: Option<FaultInfo>,
+    pub image_topic: Option<String>,
+    pub image_type: Option<String>,
+    pub instruction_topic: Option<String>,
+    pub frames_in_bag: u64,
+    pub frames_replayed: u64,
+    pub frames_without_instruction: u64,
+    pub empty_instructions_refused: u64,
+    pub episodes: Vec<EpisodeInfo>,
+    pub runs: Vec<RunSummary>,
+}
+
+fn mean(xs: impl Iterator<Item = f64>) -> f64 {
+    let (sum, n) = xs.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 {
+        0.0
+    } else {
+        sum / n as f64
+    }
+}
+
+/// Nearest-rank quantile of sorted values.
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let rank = (q * (sorted.len() - 1) as f64).round() as usize;
+    sorted[rank.min(sorted.len() - 1)]
+}
+
+fn margin_stats(steps: &[StepRecord]) -> MarginStats {
+    let mut xs: Vec<f64> = steps.iter().map(|s| s.margin as f64).collect();
+    xs.sort_by(f64::total_cmp);
+    let m = mean(xs.iter().copied());
+    MarginStats {
+        mean: m,
+        std: mean(xs.iter().map(|x| (x - m) * (x - m))).sqrt(),
+        min: xs.first().copied().unwrap_or(0.0),
+        p10: quantile(&xs, 0.1),
+        median: quantile(&xs, 0.5),
+        max: xs.last().copied().unwrap_or(0.0),
+    }
+}
+
+fn compute(this: impl Iterator<Item = f64>, full: impl Iterator<Item = f64>) -> Compute {
+    let (m, f) = (mean(this), mean(full));
+    Compute {
+        mean: m,
+        full_mean: f,
+        ratio_to_full: if f > 0.0 { m / f } else { 0.0 },
+    }
+}
+
+/// Summarizes `run` against the full run (`reference`) on the same frames.
+pub fn summarize(run: &RunResult, reference: &RunResult) -> RunSummary {
+    let steps = &run.steps;
+    let n = steps.len();
+    let share = |k: usize| if n == 0 { 0.0 } else { k as f64 / n as f64 };
+    let pairs = || steps.iter().zip(&reference.steps).filter(|(a, b)| a.frame == b.frame);
+    let agreeing = pairs().filter(|(a, b)| a.token_ids == b.token_ids).count();
+    let dims = steps.first().map_or(0, |s| s.action.len());
+    let action_mad = (0..dims)
+        .map(|d| mean(pairs().map(|(a, b)| (a.action[d] - b.action[d]).abs())))
+        .collect();
+    let gate_events = steps.iter().filter(|s| s.gate_fired).count();
+    let reused = steps.iter().filter(|s| s.cache_state == CacheState::Reused).count();
+    let episodes = steps.iter().filter(|s| s.step == 0).count();
+    RunSummary {
+        name: run.spec.name(),
+        mode: run.spec.mode,
+        margin_threshold: run.spec.margin_threshold,
+        steps: n,
+        episodes,
+        gate_rate: share(gate_events),
+        gate_events,
+        reuse_rate: share(reused),
+        mean_reused_patches: mean(steps.iter().map(|s| s.reused_patches as f64)),
+        tflops: compute(steps.iter().map(|s| s.tflops), steps.iter().map(|s| s.tflops_full)),
+        tflops_complete: compute(
+            steps.iter().map(|s| s.tflops_complete),
+            steps.iter().map(|s| s.tflops_complete_full),
+        ),
+        token_agreement: share(agreeing),
+        steps_agreeing: agreeing,
+        action_mad,
+        margin: margin_stats(steps),
+    }
+}
+
+/// Four significant digits, in scientific notation for small values (the demo's TFLOPs).
+fn sig(x: f64) -> String {
+    if x != 0.0 && x.abs() < 0.01 {
+        format!("{x:.3e}")
+    } else {
+        format!("{x:.4}")
+    }
+}
+
+fn opt_threshold(t: Option<f32>) -> String {
+    t.map_or("-".to_string(), |t| format!("{t}"))
+}
+
+/// report.md: the same figures as report.json, for people.
+pub fn markdown(report: &Report) -> String {
+    let mut md = String::new();
+    let w = &mut md;
+    // Writing into a String cannot fail.
+    let _ = writeln!(w, "# Replay report: {}\n", report.bag);
+    match (&report.fault, report.status) {
+        (Some(f), status) => {
+            let _ = writeln!(
+                w,
+                "**Status: {}.** The replay stopped at a fault ({}): {}\n\nThe figures below cover the {} frames replayed before it.\n",
+                status.to_uppercase(),
+                f.kind,
+                f.message,
+                report.frames_replayed
+            );
+        }
+        (None, _) => {
+            let _ = writeln!(w, "**Status: complete.**\n");
+        }
+    }
+    let _ = writeln!(
+        w,
+        "- image topic: `{}` ({})\n- instruction topic: `{}`\n- frames in the bag: {}; replayed: {}; without an instruction: {}; empty instructions refused: {}\n",
+        report.image_topic.as_deref().unwrap_or("-"),
+        report.image_type.as_deref().unwrap_or("-"),
+        report.instruction_topic.as_deref().unwrap_or("(none: fixed --instruction)"),
+        report.frames_in_bag,
+        report.frames_replayed,
+        report.frames_without_instruction,
+        report.empty_instructions_refused,
+    );
+    if !report.episodes.is_empty() {
+        let _ = writeln!(
+            w,
+            "## Episodes\n\n| episode | first frame | steps | instruction |\n|---:|---:|---:|---|"
+        );
+        for e in &report.episodes {
+            let _ = writeln!(
+                w,
+                "| {} | {} | {} | {} |",
+                e.index, e.first_frame, e.steps, e.instruction
+            );
+        }
+        let _ = writeln!(w);
+    }
+    if !report.runs.is_empty() {
+        let _ = writeln!(
+            w,
+            "## Runs\n\nAgreement: share of steps whose 7 action tokens equal full inference's on the same frame. \
+             TFLOPs per step: prefill is the VLA-Cache convention (LLM prefill only), complete counts everything a step runs.\n"
+        );
+        let _ = writeln!(
+            w,
+            "| run | θ_m | steps | episodes | gate rate | reuse rate | reused patches | TFLOPs prefill | / full | TFLOPs complete | / full | token agreement | margin mean | margin min | margin median |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+        );
+        for r in &report.runs {
+            let _ = writeln!(
+                w,
+                "| {} | {} | {} | {} | {:.1}% | {:.1}% | {:.1} | {} | {:.3} | {} | {:.3} | {:.1}% ({}/{}) | {:.4} | {:.4} | {:.4} |",
+                r.name,
+                opt_threshold(r.margin_threshold),
+                r.steps,
+                r.episodes,
+                100.0 * r.gate_rate,
+                100.0 * r.reuse_rate,
+                r.mean_reused_patches,
+                sig(r.tflops.mean),
+                r.tflops.ratio_to_full,
+                sig(r.tflops_complete.mean),
+                r.tflops_complete.ratio_to_full,
+                100.0 * r.token_agreement,
+                r.steps_agreeing,
+                r.steps,
+                r.margin.mean,
+                r.margin.min,
+                r.margin.median,
+            );
+        }
+        let _ = writeln!(
+            w,
+            "\n## Mean absolute action difference from full\n\n| run | x | y | z | roll | pitch | yaw | gripper |\n|---|---:|---:|---:|---:|---:|---:|---:|"
+        );
+        for r in &report.runs {
+            let dims: Vec<String> = r.action_mad.iter().map(|d| format!("{d:.5}")).collect();
+            let _ = writeln!(w, "| {} | {} |", r.name, dims.join(" | "));
+        }
+        let _ = writeln!(
+            w,
+            "\n## Plots\n\n![gating trace](gating_trace.png)\n\n![threshold sensitivity](threshold_sensitivity.png)\n\n![accuracy vs compute](accuracy_compute.png)\n"
+        );
+    }
+    let _ = writeln!(
+        w,
+        "Per-step records: `steps.jsonl`. Latency and throughput vary from run to run and are kept out of this file: see `timing.json`."
+    );
+    md
+}
+
+/// Writes report.json, report.md and steps.jsonl.
+pub fn write(out: &Path, report: &Report, runs: &[RunResult]) -> Result<()> {
+    let json = serde_json::to_string_pretty(report)? + "\n";
+    let path = out.join("report.json");
+    std::fs::write(&path, json).with_context(|| format!("cannot write {}", path.display()))?;
+    let path = out.join("report.md");
+    std::fs::write(&path, markdown(report)).with_context(|| format!("cannot write {}", path.display()))?;
+    let mut lines = String::new();
+    for step in runs.iter().flat_map(|r| &r.steps) {
+        lines += &serde_json::to_string(step)?;
+        lines.push('\n');
+    }
+    let path = out.join("steps.jsonl");
+    std::fs::write(&path, lines).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StageLatency {
+    pub mean: f64,
+    pub p50: f64,
+    pub p95: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunTiming {
+    pub name: String,
+    pub frames: usize,
+    pub wall_s: f64,
+    pub inference_s: f64,
+    /// Bag reading and CDR/image decoding.
+    pub read_decode_s: f64,
+    pub frames_per_s: f64,
+    pub latency_ms_total: StageLatency,
+    pub latency_ms_mean: Latency,
+}
+
+/// timing.json: what varies from run to run.
+#[derive(Debug, Clone, Serialize)]
+pub struct Timing {
+    pub total_s: f64,
+    pub scan_s: f64,
+    pub writing_s: f64,
+    pub frames_replayed: usize,
+    pub frames_per_s: f64,
+    pub inference_s: f64,
+    /// Bag reading, decoding and writing the outputs, as a share of the total.
+    pub share_outside_inference: f64,
+    pub runs: Vec<RunTiming>,
+}
+
+pub fn run_timing(run: &RunResult) -> RunTiming {
+    let l = &run.latencies;
+    let mut totals: Vec<f64> = l.iter().map(|x| x.total).collect();
+    totals.sort_by(f64::total_cmp);
+    let stage = |f: fn(&Latency) -> f64| mean(l.iter().map(f));
+    RunTiming {
+        name: run.spec.name(),
+        frames: run.steps.len(),
+        wall_s: run.wall_s,
+        inference_s: run.inference_s,
+        read_decode_s: (run.wall_s - run.inference_s).max(0.0),
+        frames_per_s: if run.wall_s > 0.0 {
+            run.steps.len() as f64 / run.wall_s
+        } else {
+            0.0
+        },
+        latency_ms_total: StageLatency {
+            mean: mean(totals.iter().copied()),
+            p50: quantile(&totals, 0.5),
+            p95: quantile(&totals, 0.95),
+        },
+        latency_ms_mean: Latency {
+            preprocess: stage(|x| x.preprocess),
+            vision: stage(|x| x.vision),
+            selection: stage(|x| x.selection),
+            prefill: stage(|x| x.prefill),
+            decode: stage(|x| x.decode),
+            total: stage(|x| x.total),
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn step(frame: u64, step: u64, tokens: [u32; 2], action: [f64; 2], margin: f32, state: CacheState) -> StepRecord {
+        StepRecord {
+            run: String::new(),
+            frame,
+            log_time: frame,
+            stamp: Time::default(),
+            frame_id: String::new(),
+            episode: 0,
+            step,
+            token_ids: tokens.to_vec(),
+            action: action.to_vec(),
+            margin,
+            gate_fired: state == CacheState::Invalidated,
+            cache_state: state,
+            static_patches: 0,
+            task_relevant_patches: 0,
+            reused_patches: if state == CacheState::Reused { 10 } else { 0 },
+            layer_reuse: Vec::new(),
+            tflops: if state == CacheState::Reused { 1.0 } else { 2.0 },
+            tflops_full: 2.0,
+            tflops_complete: 3.0,
+            tflops_complete_full: 3.0,
+        }
+    }
+
+    fn run(mode: CacheMode, steps: Vec<StepRecord>) -> RunResult {
+        RunResult {
+            spec: RunSpec {
+                mode,
+                margin_threshold: (mode == CacheMode::Gated).then_some(0.5),
+            },
+            steps,
+            latencies: Vec::new(),
+            wall_s: 0.0,
+            inference_s: 0.0,
+        }
+    }
+
+    #[test]
+    fn agreement_compute_and_margins() {
+        use CacheState::*;
+        let full = run(
+            CacheMode::Full,
+            vec![
+                step(0, 0, [1, 2], [0.0, 0.0], 0.2, Disabled),
+                step(1, 1, [1, 2], [0.0, 1.0], 0.4, Disabled),
+                step(2, 2, [1, 2], [0.0, 1.0], 0.6, Disabled),
+                step(3, 0, [1, 2], [0.0, 1.0], 0.8, Disabled),
+            ],
+        );
+        let gated = run(
+            CacheMode::Gated,
+            vec![
+                step(0, 0, [1, 2], [0.0, 0.0], 0.2, Cold),
+                step(1, 1, [1, 3], [0.5, 1.0], 0.4, Invalidated),
+                step(2, 2, [1, 2], [0.0, 1.0], 0.6, Reused),
+                step(3, 0, [9, 2], [1.5, 1.0], 0.8, Cold),
+            ],
+        );
+        let s = summarize(&gated, &full);
+        assert_eq!((s.name.as_str(), s.steps, s.episodes), ("gated_0_5", 4, 2));
+        assert_eq!((s.steps_agreeing, s.token_agreement), (2, 0.5));
+        assert_eq!(s.action_mad, vec![0.5, 0.0]);
+        assert_eq!((s.gate_events, s.gate_rate, s.reuse_rate), (1, 0.25, 0.25));
+        assert_eq!(s.tflops.ratio_to_full, 7.0 / 8.0);
+        assert_eq!(s.tflops_complete.ratio_to_full, 1.0);
+        assert!((s.margin.mean - 0.5).abs() < 1e-6);
+        assert_eq!((s.margin.min, s.margin.max), (0.2f32 as f64, 0.8f32 as f64));
+        let own = summarize(&full, &full);
+        assert_eq!((own.token_agreement, own.gate_rate), (1.0, 0.0));
+        assert!(markdown(&Report {
+            bag: "b".into(),
+            status: "partial",
+            fault: Some(FaultInfo {
+                kind: "corrupt_or_truncated".into(),
+                message: "cut".into()
+            }),
+            image_topic: None,
+            image_type: None,
+            instruction_topic: None,
+            frames_in_bag: 4,
+            frames_replayed: 4,
+            frames_without_instruction: 0,
+            empty_instructions_refused: 0,
+            episodes: vec![],
+            runs: vec![own, s],
+        })
+        .contains("**Status: PARTIAL.**"));
+    }
+}
