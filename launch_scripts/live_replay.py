@@ -3,11 +3,12 @@
 publishes into a new bag.
 
   . launch_scripts/env.sh      # rclpy + the built gated_vla_msgs (launch_scripts/build_msgs.sh)
-  live_replay.py BAG OUT_BAG [--rate 1.0] [--image-topic T] [--instruction-topic T]
+  live_replay.py BAG OUT_BAG [--rate 1.0] [--image-topic T] [--instruction-topic T] [--restamp]
 
 Messages of the image topic (sensor_msgs Image or CompressedImage) and the instruction topic
 (std_msgs String) are published as recorded, raw CDR, at the recorded pace divided by --rate
-(2.0 plays twice as fast). Images go to --publish-image-topic (default: the node's
+(2.0 plays twice as fast). --restamp rewrites each image's header stamp to the current time
+(for a node with stale_image_timeout set; its actions then carry the new stamps). Images go to --publish-image-topic (default: the node's
 /camera/image_raw, or its /compressed sibling for CompressedImage), instructions to
 /vla/instruction. Everything the node publishes on /vla/action and /vla/cache_diagnostics is
 written to OUT_BAG (rosbag2, MCAP), stamped with the time it arrived. The script waits for
@@ -76,6 +77,7 @@ def main():
     ap.add_argument("--image-topic", help="the bag's image topic (default: its only one)")
     ap.add_argument("--instruction-topic", default="/vla/instruction")
     ap.add_argument("--publish-image-topic", help="where to publish frames (default: the node's topic)")
+    ap.add_argument("--restamp", action="store_true", help="stamp images with the current time")
     ap.add_argument("--node-timeout", type=float, default=30.0, help="seconds to wait for the node")
     ap.add_argument("--drain", type=float, default=10.0, help="seconds to wait for late actions")
     args = ap.parse_args()
@@ -118,11 +120,19 @@ def main():
     # Matching is mutual: give the node's side a moment to see us too.
     spin_until(lambda: False, 0.5)
 
+    ts = typestore_with_ours()
     t_bag0, t_wall0 = messages[0][0], time.monotonic()
     for t, topic, msgtype, raw in messages:
         due = t_wall0 + (t - t_bag0) / 1e9 / args.rate
         spin_until(lambda: time.monotonic() >= due, max(0.0, due - time.monotonic()) + 0.001)
-        (image_pub if msgtype in IMAGE_TYPES else text_pub).publish(raw)
+        if msgtype in IMAGE_TYPES:
+            if args.restamp:
+                msg = ts.deserialize_cdr(raw, msgtype)
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+                raw = bytes(ts.serialize_cdr(msg, msgtype))
+            image_pub.publish(raw)
+        else:
+            text_pub.publish(raw)
     print(f"played {len(messages)} messages ({frames} frames) in {time.monotonic() - t_wall0:.1f} s")
 
     actions = received["/vla/action"]
@@ -133,7 +143,6 @@ def main():
     node.destroy_node()
     rclpy.shutdown()
 
-    ts = typestore_with_ours()
     with Writer(args.out_bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         for topic, msgtype in OUTPUTS.items():
             conn = writer.add_connection(topic, msgtype, typestore=ts)

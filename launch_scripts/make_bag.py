@@ -127,7 +127,9 @@ def main():
             writer.write(text_conn, t_ep, ts.serialize_cdr(String(data=instruction), String.__msgtype__))
             entry = {"instruction": instruction, "raw": [], "compressed": []}
             for step in range(args.frames):
-                t = T0_NS + index * period + 1_000_000
+                # Frames sit half a period after their slot; an episode's instruction comes at
+                # the start of its first slot, well ahead of its first frame.
+                t = T0_NS + index * period + period // 2
                 rgb = frame(bg, ep, step, args.frames)
                 header = Header(stamp=stamp(ts, t), frame_id="camera")
                 if args.fault == "no-image":

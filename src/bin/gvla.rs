@@ -218,16 +218,15 @@ fn replay(args: ReplayArgs) -> Result<()> {
             100.0 * t.share_outside_inference
         );
     }
-    eprintln!(
-        "wrote {} ({})",
-        opts.out.join("report.md").display(),
-        report.status
-    );
+    eprintln!("wrote {} ({})", opts.out.join("report.md").display(), report.status);
     match outcome.fault {
+        Some(fault) if report.frames_replayed == 0 => Err(anyhow::Error::new(fault).context(format!(
+            "nothing could be replayed; the report saying so is in {}",
+            opts.out.display()
+        ))),
         Some(fault) => Err(anyhow::Error::new(fault).context(format!(
-            "the bag stopped the replay after {} frames; the {} report is in {}",
+            "the bag stopped the replay after {} frames; the partial report is in {}",
             report.frames_replayed,
-            report.status,
             opts.out.display()
         ))),
         None => Ok(()),

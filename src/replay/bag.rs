@@ -55,12 +55,12 @@ pub enum BagError {
         msgtype: String,
         reason: String,
     },
-    #[error("image {index} on {topic}: {source}")]
+    /// The decode error is part of the message, not a source, so it is said once.
+    #[error("image {index} on {topic}: {reason}")]
     Decode {
         topic: String,
         index: u64,
-        #[source]
-        source: DecodeError,
+        reason: DecodeError,
     },
 }
 
@@ -77,7 +77,7 @@ impl BagError {
             Self::WrongType { .. } => "wrong_message_type",
             Self::Cdr { .. } => "bad_cdr",
             Self::Decode {
-                source: DecodeError::UnknownFormat(_),
+                reason: DecodeError::UnknownFormat(_),
                 ..
             } => "unknown_compression",
             Self::Decode { .. } => "bad_image",
@@ -355,10 +355,10 @@ pub fn for_each_event(
                 msgtype: msgtype.to_string(),
                 reason,
             };
-            let decode_err = |source| BagError::Decode {
+            let decode_err = |reason| BagError::Decode {
                 topic: topic.to_string(),
                 index,
-                source,
+                reason,
             };
             if msgtype != topics.image_type {
                 return Err(BagError::WrongType {
