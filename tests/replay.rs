@@ -300,22 +300,34 @@ fn compressed_topic_matches_predict_on_the_same_jpeg_frames() {
 }
 
 #[test]
-fn sqlite3_bags_are_refused_with_a_way_out() {
+fn sqlite3_bag_gives_the_same_replay_as_mcap() {
     let Some(py) = python() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let bag = tmp.path().join("bag");
-    make_bag(&py, &bag, &["--storage", "sqlite3", "--episodes", "1", "--frames", "2"]);
-    let r = replay(&bag, &tmp.path().join("out"), &[]);
-    assert!(!r.status.success());
-    let err = String::from_utf8_lossy(&r.stderr);
-    assert!(
-        err.contains("storage \"sqlite3\" is not supported") && err.contains("rosbags-convert"),
-        "{err}"
-    );
-    assert_eq!(
-        json(&tmp.path().join("out/report.json"))["fault"]["kind"],
-        "unsupported_storage"
-    );
+    let args = ["--episodes", "2", "--frames", "3", "--topics", "raw"];
+    let (mcap, sqlite) = (tmp.path().join("mcap"), tmp.path().join("sqlite"));
+    make_bag(&py, &mcap, &args);
+    make_bag(&py, &sqlite, &[&args[..], &["--storage", "sqlite3"]].concat());
+    let db3 = sqlite.join("sqlite.db3");
+    assert!(db3.exists());
+    let flags = ["--thresholds", "0.5"];
+    let (a, b, c) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("c"));
+    for (bag, out) in [(&mcap, &a), (&sqlite, &b), (&db3, &c)] {
+        let r = replay(bag, out, &flags);
+        assert!(
+            r.status.success(),
+            "{}: {}",
+            bag.display(),
+            String::from_utf8_lossy(&r.stderr)
+        );
+    }
+    let steps_a = std::fs::read(a.join("steps.jsonl")).unwrap();
+    assert!(!steps_a.is_empty());
+    assert_eq!(steps_a, std::fs::read(b.join("steps.jsonl")).unwrap());
+    assert_eq!(steps_a, std::fs::read(c.join("steps.jsonl")).unwrap());
+    let (ra, rb) = (json(&a.join("report.json")), json(&b.join("report.json")));
+    assert_eq!(ra["runs"], rb["runs"]);
+    assert_eq!(ra["episodes"], rb["episodes"]);
+    assert_eq!(rb["frames_replayed"], 6);
 }
 
 /// Each bad bag: its own error, and a report of what came before the fault.

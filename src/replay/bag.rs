@@ -27,7 +27,7 @@ pub const STRING_TYPE: &str = "std_msgs/msg/String";
 pub enum BagError {
     #[error("cannot open bag {path}: {reason}")]
     Open { path: PathBuf, reason: String },
-    #[error("{path}: storage {storage:?} is not supported (only mcap; convert sqlite3 bags with `rosbags-convert` or record with `--storage mcap`)")]
+    #[error("{path}: storage {storage:?} is not supported (only mcap and sqlite3)")]
     UnsupportedStorage { path: PathBuf, storage: String },
     #[error("{file}: damaged or truncated MCAP after {messages} messages: {reason}")]
     Corrupt {
@@ -93,47 +93,74 @@ pub struct TopicInfo {
     pub count: u64,
 }
 
+/// How a bag stores its messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Storage {
+    Mcap,
+    /// rosbag2's sqlite3 storage (`.db3`).
+    Sqlite3,
+}
+
+/// One stored message, as the storage gives it.
+pub struct RawMessage<'a> {
+    pub topic: &'a str,
+    pub msgtype: &'a str,
+    pub log_time: u64,
+    pub data: &'a [u8],
+}
+
 /// The storage files of a bag, in order.
 #[derive(Debug, Clone)]
 pub struct Bag {
     pub path: PathBuf,
+    pub storage: Storage,
     pub files: Vec<PathBuf>,
 }
 
 impl Bag {
-    /// A rosbag2 directory (its `metadata.yaml` names the files) or a bare `.mcap` file.
+    /// A rosbag2 directory (its `metadata.yaml` names the storage and the files) or a bare
+    /// `.mcap` or `.db3` file.
     pub fn open(path: &Path) -> Result<Self, BagError> {
         let open_err = |reason: String| BagError::Open {
             path: path.to_path_buf(),
             reason,
         };
         if path.is_file() {
-            if path.extension().is_some_and(|e| e == "db3") {
-                return Err(BagError::UnsupportedStorage {
-                    path: path.to_path_buf(),
-                    storage: "sqlite3".into(),
-                });
-            }
+            let storage = match path.extension() {
+                Some(e) if e == "db3" => Storage::Sqlite3,
+                _ => Storage::Mcap,
+            };
             return Ok(Self {
                 path: path.to_path_buf(),
+                storage,
                 files: vec![path.to_path_buf()],
             });
         }
         let meta_path = path.join("metadata.yaml");
         let text = std::fs::read_to_string(&meta_path)
-            .map_err(|e| open_err(format!("not an .mcap file, and {}: {e}", meta_path.display())))?;
+            .map_err(|e| open_err(format!("not an .mcap or .db3 file, and {}: {e}", meta_path.display())))?;
         let docs = YamlLoader::load_from_str(&text).map_err(|e| open_err(format!("metadata.yaml: {e}")))?;
         let info = docs
             .first()
             .map(|d| &d["rosbag2_bagfile_information"])
             .filter(|i| !i.is_badvalue())
             .ok_or_else(|| open_err("metadata.yaml has no rosbag2_bagfile_information".into()))?;
-        let storage = info["storage_identifier"].as_str().unwrap_or("");
-        if storage != "mcap" {
-            return Err(BagError::UnsupportedStorage {
-                path: path.to_path_buf(),
-                storage: storage.to_string(),
-            });
+        let storage = match info["storage_identifier"].as_str().unwrap_or("") {
+            "mcap" => Storage::Mcap,
+            "sqlite3" => Storage::Sqlite3,
+            other => {
+                return Err(BagError::UnsupportedStorage {
+                    path: path.to_path_buf(),
+                    storage: other.to_string(),
+                })
+            }
+        };
+        let compression = info["compression_mode"].as_str().unwrap_or("");
+        if !compression.is_empty() && !compression.eq_ignore_ascii_case("none") {
+            return Err(open_err(format!(
+                "rosbag2 {compression} compression ({}) is not supported; decompress the bag first (MCAP chunk compression is fine)",
+                info["compression_format"].as_str().unwrap_or("?")
+            )));
         }
         let files: Vec<PathBuf> = info["relative_file_paths"]
             .as_vec()
@@ -144,6 +171,7 @@ impl Bag {
         }
         Ok(Self {
             path: path.to_path_buf(),
+            storage,
             files,
         })
     }
@@ -159,30 +187,97 @@ impl Bag {
         unsafe { Mmap::map(&f) }.map_err(open_err)
     }
 
-    /// Calls `visit` with every message in file order; stops at the first damaged record
-    /// (returned as `Err`) or when `visit` returns `Ok(false)`.
+    /// Calls `visit` with every message in storage order (the order the recorder wrote
+    /// them); stops at the first damaged record (returned as `Err`) or when `visit` returns
+    /// `Ok(false)`.
     pub fn for_each_message(
         &self,
-        mut visit: impl FnMut(&mcap::Message) -> Result<bool, BagError>,
+        mut visit: impl FnMut(&RawMessage) -> Result<bool, BagError>,
     ) -> Result<(), BagError> {
         let mut messages = 0u64;
         for file in &self.files {
-            let map = Self::map(file)?;
-            let corrupt = |messages, e: mcap::McapError| BagError::Corrupt {
-                file: file.clone(),
-                messages,
-                reason: e.to_string(),
+            let go_on = match self.storage {
+                Storage::Mcap => Self::mcap_messages(file, &mut messages, &mut visit)?,
+                Storage::Sqlite3 => Self::sqlite_messages(file, &mut messages, &mut visit)?,
             };
-            let stream = mcap::MessageStream::new(&map).map_err(|e| corrupt(messages, e))?;
-            for message in stream {
-                let message = message.map_err(|e| corrupt(messages, e))?;
-                messages += 1;
-                if !visit(&message)? {
-                    return Ok(());
-                }
+            if !go_on {
+                break;
             }
         }
         Ok(())
+    }
+
+    fn mcap_messages(
+        file: &Path,
+        messages: &mut u64,
+        visit: &mut impl FnMut(&RawMessage) -> Result<bool, BagError>,
+    ) -> Result<bool, BagError> {
+        let map = Self::map(file)?;
+        let corrupt = |messages, e: mcap::McapError| BagError::Corrupt {
+            file: file.to_path_buf(),
+            messages,
+            reason: e.to_string(),
+        };
+        let stream = mcap::MessageStream::new(&map).map_err(|e| corrupt(*messages, e))?;
+        for message in stream {
+            let m = message.map_err(|e| corrupt(*messages, e))?;
+            *messages += 1;
+            let raw = RawMessage {
+                topic: &m.channel.topic,
+                msgtype: m.channel.schema.as_ref().map_or("", |s| s.name.as_str()),
+                log_time: m.log_time,
+                data: &m.data,
+            };
+            if !visit(&raw)? {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+
+    fn sqlite_messages(
+        file: &Path,
+        messages: &mut u64,
+        visit: &mut impl FnMut(&RawMessage) -> Result<bool, BagError>,
+    ) -> Result<bool, BagError> {
+        let corrupt = |messages, e: rusqlite::Error| BagError::Corrupt {
+            file: file.to_path_buf(),
+            messages,
+            reason: e.to_string(),
+        };
+        if !file.is_file() {
+            return Err(BagError::Open {
+                path: file.to_path_buf(),
+                reason: "no such file".into(),
+            });
+        }
+        let db = rusqlite::Connection::open_with_flags(file, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+            .map_err(|e| corrupt(*messages, e))?;
+        let mut query = db
+            .prepare(
+                "SELECT topics.name, topics.type, messages.timestamp, messages.data \
+                 FROM messages JOIN topics ON messages.topic_id = topics.id ORDER BY messages.id",
+            )
+            .map_err(|e| corrupt(*messages, e))?;
+        let mut rows = query.query([]).map_err(|e| corrupt(*messages, e))?;
+        while let Some(row) = rows.next().map_err(|e| corrupt(*messages, e))? {
+            let field = |e| corrupt(*messages, e);
+            let topic: String = row.get(0).map_err(field)?;
+            let msgtype: String = row.get(1).map_err(field)?;
+            let log_time: i64 = row.get(2).map_err(field)?;
+            let data = row.get_ref(3).and_then(|v| Ok(v.as_blob()?)).map_err(field)?;
+            *messages += 1;
+            let raw = RawMessage {
+                topic: &topic,
+                msgtype: &msgtype,
+                log_time: log_time.max(0) as u64,
+                data,
+            };
+            if !visit(&raw)? {
+                return Ok(false);
+            }
+        }
+        Ok(true)
     }
 
     /// The topics with their types and message counts, as far as the bag can be read, and
@@ -190,15 +285,11 @@ impl Bag {
     pub fn scan(&self) -> (Vec<TopicInfo>, Option<BagError>) {
         let mut topics: Vec<TopicInfo> = Vec::new();
         let result = self.for_each_message(|m| {
-            let msgtype = schema_name(m);
-            match topics
-                .iter_mut()
-                .find(|t| t.topic == m.channel.topic && t.msgtype == msgtype)
-            {
+            match topics.iter_mut().find(|t| t.topic == m.topic && t.msgtype == m.msgtype) {
                 Some(t) => t.count += 1,
                 None => topics.push(TopicInfo {
-                    topic: m.channel.topic.clone(),
-                    msgtype: msgtype.to_string(),
+                    topic: m.topic.to_string(),
+                    msgtype: m.msgtype.to_string(),
                     count: 1,
                 }),
             }
@@ -206,10 +297,6 @@ impl Bag {
         });
         (topics, result.err())
     }
-}
-
-fn schema_name<'a>(m: &'a mcap::Message) -> &'a str {
-    m.channel.schema.as_ref().map_or("", |s| s.name.as_str())
 }
 
 /// Decodes a CDR payload (4-byte encapsulation header, then the body).
@@ -344,8 +431,7 @@ pub fn for_each_event(
     let mut image_index = 0u64;
     let mut instruction_index = 0u64;
     bag.for_each_message(|m| {
-        let topic = m.channel.topic.as_str();
-        let msgtype = schema_name(m);
+        let (topic, msgtype) = (m.topic, m.msgtype);
         if topic == topics.image {
             let index = image_index;
             image_index += 1;
@@ -370,11 +456,11 @@ pub fn for_each_event(
             }
             // choose_topics admits only the two image types.
             let (header, image) = if msgtype == IMAGE_TYPE {
-                let msg: Image = from_cdr(&m.data).map_err(cdr_err)?;
+                let msg: Image = from_cdr(m.data).map_err(cdr_err)?;
                 let image = decode_image(&msg, max_pixels).map_err(decode_err)?;
                 (msg.header, image)
             } else {
-                let msg: CompressedImage = from_cdr(&m.data).map_err(cdr_err)?;
+                let msg: CompressedImage = from_cdr(m.data).map_err(cdr_err)?;
                 let image = decode_compressed(&msg, max_pixels).map_err(decode_err)?;
                 (msg.header, image)
             };
@@ -395,7 +481,7 @@ pub fn for_each_event(
                     expected: STRING_TYPE.into(),
                 });
             }
-            let msg: StringMsg = from_cdr(&m.data).map_err(|reason| BagError::Cdr {
+            let msg: StringMsg = from_cdr(m.data).map_err(|reason| BagError::Cdr {
                 topic: topic.to_string(),
                 index,
                 msgtype: msgtype.to_string(),
