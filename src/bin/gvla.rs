@@ -102,7 +102,7 @@ struct ReplayArgs {
     model: ModelArgs,
     #[command(flatten)]
     cache: CacheArgs,
-    /// A rosbag2 directory (with metadata.yaml, MCAP storage) or a bare .mcap file.
+    /// A rosbag2 directory (metadata.yaml; MCAP or sqlite3 storage), or a bare .mcap or .db3 file.
     #[arg(long)]
     bag: PathBuf,
     /// Modes to compare; full always runs, as the reference.

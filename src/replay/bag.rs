@@ -513,6 +513,45 @@ mod tests {
         assert!(from_cdr::<StringMsg>(&bytes[..9]).is_err());
     }
 
+    /// Recorders compress MCAP chunks (ros2 bag's default is zstd): a bag written that way
+    /// by the mcap crate reads back, in order.
+    #[test]
+    fn zstd_and_lz4_chunks_read_back() {
+        for compression in [mcap::Compression::Zstd, mcap::Compression::Lz4] {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("c.mcap");
+            let mut w = mcap::WriteOptions::new()
+                .compression(Some(compression))
+                .create(std::io::BufWriter::new(File::create(&path).unwrap()))
+                .unwrap();
+            let schema = w.add_schema(STRING_TYPE, "ros2msg", b"string data").unwrap();
+            let channel = w
+                .add_channel(schema, "/vla/instruction", "cdr", &Default::default())
+                .unwrap();
+            for (i, text) in ["one", "two"].iter().enumerate() {
+                let header = mcap::records::MessageHeader {
+                    channel_id: channel,
+                    sequence: i as u32,
+                    log_time: i as u64,
+                    publish_time: i as u64,
+                };
+                let data = to_cdr(&StringMsg { data: text.to_string() }).unwrap();
+                w.write_to_known_channel(&header, &data).unwrap();
+            }
+            w.finish().unwrap();
+            drop(w);
+            let bag = Bag::open(&path).unwrap();
+            let mut got = Vec::new();
+            bag.for_each_message(|m| {
+                assert_eq!((m.topic, m.msgtype), ("/vla/instruction", STRING_TYPE));
+                got.push(from_cdr::<StringMsg>(m.data).unwrap().data);
+                Ok(true)
+            })
+            .unwrap();
+            assert_eq!(got, ["one", "two"], "{compression:?}");
+        }
+    }
+
     fn topic(name: &str, msgtype: &str) -> TopicInfo {
         TopicInfo {
             topic: name.into(),

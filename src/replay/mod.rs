@@ -3,8 +3,9 @@
 //! against full inference ("accuracy" here is token agreement with full on the same frame).
 //! See `gvla replay --help`.
 //!
-//! Input: a rosbag2 directory (metadata.yaml) with MCAP storage, or a bare `.mcap` file;
-//! sqlite3 (`.db3`) storage is refused with a hint to convert it. sensor_msgs Image and
+//! Input: a rosbag2 directory (metadata.yaml) with MCAP or sqlite3 storage, or a bare
+//! `.mcap` or `.db3` file (MCAP chunk compression, zstd or lz4, is read; rosbag2's own
+//! file/message compression is refused). sensor_msgs Image and
 //! CompressedImage and std_msgs String are decoded from CDR. A change of the instruction's
 //! text starts a new episode, as in the node.
 //!
