@@ -13,8 +13,15 @@ fn parameter_help() -> String {
          Parameters (* : changes live, from the next step on):\n",
     );
     for spec in SPECS {
-        let live = if spec.when == node::params::When::Live { "*" } else { " " };
-        text.push_str(&format!("  {live} {:<28} {}\n", spec.name, spec.description));
+        let live = if spec.when == node::params::When::Live {
+            "*"
+        } else {
+            " "
+        };
+        text.push_str(&format!(
+            "  {live} {:<28} {}\n",
+            spec.name, spec.description
+        ));
     }
     text.push_str(
         "\nTopics: /camera/image_raw (sensor_msgs/Image), /camera/image_raw/compressed, \

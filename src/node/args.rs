@@ -94,13 +94,30 @@ fn yaml_to_value(y: &Yaml) -> Result<ParameterValue> {
                 // ROS cannot type an empty list either; the declared type decides.
                 return Ok(ParameterValue::StringArray(vec![]));
             }
-            let values = items.iter().map(yaml_to_value).collect::<Result<Vec<_>>>()?;
+            let values = items
+                .iter()
+                .map(yaml_to_value)
+                .collect::<Result<Vec<_>>>()?;
             let all = |f: fn(&ParameterValue) -> bool| values.iter().all(f);
             if all(|v| matches!(v, ParameterValue::Boolean(_))) {
-                ParameterValue::BooleanArray(values.iter().map(|v| matches!(v, ParameterValue::Boolean(true))).collect())
+                ParameterValue::BooleanArray(
+                    values
+                        .iter()
+                        .map(|v| matches!(v, ParameterValue::Boolean(true)))
+                        .collect(),
+                )
             } else if all(|v| matches!(v, ParameterValue::Integer(_))) {
                 ParameterValue::IntegerArray(
-                    values.iter().map(|v| if let ParameterValue::Integer(i) = v { *i } else { 0 }).collect(),
+                    values
+                        .iter()
+                        .map(|v| {
+                            if let ParameterValue::Integer(i) = v {
+                                *i
+                            } else {
+                                0
+                            }
+                        })
+                        .collect(),
                 )
             } else if all(|v| matches!(v, ParameterValue::Integer(_) | ParameterValue::Double(_))) {
                 ParameterValue::DoubleArray(
@@ -115,7 +132,16 @@ fn yaml_to_value(y: &Yaml) -> Result<ParameterValue> {
                 )
             } else if all(|v| matches!(v, ParameterValue::String(_))) {
                 ParameterValue::StringArray(
-                    values.iter().map(|v| if let ParameterValue::String(s) = v { s.clone() } else { String::new() }).collect(),
+                    values
+                        .iter()
+                        .map(|v| {
+                            if let ParameterValue::String(s) = v {
+                                s.clone()
+                            } else {
+                                String::new()
+                            }
+                        })
+                        .collect(),
                 )
             } else {
                 bail!("a list must hold values of one type");
@@ -131,7 +157,8 @@ pub fn parse_value(text: &str) -> Result<ParameterValue> {
     if text.is_empty() {
         return Ok(ParameterValue::String(String::new()));
     }
-    let docs = YamlLoader::load_from_str(text).map_err(|e| anyhow::anyhow!("bad YAML value: {e}"))?;
+    let docs =
+        YamlLoader::load_from_str(text).map_err(|e| anyhow::anyhow!("bad YAML value: {e}"))?;
     match docs.as_slice() {
         [doc] => yaml_to_value(doc),
         _ => bail!("bad value {text:?}"),
@@ -163,7 +190,11 @@ fn flatten(prefix: &str, y: &Yaml, out: &mut Vec<(String, Yaml)>) {
                     Yaml::String(s) => s.clone(),
                     other => format!("{other:?}"),
                 };
-                let name = if prefix.is_empty() { key } else { format!("{prefix}.{key}") };
+                let name = if prefix.is_empty() {
+                    key
+                } else {
+                    format!("{prefix}.{key}")
+                };
                 flatten(&name, v, out);
             }
         }
@@ -173,15 +204,19 @@ fn flatten(prefix: &str, y: &Yaml, out: &mut Vec<(String, Yaml)>) {
 
 /// The assignments a ROS 2 parameters file makes to the node `fqn`, in file order.
 pub fn read_params_file(path: &Path, fqn: &str) -> Result<Vec<Assignment>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read params file {}", path.display()))?;
-    let docs = YamlLoader::load_from_str(&text).map_err(|e| anyhow::anyhow!("{}: bad YAML: {e}", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read params file {}", path.display()))?;
+    let docs = YamlLoader::load_from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: bad YAML: {e}", path.display()))?;
     let mut out = Vec::new();
     for doc in &docs {
         let Yaml::Hash(nodes) = doc else {
             bail!("{}: expected a mapping of node names", path.display());
         };
         for (key, body) in nodes {
-            let key = key.as_str().with_context(|| format!("{}: node keys must be strings", path.display()))?;
+            let key = key
+                .as_str()
+                .with_context(|| format!("{}: node keys must be strings", path.display()))?;
             if !key_matches(key, fqn) {
                 continue;
             }
@@ -192,7 +227,8 @@ pub fn read_params_file(path: &Path, fqn: &str) -> Result<Vec<Assignment>> {
             let mut flat = Vec::new();
             flatten("", params, &mut flat);
             for (name, value) in flat {
-                let value = yaml_to_value(&value).with_context(|| format!("{}: parameter {name}", path.display()))?;
+                let value = yaml_to_value(&value)
+                    .with_context(|| format!("{}: parameter {name}", path.display()))?;
                 out.push(Assignment {
                     name,
                     value,
@@ -214,7 +250,10 @@ pub struct Names {
 
 impl Names {
     pub fn new(default_node: &str, ros: &RosArgs) -> Self {
-        let node = ros.node_name.clone().unwrap_or_else(|| default_node.to_string());
+        let node = ros
+            .node_name
+            .clone()
+            .unwrap_or_else(|| default_node.to_string());
         let mut namespace = ros.namespace.clone().unwrap_or_else(|| "/".to_string());
         if !namespace.starts_with('/') {
             namespace.insert(0, '/');
@@ -256,6 +295,12 @@ impl Names {
         }
     }
 
+    /// Whether a `-r` rule names this topic or service.
+    pub fn is_remapped(&self, name: &str) -> bool {
+        let expanded = self.expand(name);
+        self.remaps.iter().any(|(from, _)| *from == expanded)
+    }
+
     /// The absolute name a topic or service ends up on, remaps applied (first match wins).
     pub fn resolve(&self, name: &str) -> String {
         let expanded = self.expand(name);
@@ -284,7 +329,9 @@ mod tests {
         assert_eq!(ros.node_name.as_deref(), Some("vla"));
         assert_eq!(ros.namespace.as_deref(), Some("/arm"));
         assert_eq!(ros.params.len(), 2);
-        assert!(matches!(&ros.params[0], ParamSource::Single(a) if a.value == ParameterValue::Double(0.5)));
+        assert!(
+            matches!(&ros.params[0], ParamSource::Single(a) if a.value == ParameterValue::Double(0.5))
+        );
         assert_eq!(ros.params[1], ParamSource::File("params/X.yaml".into()));
         let names = Names::new("gated_vla_node", &ros);
         assert_eq!(names.fully_qualified_node(), "/arm/vla");
@@ -292,6 +339,8 @@ mod tests {
         assert_eq!(names.resolve("/vla/instruction"), "/vla/instruction");
         assert_eq!(names.resolve("~/reset"), "/arm/vla/reset");
         assert_eq!(names.resolve("relative"), "/arm/relative");
+        assert!(names.is_remapped("/camera/image_raw"));
+        assert!(!names.is_remapped("/camera/image_raw/compressed"));
     }
 
     #[test]
@@ -309,9 +358,18 @@ mod tests {
         assert_eq!(parse_value("3").unwrap(), ParameterValue::Integer(3));
         assert_eq!(parse_value("0.5").unwrap(), ParameterValue::Double(0.5));
         assert_eq!(parse_value("true").unwrap(), ParameterValue::Boolean(true));
-        assert_eq!(parse_value("gated").unwrap(), ParameterValue::String("gated".into()));
-        assert_eq!(parse_value("[2, 6, 9]").unwrap(), ParameterValue::IntegerArray(vec![2, 6, 9]));
-        assert_eq!(parse_value("[1, 0.5]").unwrap(), ParameterValue::DoubleArray(vec![1.0, 0.5]));
+        assert_eq!(
+            parse_value("gated").unwrap(),
+            ParameterValue::String("gated".into())
+        );
+        assert_eq!(
+            parse_value("[2, 6, 9]").unwrap(),
+            ParameterValue::IntegerArray(vec![2, 6, 9])
+        );
+        assert_eq!(
+            parse_value("[1, 0.5]").unwrap(),
+            ParameterValue::DoubleArray(vec![1.0, 0.5])
+        );
         assert!(parse_value("[1, a]").is_err());
     }
 
@@ -325,7 +383,10 @@ mod tests {
         )
         .unwrap();
         let got = read_params_file(&path, "/arm/vla").unwrap();
-        let pairs: Vec<_> = got.iter().map(|a| (a.name.as_str(), a.value.clone())).collect();
+        let pairs: Vec<_> = got
+            .iter()
+            .map(|a| (a.name.as_str(), a.value.clone()))
+            .collect();
         assert_eq!(
             pairs,
             vec![

@@ -17,13 +17,20 @@ pub enum DecodeError {
     #[error("unsupported encoding {0:?} (expected rgb8, bgr8, rgba8, bgra8 or mono8)")]
     UnknownEncoding(String),
     #[error("step {step} is less than width {width} x {channels} bytes per pixel")]
-    StepTooSmall { step: u32, width: u32, channels: u32 },
+    StepTooSmall {
+        step: u32,
+        width: u32,
+        channels: u32,
+    },
     #[error("image data has {len} bytes, less than step {step} x height {height}")]
     DataTooShort { len: usize, step: u32, height: u32 },
     #[error("unsupported compressed format {0:?} (expected jpeg or png)")]
     UnknownFormat(String),
     #[error("corrupt {format} data: {reason}")]
-    Corrupt { format: &'static str, reason: String },
+    Corrupt {
+        format: &'static str,
+        reason: String,
+    },
 }
 
 fn check_size(width: u32, height: u32, max_pixels: u64) -> Result<(), DecodeError> {
@@ -138,7 +145,9 @@ mod tests {
 
     /// A 3x2 test picture: pixel (x, y) has R = 10x + y, G = 100 + x, B = 200 + y.
     fn expected() -> RgbImage {
-        RgbImage::from_fn(3, 2, |x, y| image::Rgb([(10 * x + y) as u8, (100 + x) as u8, (200 + y) as u8]))
+        RgbImage::from_fn(3, 2, |x, y| {
+            image::Rgb([(10 * x + y) as u8, (100 + x) as u8, (200 + y) as u8])
+        })
     }
 
     /// The picture in `channels`-byte pixels built by `px`, with `pad` bytes after each row.
@@ -156,7 +165,8 @@ mod tests {
 
     #[test]
     fn color_encodings_with_row_padding() {
-        let cases: [(&str, u32, fn([u8; 3]) -> Vec<u8>); 4] = [
+        type Pack = fn([u8; 3]) -> Vec<u8>;
+        let cases: [(&str, u32, Pack); 4] = [
             ("rgb8", 3, |[r, g, b]| vec![r, g, b]),
             ("bgr8", 3, |[r, g, b]| vec![b, g, r]),
             ("rgba8", 4, |[r, g, b]| vec![r, g, b, 7]),
@@ -191,21 +201,34 @@ mod tests {
             })
         );
         let narrow = raw(3, 2, "rgb8", 8, vec![0; 16]);
-        assert!(matches!(decode_image(&narrow, MAX), Err(DecodeError::StepTooSmall { .. })));
+        assert!(matches!(
+            decode_image(&narrow, MAX),
+            Err(DecodeError::StepTooSmall { .. })
+        ));
         let unknown = raw(3, 2, "yuv422", 6, vec![0; 12]);
         assert_eq!(
             decode_image(&unknown, MAX).unwrap_err().to_string(),
             "unsupported encoding \"yuv422\" (expected rgb8, bgr8, rgba8, bgra8 or mono8)"
         );
         let empty = raw(0, 2, "rgb8", 0, vec![]);
-        assert_eq!(decode_image(&empty, MAX), Err(DecodeError::ZeroSize { width: 0, height: 2 }));
+        assert_eq!(
+            decode_image(&empty, MAX),
+            Err(DecodeError::ZeroSize {
+                width: 0,
+                height: 2
+            })
+        );
         let big = raw(3840, 2160, "rgb8", 3840 * 3, vec![]);
-        assert!(matches!(decode_image(&big, 1920 * 1080), Err(DecodeError::TooLarge { .. })));
+        assert!(matches!(
+            decode_image(&big, 1920 * 1080),
+            Err(DecodeError::TooLarge { .. })
+        ));
     }
 
     fn compressed(format: &str, img: &RgbImage, as_format: ImageFormat) -> CompressedImage {
         let mut data = Vec::new();
-        img.write_to(&mut Cursor::new(&mut data), as_format).unwrap();
+        img.write_to(&mut Cursor::new(&mut data), as_format)
+            .unwrap();
         CompressedImage {
             format: format.into(),
             data,
@@ -238,10 +261,16 @@ mod tests {
         msg.data.truncate(msg.data.len() / 3);
         msg.data[2..6].copy_from_slice(&[0, 0, 0, 0]);
         let err = decode_compressed(&msg, MAX).unwrap_err();
-        assert!(matches!(err, DecodeError::Corrupt { format: "jpeg", .. }), "{err}");
+        assert!(
+            matches!(err, DecodeError::Corrupt { format: "jpeg", .. }),
+            "{err}"
+        );
         let mut tiff = msg.clone();
         tiff.format = "tiff".into();
-        assert_eq!(decode_compressed(&tiff, MAX), Err(DecodeError::UnknownFormat("tiff".into())));
+        assert_eq!(
+            decode_compressed(&tiff, MAX),
+            Err(DecodeError::UnknownFormat("tiff".into()))
+        );
         let big = compressed("png", &RgbImage::new(400, 300), ImageFormat::Png);
         assert_eq!(
             decode_compressed(&big, 1000),

@@ -74,12 +74,17 @@ impl<S: Subscriber> Layer<S> for RosoutLayer {
 
 /// stderr with `RUST_LOG` (or `--log-level`) filtering, plus /rosout at info and above.
 pub fn init(log_level: Option<&str>) {
-    let default = format!("{},ros2_client=warn,rustdds=error", log_level.unwrap_or("info"));
+    let default = format!(
+        "{},ros2_client=warn,rustdds=error",
+        log_level.unwrap_or("info")
+    );
     let filter = std::env::var("RUST_LOG")
         .ok()
         .and_then(|v| EnvFilter::try_new(v).ok())
         .unwrap_or_else(|| EnvFilter::new(default));
-    let stderr = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_filter(filter);
+    let stderr = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_filter(filter);
     let rosout = RosoutLayer.with_filter(LevelFilter::INFO);
     Registry::default().with(stderr).with(rosout).init();
 }

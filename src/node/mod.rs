@@ -19,8 +19,8 @@ use anyhow::{bail, Context as _, Result};
 use futures::{pin_mut, FutureExt, StreamExt};
 use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{
-    Context, ContextOptions, Message, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue,
-    QosProfile, ServiceMapping, ServiceTypeName, Subscription,
+    Context, ContextOptions, Message, MessageTypeName, Name, Node, NodeName, NodeOptions,
+    ParameterValue, QosProfile, ServiceMapping, ServiceTypeName, Subscription,
 };
 
 use crate::demo;
@@ -32,15 +32,22 @@ use params::{Reliability, Settings, When};
 use worker::{Fault, Frame, Outputs, Shared, Worker};
 
 pub const DEFAULT_NODE_NAME: &str = "gated_vla_node";
+const IMAGE_TOPIC: &str = "/camera/image_raw";
+const COMPRESSED_TOPIC: &str = "/camera/image_raw/compressed";
 
 impl Message for msgs::TriggerRequest {}
 impl Message for msgs::TriggerResponse {}
 
 /// The parameter values the node starts with: defaults, then parameters files, then `-p`.
-pub fn startup_parameters(ros: &RosArgs, fqn: &str) -> Result<(Settings, BTreeMap<String, ParameterValue>)> {
+pub fn startup_parameters(
+    ros: &RosArgs,
+    fqn: &str,
+) -> Result<(Settings, BTreeMap<String, ParameterValue>)> {
     let mut settings = Settings::default();
-    let mut values: BTreeMap<String, ParameterValue> =
-        params::SPECS.iter().map(|s| (s.name.to_string(), (s.default)())).collect();
+    let mut values: BTreeMap<String, ParameterValue> = params::SPECS
+        .iter()
+        .map(|s| (s.name.to_string(), (s.default)()))
+        .collect();
     // As in rcl: parameters files in order, then `-p` in order, so `-p` wins.
     let mut assignments = Vec::new();
     for source in &ros.params {
@@ -120,25 +127,34 @@ fn publisher_qos() -> QosProfile {
 
 fn ros_name(names: &Names, name: &str) -> Result<Name> {
     let resolved = names.resolve(name);
-    Name::parse(&resolved).map_err(|e| anyhow::anyhow!("bad name {resolved:?} (from {name:?}): {e:?}"))
+    Name::parse(&resolved)
+        .map_err(|e| anyhow::anyhow!("bad name {resolved:?} (from {name:?}): {e:?}"))
 }
 
 /// Declares every parameter with its start-up value; the validator refuses bad values and
 /// changes to start-up-only parameters, the set action hands good ones to the worker.
-fn node_options(values: &BTreeMap<String, ParameterValue>, shared: &Arc<Shared>, started: &Arc<AtomicBool>) -> NodeOptions {
-    let mut options = NodeOptions::new().enable_rosout(true).start_parameter_services(true);
+fn node_options(
+    values: &BTreeMap<String, ParameterValue>,
+    shared: &Arc<Shared>,
+    started: &Arc<AtomicBool>,
+) -> NodeOptions {
+    let mut options = NodeOptions::new()
+        .enable_rosout(true)
+        .start_parameter_services(true);
     for (name, value) in values {
         options = options.declare_parameter(name, value.clone());
     }
     let (check, is_started) = (Arc::clone(shared), Arc::clone(started));
-    let apply = Arc::clone(shared);
+    let (apply, log) = (Arc::clone(shared), Arc::clone(started));
     options
         .parameter_validator(Box::new(move |name, value| {
             let Some(spec) = params::spec(name) else {
                 return Ok(()); // use_sim_time and the like: the store's own rules apply.
             };
             if spec.when == When::Startup && is_started.load(Ordering::SeqCst) {
-                return Err(format!("{name} is read at start-up only; restart the node to change it"));
+                return Err(format!(
+                    "{name} is read at start-up only; restart the node to change it"
+                ));
             }
             check.check_setting(name, value)
         }))
@@ -147,18 +163,27 @@ fn node_options(values: &BTreeMap<String, ParameterValue>, shared: &Arc<Shared>,
                 return Ok(());
             }
             apply.apply_setting(name, value)?;
-            tracing::info!("parameter {name} = {value:?}");
+            if log.load(Ordering::SeqCst) {
+                tracing::info!("parameter {name} = {value:?}");
+            }
             Ok(())
         }))
 }
 
-async fn forward_frames<M: serde::de::DeserializeOwned + 'static>(sub: &Subscription<M>, shared: &Shared, wrap: fn(M) -> Frame) {
+async fn forward_frames<M: serde::de::DeserializeOwned + 'static>(
+    sub: &Subscription<M>,
+    shared: &Shared,
+    wrap: fn(M) -> Frame,
+) {
     let stream = sub.async_stream();
     pin_mut!(stream);
     while let Some(item) = stream.next().await {
         match item {
             Ok((msg, _info)) => shared.offer_frame(wrap(msg)),
-            Err(e) => shared.fault(Fault::Undecodable, format!("undecodable image message: {e:?}")),
+            Err(e) => shared.fault(
+                Fault::Undecodable,
+                format!("undecodable image message: {e:?}"),
+            ),
         }
     }
 }
@@ -174,8 +199,9 @@ pub fn run(ros: RosArgs) -> Result<()> {
     let shared = Arc::new(Shared::new(settings.clone()));
     let started = Arc::new(AtomicBool::new(false));
 
-    let context = Context::with_options(ContextOptions::new().domain_id(domain))
-        .map_err(|e| anyhow::anyhow!("cannot create the DDS participant on domain {domain}: {e:?}"))?;
+    let context = Context::with_options(ContextOptions::new().domain_id(domain)).map_err(|e| {
+        anyhow::anyhow!("cannot create the DDS participant on domain {domain}: {e:?}")
+    })?;
     let node_name = NodeName::new(&names.namespace, &names.node)
         .map_err(|e| anyhow::anyhow!("bad node name {fqn:?}: {e:?}"))?;
     let mut node = context
@@ -184,9 +210,17 @@ pub fn run(ros: RosArgs) -> Result<()> {
     logging::attach_rosout(node.logging_handle());
 
     let image_qos = subscription_qos(settings.image_reliability, settings.image_depth, false);
-    let instruction_qos =
-        subscription_qos(settings.instruction_reliability, 10, settings.instruction_transient_local);
-    let topic = |node: &Node, name: &str, pkg: &str, ty: &str, qos: &QosProfile| -> Result<ros2_client::dds::rustdds::Topic> {
+    let instruction_qos = subscription_qos(
+        settings.instruction_reliability,
+        10,
+        settings.instruction_transient_local,
+    );
+    let topic = |node: &Node,
+                 name: &str,
+                 pkg: &str,
+                 ty: &str,
+                 qos: &QosProfile|
+     -> Result<ros2_client::dds::rustdds::Topic> {
         let ros = ros_name(&names, name)?;
         node.create_topic(&ros, MessageTypeName::new(pkg, ty), qos)
             .map_err(|e| anyhow::anyhow!("cannot create topic {ros}: {e:?}"))
@@ -195,23 +229,62 @@ pub fn run(ros: RosArgs) -> Result<()> {
         let what = what.to_string();
         move |e: ros2_client::ros2::CreateError| anyhow::anyhow!("cannot create {what}: {e:?}")
     };
-    let t = topic(&node, "/camera/image_raw", "sensor_msgs", "Image", &image_qos)?;
-    let image_sub = node.create_subscription::<msgs::Image>(&t, Some(image_qos.clone())).map_err(create("image subscription"))?;
-    let t = topic(&node, "/camera/image_raw/compressed", "sensor_msgs", "CompressedImage", &image_qos)?;
+    let t = topic(&node, IMAGE_TOPIC, "sensor_msgs", "Image", &image_qos)?;
+    let image_sub = node
+        .create_subscription::<msgs::Image>(&t, Some(image_qos.clone()))
+        .map_err(create("image subscription"))?;
+    // image_transport's convention: the compressed stream lives under the raw topic,
+    // unless a rule remaps it on its own.
+    let compressed = if names.is_remapped(COMPRESSED_TOPIC) {
+        COMPRESSED_TOPIC.to_string()
+    } else {
+        format!("{}/compressed", names.resolve(IMAGE_TOPIC))
+    };
+    let t = topic(
+        &node,
+        &compressed,
+        "sensor_msgs",
+        "CompressedImage",
+        &image_qos,
+    )?;
     let compressed_sub = node
         .create_subscription::<msgs::CompressedImage>(&t, Some(image_qos.clone()))
         .map_err(create("compressed image subscription"))?;
-    let t = topic(&node, "/vla/instruction", "std_msgs", "String", &instruction_qos)?;
+    let t = topic(
+        &node,
+        "/vla/instruction",
+        "std_msgs",
+        "String",
+        &instruction_qos,
+    )?;
     let instruction_sub = node
         .create_subscription::<msgs::StringMsg>(&t, Some(instruction_qos.clone()))
         .map_err(create("instruction subscription"))?;
     let out_qos = publisher_qos();
     let t = topic(&node, "/vla/action", "gated_vla_msgs", "Action", &out_qos)?;
-    let action_pub = node.create_publisher::<msgs::Action>(&t, None).map_err(create("action publisher"))?;
-    let t = topic(&node, "/vla/cache_diagnostics", "gated_vla_msgs", "CacheDiagnostics", &out_qos)?;
-    let cache_pub = node.create_publisher::<msgs::CacheDiagnostics>(&t, None).map_err(create("diagnostics publisher"))?;
-    let t = topic(&node, "/diagnostics", "diagnostic_msgs", "DiagnosticArray", &out_qos)?;
-    let diag_pub = node.create_publisher::<msgs::DiagnosticArray>(&t, None).map_err(create("/diagnostics publisher"))?;
+    let action_pub = node
+        .create_publisher::<msgs::Action>(&t, None)
+        .map_err(create("action publisher"))?;
+    let t = topic(
+        &node,
+        "/vla/cache_diagnostics",
+        "gated_vla_msgs",
+        "CacheDiagnostics",
+        &out_qos,
+    )?;
+    let cache_pub = node
+        .create_publisher::<msgs::CacheDiagnostics>(&t, None)
+        .map_err(create("diagnostics publisher"))?;
+    let t = topic(
+        &node,
+        "/diagnostics",
+        "diagnostic_msgs",
+        "DiagnosticArray",
+        &out_qos,
+    )?;
+    let diag_pub = node
+        .create_publisher::<msgs::DiagnosticArray>(&t, None)
+        .map_err(create("/diagnostics publisher"))?;
     let service_qos = publisher_qos();
     let reset_server = node
         .create_server::<msgs::TriggerRequest, msgs::TriggerResponse>(
@@ -246,7 +319,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
     tracing::info!(
         node = %fqn,
         domain,
-        image = %names.resolve("/camera/image_raw"),
+        image = %names.resolve(IMAGE_TOPIC),
         instruction = %names.resolve("/vla/instruction"),
         "ready"
     );
@@ -257,7 +330,10 @@ pub fn run(ros: RosArgs) -> Result<()> {
         while let Some(item) = stream.next().await {
             match item {
                 Ok((msg, _)) => shared.offer_instruction(msg.data),
-                Err(e) => shared.fault(Fault::Undecodable, format!("undecodable instruction: {e:?}")),
+                Err(e) => shared.fault(
+                    Fault::Undecodable,
+                    format!("undecodable instruction: {e:?}"),
+                ),
             }
         }
     };
@@ -287,7 +363,8 @@ pub fn run(ros: RosArgs) -> Result<()> {
             if let Err(e) = diag_pub.publish(shared.diagnostic_array(&fqn)) {
                 tracing::warn!("cannot publish /diagnostics: {e:?}");
             }
-            let publishers = image_sub.get_publisher_count(&node) + compressed_sub.get_publisher_count(&node);
+            let publishers =
+                image_sub.get_publisher_count(&node) + compressed_sub.get_publisher_count(&node);
             if had_publishers && publishers == 0 {
                 shared.fault(Fault::PublisherLost, "every image publisher is gone".into());
             } else if !had_publishers && publishers > 0 {

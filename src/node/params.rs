@@ -31,7 +31,8 @@ pub const DEFAULT_MAX_IMAGE_PIXELS: i64 = 1920 * 1080;
 pub const SPECS: &[Spec] = &[
     Spec {
         name: "margin_threshold",
-        description: "θ_m in [0, 1]: the gate drops the cache when the previous step's margin is below it",
+        description:
+            "θ_m in [0, 1]: the gate drops the cache when the previous step's margin is below it",
         when: When::Live,
         default: || ParameterValue::Double(0.65),
     },
@@ -79,7 +80,8 @@ pub const SPECS: &[Spec] = &[
     },
     Spec {
         name: "checkpoint",
-        description: "OpenVLA checkpoint directory (Hugging Face layout); empty: the embedded demo model",
+        description:
+            "OpenVLA checkpoint directory (Hugging Face layout); empty: the embedded demo model",
         when: When::Startup,
         default: || ParameterValue::String(String::new()),
     },
@@ -241,9 +243,13 @@ fn bounds(name: &str, v: &ParameterValue) -> Result<Option<[f64; 7]>, String> {
     };
     match values.len() {
         0 => Ok(None),
-        7 if values.iter().all(|x| x.is_finite()) => Ok(Some(values.try_into().unwrap_or([0.0; 7]))),
+        7 if values.iter().all(|x| x.is_finite()) => {
+            Ok(Some(values.try_into().unwrap_or([0.0; 7])))
+        }
         7 => Err(format!("{name} must hold finite numbers")),
-        n => Err(format!("{name} must hold 7 values (x, y, z, roll, pitch, yaw, gripper) or none, got {n}")),
+        n => Err(format!(
+            "{name} must hold 7 values (x, y, z, roll, pitch, yaw, gripper) or none, got {n}"
+        )),
     }
 }
 
@@ -266,7 +272,8 @@ impl Default for Settings {
             depth: None,
         };
         for spec in SPECS {
-            s.apply(spec.name, &(spec.default)()).unwrap_or_else(|e| panic!("default of {}: {e}", spec.name));
+            s.apply(spec.name, &(spec.default)())
+                .unwrap_or_else(|e| panic!("default of {}: {e}", spec.name));
         }
         s
     }
@@ -279,14 +286,25 @@ impl Settings {
         next.apply_unchecked(name, value)?;
         if let (Some(lo), Some(hi)) = (next.action_low, next.action_high) {
             if let Some(i) = (0..7).find(|&i| lo[i] > hi[i]) {
-                return Err(format!("action_low[{i}] {} is above action_high[{i}] {}", lo[i], hi[i]));
+                return Err(format!(
+                    "action_low[{i}] {} is above action_high[{i}] {}",
+                    lo[i], hi[i]
+                ));
             }
         }
         if let Some(depth) = next.depth {
             if let Some(l) = next.cache.attention_layer.filter(|&l| l >= depth) {
-                return Err(format!("attention_layer {l} is not a layer of this {depth}-layer LLM"));
+                return Err(format!(
+                    "attention_layer {l} is not a layer of this {depth}-layer LLM"
+                ));
             }
-            if let Some(&l) = next.cache.reuse_layers.iter().flatten().find(|&&l| l == 0 || l >= depth) {
+            if let Some(&l) = next
+                .cache
+                .reuse_layers
+                .iter()
+                .flatten()
+                .find(|&&l| l == 0 || l >= depth)
+            {
                 return Err(format!("reuse layer {l} is outside 1..{depth}"));
             }
         }
@@ -298,10 +316,16 @@ impl Settings {
         let c = &mut self.cache;
         match name {
             "margin_threshold" => c.margin_threshold = double(name, v, 0.0, 1.0)? as f32,
-            "cache_mode" => c.mode = string(name, v)?.parse().map_err(|e: anyhow::Error| e.to_string())?,
+            "cache_mode" => {
+                c.mode = string(name, v)?
+                    .parse()
+                    .map_err(|e: anyhow::Error| e.to_string())?
+            }
             "similarity_threshold" => c.similarity_threshold = double(name, v, 0.0, 1.0)? as f32,
             "max_reused_patches" => c.max_reused_patches = integer(name, v, 0, 4096)? as usize,
-            "task_relevant_patches" => c.task_relevant_patches = integer(name, v, 0, 4096)? as usize,
+            "task_relevant_patches" => {
+                c.task_relevant_patches = integer(name, v, 0, 4096)? as usize
+            }
             "attention_layer" => {
                 c.attention_layer = usize::try_from(integer(name, v, -1, 1 << 16)?).ok();
             }
@@ -314,7 +338,8 @@ impl Settings {
                 if let Some(bad) = layers.iter().find(|&&l| l < 1) {
                     return Err(format!("reuse layer {bad} must be >= 1"));
                 }
-                c.reuse_layers = (!layers.is_empty()).then(|| layers.iter().map(|&l| l as usize).collect());
+                c.reuse_layers =
+                    (!layers.is_empty()).then(|| layers.iter().map(|&l| l as usize).collect());
             }
             "growth_smoothing" => c.growth_smoothing = double(name, v, 0.0, 1.0)? as f32,
             "checkpoint" => {
@@ -347,7 +372,11 @@ impl Settings {
                 self.instruction_transient_local = match string(name, v)? {
                     "volatile" => false,
                     "transient_local" => true,
-                    other => return Err(format!("{name} {other:?} is not volatile or transient_local")),
+                    other => {
+                        return Err(format!(
+                            "{name} {other:?} is not volatile or transient_local"
+                        ))
+                    }
                 }
             }
             other => return Err(format!("unknown parameter {other:?}")),
@@ -405,17 +434,29 @@ mod tests {
     #[test]
     fn bad_values_are_refused_and_the_old_one_stays() {
         let mut s = Settings::default();
-        let err = s.apply("margin_threshold", &ParameterValue::Double(1.5)).unwrap_err();
+        let err = s
+            .apply("margin_threshold", &ParameterValue::Double(1.5))
+            .unwrap_err();
         assert_eq!(err, "margin_threshold 1.5 is outside [0, 1]");
-        let err = s.apply("margin_threshold", &ParameterValue::String("x".into())).unwrap_err();
+        let err = s
+            .apply("margin_threshold", &ParameterValue::String("x".into()))
+            .unwrap_err();
         assert_eq!(err, "margin_threshold must be a double, got a string");
         assert_eq!(s.cache.margin_threshold, 0.65);
-        assert!(s.apply("cache_mode", &ParameterValue::String("lru".into())).is_err());
-        s.apply("cache_mode", &ParameterValue::String("full".into())).unwrap();
+        assert!(s
+            .apply("cache_mode", &ParameterValue::String("lru".into()))
+            .is_err());
+        s.apply("cache_mode", &ParameterValue::String("full".into()))
+            .unwrap();
         assert_eq!(s.cache.mode, CacheMode::Full);
-        assert!(s.apply("action_low", &ParameterValue::DoubleArray(vec![0.0; 6])).is_err());
-        s.apply("action_high", &ParameterValue::DoubleArray(vec![0.0; 7])).unwrap();
-        let err = s.apply("action_low", &ParameterValue::DoubleArray(vec![1.0; 7])).unwrap_err();
+        assert!(s
+            .apply("action_low", &ParameterValue::DoubleArray(vec![0.0; 6]))
+            .is_err());
+        s.apply("action_high", &ParameterValue::DoubleArray(vec![0.0; 7]))
+            .unwrap();
+        let err = s
+            .apply("action_low", &ParameterValue::DoubleArray(vec![1.0; 7]))
+            .unwrap_err();
         assert!(err.contains("above action_high"), "{err}");
         assert_eq!(s.action_low, None);
         assert!(s.apply("no_such", &ParameterValue::Integer(1)).is_err());
@@ -427,21 +468,30 @@ mod tests {
             depth: Some(4),
             ..Settings::default()
         };
-        assert!(s.apply("attention_layer", &ParameterValue::Integer(4)).is_err());
-        s.apply("attention_layer", &ParameterValue::Integer(3)).unwrap();
+        assert!(s
+            .apply("attention_layer", &ParameterValue::Integer(4))
+            .is_err());
+        s.apply("attention_layer", &ParameterValue::Integer(3))
+            .unwrap();
         assert_eq!(s.cache.attention_layer, Some(3));
-        s.apply("attention_layer", &ParameterValue::Integer(-1)).unwrap();
+        s.apply("attention_layer", &ParameterValue::Integer(-1))
+            .unwrap();
         assert_eq!(s.cache.attention_layer, None);
-        assert!(s.apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 4])).is_err());
-        s.apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 3])).unwrap();
+        assert!(s
+            .apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 4]))
+            .is_err());
+        s.apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 3]))
+            .unwrap();
         assert_eq!(s.cache.reuse_layers, Some(vec![1, 3]));
     }
 
     #[test]
     fn clipping_and_coercion() {
         let mut s = Settings::default();
-        s.apply("action_low", &ParameterValue::IntegerArray(vec![-1; 7])).unwrap();
-        s.apply("action_high", &ParameterValue::DoubleArray(vec![0.5; 7])).unwrap();
+        s.apply("action_low", &ParameterValue::IntegerArray(vec![-1; 7]))
+            .unwrap();
+        s.apply("action_high", &ParameterValue::DoubleArray(vec![0.5; 7]))
+            .unwrap();
         let mut a = [-2.0, 0.0, 1.0, 0.2, -0.9, 3.0, 0.5];
         s.clip(&mut a);
         assert_eq!(a, [-1.0, 0.0, 0.5, 0.2, -0.9, 0.5, 0.5]);
@@ -450,7 +500,10 @@ mod tests {
             ParameterValue::Double(1.0)
         );
         assert_eq!(
-            coerce(&ParameterValue::IntegerArray(vec![]), ParameterValue::StringArray(vec![])),
+            coerce(
+                &ParameterValue::IntegerArray(vec![]),
+                ParameterValue::StringArray(vec![])
+            ),
             ParameterValue::IntegerArray(vec![])
         );
     }

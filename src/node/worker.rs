@@ -15,7 +15,9 @@ use ros2_client::Publisher;
 
 use super::decode::{decode_compressed, decode_image, DecodeError};
 use super::params::Settings;
-use crate::msgs::{self, CacheDiagnostics, DiagnosticArray, DiagnosticStatus, Header, KeyValue, Time};
+use crate::msgs::{
+    self, CacheDiagnostics, DiagnosticArray, DiagnosticStatus, Header, KeyValue, Time,
+};
 use crate::policy::{Engine, StepReport};
 
 /// A frame as it came off the wire; decoded by the worker, never in a DDS callback.
@@ -62,11 +64,14 @@ struct Status {
     last_error_at: Option<Instant>,
     instruction: Option<String>,
     last_step: Option<CacheDiagnostics>,
+    /// The last published action: DDS delivery of its frame to publication, less inference.
+    overhead_ms: Option<f64>,
 }
 
 #[derive(Default)]
 struct Inbox {
-    frame: Option<Frame>,
+    /// The latest frame and when DDS delivered it.
+    frame: Option<(Frame, Instant)>,
     instruction: Option<String>,
     reset: bool,
     shutdown: bool,
@@ -114,11 +119,19 @@ impl Shared {
     }
 
     /// Checks a value against the current settings without applying it.
-    pub fn check_setting(&self, name: &str, value: &ros2_client::ParameterValue) -> Result<(), String> {
+    pub fn check_setting(
+        &self,
+        name: &str,
+        value: &ros2_client::ParameterValue,
+    ) -> Result<(), String> {
         lock(&self.settings).clone().apply(name, value)
     }
 
-    pub fn apply_setting(&self, name: &str, value: &ros2_client::ParameterValue) -> Result<(), String> {
+    pub fn apply_setting(
+        &self,
+        name: &str,
+        value: &ros2_client::ParameterValue,
+    ) -> Result<(), String> {
         lock(&self.settings).apply(name, value)?;
         self.settings_generation.fetch_add(1, Ordering::SeqCst);
         Ok(())
@@ -126,7 +139,10 @@ impl Shared {
 
     /// The latest frame wins: one still waiting is dropped and counted.
     pub fn offer_frame(&self, frame: Frame) {
-        let replaced = lock(&self.inbox).frame.replace(frame).is_some();
+        let replaced = lock(&self.inbox)
+            .frame
+            .replace((frame, Instant::now()))
+            .is_some();
         let mut status = lock(&self.status);
         status.counters.frames_received += 1;
         if replaced {
@@ -138,7 +154,10 @@ impl Shared {
 
     pub fn offer_instruction(&self, text: String) {
         if text.trim().is_empty() {
-            self.fault(Fault::Instruction, "empty instruction refused; the previous one stays".into());
+            self.fault(
+                Fault::Instruction,
+                "empty instruction refused; the previous one stays".into(),
+            );
             return;
         }
         lock(&self.inbox).instruction = Some(text);
@@ -186,14 +205,20 @@ impl Shared {
             ("frames_dropped", c.frames_dropped.to_string()),
             ("frames_rejected", c.frames_rejected.to_string()),
             ("frames_stale", c.frames_stale.to_string()),
-            ("frames_without_instruction", c.frames_without_instruction.to_string()),
+            (
+                "frames_without_instruction",
+                c.frames_without_instruction.to_string(),
+            ),
             ("steps_failed", c.steps_failed.to_string()),
             ("actions_nonfinite", c.actions_nonfinite.to_string()),
             ("actions_published", c.actions_published.to_string()),
             ("instructions_rejected", c.instructions_rejected.to_string()),
             ("messages_undecodable", c.messages_undecodable.to_string()),
             ("image_publishers_lost", c.image_publishers_lost.to_string()),
-            ("instruction", status.instruction.clone().unwrap_or_default()),
+            (
+                "instruction",
+                status.instruction.clone().unwrap_or_default(),
+            ),
             ("last_error", status.last_error.clone()),
         ];
         if let Some(d) = &status.last_step {
@@ -213,7 +238,12 @@ impl Shared {
                 ("latency_ms", d.latency_ms.to_string()),
             ]);
         }
-        let recent_error = status.last_error_at.is_some_and(|t| t.elapsed() < Duration::from_secs(10));
+        if let Some(ms) = status.overhead_ms {
+            values.push(("node_overhead_ms", format!("{ms:.3}")));
+        }
+        let recent_error = status
+            .last_error_at
+            .is_some_and(|t| t.elapsed() < Duration::from_secs(10));
         let (level, message) = match (&status.last_step, recent_error) {
             (_, true) => (DiagnosticStatus::WARN, status.last_error.clone()),
             (None, false) => (DiagnosticStatus::OK, "waiting for frames".to_string()),
@@ -247,7 +277,7 @@ pub struct Outputs {
 }
 
 struct Work {
-    frame: Option<Frame>,
+    frame: Option<(Frame, Instant)>,
     instruction: Option<String>,
     reset: bool,
 }
@@ -298,7 +328,11 @@ impl Worker {
                     reset: std::mem::take(&mut inbox.reset),
                 });
             }
-            inbox = self.shared.wake.wait(inbox).unwrap_or_else(|p| p.into_inner());
+            inbox = self
+                .shared
+                .wake
+                .wait(inbox)
+                .unwrap_or_else(|p| p.into_inner());
         }
     }
 
@@ -321,42 +355,59 @@ impl Worker {
                 self.generation = generation;
                 let cache = self.shared.settings().cache;
                 if let Err(e) = self.engine.set_cache_config(cache) {
-                    self.shared.fault(Fault::Failed, format!("cannot apply the cache settings: {e:#}"));
+                    self.shared.fault(
+                        Fault::Failed,
+                        format!("cannot apply the cache settings: {e:#}"),
+                    );
                 }
             }
-            if let Some(frame) = work.frame {
-                self.step(&frame);
+            if let Some((frame, received)) = work.frame {
+                self.step(&frame, received);
             }
         }
         tracing::info!("worker stopped");
     }
 
-    fn step(&mut self, frame: &Frame) {
+    fn step(&mut self, frame: &Frame, received: Instant) {
         let settings = self.shared.settings();
         let header = frame.header().clone();
         let stale = |header: &Header| {
             let age = age(&header.stamp);
-            (settings.stale_image_timeout > 0.0 && age > settings.stale_image_timeout).then_some(age)
+            (settings.stale_image_timeout > 0.0 && age > settings.stale_image_timeout)
+                .then_some(age)
         };
         if let Some(age) = stale(&header) {
-            let msg = format!("frame {:.3} s old is past stale_image_timeout {} s", age, settings.stale_image_timeout);
+            let msg = format!(
+                "frame {:.3} s old is past stale_image_timeout {} s",
+                age, settings.stale_image_timeout
+            );
             return self.shared.fault(Fault::Stale, msg);
         }
         let image = match frame.decode(settings.max_image_pixels) {
             Ok(image) => image,
-            Err(e) => return self.shared.fault(Fault::Rejected, format!("frame rejected: {e}")),
+            Err(e) => {
+                return self
+                    .shared
+                    .fault(Fault::Rejected, format!("frame rejected: {e}"))
+            }
         };
         let Some(instruction) = self.instruction.as_deref() else {
             let mut status = lock(&self.shared.status);
             status.counters.frames_without_instruction += 1;
             if status.counters.frames_without_instruction == 1 {
-                tracing::info!("frames arrive but no instruction yet: waiting for /vla/instruction");
+                tracing::info!(
+                    "frames arrive but no instruction yet: waiting for /vla/instruction"
+                );
             }
             return;
         };
         let report = match self.engine.step(&image, instruction) {
             Ok(report) => report,
-            Err(e) => return self.shared.fault(Fault::Failed, format!("inference failed: {e:#}")),
+            Err(e) => {
+                return self
+                    .shared
+                    .fault(Fault::Failed, format!("inference failed: {e:#}"))
+            }
         };
         let diagnostics = self.cache_diagnostics(&header, &report);
         if let Err(e) = self.outputs.diagnostics.publish(diagnostics.clone()) {
@@ -368,7 +419,10 @@ impl Worker {
                 if let Err(e) = self.outputs.action.publish(action) {
                     tracing::warn!("cannot publish the action: {e:?}");
                 }
-                lock(&self.shared.status).counters.actions_published += 1;
+                let node_ms = received.elapsed().as_secs_f64() * 1e3 - report.latency_ms.total;
+                let mut status = lock(&self.shared.status);
+                status.counters.actions_published += 1;
+                status.overhead_ms = Some(node_ms);
             }
             Err((fault, msg)) => self.shared.fault(fault, msg),
         }
@@ -382,19 +436,37 @@ impl Worker {
     ) -> Result<msgs::Action, (Fault, String)> {
         let step = format!("episode {} step {}", report.episode, report.step);
         let mut action: [f64; 7] = report.action.as_slice().try_into().map_err(|_| {
-            (Fault::Failed, format!("{step}: the model gives {} action dims, Action.msg carries 7", report.action.len()))
+            (
+                Fault::Failed,
+                format!(
+                    "{step}: the model gives {} action dims, Action.msg carries 7",
+                    report.action.len()
+                ),
+            )
         })?;
         let token_ids: [u32; 7] = report.token_ids.as_slice().try_into().map_err(|_| {
-            (Fault::Failed, format!("{step}: {} action tokens, Action.msg carries 7", report.token_ids.len()))
+            (
+                Fault::Failed,
+                format!(
+                    "{step}: {} action tokens, Action.msg carries 7",
+                    report.token_ids.len()
+                ),
+            )
         })?;
         if let Some(bad) = action.iter().find(|a| !a.is_finite()) {
-            return Err((Fault::NonFinite, format!("{step}: action value {bad} is not finite; not published")));
+            return Err((
+                Fault::NonFinite,
+                format!("{step}: action value {bad} is not finite; not published"),
+            ));
         }
         if let Some(age) = (settings.stale_image_timeout > 0.0)
             .then(|| age(&header.stamp))
             .filter(|&age| age > settings.stale_image_timeout)
         {
-            return Err((Fault::Stale, format!("{step}: frame was {age:.3} s old when inference ended; not published")));
+            return Err((
+                Fault::Stale,
+                format!("{step}: frame was {age:.3} s old when inference ended; not published"),
+            ));
         }
         settings.clip(&mut action);
         Ok(msgs::Action {

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.context import Context
+from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
@@ -67,7 +68,7 @@ class NodeProcess:
     def __init__(self, domain, args, log_path, env=None):
         self.log_path = log_path
         self.log = open(log_path, "wb")
-        full_env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RUST_LOG="info", **(env or {}))
+        full_env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RUST_LOG="info,ros2_client=warn,rustdds=error", **(env or {}))
         self.proc = subprocess.Popen([str(NODE_BIN), *args], stdout=self.log, stderr=subprocess.STDOUT, env=full_env)
 
     def text(self):
@@ -109,7 +110,7 @@ class NodeProcess:
 class Harness:
     """An rclpy node that feeds gated_vla_node and records what it publishes."""
 
-    def __init__(self, domain, node_fqn="/gated_vla_node", image_topic="/camera/image_raw"):
+    def __init__(self, domain, node_fqn="/gated_vla_node", image_topic="/camera/image_raw", image_qos=None):
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=domain)
         self.node = rclpy.create_node("gated_vla_tester", context=self.ctx)
@@ -118,10 +119,9 @@ class Harness:
         self.node_fqn = node_fqn
         self.image_topic = image_topic
         self.actions, self.cache, self.diagnostics = [], [], []
-        self.image_pub = self.node.create_publisher(Image, image_topic, qos_profile_sensor_data)
-        self.compressed_pub = self.node.create_publisher(
-            CompressedImage, image_topic + "/compressed", qos_profile_sensor_data
-        )
+        self.image_qos = image_qos or qos_profile_sensor_data
+        self.image_pub = self.node.create_publisher(Image, image_topic, self.image_qos)
+        self.compressed_pub = self.node.create_publisher(CompressedImage, image_topic + "/compressed", self.image_qos)
         self.instruction_pub = self.node.create_publisher(String, "/vla/instruction", RELIABLE)
         self.node.create_subscription(Action, "/vla/action", self._on(self.actions), INBOX)
         self.node.create_subscription(CacheDiagnostics, "/vla/cache_diagnostics", self._on(self.cache), INBOX)
@@ -202,8 +202,9 @@ class Harness:
         msg = String()
         msg.data = text
         self.instruction_pub.publish(msg)
-        # Reliable, but give the node a moment to take it before the next frame.
-        self.spin_until(lambda: False, 0.2)
+        # Reliable: wait until the node has it, so that the next frame goes with it.
+        assert self.instruction_pub.wait_for_all_acked(Duration(seconds=10)), "instruction not acked"
+        self.spin_until(lambda: False, 0.05)
 
     @staticmethod
     def stamp_of(msg):
@@ -220,15 +221,18 @@ class Harness:
         return found[0] if self.spin_until(cond, timeout) else None
 
     def send_and_wait(self, msg, timeout=10.0):
-        """Publishes an image (raw or compressed) and waits for its Action (retried: best effort)."""
-        stamp = self.stamp_of(msg)
+        """Publishes an image (raw or compressed) and waits for its Action. Best effort may
+        lose a frame (e.g. before discovery settles), so it is sent again with a new stamp;
+        `msg` keeps the stamp that got through."""
         pub = self.image_pub if isinstance(msg, Image) else self.compressed_pub
-        for _ in range(3):
+        for attempt in range(3):
+            if attempt:
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
             pub.publish(msg)
-            got = self.wait_for(self.actions, stamp, timeout / 3)
+            got = self.wait_for(self.actions, self.stamp_of(msg), timeout / 3)
             if got is not None:
                 return got
-        raise AssertionError(f"no action for the frame stamped {stamp}")
+        raise AssertionError(f"no action for the frame stamped {self.stamp_of(msg)}")
 
     def last_diagnostics(self, after_ns=0, timeout=5.0):
         """Key/values of the first /diagnostics message received after `after_ns`."""

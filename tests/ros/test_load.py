@@ -48,14 +48,17 @@ def test_end_to_end_overhead_640x480(start_node, harness):
     overheads, latencies = [], []
     for i in range(40):
         msg = Harness.image(frame_640x480(i % 4), 0)
-        ns = stamp(msg)
+        stamp(msg)
         t_recv, _ = h.send_and_wait(msg)
+        ns = Harness.stamp_of(msg)
         _, diag = h.wait_for(h.cache, ns)
         if i >= 5:  # after warm-up
             latencies.append(diag.latency_ms)
             overheads.append((t_recv - ns) / 1e6 - diag.latency_ms)
+    node_side = [float(kv.value) for _, m in h.diagnostics for kv in m.status[0].values if kv.key == "node_overhead_ms"]
     overheads.sort()
     figures = {
+        "node_side_median_ms": round(statistics.median(node_side), 3),
         "median_ms": round(statistics.median(overheads), 3),
         "p90_ms": round(overheads[int(0.9 * len(overheads))], 3),
         "max_ms": round(overheads[-1], 3),

@@ -8,7 +8,7 @@ import time
 import numpy as np
 from PIL import Image as PILImage
 
-from conftest import DEMO_INSTRUCTION, GVLA_BIN, Harness, demo_frames
+from conftest import DEMO_INSTRUCTION, GVLA_BIN, RELIABLE, Harness, demo_frames
 
 
 def gvla_predict(*args):
@@ -31,8 +31,9 @@ def test_tokens_equal_gvla_predict_and_stamps_carry_over(start_node, harness):
     frames = demo_frames()
     assert len(frames) == len(expected)
     for i, (rgb, want) in enumerate(zip(frames, expected)):
-        stamp = time.time_ns()
-        _, action = h.send_and_wait(Harness.image(rgb, stamp, frame_id=f"cam{i}"))
+        msg = Harness.image(rgb, time.time_ns(), frame_id=f"cam{i}")
+        _, action = h.send_and_wait(msg)
+        stamp = Harness.stamp_of(msg)
         assert Harness.stamp_of(action) == stamp
         assert action.header.frame_id == f"cam{i}"
         assert list(action.token_ids) == want["token_ids"], f"frame {i}"
@@ -84,9 +85,8 @@ def test_parameters_set_refuse_and_switch_live(start_node, harness):
 
     (ok,) = h.set_params(margin_threshold=0.5)
     assert ok.successful, ok.reason
-    stamp = time.time_ns()
-    h.send_and_wait(Harness.image(rgb[1], stamp))
-    _, diag = h.wait_for(h.cache, stamp)
+    _, a = h.send_and_wait(Harness.image(rgb[1], time.time_ns()))
+    _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
     assert abs(diag.margin_threshold - 0.5) < 1e-6
 
     (bad,) = h.set_params(margin_threshold=1.5)
@@ -102,16 +102,14 @@ def test_parameters_set_refuse_and_switch_live(start_node, harness):
 
     (full,) = h.set_params(cache_mode="full")
     assert full.successful, full.reason
-    stamp = time.time_ns()
-    h.send_and_wait(Harness.image(rgb[2], stamp))
-    _, diag = h.wait_for(h.cache, stamp)
+    _, a = h.send_and_wait(Harness.image(rgb[2], time.time_ns()))
+    _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
     assert diag.mode == "full" and diag.cache_state == "disabled"
     (back,) = h.set_params(cache_mode="vla_cache")
     assert back.successful
     for frame in rgb[3:5]:
-        stamp = time.time_ns()
-        h.send_and_wait(Harness.image(frame, stamp))
-    _, diag = h.wait_for(h.cache, stamp)
+        _, a = h.send_and_wait(Harness.image(frame, time.time_ns()))
+    _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
     assert diag.mode == "vla_cache" and diag.cache_state == "reused"
 
 
@@ -136,8 +134,9 @@ def test_reset_and_new_instruction_start_new_episodes(start_node, harness):
 
 
 def test_faults_are_counted_reported_and_survived(start_node, harness):
-    node = start_node("-p", "stale_image_timeout:=2.0")
-    h = harness()
+    # Reliable images (a QoS choice), so that a 25 MB 4K frame arrives whole over UDP.
+    node = start_node("-p", "stale_image_timeout:=2.0", "-p", "image_qos_reliability:=reliable")
+    h = harness(image_qos=RELIABLE)
     h.wait_matched()
     rgb = demo_frames()[0]
 
@@ -170,19 +169,25 @@ def test_faults_are_counted_reported_and_survived(start_node, harness):
     ]
     rejected = 0
     for msg, pub, text in cases:
-        pub.publish(msg)
         rejected += 1
-        stamp = time.time_ns()
-        h.send_and_wait(Harness.image(rgb, stamp))
-        _, diag = h.wait_for(h.cache, stamp)
+        for _ in range(3):  # best effort: resend if it was lost
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+            pub.publish(msg)
+            h.spin_until(lambda: False, 0.3)
+            if int(h.last_diagnostics(time.time_ns())["frames_rejected"]) >= rejected:
+                break
+        _, a = h.send_and_wait(Harness.image(rgb, time.time_ns()))
+        _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
         assert diag.rejected_frames == rejected, (text, diag.last_error)
         assert text in diag.last_error, diag.last_error
         assert node.alive()
 
-    # A raw 4K frame (25 MB): best effort over UDP may lose it, so try a few times.
+    # A raw 4K frame (25 MB).
     raw4k = Harness.image(mid, time.time_ns())
     for _ in range(5):
+        raw4k.header.stamp.sec, raw4k.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
         h.image_pub.publish(raw4k)
+        h.spin_until(lambda: False, 0.3)
         if int(h.last_diagnostics(time.time_ns())["frames_rejected"]) > rejected:
             break
     kv = h.last_diagnostics(time.time_ns())
@@ -202,10 +207,9 @@ def test_faults_are_counted_reported_and_survived(start_node, harness):
     h.node.destroy_publisher(h.compressed_pub)
     kv = h.last_diagnostics(time.time_ns() + 1_500_000_000)
     assert kv["image_publishers_lost"] == "1" and "image publisher" in kv["last_error"], kv
-    from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image
 
-    h.image_pub = h.node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
+    h.image_pub = h.node.create_publisher(Image, "/camera/image_raw", RELIABLE)
     assert h.spin_until(lambda: h.image_pub.get_subscription_count() > 0, 10)
     _, action = h.send_and_wait(Harness.image(rgb, time.time_ns()))
     assert node.alive()
@@ -229,9 +233,8 @@ def test_command_line_params_file_and_remaps(start_node, harness, tmp_path):
     assert h.get_param("cache_mode") == "vla_cache"
     assert abs(h.get_param("similarity_threshold") - 0.99) < 1e-12
     h.instruct()
-    stamp = time.time_ns()
-    h.send_and_wait(Harness.image(demo_frames()[0], stamp))
-    _, diag = h.wait_for(h.cache, stamp)
+    _, a = h.send_and_wait(Harness.image(demo_frames()[0], time.time_ns()))
+    _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
     assert diag.mode == "vla_cache" and abs(diag.margin_threshold - 0.5) < 1e-6
     assert h.reset().success
     names = dict(h.node.get_node_names_and_namespaces())
