@@ -5,9 +5,11 @@
 //! [`action`] -> report.
 
 pub mod action;
+pub mod bench;
 pub mod demo;
 pub mod model;
 pub mod msgs;
 pub mod node;
 pub mod policy;
 pub mod preprocess;
+pub mod synthetic;

@@ -6,6 +6,7 @@
 //! failed (the engine erred), non-finite, or published. Once the worker is idle their sum
 //! is `frames_received`.
 
+use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
@@ -401,12 +402,26 @@ impl Worker {
             }
             return;
         };
-        let report = match self.engine.step(&image, instruction) {
-            Ok(report) => report,
-            Err(e) => {
+        // A panic inside the engine must not end the worker: it becomes a counted fault, and
+        // the episode restarts cold rather than trust state left half-written.
+        let step =
+            std::panic::catch_unwind(AssertUnwindSafe(|| self.engine.step(&image, instruction)));
+        let report = match step {
+            Ok(Ok(report)) => report,
+            Ok(Err(e)) => {
                 return self
                     .shared
                     .fault(Fault::Failed, format!("inference failed: {e:#}"))
+            }
+            Err(panic) => {
+                self.engine.reset();
+                let what = panic
+                    .downcast_ref::<String>()
+                    .map(String::as_str)
+                    .or_else(|| panic.downcast_ref::<&str>().copied())
+                    .unwrap_or("unknown panic");
+                let msg = format!("inference panicked: {what}; episode reset");
+                return self.shared.fault(Fault::Failed, msg);
             }
         };
         let diagnostics = self.cache_diagnostics(&header, &report);

@@ -2,13 +2,14 @@
 
 import io
 import json
+import shutil
 import subprocess
 import time
 
 import numpy as np
 from PIL import Image as PILImage
 
-from conftest import DEMO_INSTRUCTION, GVLA_BIN, RELIABLE, Harness, demo_frames
+from conftest import DEMO_INSTRUCTION, GVLA_BIN, INBOX, RELIABLE, ROOT, Harness, demo_frames
 
 
 def gvla_predict(*args):
@@ -114,8 +115,12 @@ def test_parameters_set_refuse_and_switch_live(start_node, harness):
 
 
 def test_reset_and_new_instruction_start_new_episodes(start_node, harness):
+    from rcl_interfaces.msg import Log
+
     start_node()
     h = harness()
+    logs = []
+    h.node.create_subscription(Log, "/rosout", logs.append, INBOX)
     h.wait_matched()
     h.instruct()
     rgb = demo_frames()
@@ -131,6 +136,38 @@ def test_reset_and_new_instruction_start_new_episodes(start_node, harness):
     assert other.step == 0 and other.episode == after.episode + 1
     _, cache = h.wait_for(h.cache, Harness.stamp_of(other))
     assert cache.cache_state == "cold"
+    assert h.spin_until(
+        lambda: any(m.name == "gated_vla_node" and "put the bowl on the plate" in m.msg for m in logs), 5
+    ), "the node logs to /rosout"
+
+
+def test_non_finite_actions_are_counted_not_published(start_node, harness, tmp_path):
+    """A checkpoint whose norm_stats overflow un-normalization: the step runs, no Action."""
+    ckpt = tmp_path / "overflow"
+    shutil.copytree(ROOT / "tests" / "fixtures" / "tiny-sharded", ckpt)
+    config = json.loads((ckpt / "config.json").read_text())
+    for stats in config["norm_stats"].values():
+        n = len(stats["action"]["q01"])
+        stats["action"]["q01"], stats["action"]["q99"] = [-1e308] * n, [1e308] * n
+    (ckpt / "config.json").write_text(json.dumps(config))
+    node = start_node("-p", f"checkpoint:={ckpt}")
+    h = harness()
+    h.wait_matched()
+    h.instruct()
+    msg = Harness.image(demo_frames()[0], time.time_ns())
+    diag = None
+    for _ in range(3):
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+        h.image_pub.publish(msg)
+        diag = h.wait_for(h.cache, Harness.stamp_of(msg), 3)
+        if diag is not None:
+            break
+    assert diag is not None, "the step ran and reported"
+    assert "not finite" in diag[1].last_error, diag[1].last_error
+    assert h.wait_for(h.actions, Harness.stamp_of(msg), 0.5) is None
+    kv = h.last_diagnostics(time.time_ns())
+    assert kv["actions_nonfinite"] == "1" and kv["actions_published"] == "0", kv
+    assert node.alive()
 
 
 def test_faults_are_counted_reported_and_survived(start_node, harness):
