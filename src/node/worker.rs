@@ -424,12 +424,8 @@ impl Worker {
                 return self.shared.fault(Fault::Failed, msg);
             }
         };
-        let diagnostics = self.cache_diagnostics(&header, &report);
-        if let Err(e) = self.outputs.diagnostics.publish(diagnostics.clone()) {
-            tracing::warn!("cannot publish cache diagnostics: {e:?}");
-        }
-        lock(&self.shared.status).last_step = Some(diagnostics);
-        match self.action(header, &report, &settings) {
+        // The action goes out first; the diagnostics then carry any fault it met.
+        match self.action(header.clone(), &report, &settings) {
             Ok(action) => {
                 if let Err(e) = self.outputs.action.publish(action) {
                     tracing::warn!("cannot publish the action: {e:?}");
@@ -441,6 +437,11 @@ impl Worker {
             }
             Err((fault, msg)) => self.shared.fault(fault, msg),
         }
+        let diagnostics = self.cache_diagnostics(&header, &report);
+        if let Err(e) = self.outputs.diagnostics.publish(diagnostics.clone()) {
+            tracing::warn!("cannot publish cache diagnostics: {e:?}");
+        }
+        lock(&self.shared.status).last_step = Some(diagnostics);
     }
 
     fn action(
