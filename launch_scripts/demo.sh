@@ -16,8 +16,13 @@ if ! cmp -s tests/ros/requirements.txt "$ROS_VENV/.gated_vla_requirements"; then
     cp tests/ros/requirements.txt "$ROS_VENV/.gated_vla_requirements"
 fi
 [ -d build/gated_vla_msgs/install ] || launch_scripts/build_msgs.sh
-cargo build --release --quiet --bin gated_vla_node
-NODE=${CARGO_TARGET_DIR:-$ROOT/target}/release/gated_vla_node
+NODE=${GATED_VLA_NODE:-}
+if [ -z "$NODE" ]; then
+    # The dev profile (dependencies optimized) is plenty for the tiny demo model and shares
+    # the build with the tests.
+    cargo build --quiet --bin gated_vla_node
+    NODE=${CARGO_TARGET_DIR:-$ROOT/target}/debug/gated_vla_node
+fi
 
 "$NODE" --ros-args --params-file params/demo.yaml &
 NODE_PID=$!

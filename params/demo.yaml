@@ -5,7 +5,7 @@
     checkpoint: ""            # empty: the embedded demo checkpoint
     dtype: f32
     cache_mode: gated         # full | vla_cache | gated
-    margin_threshold: 0.65
+    margin_threshold: 0.39    # the demo model's margins are ~0.38-0.55: the cache works, the gate fires now and then
     similarity_threshold: 0.996
     max_reused_patches: 120
     task_relevant_patches: 120
