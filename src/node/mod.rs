@@ -7,6 +7,7 @@
 pub mod args;
 pub mod decode;
 pub mod logging;
+pub mod param_services;
 pub mod params;
 pub mod worker;
 
@@ -132,7 +133,8 @@ fn ros_name(names: &Names, name: &str) -> Result<Name> {
 }
 
 /// Declares every parameter with its start-up value; the validator refuses bad values and
-/// changes to start-up-only parameters, the set action hands good ones to the worker.
+/// changes to start-up-only parameters, the set action hands good ones to the worker. The
+/// parameter services are ours ([`param_services`]), for descriptions and ranges.
 fn node_options(
     values: &BTreeMap<String, ParameterValue>,
     shared: &Arc<Shared>,
@@ -140,7 +142,7 @@ fn node_options(
 ) -> NodeOptions {
     let mut options = NodeOptions::new()
         .enable_rosout(true)
-        .start_parameter_services(true);
+        .start_parameter_services(false);
     for (name, value) in values {
         options = options.declare_parameter(name, value.clone());
     }
@@ -295,6 +297,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
             service_qos,
         )
         .map_err(create("the reset service"))?;
+    let parameter_services = param_services::ParameterServices::new(&mut node, &fqn)?;
     let spinner = node.spinner().map_err(create("the spinner"))?;
     started.store(true, Ordering::SeqCst);
 
@@ -373,13 +376,16 @@ pub fn run(ros: RosArgs) -> Result<()> {
             had_publishers = publishers > 0;
         }
     };
-    let all = futures::future::join5(
-        forward_frames(&image_sub, &shared, Frame::Raw),
-        forward_frames(&compressed_sub, &shared, Frame::Compressed),
-        instructions,
-        resets,
-        diagnostics,
-    );
+    let all = async {
+        futures::join!(
+            forward_frames(&image_sub, &shared, Frame::Raw),
+            forward_frames(&compressed_sub, &shared, Frame::Compressed),
+            instructions,
+            resets,
+            diagnostics,
+            parameter_services.run(&node, &shared),
+        )
+    };
     let result = smol::block_on(async {
         futures::select! {
             r = spinner.spin().fuse() => r.map_err(|e| anyhow::anyhow!("the spinner stopped: {e:?}")),

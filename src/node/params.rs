@@ -18,10 +18,19 @@ pub enum When {
     Startup,
 }
 
+/// The numeric range `ros2 param describe` shows; values outside are refused.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Range {
+    None,
+    Float(f64, f64),
+    Int(i64, i64),
+}
+
 pub struct Spec {
     pub name: &'static str,
     pub description: &'static str,
     pub when: When,
+    pub range: Range,
     pub default: fn() -> ParameterValue,
 }
 
@@ -34,48 +43,56 @@ pub const SPECS: &[Spec] = &[
         description:
             "θ_m in [0, 1]: the gate drops the cache when the previous step's margin is below it",
         when: When::Live,
+        range: Range::Float(0.0, 1.0),
         default: || ParameterValue::Double(0.65),
     },
     Spec {
         name: "cache_mode",
         description: "full | vla_cache | gated",
         when: When::Live,
+        range: Range::None,
         default: || ParameterValue::String("gated".into()),
     },
     Spec {
         name: "similarity_threshold",
         description: "in [0, 1]: patch cosine similarity above which a patch counts as static",
         when: When::Live,
+        range: Range::Float(0.0, 1.0),
         default: || ParameterValue::Double(0.996),
     },
     Spec {
         name: "max_reused_patches",
         description: "in [0, 4096]: at most this many patches reuse the cache per step",
         when: When::Live,
+        range: Range::Int(0, 4096),
         default: || ParameterValue::Integer(120),
     },
     Spec {
         name: "task_relevant_patches",
         description: "in [0, 4096]: the most attended patches, never reused",
         when: When::Live,
+        range: Range::Int(0, 4096),
         default: || ParameterValue::Integer(120),
     },
     Spec {
         name: "attention_layer",
         description: "LLM layer whose attention ranks task relevance; -1: 15/32 of the depth",
         when: When::Live,
+        range: Range::Int(-1, 1 << 16),
         default: || ParameterValue::Integer(-1),
     },
     Spec {
         name: "reuse_layers",
         description: "LLM layers (1..depth) where reuse applies; []: [2,6,9,11]/32 of the depth",
         when: When::Live,
+        range: Range::None,
         default: || ParameterValue::IntegerArray(vec![]),
     },
     Spec {
         name: "growth_smoothing",
         description: "in [0, 1]: smoothing of the per-layer reuse proportions",
         when: When::Live,
+        range: Range::Float(0.0, 1.0),
         default: || ParameterValue::Double(0.55),
     },
     Spec {
@@ -83,72 +100,84 @@ pub const SPECS: &[Spec] = &[
         description:
             "OpenVLA checkpoint directory (Hugging Face layout); empty: the embedded demo model",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String(String::new()),
     },
     Spec {
         name: "unnorm_key",
         description: "norm_stats key that un-normalizes actions; empty: the checkpoint's only key",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String(String::new()),
     },
     Spec {
         name: "dtype",
         description: "f32 | f16: compute dtype",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String("f32".into()),
     },
     Spec {
         name: "center_crop",
         description: "center-crop 0.9 of the image area before resizing (the LIBERO convention)",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
     Spec {
         name: "stale_image_timeout",
         description: "seconds in [0, 3600]: no action from a frame older than this; 0: no limit",
         when: When::Live,
+        range: Range::Float(0.0, 3600.0),
         default: || ParameterValue::Double(1.0),
     },
     Spec {
         name: "action_low",
         description: "7 lower bounds the action is clipped to; []: no clipping",
         when: When::Live,
+        range: Range::None,
         default: || ParameterValue::DoubleArray(vec![]),
     },
     Spec {
         name: "action_high",
         description: "7 upper bounds the action is clipped to; []: no clipping",
         when: When::Live,
+        range: Range::None,
         default: || ParameterValue::DoubleArray(vec![]),
     },
     Spec {
         name: "max_image_pixels",
         description: "in [1, 100000000]: frames with more pixels are refused before decoding",
         when: When::Live,
+        range: Range::Int(1, 100_000_000),
         default: || ParameterValue::Integer(DEFAULT_MAX_IMAGE_PIXELS),
     },
     Spec {
         name: "image_qos_reliability",
         description: "best_effort | reliable: the image subscriptions (sensor data: best_effort)",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String("best_effort".into()),
     },
     Spec {
         name: "image_qos_depth",
         description: "in [1, 100]: keep-last depth of the image subscriptions",
         when: When::Startup,
+        range: Range::Int(1, 100),
         default: || ParameterValue::Integer(1),
     },
     Spec {
         name: "instruction_qos_reliability",
         description: "best_effort | reliable: the instruction subscription",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String("reliable".into()),
     },
     Spec {
         name: "instruction_qos_durability",
         description: "volatile | transient_local: the instruction subscription",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String("volatile".into()),
     },
 ];
@@ -483,6 +512,64 @@ mod tests {
         s.apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 3]))
             .unwrap();
         assert_eq!(s.cache.reuse_layers, Some(vec![1, 3]));
+    }
+
+    #[test]
+    fn declared_ranges_are_the_ones_enforced() {
+        for spec in SPECS {
+            let mut s = Settings::default();
+            match spec.range {
+                Range::Float(lo, hi) => {
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Double(lo)).is_ok(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Double(hi)).is_ok(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Double(hi + 1e-3))
+                            .is_err(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Double(lo - 1e-3))
+                            .is_err(),
+                        "{}",
+                        spec.name
+                    );
+                }
+                Range::Int(lo, hi) => {
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Integer(lo)).is_ok(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Integer(hi)).is_ok(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Integer(hi + 1))
+                            .is_err(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Integer(lo - 1))
+                            .is_err(),
+                        "{}",
+                        spec.name
+                    );
+                }
+                Range::None => {}
+            }
+        }
     }
 
     #[test]

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 from PIL import Image as PILImage
+from rclpy.parameter import Parameter
 
 from conftest import DEMO_INSTRUCTION, GVLA_BIN, INBOX, RELIABLE, ROOT, Harness, demo_frames
 
@@ -100,6 +101,19 @@ def test_parameters_set_refuse_and_switch_live(start_node, harness):
     assert not ro.successful and "start-up only" in ro.reason, ro.reason
     assert h.get_param("margin_threshold") == 0.5
     assert h.get_param("cache_mode") == "gated"
+
+    # Descriptions and ranges, for `ros2 param describe`; start-up-only ones are read-only.
+    margin, ckpt = h.call(h.params.describe_parameters(["margin_threshold", "checkpoint"])).descriptors
+    assert "θ_m" in margin.description and not margin.read_only
+    assert (margin.floating_point_range[0].from_value, margin.floating_point_range[0].to_value) == (0.0, 1.0)
+    assert "checkpoint" in ckpt.description and ckpt.read_only
+    names = h.call(h.params.list_parameters()).result.names
+    assert {"margin_threshold", "cache_mode", "stale_image_timeout", "use_sim_time"} <= set(names)
+    atomic = h.call(h.params.set_parameters_atomically(
+        [Parameter("margin_threshold", value=0.4), Parameter("similarity_threshold", value=2.0)]
+    )).result
+    assert not atomic.successful and "similarity_threshold" in atomic.reason
+    assert h.get_param("margin_threshold") == 0.5, "all or nothing"
 
     (full,) = h.set_params(cache_mode="full")
     assert full.successful, full.reason

@@ -1,0 +1,253 @@
+//! The six rcl_interfaces parameter services, served here rather than by ros2-client so
+//! that `describe_parameters` (`ros2 param describe`) carries each parameter's
+//! description, range and read-only flag. Values still live in ros2-client's store: sets go
+//! through `Node::set_parameter`, so the validator, the set action and /parameter_events
+//! work as before.
+
+use anyhow::{anyhow, Result};
+use futures::{pin_mut, StreamExt};
+use ros2_client::parameters::{raw, NumericRange, ParameterDescriptor};
+use ros2_client::qos::History;
+use ros2_client::rcl_interfaces::{
+    DescribeParametersRequest, DescribeParametersResponse, GetParameterTypesRequest,
+    GetParameterTypesResponse, GetParametersRequest, GetParametersResponse, ListParametersRequest,
+    ListParametersResponse, ListParametersResult, SetParametersAtomicallyResponse,
+    SetParametersRequest, SetParametersResponse,
+};
+use ros2_client::{
+    Message, Name, Node, Parameter, ParameterValue, QosProfile, Server, ServiceMapping,
+    ServiceTypeName,
+};
+
+use super::params::{self, Range, When};
+use super::worker::Shared;
+
+pub struct ParameterServices {
+    get: Server<GetParametersRequest, GetParametersResponse>,
+    get_types: Server<GetParameterTypesRequest, GetParameterTypesResponse>,
+    set: Server<SetParametersRequest, SetParametersResponse>,
+    set_atomically: Server<SetParametersRequest, SetParametersAtomicallyResponse>,
+    list: Server<ListParametersRequest, ListParametersResponse>,
+    describe: Server<DescribeParametersRequest, DescribeParametersResponse>,
+}
+
+fn server<Req: Message + Clone + 'static, Resp: Message + 'static>(
+    node: &mut Node,
+    fqn: &str,
+    service: &str,
+    ty: &str,
+) -> Result<Server<Req, Resp>> {
+    let qos = QosProfile::publisher_default().history(History::KeepLast { depth: 1 });
+    let name =
+        Name::new(fqn, service).map_err(|e| anyhow!("bad service name {fqn}/{service}: {e:?}"))?;
+    node.create_server(
+        ServiceMapping::Enhanced,
+        &name,
+        &ServiceTypeName::new("rcl_interfaces", ty),
+        qos.clone(),
+        qos,
+    )
+    .map_err(|e| anyhow!("cannot create the {service} service: {e:?}"))
+}
+
+/// Answers every request of one service until the stream ends.
+async fn serve<Req, Resp>(server: &Server<Req, Resp>, what: &str, answer: impl Fn(Req) -> Resp)
+where
+    Req: Message + Clone + 'static,
+    Resp: Message + 'static,
+{
+    let stream = server.receive_request_stream();
+    pin_mut!(stream);
+    while let Some(item) = stream.next().await {
+        match item {
+            Ok((id, request)) => {
+                if let Err(e) = server.async_send_response(id, answer(request)).await {
+                    tracing::warn!("cannot answer {what}: {e:?}");
+                }
+            }
+            Err(e) => tracing::warn!("bad {what} request: {e:?}"),
+        }
+    }
+}
+
+fn describe(node: &Node, name: &str) -> ParameterDescriptor {
+    let Some(value) = node.get_parameter(name) else {
+        return ParameterDescriptor::unknown(name);
+    };
+    let Some(spec) = params::spec(name) else {
+        return ParameterDescriptor::from_value(name, &value);
+    };
+    let range = match spec.range {
+        Range::None => NumericRange::NotSpecified,
+        Range::Float(from_value, to_value) => NumericRange::FloatingPointRange {
+            from_value,
+            to_value,
+            step: 0.0,
+        },
+        Range::Int(from_value, to_value) => NumericRange::IntegerRange {
+            from_value,
+            to_value,
+            step: 1,
+        },
+    };
+    ParameterDescriptor {
+        name: name.to_string(),
+        param_type: value.to_parameter_type(),
+        description: spec.description.to_string(),
+        additional_constraints: String::new(),
+        read_only: spec.when == When::Startup,
+        dynamic_typing: false,
+        range,
+    }
+}
+
+/// rclcpp's ListParameters: names with fewer than `depth` dots (0: any), or those at most
+/// `depth` levels under a prefix; with the namespaces of the names listed.
+fn list(names: Vec<String>, prefixes: &[String], depth: u64) -> ListParametersResult {
+    let within = |s: &str| depth == 0 || (s.matches('.').count() as u64) < depth;
+    let mut result = ListParametersResult {
+        names: vec![],
+        prefixes: vec![],
+    };
+    for name in names {
+        let under = prefixes.iter().any(|p| {
+            name == *p
+                || name
+                    .strip_prefix(p.as_str())
+                    .and_then(|rest| rest.strip_prefix('.'))
+                    .is_some_and(|rest| depth == 0 || (rest.matches('.').count() as u64) < depth)
+        });
+        if (prefixes.is_empty() && within(&name)) || under {
+            if let Some((namespace, _)) = name.rsplit_once('.') {
+                if !result.prefixes.iter().any(|p| p == namespace) {
+                    result.prefixes.push(namespace.to_string());
+                }
+            }
+            result.names.push(name);
+        }
+    }
+    result
+}
+
+/// All-or-nothing: every value is checked against the declared type and the settings they
+/// make together before any is set.
+fn set_atomically(node: &Node, shared: &Shared, params: Vec<Parameter>) -> Result<(), String> {
+    let mut settings = shared.settings();
+    for p in &params {
+        let current = node
+            .get_parameter(&p.name)
+            .ok_or_else(|| format!("parameter {} is not declared", p.name))?;
+        if current.to_parameter_type() != p.value.to_parameter_type() {
+            return Err(format!("parameter {} cannot change its type", p.name));
+        }
+        if let Some(spec) = params::spec(&p.name) {
+            if spec.when == When::Startup {
+                return Err(format!(
+                    "{} is read at start-up only; restart the node to change it",
+                    p.name
+                ));
+            }
+            settings.apply(&p.name, &p.value)?;
+        }
+    }
+    params
+        .into_iter()
+        .try_for_each(|p| node.set_parameter(&p.name, p.value))
+}
+
+impl ParameterServices {
+    pub fn new(node: &mut Node, fqn: &str) -> Result<Self> {
+        Ok(Self {
+            get: server(node, fqn, "get_parameters", "GetParameters")?,
+            get_types: server(node, fqn, "get_parameter_types", "GetParameterTypes")?,
+            set: server(node, fqn, "set_parameters", "SetParameters")?,
+            set_atomically: server(
+                node,
+                fqn,
+                "set_parameters_atomically",
+                "SetParametersAtomically",
+            )?,
+            list: server(node, fqn, "list_parameters", "ListParameters")?,
+            describe: server(node, fqn, "describe_parameters", "DescribeParameters")?,
+        })
+    }
+
+    /// Serves until the node stops.
+    pub async fn run(&self, node: &Node, shared: &Shared) {
+        let value = |name: &String| node.get_parameter(name).unwrap_or(ParameterValue::NotSet);
+        futures::join!(
+            serve(&self.get, "get_parameters", |r: GetParametersRequest| {
+                GetParametersResponse {
+                    values: r
+                        .names
+                        .iter()
+                        .map(|n| raw::ParameterValue::from(value(n)))
+                        .collect(),
+                }
+            }),
+            serve(
+                &self.get_types,
+                "get_parameter_types",
+                |r: GetParameterTypesRequest| {
+                    GetParameterTypesResponse {
+                        values: r
+                            .names
+                            .iter()
+                            .map(|n| ParameterValue::to_parameter_type_raw(&value(n)))
+                            .collect(),
+                    }
+                }
+            ),
+            serve(&self.set, "set_parameters", |r: SetParametersRequest| {
+                SetParametersResponse {
+                    results: r
+                        .parameter
+                        .into_iter()
+                        .map(Parameter::from)
+                        .map(|p| node.set_parameter(&p.name, p.value).into())
+                        .collect(),
+                }
+            }),
+            serve(
+                &self.set_atomically,
+                "set_parameters_atomically",
+                |r: SetParametersRequest| {
+                    let params = r.parameter.into_iter().map(Parameter::from).collect();
+                    SetParametersAtomicallyResponse {
+                        result: set_atomically(node, shared, params).into(),
+                    }
+                }
+            ),
+            serve(&self.list, "list_parameters", |r: ListParametersRequest| {
+                ListParametersResponse {
+                    result: list(node.list_parameters(), &r.prefixes, r.depth),
+                }
+            }),
+            serve(
+                &self.describe,
+                "describe_parameters",
+                |r: DescribeParametersRequest| {
+                    DescribeParametersResponse {
+                        values: r.names.iter().map(|n| describe(node, n).into()).collect(),
+                    }
+                }
+            ),
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn listing_follows_rclcpp() {
+        let names = || vec!["a".to_string(), "b.c".to_string(), "b.d.e".to_string()];
+        let all = list(names(), &[], 0);
+        assert_eq!(all.names, names());
+        assert_eq!(all.prefixes, vec!["b".to_string(), "b.d".to_string()]);
+        assert_eq!(list(names(), &[], 1).names, vec!["a".to_string()]);
+        let under = list(names(), &["b".to_string()], 1);
+        assert_eq!(under.names, vec!["b.c".to_string()]);
+    }
+}
