@@ -8,6 +8,7 @@ use candle_core::{DType, Device};
 use serde::Serialize;
 
 use crate::model::{Checkpoint, OpenVla};
+use crate::policy::engine::Observation;
 use crate::policy::static_patches::static_patches;
 use crate::policy::{CacheConfig, CacheMode, Engine, EngineConfig, StepReport};
 use crate::preprocess::prepare_frame;
@@ -37,7 +38,7 @@ pub struct ModeResult {
     pub gate_rate: f64,
     pub mean_reused_patches: f64,
     pub token_agreement_with_full: f64,
-    /// Ratios to full, measured in the same run.
+    /// Ratios to full: times as the median of per-frame ratios, TFLOPs as ratios of means.
     pub step_time_ratio: f64,
     pub prefill_time_ratio: f64,
     pub tflops_ratio: f64,
@@ -64,6 +65,13 @@ pub struct BenchReport {
     pub modes: Vec<ModeResult>,
     pub peak_rss_mb: f64,
     pub memory: Option<MemoryCheck>,
+}
+
+/// A smooth 8-D joint trajectory for checkpoints that take proprio.
+fn synthetic_proprio(t: usize) -> Vec<f64> {
+    (0..8)
+        .map(|j| (0.05 * t as f64 + j as f64).sin() * 0.5)
+        .collect()
 }
 
 /// `VmRSS` and `VmHWM` of this process, in MB.
@@ -110,6 +118,9 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         })
         .collect::<Result<Vec<_>>>()?;
     let episode = SyntheticEpisode::new(320, 240, options.frames, 7);
+    // OpenVLA-OFT's second camera: the wrist view sees its own scene move.
+    let wrist = SyntheticEpisode::new(320, 240, options.frames, 11);
+    let images = engines[0].images_per_observation();
     let progress = indicatif::ProgressBar::new((options.frames * engines.len()) as u64);
     let mut reports: Vec<Vec<StepReport>> = vec![Vec::new(); engines.len()];
     let mut static_shares = Vec::new();
@@ -130,8 +141,14 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
             static_shares.push(n as f64 / engines[0].model().num_patches() as f64);
         }
         previous = Some(prepared);
+        let observed = [frame, wrist.frame(t)];
+        let proprio = synthetic_proprio(t);
+        let observation = Observation {
+            images: &observed[..images],
+            proprio: engines[0].needs_proprio().then_some(proprio.as_slice()),
+        };
         for (engine, out) in engines.iter_mut().zip(reports.iter_mut()) {
-            out.push(engine.step(&frame, &options.instruction)?);
+            out.push(engine.step_observation(&observation, &options.instruction)?);
             progress.inc(1);
         }
     }
@@ -190,17 +207,31 @@ fn summarize(mode: CacheMode, steps: &[StepReport], full: Option<&[StepReport]>)
         gate_rate: mean(steps.iter().map(|r| f64::from(u8::from(r.gate_fired)))),
         mean_reused_patches: mean(steps.iter().map(|r| r.reused_patches as f64)),
         token_agreement_with_full: agreement,
-        step_time_ratio: ratio(step_ms, &|f| {
-            median(f.iter().map(|r| r.latency_ms.total).collect())
-        }),
-        prefill_time_ratio: ratio(prefill_ms, &|f| {
-            median(f.iter().map(|r| r.latency_ms.prefill).collect())
-        }),
+        step_time_ratio: paired_ratio(steps, full, |r| r.latency_ms.total),
+        prefill_time_ratio: paired_ratio(steps, full, |r| r.latency_ms.prefill),
         tflops_ratio: ratio(tflops, &|f| mean(f.iter().map(|r| r.tflops))),
         tflops_complete_ratio: ratio(tflops_complete, &|f| {
             mean(f.iter().map(|r| r.tflops_complete))
         }),
     }
+}
+
+/// Median over frames of this mode's time over full's on the same frame: the modes ran
+/// back to back on each frame, so load that comes and goes touches both sides of a ratio.
+fn paired_ratio(
+    steps: &[StepReport],
+    full: Option<&[StepReport]>,
+    time: impl Fn(&StepReport) -> f64,
+) -> f64 {
+    full.map_or(f64::NAN, |full| {
+        median(
+            steps
+                .iter()
+                .zip(full)
+                .map(|(a, b)| time(a) / time(b))
+                .collect(),
+        )
+    })
 }
 
 fn memory_check(
@@ -210,8 +241,16 @@ fn memory_check(
 ) -> Result<MemoryCheck> {
     let progress = indicatif::ProgressBar::new(options.memory_steps as u64);
     let mut early = f64::NAN;
+    let images = engine.images_per_observation();
     for i in 0..options.memory_steps {
-        engine.step(&episode.frame(i % episode.frames), &options.instruction)?;
+        let t = i % episode.frames;
+        let observed = [episode.frame(t), episode.frame((t + 1) % episode.frames)];
+        let proprio = synthetic_proprio(t);
+        let observation = Observation {
+            images: &observed[..images],
+            proprio: engine.needs_proprio().then_some(proprio.as_slice()),
+        };
+        engine.step_observation(&observation, &options.instruction)?;
         if i + 1 == options.memory_steps / 10 {
             early = rss_mb().0;
         }
