@@ -460,15 +460,17 @@ impl Worker {
                 ),
             )
         })?;
-        let token_ids: [u32; 7] = report.token_ids.as_slice().try_into().map_err(|_| {
-            (
-                Fault::Failed,
-                format!(
-                    "{step}: {} action tokens, Action.msg carries 7",
-                    report.token_ids.len()
-                ),
-            )
-        })?;
+        // OpenVLA: the 7 tokens of the action. OpenVLA-OFT's discrete head: a chunk of 7 per
+        // tick, the first 7 are the executed action's; its L1 head has none (zeros).
+        let tokens = &report.token_ids;
+        let token_ids: [u32; 7] = match tokens.len() {
+            0 => [0; 7],
+            n if n % 7 == 0 => tokens[..7].try_into().unwrap_or([0; 7]),
+            n => {
+                let msg = format!("{step}: {n} action tokens, not a multiple of Action.msg's 7");
+                return Err((Fault::Failed, msg));
+            }
+        };
         if let Some(bad) = action.iter().find(|a| !a.is_finite()) {
             return Err((
                 Fault::NonFinite,
