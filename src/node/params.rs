@@ -18,10 +18,19 @@ pub enum When {
     Startup,
 }
 
+/// The numeric range `ros2 param describe` shows; values outside are refused.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Range {
+    None,
+    Float(f64, f64),
+    Int(i64, i64),
+}
+
 pub struct Spec {
     pub name: &'static str,
     pub description: &'static str,
     pub when: When,
+    pub range: Range,
     pub default: fn() -> ParameterValue,
 }
 
@@ -31,122 +40,144 @@ pub const DEFAULT_MAX_IMAGE_PIXELS: i64 = 1920 * 1080;
 pub const SPECS: &[Spec] = &[
     Spec {
         name: "margin_threshold",
-        description: "θ_m in [0, 1]: the gate drops the cache when the previous step's margin is below it",
+        description:
+            "θ_m in [0, 1]: the gate drops the cache when the previous step's margin is below it",
         when: When::Live,
+        range: Range::Float(0.0, 1.0),
         default: || ParameterValue::Double(0.65),
     },
     Spec {
         name: "cache_mode",
         description: "full | vla_cache | gated",
         when: When::Live,
+        range: Range::None,
         default: || ParameterValue::String("gated".into()),
     },
     Spec {
         name: "similarity_threshold",
         description: "in [0, 1]: patch cosine similarity above which a patch counts as static",
         when: When::Live,
+        range: Range::Float(0.0, 1.0),
         default: || ParameterValue::Double(0.996),
     },
     Spec {
         name: "max_reused_patches",
         description: "in [0, 4096]: at most this many patches reuse the cache per step",
         when: When::Live,
+        range: Range::Int(0, 4096),
         default: || ParameterValue::Integer(120),
     },
     Spec {
         name: "task_relevant_patches",
         description: "in [0, 4096]: the most attended patches, never reused",
         when: When::Live,
+        range: Range::Int(0, 4096),
         default: || ParameterValue::Integer(120),
     },
     Spec {
         name: "attention_layer",
         description: "LLM layer whose attention ranks task relevance; -1: 15/32 of the depth",
         when: When::Live,
+        range: Range::Int(-1, 1 << 16),
         default: || ParameterValue::Integer(-1),
     },
     Spec {
         name: "reuse_layers",
         description: "LLM layers (1..depth) where reuse applies; []: [2,6,9,11]/32 of the depth",
         when: When::Live,
+        range: Range::None,
         default: || ParameterValue::IntegerArray(vec![]),
     },
     Spec {
         name: "growth_smoothing",
         description: "in [0, 1]: smoothing of the per-layer reuse proportions",
         when: When::Live,
+        range: Range::Float(0.0, 1.0),
         default: || ParameterValue::Double(0.55),
     },
     Spec {
         name: "checkpoint",
-        description: "OpenVLA checkpoint directory (Hugging Face layout); empty: the embedded demo model",
+        description:
+            "OpenVLA checkpoint directory (Hugging Face layout); empty: the embedded demo model",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String(String::new()),
     },
     Spec {
         name: "unnorm_key",
         description: "norm_stats key that un-normalizes actions; empty: the checkpoint's only key",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String(String::new()),
     },
     Spec {
         name: "dtype",
         description: "f32 | f16: compute dtype",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String("f32".into()),
     },
     Spec {
         name: "center_crop",
         description: "center-crop 0.9 of the image area before resizing (the LIBERO convention)",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
     Spec {
         name: "stale_image_timeout",
         description: "seconds in [0, 3600]: no action from a frame older than this; 0: no limit",
         when: When::Live,
+        range: Range::Float(0.0, 3600.0),
         default: || ParameterValue::Double(1.0),
     },
     Spec {
         name: "action_low",
         description: "7 lower bounds the action is clipped to; []: no clipping",
         when: When::Live,
+        range: Range::None,
         default: || ParameterValue::DoubleArray(vec![]),
     },
     Spec {
         name: "action_high",
         description: "7 upper bounds the action is clipped to; []: no clipping",
         when: When::Live,
+        range: Range::None,
         default: || ParameterValue::DoubleArray(vec![]),
     },
     Spec {
         name: "max_image_pixels",
         description: "in [1, 100000000]: frames with more pixels are refused before decoding",
         when: When::Live,
+        range: Range::Int(1, 100_000_000),
         default: || ParameterValue::Integer(DEFAULT_MAX_IMAGE_PIXELS),
     },
     Spec {
         name: "image_qos_reliability",
         description: "best_effort | reliable: the image subscriptions (sensor data: best_effort)",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String("best_effort".into()),
     },
     Spec {
         name: "image_qos_depth",
         description: "in [1, 100]: keep-last depth of the image subscriptions",
         when: When::Startup,
+        range: Range::Int(1, 100),
         default: || ParameterValue::Integer(1),
     },
     Spec {
         name: "instruction_qos_reliability",
         description: "best_effort | reliable: the instruction subscription",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String("reliable".into()),
     },
     Spec {
         name: "instruction_qos_durability",
         description: "volatile | transient_local: the instruction subscription",
         when: When::Startup,
+        range: Range::None,
         default: || ParameterValue::String("volatile".into()),
     },
 ];
@@ -241,9 +272,13 @@ fn bounds(name: &str, v: &ParameterValue) -> Result<Option<[f64; 7]>, String> {
     };
     match values.len() {
         0 => Ok(None),
-        7 if values.iter().all(|x| x.is_finite()) => Ok(Some(values.try_into().unwrap_or([0.0; 7]))),
+        7 if values.iter().all(|x| x.is_finite()) => {
+            Ok(Some(values.try_into().unwrap_or([0.0; 7])))
+        }
         7 => Err(format!("{name} must hold finite numbers")),
-        n => Err(format!("{name} must hold 7 values (x, y, z, roll, pitch, yaw, gripper) or none, got {n}")),
+        n => Err(format!(
+            "{name} must hold 7 values (x, y, z, roll, pitch, yaw, gripper) or none, got {n}"
+        )),
     }
 }
 
@@ -266,7 +301,8 @@ impl Default for Settings {
             depth: None,
         };
         for spec in SPECS {
-            s.apply(spec.name, &(spec.default)()).unwrap_or_else(|e| panic!("default of {}: {e}", spec.name));
+            s.apply(spec.name, &(spec.default)())
+                .unwrap_or_else(|e| panic!("default of {}: {e}", spec.name));
         }
         s
     }
@@ -279,14 +315,25 @@ impl Settings {
         next.apply_unchecked(name, value)?;
         if let (Some(lo), Some(hi)) = (next.action_low, next.action_high) {
             if let Some(i) = (0..7).find(|&i| lo[i] > hi[i]) {
-                return Err(format!("action_low[{i}] {} is above action_high[{i}] {}", lo[i], hi[i]));
+                return Err(format!(
+                    "action_low[{i}] {} is above action_high[{i}] {}",
+                    lo[i], hi[i]
+                ));
             }
         }
         if let Some(depth) = next.depth {
             if let Some(l) = next.cache.attention_layer.filter(|&l| l >= depth) {
-                return Err(format!("attention_layer {l} is not a layer of this {depth}-layer LLM"));
+                return Err(format!(
+                    "attention_layer {l} is not a layer of this {depth}-layer LLM"
+                ));
             }
-            if let Some(&l) = next.cache.reuse_layers.iter().flatten().find(|&&l| l == 0 || l >= depth) {
+            if let Some(&l) = next
+                .cache
+                .reuse_layers
+                .iter()
+                .flatten()
+                .find(|&&l| l == 0 || l >= depth)
+            {
                 return Err(format!("reuse layer {l} is outside 1..{depth}"));
             }
         }
@@ -298,10 +345,16 @@ impl Settings {
         let c = &mut self.cache;
         match name {
             "margin_threshold" => c.margin_threshold = double(name, v, 0.0, 1.0)? as f32,
-            "cache_mode" => c.mode = string(name, v)?.parse().map_err(|e: anyhow::Error| e.to_string())?,
+            "cache_mode" => {
+                c.mode = string(name, v)?
+                    .parse()
+                    .map_err(|e: anyhow::Error| e.to_string())?
+            }
             "similarity_threshold" => c.similarity_threshold = double(name, v, 0.0, 1.0)? as f32,
             "max_reused_patches" => c.max_reused_patches = integer(name, v, 0, 4096)? as usize,
-            "task_relevant_patches" => c.task_relevant_patches = integer(name, v, 0, 4096)? as usize,
+            "task_relevant_patches" => {
+                c.task_relevant_patches = integer(name, v, 0, 4096)? as usize
+            }
             "attention_layer" => {
                 c.attention_layer = usize::try_from(integer(name, v, -1, 1 << 16)?).ok();
             }
@@ -314,7 +367,8 @@ impl Settings {
                 if let Some(bad) = layers.iter().find(|&&l| l < 1) {
                     return Err(format!("reuse layer {bad} must be >= 1"));
                 }
-                c.reuse_layers = (!layers.is_empty()).then(|| layers.iter().map(|&l| l as usize).collect());
+                c.reuse_layers =
+                    (!layers.is_empty()).then(|| layers.iter().map(|&l| l as usize).collect());
             }
             "growth_smoothing" => c.growth_smoothing = double(name, v, 0.0, 1.0)? as f32,
             "checkpoint" => {
@@ -347,7 +401,11 @@ impl Settings {
                 self.instruction_transient_local = match string(name, v)? {
                     "volatile" => false,
                     "transient_local" => true,
-                    other => return Err(format!("{name} {other:?} is not volatile or transient_local")),
+                    other => {
+                        return Err(format!(
+                            "{name} {other:?} is not volatile or transient_local"
+                        ))
+                    }
                 }
             }
             other => return Err(format!("unknown parameter {other:?}")),
@@ -405,17 +463,29 @@ mod tests {
     #[test]
     fn bad_values_are_refused_and_the_old_one_stays() {
         let mut s = Settings::default();
-        let err = s.apply("margin_threshold", &ParameterValue::Double(1.5)).unwrap_err();
+        let err = s
+            .apply("margin_threshold", &ParameterValue::Double(1.5))
+            .unwrap_err();
         assert_eq!(err, "margin_threshold 1.5 is outside [0, 1]");
-        let err = s.apply("margin_threshold", &ParameterValue::String("x".into())).unwrap_err();
+        let err = s
+            .apply("margin_threshold", &ParameterValue::String("x".into()))
+            .unwrap_err();
         assert_eq!(err, "margin_threshold must be a double, got a string");
         assert_eq!(s.cache.margin_threshold, 0.65);
-        assert!(s.apply("cache_mode", &ParameterValue::String("lru".into())).is_err());
-        s.apply("cache_mode", &ParameterValue::String("full".into())).unwrap();
+        assert!(s
+            .apply("cache_mode", &ParameterValue::String("lru".into()))
+            .is_err());
+        s.apply("cache_mode", &ParameterValue::String("full".into()))
+            .unwrap();
         assert_eq!(s.cache.mode, CacheMode::Full);
-        assert!(s.apply("action_low", &ParameterValue::DoubleArray(vec![0.0; 6])).is_err());
-        s.apply("action_high", &ParameterValue::DoubleArray(vec![0.0; 7])).unwrap();
-        let err = s.apply("action_low", &ParameterValue::DoubleArray(vec![1.0; 7])).unwrap_err();
+        assert!(s
+            .apply("action_low", &ParameterValue::DoubleArray(vec![0.0; 6]))
+            .is_err());
+        s.apply("action_high", &ParameterValue::DoubleArray(vec![0.0; 7]))
+            .unwrap();
+        let err = s
+            .apply("action_low", &ParameterValue::DoubleArray(vec![1.0; 7]))
+            .unwrap_err();
         assert!(err.contains("above action_high"), "{err}");
         assert_eq!(s.action_low, None);
         assert!(s.apply("no_such", &ParameterValue::Integer(1)).is_err());
@@ -427,21 +497,88 @@ mod tests {
             depth: Some(4),
             ..Settings::default()
         };
-        assert!(s.apply("attention_layer", &ParameterValue::Integer(4)).is_err());
-        s.apply("attention_layer", &ParameterValue::Integer(3)).unwrap();
+        assert!(s
+            .apply("attention_layer", &ParameterValue::Integer(4))
+            .is_err());
+        s.apply("attention_layer", &ParameterValue::Integer(3))
+            .unwrap();
         assert_eq!(s.cache.attention_layer, Some(3));
-        s.apply("attention_layer", &ParameterValue::Integer(-1)).unwrap();
+        s.apply("attention_layer", &ParameterValue::Integer(-1))
+            .unwrap();
         assert_eq!(s.cache.attention_layer, None);
-        assert!(s.apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 4])).is_err());
-        s.apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 3])).unwrap();
+        assert!(s
+            .apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 4]))
+            .is_err());
+        s.apply("reuse_layers", &ParameterValue::IntegerArray(vec![1, 3]))
+            .unwrap();
         assert_eq!(s.cache.reuse_layers, Some(vec![1, 3]));
+    }
+
+    #[test]
+    fn declared_ranges_are_the_ones_enforced() {
+        for spec in SPECS {
+            let mut s = Settings::default();
+            match spec.range {
+                Range::Float(lo, hi) => {
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Double(lo)).is_ok(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Double(hi)).is_ok(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Double(hi + 1e-3))
+                            .is_err(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Double(lo - 1e-3))
+                            .is_err(),
+                        "{}",
+                        spec.name
+                    );
+                }
+                Range::Int(lo, hi) => {
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Integer(lo)).is_ok(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Integer(hi)).is_ok(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Integer(hi + 1))
+                            .is_err(),
+                        "{}",
+                        spec.name
+                    );
+                    assert!(
+                        s.apply(spec.name, &ParameterValue::Integer(lo - 1))
+                            .is_err(),
+                        "{}",
+                        spec.name
+                    );
+                }
+                Range::None => {}
+            }
+        }
     }
 
     #[test]
     fn clipping_and_coercion() {
         let mut s = Settings::default();
-        s.apply("action_low", &ParameterValue::IntegerArray(vec![-1; 7])).unwrap();
-        s.apply("action_high", &ParameterValue::DoubleArray(vec![0.5; 7])).unwrap();
+        s.apply("action_low", &ParameterValue::IntegerArray(vec![-1; 7]))
+            .unwrap();
+        s.apply("action_high", &ParameterValue::DoubleArray(vec![0.5; 7]))
+            .unwrap();
         let mut a = [-2.0, 0.0, 1.0, 0.2, -0.9, 3.0, 0.5];
         s.clip(&mut a);
         assert_eq!(a, [-1.0, 0.0, 0.5, 0.2, -0.9, 0.5, 0.5]);
@@ -450,7 +587,10 @@ mod tests {
             ParameterValue::Double(1.0)
         );
         assert_eq!(
-            coerce(&ParameterValue::IntegerArray(vec![]), ParameterValue::StringArray(vec![])),
+            coerce(
+                &ParameterValue::IntegerArray(vec![]),
+                ParameterValue::StringArray(vec![])
+            ),
             ParameterValue::IntegerArray(vec![])
         );
     }

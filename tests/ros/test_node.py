@@ -2,13 +2,15 @@
 
 import io
 import json
+import shutil
 import subprocess
 import time
 
 import numpy as np
 from PIL import Image as PILImage
+from rclpy.parameter import Parameter
 
-from conftest import DEMO_INSTRUCTION, GVLA_BIN, Harness, demo_frames
+from conftest import DEMO_INSTRUCTION, GVLA_BIN, INBOX, RELIABLE, ROOT, Harness, demo_frames
 
 
 def gvla_predict(*args):
@@ -31,8 +33,9 @@ def test_tokens_equal_gvla_predict_and_stamps_carry_over(start_node, harness):
     frames = demo_frames()
     assert len(frames) == len(expected)
     for i, (rgb, want) in enumerate(zip(frames, expected)):
-        stamp = time.time_ns()
-        _, action = h.send_and_wait(Harness.image(rgb, stamp, frame_id=f"cam{i}"))
+        msg = Harness.image(rgb, time.time_ns(), frame_id=f"cam{i}")
+        _, action = h.send_and_wait(msg)
+        stamp = Harness.stamp_of(msg)
         assert Harness.stamp_of(action) == stamp
         assert action.header.frame_id == f"cam{i}"
         assert list(action.token_ids) == want["token_ids"], f"frame {i}"
@@ -84,9 +87,8 @@ def test_parameters_set_refuse_and_switch_live(start_node, harness):
 
     (ok,) = h.set_params(margin_threshold=0.5)
     assert ok.successful, ok.reason
-    stamp = time.time_ns()
-    h.send_and_wait(Harness.image(rgb[1], stamp))
-    _, diag = h.wait_for(h.cache, stamp)
+    _, a = h.send_and_wait(Harness.image(rgb[1], time.time_ns()))
+    _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
     assert abs(diag.margin_threshold - 0.5) < 1e-6
 
     (bad,) = h.set_params(margin_threshold=1.5)
@@ -100,24 +102,39 @@ def test_parameters_set_refuse_and_switch_live(start_node, harness):
     assert h.get_param("margin_threshold") == 0.5
     assert h.get_param("cache_mode") == "gated"
 
+    # Descriptions and ranges, for `ros2 param describe`; start-up-only ones are read-only.
+    margin, ckpt = h.call(h.params.describe_parameters(["margin_threshold", "checkpoint"])).descriptors
+    assert "θ_m" in margin.description and not margin.read_only
+    assert (margin.floating_point_range[0].from_value, margin.floating_point_range[0].to_value) == (0.0, 1.0)
+    assert "checkpoint" in ckpt.description and ckpt.read_only
+    names = h.call(h.params.list_parameters()).result.names
+    assert {"margin_threshold", "cache_mode", "stale_image_timeout", "use_sim_time"} <= set(names)
+    atomic = h.call(h.params.set_parameters_atomically(
+        [Parameter("margin_threshold", value=0.4), Parameter("similarity_threshold", value=2.0)]
+    )).result
+    assert not atomic.successful and "similarity_threshold" in atomic.reason
+    assert h.get_param("margin_threshold") == 0.5, "all or nothing"
+
     (full,) = h.set_params(cache_mode="full")
     assert full.successful, full.reason
-    stamp = time.time_ns()
-    h.send_and_wait(Harness.image(rgb[2], stamp))
-    _, diag = h.wait_for(h.cache, stamp)
+    _, a = h.send_and_wait(Harness.image(rgb[2], time.time_ns()))
+    _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
     assert diag.mode == "full" and diag.cache_state == "disabled"
     (back,) = h.set_params(cache_mode="vla_cache")
     assert back.successful
     for frame in rgb[3:5]:
-        stamp = time.time_ns()
-        h.send_and_wait(Harness.image(frame, stamp))
-    _, diag = h.wait_for(h.cache, stamp)
+        _, a = h.send_and_wait(Harness.image(frame, time.time_ns()))
+    _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
     assert diag.mode == "vla_cache" and diag.cache_state == "reused"
 
 
 def test_reset_and_new_instruction_start_new_episodes(start_node, harness):
+    from rcl_interfaces.msg import Log
+
     start_node()
     h = harness()
+    logs = []
+    h.node.create_subscription(Log, "/rosout", logs.append, INBOX)
     h.wait_matched()
     h.instruct()
     rgb = demo_frames()
@@ -133,11 +150,44 @@ def test_reset_and_new_instruction_start_new_episodes(start_node, harness):
     assert other.step == 0 and other.episode == after.episode + 1
     _, cache = h.wait_for(h.cache, Harness.stamp_of(other))
     assert cache.cache_state == "cold"
+    assert h.spin_until(
+        lambda: any(m.name == "gated_vla_node" and "put the bowl on the plate" in m.msg for m in logs), 5
+    ), "the node logs to /rosout"
+
+
+def test_non_finite_actions_are_counted_not_published(start_node, harness, tmp_path):
+    """A checkpoint whose norm_stats overflow un-normalization: the step runs, no Action."""
+    ckpt = tmp_path / "overflow"
+    shutil.copytree(ROOT / "tests" / "fixtures" / "tiny-sharded", ckpt)
+    config = json.loads((ckpt / "config.json").read_text())
+    for stats in config["norm_stats"].values():
+        n = len(stats["action"]["q01"])
+        stats["action"]["q01"], stats["action"]["q99"] = [-1e308] * n, [1e308] * n
+    (ckpt / "config.json").write_text(json.dumps(config))
+    node = start_node("-p", f"checkpoint:={ckpt}")
+    h = harness()
+    h.wait_matched()
+    h.instruct()
+    msg = Harness.image(demo_frames()[0], time.time_ns())
+    diag = None
+    for _ in range(3):
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+        h.image_pub.publish(msg)
+        diag = h.wait_for(h.cache, Harness.stamp_of(msg), 3)
+        if diag is not None:
+            break
+    assert diag is not None, "the step ran and reported"
+    assert "not finite" in diag[1].last_error, diag[1].last_error
+    assert h.wait_for(h.actions, Harness.stamp_of(msg), 0.5) is None
+    kv = h.last_diagnostics(time.time_ns())
+    assert kv["actions_nonfinite"] == "1" and kv["actions_published"] == "0", kv
+    assert node.alive()
 
 
 def test_faults_are_counted_reported_and_survived(start_node, harness):
-    node = start_node("-p", "stale_image_timeout:=2.0")
-    h = harness()
+    # Reliable images (a QoS choice), so that a 25 MB 4K frame arrives whole over UDP.
+    node = start_node("-p", "stale_image_timeout:=2.0", "-p", "image_qos_reliability:=reliable")
+    h = harness(image_qos=RELIABLE)
     h.wait_matched()
     rgb = demo_frames()[0]
 
@@ -170,19 +220,25 @@ def test_faults_are_counted_reported_and_survived(start_node, harness):
     ]
     rejected = 0
     for msg, pub, text in cases:
-        pub.publish(msg)
         rejected += 1
-        stamp = time.time_ns()
-        h.send_and_wait(Harness.image(rgb, stamp))
-        _, diag = h.wait_for(h.cache, stamp)
+        for _ in range(3):  # best effort: resend if it was lost
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+            pub.publish(msg)
+            h.spin_until(lambda: False, 0.3)
+            if int(h.last_diagnostics(time.time_ns())["frames_rejected"]) >= rejected:
+                break
+        _, a = h.send_and_wait(Harness.image(rgb, time.time_ns()))
+        _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
         assert diag.rejected_frames == rejected, (text, diag.last_error)
         assert text in diag.last_error, diag.last_error
         assert node.alive()
 
-    # A raw 4K frame (25 MB): best effort over UDP may lose it, so try a few times.
+    # A raw 4K frame (25 MB).
     raw4k = Harness.image(mid, time.time_ns())
     for _ in range(5):
+        raw4k.header.stamp.sec, raw4k.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
         h.image_pub.publish(raw4k)
+        h.spin_until(lambda: False, 0.3)
         if int(h.last_diagnostics(time.time_ns())["frames_rejected"]) > rejected:
             break
     kv = h.last_diagnostics(time.time_ns())
@@ -202,10 +258,9 @@ def test_faults_are_counted_reported_and_survived(start_node, harness):
     h.node.destroy_publisher(h.compressed_pub)
     kv = h.last_diagnostics(time.time_ns() + 1_500_000_000)
     assert kv["image_publishers_lost"] == "1" and "image publisher" in kv["last_error"], kv
-    from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image
 
-    h.image_pub = h.node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
+    h.image_pub = h.node.create_publisher(Image, "/camera/image_raw", RELIABLE)
     assert h.spin_until(lambda: h.image_pub.get_subscription_count() > 0, 10)
     _, action = h.send_and_wait(Harness.image(rgb, time.time_ns()))
     assert node.alive()
@@ -229,9 +284,8 @@ def test_command_line_params_file_and_remaps(start_node, harness, tmp_path):
     assert h.get_param("cache_mode") == "vla_cache"
     assert abs(h.get_param("similarity_threshold") - 0.99) < 1e-12
     h.instruct()
-    stamp = time.time_ns()
-    h.send_and_wait(Harness.image(demo_frames()[0], stamp))
-    _, diag = h.wait_for(h.cache, stamp)
+    _, a = h.send_and_wait(Harness.image(demo_frames()[0], time.time_ns()))
+    _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
     assert diag.mode == "vla_cache" and abs(diag.margin_threshold - 0.5) < 1e-6
     assert h.reset().success
     names = dict(h.node.get_node_names_and_namespaces())
