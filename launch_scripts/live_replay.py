@@ -140,6 +140,9 @@ def main():
         before = len(actions)
         if not spin_until(lambda: len(actions) > before, args.drain):
             break
+    # The node publishes each step's diagnostics right after its action: wait for the last ones.
+    diagnostics = received["/vla/cache_diagnostics"]
+    spin_until(lambda: len(diagnostics) >= len(actions), args.drain)
     node.destroy_node()
     rclpy.shutdown()
 
