@@ -30,7 +30,9 @@ fn python() -> Option<PathBuf> {
 }
 
 fn run(cmd: &mut Command) -> Output {
-    let out = cmd.output().unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
+    let out = cmd
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
     out
 }
 
@@ -133,7 +135,12 @@ fn raw_bag_matches_predict_gate_above_one_is_full_and_reports_are_deterministic(
         "{err}"
     );
 
-    let args = ["--image-topic", "/camera/image_raw", "--thresholds", "0.5,1.01"];
+    let args = [
+        "--image-topic",
+        "/camera/image_raw",
+        "--thresholds",
+        "0.5,1.01",
+    ];
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
     let r = replay(&bag, &a, &args);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
@@ -182,7 +189,10 @@ fn raw_bag_matches_predict_gate_above_one_is_full_and_reports_are_deterministic(
     }
     let g05 = run_summary(&report, "gated_0_5");
     assert_eq!(g05["steps_agreeing"], agree);
-    assert_eq!(g05["token_agreement"].as_f64().unwrap(), agree as f64 / total as f64);
+    assert_eq!(
+        g05["token_agreement"].as_f64().unwrap(),
+        agree as f64 / total as f64
+    );
 
     // θ_m > 1: the margin never reaches it, the gate fires on every step after the first of
     // an episode, and the run is full inference.
@@ -198,7 +208,10 @@ fn raw_bag_matches_predict_gate_above_one_is_full_and_reports_are_deterministic(
     );
     let vla = run_summary(&report, "vla_cache");
     assert!(vla["reuse_rate"].as_f64().unwrap() > 0.5, "{vla}");
-    assert!(vla["tflops"]["ratio_to_full"].as_f64().unwrap() < 1.0, "{vla}");
+    assert!(
+        vla["tflops"]["ratio_to_full"].as_f64().unwrap() < 1.0,
+        "{vla}"
+    );
 
     // The same bag again: byte-identical reports.
     let r = replay(&bag, &b, &args);
@@ -216,13 +229,22 @@ fn raw_bag_matches_predict_gate_above_one_is_full_and_reports_are_deterministic(
     assert!(timing["frames_per_s"].as_f64().unwrap() > 0.0);
 
     for stem in ["gating_trace", "threshold_sensitivity", "accuracy_compute"] {
-        let png = image::open(a.join(format!("{stem}.png"))).unwrap().to_rgb8();
+        let png = image::open(a.join(format!("{stem}.png")))
+            .unwrap()
+            .to_rgb8();
         assert!(png.width() >= 1000, "{stem}");
         // Not a blank picture: lines and labels in several colors.
         let distinct: std::collections::BTreeSet<[u8; 3]> = png.pixels().map(|p| p.0).collect();
-        assert!(distinct.len() > 20, "{stem}.png has {} colors", distinct.len());
+        assert!(
+            distinct.len() > 20,
+            "{stem}.png has {} colors",
+            distinct.len()
+        );
         let svg = std::fs::read_to_string(a.join(format!("{stem}.svg"))).unwrap();
-        assert!(svg.starts_with("<svg") && svg.contains("<text"), "{stem}.svg");
+        assert!(
+            svg.starts_with("<svg") && svg.contains("<text"),
+            "{stem}.svg"
+        );
     }
 
     // The output bag, read back by rosbags: every run's actions and diagnostics.
@@ -248,11 +270,16 @@ print(json.dumps(got))
             Value::Array(tokens(&steps(&a, name))),
             "{name}"
         );
-        let diag = got[format!("/replay/{name}/cache_diagnostics")].as_array().unwrap();
+        let diag = got[format!("/replay/{name}/cache_diagnostics")]
+            .as_array()
+            .unwrap();
         assert_eq!(diag.len(), 18, "{name}");
     }
     let diag = &got["/replay/gated_1_01/cache_diagnostics"];
-    assert_eq!(diag[0], serde_json::json!(["gated", false, "cold", 1.01f32 as f64]));
+    assert_eq!(
+        diag[0],
+        serde_json::json!(["gated", false, "cold", 1.01f32 as f64])
+    );
     assert_eq!(
         diag[1],
         serde_json::json!(["gated", true, "invalidated", 1.01f32 as f64])
@@ -294,7 +321,10 @@ fn compressed_topic_matches_predict_on_the_same_jpeg_frames() {
     for (i, ep) in manifest["episodes"].as_array().unwrap().iter().enumerate() {
         let files = ep["compressed"].as_array().unwrap();
         let expected = predict(&frames, files, ep["instruction"].as_str().unwrap(), &[]);
-        let got: Vec<Value> = steps(&out, "full").into_iter().filter(|s| s["episode"] == i).collect();
+        let got: Vec<Value> = steps(&out, "full")
+            .into_iter()
+            .filter(|s| s["episode"] == i)
+            .collect();
         assert_eq!(tokens(&got), expected, "episode {i}");
     }
 }
@@ -306,11 +336,19 @@ fn sqlite3_bag_gives_the_same_replay_as_mcap() {
     let args = ["--episodes", "2", "--frames", "3", "--topics", "raw"];
     let (mcap, sqlite) = (tmp.path().join("mcap"), tmp.path().join("sqlite"));
     make_bag(&py, &mcap, &args);
-    make_bag(&py, &sqlite, &[&args[..], &["--storage", "sqlite3"]].concat());
+    make_bag(
+        &py,
+        &sqlite,
+        &[&args[..], &["--storage", "sqlite3"]].concat(),
+    );
     let db3 = sqlite.join("sqlite.db3");
     assert!(db3.exists());
     let flags = ["--thresholds", "0.5"];
-    let (a, b, c) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("c"));
+    let (a, b, c) = (
+        tmp.path().join("a"),
+        tmp.path().join("b"),
+        tmp.path().join("c"),
+    );
     for (bag, out) in [(&mcap, &a), (&sqlite, &b), (&db3, &c)] {
         let r = replay(bag, out, &flags);
         assert!(

@@ -343,7 +343,9 @@ fn replay(args: ReplayArgs) -> Result<()> {
         instruction_topic: args.instruction_topic,
         instruction: args.instruction,
         max_image_pixels: args.max_image_pixels,
-        cache: args.cache.config(CacheMode::Full, engine.model().oft.is_some()),
+        cache: args
+            .cache
+            .config(CacheMode::Full, engine.model().oft.is_some()),
     };
     let outcome = gated_vla::replay::replay(&mut engine, &opts)?;
     let report = &outcome.report;
@@ -367,12 +369,18 @@ fn replay(args: ReplayArgs) -> Result<()> {
             100.0 * t.share_outside_inference
         );
     }
-    eprintln!("wrote {} ({})", opts.out.join("report.md").display(), report.status);
+    eprintln!(
+        "wrote {} ({})",
+        opts.out.join("report.md").display(),
+        report.status
+    );
     match outcome.fault {
-        Some(fault) if report.frames_replayed == 0 => Err(anyhow::Error::new(fault).context(format!(
-            "nothing could be replayed; the report saying so is in {}",
-            opts.out.display()
-        ))),
+        Some(fault) if report.frames_replayed == 0 => {
+            Err(anyhow::Error::new(fault).context(format!(
+                "nothing could be replayed; the report saying so is in {}",
+                opts.out.display()
+            )))
+        }
         Some(fault) => Err(anyhow::Error::new(fault).context(format!(
             "the bag stopped the replay after {} frames; the partial report is in {}",
             report.frames_replayed,

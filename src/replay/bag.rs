@@ -137,9 +137,14 @@ impl Bag {
             });
         }
         let meta_path = path.join("metadata.yaml");
-        let text = std::fs::read_to_string(&meta_path)
-            .map_err(|e| open_err(format!("not an .mcap or .db3 file, and {}: {e}", meta_path.display())))?;
-        let docs = YamlLoader::load_from_str(&text).map_err(|e| open_err(format!("metadata.yaml: {e}")))?;
+        let text = std::fs::read_to_string(&meta_path).map_err(|e| {
+            open_err(format!(
+                "not an .mcap or .db3 file, and {}: {e}",
+                meta_path.display()
+            ))
+        })?;
+        let docs = YamlLoader::load_from_str(&text)
+            .map_err(|e| open_err(format!("metadata.yaml: {e}")))?;
         let info = docs
             .first()
             .map(|d| &d["rosbag2_bagfile_information"])
@@ -164,10 +169,17 @@ impl Bag {
         }
         let files: Vec<PathBuf> = info["relative_file_paths"]
             .as_vec()
-            .map(|v| v.iter().filter_map(|f| f.as_str()).map(|f| path.join(f)).collect())
+            .map(|v| {
+                v.iter()
+                    .filter_map(|f| f.as_str())
+                    .map(|f| path.join(f))
+                    .collect()
+            })
             .unwrap_or_default();
         if files.is_empty() {
-            return Err(open_err("metadata.yaml lists no relative_file_paths".into()));
+            return Err(open_err(
+                "metadata.yaml lists no relative_file_paths".into(),
+            ));
         }
         Ok(Self {
             path: path.to_path_buf(),
@@ -251,8 +263,9 @@ impl Bag {
                 reason: "no such file".into(),
             });
         }
-        let db = rusqlite::Connection::open_with_flags(file, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
-            .map_err(|e| corrupt(*messages, e))?;
+        let db =
+            rusqlite::Connection::open_with_flags(file, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+                .map_err(|e| corrupt(*messages, e))?;
         let mut query = db
             .prepare(
                 "SELECT topics.name, topics.type, messages.timestamp, messages.data \
@@ -265,7 +278,10 @@ impl Bag {
             let topic: String = row.get(0).map_err(field)?;
             let msgtype: String = row.get(1).map_err(field)?;
             let log_time: i64 = row.get(2).map_err(field)?;
-            let data = row.get_ref(3).and_then(|v| Ok(v.as_blob()?)).map_err(field)?;
+            let data = row
+                .get_ref(3)
+                .and_then(|v| Ok(v.as_blob()?))
+                .map_err(field)?;
             *messages += 1;
             let raw = RawMessage {
                 topic: &topic,
@@ -285,7 +301,10 @@ impl Bag {
     pub fn scan(&self) -> (Vec<TopicInfo>, Option<BagError>) {
         let mut topics: Vec<TopicInfo> = Vec::new();
         let result = self.for_each_message(|m| {
-            match topics.iter_mut().find(|t| t.topic == m.topic && t.msgtype == m.msgtype) {
+            match topics
+                .iter_mut()
+                .find(|t| t.topic == m.topic && t.msgtype == m.msgtype)
+            {
                 Some(t) => t.count += 1,
                 None => topics.push(TopicInfo {
                     topic: m.topic.to_string(),
@@ -301,11 +320,18 @@ impl Bag {
 
 /// Decodes a CDR payload (4-byte encapsulation header, then the body).
 pub fn from_cdr<'de, T: Deserialize<'de>>(data: &'de [u8]) -> Result<T, String> {
-    let (header, body) = data.split_at_checked(4).ok_or("shorter than the CDR header")?;
+    let (header, body) = data
+        .split_at_checked(4)
+        .ok_or("shorter than the CDR header")?;
     let decoded = match header[..2] {
         [0x00, 0x01] | [0x00, 0x03] => cdr_encoding::from_bytes::<T, LittleEndian>(body),
         [0x00, 0x00] | [0x00, 0x02] => cdr_encoding::from_bytes::<T, BigEndian>(body),
-        _ => return Err(format!("unknown CDR encapsulation {:02x}{:02x}", header[0], header[1])),
+        _ => {
+            return Err(format!(
+                "unknown CDR encapsulation {:02x}{:02x}",
+                header[0], header[1]
+            ))
+        }
     };
     decoded.map(|(value, _)| value).map_err(|e| e.to_string())
 }
@@ -338,7 +364,10 @@ pub fn choose_topics(
 ) -> Result<Topics, BagError> {
     let is_image = |t: &TopicInfo| t.msgtype == IMAGE_TYPE || t.msgtype == COMPRESSED_TYPE;
     let listing = || {
-        let all: Vec<String> = topics.iter().map(|t| format!("{} [{}]", t.topic, t.msgtype)).collect();
+        let all: Vec<String> = topics
+            .iter()
+            .map(|t| format!("{} [{}]", t.topic, t.msgtype))
+            .collect();
         if all.is_empty() {
             "none".to_string()
         } else {
@@ -506,10 +535,14 @@ mod tests {
         let bytes = to_cdr(&msg).unwrap();
         assert_eq!(&bytes[..4], &[0, 1, 0, 0]);
         assert_eq!(from_cdr::<StringMsg>(&bytes).unwrap(), msg);
-        assert!(from_cdr::<StringMsg>(&bytes[..2]).unwrap_err().contains("shorter"));
+        assert!(from_cdr::<StringMsg>(&bytes[..2])
+            .unwrap_err()
+            .contains("shorter"));
         let mut odd = bytes.clone();
         odd[1] = 0x7f;
-        assert!(from_cdr::<StringMsg>(&odd).unwrap_err().contains("encapsulation"));
+        assert!(from_cdr::<StringMsg>(&odd)
+            .unwrap_err()
+            .contains("encapsulation"));
         assert!(from_cdr::<StringMsg>(&bytes[..9]).is_err());
     }
 
@@ -524,7 +557,9 @@ mod tests {
                 .compression(Some(compression))
                 .create(std::io::BufWriter::new(File::create(&path).unwrap()))
                 .unwrap();
-            let schema = w.add_schema(STRING_TYPE, "ros2msg", b"string data").unwrap();
+            let schema = w
+                .add_schema(STRING_TYPE, "ros2msg", b"string data")
+                .unwrap();
             let channel = w
                 .add_channel(schema, "/vla/instruction", "cdr", &Default::default())
                 .unwrap();
@@ -535,7 +570,10 @@ mod tests {
                     log_time: i as u64,
                     publish_time: i as u64,
                 };
-                let data = to_cdr(&StringMsg { data: text.to_string() }).unwrap();
+                let data = to_cdr(&StringMsg {
+                    data: text.to_string(),
+                })
+                .unwrap();
                 w.write_to_known_channel(&header, &data).unwrap();
             }
             w.finish().unwrap();
@@ -577,12 +615,14 @@ mod tests {
             ("/cam/compressed", COMPRESSED_TYPE)
         );
         assert_eq!(t.instruction.as_deref(), Some("/vla/instruction"));
-        let wrong = choose_topics(&both, Some("/vla/instruction"), "/vla/instruction", false).unwrap_err();
+        let wrong =
+            choose_topics(&both, Some("/vla/instruction"), "/vla/instruction", false).unwrap_err();
         assert_eq!(wrong.kind(), "wrong_message_type");
         let none = choose_topics(&both[2..], None, "/vla/instruction", false).unwrap_err();
         assert_eq!(none.kind(), "no_image_topic");
         assert!(
-            none.to_string().contains("/vla/instruction [std_msgs/msg/String]"),
+            none.to_string()
+                .contains("/vla/instruction [std_msgs/msg/String]"),
             "{none}"
         );
         let no_text = choose_topics(&both[..1], None, "/vla/instruction", false).unwrap_err();

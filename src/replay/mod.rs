@@ -145,7 +145,8 @@ fn run_one(
         let step = match engine.step(&frame.image, text) {
             Ok(step) => step,
             Err(e) => {
-                engine_error = Some(e.context(format!("run {name}: frame {} of the bag", frame.index)));
+                engine_error =
+                    Some(e.context(format!("run {name}: frame {} of the bag", frame.index)));
                 return Ok(false);
             }
         };
@@ -222,14 +223,24 @@ fn clear_output_bag(dir: &Path) -> Result<()> {
             .and_then(|n| n.to_str())
             .is_some_and(|n| n == "metadata.yaml" || n.ends_with(".mcap"));
         if ours {
-            std::fs::remove_file(&path).with_context(|| format!("cannot remove {}", path.display()))?;
+            std::fs::remove_file(&path)
+                .with_context(|| format!("cannot remove {}", path.display()))?;
         }
     }
-    std::fs::remove_dir(dir)
-        .with_context(|| format!("{} holds files a replay did not write; not replacing it", dir.display()))
+    std::fs::remove_dir(dir).with_context(|| {
+        format!(
+            "{} holds files a replay did not write; not replacing it",
+            dir.display()
+        )
+    })
 }
 
-fn failed_report(opts: &ReplayOptions, fault: &BagError, topics: Option<&Topics>, frames_in_bag: u64) -> Report {
+fn failed_report(
+    opts: &ReplayOptions,
+    fault: &BagError,
+    topics: Option<&Topics>,
+    frames_in_bag: u64,
+) -> Report {
     Report {
         bag: opts.bag.display().to_string(),
         status: "failed",
@@ -251,20 +262,22 @@ fn failed_report(opts: &ReplayOptions, fault: &BagError, topics: Option<&Topics>
 /// covering what came before them. Errors are for what replay itself could not do.
 pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
     let started = Instant::now();
-    std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("cannot create {}", opts.out.display()))?;
     let bag_dir = opts.out.join("bag");
     clear_output_bag(&bag_dir)?;
-    let finish_failed = |fault: BagError, topics: Option<&Topics>, frames: u64| -> Result<Outcome> {
-        tracing::error!("{fault}");
-        let report = failed_report(opts, &fault, topics, frames);
-        report::write(&opts.out, &report, &[])?;
-        Ok(Outcome {
-            report,
-            timing: None,
-            fault: Some(fault),
-            files: vec![opts.out.join("report.json"), opts.out.join("report.md")],
-        })
-    };
+    let finish_failed =
+        |fault: BagError, topics: Option<&Topics>, frames: u64| -> Result<Outcome> {
+            tracing::error!("{fault}");
+            let report = failed_report(opts, &fault, topics, frames);
+            report::write(&opts.out, &report, &[])?;
+            Ok(Outcome {
+                report,
+                timing: None,
+                fault: Some(fault),
+                files: vec![opts.out.join("report.json"), opts.out.join("report.md")],
+            })
+        };
     let bag = match Bag::open(&opts.bag) {
         Ok(bag) => bag,
         Err(fault) => return finish_failed(fault, None, 0),
@@ -295,12 +308,16 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
         "replaying"
     );
     let specs = opts.runs();
-    let progress =
-        ProgressBar::with_draw_target(Some(frames_in_bag * specs.len() as u64), ProgressDrawTarget::stderr());
+    let progress = ProgressBar::with_draw_target(
+        Some(frames_in_bag * specs.len() as u64),
+        ProgressDrawTarget::stderr(),
+    );
     progress.set_style(
-        ProgressStyle::with_template("{spinner} {msg:>14} [{bar:40}] {pos}/{len} frames, {per_sec}, eta {eta}")
-            .context("progress bar template")?
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{spinner} {msg:>14} [{bar:40}] {pos}/{len} frames, {per_sec}, eta {eta}",
+        )
+        .context("progress bar template")?
+        .progress_chars("=> "),
     );
     let mut runs = Vec::new();
     let mut log = RunLog::default();
@@ -316,7 +333,10 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
     progress.finish_and_clear();
     let write_start = Instant::now();
     let reference = &runs[0];
-    let summaries: Vec<_> = runs.iter().map(|r| report::summarize(r, reference)).collect();
+    let summaries: Vec<_> = runs
+        .iter()
+        .map(|r| report::summarize(r, reference))
+        .collect();
     let frames_replayed = reference.steps.len() as u64;
     let report = Report {
         bag: opts.bag.display().to_string(),
@@ -360,7 +380,11 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
         scan_s,
         writing_s,
         frames_replayed: frames,
-        frames_per_s: if total_s > 0.0 { frames as f64 / total_s } else { 0.0 },
+        frames_per_s: if total_s > 0.0 {
+            frames as f64 / total_s
+        } else {
+            0.0
+        },
         inference_s,
         share_outside_inference: if total_s > 0.0 {
             1.0 - inference_s / total_s

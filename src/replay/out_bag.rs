@@ -18,7 +18,8 @@ use crate::msgs::{Action, CacheDiagnostics, Header};
 pub const ACTION_TYPE: &str = "gated_vla_msgs/msg/Action";
 pub const DIAGNOSTICS_TYPE: &str = "gated_vla_msgs/msg/CacheDiagnostics";
 
-const SEPARATOR: &str = "================================================================================";
+const SEPARATOR: &str =
+    "================================================================================";
 const HEADER_DEPS: &str = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n";
 const TIME_DEPS: &str = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";
 
@@ -52,7 +53,12 @@ fn action_msg(s: &StepRecord) -> Result<Action> {
     })
 }
 
-fn diagnostics_msg(s: &StepRecord, mode: &str, threshold: f32, latency_ms: f64) -> CacheDiagnostics {
+fn diagnostics_msg(
+    s: &StepRecord,
+    mode: &str,
+    threshold: f32,
+    latency_ms: f64,
+) -> CacheDiagnostics {
     CacheDiagnostics {
         header: Header {
             stamp: s.stamp,

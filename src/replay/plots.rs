@@ -67,10 +67,13 @@ macro_rules! render {
 
 /// The gated run whose θ_m is nearest to `trace_threshold`.
 pub fn trace_run(runs: &[RunResult], trace_threshold: f32) -> Option<&RunResult> {
-    runs.iter().filter(|r| r.spec.mode == CacheMode::Gated).min_by(|a, b| {
-        let d = |r: &RunResult| (r.spec.margin_threshold.unwrap_or(0.0) - trace_threshold).abs();
-        d(a).total_cmp(&d(b))
-    })
+    runs.iter()
+        .filter(|r| r.spec.mode == CacheMode::Gated)
+        .min_by(|a, b| {
+            let d =
+                |r: &RunResult| (r.spec.margin_threshold.unwrap_or(0.0) - trace_threshold).abs();
+            d(a).total_cmp(&d(b))
+        })
 }
 
 fn gating_trace<DB: DrawingBackend>(
@@ -114,7 +117,10 @@ where
         let full_pts = of(full);
         let x_max = (full_pts.len().max(2) - 1) as f64;
         let mut chart = ChartBuilder::on(panel)
-            .caption(format!("episode {}: \"{}\"", ep.index, ep.instruction), (SANS, 16))
+            .caption(
+                format!("episode {}: \"{}\"", ep.index, ep.instruction),
+                (SANS, 16),
+            )
             .margin(10)
             .x_label_area_size(32)
             .y_label_area_size(52)
@@ -135,7 +141,9 @@ where
                 FULL_COLOR.stroke_width(2),
             ))?
             .label("full (reference)")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], FULL_COLOR.stroke_width(2)));
+            .legend(|(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], FULL_COLOR.stroke_width(2))
+            });
         if let Some(g) = gated {
             let pts = of(g);
             chart
@@ -144,7 +152,9 @@ where
                     GATED_COLOR.stroke_width(2),
                 ))?
                 .label("gated")
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GATED_COLOR.stroke_width(2)));
+                .legend(|(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], GATED_COLOR.stroke_width(2))
+                });
             chart.draw_series(
                 pts.iter()
                     .map(|&(x, y, _)| Circle::new((x, y), 3, GATED_COLOR.filled())),
@@ -157,7 +167,9 @@ where
                     GATE_COLOR.stroke_width(1),
                 ))?
                 .label(format!("θ_m = {theta}"))
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GATE_COLOR.stroke_width(1)));
+                .legend(|(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], GATE_COLOR.stroke_width(1))
+                });
             chart
                 .draw_series(
                     pts.iter()
@@ -180,13 +192,23 @@ where
     Ok(())
 }
 
-fn threshold_sensitivity<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, summaries: &[RunSummary]) -> DrawResult
+fn threshold_sensitivity<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    summaries: &[RunSummary],
+) -> DrawResult
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE)?;
-    let gated: Vec<&RunSummary> = summaries.iter().filter(|s| s.mode == CacheMode::Gated).collect();
-    let xs: Vec<f64> = gated.iter().filter_map(|s| s.margin_threshold).map(f64::from).collect();
+    let gated: Vec<&RunSummary> = summaries
+        .iter()
+        .filter(|s| s.mode == CacheMode::Gated)
+        .collect();
+    let xs: Vec<f64> = gated
+        .iter()
+        .filter_map(|s| s.margin_threshold)
+        .map(f64::from)
+        .collect();
     let lo = xs.iter().copied().fold(f64::INFINITY, f64::min);
     let hi = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let (lo, hi) = if lo.is_finite() {
@@ -215,10 +237,14 @@ where
             .collect()
     };
     let series: [(&str, RGBColor, Figure); 3] = [
-        ("token agreement with full", GATED_COLOR, |s| s.token_agreement),
-        ("TFLOPs, prefill (VLA-Cache convention)", COMPUTE_COLOR, |s| {
-            s.tflops.ratio_to_full
+        ("token agreement with full", GATED_COLOR, |s| {
+            s.token_agreement
         }),
+        (
+            "TFLOPs, prefill (VLA-Cache convention)",
+            COMPUTE_COLOR,
+            |s| s.tflops.ratio_to_full,
+        ),
         ("TFLOPs, complete step", COMPLETE_COLOR, |s| {
             s.tflops_complete.ratio_to_full
         }),
@@ -228,12 +254,18 @@ where
         chart
             .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
             .label(label)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
         chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, color.filled())))?;
     }
     if let Some(vc) = summaries.iter().find(|s| s.mode == CacheMode::VlaCache) {
         for (label, value, color) in [
-            ("vla_cache (no gate): agreement", vc.token_agreement, GATED_COLOR),
+            (
+                "vla_cache (no gate): agreement",
+                vc.token_agreement,
+                GATED_COLOR,
+            ),
             (
                 "vla_cache (no gate): TFLOPs prefill",
                 vc.tflops.ratio_to_full,
@@ -248,7 +280,9 @@ where
                     color.mix(0.6).stroke_width(1),
                 ))?
                 .label(label)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.mix(0.6).stroke_width(1)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.mix(0.6).stroke_width(1))
+                });
         }
     }
     chart
@@ -261,7 +295,10 @@ where
     Ok(())
 }
 
-fn accuracy_compute<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, summaries: &[RunSummary]) -> DrawResult
+fn accuracy_compute<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    summaries: &[RunSummary],
+) -> DrawResult
 where
     DB::ErrorType: 'static,
 {
@@ -275,7 +312,10 @@ where
     let x_lo = (x_lo - 10.0).max(0.0);
     let y_lo = (y_lo - 10.0).max(0.0);
     let mut chart = ChartBuilder::on(root)
-        .caption("Accuracy against compute: each run against full inference", (SANS, 22))
+        .caption(
+            "Accuracy against compute: each run against full inference",
+            (SANS, 22),
+        )
         .margin(15)
         .x_label_area_size(40)
         .y_label_area_size(60)

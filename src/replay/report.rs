@@ -24,7 +24,11 @@ impl RunSpec {
     /// A name usable in ROS topic names: `full`, `vla_cache`, `gated_0_65`.
     pub fn name(&self) -> String {
         match self.margin_threshold {
-            Some(t) => format!("{}_{}", self.mode.as_str(), format!("{t}").replace(['.', '-'], "_")),
+            Some(t) => format!(
+                "{}_{}",
+                self.mode.as_str(),
+                format!("{t}").replace(['.', '-'], "_")
+            ),
             None => self.mode.as_str().to_string(),
         }
     }
@@ -187,14 +191,22 @@ pub fn summarize(run: &RunResult, reference: &RunResult) -> RunSummary {
     let steps = &run.steps;
     let n = steps.len();
     let share = |k: usize| if n == 0 { 0.0 } else { k as f64 / n as f64 };
-    let pairs = || steps.iter().zip(&reference.steps).filter(|(a, b)| a.frame == b.frame);
+    let pairs = || {
+        steps
+            .iter()
+            .zip(&reference.steps)
+            .filter(|(a, b)| a.frame == b.frame)
+    };
     let agreeing = pairs().filter(|(a, b)| a.token_ids == b.token_ids).count();
     let dims = steps.first().map_or(0, |s| s.action.len());
     let action_mad = (0..dims)
         .map(|d| mean(pairs().map(|(a, b)| (a.action[d] - b.action[d]).abs())))
         .collect();
     let gate_events = steps.iter().filter(|s| s.gate_fired).count();
-    let reused = steps.iter().filter(|s| s.cache_state == CacheState::Reused).count();
+    let reused = steps
+        .iter()
+        .filter(|s| s.cache_state == CacheState::Reused)
+        .count();
     let episodes = steps.iter().filter(|s| s.step == 0).count();
     RunSummary {
         name: run.spec.name(),
@@ -206,7 +218,10 @@ pub fn summarize(run: &RunResult, reference: &RunResult) -> RunSummary {
         gate_events,
         reuse_rate: share(reused),
         mean_reused_patches: mean(steps.iter().map(|s| s.reused_patches as f64)),
-        tflops: compute(steps.iter().map(|s| s.tflops), steps.iter().map(|s| s.tflops_full)),
+        tflops: compute(
+            steps.iter().map(|s| s.tflops),
+            steps.iter().map(|s| s.tflops_full),
+        ),
         tflops_complete: compute(
             steps.iter().map(|s| s.tflops_complete),
             steps.iter().map(|s| s.tflops_complete_full),
@@ -337,7 +352,8 @@ pub fn write(out: &Path, report: &Report, runs: &[RunResult]) -> Result<()> {
     let path = out.join("report.json");
     std::fs::write(&path, json).with_context(|| format!("cannot write {}", path.display()))?;
     let path = out.join("report.md");
-    std::fs::write(&path, markdown(report)).with_context(|| format!("cannot write {}", path.display()))?;
+    std::fs::write(&path, markdown(report))
+        .with_context(|| format!("cannot write {}", path.display()))?;
     let mut lines = String::new();
     for step in runs.iter().flat_map(|r| &r.steps) {
         lines += &serde_json::to_string(step)?;
@@ -418,7 +434,14 @@ pub fn run_timing(run: &RunResult) -> RunTiming {
 mod tests {
     use super::*;
 
-    fn step(frame: u64, step: u64, tokens: [u32; 2], action: [f64; 2], margin: f32, state: CacheState) -> StepRecord {
+    fn step(
+        frame: u64,
+        step: u64,
+        tokens: [u32; 2],
+        action: [f64; 2],
+        margin: f32,
+        state: CacheState,
+    ) -> StepRecord {
         StepRecord {
             run: String::new(),
             frame,
@@ -436,7 +459,11 @@ mod tests {
             task_relevant_patches: 0,
             reused_patches: if state == CacheState::Reused { 10 } else { 0 },
             layer_reuse: Vec::new(),
-            tflops: if state == CacheState::Reused { 1.0 } else { 2.0 },
+            tflops: if state == CacheState::Reused {
+                1.0
+            } else {
+                2.0
+            },
             tflops_full: 2.0,
             tflops_complete: 3.0,
             tflops_complete_full: 3.0,
