@@ -7,14 +7,7 @@
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 cd "$ROOT"
-export ROS_VENV=${ROS_VENV:-$ROOT/.venv-ros}
-if [ ! -x "$ROS_VENV/bin/python" ]; then
-    python3 -m venv "$ROS_VENV"
-fi
-if ! cmp -s tests/ros/requirements.txt "$ROS_VENV/.gated_vla_requirements"; then
-    "$ROS_VENV/bin/pip" install --quiet --disable-pip-version-check -r tests/ros/requirements.txt
-    cp tests/ros/requirements.txt "$ROS_VENV/.gated_vla_requirements"
-fi
+. launch_scripts/ros_venv.sh
 [ -d build/gated_vla_msgs/install ] || launch_scripts/build_msgs.sh
 NODE=${GATED_VLA_NODE:-}
 if [ -z "$NODE" ]; then

@@ -9,16 +9,7 @@
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
 cd "$ROOT"
-export ROS_VENV=${ROS_VENV:-$ROOT/.venv-ros}
-
-if [ ! -x "$ROS_VENV/bin/python" ]; then
-    python3 -m venv "$ROS_VENV"
-fi
-STAMP=$ROS_VENV/.gated_vla_requirements
-if ! cmp -s tests/ros/requirements.txt "$STAMP"; then
-    "$ROS_VENV/bin/pip" install --quiet --disable-pip-version-check -r tests/ros/requirements.txt
-    cp tests/ros/requirements.txt "$STAMP"
-fi
+. launch_scripts/ros_venv.sh
 
 launch_scripts/build_msgs.sh
 cargo build --bin gated_vla_node --bin gvla
