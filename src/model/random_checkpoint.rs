@@ -59,6 +59,17 @@ const fn towers(dim: usize, depth: usize, heads: usize, mlp: usize) -> [TowerSha
     ]
 }
 
+const MID: ModelPreset = ModelPreset {
+    name: "mid",
+    oft: false,
+    towers: towers(512, 4, 8, 2048),
+    hidden: 1024,
+    ffn: 2816,
+    layers: 8,
+    heads: 16,
+    vocab: 32064,
+};
+
 /// `tiny`: the fixtures' size; `mid`: LLM 8 layers x 1024 and two 4-layer towers; `oft-mid`:
 /// `mid` as an OpenVLA-OFT checkpoint.
 pub const PRESETS: [ModelPreset; 3] = [
@@ -72,25 +83,11 @@ pub const PRESETS: [ModelPreset; 3] = [
         heads: 4,
         vocab: 576,
     },
-    ModelPreset {
-        name: "mid",
-        oft: false,
-        towers: towers(512, 4, 8, 2048),
-        hidden: 1024,
-        ffn: 2816,
-        layers: 8,
-        heads: 16,
-        vocab: 32064,
-    },
+    MID,
     ModelPreset {
         name: "oft-mid",
         oft: true,
-        towers: towers(512, 4, 8, 2048),
-        hidden: 1024,
-        ffn: 2816,
-        layers: 8,
-        heads: 16,
-        vocab: 32064,
+        ..MID
     },
 ];
 
