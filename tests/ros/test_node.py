@@ -191,13 +191,18 @@ def test_faults_are_counted_reported_and_survived(start_node, harness):
     h.wait_matched()
     rgb = demo_frames()[0]
 
-    # Frames before any instruction are counted, not acted on.
-    h.image_pub.publish(Harness.image(rgb, time.time_ns()))
+    # Frames before any instruction are counted, not acted on. The instruction goes out only
+    # once the frame has been counted: sent together, the worker may take both in one turn.
+    for _ in range(10):
+        h.image_pub.publish(Harness.image(rgb, time.time_ns()))
+        h.spin_until(lambda: False, 0.3)
+        if int(h.last_diagnostics(time.time_ns())["frames_without_instruction"]) >= 1:
+            break
+    assert int(h.last_diagnostics(time.time_ns())["frames_without_instruction"]) >= 1
     h.instruct("")
     h.instruct()
     kv = h.last_diagnostics(after_ns=time.time_ns() + 1_100_000_000)
-    assert kv["instructions_rejected"] == "1" and "empty instruction" in kv["last_error"]
-    assert int(kv["frames_without_instruction"]) >= 1
+    assert kv["instructions_rejected"] == "1" and "empty instruction" in kv["last_error"], kv
 
     short = Harness.image(rgb, time.time_ns())
     short.data = short.data[: len(short.data) // 2]
