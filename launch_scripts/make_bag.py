@@ -4,6 +4,7 @@ moving block, several episodes with different instructions, raw (sensor_msgs/Ima
 compressed (sensor_msgs/CompressedImage) camera topics, and the instruction topic.
 
   make_bag.py OUT [--storage mcap|sqlite3] [--episodes 3] [--frames 8] [--frames-dir DIR]
+  make_bag.py OUT --oft     (also a wrist camera and proprio, as OpenVLA-OFT takes them)
   make_bag.py OUT --fault truncated|no-image|wrong-type|unknown-compression
 
 --frames-dir also writes every frame as it is in the bag (PNG for raw, the compressed
@@ -36,6 +37,28 @@ COLORS = [(200, 30, 30), (30, 60, 210), (30, 170, 60), (230, 200, 20)]
 RAW_TOPIC = "/camera/image_raw"
 COMPRESSED_TOPIC = "/camera/image_raw/compressed"
 INSTRUCTION_TOPIC = "/vla/instruction"
+WRIST_TOPIC = "/camera/wrist/image_raw"
+PROPRIO_TOPIC = "/vla/proprio"
+
+
+def wrist_view(rgb, step, frames):
+    """A close-up of the scene's middle, as a wrist camera above the gripper would see it;
+    the gripper's two fingers close over the second half of the episode."""
+    h, w = rgb.shape[:2]
+    crop = rgb[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4]
+    img = np.repeat(np.repeat(crop, 2, axis=0), 2, axis=1)[:h, :w].copy()
+    gap = int(w * (0.3 - 0.2 * min(1.0, 2 * step / max(frames, 1) - 0.5 if step > frames // 2 else 0.0)))
+    img[-h // 5 :, w // 2 - gap - 12 : w // 2 - gap] = 60
+    img[-h // 5 :, w // 2 + gap : w // 2 + gap + 12] = 60
+    return img
+
+
+def proprio_state(episode, step, frames):
+    """8 values as OpenVLA-OFT's LIBERO proprio: end-effector xyz, axis-angle, two finger
+    positions; the arm drifts toward the block, the fingers close late in the episode."""
+    t = step / max(frames - 1, 1)
+    closed = 0.04 * min(1.0, max(0.0, 2 * t - 1))
+    return [-0.2 + 0.3 * t, 0.05 * episode, 0.6 - 0.2 * t, 3.1, 0.1, -0.05, 0.04 - closed, -0.04 + closed]
 
 
 def background(width, height):
@@ -88,6 +111,7 @@ def main():
     ap.add_argument("--frames-dir", type=Path, help="also write the frames and manifest.json here")
     ap.add_argument("--fault", choices=["truncated", "no-image", "wrong-type", "unknown-compression"])
     ap.add_argument("--fault-after", type=int, default=5, help="good frames before the fault")
+    ap.add_argument("--oft", action="store_true", help="also write a wrist camera and JointState proprio")
     args = ap.parse_args()
 
     topics = set(args.topics.split(","))
@@ -103,6 +127,7 @@ def main():
     CompressedImage = ts.types["sensor_msgs/msg/CompressedImage"]
     String = ts.types["std_msgs/msg/String"]
     Header = ts.types["std_msgs/msg/Header"]
+    JointState = ts.types["sensor_msgs/msg/JointState"]
     bg = background(args.width, args.height)
     period = int(1e9 / args.rate)
     manifest = {"episodes": []}
@@ -120,12 +145,15 @@ def main():
         )
         if args.fault == "no-image":
             info_conn = writer.add_connection("/camera/status", String.__msgtype__, typestore=ts)
+        if args.oft:
+            wrist_conn = writer.add_connection(WRIST_TOPIC, Image.__msgtype__, typestore=ts)
+            proprio_conn = writer.add_connection(PROPRIO_TOPIC, JointState.__msgtype__, typestore=ts)
         index = 0
         for ep in range(args.episodes):
             instruction = INSTRUCTIONS[ep % len(INSTRUCTIONS)]
             t_ep = T0_NS + index * period
             writer.write(text_conn, t_ep, ts.serialize_cdr(String(data=instruction), String.__msgtype__))
-            entry = {"instruction": instruction, "raw": [], "compressed": []}
+            entry = {"instruction": instruction, "raw": [], "compressed": [], "wrist": [], "proprio": []}
             for step in range(args.frames):
                 # Frames sit half a period after their slot; an episode's instruction comes at
                 # the start of its first slot, well ahead of its first frame.
@@ -134,6 +162,23 @@ def main():
                 header = Header(stamp=stamp(ts, t), frame_id="camera")
                 if args.fault == "no-image":
                     writer.write(info_conn, t, ts.serialize_cdr(String(data="ok"), String.__msgtype__))
+                if args.oft:
+                    # Wrist image and proprio come just before the camera frame they go with.
+                    wrist = wrist_view(rgb, step, args.frames)
+                    msg = Image(header=Header(stamp=stamp(ts, t), frame_id="wrist"), height=args.height,
+                                width=args.width, encoding="rgb8", is_bigendian=0, step=args.width * 3,
+                                data=np.frombuffer(wrist.tobytes(), np.uint8))
+                    writer.write(wrist_conn, t - 2, ts.serialize_cdr(msg, Image.__msgtype__))
+                    state = proprio_state(ep, step, args.frames)
+                    msg = JointState(header=Header(stamp=stamp(ts, t), frame_id="base"), name=[],
+                                     position=np.array(state, np.float64), velocity=np.array([], np.float64),
+                                     effort=np.array([], np.float64))
+                    writer.write(proprio_conn, t - 1, ts.serialize_cdr(msg, JointState.__msgtype__))
+                    if args.frames_dir:
+                        name = f"wrist_{index:04d}.png"
+                        PILImage.fromarray(wrist).save(args.frames_dir / name)
+                        entry["wrist"].append(name)
+                        entry["proprio"].append(state)
                 if raw_conn is not None:
                     if args.fault == "wrong-type" and index == args.fault_after:
                         bad = writer.add_connection(RAW_TOPIC, String.__msgtype__, typestore=ts)

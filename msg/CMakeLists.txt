@@ -13,6 +13,7 @@ find_package(std_msgs REQUIRED)
 get_filename_component(_base "${CMAKE_CURRENT_SOURCE_DIR}/.." ABSOLUTE)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "${_base}:msg/Action.msg"
+  "${_base}:msg/ActionChunk.msg"
   "${_base}:msg/CacheDiagnostics.msg"
   DEPENDENCIES std_msgs
 )

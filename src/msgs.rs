@@ -2,7 +2,7 @@
 //!
 //! Field order and widths follow the `.msg` definitions exactly (CDR has no field names):
 //! `std_msgs`, `sensor_msgs`, `diagnostic_msgs`, `std_srvs/Trigger` and our own
-//! `gated_vla_msgs` (`msg/Action.msg`, `msg/CacheDiagnostics.msg`). Shared by the node and
+//! `gated_vla_msgs` (`msg/Action.msg`, `msg/ActionChunk.msg`, `msg/CacheDiagnostics.msg`). Shared by the node and
 //! by anything that reads recorded topics.
 
 use serde::{Deserialize, Serialize};
@@ -128,6 +128,33 @@ pub struct Action {
     pub margin: f32,
     pub step: u64,
     pub episode: u64,
+    /// This action's row in its chunk; OpenVLA: 0.
+    pub chunk_index: u32,
+}
+
+/// gated_vla_msgs/msg/ActionChunk.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActionChunk {
+    /// Stamp and frame_id of the (third-person) image the chunk was planned from.
+    pub header: Header,
+    pub chunk_size: u32,
+    pub action_dim: u32,
+    /// chunk_size x action_dim, row-major.
+    pub actions: Vec<f64>,
+    pub margin: f32,
+    pub step: u64,
+    pub episode: u64,
+}
+
+/// sensor_msgs/msg/JointState: the node's proprio input (`position`, in the order the
+/// checkpoint was trained on).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct JointState {
+    pub header: Header,
+    pub name: Vec<String>,
+    pub position: Vec<f64>,
+    pub velocity: Vec<f64>,
+    pub effort: Vec<f64>,
 }
 
 /// gated_vla_msgs/msg/CacheDiagnostics.

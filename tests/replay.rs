@@ -453,3 +453,105 @@ fn bad_bags_give_their_error_and_keep_the_partial_report() {
         }
     }
 }
+
+#[test]
+fn two_camera_bag_with_proprio_matches_predict_for_openvla_oft() {
+    let Some(py) = python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let (bag, frames, out) = (
+        tmp.path().join("bag"),
+        tmp.path().join("frames"),
+        tmp.path().join("out"),
+    );
+    let frames_arg = frames.to_str().unwrap();
+    let args = [
+        "--oft",
+        "--episodes",
+        "2",
+        "--frames",
+        "4",
+        "--topics",
+        "raw",
+    ];
+    make_bag(
+        &py,
+        &bag,
+        &[&args[..], &["--frames-dir", frames_arg]].concat(),
+    );
+    let oft = Path::new(ROOT).join("tests/fixtures/tiny-oft");
+    let oft = oft.to_str().unwrap();
+    let checkpoint = ["--checkpoint", oft];
+    let r = replay(
+        &bag,
+        &out,
+        &[&checkpoint[..], &["--thresholds", "0.5"]].concat(),
+    );
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let report = json(&out.join("report.json"));
+    // The wrist camera is not taken for the main one, though the bag has two image topics.
+    assert_eq!(report["image_topic"], "/camera/image_raw");
+    assert_eq!(report["wrist_topic"], "/camera/wrist/image_raw");
+    assert_eq!(report["proprio_topic"], "/vla/proprio");
+    assert_eq!(
+        (
+            report["frames_replayed"].as_u64(),
+            report["frames_incomplete"].as_u64()
+        ),
+        (Some(8), Some(0))
+    );
+    assert!(
+        run_summary(&report, "vla_cache")["mean_reused_patches"]
+            .as_f64()
+            .unwrap()
+            > 0.0
+    );
+
+    let manifest = json(&frames.join("manifest.json"));
+    for (i, ep) in manifest["episodes"].as_array().unwrap().iter().enumerate() {
+        let mut extra = checkpoint.map(String::from).to_vec();
+        for (wrist, proprio) in ep["wrist"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(ep["proprio"].as_array().unwrap())
+        {
+            extra.push("--wrist".into());
+            extra.push(frames.join(wrist.as_str().unwrap()).display().to_string());
+            let values: Vec<String> = proprio
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(Value::to_string)
+                .collect();
+            extra.push(format!("--proprio={}", values.join(",")));
+        }
+        let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+        let files = ep["raw"].as_array().unwrap();
+        let expected = predict(&frames, files, ep["instruction"].as_str().unwrap(), &extra);
+        let got: Vec<Value> = steps(&out, "full")
+            .into_iter()
+            .filter(|s| s["episode"] == i)
+            .collect();
+        assert_eq!(tokens(&got), expected, "episode {i}");
+        assert_eq!(
+            got[0]["token_ids"].as_array().unwrap().len(),
+            8 * 7,
+            "the whole chunk's tokens"
+        );
+    }
+
+    // A camera-only bag cannot feed this checkpoint: a clear error naming the missing topic.
+    let plain = tmp.path().join("plain");
+    make_bag(
+        &py,
+        &plain,
+        &["--episodes", "1", "--frames", "2", "--topics", "raw"],
+    );
+    let r = replay(&plain, &tmp.path().join("plain-out"), &checkpoint);
+    assert!(!r.status.success());
+    let stderr = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        stderr.contains("takes a wrist image: topic /camera/wrist/image_raw is not in the bag"),
+        "{stderr}"
+    );
+}

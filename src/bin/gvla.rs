@@ -173,6 +173,16 @@ struct ReplayArgs {
     /// std_msgs/String topic; each change of its text starts a new episode.
     #[arg(long, default_value = "/vla/instruction")]
     instruction_topic: String,
+    /// OpenVLA-OFT: the wrist camera's Image or CompressedImage topic.
+    #[arg(long, default_value = "/camera/wrist/image_raw")]
+    wrist_topic: String,
+    /// OpenVLA-OFT: the sensor_msgs/JointState proprio topic (its `position`).
+    #[arg(long, default_value = "/vla/proprio")]
+    proprio_topic: String,
+    /// OpenVLA-OFT: seconds a wrist image or proprio may be stamped from its camera frame
+    /// (0: no check); frames out of sync are left out and counted.
+    #[arg(long, default_value_t = 0.1)]
+    max_sync_skew: f64,
     /// Instruction for frames before the bag's first one (or for a bag without any).
     #[arg(long)]
     instruction: Option<String>,
@@ -341,6 +351,9 @@ fn replay(args: ReplayArgs) -> Result<()> {
         trace_threshold: args.trace_threshold,
         image_topic: args.image_topic,
         instruction_topic: args.instruction_topic,
+        wrist_topic: args.wrist_topic,
+        proprio_topic: args.proprio_topic,
+        max_sync_skew: args.max_sync_skew,
         instruction: args.instruction,
         max_image_pixels: args.max_image_pixels,
         cache: args

@@ -35,15 +35,22 @@ use worker::{Fault, Frame, Outputs, Shared, Worker};
 pub const DEFAULT_NODE_NAME: &str = "gated_vla_node";
 const IMAGE_TOPIC: &str = "/camera/image_raw";
 const COMPRESSED_TOPIC: &str = "/camera/image_raw/compressed";
+const WRIST_TOPIC: &str = "/camera/wrist/image_raw";
+const WRIST_COMPRESSED_TOPIC: &str = "/camera/wrist/image_raw/compressed";
+const PROPRIO_TOPIC: &str = "/vla/proprio";
 
 impl Message for msgs::TriggerRequest {}
 impl Message for msgs::TriggerResponse {}
 
+/// The parameter values the node starts with, and the names the user set.
+pub struct StartupParameters {
+    pub settings: Settings,
+    pub values: BTreeMap<String, ParameterValue>,
+    pub explicit: std::collections::BTreeSet<String>,
+}
+
 /// The parameter values the node starts with: defaults, then parameters files, then `-p`.
-pub fn startup_parameters(
-    ros: &RosArgs,
-    fqn: &str,
-) -> Result<(Settings, BTreeMap<String, ParameterValue>)> {
+pub fn startup_parameters(ros: &RosArgs, fqn: &str) -> Result<StartupParameters> {
     let mut settings = Settings::default();
     let mut values: BTreeMap<String, ParameterValue> = params::SPECS
         .iter()
@@ -61,6 +68,7 @@ pub fn startup_parameters(
             assignments.push(a.clone());
         }
     }
+    let mut explicit = std::collections::BTreeSet::new();
     for a in assignments {
         let Some(declared) = values.get(&a.name) else {
             tracing::warn!(origin = %a.origin, "ignoring unknown parameter {:?}", a.name);
@@ -70,9 +78,14 @@ pub fn startup_parameters(
         settings
             .apply(&a.name, &value)
             .map_err(|reason| anyhow::anyhow!("{}: {reason}", a.origin))?;
+        explicit.insert(a.name.clone());
         values.insert(a.name, value);
     }
-    Ok((settings, values))
+    Ok(StartupParameters {
+        settings,
+        values,
+        explicit,
+    })
 }
 
 /// `ROS_DOMAIN_ID`, which ros2-client does not read by itself.
@@ -172,31 +185,85 @@ fn node_options(
         }))
 }
 
-async fn forward_frames<M: serde::de::DeserializeOwned + 'static>(
+/// Hands every message of a subscription to `offer`; undecodable ones are counted.
+async fn forward<M: serde::de::DeserializeOwned + 'static>(
     sub: &Subscription<M>,
     shared: &Shared,
-    wrap: fn(M) -> Frame,
+    what: &str,
+    offer: impl Fn(&Shared, M),
 ) {
     let stream = sub.async_stream();
     pin_mut!(stream);
     while let Some(item) = stream.next().await {
         match item {
-            Ok((msg, _info)) => shared.offer_frame(wrap(msg)),
+            Ok((msg, _info)) => offer(shared, msg),
             Err(e) => shared.fault(
                 Fault::Undecodable,
-                format!("undecodable image message: {e:?}"),
+                format!("undecodable {what} message: {e:?}"),
             ),
         }
     }
+}
+
+/// The compressed stream of an image topic: image_transport's `<raw>/compressed`, unless
+/// a rule remaps it on its own.
+fn compressed_topic(names: &Names, raw: &str, compressed: &str) -> String {
+    if names.is_remapped(compressed) {
+        compressed.to_string()
+    } else {
+        format!("{}/compressed", names.resolve(raw))
+    }
+}
+
+/// Model-dependent defaults: an OpenVLA-OFT checkpoint takes the gated paper's OFT cache
+/// settings for every cache parameter the user did not set.
+fn apply_model_defaults(
+    engine: &Engine,
+    explicit: &std::collections::BTreeSet<String>,
+    settings: &mut Settings,
+    values: &mut BTreeMap<String, ParameterValue>,
+) -> Result<()> {
+    if engine.model().oft.is_none() {
+        return Ok(());
+    }
+    let oft = crate::policy::CacheConfig::oft_default();
+    let defaults = [
+        (
+            "margin_threshold",
+            ParameterValue::Double(f64::from(oft.margin_threshold)),
+        ),
+        (
+            "max_reused_patches",
+            ParameterValue::Integer(oft.max_reused_patches as i64),
+        ),
+        (
+            "task_relevant_patches",
+            ParameterValue::Integer(oft.task_relevant_patches as i64),
+        ),
+    ];
+    for (name, value) in defaults {
+        if !explicit.contains(name) {
+            settings
+                .apply(name, &value)
+                .map_err(|e| anyhow::anyhow!("OpenVLA-OFT default of {name}: {e}"))?;
+            values.insert(name.to_string(), value);
+        }
+    }
+    Ok(())
 }
 
 /// Runs the node until Ctrl-C (SIGINT) or SIGTERM.
 pub fn run(ros: RosArgs) -> Result<()> {
     let names = Names::new(DEFAULT_NODE_NAME, &ros);
     let fqn = names.fully_qualified_node();
-    let (mut settings, values) = startup_parameters(&ros, &fqn)?;
+    let StartupParameters {
+        mut settings,
+        mut values,
+        explicit,
+    } = startup_parameters(&ros, &fqn)?;
     let domain = domain_id()?;
     let engine = load_engine(&settings)?;
+    apply_model_defaults(&engine, &explicit, &mut settings, &mut values)?;
     settings.depth = Some(engine.model().config.text_config.num_hidden_layers);
     let shared = Arc::new(Shared::new(settings.clone()));
     let started = Arc::new(AtomicBool::new(false));
@@ -235,13 +302,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
     let image_sub = node
         .create_subscription::<msgs::Image>(&t, Some(image_qos.clone()))
         .map_err(create("image subscription"))?;
-    // image_transport's convention: the compressed stream lives under the raw topic,
-    // unless a rule remaps it on its own.
-    let compressed = if names.is_remapped(COMPRESSED_TOPIC) {
-        COMPRESSED_TOPIC.to_string()
-    } else {
-        format!("{}/compressed", names.resolve(IMAGE_TOPIC))
-    };
+    let compressed = compressed_topic(&names, IMAGE_TOPIC, COMPRESSED_TOPIC);
     let t = topic(
         &node,
         &compressed,
@@ -252,6 +313,34 @@ pub fn run(ros: RosArgs) -> Result<()> {
     let compressed_sub = node
         .create_subscription::<msgs::CompressedImage>(&t, Some(image_qos.clone()))
         .map_err(create("compressed image subscription"))?;
+    // OpenVLA-OFT's wrist camera and proprio. JointState rather than Float64MultiArray:
+    // its header stamp lets the node check they belong with the camera frame.
+    let t = topic(&node, WRIST_TOPIC, "sensor_msgs", "Image", &image_qos)?;
+    let wrist_sub = node
+        .create_subscription::<msgs::Image>(&t, Some(image_qos.clone()))
+        .map_err(create("wrist image subscription"))?;
+    let wrist_compressed = compressed_topic(&names, WRIST_TOPIC, WRIST_COMPRESSED_TOPIC);
+    let t = topic(
+        &node,
+        &wrist_compressed,
+        "sensor_msgs",
+        "CompressedImage",
+        &image_qos,
+    )?;
+    let wrist_compressed_sub = node
+        .create_subscription::<msgs::CompressedImage>(&t, Some(image_qos.clone()))
+        .map_err(create("compressed wrist image subscription"))?;
+    let proprio_qos = subscription_qos(settings.image_reliability, 1, false);
+    let t = topic(
+        &node,
+        PROPRIO_TOPIC,
+        "sensor_msgs",
+        "JointState",
+        &proprio_qos,
+    )?;
+    let proprio_sub = node
+        .create_subscription::<msgs::JointState>(&t, Some(proprio_qos.clone()))
+        .map_err(create("proprio subscription"))?;
     let t = topic(
         &node,
         "/vla/instruction",
@@ -267,6 +356,16 @@ pub fn run(ros: RosArgs) -> Result<()> {
     let action_pub = node
         .create_publisher::<msgs::Action>(&t, None)
         .map_err(create("action publisher"))?;
+    let t = topic(
+        &node,
+        "/vla/action_chunk",
+        "gated_vla_msgs",
+        "ActionChunk",
+        &out_qos,
+    )?;
+    let chunk_pub = node
+        .create_publisher::<msgs::ActionChunk>(&t, None)
+        .map_err(create("action chunk publisher"))?;
     let t = topic(
         &node,
         "/vla/cache_diagnostics",
@@ -307,11 +406,13 @@ pub fn run(ros: RosArgs) -> Result<()> {
     })
     .context("cannot install the Ctrl-C handler")?;
 
+    let engine_oft = engine.model().oft.is_some();
     let worker = Worker::new(
         engine,
         Arc::clone(&shared),
         Outputs {
             action: action_pub,
+            chunk: chunk_pub,
             diagnostics: cache_pub,
         },
     );
@@ -323,6 +424,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
         node = %fqn,
         domain,
         image = %names.resolve(IMAGE_TOPIC),
+        oft = engine_oft,
         instruction = %names.resolve("/vla/instruction"),
         "ready"
     );
@@ -378,8 +480,15 @@ pub fn run(ros: RosArgs) -> Result<()> {
     };
     let all = async {
         futures::join!(
-            forward_frames(&image_sub, &shared, Frame::Raw),
-            forward_frames(&compressed_sub, &shared, Frame::Compressed),
+            forward(&image_sub, &shared, "image", |s, m| s
+                .offer_frame(Frame::Raw(m))),
+            forward(&compressed_sub, &shared, "image", |s, m| s
+                .offer_frame(Frame::Compressed(m))),
+            forward(&wrist_sub, &shared, "wrist image", |s, m| s
+                .offer_wrist(Frame::Raw(m))),
+            forward(&wrist_compressed_sub, &shared, "wrist image", |s, m| s
+                .offer_wrist(Frame::Compressed(m))),
+            forward(&proprio_sub, &shared, "proprio", Shared::offer_proprio),
             instructions,
             resets,
             diagnostics,

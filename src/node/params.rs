@@ -132,6 +132,23 @@ pub const SPECS: &[Spec] = &[
         default: || ParameterValue::Double(1.0),
     },
     Spec {
+        name: "control_rate",
+        description: "Hz in [0, 1000]: stream one action of the chunk per tick, plan the next \
+                      chunk when it runs out (open loop); 0: every frame plans, its first \
+                      action goes out",
+        when: When::Live,
+        range: Range::Float(0.0, 1000.0),
+        default: || ParameterValue::Double(0.0),
+    },
+    Spec {
+        name: "max_sync_skew",
+        description: "seconds in [0, 10]: OpenVLA-OFT's wrist image and proprio must be stamped \
+                      this close to the camera image; 0: no check",
+        when: When::Live,
+        range: Range::Float(0.0, 10.0),
+        default: || ParameterValue::Double(0.1),
+    },
+    Spec {
         name: "action_low",
         description: "7 lower bounds the action is clipped to; []: no clipping",
         when: When::Live,
@@ -201,6 +218,9 @@ pub struct Settings {
     pub dtype: DType,
     pub center_crop: bool,
     pub stale_image_timeout: f64,
+    /// Hz; 0: frame-driven.
+    pub control_rate: f64,
+    pub max_sync_skew: f64,
     pub action_low: Option<[f64; 7]>,
     pub action_high: Option<[f64; 7]>,
     pub max_image_pixels: u64,
@@ -291,6 +311,8 @@ impl Default for Settings {
             dtype: DType::F32,
             center_crop: false,
             stale_image_timeout: 0.0,
+            control_rate: 0.0,
+            max_sync_skew: 0.0,
             action_low: None,
             action_high: None,
             max_image_pixels: 0,
@@ -391,6 +413,8 @@ impl Settings {
                 other => return Err(wrong_type(name, "bool", other)),
             },
             "stale_image_timeout" => self.stale_image_timeout = double(name, v, 0.0, 3600.0)?,
+            "control_rate" => self.control_rate = double(name, v, 0.0, 1000.0)?,
+            "max_sync_skew" => self.max_sync_skew = double(name, v, 0.0, 10.0)?,
             "action_low" => self.action_low = bounds(name, v)?,
             "action_high" => self.action_high = bounds(name, v)?,
             "max_image_pixels" => self.max_image_pixels = integer(name, v, 1, 100_000_000)? as u64,

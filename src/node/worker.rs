@@ -1,10 +1,15 @@
 //! The inference worker: one slot for the latest frame (no queue), the engine on its own
 //! thread, counters for every frame's fate, and the messages it publishes.
 //!
-//! Every frame received ends in exactly one counter: dropped (replaced in the slot before
-//! the worker took it), rejected (could not be decoded), stale, without an instruction,
-//! failed (the engine erred), non-finite, or published. Once the worker is idle their sum
-//! is `frames_received`.
+//! Every camera frame received ends in exactly one counter: dropped (replaced in the slot
+//! before the worker took it), rejected (could not be decoded), stale, without an
+//! instruction, incomplete (OpenVLA-OFT's wrist image or proprio missing or out of sync),
+//! failed (the engine erred), non-finite, or planned (a chunk came of it). Once the worker
+//! is idle their sum is `frames_received`.
+//!
+//! With `control_rate` 0 every frame plans a chunk and its first action goes out. Above
+//! 0 a control tick streams the current chunk one action at a time and plans the next
+//! from the latest frame when it runs out, as OpenVLA-OFT executes open loop.
 
 use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -50,6 +55,8 @@ pub struct Counters {
     pub frames_rejected: u64,
     pub frames_stale: u64,
     pub frames_without_instruction: u64,
+    pub frames_incomplete: u64,
+    pub frames_planned: u64,
     pub steps_failed: u64,
     pub actions_nonfinite: u64,
     pub actions_published: u64,
@@ -71,8 +78,11 @@ struct Status {
 
 #[derive(Default)]
 struct Inbox {
-    /// The latest frame and when DDS delivered it.
+    /// The latest camera frame and when DDS delivered it.
     frame: Option<(Frame, Instant)>,
+    /// OpenVLA-OFT's inputs beside the camera: the latest of each, kept until a newer one.
+    wrist: Option<Arc<Frame>>,
+    proprio: Option<Arc<msgs::JointState>>,
     instruction: Option<String>,
     reset: bool,
     shutdown: bool,
@@ -97,6 +107,7 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 pub enum Fault {
     Rejected,
     Stale,
+    Incomplete,
     Failed,
     NonFinite,
     Instruction,
@@ -153,6 +164,15 @@ impl Shared {
         self.wake.notify_one();
     }
 
+    /// The wrist camera does not trigger a step: the camera frame does.
+    pub fn offer_wrist(&self, frame: Frame) {
+        lock(&self.inbox).wrist = Some(Arc::new(frame));
+    }
+
+    pub fn offer_proprio(&self, state: msgs::JointState) {
+        lock(&self.inbox).proprio = Some(Arc::new(state));
+    }
+
     pub fn offer_instruction(&self, text: String) {
         if text.trim().is_empty() {
             self.fault(
@@ -183,6 +203,7 @@ impl Shared {
         match fault {
             Fault::Rejected => c.frames_rejected += 1,
             Fault::Stale => c.frames_stale += 1,
+            Fault::Incomplete => c.frames_incomplete += 1,
             Fault::Failed => c.steps_failed += 1,
             Fault::NonFinite => c.actions_nonfinite += 1,
             Fault::Instruction => c.instructions_rejected += 1,
@@ -210,6 +231,8 @@ impl Shared {
                 "frames_without_instruction",
                 c.frames_without_instruction.to_string(),
             ),
+            ("frames_incomplete", c.frames_incomplete.to_string()),
+            ("frames_planned", c.frames_planned.to_string()),
             ("steps_failed", c.steps_failed.to_string()),
             ("actions_nonfinite", c.actions_nonfinite.to_string()),
             ("actions_published", c.actions_published.to_string()),
@@ -274,13 +297,65 @@ impl Shared {
 
 pub struct Outputs {
     pub action: Publisher<msgs::Action>,
+    pub chunk: Publisher<msgs::ActionChunk>,
     pub diagnostics: Publisher<CacheDiagnostics>,
 }
 
+/// One camera frame with what OpenVLA-OFT needs beside it, as the inbox held them.
+struct Observation {
+    frame: Frame,
+    received: Instant,
+    wrist: Option<Arc<Frame>>,
+    proprio: Option<Arc<msgs::JointState>>,
+}
+
 struct Work {
-    frame: Option<(Frame, Instant)>,
+    observation: Option<Observation>,
     instruction: Option<String>,
     reset: bool,
+}
+
+/// The planned chunk being streamed, one row per control tick.
+struct Chunk {
+    header: Header,
+    rows: Vec<[f64; 7]>,
+    /// Seven tokens per row; empty for a continuous head.
+    token_ids: Vec<u32>,
+    margin: f32,
+    step: u64,
+    episode: u64,
+    next: usize,
+}
+
+impl Chunk {
+    fn action(&self, row: usize) -> msgs::Action {
+        let token_ids = self
+            .token_ids
+            .get(7 * row..7 * row + 7)
+            .and_then(|t| t.try_into().ok())
+            .unwrap_or([0; 7]);
+        msgs::Action {
+            header: self.header.clone(),
+            action: self.rows[row],
+            token_ids,
+            margin: self.margin,
+            step: self.step,
+            episode: self.episode,
+            chunk_index: row as u32,
+        }
+    }
+
+    fn message(&self) -> msgs::ActionChunk {
+        msgs::ActionChunk {
+            header: self.header.clone(),
+            chunk_size: self.rows.len() as u32,
+            action_dim: 7,
+            actions: self.rows.iter().flatten().copied().collect(),
+            margin: self.margin,
+            step: self.step,
+            episode: self.episode,
+        }
+    }
 }
 
 /// The serde name of a unit enum variant (`CacheState::Reused` -> "reused").
@@ -296,44 +371,66 @@ fn age(stamp: &Time) -> f64 {
     (Time::now().as_nanos() - stamp.as_nanos()) as f64 * 1e-9
 }
 
+fn skew(a: &Time, b: &Time) -> f64 {
+    (a.as_nanos() - b.as_nanos()).abs() as f64 * 1e-9
+}
+
 pub struct Worker {
     engine: Engine,
     shared: Arc<Shared>,
     outputs: Outputs,
     instruction: Option<String>,
     generation: u64,
+    chunk: Option<Chunk>,
+    /// The next control tick, while `control_rate` > 0.
+    next_tick: Option<Instant>,
 }
 
 impl Worker {
     pub fn new(engine: Engine, shared: Arc<Shared>, outputs: Outputs) -> Self {
         let generation = shared.settings_generation.load(Ordering::SeqCst);
+        let next_tick = (shared.settings().control_rate > 0.0).then(Instant::now);
         Self {
             engine,
             shared,
             outputs,
             instruction: None,
             generation,
+            chunk: None,
+            next_tick,
         }
     }
 
+    /// Waits for an instruction, a reset, or: frame-driven, a frame; rate-driven, the next
+    /// tick (the frame then stays in the inbox until a tick plans from it).
     fn next(&self) -> Option<Work> {
         let mut inbox = lock(&self.shared.inbox);
         loop {
             if inbox.shutdown {
                 return None;
             }
-            if inbox.frame.is_some() || inbox.instruction.is_some() || inbox.reset {
+            let tick_due = self.next_tick.map(|t| Instant::now() >= t);
+            let frame_due = tick_due.is_none() && inbox.frame.is_some();
+            if frame_due || tick_due == Some(true) || inbox.instruction.is_some() || inbox.reset {
+                let observation = frame_due.then(|| take_observation(&mut inbox)).flatten();
                 return Some(Work {
-                    frame: inbox.frame.take(),
+                    observation,
                     instruction: inbox.instruction.take(),
                     reset: std::mem::take(&mut inbox.reset),
                 });
             }
-            inbox = self
-                .shared
-                .wake
-                .wait(inbox)
-                .unwrap_or_else(|p| p.into_inner());
+            inbox = match self.next_tick {
+                Some(t) => {
+                    let wait = t.saturating_duration_since(Instant::now());
+                    let woken = self.shared.wake.wait_timeout(inbox, wait);
+                    woken.unwrap_or_else(|p| p.into_inner()).0
+                }
+                None => self
+                    .shared
+                    .wake
+                    .wait(inbox)
+                    .unwrap_or_else(|p| p.into_inner()),
+            };
         }
     }
 
@@ -342,6 +439,7 @@ impl Worker {
         while let Some(work) = self.next() {
             if work.reset {
                 self.engine.reset();
+                self.chunk = None;
                 tracing::info!("reset: the next frame starts a new episode");
             }
             if let Some(text) = work.instruction {
@@ -349,48 +447,85 @@ impl Worker {
                     tracing::info!(instruction = %text, "new instruction: the next frame starts a new episode");
                     lock(&self.shared.status).instruction = Some(text.clone());
                     self.instruction = Some(text);
+                    self.chunk = None;
                 }
             }
             let generation = self.shared.settings_generation.load(Ordering::SeqCst);
             if generation != self.generation {
                 self.generation = generation;
-                let cache = self.shared.settings().cache;
-                if let Err(e) = self.engine.set_cache_config(cache) {
-                    self.shared.fault(
-                        Fault::Failed,
-                        format!("cannot apply the cache settings: {e:#}"),
-                    );
-                }
+                self.apply_settings();
             }
-            if let Some((frame, received)) = work.frame {
-                self.step(&frame, received);
+            if let Some(observation) = work.observation {
+                self.plan(observation);
             }
+            self.tick();
         }
         tracing::info!("worker stopped");
     }
 
-    fn step(&mut self, frame: &Frame, received: Instant) {
+    fn apply_settings(&mut self) {
         let settings = self.shared.settings();
-        let header = frame.header().clone();
-        let stale = |header: &Header| {
-            let age = age(&header.stamp);
-            (settings.stale_image_timeout > 0.0 && age > settings.stale_image_timeout)
-                .then_some(age)
+        if let Err(e) = self.engine.set_cache_config(settings.cache) {
+            self.shared.fault(
+                Fault::Failed,
+                format!("cannot apply the cache settings: {e:#}"),
+            );
+        }
+        self.next_tick = match (settings.control_rate > 0.0, self.next_tick) {
+            (false, _) => None,
+            (true, Some(t)) => Some(t),
+            (true, None) => Some(Instant::now()),
         };
-        if let Some(age) = stale(&header) {
+    }
+
+    /// A control tick, if one is due: the chunk's next action, or a new plan.
+    fn tick(&mut self) {
+        let Some(due) = self.next_tick.filter(|&t| Instant::now() >= t) else {
+            return;
+        };
+        match &mut self.chunk {
+            Some(chunk) if chunk.next < chunk.rows.len() => {
+                let action = chunk.action(chunk.next);
+                chunk.next += 1;
+                self.publish_action(action);
+            }
+            _ => {
+                let observation = take_observation(&mut lock(&self.shared.inbox));
+                if let Some(observation) = observation {
+                    self.plan(observation);
+                }
+            }
+        }
+        // A tick that overran (planning is slower than a tick) does not make the next
+        // actions come in a burst: they keep a period apart.
+        let settings = self.shared.settings();
+        if settings.control_rate > 0.0 {
+            let period = Duration::from_secs_f64(1.0 / settings.control_rate);
+            let now = Instant::now();
+            let next = due + period;
+            self.next_tick = Some(if next > now { next } else { now + period });
+        }
+    }
+
+    /// Plans a chunk from one observation and sends its first action.
+    fn plan(&mut self, observation: Observation) {
+        self.chunk = None;
+        let settings = self.shared.settings();
+        let header = observation.frame.header().clone();
+        if let Some(age) = stale(&header, &settings) {
             let msg = format!(
-                "frame {:.3} s old is past stale_image_timeout {} s",
-                age, settings.stale_image_timeout
+                "frame {age:.3} s old is past stale_image_timeout {} s",
+                settings.stale_image_timeout
             );
             return self.shared.fault(Fault::Stale, msg);
         }
-        let image = match frame.decode(settings.max_image_pixels) {
-            Ok(image) => image,
-            Err(e) => {
-                return self
-                    .shared
-                    .fault(Fault::Rejected, format!("frame rejected: {e}"))
-            }
+        let images = match self.images(&observation, &settings) {
+            Ok(images) => images,
+            Err((fault, msg)) => return self.shared.fault(fault, msg),
+        };
+        let proprio = match self.proprio(&observation, &settings) {
+            Ok(p) => p,
+            Err(msg) => return self.shared.fault(Fault::Incomplete, msg),
         };
         let Some(instruction) = self.instruction.as_deref() else {
             let mut status = lock(&self.shared.status);
@@ -402,10 +537,16 @@ impl Worker {
             }
             return;
         };
+        let engine_observation = crate::policy::engine::Observation {
+            images: &images,
+            proprio: proprio.as_deref(),
+        };
         // A panic inside the engine must not end the worker: it becomes a counted fault, and
         // the episode restarts cold rather than trust state left half-written.
-        let step =
-            std::panic::catch_unwind(AssertUnwindSafe(|| self.engine.step(&image, instruction)));
+        let step = std::panic::catch_unwind(AssertUnwindSafe(|| {
+            self.engine
+                .step_observation(&engine_observation, instruction)
+        }));
         let report = match step {
             Ok(Ok(report)) => report,
             Ok(Err(e)) => {
@@ -424,16 +565,20 @@ impl Worker {
                 return self.shared.fault(Fault::Failed, msg);
             }
         };
-        // The action goes out first; the diagnostics then carry any fault it met.
-        match self.action(header.clone(), &report, &settings) {
-            Ok(action) => {
-                if let Err(e) = self.outputs.action.publish(action) {
-                    tracing::warn!("cannot publish the action: {e:?}");
+        // The actions go out first; the diagnostics then carry any fault they met.
+        match chunk(header.clone(), &report, &settings) {
+            Ok(chunk) => {
+                if let Err(e) = self.outputs.chunk.publish(chunk.message()) {
+                    tracing::warn!("cannot publish the action chunk: {e:?}");
                 }
-                let node_ms = received.elapsed().as_secs_f64() * 1e3 - report.latency_ms.total;
+                self.publish_action(chunk.action(0));
+                let node_ms =
+                    observation.received.elapsed().as_secs_f64() * 1e3 - report.latency_ms.total;
                 let mut status = lock(&self.shared.status);
-                status.counters.actions_published += 1;
+                status.counters.frames_planned += 1;
                 status.overhead_ms = Some(node_ms);
+                drop(status);
+                self.chunk = Some(Chunk { next: 1, ..chunk });
             }
             Err((fault, msg)) => self.shared.fault(fault, msg),
         }
@@ -444,57 +589,51 @@ impl Worker {
         lock(&self.shared.status).last_step = Some(diagnostics);
     }
 
-    fn action(
+    fn publish_action(&self, action: msgs::Action) {
+        if let Err(e) = self.outputs.action.publish(action) {
+            tracing::warn!("cannot publish the action: {e:?}");
+        }
+        lock(&self.shared.status).counters.actions_published += 1;
+    }
+
+    /// The decoded images the checkpoint takes: the camera's, then OFT's wrist image.
+    fn images(
         &self,
-        header: Header,
-        report: &StepReport,
+        observation: &Observation,
         settings: &Settings,
-    ) -> Result<msgs::Action, (Fault, String)> {
-        let step = format!("episode {} step {}", report.episode, report.step);
-        let mut action: [f64; 7] = report.action.as_slice().try_into().map_err(|_| {
-            (
-                Fault::Failed,
-                format!(
-                    "{step}: the model gives {} action dims, Action.msg carries 7",
-                    report.action.len()
-                ),
-            )
-        })?;
-        // OpenVLA: the 7 tokens of the action. OpenVLA-OFT's discrete head: a chunk of 7 per
-        // tick, the first 7 are the executed action's; its L1 head has none (zeros).
-        let tokens = &report.token_ids;
-        let token_ids: [u32; 7] = match tokens.len() {
-            0 => [0; 7],
-            n if n % 7 == 0 => tokens[..7].try_into().unwrap_or([0; 7]),
-            n => {
-                let msg = format!("{step}: {n} action tokens, not a multiple of Action.msg's 7");
-                return Err((Fault::Failed, msg));
-            }
+    ) -> Result<Vec<RgbImage>, (Fault, String)> {
+        let decode = |frame: &Frame, what: &str| {
+            frame
+                .decode(settings.max_image_pixels)
+                .map_err(|e| (Fault::Rejected, format!("{what} rejected: {e}")))
         };
-        if let Some(bad) = action.iter().find(|a| !a.is_finite()) {
-            return Err((
-                Fault::NonFinite,
-                format!("{step}: action value {bad} is not finite; not published"),
-            ));
+        let mut images = vec![decode(&observation.frame, "frame")?];
+        if self.engine.images_per_observation() > 1 {
+            let Some(wrist) = &observation.wrist else {
+                let msg = "no wrist image yet: this checkpoint takes a wrist image per step";
+                return Err((Fault::Incomplete, msg.into()));
+            };
+            check_sync("wrist image", wrist.header(), observation, settings)
+                .map_err(|msg| (Fault::Incomplete, msg))?;
+            images.push(decode(wrist, "wrist image")?);
         }
-        if let Some(age) = (settings.stale_image_timeout > 0.0)
-            .then(|| age(&header.stamp))
-            .filter(|&age| age > settings.stale_image_timeout)
-        {
-            return Err((
-                Fault::Stale,
-                format!("{step}: frame was {age:.3} s old when inference ended; not published"),
-            ));
+        Ok(images)
+    }
+
+    /// Raw proprio, for checkpoints that use it.
+    fn proprio(
+        &self,
+        observation: &Observation,
+        settings: &Settings,
+    ) -> Result<Option<Vec<f64>>, String> {
+        if !self.engine.needs_proprio() {
+            return Ok(None);
         }
-        settings.clip(&mut action);
-        Ok(msgs::Action {
-            header,
-            action,
-            token_ids,
-            margin: report.margin,
-            step: report.step,
-            episode: report.episode,
-        })
+        let Some(state) = &observation.proprio else {
+            return Err("no proprio yet: this checkpoint takes proprio per step".into());
+        };
+        check_sync("proprio", &state.header, observation, settings)?;
+        Ok(Some(state.position.clone()))
     }
 
     fn cache_diagnostics(&self, header: &Header, r: &StepReport) -> CacheDiagnostics {
@@ -521,4 +660,91 @@ impl Worker {
             last_error: status.last_error.clone(),
         }
     }
+}
+
+/// Takes the latest frame, with the latest wrist image and proprio beside it.
+fn take_observation(inbox: &mut Inbox) -> Option<Observation> {
+    let (frame, received) = inbox.frame.take()?;
+    Some(Observation {
+        frame,
+        received,
+        wrist: inbox.wrist.clone(),
+        proprio: inbox.proprio.clone(),
+    })
+}
+
+/// How old the frame is, if past `stale_image_timeout`.
+fn stale(header: &Header, settings: &Settings) -> Option<f64> {
+    let age = age(&header.stamp);
+    (settings.stale_image_timeout > 0.0 && age > settings.stale_image_timeout).then_some(age)
+}
+
+fn check_sync(
+    what: &str,
+    header: &Header,
+    observation: &Observation,
+    settings: &Settings,
+) -> Result<(), String> {
+    let skew = skew(&header.stamp, &observation.frame.header().stamp);
+    if settings.max_sync_skew > 0.0 && skew > settings.max_sync_skew {
+        return Err(format!(
+            "{what} stamped {skew:.3} s from the camera frame, past max_sync_skew {} s",
+            settings.max_sync_skew
+        ));
+    }
+    Ok(())
+}
+
+/// The report's chunk as it goes out: seven finite values a row, clipped.
+fn chunk(
+    header: Header,
+    report: &StepReport,
+    settings: &Settings,
+) -> Result<Chunk, (Fault, String)> {
+    let step = format!("episode {} step {}", report.episode, report.step);
+    let tokens = &report.token_ids;
+    if !tokens.is_empty() && tokens.len() != 7 * report.action_chunk.len() {
+        let msg = format!(
+            "{step}: {} action tokens for {} actions of 7",
+            tokens.len(),
+            report.action_chunk.len()
+        );
+        return Err((Fault::Failed, msg));
+    }
+    let mut rows = Vec::with_capacity(report.action_chunk.len());
+    for row in &report.action_chunk {
+        let mut action: [f64; 7] = row.as_slice().try_into().map_err(|_| {
+            let msg = format!(
+                "{step}: the model gives {} action dims, Action.msg carries 7",
+                row.len()
+            );
+            (Fault::Failed, msg)
+        })?;
+        if let Some(bad) = action.iter().find(|a| !a.is_finite()) {
+            return Err((
+                Fault::NonFinite,
+                format!("{step}: action value {bad} is not finite; not published"),
+            ));
+        }
+        settings.clip(&mut action);
+        rows.push(action);
+    }
+    if rows.is_empty() {
+        return Err((Fault::Failed, format!("{step}: the model gave no action")));
+    }
+    if let Some(age) = stale(&header, settings) {
+        return Err((
+            Fault::Stale,
+            format!("{step}: frame was {age:.3} s old when inference ended; not published"),
+        ));
+    }
+    Ok(Chunk {
+        header,
+        rows,
+        token_ids: tokens.clone(),
+        margin: report.margin,
+        step: report.step,
+        episode: report.episode,
+        next: 0,
+    })
 }

@@ -15,12 +15,13 @@ use serde::Deserialize;
 use thiserror::Error;
 use yaml_rust2::YamlLoader;
 
-use crate::msgs::{CompressedImage, Header, Image, StringMsg};
+use crate::msgs::{CompressedImage, Header, Image, JointState, StringMsg};
 use crate::node::decode::{decode_compressed, decode_image, DecodeError};
 
 pub const IMAGE_TYPE: &str = "sensor_msgs/msg/Image";
 pub const COMPRESSED_TYPE: &str = "sensor_msgs/msg/CompressedImage";
 pub const STRING_TYPE: &str = "std_msgs/msg/String";
+pub const JOINT_STATE_TYPE: &str = "sensor_msgs/msg/JointState";
 
 /// Everything that can be wrong with a bag, each with what is needed to say so plainly.
 #[derive(Debug, Error)]
@@ -41,6 +42,12 @@ pub enum BagError {
     AmbiguousImageTopic(String),
     #[error("no instruction: topic {topic} is not in the bag and --instruction is not given")]
     NoInstruction { topic: String },
+    #[error("this OpenVLA-OFT checkpoint takes {what}: topic {topic} is not in the bag; topics: {topics}")]
+    NoOftInput {
+        what: &'static str,
+        topic: String,
+        topics: String,
+    },
     #[error("message {index} on {topic} has type {found:?}, expected {expected}")]
     WrongType {
         topic: String,
@@ -74,6 +81,7 @@ impl BagError {
             Self::NoImageTopic { .. } => "no_image_topic",
             Self::AmbiguousImageTopic(_) => "ambiguous_image_topic",
             Self::NoInstruction { .. } => "no_instruction",
+            Self::NoOftInput { .. } => "no_oft_input",
             Self::WrongType { .. } => "wrong_message_type",
             Self::Cdr { .. } => "bad_cdr",
             Self::Decode {
@@ -352,17 +360,32 @@ pub struct Topics {
     pub image_type: String,
     /// `None`: the bag has no instruction topic; the fixed `--instruction` applies throughout.
     pub instruction: Option<String>,
+    /// OpenVLA-OFT's wrist camera: topic and type.
+    pub wrist: Option<(String, String)>,
+    /// OpenVLA-OFT's proprio (sensor_msgs/JointState, as the node takes it).
+    pub proprio: Option<String>,
 }
 
-/// Picks the image topic (the one asked for, else the only Image/CompressedImage topic) and
-/// checks the instruction topic.
+/// The OpenVLA-OFT inputs replay reads beside the camera, when the checkpoint takes them.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct OftTopics<'a> {
+    pub wrist: Option<&'a str>,
+    pub proprio: Option<&'a str>,
+}
+
+/// Picks the image topic (the one asked for, else the only Image/CompressedImage topic that
+/// is not the wrist camera's) and checks the instruction and OpenVLA-OFT topics.
 pub fn choose_topics(
     topics: &[TopicInfo],
     image_topic: Option<&str>,
     instruction_topic: &str,
     have_fixed_instruction: bool,
+    oft: OftTopics,
 ) -> Result<Topics, BagError> {
-    let is_image = |t: &TopicInfo| t.msgtype == IMAGE_TYPE || t.msgtype == COMPRESSED_TYPE;
+    let is_image = |t: &TopicInfo| {
+        (t.msgtype == IMAGE_TYPE || t.msgtype == COMPRESSED_TYPE)
+            && Some(t.topic.as_str()) != oft.wrist
+    };
     let listing = || {
         let all: Vec<String> = topics
             .iter()
@@ -427,10 +450,40 @@ pub fn choose_topics(
             })
         }
     };
+    let oft_input = |what, name: &str, types: &[&str]| {
+        let t = topics
+            .iter()
+            .find(|t| t.topic == name)
+            .ok_or_else(|| BagError::NoOftInput {
+                what,
+                topic: name.to_string(),
+                topics: listing(),
+            })?;
+        if !types.contains(&t.msgtype.as_str()) {
+            return Err(BagError::WrongType {
+                topic: t.topic.clone(),
+                index: 0,
+                found: t.msgtype.clone(),
+                expected: types.join(" or "),
+            });
+        }
+        Ok((t.topic.clone(), t.msgtype.clone()))
+    };
+    let wrist = oft
+        .wrist
+        .map(|name| oft_input("a wrist image", name, &[IMAGE_TYPE, COMPRESSED_TYPE]))
+        .transpose()?;
+    let proprio = oft
+        .proprio
+        .map(|name| oft_input("proprio", name, &[JOINT_STATE_TYPE]))
+        .transpose()?
+        .map(|(topic, _)| topic);
     Ok(Topics {
         image: image.topic,
         image_type: image.msgtype,
         instruction,
+        wrist,
+        proprio,
     })
 }
 
@@ -447,6 +500,8 @@ pub struct Frame {
 pub enum Event {
     Instruction(String),
     Frame(Frame),
+    Wrist(Frame),
+    Proprio(JointState),
 }
 
 /// Streams the chosen topics as decoded events; `visit` returns `Ok(false)` to stop.
@@ -458,68 +513,90 @@ pub fn for_each_event(
     mut visit: impl FnMut(Event) -> Result<bool, BagError>,
 ) -> Result<(), BagError> {
     let mut image_index = 0u64;
+    let mut wrist_index = 0u64;
     let mut instruction_index = 0u64;
+    let mut proprio_index = 0u64;
+    let wrist = topics.wrist.as_ref();
     bag.for_each_message(|m| {
-        let (topic, msgtype) = (m.topic, m.msgtype);
+        let topic = m.topic;
         if topic == topics.image {
-            let index = image_index;
-            image_index += 1;
-            let cdr_err = |reason| BagError::Cdr {
-                topic: topic.to_string(),
-                index,
-                msgtype: msgtype.to_string(),
-                reason,
-            };
-            let decode_err = |reason| BagError::Decode {
-                topic: topic.to_string(),
-                index,
-                reason,
-            };
-            if msgtype != topics.image_type {
-                return Err(BagError::WrongType {
-                    topic: topic.to_string(),
-                    index,
-                    found: msgtype.to_string(),
-                    expected: topics.image_type.clone(),
-                });
-            }
-            // choose_topics admits only the two image types.
-            let (header, image) = if msgtype == IMAGE_TYPE {
-                let msg: Image = from_cdr(m.data).map_err(cdr_err)?;
-                let image = decode_image(&msg, max_pixels).map_err(decode_err)?;
-                (msg.header, image)
-            } else {
-                let msg: CompressedImage = from_cdr(m.data).map_err(cdr_err)?;
-                let image = decode_compressed(&msg, max_pixels).map_err(decode_err)?;
-                (msg.header, image)
-            };
-            visit(Event::Frame(Frame {
-                index,
-                log_time: m.log_time,
-                header,
-                image,
-            }))
+            let frame = image_frame(&m, &topics.image_type, &mut image_index, max_pixels)?;
+            visit(Event::Frame(frame))
+        } else if wrist.is_some_and(|(name, _)| name == topic) {
+            let ty = wrist.map_or("", |(_, ty)| ty.as_str());
+            visit(Event::Wrist(image_frame(
+                &m,
+                ty,
+                &mut wrist_index,
+                max_pixels,
+            )?))
         } else if topics.instruction.as_deref() == Some(topic) {
-            let index = instruction_index;
-            instruction_index += 1;
-            if msgtype != STRING_TYPE {
-                return Err(BagError::WrongType {
-                    topic: topic.to_string(),
-                    index,
-                    found: msgtype.to_string(),
-                    expected: STRING_TYPE.into(),
-                });
-            }
-            let msg: StringMsg = from_cdr(m.data).map_err(|reason| BagError::Cdr {
-                topic: topic.to_string(),
-                index,
-                msgtype: msgtype.to_string(),
-                reason,
-            })?;
+            let msg: StringMsg = typed(&m, STRING_TYPE, &mut instruction_index)?;
             visit(Event::Instruction(msg.data))
+        } else if topics.proprio.as_deref() == Some(topic) {
+            visit(Event::Proprio(typed(
+                &m,
+                JOINT_STATE_TYPE,
+                &mut proprio_index,
+            )?))
         } else {
             Ok(true)
         }
+    })
+}
+
+/// The next message of a topic, checked to be of `expected` type and decoded from CDR.
+fn typed<'de, T: Deserialize<'de>>(
+    m: &RawMessage<'de>,
+    expected: &str,
+    counter: &mut u64,
+) -> Result<T, BagError> {
+    let index = *counter;
+    *counter += 1;
+    if m.msgtype != expected {
+        return Err(BagError::WrongType {
+            topic: m.topic.to_string(),
+            index,
+            found: m.msgtype.to_string(),
+            expected: expected.to_string(),
+        });
+    }
+    from_cdr(m.data).map_err(|reason| BagError::Cdr {
+        topic: m.topic.to_string(),
+        index,
+        msgtype: m.msgtype.to_string(),
+        reason,
+    })
+}
+
+/// A camera message (Image or CompressedImage, as chosen) decoded to RGB.
+fn image_frame(
+    m: &RawMessage,
+    image_type: &str,
+    counter: &mut u64,
+    max_pixels: u64,
+) -> Result<Frame, BagError> {
+    let index = *counter;
+    let decode_err = |reason| BagError::Decode {
+        topic: m.topic.to_string(),
+        index,
+        reason,
+    };
+    // choose_topics admits only the two image types.
+    let (header, image) = if image_type == IMAGE_TYPE {
+        let msg: Image = typed(m, image_type, counter)?;
+        let image = decode_image(&msg, max_pixels).map_err(decode_err)?;
+        (msg.header, image)
+    } else {
+        let msg: CompressedImage = typed(m, image_type, counter)?;
+        let image = decode_compressed(&msg, max_pixels).map_err(decode_err)?;
+        (msg.header, image)
+    };
+    Ok(Frame {
+        index,
+        log_time: m.log_time,
+        header,
+        image,
     })
 }
 
@@ -606,30 +683,98 @@ mod tests {
             topic("/vla/instruction", STRING_TYPE),
         ];
         assert!(matches!(
-            choose_topics(&both, None, "/vla/instruction", false),
+            choose_topics(&both, None, "/vla/instruction", false, OftTopics::default()),
             Err(BagError::AmbiguousImageTopic(_))
         ));
-        let t = choose_topics(&both, Some("/cam/compressed"), "/vla/instruction", false).unwrap();
+        let t = choose_topics(
+            &both,
+            Some("/cam/compressed"),
+            "/vla/instruction",
+            false,
+            OftTopics::default(),
+        )
+        .unwrap();
         assert_eq!(
             (t.image.as_str(), t.image_type.as_str()),
             ("/cam/compressed", COMPRESSED_TYPE)
         );
         assert_eq!(t.instruction.as_deref(), Some("/vla/instruction"));
-        let wrong =
-            choose_topics(&both, Some("/vla/instruction"), "/vla/instruction", false).unwrap_err();
+        let wrong = choose_topics(
+            &both,
+            Some("/vla/instruction"),
+            "/vla/instruction",
+            false,
+            OftTopics::default(),
+        )
+        .unwrap_err();
         assert_eq!(wrong.kind(), "wrong_message_type");
-        let none = choose_topics(&both[2..], None, "/vla/instruction", false).unwrap_err();
+        let none = choose_topics(
+            &both[2..],
+            None,
+            "/vla/instruction",
+            false,
+            OftTopics::default(),
+        )
+        .unwrap_err();
         assert_eq!(none.kind(), "no_image_topic");
         assert!(
             none.to_string()
                 .contains("/vla/instruction [std_msgs/msg/String]"),
             "{none}"
         );
-        let no_text = choose_topics(&both[..1], None, "/vla/instruction", false).unwrap_err();
+        let no_text = choose_topics(
+            &both[..1],
+            None,
+            "/vla/instruction",
+            false,
+            OftTopics::default(),
+        )
+        .unwrap_err();
         assert_eq!(no_text.kind(), "no_instruction");
-        assert!(choose_topics(&both[..1], None, "/vla/instruction", true)
-            .unwrap()
-            .instruction
-            .is_none());
+        assert!(choose_topics(
+            &both[..1],
+            None,
+            "/vla/instruction",
+            true,
+            OftTopics::default()
+        )
+        .unwrap()
+        .instruction
+        .is_none());
+    }
+
+    #[test]
+    fn oft_topics_beside_the_camera() {
+        let two = [
+            topic("/cam", IMAGE_TYPE),
+            topic("/wrist", IMAGE_TYPE),
+            topic("/proprio", JOINT_STATE_TYPE),
+            topic("/vla/instruction", STRING_TYPE),
+        ];
+        let oft = OftTopics {
+            wrist: Some("/wrist"),
+            proprio: Some("/proprio"),
+        };
+        // The wrist camera is not a candidate for the main image topic.
+        let t = choose_topics(&two, None, "/vla/instruction", false, oft).unwrap();
+        assert_eq!(t.image, "/cam");
+        assert_eq!(t.wrist, Some(("/wrist".into(), IMAGE_TYPE.into())));
+        assert_eq!(t.proprio.as_deref(), Some("/proprio"));
+        let missing = OftTopics {
+            proprio: Some("/joint_states"),
+            ..oft
+        };
+        let e = choose_topics(&two, None, "/vla/instruction", false, missing).unwrap_err();
+        assert_eq!(e.kind(), "no_oft_input");
+        assert!(
+            e.to_string().contains("takes proprio: topic /joint_states"),
+            "{e}"
+        );
+        let wrong = OftTopics {
+            proprio: Some("/cam"),
+            ..oft
+        };
+        let e = choose_topics(&two, None, "/vla/instruction", false, wrong).unwrap_err();
+        assert_eq!(e.kind(), "wrong_message_type");
     }
 }

@@ -30,8 +30,9 @@ use std::time::Instant;
 use anyhow::{anyhow, Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use self::bag::{choose_topics, for_each_event, Bag, BagError, Event, Topics};
+use self::bag::{choose_topics, for_each_event, Bag, BagError, Event, OftTopics, Topics};
 use self::report::{EpisodeInfo, FaultInfo, Report, RunResult, RunSpec, StepRecord, Timing};
+use crate::policy::engine::Observation;
 use crate::policy::{CacheConfig, CacheMode, Engine};
 
 /// What to replay and how.
@@ -47,6 +48,12 @@ pub struct ReplayOptions {
     pub trace_threshold: f32,
     pub image_topic: Option<String>,
     pub instruction_topic: String,
+    /// OpenVLA-OFT checkpoints: the wrist camera and proprio (sensor_msgs/JointState).
+    pub wrist_topic: String,
+    pub proprio_topic: String,
+    /// Seconds: a wrist image or proprio stamped further from its camera frame leaves the
+    /// frame out, as the node does (0: no check).
+    pub max_sync_skew: f64,
     /// Used until the bag's first instruction message, or throughout without one.
     pub instruction: Option<String>,
     pub max_image_pixels: u64,
@@ -93,7 +100,48 @@ pub struct Outcome {
 struct RunLog {
     episodes: Vec<EpisodeInfo>,
     frames_without_instruction: u64,
+    frames_incomplete: u64,
     empty_instructions_refused: u64,
+}
+
+/// OpenVLA-OFT's inputs beside the camera: the latest of each in bag order.
+#[derive(Default)]
+struct Companions {
+    wrist: Option<bag::Frame>,
+    proprio: Option<crate::msgs::JointState>,
+}
+
+impl Companions {
+    /// The wrist image and proprio that go with a camera frame, or why there are none.
+    fn for_frame(
+        &self,
+        engine: &Engine,
+        frame: &bag::Frame,
+        max_sync_skew: f64,
+    ) -> Result<(Option<&image::RgbImage>, Option<&[f64]>), String> {
+        let in_sync = |what: &str, stamp: &crate::msgs::Time| {
+            let skew = (stamp.as_nanos() - frame.header.stamp.as_nanos()).abs() as f64 * 1e-9;
+            if max_sync_skew > 0.0 && skew > max_sync_skew {
+                return Err(format!("{what} stamped {skew:.3} s from the frame"));
+            }
+            Ok(())
+        };
+        let wrist = if engine.images_per_observation() > 1 {
+            let w = self.wrist.as_ref().ok_or("no wrist image yet")?;
+            in_sync("wrist image", &w.header.stamp)?;
+            Some(&w.image)
+        } else {
+            None
+        };
+        let proprio = if engine.needs_proprio() {
+            let p = self.proprio.as_ref().ok_or("no proprio yet")?;
+            in_sync("proprio", &p.header.stamp)?;
+            Some(p.position.as_slice())
+        } else {
+            None
+        };
+        Ok((wrist, proprio))
+    }
 }
 
 fn run_one(
@@ -122,6 +170,7 @@ fn run_one(
     };
     let mut log = RunLog::default();
     let mut instruction = opts.instruction.clone();
+    let mut companions = Companions::default();
     let mut engine_error = None;
     let start = Instant::now();
     let streamed = for_each_event(bag, topics, opts.max_image_pixels, |event| {
@@ -134,6 +183,14 @@ fn run_one(
                 instruction = Some(text);
                 return Ok(true);
             }
+            Event::Wrist(wrist) => {
+                companions.wrist = Some(wrist);
+                return Ok(true);
+            }
+            Event::Proprio(state) => {
+                companions.proprio = Some(state);
+                return Ok(true);
+            }
             Event::Frame(frame) => frame,
         };
         progress.inc(1);
@@ -141,8 +198,24 @@ fn run_one(
             log.frames_without_instruction += 1;
             return Ok(true);
         };
+        let (wrist, proprio) = match companions.for_frame(engine, &frame, opts.max_sync_skew) {
+            Ok(inputs) => inputs,
+            Err(why) => {
+                tracing::debug!(run = %name, frame = frame.index, "left out: {why}");
+                log.frames_incomplete += 1;
+                return Ok(true);
+            }
+        };
+        let images: Vec<image::RgbImage> = std::iter::once(&frame.image)
+            .chain(wrist)
+            .cloned()
+            .collect();
+        let observation = Observation {
+            images: &images,
+            proprio,
+        };
         let t = Instant::now();
-        let step = match engine.step(&frame.image, text) {
+        let step = match engine.step_observation(&observation, text) {
             Ok(step) => step,
             Err(e) => {
                 engine_error =
@@ -251,6 +324,9 @@ fn failed_report(
         frames_in_bag,
         frames_replayed: 0,
         frames_without_instruction: 0,
+        frames_incomplete: 0,
+        wrist_topic: topics.and_then(|t| t.wrist.as_ref().map(|(w, _)| w.clone())),
+        proprio_topic: topics.and_then(|t| t.proprio.clone()),
         empty_instructions_refused: 0,
         episodes: Vec::new(),
         runs: Vec::new(),
@@ -284,11 +360,18 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
     };
     let (topic_list, scan_fault) = bag.scan();
     let scan_s = started.elapsed().as_secs_f64();
+    let oft = OftTopics {
+        wrist: (engine.images_per_observation() > 1).then_some(opts.wrist_topic.as_str()),
+        proprio: engine
+            .needs_proprio()
+            .then_some(opts.proprio_topic.as_str()),
+    };
     let topics = match choose_topics(
         &topic_list,
         opts.image_topic.as_deref(),
         &opts.instruction_topic,
         opts.instruction.is_some(),
+        oft,
     ) {
         Ok(t) => t,
         // A bag cut before its first image reads as one without the topic: say both.
@@ -304,6 +387,8 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
         image_topic = %topics.image,
         image_type = %topics.image_type,
         instruction_topic = ?topics.instruction,
+        wrist_topic = ?topics.wrist,
+        proprio_topic = ?topics.proprio,
         frames = frames_in_bag,
         "replaying"
     );
@@ -352,6 +437,9 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
         frames_in_bag,
         frames_replayed,
         frames_without_instruction: log.frames_without_instruction,
+        frames_incomplete: log.frames_incomplete,
+        wrist_topic: topics.wrist.as_ref().map(|(t, _)| t.clone()),
+        proprio_topic: topics.proprio.clone(),
         empty_instructions_refused: log.empty_instructions_refused,
         episodes: log.episodes,
         runs: summaries,

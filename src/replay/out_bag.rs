@@ -42,14 +42,15 @@ fn action_msg(s: &StepRecord) -> Result<Action> {
             .as_slice()
             .try_into()
             .context("the message has 7 action dimensions")?,
-        token_ids: s
-            .token_ids
-            .as_slice()
-            .try_into()
-            .context("the message has 7 action tokens")?,
+        // OpenVLA-OFT: the chunk's first row, the action executed now.
+        token_ids: match s.token_ids.get(..7) {
+            Some(first) => first.try_into()?,
+            None => [0; 7],
+        },
         margin: s.margin,
         step: s.step,
         episode: s.episode,
+        chunk_index: 0,
     })
 }
 

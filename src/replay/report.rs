@@ -137,9 +137,14 @@ pub struct Report {
     pub image_topic: Option<String>,
     pub image_type: Option<String>,
     pub instruction_topic: Option<String>,
+    /// OpenVLA-OFT checkpoints: the wrist camera and proprio topics read.
+    pub wrist_topic: Option<String>,
+    pub proprio_topic: Option<String>,
     pub frames_in_bag: u64,
     pub frames_replayed: u64,
     pub frames_without_instruction: u64,
+    /// Frames left out: no wrist image or proprio yet, or one stamped out of sync.
+    pub frames_incomplete: u64,
     pub empty_instructions_refused: u64,
     pub episodes: Vec<EpisodeInfo>,
     pub runs: Vec<RunSummary>,
@@ -278,6 +283,14 @@ pub fn markdown(report: &Report) -> String {
         report.frames_without_instruction,
         report.empty_instructions_refused,
     );
+    if let Some(wrist) = &report.wrist_topic {
+        let _ = writeln!(
+            w,
+            "- OpenVLA-OFT inputs: wrist camera `{wrist}`, proprio `{}`; frames left out for a missing or out-of-sync one: {}\n",
+            report.proprio_topic.as_deref().unwrap_or("(not used)"),
+            report.frames_incomplete,
+        );
+    }
     if !report.episodes.is_empty() {
         let _ = writeln!(
             w,
@@ -295,7 +308,7 @@ pub fn markdown(report: &Report) -> String {
     if !report.runs.is_empty() {
         let _ = writeln!(
             w,
-            "## Runs\n\nAgreement: share of steps whose 7 action tokens equal full inference's on the same frame. \
+            "## Runs\n\nAgreement: share of steps whose action tokens (OpenVLA-OFT: the whole chunk's) equal full inference's on the same frame. \
              TFLOPs per step: prefill is the VLA-Cache convention (LLM prefill only), complete counts everything a step runs.\n"
         );
         let _ = writeln!(
@@ -528,6 +541,9 @@ mod tests {
             frames_in_bag: 4,
             frames_replayed: 4,
             frames_without_instruction: 0,
+            frames_incomplete: 0,
+            wrist_topic: None,
+            proprio_topic: None,
             empty_instructions_refused: 0,
             episodes: vec![],
             runs: vec![own, s],

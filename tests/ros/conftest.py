@@ -27,8 +27,8 @@ from rclpy.qos import (
 )
 
 from diagnostic_msgs.msg import DiagnosticArray
-from gated_vla_msgs.msg import Action, CacheDiagnostics
-from sensor_msgs.msg import CompressedImage, Image
+from gated_vla_msgs.msg import Action, ActionChunk, CacheDiagnostics
+from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
@@ -118,12 +118,15 @@ class Harness:
         self.executor.add_node(self.node)
         self.node_fqn = node_fqn
         self.image_topic = image_topic
-        self.actions, self.cache, self.diagnostics = [], [], []
+        self.actions, self.chunks, self.cache, self.diagnostics = [], [], [], []
         self.image_qos = image_qos or qos_profile_sensor_data
         self.image_pub = self.node.create_publisher(Image, image_topic, self.image_qos)
         self.compressed_pub = self.node.create_publisher(CompressedImage, image_topic + "/compressed", self.image_qos)
+        self.wrist_pub = self.node.create_publisher(Image, "/camera/wrist/image_raw", self.image_qos)
+        self.proprio_pub = self.node.create_publisher(JointState, "/vla/proprio", self.image_qos)
         self.instruction_pub = self.node.create_publisher(String, "/vla/instruction", RELIABLE)
         self.node.create_subscription(Action, "/vla/action", self._on(self.actions), INBOX)
+        self.node.create_subscription(ActionChunk, "/vla/action_chunk", self._on(self.chunks), INBOX)
         self.node.create_subscription(CacheDiagnostics, "/vla/cache_diagnostics", self._on(self.cache), INBOX)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on(self.diagnostics), INBOX)
         self.params = AsyncParameterClient(self.node, node_fqn)
@@ -187,6 +190,13 @@ class Harness:
         msg.header.frame_id = frame_id
         msg.height, msg.width, msg.encoding, msg.step = h, w, encoding, w * c + pad
         msg.data = array.array("B", rows.tobytes())
+        return msg
+
+    @staticmethod
+    def joint_state(position, stamp_ns):
+        msg = JointState()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        msg.position = [float(p) for p in position]
         return msg
 
     @staticmethod

@@ -106,7 +106,7 @@ def test_30hz_load_memory_flat_drops_counted_parameters_answered(start_node, har
     counts = {k: int(v) for k, v in kv.items() if k.startswith(("frames_", "steps_", "actions_"))}
     fates = sum(counts[k] for k in [
         "frames_dropped", "frames_rejected", "frames_stale", "frames_without_instruction",
-        "steps_failed", "actions_nonfinite", "actions_published",
+        "frames_incomplete", "steps_failed", "actions_nonfinite", "frames_planned",
     ])
     h.spin_until(lambda: len(h.actions) >= counts["actions_published"], 5)
 

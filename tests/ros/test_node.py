@@ -40,7 +40,9 @@ def test_tokens_equal_gvla_predict_and_stamps_carry_over(start_node, harness):
         assert action.header.frame_id == f"cam{i}"
         assert list(action.token_ids) == want["token_ids"], f"frame {i}"
         assert np.allclose(action.action, want["action"], rtol=1e-6, atol=1e-9)
-        assert action.step == want["step"] == i
+        assert action.step == want["step"] == i and action.chunk_index == 0
+        _, chunk = h.wait_for(h.chunks, stamp)
+        assert chunk.chunk_size == 1 and list(chunk.actions) == list(action.action)
         _, diag = h.wait_for(h.cache, stamp)
         assert diag.mode == "gated" and diag.cache_state == want["cache_state"]
         assert diag.step == i and abs(diag.margin - want["margin"]) < 1e-6

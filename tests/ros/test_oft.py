@@ -1,0 +1,120 @@
+"""gated_vla_node with an OpenVLA-OFT checkpoint over DDS: two cameras and proprio in, the
+whole chunk on /vla/action_chunk, its actions streamed one per control tick, the next chunk
+planned only when the current one runs out."""
+
+import json
+import subprocess
+import time
+
+import numpy as np
+from PIL import Image as PILImage
+
+from conftest import FRAMES_DIR, GVLA_BIN, RELIABLE, ROOT, Harness
+
+OFT = ROOT / "tests" / "fixtures" / "tiny-oft"
+REFERENCE = json.loads((OFT / "reference" / "reference.json").read_text())
+RELIABLE_IMAGES = ["-p", f"checkpoint:={OFT}", "-p", "image_qos_reliability:=reliable", "-p", "stale_image_timeout:=0.0"]
+
+
+def rgb(name):
+    return np.asarray(PILImage.open(FRAMES_DIR / name).convert("RGB"))
+
+
+def predict_chunk(i):
+    args = [str(GVLA_BIN), "predict", "--checkpoint", str(OFT), "--mode", "full",
+            str(FRAMES_DIR / f"frame_{i:03d}.png"), "--wrist", str(FRAMES_DIR / f"wrist_{i:03d}.png"),
+            "--proprio=" + ",".join(map(str, REFERENCE["proprio"][i])), "--instruction", REFERENCE["instruction"]]
+    out = subprocess.run(args, check=True, capture_output=True, text=True).stdout
+    step = json.loads(out.splitlines()[0])
+    return np.array(step["action_chunk"]), np.array(step["token_ids"]).reshape(-1, 7)
+
+
+def observe(h, i, stamp, wrist_stamp=None, proprio=None):
+    """Wrist image and proprio first, then the camera frame that triggers the step."""
+    h.wrist_pub.publish(Harness.image(rgb(f"wrist_{i:03d}.png"), wrist_stamp or stamp, frame_id="wrist"))
+    h.proprio_pub.publish(Harness.joint_state(proprio or REFERENCE["proprio"][i], stamp))
+    h.spin_until(lambda: False, 0.2)
+    h.image_pub.publish(Harness.image(rgb(f"frame_{i:03d}.png"), stamp))
+
+
+def matched(h):
+    h.wait_matched()
+    assert h.spin_until(lambda: h.wrist_pub.get_subscription_count() > 0
+                        and h.proprio_pub.get_subscription_count() > 0
+                        and h.node.count_publishers("/vla/action_chunk") > 0)
+
+
+def test_chunk_streams_one_action_per_tick_and_replans_when_it_runs_out(start_node, harness):
+    expected = [predict_chunk(0), predict_chunk(1)]
+    rate = 20.0
+    node = start_node(*RELIABLE_IMAGES, "-p", "cache_mode:=full", "-p", f"control_rate:={rate}")
+    h = harness(image_qos=RELIABLE)
+    matched(h)
+    # OpenVLA-OFT's cache defaults, since none was given.
+    assert h.get_param("margin_threshold") == 0.5
+    assert h.get_param("max_reused_patches") == 150 and h.get_param("task_relevant_patches") == 100
+    h.instruct(REFERENCE["instruction"])
+
+    first, second = time.time_ns(), time.time_ns() + 1
+    observe(h, 0, first)
+    got = h.wait_for(h.chunks, first, 20)
+    assert got is not None, "no chunk"
+    chunk = got[1]
+    assert (chunk.chunk_size, chunk.action_dim, chunk.step) == (8, 7, 0)
+    rows = np.array(chunk.actions).reshape(8, 7)
+    assert np.allclose(rows, expected[0][0], rtol=1e-6, atol=1e-9)
+    # The next observation waits in the inbox while the chunk streams.
+    observe(h, 1, second)
+
+    assert h.spin_until(lambda: sum(Harness.stamp_of(m) == first for _, m in h.actions) == 8, 10)
+    streamed = [(t, m) for t, m in h.actions if Harness.stamp_of(m) == first]
+    assert [m.chunk_index for _, m in streamed] == list(range(8))
+    for (_, m), row, tokens in zip(streamed, rows, expected[0][1]):
+        assert np.array_equal(m.action, row) and m.step == 0 and list(m.token_ids) == list(tokens)
+    gaps = np.diff([t for t, _ in streamed]) * 1e-9
+    assert gaps.min() > 0.5 / rate, gaps  # one per tick, not a burst
+
+    got = h.wait_for(h.chunks, second, 10)
+    assert got is not None, "no second chunk"
+    assert got[1].step == 1
+    assert got[0] >= streamed[-1][0], "replanned before the chunk ran out"
+    assert np.allclose(np.array(got[1].actions).reshape(8, 7), expected[1][0], rtol=1e-6, atol=1e-9)
+    kv = h.last_diagnostics(after_ns=time.time_ns() + 0.6e9)
+    assert kv["frames_planned"] == "2" and kv["frames_dropped"] == "0", kv
+    assert int(kv["actions_published"]) == 16
+    assert node.alive()
+
+
+def test_missing_unsynced_or_misshapen_inputs_are_counted_not_fatal(start_node, harness):
+    node = start_node(*RELIABLE_IMAGES)
+    h = harness(image_qos=RELIABLE)
+    matched(h)
+    h.instruct(REFERENCE["instruction"])
+
+    def last(after_ns):
+        return h.last_diagnostics(after_ns=after_ns)
+
+    t = time.time_ns()
+    h.image_pub.publish(Harness.image(rgb("frame_000.png"), t))
+    kv = last(t + 0.5e9)
+    assert kv["frames_incomplete"] == "1" and "no wrist image yet" in kv["last_error"], kv
+
+    t = time.time_ns()
+    observe(h, 0, t, wrist_stamp=t - 1_000_000_000)
+    kv = last(t + 0.7e9)
+    assert kv["frames_incomplete"] == "2" and "past max_sync_skew" in kv["last_error"], kv
+
+    t = time.time_ns()
+    observe(h, 0, t, proprio=[0.1, 0.2, 0.3])
+    kv = last(t + 0.7e9)
+    assert kv["steps_failed"] == "1" and "proprio has 3 values" in kv["last_error"], kv
+
+    t = time.time_ns()
+    observe(h, 0, t)
+    got = h.wait_for(h.actions, t, 20)
+    assert got is not None and got[1].chunk_index == 0
+    assert h.wait_for(h.chunks, t, 5)[1].chunk_size == 8
+    # Frame-driven (control_rate 0): one action per frame, the chunk's first.
+    h.spin_until(lambda: False, 0.5)
+    assert sum(Harness.stamp_of(m) == t for _, m in h.actions) == 1
+    assert node.alive()
