@@ -520,22 +520,22 @@ pub fn for_each_event(
     bag.for_each_message(|m| {
         let topic = m.topic;
         if topic == topics.image {
-            let frame = image_frame(&m, &topics.image_type, &mut image_index, max_pixels)?;
+            let frame = image_frame(m, &topics.image_type, &mut image_index, max_pixels)?;
             visit(Event::Frame(frame))
         } else if wrist.is_some_and(|(name, _)| name == topic) {
             let ty = wrist.map_or("", |(_, ty)| ty.as_str());
             visit(Event::Wrist(image_frame(
-                &m,
+                m,
                 ty,
                 &mut wrist_index,
                 max_pixels,
             )?))
         } else if topics.instruction.as_deref() == Some(topic) {
-            let msg: StringMsg = typed(&m, STRING_TYPE, &mut instruction_index)?;
+            let msg: StringMsg = typed(m, STRING_TYPE, &mut instruction_index)?;
             visit(Event::Instruction(msg.data))
         } else if topics.proprio.as_deref() == Some(topic) {
             visit(Event::Proprio(typed(
-                &m,
+                m,
                 JOINT_STATE_TYPE,
                 &mut proprio_index,
             )?))
