@@ -13,4 +13,5 @@ pub mod node;
 pub mod policy;
 pub mod preprocess;
 pub mod replay;
+pub mod sim;
 pub mod synthetic;

@@ -14,6 +14,7 @@ use gated_vla::model::random_checkpoint;
 use gated_vla::model::{Checkpoint, OpenVla};
 use gated_vla::policy::engine::Observation;
 use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig};
+use gated_vla::sim::tasks::Suite;
 
 #[derive(Parser)]
 #[command(name = "gvla", version, about = "OpenVLA with gated VLA-Cache: tools")]
@@ -31,6 +32,86 @@ enum Command {
     /// Replay a recorded bag with full inference, VLA-Cache and the gate at each θ_m, and
     /// report agreement with full, compute and gating (report.json/md, plots, an output bag).
     Replay(ReplayArgs),
+    /// The simulated tabletop: expert demos, rendered episodes, closed-loop evaluation.
+    #[command(subcommand)]
+    Sim(SimCommand),
+}
+
+#[derive(Subcommand)]
+enum SimCommand {
+    /// Run the scripted expert and write a demo dataset (demos.safetensors, episodes.json,
+    /// dataset_statistics.json). Training seeds start at 0, eval seeds at 1000000.
+    Demos(SimDemosArgs),
+    /// Write the expert's frames of one episode as PNGs.
+    Render(SimRenderArgs),
+    /// Closed-loop evaluation of the policy per suite and mode (table.md/json, plots).
+    Eval(SimEvalArgs),
+}
+
+#[derive(clap::Args)]
+struct SimDemosArgs {
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "spatial,object,goal,long"
+    )]
+    suites: Vec<Suite>,
+    /// Episodes per suite.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Episode i of each suite uses seed + i.
+    #[arg(long, default_value_t = gated_vla::sim::TRAIN_SEEDS)]
+    seed: u64,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(clap::Args)]
+struct SimRenderArgs {
+    #[arg(long, default_value = "object")]
+    suite: Suite,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(clap::Args)]
+struct SimEvalArgs {
+    /// Checkpoint directory (needed unless --policy expert).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// engine (the checkpoint's policy) or expert (the scripted expert, to check the loop).
+    #[arg(long, default_value = "engine")]
+    policy: String,
+    #[arg(long)]
+    unnorm_key: Option<String>,
+    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+    dtype: DType,
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "spatial,object,goal,long"
+    )]
+    suites: Vec<Suite>,
+    /// Episodes per suite and run.
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    #[arg(long, value_delimiter = ',', default_value = "full,vla_cache,gated")]
+    modes: Vec<CacheMode>,
+    /// θ_m values for the gated runs.
+    #[arg(long, value_delimiter = ',', default_value = "0.3,0.4")]
+    thresholds: Vec<f32>,
+    /// Episode i of each suite uses seed + i, for every run.
+    #[arg(long, default_value_t = gated_vla::sim::EVAL_SEEDS)]
+    seed: u64,
+    /// Overrides each suite's step limit.
+    #[arg(long)]
+    max_steps: Option<usize>,
+    #[command(flatten)]
+    cache: CacheKnobs,
+    #[arg(long, default_value = "sim-eval")]
+    out: PathBuf,
 }
 
 #[derive(clap::Args)]
@@ -390,6 +471,93 @@ fn replay(args: ReplayArgs) -> Result<()> {
     }
 }
 
+fn sim_demos(args: SimDemosArgs) -> Result<()> {
+    use gated_vla::sim::dataset::{record, DemoWriter};
+    let started = std::time::Instant::now();
+    let mut writer = DemoWriter::create(&args.out)?;
+    let bar = indicatif::ProgressBar::new((args.suites.len() * args.episodes) as u64);
+    let mut failed = 0;
+    for &suite in &args.suites {
+        for i in 0..args.episodes {
+            let demo = record(suite, args.seed + i as u64);
+            failed += usize::from(!demo.success);
+            writer.push(&demo)?;
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    let stats = writer.finish()?;
+    eprintln!(
+        "wrote {} episodes, {} frames to {} in {:.1} s ({failed} expert failures)",
+        stats.num_trajectories,
+        stats.num_transitions,
+        args.out.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn sim_render(args: SimRenderArgs) -> Result<()> {
+    let demo = gated_vla::sim::dataset::record(args.suite, args.seed);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    for (i, (frame, phase)) in demo.frames.iter().zip(&demo.phases).enumerate() {
+        frame.save(args.out.join(format!("frame_{i:03}_{}.png", phase.name())))?;
+    }
+    std::fs::write(
+        args.out.join("task.json"),
+        serde_json::to_string_pretty(&demo.task)?,
+    )?;
+    eprintln!(
+        "\"{}\": {} frames ({}) in {}",
+        demo.task.instruction,
+        demo.frames.len(),
+        if demo.success { "success" } else { "failure" },
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn sim_eval(args: SimEvalArgs) -> Result<()> {
+    use gated_vla::sim::eval::{self, EvalOptions, Policy};
+    let mut engine = match (args.policy.as_str(), &args.checkpoint) {
+        ("expert", _) => None,
+        ("engine", Some(dir)) => {
+            let model = ModelArgs {
+                checkpoint: Some(dir.clone()),
+                unnorm_key: args.unnorm_key.clone(),
+                dtype: args.dtype,
+                center_crop: false,
+            };
+            Some(load_engine(&model, &args.cache, CacheMode::Full)?)
+        }
+        ("engine", None) => bail!("--checkpoint is required (or --policy expert)"),
+        (other, _) => bail!("unknown --policy {other:?} (expected engine or expert)"),
+    };
+    let oft = engine.as_ref().is_some_and(|e| e.model().oft.is_some());
+    let opts = EvalOptions {
+        suites: args.suites,
+        episodes: args.episodes,
+        modes: args.modes,
+        thresholds: args.thresholds,
+        seed: args.seed,
+        max_steps: args.max_steps,
+        cache: args.cache.config(CacheMode::Full, oft),
+        out: args.out,
+        progress: true,
+    };
+    let mut policy = match engine.as_mut() {
+        Some(engine) => Policy::Engine(engine),
+        None => Policy::Expert,
+    };
+    let outcome = eval::run(&mut policy, &opts)?;
+    print!("{}", eval::markdown(&outcome.summaries));
+    for file in &outcome.files {
+        eprintln!("wrote {}", file.display());
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -402,6 +570,9 @@ fn main() -> ExitCode {
         Command::Predict(args) => predict(args),
         Command::Bench(args) => bench(args),
         Command::Replay(args) => replay(args),
+        Command::Sim(SimCommand::Demos(args)) => sim_demos(args),
+        Command::Sim(SimCommand::Render(args)) => sim_render(args),
+        Command::Sim(SimCommand::Eval(args)) => sim_eval(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

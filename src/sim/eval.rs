@@ -1,0 +1,322 @@
+//! Closed-loop evaluation: per suite, mode (gated once per θ_m) and episode, the policy sees
+//! the camera frame, its action steps the scene, until success or the step limit. Every run
+//! sees the same seeds.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+use super::expert::Expert;
+use super::plots;
+use super::render::Renderer;
+use super::scene::Scene;
+use super::tasks::{Suite, Task};
+use crate::policy::{CacheConfig, CacheMode, CacheState, Engine};
+
+/// What chooses the actions.
+pub enum Policy<'a> {
+    Engine(&'a mut Engine),
+    /// The scripted expert in the loop: checks the plumbing without a trained model.
+    Expert,
+}
+
+pub struct EvalOptions {
+    pub suites: Vec<Suite>,
+    pub episodes: usize,
+    pub modes: Vec<CacheMode>,
+    pub thresholds: Vec<f32>,
+    /// Episode `i` of every suite and run uses seed `seed + i`.
+    pub seed: u64,
+    /// Overrides each suite's step limit.
+    pub max_steps: Option<usize>,
+    /// The knobs of VLA-Cache; `mode` and `margin_threshold` are set per run.
+    pub cache: CacheConfig,
+    pub out: PathBuf,
+    pub progress: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSpec {
+    pub name: String,
+    pub mode: Option<CacheMode>,
+    pub margin_threshold: Option<f32>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepTrace {
+    /// None for the expert, which has no confidence.
+    pub margin: Option<f32>,
+    pub gate_fired: bool,
+    pub tflops: f64,
+    pub tflops_full: f64,
+    /// Expert phase, or for a policy what the scene shows: holding, closed, near target, open.
+    pub phase: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeResult {
+    pub run: String,
+    pub suite: Suite,
+    pub seed: u64,
+    pub instruction: String,
+    pub success: bool,
+    pub steps: Vec<StepTrace>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SuiteScore {
+    pub suite: Suite,
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub mean_steps: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    pub spec: RunSpec,
+    pub suites: Vec<SuiteScore>,
+    pub average_success: f64,
+    /// Mean TFLOPs per step (VLA-Cache convention: LLM prefill).
+    pub tflops: f64,
+    /// This run's TFLOPs over what full inference would have spent on the same steps.
+    pub ratio_to_full: f64,
+    /// Share of steps where the gate dropped the cache.
+    pub gate_rate: f64,
+}
+
+pub struct EvalOutcome {
+    pub summaries: Vec<RunSummary>,
+    pub episodes: Vec<EpisodeResult>,
+    pub files: Vec<PathBuf>,
+}
+
+fn specs(opts: &EvalOptions, policy: &Policy) -> Vec<RunSpec> {
+    if matches!(policy, Policy::Expert) {
+        return vec![RunSpec {
+            name: "expert".into(),
+            mode: None,
+            margin_threshold: None,
+        }];
+    }
+    let mut out = Vec::new();
+    for &mode in &opts.modes {
+        if mode == CacheMode::Gated {
+            out.extend(opts.thresholds.iter().map(|&t| RunSpec {
+                name: format!("gated θ_m={t}"),
+                mode: Some(mode),
+                margin_threshold: Some(t),
+            }));
+        } else {
+            out.push(RunSpec {
+                name: mode.as_str().into(),
+                mode: Some(mode),
+                margin_threshold: None,
+            });
+        }
+    }
+    out
+}
+
+/// What a rollout's state shows, for the gating trace.
+pub fn state_phase(task: &Task, scene: &Scene) -> &'static str {
+    let g = &scene.gripper;
+    if g.holding.is_some() {
+        return "holding";
+    }
+    if g.closed {
+        return "closed";
+    }
+    let b = &scene.blocks[task.current_goal(scene).block];
+    if (b.pos[0] - g.pos[0]).hypot(b.pos[1] - g.pos[1]) < 0.04 {
+        "near target"
+    } else {
+        "open"
+    }
+}
+
+fn episode(
+    policy: &mut Policy,
+    spec: &RunSpec,
+    suite: Suite,
+    seed: u64,
+    max_steps: Option<usize>,
+) -> Result<EpisodeResult> {
+    let task = suite.task(seed);
+    let mut scene = task.scene.clone();
+    let mut renderer = Renderer::new(&scene, seed);
+    let mut expert = Expert::new(seed);
+    if let Policy::Engine(engine) = policy {
+        engine.reset();
+    }
+    let mut steps = Vec::new();
+    let mut success = false;
+    while !success && steps.len() < max_steps.unwrap_or(task.max_steps) {
+        let frame = renderer.render(&scene);
+        let phase = state_phase(&task, &scene).to_string();
+        let trace = match policy {
+            Policy::Engine(engine) => {
+                let report = engine.step(&frame, &task.instruction)?;
+                if report.action.len() < 7 {
+                    bail!("the policy gave a {}-D action", report.action.len());
+                }
+                scene.step(&report.action);
+                StepTrace {
+                    margin: Some(report.margin),
+                    gate_fired: report.cache_state == CacheState::Invalidated,
+                    tflops: report.tflops,
+                    tflops_full: report.tflops_full,
+                    phase,
+                }
+            }
+            Policy::Expert => {
+                let (action, phase) = expert.act(&task, &scene);
+                scene.step(&action);
+                StepTrace {
+                    margin: None,
+                    gate_fired: false,
+                    tflops: 0.0,
+                    tflops_full: 0.0,
+                    phase: phase.name().to_string(),
+                }
+            }
+        };
+        steps.push(trace);
+        success = task.success(&scene);
+    }
+    Ok(EpisodeResult {
+        run: spec.name.clone(),
+        suite,
+        seed,
+        instruction: task.instruction,
+        success,
+        steps,
+    })
+}
+
+fn summarize(spec: &RunSpec, suites: &[Suite], episodes: &[EpisodeResult]) -> RunSummary {
+    let mine: Vec<&EpisodeResult> = episodes.iter().filter(|e| e.run == spec.name).collect();
+    let scores: Vec<SuiteScore> = suites
+        .iter()
+        .map(|&suite| {
+            let of: Vec<_> = mine.iter().filter(|e| e.suite == suite).collect();
+            let n = of.len().max(1) as f64;
+            SuiteScore {
+                suite,
+                episodes: of.len(),
+                success_rate: of.iter().filter(|e| e.success).count() as f64 / n,
+                mean_steps: of.iter().map(|e| e.steps.len()).sum::<usize>() as f64 / n,
+            }
+        })
+        .collect();
+    let steps: Vec<&StepTrace> = mine.iter().flat_map(|e| &e.steps).collect();
+    let n = steps.len().max(1) as f64;
+    let tflops: f64 = steps.iter().map(|s| s.tflops).sum();
+    let full: f64 = steps.iter().map(|s| s.tflops_full).sum();
+    RunSummary {
+        spec: spec.clone(),
+        average_success: scores.iter().map(|s| s.success_rate).sum::<f64>()
+            / scores.len().max(1) as f64,
+        suites: scores,
+        tflops: tflops / n,
+        ratio_to_full: if full > 0.0 { tflops / full } else { 1.0 },
+        gate_rate: steps.iter().filter(|s| s.gate_fired).count() as f64 / n,
+    }
+}
+
+/// Table I of the VLA-Cache paper: success per suite, average, compute.
+pub fn markdown(summaries: &[RunSummary]) -> String {
+    let Some(first) = summaries.first() else {
+        return "No runs.\n".into();
+    };
+    let mut head = "| Method |".to_string();
+    let mut rule = "|---|".to_string();
+    for s in &first.suites {
+        head += &format!(" {} |", s.suite.name());
+        rule += "---:|";
+    }
+    head += " Average | TFLOPs/step | ratio to full | gate rate |\n";
+    rule += "---:|---:|---:|---:|\n";
+    let mut out = format!(
+        "Closed-loop success (%) on the simulated tabletop, {} episodes per suite.\n\n{head}{rule}",
+        first.suites.first().map_or(0, |s| s.episodes)
+    );
+    for r in summaries {
+        out += &format!("| {} |", r.spec.name);
+        for s in &r.suites {
+            out += &format!(" {:.1} |", 100.0 * s.success_rate);
+        }
+        out += &format!(
+            " {:.1} | {:.4} | {:.3} | {:.1}% |\n",
+            100.0 * r.average_success,
+            r.tflops,
+            r.ratio_to_full,
+            100.0 * r.gate_rate
+        );
+    }
+    out
+}
+
+pub fn run(policy: &mut Policy, opts: &EvalOptions) -> Result<EvalOutcome> {
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("cannot create {}", opts.out.display()))?;
+    let specs = specs(opts, policy);
+    let total = (specs.len() * opts.suites.len() * opts.episodes) as u64;
+    let bar = if opts.progress {
+        ProgressBar::new(total)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{msg:>24} [{bar:30}] {pos}/{len} episodes, eta {eta}")
+            .context("progress template")?
+            .progress_chars("=> "),
+    );
+    let mut episodes = Vec::new();
+    for spec in &specs {
+        if let (Policy::Engine(engine), Some(mode)) = (&mut *policy, spec.mode) {
+            engine.set_cache_config(CacheConfig {
+                mode,
+                margin_threshold: spec.margin_threshold.unwrap_or(opts.cache.margin_threshold),
+                ..opts.cache.clone()
+            })?;
+        }
+        for &suite in &opts.suites {
+            bar.set_message(format!("{} {}", spec.name, suite.name()));
+            for i in 0..opts.episodes {
+                let seed = opts.seed + i as u64;
+                episodes.push(episode(policy, spec, suite, seed, opts.max_steps)?);
+                bar.inc(1);
+            }
+        }
+    }
+    bar.finish_and_clear();
+    let summaries: Vec<RunSummary> = specs
+        .iter()
+        .map(|s| summarize(s, &opts.suites, &episodes))
+        .collect();
+    let md = opts.out.join("table.md");
+    std::fs::write(&md, markdown(&summaries))?;
+    let json = opts.out.join("table.json");
+    let outcomes: Vec<serde_json::Value> = episodes
+        .iter()
+        .map(|e| {
+            serde_json::json!({"run": e.run, "suite": e.suite, "seed": e.seed,
+                "instruction": e.instruction, "success": e.success, "steps": e.steps.len()})
+        })
+        .collect();
+    std::fs::write(
+        &json,
+        serde_json::to_string_pretty(&serde_json::json!({
+            "runs": summaries, "episodes": outcomes,
+        }))?,
+    )?;
+    let mut files = vec![md, json];
+    files.extend(plots::write(&opts.out, &summaries, &episodes)?);
+    Ok(EvalOutcome {
+        summaries,
+        episodes,
+        files,
+    })
+}

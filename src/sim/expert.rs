@@ -1,0 +1,199 @@
+//! The scripted expert: reads the true scene state and moves above the target, descends,
+//! closes, lifts, carries, lowers, opens and lifts again; per-episode noise varies its speed,
+//! hover height and aim, so no two demos are the same.
+
+use serde::Serialize;
+
+use super::scene::{Scene, BOWL_FLOOR, MAX_STEP, PLATE_TOP};
+use super::tasks::{Place, Task};
+use crate::synthetic::SplitMix;
+
+/// Distance at which a waypoint counts as reached.
+const REACHED: f32 = 0.004;
+/// Steps the gripper waits, still, to close or open.
+const GRIPPER_STEPS: usize = 2;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    Approach,
+    Descend,
+    Grasp,
+    Lift,
+    Transport,
+    Lower,
+    Release,
+    Retreat,
+    Done,
+}
+
+impl Phase {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Approach => "approach",
+            Self::Descend => "descend",
+            Self::Grasp => "grasp",
+            Self::Lift => "lift",
+            Self::Transport => "transport",
+            Self::Lower => "lower",
+            Self::Release => "release",
+            Self::Retreat => "retreat",
+            Self::Done => "done",
+        }
+    }
+}
+
+pub struct Expert {
+    rng: SplitMix,
+    speed: f32,
+    hover: f32,
+    aim: [f32; 2],
+    drop_aim: [f32; 2],
+    phase: Phase,
+    goal: usize,
+    wait: usize,
+}
+
+impl Expert {
+    pub fn new(seed: u64) -> Self {
+        let mut rng = SplitMix::new(seed ^ 0xE4E7_0000_5EED);
+        let mut jitter = |scale: f32| scale * (2.0 * rng.uniform() - 1.0);
+        let speed = 0.8 + jitter(0.15);
+        let hover = 0.13 + jitter(0.02);
+        let aim = [jitter(0.005), jitter(0.005)];
+        let drop_aim = [jitter(0.015), jitter(0.015)];
+        Self {
+            rng,
+            speed,
+            hover,
+            aim,
+            drop_aim,
+            phase: Phase::Approach,
+            goal: 0,
+            wait: 0,
+        }
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    /// The next action, and the phase it belongs to.
+    pub fn act(&mut self, task: &Task, scene: &Scene) -> ([f64; 7], Phase) {
+        let Some(goal) = task.goals.get(self.goal).copied() else {
+            self.phase = Phase::Done;
+            let mut still = [0.0; 7];
+            still[6] = if scene.gripper.closed { 1.0 } else { 0.0 };
+            return (still, Phase::Done);
+        };
+        let g = &scene.gripper;
+        let block = &scene.blocks[goal.block];
+        let holding = g.holding == Some(goal.block);
+        let h = block.shape.height();
+        let hover = self.hover.max(h + 0.06);
+        let at = |target: [f32; 3]| {
+            (0..3)
+                .map(|i| (target[i] - g.pos[i]).powi(2))
+                .sum::<f32>()
+                .sqrt()
+                < REACHED
+        };
+        let grasp_xy = [block.pos[0] + self.aim[0], block.pos[1] + self.aim[1]];
+        let (dest_xy, dest_z) = match goal.place {
+            Place::Bowl => ([scene.bowl.x, scene.bowl.y], BOWL_FLOOR),
+            Place::Plate => ([scene.plate.x, scene.plate.y], PLATE_TOP),
+            Place::Lifted => ([g.pos[0], g.pos[1]], 0.0),
+        };
+        let dest_xy = [dest_xy[0] + self.drop_aim[0], dest_xy[1] + self.drop_aim[1]];
+        // A failed grasp (or a dropped block) restarts the pick.
+        if !holding && matches!(self.phase, Phase::Lift | Phase::Transport | Phase::Lower) {
+            self.phase = Phase::Approach;
+        }
+        let (target, close) = loop {
+            match self.phase {
+                Phase::Approach => {
+                    let t = [grasp_xy[0], grasp_xy[1], hover];
+                    if !at(t) {
+                        break (Some(t), false);
+                    }
+                    self.phase = Phase::Descend;
+                }
+                Phase::Descend => {
+                    let t = [grasp_xy[0], grasp_xy[1], block.pos[2] + 0.4 * h];
+                    if !at(t) {
+                        break (Some(t), false);
+                    }
+                    self.phase = Phase::Grasp;
+                    self.wait = GRIPPER_STEPS;
+                }
+                Phase::Grasp => {
+                    if self.wait > 0 {
+                        self.wait -= 1;
+                        break (None, true);
+                    }
+                    self.phase = if holding {
+                        Phase::Lift
+                    } else {
+                        Phase::Approach
+                    };
+                }
+                Phase::Lift => {
+                    let t = [g.pos[0], g.pos[1], hover + 0.02];
+                    if !at(t) {
+                        break (Some(t), true);
+                    }
+                    if goal.place == Place::Lifted {
+                        self.phase = Phase::Done;
+                    } else {
+                        self.phase = Phase::Transport;
+                    }
+                }
+                Phase::Transport => {
+                    let t = [dest_xy[0], dest_xy[1], hover + 0.02];
+                    if !at(t) {
+                        break (Some(t), true);
+                    }
+                    self.phase = Phase::Lower;
+                }
+                Phase::Lower => {
+                    let t = [dest_xy[0], dest_xy[1], dest_z + 0.5 * h + 0.025];
+                    if !at(t) {
+                        break (Some(t), true);
+                    }
+                    self.phase = Phase::Release;
+                    self.wait = GRIPPER_STEPS;
+                }
+                Phase::Release => {
+                    if self.wait > 0 {
+                        self.wait -= 1;
+                        break (None, false);
+                    }
+                    self.phase = Phase::Retreat;
+                }
+                Phase::Retreat => {
+                    let t = [g.pos[0], g.pos[1], hover];
+                    if !at(t) {
+                        break (Some(t), false);
+                    }
+                    self.goal += 1;
+                    if self.goal < task.goals.len() {
+                        self.phase = Phase::Approach;
+                        return self.act(task, scene);
+                    }
+                    self.phase = Phase::Done;
+                }
+                Phase::Done => break (None, g.closed),
+            }
+        };
+        let mut action = [0.0f64; 7];
+        if let Some(t) = target {
+            let max = MAX_STEP * self.speed;
+            for i in 0..3 {
+                let noise = 0.0008 * self.rng.normal();
+                action[i] = ((t[i] - g.pos[i]).clamp(-max, max) + noise) as f64;
+            }
+        }
+        action[6] = if close { 1.0 } else { 0.0 };
+        (action, self.phase)
+    }
+}

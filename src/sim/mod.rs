@@ -1,0 +1,27 @@
+//! A procedural tabletop for closed-loop evidence: a seeded scene with blocks, a bowl, a plate
+//! and a gripper ([`scene`]), a camera ([`render`]), LIBERO-like task suites ([`tasks`]), a
+//! scripted expert ([`expert`]), a demo dataset writer ([`dataset`]) and closed-loop evaluation
+//! of the policy engine ([`eval`], [`plots`]).
+//!
+//! Actions are the node's 7-DoF end-effector deltas `[dx, dy, dz, droll, dpitch, dyaw,
+//! gripper]`: translations in metres per step, clipped to [`scene::MAX_STEP`]; rotations are
+//! ignored (the expert sends zeros); the gripper is absolute, `>= 0.5` closes it.
+//!
+//! Seeds: demos for training use seeds from [`TRAIN_SEEDS`], evaluation from [`EVAL_SEEDS`],
+//! so no evaluated layout was seen in training.
+
+pub mod dataset;
+pub mod eval;
+pub mod expert;
+pub mod plots;
+pub mod render;
+pub mod scene;
+pub mod tasks;
+
+/// Seeds of the training demos start here (`gvla sim demos --seed 0`).
+pub const TRAIN_SEEDS: u64 = 0;
+/// Seeds of the evaluation episodes start here (`gvla sim eval --seed 1000000`).
+pub const EVAL_SEEDS: u64 = 1_000_000;
+
+/// Key of the dataset statistics, and so of the trained checkpoint's `norm_stats`.
+pub const DATASET_NAME: &str = "sim_tabletop";

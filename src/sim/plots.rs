@@ -1,0 +1,260 @@
+//! The eval's pictures, in the replay plots' style: success against compute (the paper's
+//! Fig. 4) and the gating trace of one closed-loop episode with its manipulation phases.
+
+use std::path::{Path, PathBuf};
+use std::sync::Once;
+
+use anyhow::{anyhow, Context, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use super::eval::{EpisodeResult, RunSummary};
+use crate::policy::CacheMode;
+
+const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+const SANS: &str = "sans-serif";
+
+const FULL_COLOR: RGBColor = RGBColor(150, 150, 150);
+const GATED_COLOR: RGBColor = RGBColor(31, 119, 180);
+const GATE_COLOR: RGBColor = RGBColor(214, 39, 40);
+const CACHE_COLOR: RGBColor = RGBColor(148, 103, 189);
+const PHASE_COLORS: [RGBColor; 9] = [
+    RGBColor(255, 187, 120),
+    RGBColor(152, 223, 138),
+    RGBColor(174, 199, 232),
+    RGBColor(255, 152, 150),
+    RGBColor(197, 176, 213),
+    RGBColor(196, 156, 148),
+    RGBColor(247, 182, 210),
+    RGBColor(219, 219, 141),
+    RGBColor(158, 218, 229),
+];
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
+
+fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        if plotters::style::register_font(SANS, FontStyle::Normal, FONT).is_err() {
+            tracing::warn!("the embedded plot font did not load; plots will have no text");
+        }
+    });
+}
+
+fn save_png(path: &Path, (w, h): (u32, u32), draw: impl Fn(&Area) -> DrawResult) -> Result<()> {
+    let mut buf = vec![0u8; w as usize * h as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        draw(&root).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        root.present()
+            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    }
+    image::RgbImage::from_raw(w, h, buf)
+        .context("plot buffer size")?
+        .save(path)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn color_of(s: &RunSummary) -> RGBColor {
+    match s.spec.mode {
+        Some(CacheMode::Full) | None => FULL_COLOR,
+        Some(CacheMode::VlaCache) => CACHE_COLOR,
+        Some(CacheMode::Gated) => GATED_COLOR,
+    }
+}
+
+fn accuracy_compute(root: &Area, summaries: &[RunSummary]) -> DrawResult {
+    root.fill(&WHITE)?;
+    let x_lo = summaries
+        .iter()
+        .map(|s| 100.0 * s.ratio_to_full)
+        .fold(100.0, f64::min);
+    let mut chart = ChartBuilder::on(root)
+        .caption(
+            "Closed-loop success against compute (simulated tabletop)",
+            (SANS, 22),
+        )
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d((x_lo - 10.0).max(0.0)..105f64, -4f64..108f64)?;
+    chart
+        .configure_mesh()
+        .x_desc("TFLOPs per step, % of full (prefill, VLA-Cache convention)")
+        .y_desc("average success rate, %")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .light_line_style(TRANSPARENT)
+        .label_style((SANS, 14))
+        .draw()?;
+    for (i, s) in summaries.iter().enumerate() {
+        let (x, y) = (100.0 * s.ratio_to_full, 100.0 * s.average_success);
+        let label = format!("{} ({:.0}%)", s.spec.name, y);
+        let dx = if x > 85.0 {
+            -10 - 7 * label.chars().count() as i32
+        } else {
+            10
+        };
+        // Stagger labels so runs at one spot stay readable.
+        let dy = -18 + 16 * (i as i32 % 3);
+        chart.draw_series(std::iter::once(
+            EmptyElement::at((x, y))
+                + Circle::new((0, 0), 6, color_of(s).filled())
+                + Text::new(label, (dx, dy), (SANS, 13)),
+        ))?;
+    }
+    Ok(())
+}
+
+fn gating_trace(
+    root: &Area,
+    shown: &EpisodeResult,
+    reference: Option<&EpisodeResult>,
+    theta: Option<f32>,
+) -> DrawResult {
+    root.fill(&WHITE)?;
+    let title = format!(
+        "Gating trace: {} on {} seed {} ({})",
+        shown.run,
+        shown.suite.name(),
+        shown.seed,
+        if shown.success { "success" } else { "failure" }
+    );
+    let area = root.titled(&title, (SANS, 22))?;
+    let x_max = shown.steps.len().max(2) as f64;
+    let mut chart = ChartBuilder::on(&area)
+        .caption(format!("\"{}\"", shown.instruction), (SANS, 16))
+        .margin(10)
+        .x_label_area_size(32)
+        .y_label_area_size(52)
+        .build_cartesian_2d(-0.5f64..x_max, -0.12f64..1.45)?;
+    chart
+        .configure_mesh()
+        .x_desc("step")
+        .y_desc("margin")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.1}"))
+        .light_line_style(TRANSPARENT)
+        .label_style((SANS, 13))
+        .draw()?;
+    // The phase band under the margins.
+    let mut phases: Vec<&str> = Vec::new();
+    for s in &shown.steps {
+        if !phases.contains(&s.phase.as_str()) {
+            phases.push(&s.phase);
+        }
+    }
+    for (k, phase) in phases.iter().enumerate() {
+        let color = PHASE_COLORS[k % PHASE_COLORS.len()];
+        chart
+            .draw_series(
+                shown
+                    .steps
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, s)| s.phase == *phase)
+                    .map(|(i, _)| {
+                        let x = i as f64;
+                        Rectangle::new([(x - 0.5, -0.11), (x + 0.5, -0.02)], color.filled())
+                    }),
+            )?
+            .label(format!("phase: {phase}"))
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], color.filled()));
+    }
+    let points = |e: &EpisodeResult| -> Vec<(f64, f64)> {
+        e.steps
+            .iter()
+            .enumerate()
+            .filter_map(|(i, s)| s.margin.map(|m| (i as f64, m as f64)))
+            .collect()
+    };
+    if let Some(r) = reference {
+        chart
+            .draw_series(LineSeries::new(points(r), FULL_COLOR.stroke_width(2)))?
+            .label(format!("{} (same seed)", r.run))
+            .legend(|(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], FULL_COLOR.stroke_width(2))
+            });
+    }
+    let pts = points(shown);
+    chart
+        .draw_series(LineSeries::new(pts.clone(), GATED_COLOR.stroke_width(2)))?
+        .label(shown.run.clone())
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GATED_COLOR.stroke_width(2)));
+    chart.draw_series(
+        pts.iter()
+            .map(|&(x, y)| Circle::new((x, y), 2, GATED_COLOR.filled())),
+    )?;
+    if let Some(t) = theta {
+        chart
+            .draw_series(DashedLineSeries::new(
+                [(-0.5, t as f64), (x_max, t as f64)],
+                8,
+                5,
+                GATE_COLOR.stroke_width(1),
+            ))?
+            .label(format!("θ_m = {t}"))
+            .legend(|(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], GATE_COLOR.stroke_width(1))
+            });
+    }
+    chart
+        .draw_series(
+            shown
+                .steps
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| s.gate_fired)
+                .map(|(i, s)| {
+                    let y = s.margin.unwrap_or(0.0) as f64;
+                    TriangleMarker::new((i as f64, y), 7, GATE_COLOR.filled())
+                }),
+        )?
+        .label("cache dropped by the gate")
+        .legend(|(x, y)| TriangleMarker::new((x + 10, y), 6, GATE_COLOR.filled()));
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .label_font((SANS, 13))
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK.mix(0.4))
+        .draw()?;
+    Ok(())
+}
+
+/// Writes `accuracy_compute.png` and `gating_trace.png`; the trace shows the first episode
+/// of the first gated run (else the first run), against full on the same seed.
+pub fn write(
+    out: &Path,
+    summaries: &[RunSummary],
+    episodes: &[EpisodeResult],
+) -> Result<Vec<PathBuf>> {
+    register_font();
+    let accuracy = out.join("accuracy_compute.png");
+    save_png(&accuracy, (1000, 620), |root| {
+        accuracy_compute(root, summaries)
+    })?;
+    let traced = summaries
+        .iter()
+        .find(|s| s.spec.mode == Some(CacheMode::Gated))
+        .or(summaries.first())
+        .context("no runs to plot")?;
+    let shown = episodes
+        .iter()
+        .find(|e| e.run == traced.spec.name)
+        .context("the traced run has no episodes")?;
+    let reference = summaries
+        .iter()
+        .find(|s| s.spec.mode == Some(CacheMode::Full) && s.spec.name != shown.run)
+        .and_then(|full| {
+            episodes
+                .iter()
+                .find(|e| e.run == full.spec.name && e.suite == shown.suite && e.seed == shown.seed)
+        });
+    let trace = out.join("gating_trace.png");
+    save_png(&trace, (1100, 520), |root| {
+        gating_trace(root, shown, reference, traced.spec.margin_threshold)
+    })?;
+    Ok(vec![accuracy, trace])
+}
