@@ -1,0 +1,353 @@
+//! The simulated tabletop: determinism, physics, the expert, the dataset and eval plumbing.
+
+use std::path::Path;
+
+use candle_core::{DType, Device};
+use gated_vla::model::{Checkpoint, OpenVla};
+use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig};
+use gated_vla::sim::dataset::{record, DemoWriter, EpisodeRecord};
+use gated_vla::sim::eval::{self, EvalOptions, Policy};
+use gated_vla::sim::expert::Expert;
+use gated_vla::sim::render::Renderer;
+use gated_vla::sim::scene::{Scene, Shape, MAX_STEP};
+use gated_vla::sim::tasks::{Place, Suite, Task};
+use gated_vla::sim::EVAL_SEEDS;
+
+/// The expert's actions until success or the step limit, without rendering.
+fn expert_rollout(task: &Task) -> (Vec<[f64; 7]>, bool) {
+    let mut scene = task.scene.clone();
+    let mut expert = Expert::new(task.seed);
+    let mut actions = Vec::new();
+    while !task.success(&scene) && actions.len() < task.max_steps {
+        let (a, _) = expert.act(task, &scene);
+        scene.step(&a);
+        actions.push(a);
+    }
+    (actions, task.success(&scene))
+}
+
+#[test]
+fn a_seed_fixes_the_scene_the_expert_and_the_frames_but_noise_changes_every_frame() {
+    for suite in Suite::ALL {
+        let (a, b) = (suite.task(7), suite.task(7));
+        assert_eq!(a.scene, b.scene);
+        assert_eq!(a.instruction, b.instruction);
+        assert_eq!(expert_rollout(&a).0, expert_rollout(&b).0);
+        assert_ne!(a.scene, suite.task(8).scene, "{suite:?}: seeds must differ");
+    }
+    let task = Suite::Object.task(3);
+    let (mut r1, mut r2) = (Renderer::new(&task.scene, 3), Renderer::new(&task.scene, 3));
+    let (f1, f2) = (r1.render(&task.scene), r2.render(&task.scene));
+    assert_eq!(f1, f2, "same seed, same frame");
+    let next = r1.render(&task.scene);
+    assert_ne!(f1, next, "sensor noise makes consecutive frames differ");
+    let diff: f64 = f1
+        .as_raw()
+        .iter()
+        .zip(next.as_raw())
+        .map(|(&a, &b)| (a as f64 - b as f64).abs())
+        .sum::<f64>()
+        / f1.as_raw().len() as f64;
+    assert!(diff > 0.5 && diff < 5.0, "noise is faint: {diff}");
+}
+
+#[test]
+fn the_expert_solves_every_suite() {
+    let mut lengths = Vec::new();
+    for suite in Suite::ALL {
+        let mut total = 0;
+        for seed in (0..20).chain(EVAL_SEEDS..EVAL_SEEDS + 5) {
+            let task = suite.task(seed);
+            let (actions, success) = expert_rollout(&task);
+            assert!(
+                success,
+                "{suite:?} seed {seed}: {:?} not done",
+                task.instruction
+            );
+            total += actions.len();
+        }
+        lengths.push((suite, total as f64 / 25.0));
+    }
+    eprintln!("mean expert episode length: {lengths:?}");
+}
+
+#[test]
+fn instructions_name_the_target() {
+    for seed in 0..10 {
+        let task = Suite::Object.task(seed);
+        let b = &task.scene.blocks[task.goals[0].block];
+        let name = format!("the {} {}", b.color.name(), b.shape.name());
+        assert_eq!(task.instruction, format!("put {name} in the bowl"));
+        let same_look = task
+            .scene
+            .blocks
+            .iter()
+            .filter(|o| o.color == b.color && o.shape == b.shape)
+            .count();
+        assert_eq!(same_look, 1, "the target is the only one of its look");
+
+        let task = Suite::Spatial.task(seed);
+        let xs: Vec<f32> = task.scene.blocks.iter().map(|b| b.pos[0]).collect();
+        let target = xs[task.goals[0].block];
+        let other = xs[1 - task.goals[0].block];
+        if task.instruction.contains("on the left") {
+            assert!(target < other);
+        } else {
+            assert!(task.instruction.contains("on the right") && target > other);
+        }
+        let t = Suite::Long.task(seed);
+        assert_eq!(t.goals.len(), 2);
+        assert!(t.instruction.contains(" and then "));
+    }
+    let places: Vec<Place> = (0..30)
+        .map(|s| Suite::Goal.task(s).goals[0].place)
+        .collect();
+    for p in [Place::Bowl, Place::Plate, Place::Lifted] {
+        assert!(places.contains(&p), "the goal suite asks for {p:?}");
+    }
+}
+
+fn object_scene() -> Scene {
+    let mut scene = Suite::Object.task(0).scene;
+    scene.blocks.truncate(1);
+    scene.blocks[0].shape = Shape::Cube;
+    scene.blocks[0].pos = [0.0, 0.0, 0.0];
+    scene.bowl.x = -0.15;
+    scene.bowl.y = 0.1;
+    scene.plate.x = 0.15;
+    scene.plate.y = 0.1;
+    scene.gripper.pos = [0.0, 0.0, 0.03];
+    scene.gripper.closed = false;
+    scene
+}
+
+const CLOSE: [f64; 7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+const OPEN: [f64; 7] = [0.0; 7];
+
+#[test]
+fn closing_low_over_a_block_grasps_it_and_opening_drops_it_on_what_is_below() {
+    let mut scene = object_scene();
+    scene.step(&CLOSE);
+    assert_eq!(scene.gripper.holding, Some(0));
+    for _ in 0..5 {
+        scene.step(&[0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 1.0]);
+    }
+    assert!(
+        (scene.gripper.pos[2] - 0.13).abs() < 1e-5,
+        "clipped to 2 cm a step"
+    );
+    assert!(scene.blocks[0].pos[2] > 0.08, "the block goes up with it");
+    // Over the bowl, then open: the block lands inside.
+    let bowl = scene.bowl;
+    scene.gripper.pos[0] = bowl.x;
+    scene.gripper.pos[1] = bowl.y;
+    scene.step(&CLOSE);
+    scene.step(&OPEN);
+    assert_eq!(scene.gripper.holding, None);
+    assert!(scene.in_bowl(0) && !scene.on_plate(0));
+
+    let mut scene = object_scene();
+    scene.step(&CLOSE);
+    let plate = scene.plate;
+    scene.gripper.pos = [plate.x, plate.y, 0.1];
+    scene.step(&CLOSE);
+    scene.step(&OPEN);
+    assert!(scene.on_plate(0));
+
+    let mut scene = object_scene();
+    scene.step(&CLOSE);
+    scene.step(&[0.01, 0.0, 0.02, 0.0, 0.0, 0.0, 1.0]);
+    scene.step(&OPEN);
+    assert_eq!(
+        scene.blocks[0].pos,
+        [0.01, 0.0, 0.0],
+        "dropped on the table"
+    );
+}
+
+#[test]
+fn a_grasp_needs_the_gripper_low_centred_and_closing() {
+    let mut scene = object_scene();
+    scene.gripper.pos[2] = 0.06;
+    scene.step(&CLOSE);
+    assert_eq!(scene.gripper.holding, None, "too high");
+
+    let mut scene = object_scene();
+    scene.gripper.pos[0] = 0.03;
+    scene.step(&CLOSE);
+    assert_eq!(scene.gripper.holding, None, "off centre");
+
+    // Already closed, then lowered onto the block: no grasp without closing.
+    let mut scene = object_scene();
+    scene.gripper.pos[2] = 0.1;
+    scene.step(&CLOSE);
+    for _ in 0..5 {
+        scene.step(&[0.0, 0.0, -0.02, 0.0, 0.0, 0.0, 1.0]);
+    }
+    assert_eq!(scene.gripper.holding, None);
+
+    let mut scene = object_scene();
+    scene.step(&[MAX_STEP as f64 * 3.0, f64::NAN, 0.0, 1.0, 1.0, 1.0, 0.4]);
+    assert_eq!(scene.gripper.pos[0], MAX_STEP);
+    assert_eq!(scene.gripper.pos[1], 0.0, "NaN moves nothing");
+    assert!(!scene.gripper.closed, "0.4 is open");
+}
+
+#[test]
+fn the_dataset_round_trips() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = [record(Suite::Spatial, 1), record(Suite::Long, 2)];
+    let mut writer = DemoWriter::create(dir.path()).unwrap();
+    for d in &demos {
+        writer.push(d).unwrap();
+    }
+    let stats = writer.finish().unwrap();
+    let n: usize = demos.iter().map(|d| d.frames.len()).sum();
+
+    let tensors =
+        candle_core::safetensors::load(dir.path().join("demos.safetensors"), &Device::Cpu).unwrap();
+    let images = &tensors["images"];
+    assert_eq!(images.dims(), &[n, 224, 224, 3]);
+    assert_eq!(images.dtype(), DType::U8);
+    assert_eq!(tensors["actions"].dims(), &[n, 7]);
+    assert_eq!(tensors["actions"].dtype(), DType::F32);
+    assert_eq!(tensors["episode"].dtype(), DType::U32);
+    let episode: Vec<u32> = tensors["episode"].to_vec1().unwrap();
+    let actions: Vec<Vec<f32>> = tensors["actions"].to_vec2().unwrap();
+    let last = demos[1].frames.len() - 1;
+    assert_eq!(
+        images
+            .get(n - 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<u8>()
+            .unwrap(),
+        demos[1].frames[last].as_raw().clone()
+    );
+    assert_eq!(
+        actions[n - 1],
+        demos[1].actions[last].map(|a| a as f32).to_vec()
+    );
+
+    let episodes: Vec<EpisodeRecord> =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("episodes.json")).unwrap())
+            .unwrap();
+    assert_eq!(episodes.len(), 2);
+    assert_eq!(episodes[1].suite, "long");
+    assert_eq!(episodes[1].seed, 2);
+    assert_eq!(episodes[1].instruction, demos[1].task.instruction);
+    assert!(episodes.iter().all(|e| e.success));
+    for (i, e) in episodes.iter().enumerate() {
+        assert!(episode[e.start..e.start + e.len]
+            .iter()
+            .all(|&x| x == i as u32));
+    }
+    assert_eq!(episodes[1].start + episodes[1].len, n);
+
+    let json: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("dataset_statistics.json")).unwrap(),
+    )
+    .unwrap();
+    let a = &json["sim_tabletop"]["action"];
+    assert_eq!(json["sim_tabletop"]["num_transitions"], n);
+    assert_eq!(json["sim_tabletop"]["num_trajectories"], 2);
+    let mask: Vec<bool> = serde_json::from_value(a["mask"].clone()).unwrap();
+    assert_eq!(mask, [true, true, true, true, true, true, false]);
+    for key in ["q01", "q99", "mean", "std", "min", "max"] {
+        assert_eq!(a[key].as_array().unwrap().len(), 7, "{key}");
+    }
+    let s = &stats.action;
+    for d in 0..7 {
+        assert!(s.min[d] <= s.q01[d] && s.q01[d] <= s.q99[d] && s.q99[d] <= s.max[d]);
+    }
+    assert!(
+        s.q01[0] < 0.0 && s.q99[0] > 0.0,
+        "the expert moves both ways in x"
+    );
+    assert_eq!((s.min[6], s.max[6]), (0.0, 1.0), "gripper open and closed");
+}
+
+fn tiny_engine() -> Engine {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-sharded");
+    let ckpt = Checkpoint::open(&dir).unwrap();
+    let model = OpenVla::load(&ckpt, DType::F32, &Device::Cpu).unwrap();
+    Engine::new(model, &ckpt, EngineConfig::default()).unwrap()
+}
+
+fn options(out: &Path, suites: Vec<Suite>, max_steps: Option<usize>) -> EvalOptions {
+    EvalOptions {
+        suites,
+        episodes: 1,
+        modes: vec![CacheMode::Full, CacheMode::VlaCache, CacheMode::Gated],
+        thresholds: vec![0.3, 0.4],
+        seed: EVAL_SEEDS,
+        max_steps,
+        cache: CacheConfig::default(),
+        out: out.to_path_buf(),
+        progress: false,
+    }
+}
+
+#[test]
+fn eval_runs_the_engine_closed_loop_and_writes_the_table_and_plots() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut engine = tiny_engine();
+    let opts = options(dir.path(), Suite::ALL.to_vec(), Some(4));
+    let outcome = eval::run(&mut Policy::Engine(&mut engine), &opts).unwrap();
+    let names: Vec<&str> = outcome
+        .summaries
+        .iter()
+        .map(|s| s.spec.name.as_str())
+        .collect();
+    assert_eq!(
+        names,
+        ["full", "vla_cache", "gated θ_m=0.3", "gated θ_m=0.4"]
+    );
+    assert_eq!(outcome.episodes.len(), 4 * 4);
+    for e in &outcome.episodes {
+        assert!(!e.steps.is_empty() && e.steps.len() <= 4);
+        assert!(e.steps.iter().all(|s| s.margin.is_some() && s.tflops > 0.0));
+    }
+    let full = &outcome.summaries[0];
+    assert_eq!(full.ratio_to_full, 1.0);
+    assert_eq!(full.gate_rate, 0.0);
+    assert!(outcome.summaries[1].ratio_to_full <= 1.0);
+    for s in &outcome.summaries {
+        assert_eq!(s.suites.len(), 4);
+    }
+    for file in [
+        "table.md",
+        "table.json",
+        "accuracy_compute.png",
+        "gating_trace.png",
+    ] {
+        assert!(dir.path().join(file).is_file(), "{file}");
+    }
+    let md = std::fs::read_to_string(dir.path().join("table.md")).unwrap();
+    assert!(md.contains("| Method | spatial | object | goal | long | Average |"));
+    assert!(md.contains("| gated θ_m=0.4 |"));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("table.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["runs"].as_array().unwrap().len(), 4);
+    assert_eq!(json["episodes"].as_array().unwrap().len(), 16);
+}
+
+#[test]
+fn eval_with_the_expert_in_the_loop_succeeds() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = options(dir.path(), vec![Suite::Object, Suite::Long], None);
+    let outcome = eval::run(&mut Policy::Expert, &opts).unwrap();
+    assert_eq!(outcome.summaries.len(), 1);
+    assert_eq!(outcome.summaries[0].average_success, 1.0);
+    let phases: Vec<&str> = outcome.episodes[0]
+        .steps
+        .iter()
+        .map(|s| s.phase.as_str())
+        .collect();
+    for p in ["approach", "grasp", "transport", "release"] {
+        assert!(phases.contains(&p), "{p} in {phases:?}");
+    }
+    assert!(dir.path().join("gating_trace.png").is_file());
+}
