@@ -45,7 +45,7 @@ enum SimCommand {
     /// Write the expert's frames of one episode as PNGs.
     Render(SimRenderArgs),
     /// Closed-loop evaluation of the policy per suite and mode (table.md/json, plots).
-    Eval(SimEvalArgs),
+    Eval(Box<SimEvalArgs>),
 }
 
 #[derive(clap::Args)]
@@ -518,7 +518,7 @@ fn sim_render(args: SimRenderArgs) -> Result<()> {
     Ok(())
 }
 
-fn sim_eval(args: SimEvalArgs) -> Result<()> {
+fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
     use gated_vla::sim::eval::{self, EvalOptions, Policy};
     let mut engine = match (args.policy.as_str(), &args.checkpoint) {
         ("expert", _) => None,

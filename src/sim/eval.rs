@@ -225,6 +225,15 @@ fn summarize(spec: &RunSpec, suites: &[Suite], episodes: &[EpisodeResult]) -> Ru
     }
 }
 
+/// Three significant digits, also for the tiny test models.
+fn tflops(t: f64) -> String {
+    if t >= 0.01 || t == 0.0 {
+        format!("{t:.3}")
+    } else {
+        format!("{t:.2e}")
+    }
+}
+
 /// Table I of the VLA-Cache paper: success per suite, average, compute.
 pub fn markdown(summaries: &[RunSummary]) -> String {
     let Some(first) = summaries.first() else {
@@ -248,9 +257,9 @@ pub fn markdown(summaries: &[RunSummary]) -> String {
             out += &format!(" {:.1} |", 100.0 * s.success_rate);
         }
         out += &format!(
-            " {:.1} | {:.4} | {:.3} | {:.1}% |\n",
+            " {:.1} | {} | {:.3} | {:.1}% |\n",
             100.0 * r.average_success,
-            r.tflops,
+            tflops(r.tflops),
             r.ratio_to_full,
             100.0 * r.gate_rate
         );

@@ -190,7 +190,9 @@ impl Expert {
             let max = MAX_STEP * self.speed;
             for i in 0..3 {
                 let noise = 0.0008 * self.rng.normal();
-                action[i] = ((t[i] - g.pos[i]).clamp(-max, max) + noise) as f64;
+                // Noisy, but never beyond what the scene would execute.
+                let delta = (t[i] - g.pos[i]).clamp(-max, max) + noise;
+                action[i] = delta.clamp(-MAX_STEP, MAX_STEP) as f64;
             }
         }
         action[6] = if close { 1.0 } else { 0.0 };

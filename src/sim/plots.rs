@@ -88,20 +88,25 @@ fn accuracy_compute(root: &Area, summaries: &[RunSummary]) -> DrawResult {
         .light_line_style(TRANSPARENT)
         .label_style((SANS, 14))
         .draw()?;
-    for (i, s) in summaries.iter().enumerate() {
+    let mut placed: Vec<(f64, f64)> = Vec::new();
+    for s in summaries {
         let (x, y) = (100.0 * s.ratio_to_full, 100.0 * s.average_success);
         let label = format!("{} ({:.0}%)", s.spec.name, y);
-        let dx = if x > 85.0 {
+        let dx = if x > 97.0 {
             -10 - 7 * label.chars().count() as i32
         } else {
             10
         };
-        // Stagger labels so runs at one spot stay readable.
-        let dy = -18 + 16 * (i as i32 % 3);
+        // Runs at nearly one spot get their labels stacked.
+        let near = placed
+            .iter()
+            .filter(|p| (p.0 - x).abs() < 3.0 && (p.1 - y).abs() < 3.0)
+            .count() as i32;
+        placed.push((x, y));
         chart.draw_series(std::iter::once(
             EmptyElement::at((x, y))
                 + Circle::new((0, 0), 6, color_of(s).filled())
-                + Text::new(label, (dx, dy), (SANS, 13)),
+                + Text::new(label, (dx, -18 - 16 * near), (SANS, 13)),
         ))?;
     }
     Ok(())
@@ -211,7 +216,7 @@ fn gating_trace(
                     TriangleMarker::new((i as f64, y), 7, GATE_COLOR.filled())
                 }),
         )?
-        .label("cache dropped by the gate")
+        .label("cache dropped: previous margin < θ_m")
         .legend(|(x, y)| TriangleMarker::new((x + 10, y), 6, GATE_COLOR.filled()));
     chart
         .configure_series_labels()

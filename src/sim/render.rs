@@ -349,9 +349,9 @@ impl Canvas<'_> {
             let xb = ((hi - 0.5).floor() as i32).min(w - 1);
             for px in xa..=xb {
                 let p = self.img.get_pixel_mut(px as u32, py as u32);
-                for ch in 0..3 {
-                    let v = p.0[ch] as f32 * (1.0 - alpha) + rgb[ch] * alpha;
-                    p.0[ch] = v.clamp(0.0, 255.0) as u8;
+                for (c, &target) in p.0.iter_mut().zip(&rgb) {
+                    let v = *c as f32 * (1.0 - alpha) + target * alpha;
+                    *c = v.clamp(0.0, 255.0) as u8;
                 }
             }
         }
