@@ -18,6 +18,13 @@ const FULL_COLOR: RGBColor = RGBColor(150, 150, 150);
 const GATED_COLOR: RGBColor = RGBColor(31, 119, 180);
 const GATE_COLOR: RGBColor = RGBColor(214, 39, 40);
 const CACHE_COLOR: RGBColor = RGBColor(148, 103, 189);
+const GATED_COLORS: [RGBColor; 5] = [
+    GATED_COLOR,
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(23, 190, 207),
+    RGBColor(188, 189, 34),
+];
 const PHASE_COLORS: [RGBColor; 9] = [
     RGBColor(255, 187, 120),
     RGBColor(152, 223, 138),
@@ -56,11 +63,15 @@ fn save_png(path: &Path, (w, h): (u32, u32), draw: impl Fn(&Area) -> DrawResult)
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
-fn color_of(s: &RunSummary) -> RGBColor {
+/// Full grey, VLA-Cache purple, each gated θ_m its own colour.
+fn color_of(s: &RunSummary, gated: &mut usize) -> RGBColor {
     match s.spec.mode {
         Some(CacheMode::Full) | None => FULL_COLOR,
         Some(CacheMode::VlaCache) => CACHE_COLOR,
-        Some(CacheMode::Gated) => GATED_COLOR,
+        Some(CacheMode::Gated) => {
+            *gated += 1;
+            GATED_COLORS[(*gated - 1) % GATED_COLORS.len()]
+        }
     }
 }
 
@@ -88,27 +99,26 @@ fn accuracy_compute(root: &Area, summaries: &[RunSummary]) -> DrawResult {
         .light_line_style(TRANSPARENT)
         .label_style((SANS, 14))
         .draw()?;
-    let mut placed: Vec<(f64, f64)> = Vec::new();
+    // A legend, not point labels: runs often sit a few per cent apart.
+    let mut gated = 0;
     for s in summaries {
         let (x, y) = (100.0 * s.ratio_to_full, 100.0 * s.average_success);
-        let label = format!("{} ({:.0}%)", s.spec.name, y);
-        let dx = if x > 97.0 {
-            -10 - 7 * label.chars().count() as i32
-        } else {
-            10
-        };
-        // Runs at nearly one spot get their labels stacked.
-        let near = placed
-            .iter()
-            .filter(|p| (p.0 - x).abs() < 3.0 && (p.1 - y).abs() < 3.0)
-            .count() as i32;
-        placed.push((x, y));
-        chart.draw_series(std::iter::once(
-            EmptyElement::at((x, y))
-                + Circle::new((0, 0), 6, color_of(s).filled())
-                + Text::new(label, (dx, -18 - 16 * near), (SANS, 13)),
-        ))?;
+        let color = color_of(s, &mut gated);
+        chart
+            .draw_series(std::iter::once(Circle::new((x, y), 6, color.filled())))?
+            .label(format!(
+                "{}: {:.0}% success, {:.1}% TFLOPs",
+                s.spec.name, y, x
+            ))
+            .legend(move |(lx, ly)| Circle::new((lx + 10, ly), 5, color.filled()));
     }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .label_font((SANS, 13))
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK.mix(0.4))
+        .draw()?;
     Ok(())
 }
 
