@@ -14,3 +14,4 @@ pub mod policy;
 pub mod preprocess;
 pub mod replay;
 pub mod synthetic;
+pub mod train;

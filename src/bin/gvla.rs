@@ -31,6 +31,48 @@ enum Command {
     /// Replay a recorded bag with full inference, VLA-Cache and the gate at each θ_m, and
     /// report agreement with full, compute and gating (report.json/md, plots, an output bag).
     Replay(ReplayArgs),
+    /// Train a small OpenVLA on a simulator demo dataset; writes a checkpoint in the published
+    /// layout (config.json, model.safetensors, tokenizer.json) plus the state to resume from.
+    Train(TrainArgs),
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Dataset directory: demos.safetensors, episodes.json, dataset_statistics.json.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Checkpoint directory written every --save-every steps and at the end.
+    #[arg(long)]
+    out: PathBuf,
+    /// Model shape: sim-tiny (towers 64 x 3, LLM 4 x 128) or micro (the tests' size).
+    #[arg(long, default_value = "sim-tiny")]
+    preset: String,
+    #[arg(long, default_value_t = 2000)]
+    steps: usize,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Peak learning rate (linear warmup, cosine decay to a tenth).
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 100)]
+    warmup: usize,
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue from the model, optimizer moments and step count in --out.
+    #[arg(long)]
+    resume: bool,
+    /// Stop at this step with a checkpoint (the schedule still spans --steps); --resume goes on.
+    #[arg(long)]
+    stop_at: Option<usize>,
+    #[arg(long, default_value_t = 250)]
+    save_every: usize,
+    #[arg(long, default_value_t = 250)]
+    eval_every: usize,
+    /// Share of the episodes held out for the token-accuracy evaluation.
+    #[arg(long, default_value_t = 0.05)]
+    holdout: f64,
 }
 
 #[derive(clap::Args)]
@@ -390,6 +432,40 @@ fn replay(args: ReplayArgs) -> Result<()> {
     }
 }
 
+fn train(args: TrainArgs) -> Result<()> {
+    let opts = gated_vla::train::TrainOptions {
+        dataset: args.dataset,
+        out: args.out,
+        preset: args.preset,
+        steps: args.steps,
+        batch: args.batch,
+        lr: args.lr,
+        warmup: args.warmup,
+        weight_decay: args.weight_decay,
+        seed: args.seed,
+        resume: args.resume,
+        stop_at: args.stop_at,
+        save_every: args.save_every,
+        eval_every: args.eval_every,
+        holdout: args.holdout,
+        ..Default::default()
+    };
+    let state = gated_vla::train::train(&opts)?;
+    let last = state.log.last();
+    eprintln!(
+        "trained {} steps ({:.1} samples/s); last loss {:.4}, token accuracy {:.3}; held-out: {}",
+        state.step,
+        state.samples_per_s,
+        last.map_or(f64::NAN, |l| l.loss),
+        last.map_or(f64::NAN, |l| l.token_accuracy),
+        state.eval.last().map_or("none".into(), |e| format!(
+            "token accuracy {:.3}, action accuracy {:.3}",
+            e.token_accuracy, e.action_accuracy
+        ))
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -402,6 +478,7 @@ fn main() -> ExitCode {
         Command::Predict(args) => predict(args),
         Command::Bench(args) => bench(args),
         Command::Replay(args) => replay(args),
+        Command::Train(args) => train(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

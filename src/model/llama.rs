@@ -4,7 +4,7 @@
 //! absolute position, chooses which positions are computed at each layer (the rest keep the
 //! K/V already in the store), and gets RoPE at the true positions of non-contiguous rows.
 
-use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{embedding, linear_no_bias, rms_norm, Embedding, Linear, RmsNorm, VarBuilder};
 
 use super::config::TextConfig;
@@ -221,6 +221,46 @@ impl Attention {
             .reshape((n, self.num_heads * self.head_dim))?;
         Ok((self.o_proj.forward(&out)?, head_mean))
     }
+
+    /// Causal attention over whole sequences `[b, t, hidden]` without a store, through
+    /// differentiable ops only (candle's fused rope and softmax have no backward pass).
+    fn forward_train(
+        &self,
+        xs: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        mask: &Tensor,
+    ) -> Result<Tensor> {
+        let (b, t, _) = xs.dims3()?;
+        let heads = |x: Tensor, n: usize| {
+            x.reshape((b, t, n, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let q = heads(self.q_proj.forward(xs)?, self.num_heads)?;
+        let k = heads(self.k_proj.forward(xs)?, self.num_kv_heads)?;
+        let v = heads(self.v_proj.forward(xs)?, self.num_kv_heads)?;
+        let q = candle_nn::rotary_emb::rope_slow(&q, cos, sin)?;
+        let k = candle_nn::rotary_emb::rope_slow(&k, cos, sin)?;
+        let group = self.num_heads / self.num_kv_heads;
+        let q = q.reshape((b, self.num_kv_heads, group * t, self.head_dim))?;
+        let scale = (self.head_dim as f64).powf(-0.5);
+        let scores = (q.matmul(&k.t()?)? * scale)?
+            .reshape((b, self.num_heads, t, t))?
+            .broadcast_add(mask)?;
+        let probs = candle_nn::ops::softmax(&scores, D::Minus1)?.reshape((
+            b,
+            self.num_kv_heads,
+            group * t,
+            t,
+        ))?;
+        let out = probs
+            .matmul(&v)?
+            .reshape((b, self.num_heads, t, self.head_dim))?
+            .transpose(1, 2)?
+            .reshape((b, t, self.num_heads * self.head_dim))?;
+        self.o_proj.forward(&out)
+    }
 }
 
 struct Mlp {
@@ -366,6 +406,34 @@ impl Llama {
             attention,
             hidden,
         })
+    }
+
+    /// Teacher-forced training forward: `embeddings` `[b, t, hidden]` (positions 0..t, causal),
+    /// logits `[rows, vocab]` at `rows`, flat indices into the `b * t` positions. The same
+    /// weights and math as `forward`, with differentiable kernels.
+    pub fn forward_train(&self, embeddings: &Tensor, rows: &Tensor) -> Result<Tensor> {
+        let (b, t, d) = embeddings.dims3()?;
+        let device = embeddings.device();
+        let cos = self.rotary.cos.narrow(0, 0, t)?;
+        let sin = self.rotary.sin.narrow(0, 0, t)?;
+        let positions: Vec<u32> = (0..t as u32).collect();
+        let mask = causal_mask(&positions, t, true, device)?
+            .map_or_else(|| Tensor::zeros((t, t), DType::F32, device), Ok)?
+            .to_dtype(embeddings.dtype())?;
+        let mut hidden = embeddings.clone();
+        for layer in &self.layers {
+            let normed = layer.input_layernorm.forward_diff(&hidden)?;
+            let attn_out = layer
+                .self_attn
+                .forward_train(&normed, &cos, &sin, &mask)?;
+            hidden = (hidden + attn_out)?;
+            let normed = layer.post_attention_layernorm.forward_diff(&hidden)?;
+            hidden = (&hidden + layer.mlp.forward(&normed)?)?;
+        }
+        let picked = hidden.reshape((b * t, d))?.index_select(rows, 0)?;
+        self.lm_head
+            .forward(&self.norm.forward_diff(&picked)?)?
+            .to_dtype(DType::F32)
     }
 
     fn row_context(

@@ -10,6 +10,22 @@ use super::config::{VisionTowerConfig, VitActivation};
 
 const LAYER_NORM_EPS: f64 = 1e-6;
 
+/// candle's fused LayerNorm and softmax have no backward pass: training takes the composed ops.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Kernels {
+    Fused,
+    Differentiable,
+}
+
+fn apply_layer_norm(norm: &LayerNorm, xs: &Tensor, kernels: Kernels) -> Result<Tensor> {
+    match (kernels, norm.bias()) {
+        (Kernels::Differentiable, Some(bias)) => {
+            candle_nn::ops::layer_norm_slow(xs, norm.weight(), bias, LAYER_NORM_EPS as f32)
+        }
+        _ => norm.forward(xs),
+    }
+}
+
 fn vit_layer_norm(dim: usize, vb: VarBuilder) -> Result<LayerNorm> {
     layer_norm(
         dim,
@@ -39,7 +55,7 @@ impl Attention {
         })
     }
 
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+    fn forward(&self, xs: &Tensor, kernels: Kernels) -> Result<Tensor> {
         let (b, n, dim) = xs.dims3()?;
         let head_dim = dim / self.num_heads;
         let qkv = self
@@ -51,7 +67,10 @@ impl Attention {
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
         let scores = (q.matmul(&k.t()?)? * self.scale)?;
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let probs = match kernels {
+            Kernels::Fused => candle_nn::ops::softmax_last_dim(&scores)?,
+            Kernels::Differentiable => candle_nn::ops::softmax(&scores, D::Minus1)?,
+        };
         let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, dim))?;
         self.proj.forward(&out)
     }
@@ -110,13 +129,15 @@ impl Block {
         })
     }
 
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+    fn forward(&self, xs: &Tensor, kernels: Kernels) -> Result<Tensor> {
         let scaled = |x: Tensor, ls: &Option<Tensor>| match ls {
             Some(gamma) => x.broadcast_mul(gamma),
             None => Ok(x),
         };
-        let xs = (xs + scaled(self.attn.forward(&self.norm1.forward(xs)?)?, &self.ls1)?)?;
-        &xs + scaled(self.mlp.forward(&self.norm2.forward(&xs)?)?, &self.ls2)?
+        let normed = apply_layer_norm(&self.norm1, xs, kernels)?;
+        let xs = (xs + scaled(self.attn.forward(&normed, kernels)?, &self.ls1)?)?;
+        let normed = apply_layer_norm(&self.norm2, &xs, kernels)?;
+        &xs + scaled(self.mlp.forward(&normed)?, &self.ls2)?
     }
 }
 
@@ -171,6 +192,15 @@ impl VisionTransformer {
 
     /// pixels [B, 3, H, W] normalized -> patch features [B, num_patches, D].
     pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
+        self.run(pixels, Kernels::Fused)
+    }
+
+    /// `forward` through differentiable ops only, for training.
+    pub fn forward_train(&self, pixels: &Tensor) -> Result<Tensor> {
+        self.run(pixels, Kernels::Differentiable)
+    }
+
+    fn run(&self, pixels: &Tensor, kernels: Kernels) -> Result<Tensor> {
         let (b, c, h, w) = pixels.dims4()?;
         let p = self.cfg.patch_size;
         let (gh, gw) = (h / p, w / p);
@@ -192,7 +222,7 @@ impl VisionTransformer {
             None => xs,
         };
         for block in &self.blocks {
-            xs = block.forward(&xs)?;
+            xs = block.forward(&xs, kernels)?;
         }
         xs.narrow(1, self.cfg.num_prefix_tokens(), gh * gw)
     }

@@ -1,0 +1,368 @@
+//! Training a small OpenVLA on the simulator's demos, written as a published checkpoint.
+//!
+//! Teacher forcing on `[BOS] + patches + prompt + 7 action tokens`, cross-entropy on the rows
+//! that predict the action tokens (as OpenVLA's labels), AdamW with warmup and cosine decay.
+
+pub mod adamw;
+pub mod data;
+pub mod net;
+pub mod vocab;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor, D};
+use candle_nn::{ParamsAdamW, VarMap};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use crate::model::{OpenVlaConfig, PromptTokenizer};
+use crate::synthetic::SplitMix;
+use adamw::AdamW;
+use data::{action_tokens, Dataset, ACTION_DIM};
+use net::{Batch, TrainModel};
+
+const BINS: usize = 256;
+/// Held-out frames evaluated at most (evenly spread), to bound the cost of an evaluation.
+const MAX_EVAL_FRAMES: usize = 512;
+
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub dataset: PathBuf,
+    pub out: PathBuf,
+    pub preset: String,
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub warmup: usize,
+    pub weight_decay: f64,
+    pub max_grad_norm: f64,
+    pub seed: u64,
+    pub resume: bool,
+    /// Stop at this step (with a checkpoint), as if interrupted: `resume` continues the same run.
+    pub stop_at: Option<usize>,
+    /// Write the checkpoint every this many steps (and at the end).
+    pub save_every: usize,
+    pub log_every: usize,
+    pub eval_every: usize,
+    /// Share of the episodes held out for evaluation.
+    pub holdout: f64,
+    pub progress: bool,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        Self {
+            dataset: PathBuf::new(),
+            out: PathBuf::new(),
+            preset: "sim-tiny".into(),
+            steps: 2000,
+            batch: 16,
+            lr: 1e-3,
+            warmup: 100,
+            weight_decay: 0.01,
+            max_grad_norm: 1.0,
+            seed: 0,
+            resume: false,
+            stop_at: None,
+            save_every: 250,
+            log_every: 10,
+            eval_every: 250,
+            holdout: 0.05,
+            progress: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LogEntry {
+    pub step: usize,
+    /// Mean over the steps since the previous entry.
+    pub loss: f64,
+    pub token_accuracy: f64,
+    pub lr: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalEntry {
+    pub step: usize,
+    pub loss: f64,
+    pub token_accuracy: f64,
+    /// Share of held-out frames whose 7 tokens are all right.
+    pub action_accuracy: f64,
+    pub frames: usize,
+}
+
+/// `train_state.json`, and the body of `training_log.json`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct TrainState {
+    pub step: usize,
+    /// Seconds spent training, over every run that led here.
+    pub wall_s: f64,
+    pub samples_per_s: f64,
+    pub log: Vec<LogEntry>,
+    pub eval: Vec<EvalEntry>,
+}
+
+#[derive(Serialize)]
+struct TrainingLog<'a> {
+    preset: &'a str,
+    dataset: &'a Path,
+    batch: usize,
+    lr: f64,
+    train_frames: usize,
+    eval_episodes: &'a [usize],
+    #[serde(flatten)]
+    state: &'a TrainState,
+}
+
+/// The frames a run trains and evaluates on, with their token sequences.
+struct Samples<'a> {
+    dataset: &'a Dataset,
+    /// Per episode: the prompt ids, starting with BOS and ending with "▁".
+    prompts: Vec<Vec<u32>>,
+    /// Per frame: the 7 target action tokens.
+    targets: Vec<Vec<u32>>,
+    patches: usize,
+}
+
+impl Samples<'_> {
+    fn batch(&self, frames: &[usize], device: &Device) -> Result<Batch> {
+        let text: Vec<Vec<u32>> = frames
+            .iter()
+            .map(|&i| {
+                let prompt = &self.prompts[self.dataset.episode_of[i] as usize];
+                // The last action token is only predicted, never an input.
+                let inputs = &self.targets[i][..ACTION_DIM - 1];
+                prompt.iter().chain(inputs).copied().collect()
+            })
+            .collect();
+        let text_len = text.iter().map(Vec::len).max().unwrap_or(0);
+        let seq = self.patches + text_len;
+        let mut ids = Vec::with_capacity(frames.len() * text_len);
+        let mut rows = Vec::new();
+        let mut targets = Vec::new();
+        let mut pixels = Vec::with_capacity(frames.len() * 224 * 224 * 3);
+        for (b, (&i, t)) in frames.iter().zip(&text).enumerate() {
+            ids.extend(t.iter().copied().chain(std::iter::repeat(0)).take(text_len));
+            // Text id k >= 1 sits at position patches + k: the last prompt row predicts token 0.
+            let prompt_len = t.len() - (ACTION_DIM - 1);
+            let first = b * seq + self.patches + prompt_len - 1;
+            rows.extend((0..ACTION_DIM).map(|j| (first + j) as u32));
+            targets.extend_from_slice(&self.targets[i]);
+            pixels.extend_from_slice(self.dataset.frame(i)?);
+        }
+        let n = frames.len();
+        Ok(Batch {
+            frames: Tensor::from_vec(pixels, (n, 224, 224, 3), device)?.to_dtype(DType::F32)?,
+            ids,
+            text_len,
+            rows: Tensor::new(rows, device)?,
+            targets: Tensor::new(targets, device)?,
+        })
+    }
+}
+
+/// Mean cross-entropy and the number of right argmax tokens of one batch's logits.
+fn loss_and_hits(logits: &Tensor, targets: &Tensor) -> Result<(Tensor, Vec<bool>)> {
+    let loss = candle_nn::loss::cross_entropy(logits, targets)?;
+    let predicted = logits.argmax(D::Minus1)?.to_vec1::<u32>()?;
+    let hits = predicted.iter().zip(targets.to_vec1::<u32>()?).map(|(p, t)| *p == t).collect();
+    Ok((loss, hits))
+}
+
+fn learning_rate(opts: &TrainOptions, step: usize) -> f64 {
+    if step < opts.warmup {
+        return opts.lr * (step + 1) as f64 / opts.warmup as f64;
+    }
+    let span = opts.steps.saturating_sub(opts.warmup).max(1) as f64;
+    let progress = ((step - opts.warmup) as f64 / span).min(1.0);
+    let floor = 0.1 * opts.lr;
+    floor + 0.5 * (opts.lr - floor) * (1.0 + (std::f64::consts::PI * progress).cos())
+}
+
+/// A permutation of `0..n` drawn from `seed`.
+fn permutation(n: usize, seed: u64) -> Vec<usize> {
+    let mut rng = SplitMix::new(seed);
+    let mut order: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+    }
+    order
+}
+
+/// Trains (or resumes) and writes the checkpoint; returns the final state.
+pub fn train(opts: &TrainOptions) -> Result<TrainState> {
+    let device = Device::Cpu;
+    let dataset = Dataset::open(&opts.dataset)?;
+    if dataset.is_empty() {
+        bail!("{}: the dataset has no frames", opts.dataset.display());
+    }
+    let preset = net::preset(&opts.preset)?;
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
+
+    let built = vocab::build_tokenizer(dataset.episodes.iter().map(|e| e.instruction.as_str()), BINS)?;
+    std::fs::write(opts.out.join("tokenizer.json"), &built.json)?;
+    let config = net::config_json(preset, built.base_vocab, &dataset.stats_json);
+    let config_text = serde_json::to_string_pretty(&config)?;
+    std::fs::write(opts.out.join("config.json"), &config_text)?;
+    let config = OpenVlaConfig::from_json(&config_text)?;
+    let tokenizer = PromptTokenizer::from_file(&opts.out.join("tokenizer.json"))?;
+    let prompts = dataset
+        .episodes
+        .iter()
+        .map(|e| tokenizer.encode(&e.instruction))
+        .collect::<Result<Vec<_>>>()?;
+    let targets = dataset
+        .actions
+        .iter()
+        .map(|a| action_tokens(a, &dataset.stats, built.base_vocab, BINS))
+        .collect();
+    let patches = config.vision_towers()?[0].num_patches();
+    let samples = Samples { dataset: &dataset, prompts, targets, patches };
+
+    // Held-out episodes, drawn from the seed.
+    let episodes = dataset.episodes.len();
+    let held = ((episodes as f64 * opts.holdout).round() as usize).min(episodes.saturating_sub(1));
+    let mut eval_episodes = permutation(episodes, opts.seed)[..held].to_vec();
+    eval_episodes.sort();
+    let is_eval = |i: &usize| eval_episodes.binary_search(&(dataset.episode_of[*i] as usize)).is_ok();
+    let train_frames: Vec<usize> = (0..dataset.len()).filter(|i| !is_eval(i)).collect();
+    let all_eval: Vec<usize> = (0..dataset.len()).filter(is_eval).collect();
+    let stride = all_eval.len().div_ceil(MAX_EVAL_FRAMES).max(1);
+    let eval_frames: Vec<usize> = all_eval.iter().copied().step_by(stride).collect();
+
+    let varmap = VarMap::new();
+    let model = TrainModel::new(&config, &varmap, &device)?;
+    net::initialize(&varmap, opts.seed)?;
+    let params = ParamsAdamW { lr: opts.lr, weight_decay: opts.weight_decay, ..Default::default() };
+    let mut optimizer = AdamW::new(&varmap, params)?;
+    let state_file = opts.out.join("train_state.json");
+    let mut state = if opts.resume && state_file.is_file() {
+        let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_file)?)
+            .with_context(|| format!("cannot parse {}", state_file.display()))?;
+        let mut varmap = varmap.clone();
+        varmap.load(opts.out.join("model.safetensors"))?;
+        optimizer.load(&opts.out.join("train_state.safetensors"), state.step)?;
+        tracing::info!(step = state.step, "resumed");
+        state
+    } else {
+        if opts.resume {
+            tracing::warn!("nothing to resume in {}: starting afresh", opts.out.display());
+        }
+        TrainState::default()
+    };
+
+    let bar = if opts.progress { ProgressBar::new(opts.steps as u64) } else { ProgressBar::hidden() };
+    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]")?);
+    bar.set_position(state.step as u64);
+    let run_start = Instant::now();
+    let (mut train_time, mut run_samples) = (0f64, 0usize);
+    let (mut window_loss, mut window_hits, mut window_tokens, mut window_steps) = (0f64, 0usize, 0usize, 0usize);
+    let mut order: Option<(usize, Vec<usize>)> = None;
+    let save = |state: &TrainState, optimizer: &AdamW| -> Result<()> {
+        varmap.save(opts.out.join("model.safetensors"))?;
+        optimizer.save(&opts.out.join("train_state.safetensors"))?;
+        std::fs::write(&state_file, serde_json::to_string_pretty(state)?)?;
+        let log = TrainingLog {
+            preset: preset.name,
+            dataset: &opts.dataset,
+            batch: opts.batch,
+            lr: opts.lr,
+            train_frames: train_frames.len(),
+            eval_episodes: &eval_episodes,
+            state,
+        };
+        std::fs::write(opts.out.join("training_log.json"), serde_json::to_string_pretty(&log)?)?;
+        Ok(())
+    };
+    let evaluate = |step: usize| -> Result<Option<EvalEntry>> {
+        if eval_frames.is_empty() {
+            return Ok(None);
+        }
+        let (mut loss, mut hits, mut all_right) = (0f64, 0usize, 0usize);
+        for chunk in eval_frames.chunks(opts.batch.max(1)) {
+            let batch = samples.batch(chunk, &device)?;
+            let (l, h) = loss_and_hits(&model.forward(&batch)?, &batch.targets)?;
+            loss += l.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+            hits += h.iter().filter(|&&x| x).count();
+            all_right += h.chunks(ACTION_DIM).filter(|a| a.iter().all(|&x| x)).count();
+        }
+        let n = eval_frames.len();
+        Ok(Some(EvalEntry {
+            step,
+            loss: loss / n as f64,
+            token_accuracy: hits as f64 / (n * ACTION_DIM) as f64,
+            action_accuracy: all_right as f64 / n as f64,
+            frames: n,
+        }))
+    };
+
+    let end = opts.stop_at.unwrap_or(opts.steps).min(opts.steps);
+    while state.step < end {
+        let step_start = Instant::now();
+        let picks: Vec<usize> = (0..opts.batch)
+            .map(|j| {
+                let pos = state.step * opts.batch + j;
+                let epoch = pos / train_frames.len();
+                if order.as_ref().is_none_or(|(e, _)| *e != epoch) {
+                    // One order per epoch, from the seed: resuming replays the same order.
+                    let salt = (epoch as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                    order = Some((epoch, permutation(train_frames.len(), opts.seed ^ salt)));
+                }
+                let perm = &order.as_ref().map(|(_, p)| p).expect("set above");
+                train_frames[perm[pos % train_frames.len()]]
+            })
+            .collect();
+        let batch = samples.batch(&picks, &device)?;
+        let lr = learning_rate(opts, state.step);
+        optimizer.params.lr = lr;
+        let (loss, hits) = loss_and_hits(&model.forward(&batch)?, &batch.targets)?;
+        let grads = loss.backward()?;
+        optimizer.step(&grads, opts.max_grad_norm)?;
+        let loss = loss.to_scalar::<f32>()? as f64;
+        if !loss.is_finite() {
+            bail!("the loss diverged at step {}", state.step);
+        }
+        state.step += 1;
+        train_time += step_start.elapsed().as_secs_f64();
+        run_samples += picks.len();
+        window_loss += loss;
+        window_hits += hits.iter().filter(|&&x| x).count();
+        window_tokens += hits.len();
+        window_steps += 1;
+        let done = state.step == end;
+        if state.step.is_multiple_of(opts.log_every.max(1)) || done {
+            state.log.push(LogEntry {
+                step: state.step,
+                loss: window_loss / window_steps as f64,
+                token_accuracy: window_hits as f64 / window_tokens as f64,
+                lr,
+            });
+            (window_loss, window_hits, window_tokens, window_steps) = (0.0, 0, 0, 0);
+        }
+        bar.set_position(state.step as u64);
+        bar.set_message(format!("loss {loss:.3} {:.2} step/s", run_samples as f64 / opts.batch as f64 / train_time));
+        if state.step.is_multiple_of(opts.eval_every.max(1)) || done {
+            if let Some(entry) = evaluate(state.step)? {
+                bar.println(format!(
+                    "step {}: held-out loss {:.3}, token accuracy {:.3}, action accuracy {:.3}",
+                    entry.step, entry.loss, entry.token_accuracy, entry.action_accuracy
+                ));
+                state.eval.push(entry);
+            }
+        }
+        if state.step.is_multiple_of(opts.save_every.max(1)) || done {
+            state.samples_per_s = run_samples as f64 / train_time;
+            save(&state, &optimizer)?;
+        }
+    }
+    bar.finish();
+    state.wall_s += run_start.elapsed().as_secs_f64();
+    if run_samples > 0 {
+        state.samples_per_s = run_samples as f64 / train_time;
+    }
+    save(&state, &optimizer)?;
+    Ok(state)
+}
