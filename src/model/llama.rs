@@ -423,9 +423,7 @@ impl Llama {
         let mut hidden = embeddings.clone();
         for layer in &self.layers {
             let normed = layer.input_layernorm.forward_diff(&hidden)?;
-            let attn_out = layer
-                .self_attn
-                .forward_train(&normed, &cos, &sin, &mask)?;
+            let attn_out = layer.self_attn.forward_train(&normed, &cos, &sin, &mask)?;
             hidden = (hidden + attn_out)?;
             let normed = layer.post_attention_layernorm.forward_diff(&hidden)?;
             hidden = (&hidden + layer.mlp.forward(&normed)?)?;

@@ -25,7 +25,10 @@ pub struct AdamW {
 
 impl AdamW {
     pub fn new(varmap: &VarMap, params: ParamsAdamW) -> Result<Self> {
-        let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
         let mut slots: Vec<Slot> = data
             .iter()
             .map(|(name, var)| {
@@ -38,7 +41,11 @@ impl AdamW {
             })
             .collect::<Result<_>>()?;
         slots.sort_by(|a, b| a.name.cmp(&b.name));
-        Ok(Self { slots, params, step_t: 0 })
+        Ok(Self {
+            slots,
+            params,
+            step_t: 0,
+        })
     }
 
     /// One update with gradients scaled so their global L2 norm is at most `max_norm`;
@@ -57,12 +64,15 @@ impl AdamW {
         let scale_m = 1.0 / (1.0 - p.beta1.powi(self.step_t as i32));
         let scale_v = 1.0 / (1.0 - p.beta2.powi(self.step_t as i32));
         for slot in &self.slots {
-            let Some(g) = grads.get(&slot.var) else { continue };
+            let Some(g) = grads.get(&slot.var) else {
+                continue;
+            };
             let g = (g * clip)?;
             let m = ((slot.m.as_tensor() * p.beta1)? + (&g * (1.0 - p.beta1))?)?;
             let v = ((slot.v.as_tensor() * p.beta2)? + (g.sqr()? * (1.0 - p.beta2))?)?;
             let update = ((&m * scale_m)? / ((&v * scale_v)?.sqrt()? + p.eps)?)?;
-            let theta = ((slot.var.as_tensor() * (1.0 - p.lr * p.weight_decay))? - (update * p.lr)?)?;
+            let theta =
+                ((slot.var.as_tensor() * (1.0 - p.lr * p.weight_decay))? - (update * p.lr)?)?;
             slot.m.set(&m)?;
             slot.v.set(&v)?;
             slot.var.set(&theta)?;
@@ -77,7 +87,8 @@ impl AdamW {
             tensors.insert(format!("m.{}", slot.name), slot.m.as_tensor().clone());
             tensors.insert(format!("v.{}", slot.name), slot.v.as_tensor().clone());
         }
-        candle_core::safetensors::save(&tensors, path).with_context(|| format!("cannot write {}", path.display()))
+        candle_core::safetensors::save(&tensors, path)
+            .with_context(|| format!("cannot write {}", path.display()))
     }
 
     pub fn load(&mut self, path: &Path, step_t: usize) -> Result<()> {
@@ -86,7 +97,11 @@ impl AdamW {
         for slot in &self.slots {
             for (kind, var) in [("m", &slot.m), ("v", &slot.v)] {
                 let key = format!("{kind}.{}", slot.name);
-                var.set(tensors.get(&key).with_context(|| format!("{}: no {key}", path.display()))?)?;
+                var.set(
+                    tensors
+                        .get(&key)
+                        .with_context(|| format!("{}: no {key}", path.display()))?,
+                )?;
             }
         }
         self.step_t = step_t;

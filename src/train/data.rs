@@ -47,12 +47,19 @@ impl Dataset {
             .with_context(|| format!("cannot map {}", demos.display()))?;
         let shape = frames.get("images")?.shape().to_vec();
         if shape.len() != 4 || shape[1..] != [IMAGE_SIZE, IMAGE_SIZE, 3] {
-            bail!("{}: images has shape {shape:?}, expected [N, 224, 224, 3] u8", demos.display());
+            bail!(
+                "{}: images has shape {shape:?}, expected [N, 224, 224, 3] u8",
+                demos.display()
+            );
         }
         let n = shape[0];
         let actions = frames.load("actions", &Device::Cpu)?;
         if actions.dims() != [n, ACTION_DIM] {
-            bail!("{}: actions has shape {:?}, expected [{n}, 7]", demos.display(), actions.dims());
+            bail!(
+                "{}: actions has shape {:?}, expected [{n}, 7]",
+                demos.display(),
+                actions.dims()
+            );
         }
         let actions = actions
             .to_dtype(candle_core::DType::F32)?
@@ -67,8 +74,16 @@ impl Dataset {
         let episode_of = frames.load("episode", &Device::Cpu)?.to_vec1::<u32>()?;
         let episodes: Vec<EpisodeInfo> = read_json(&dir.join("episodes.json"))?;
         for (e, ep) in episodes.iter().enumerate() {
-            if ep.start + ep.len > n || episode_of[ep.start..ep.start + ep.len].iter().any(|&x| x as usize != e) {
-                bail!("episodes.json[{e}]: frames {}..{} are not episode {e}", ep.start, ep.start + ep.len);
+            if ep.start + ep.len > n
+                || episode_of[ep.start..ep.start + ep.len]
+                    .iter()
+                    .any(|&x| x as usize != e)
+            {
+                bail!(
+                    "episodes.json[{e}]: frames {}..{} are not episode {e}",
+                    ep.start,
+                    ep.start + ep.len
+                );
             }
         }
         let mut all_stats: BTreeMap<String, Value> =
@@ -108,20 +123,29 @@ impl Dataset {
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("cannot parse {}", path.display()))
 }
 
 /// OpenVLA's ActionTokenizer, the inverse of `ActionDecoder`: q01/q99-normalize (clipped to
 /// [-1, 1]) where the mask is set, keep raw elsewhere, `digitize` against `linspace(-1, 1, bins)`
 /// and count back from the end of the base vocabulary.
-pub fn action_tokens(action: &[f32], stats: &ActionStatistics, base_vocab: usize, bins: usize) -> Vec<u32> {
+pub fn action_tokens(
+    action: &[f32],
+    stats: &ActionStatistics,
+    base_vocab: usize,
+    bins: usize,
+) -> Vec<u32> {
     action
         .iter()
         .enumerate()
         .map(|(i, &x)| {
             let x = x as f64;
-            let masked = stats.mask.as_ref().is_none_or(|m| m.get(i).copied().unwrap_or(false));
+            let masked = stats
+                .mask
+                .as_ref()
+                .is_none_or(|m| m.get(i).copied().unwrap_or(false));
             let a = match (masked, stats.q01.get(i), stats.q99.get(i)) {
                 (true, Some(lo), Some(hi)) => 2.0 * (x - lo) / (hi - lo + 1e-8) - 1.0,
                 _ => x,
@@ -155,18 +179,31 @@ pub fn write_dataset(
     }
     let flat: Vec<f32> = actions.iter().flatten().copied().collect();
     let tensors = HashMap::from([
-        ("images".to_string(), Tensor::from_slice(frames, (n, IMAGE_SIZE, IMAGE_SIZE, 3), &Device::Cpu)?),
-        ("actions".to_string(), Tensor::from_vec(flat, (n, ACTION_DIM), &Device::Cpu)?),
-        ("episode".to_string(), Tensor::from_vec(episode, n, &Device::Cpu)?),
+        (
+            "images".to_string(),
+            Tensor::from_slice(frames, (n, IMAGE_SIZE, IMAGE_SIZE, 3), &Device::Cpu)?,
+        ),
+        (
+            "actions".to_string(),
+            Tensor::from_vec(flat, (n, ACTION_DIM), &Device::Cpu)?,
+        ),
+        (
+            "episode".to_string(),
+            Tensor::from_vec(episode, n, &Device::Cpu)?,
+        ),
     ]);
     candle_core::safetensors::save(&tensors, dir.join("demos.safetensors"))?;
-    std::fs::write(dir.join("episodes.json"), serde_json::to_string_pretty(episodes)?)?;
+    std::fs::write(
+        dir.join("episodes.json"),
+        serde_json::to_string_pretty(episodes)?,
+    )?;
     let column = |d: usize| {
         let mut v: Vec<f64> = actions.iter().map(|a| a[d] as f64).collect();
         v.sort_by(f64::total_cmp);
         v
     };
-    let stat = |f: &dyn Fn(&[f64]) -> f64| (0..ACTION_DIM).map(|d| f(&column(d))).collect::<Vec<_>>();
+    let stat =
+        |f: &dyn Fn(&[f64]) -> f64| (0..ACTION_DIM).map(|d| f(&column(d))).collect::<Vec<_>>();
     let quantile = |q: f64| move |v: &[f64]| v[((v.len() - 1) as f64 * q).round() as usize];
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let std = |v: &[f64]| {
@@ -181,6 +218,9 @@ pub fn write_dataset(
             "mask": [true, true, true, true, true, true, false]},
         "num_transitions": n,
         "num_trajectories": episodes.len()}});
-    std::fs::write(dir.join("dataset_statistics.json"), serde_json::to_string_pretty(&stats)?)?;
+    std::fs::write(
+        dir.join("dataset_statistics.json"),
+        serde_json::to_string_pretty(&stats)?,
+    )?;
     Ok(())
 }

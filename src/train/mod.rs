@@ -168,7 +168,11 @@ impl Samples<'_> {
 fn loss_and_hits(logits: &Tensor, targets: &Tensor) -> Result<(Tensor, Vec<bool>)> {
     let loss = candle_nn::loss::cross_entropy(logits, targets)?;
     let predicted = logits.argmax(D::Minus1)?.to_vec1::<u32>()?;
-    let hits = predicted.iter().zip(targets.to_vec1::<u32>()?).map(|(p, t)| *p == t).collect();
+    let hits = predicted
+        .iter()
+        .zip(targets.to_vec1::<u32>()?)
+        .map(|(p, t)| *p == t)
+        .collect();
     Ok((loss, hits))
 }
 
@@ -200,9 +204,13 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         bail!("{}: the dataset has no frames", opts.dataset.display());
     }
     let preset = net::preset(&opts.preset)?;
-    std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("cannot create {}", opts.out.display()))?;
 
-    let built = vocab::build_tokenizer(dataset.episodes.iter().map(|e| e.instruction.as_str()), BINS)?;
+    let built = vocab::build_tokenizer(
+        dataset.episodes.iter().map(|e| e.instruction.as_str()),
+        BINS,
+    )?;
     std::fs::write(opts.out.join("tokenizer.json"), &built.json)?;
     let config = net::config_json(preset, built.base_vocab, &dataset.stats_json);
     let config_text = serde_json::to_string_pretty(&config)?;
@@ -220,14 +228,23 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         .map(|a| action_tokens(a, &dataset.stats, built.base_vocab, BINS))
         .collect();
     let patches = config.vision_towers()?[0].num_patches();
-    let samples = Samples { dataset: &dataset, prompts, targets, patches };
+    let samples = Samples {
+        dataset: &dataset,
+        prompts,
+        targets,
+        patches,
+    };
 
     // Held-out episodes, drawn from the seed.
     let episodes = dataset.episodes.len();
     let held = ((episodes as f64 * opts.holdout).round() as usize).min(episodes.saturating_sub(1));
     let mut eval_episodes = permutation(episodes, opts.seed)[..held].to_vec();
     eval_episodes.sort();
-    let is_eval = |i: &usize| eval_episodes.binary_search(&(dataset.episode_of[*i] as usize)).is_ok();
+    let is_eval = |i: &usize| {
+        eval_episodes
+            .binary_search(&(dataset.episode_of[*i] as usize))
+            .is_ok()
+    };
     let train_frames: Vec<usize> = (0..dataset.len()).filter(|i| !is_eval(i)).collect();
     let all_eval: Vec<usize> = (0..dataset.len()).filter(is_eval).collect();
     let stride = all_eval.len().div_ceil(MAX_EVAL_FRAMES).max(1);
@@ -236,7 +253,11 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let varmap = VarMap::new();
     let model = TrainModel::new(&config, &varmap, &device)?;
     net::initialize(&varmap, opts.seed)?;
-    let params = ParamsAdamW { lr: opts.lr, weight_decay: opts.weight_decay, ..Default::default() };
+    let params = ParamsAdamW {
+        lr: opts.lr,
+        weight_decay: opts.weight_decay,
+        ..Default::default()
+    };
     let mut optimizer = AdamW::new(&varmap, params)?;
     let state_file = opts.out.join("train_state.json");
     let mut state = if opts.resume && state_file.is_file() {
@@ -249,17 +270,27 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         state
     } else {
         if opts.resume {
-            tracing::warn!("nothing to resume in {}: starting afresh", opts.out.display());
+            tracing::warn!(
+                "nothing to resume in {}: starting afresh",
+                opts.out.display()
+            );
         }
         TrainState::default()
     };
 
-    let bar = if opts.progress { ProgressBar::new(opts.steps as u64) } else { ProgressBar::hidden() };
-    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]")?);
+    let bar = if opts.progress {
+        ProgressBar::new(opts.steps as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(ProgressStyle::with_template(
+        "{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]",
+    )?);
     bar.set_position(state.step as u64);
     let run_start = Instant::now();
     let (mut train_time, mut run_samples) = (0f64, 0usize);
-    let (mut window_loss, mut window_hits, mut window_tokens, mut window_steps) = (0f64, 0usize, 0usize, 0usize);
+    let (mut window_loss, mut window_hits, mut window_tokens, mut window_steps) =
+        (0f64, 0usize, 0usize, 0usize);
     let mut order: Option<(usize, Vec<usize>)> = None;
     let save = |state: &TrainState, optimizer: &AdamW| -> Result<()> {
         varmap.save(opts.out.join("model.safetensors"))?;
@@ -274,7 +305,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
             eval_episodes: &eval_episodes,
             state,
         };
-        std::fs::write(opts.out.join("training_log.json"), serde_json::to_string_pretty(&log)?)?;
+        std::fs::write(
+            opts.out.join("training_log.json"),
+            serde_json::to_string_pretty(&log)?,
+        )?;
         Ok(())
     };
     let evaluate = |step: usize| -> Result<Option<EvalEntry>> {
@@ -287,7 +321,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
             let (l, h) = loss_and_hits(&model.forward(&batch)?, &batch.targets)?;
             loss += l.to_scalar::<f32>()? as f64 * chunk.len() as f64;
             hits += h.iter().filter(|&&x| x).count();
-            all_right += h.chunks(ACTION_DIM).filter(|a| a.iter().all(|&x| x)).count();
+            all_right += h
+                .chunks(ACTION_DIM)
+                .filter(|a| a.iter().all(|&x| x))
+                .count();
         }
         let n = eval_frames.len();
         Ok(Some(EvalEntry {
@@ -343,7 +380,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
             (window_loss, window_hits, window_tokens, window_steps) = (0.0, 0, 0, 0);
         }
         bar.set_position(state.step as u64);
-        bar.set_message(format!("loss {loss:.3} {:.2} step/s", run_samples as f64 / opts.batch as f64 / train_time));
+        bar.set_message(format!(
+            "loss {loss:.3} {:.2} step/s",
+            run_samples as f64 / opts.batch as f64 / train_time
+        ));
         if state.step.is_multiple_of(opts.eval_every.max(1)) || done {
             if let Some(entry) = evaluate(state.step)? {
                 bar.println(format!(

@@ -53,7 +53,11 @@ pub fn preset(name: &str) -> Result<&'static Preset> {
         Some(p) => Ok(p),
         None => bail!(
             "unknown preset {name:?} (known: {})",
-            PRESETS.iter().map(|p| p.name).collect::<Vec<_>>().join(", ")
+            PRESETS
+                .iter()
+                .map(|p| p.name)
+                .collect::<Vec<_>>()
+                .join(", ")
         ),
     }
 }
@@ -116,7 +120,11 @@ impl TrainModel {
         let mut towers = Vec::new();
         for (cfg, name) in config.vision_towers()?.iter().zip(TOWER_NAMES) {
             let tvb = vb.pp("vision_backbone").pp(name);
-            towers.push((VisionTransformer::new(cfg, tvb.clone())?, cfg.image_mean, cfg.image_std));
+            towers.push((
+                VisionTransformer::new(cfg, tvb.clone())?,
+                cfg.image_mean,
+                cfg.image_std,
+            ));
             // The published layout has the last block and the final norm, which never run.
             let (d, last) = (cfg.embed_dim, tvb.pp(format!("blocks.{}", cfg.depth - 1)));
             for (shape, name) in [
@@ -143,9 +151,18 @@ impl TrainModel {
             tvb.get(d, "norm.bias")?;
         }
         let vision_dim = towers.iter().map(|t| t.0.config().embed_dim).sum();
-        let projector = Projector::new(vision_dim, config.text_config.hidden_size, true, vb.pp("projector"))?;
+        let projector = Projector::new(
+            vision_dim,
+            config.text_config.hidden_size,
+            true,
+            vb.pp("projector"),
+        )?;
         let llm = Llama::new(&config.text_config, vb.pp("language_model"))?;
-        Ok(Self { towers, projector, llm })
+        Ok(Self {
+            towers,
+            projector,
+            llm,
+        })
     }
 
     /// Teacher-forced logits `[rows, vocab]` of a batch.
@@ -158,23 +175,29 @@ impl TrainModel {
         for (vit, mean, std) in &self.towers {
             let mean = Tensor::new(mean, frames.device())?.reshape((1, 3, 1, 1))?;
             let std = Tensor::new(std, frames.device())?.reshape((1, 3, 1, 1))?;
-            let normed = pixels.broadcast_sub(&mean)?.broadcast_div(&std)?.contiguous()?;
+            let normed = pixels
+                .broadcast_sub(&mean)?
+                .broadcast_div(&std)?
+                .contiguous()?;
             features.push(vit.forward_train(&normed)?);
         }
         let patches = self.projector.forward(&Tensor::cat(&features, 2)?)?;
         let hidden = patches.dim(2)?;
-        let text = self
-            .llm
-            .embed(&batch.ids)?
-            .reshape((b, l, hidden))?;
-        let embeddings = Tensor::cat(&[text.narrow(1, 0, 1)?, patches, text.narrow(1, 1, l - 1)?], 1)?;
+        let text = self.llm.embed(&batch.ids)?.reshape((b, l, hidden))?;
+        let embeddings = Tensor::cat(
+            &[text.narrow(1, 0, 1)?, patches, text.narrow(1, 1, l - 1)?],
+            1,
+        )?;
         Ok(self.llm.forward_train(&embeddings, &batch.rows)?)
     }
 }
 
 /// Seeded initialization: norms at 1, biases at 0, LayerScale at 0.1, the rest N(0, 0.02).
 pub fn initialize(varmap: &VarMap, seed: u64) -> Result<()> {
-    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
     let mut rng = SplitMix::new(seed);
@@ -192,7 +215,9 @@ pub fn initialize(varmap: &VarMap, seed: u64) -> Result<()> {
         } else if name.ends_with("scale_factor") {
             Tensor::full(0.1f32, shape, var.device())?
         } else {
-            let values: Vec<f32> = (0..shape.elem_count()).map(|_| rng.normal() * 0.02).collect();
+            let values: Vec<f32> = (0..shape.elem_count())
+                .map(|_| rng.normal() * 0.02)
+                .collect();
             Tensor::from_vec(values, shape, var.device())?
         };
         var.set(&value)?;

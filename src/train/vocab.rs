@@ -22,19 +22,30 @@ pub struct BuiltTokenizer {
 
 /// Vocabulary from the instructions (lowercased, as the prompt is) and the prompt template;
 /// V is padded so that V and V + 64 are multiples of 64 (OpenVLA pads 32000 to 32064).
-pub fn build_tokenizer<'a>(instructions: impl Iterator<Item = &'a str>, bins: usize) -> Result<BuiltTokenizer> {
+pub fn build_tokenizer<'a>(
+    instructions: impl Iterator<Item = &'a str>,
+    bins: usize,
+) -> Result<BuiltTokenizer> {
     let texts: Vec<String> = std::iter::once(TEMPLATE.to_string())
         .chain(instructions.map(str::to_lowercase))
         .collect();
     let mut pieces: Vec<String> = SPECIAL.iter().map(|s| s.to_string()).collect();
     pieces.extend((0..=255u8).map(|b| format!("<0x{b:02X}>")));
-    let chars: BTreeSet<char> = texts.iter().flat_map(|t| t.chars()).filter(|c| *c != ' ').collect();
+    let chars: BTreeSet<char> = texts
+        .iter()
+        .flat_map(|t| t.chars())
+        .filter(|c| *c != ' ')
+        .collect();
     pieces.push(SPACE.to_string());
     pieces.extend(chars.iter().map(char::to_string));
     let words: BTreeSet<String> = texts
         .iter()
         .flat_map(|t| t.split(' '))
-        .map(|w| w.chars().take_while(|c| c.is_alphanumeric()).collect::<String>())
+        .map(|w| {
+            w.chars()
+                .take_while(|c| c.is_alphanumeric())
+                .collect::<String>()
+        })
         .filter(|w| !w.is_empty())
         .collect();
     let mut merges: Vec<(String, String)> = Vec::new();
@@ -54,7 +65,11 @@ pub fn build_tokenizer<'a>(instructions: impl Iterator<Item = &'a str>, bins: us
     pieces.extend((0..unused).map(|i| format!("<unused_{i}>")));
     pieces.extend((0..bins).map(|i| format!("<action_{i}>")));
     let base_vocab = pieces.len();
-    let vocab: Map<String, Value> = pieces.iter().enumerate().map(|(i, p)| (p.clone(), json!(i))).collect();
+    let vocab: Map<String, Value> = pieces
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (p.clone(), json!(i)))
+        .collect();
     let added: Vec<Value> = SPECIAL
         .iter()
         .enumerate()
