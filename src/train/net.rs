@@ -192,7 +192,9 @@ impl TrainModel {
     }
 }
 
-/// Seeded initialization: norms at 1, biases at 0, LayerScale at 0.1, the rest N(0, 0.02).
+/// Seeded initialization: norms at 1, biases at 0, LayerScale at 0.1, linear and patch weights
+/// N(0, 1/fan_in) (attention must be far from uniform over ~280 rows to learn fast), embeddings
+/// and tokens N(0, 0.02).
 pub fn initialize(varmap: &VarMap, seed: u64) -> Result<()> {
     let data = varmap
         .data()
