@@ -15,3 +15,4 @@ pub mod preprocess;
 pub mod replay;
 pub mod sim;
 pub mod synthetic;
+pub mod train;
