@@ -217,8 +217,17 @@ pub fn initialize(varmap: &VarMap, seed: u64) -> Result<()> {
         } else if name.ends_with("scale_factor") {
             Tensor::full(0.1f32, shape, var.device())?
         } else {
+            // Linear and patch weights (`.weight`, at least 2-D) by fan-in; the token,
+            // position, class and register embeddings at 0.02.
+            let dims = shape.dims();
+            let std =
+                if name.ends_with(".weight") && dims.len() >= 2 && !name.contains("embed_tokens") {
+                    (dims[1..].iter().product::<usize>() as f32).powf(-0.5)
+                } else {
+                    0.02
+                };
             let values: Vec<f32> = (0..shape.elem_count())
-                .map(|_| rng.normal() * 0.02)
+                .map(|_| rng.normal() * std)
                 .collect();
             Tensor::from_vec(values, shape, var.device())?
         };
