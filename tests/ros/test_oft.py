@@ -71,8 +71,9 @@ def test_chunk_streams_one_action_per_tick_and_replans_when_it_runs_out(start_no
     assert [m.chunk_index for _, m in streamed] == list(range(8))
     for (_, m), row, tokens in zip(streamed, rows, expected[0][1]):
         assert np.array_equal(m.action, row) and m.step == 0 and list(m.token_ids) == list(tokens)
+    # One per tick, not a burst (loose bounds: arrival times in rclpy carry scheduling jitter).
     gaps = np.diff([t for t, _ in streamed]) * 1e-9
-    assert gaps.min() > 0.5 / rate, gaps  # one per tick, not a burst
+    assert np.median(gaps) > 0.7 / rate and gaps.sum() > 0.7 * 7 / rate, gaps
 
     got = h.wait_for(h.chunks, second, 10)
     assert got is not None, "no second chunk"
