@@ -288,6 +288,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     )?);
     bar.set_position(state.step as u64);
     let run_start = Instant::now();
+    // Wall time over every run of this training, resumed ones included.
+    let wall_before = state.wall_s;
     let (mut train_time, mut run_samples) = (0f64, 0usize);
     let (mut window_loss, mut window_hits, mut window_tokens, mut window_steps) =
         (0f64, 0usize, 0usize, 0usize);
@@ -395,11 +397,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         }
         if state.step.is_multiple_of(opts.save_every.max(1)) || done {
             state.samples_per_s = run_samples as f64 / train_time;
+            state.wall_s = wall_before + run_start.elapsed().as_secs_f64();
             save(&state, &optimizer)?;
         }
     }
     bar.finish();
-    state.wall_s += run_start.elapsed().as_secs_f64();
+    state.wall_s = wall_before + run_start.elapsed().as_secs_f64();
     if run_samples > 0 {
         state.samples_per_s = run_samples as f64 / train_time;
     }
