@@ -8,7 +8,8 @@ set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 cd "$ROOT"
 . launch_scripts/ros_venv.sh
-[ -d build/gated_vla_msgs/install ] || launch_scripts/build_msgs.sh
+# Incremental: rebuilt only when msg/ changed.
+launch_scripts/build_msgs.sh
 NODE=${GATED_VLA_NODE:-}
 if [ -z "$NODE" ]; then
     # The dev profile (dependencies optimized) is plenty for the tiny demo model and shares
