@@ -10,6 +10,7 @@ pub mod demo;
 pub mod model;
 pub mod msgs;
 pub mod node;
+mod plot_style;
 pub mod policy;
 pub mod preprocess;
 pub mod replay;

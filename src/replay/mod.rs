@@ -206,10 +206,8 @@ fn run_one(
                 return Ok(true);
             }
         };
-        let images: Vec<image::RgbImage> = std::iter::once(&frame.image)
-            .chain(wrist)
-            .cloned()
-            .collect();
+        let mut images = vec![frame.image];
+        images.extend(wrist.cloned());
         let observation = Observation {
             images: &images,
             proprio,

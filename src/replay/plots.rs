@@ -3,42 +3,25 @@
 //! against θ_m) and the accuracy-compute scatter of the runs.
 
 use std::path::{Path, PathBuf};
-use std::sync::Once;
 
 use anyhow::{anyhow, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use super::report::{EpisodeInfo, RunResult, RunSummary};
+use crate::plot_style::{
+    register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS,
+};
 use crate::policy::CacheMode;
-
-const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
-const SANS: &str = "sans-serif";
 
 /// Most episodes drawn in the gating trace; the caption says when some are left out.
 pub const MAX_TRACE_EPISODES: usize = 8;
 
-const FULL_COLOR: RGBColor = RGBColor(150, 150, 150);
-const GATED_COLOR: RGBColor = RGBColor(31, 119, 180);
-const GATE_COLOR: RGBColor = RGBColor(214, 39, 40);
 const COMPUTE_COLOR: RGBColor = RGBColor(255, 127, 14);
 const COMPLETE_COLOR: RGBColor = RGBColor(44, 160, 44);
-const CACHE_COLOR: RGBColor = RGBColor(148, 103, 189);
 
 /// One figure of a run, as a share.
 type Figure = fn(&RunSummary) -> f64;
-
-type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
-
-fn register_font() {
-    static ONCE: Once = Once::new();
-    ONCE.call_once(|| {
-        // The font is embedded and known to parse; a failure would only lose the labels.
-        if plotters::style::register_font(SANS, FontStyle::Normal, FONT).is_err() {
-            tracing::warn!("the embedded plot font did not load; plots will have no text");
-        }
-    });
-}
 
 /// Draws with `draw` into `<stem>.svg` and `<stem>.png`; returns both paths.
 macro_rules! render {

@@ -2,22 +2,17 @@
 //! Fig. 4) and the gating trace of one closed-loop episode with its manipulation phases.
 
 use std::path::{Path, PathBuf};
-use std::sync::Once;
 
 use anyhow::{anyhow, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use super::eval::{EpisodeResult, RunSummary};
+use crate::plot_style::{
+    register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS,
+};
 use crate::policy::CacheMode;
 
-const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
-const SANS: &str = "sans-serif";
-
-const FULL_COLOR: RGBColor = RGBColor(150, 150, 150);
-const GATED_COLOR: RGBColor = RGBColor(31, 119, 180);
-const GATE_COLOR: RGBColor = RGBColor(214, 39, 40);
-const CACHE_COLOR: RGBColor = RGBColor(148, 103, 189);
 const GATED_COLORS: [RGBColor; 5] = [
     GATED_COLOR,
     RGBColor(44, 160, 44),
@@ -38,16 +33,6 @@ const PHASE_COLORS: [RGBColor; 9] = [
 ];
 
 type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
-type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
-
-fn register_font() {
-    static ONCE: Once = Once::new();
-    ONCE.call_once(|| {
-        if plotters::style::register_font(SANS, FontStyle::Normal, FONT).is_err() {
-            tracing::warn!("the embedded plot font did not load; plots will have no text");
-        }
-    });
-}
 
 fn save_png(path: &Path, (w, h): (u32, u32), draw: impl Fn(&Area) -> DrawResult) -> Result<()> {
     let mut buf = vec![0u8; w as usize * h as usize * 3];

@@ -1,0 +1,26 @@
+//! What the replay and simulator plots share: the embedded font and the palette.
+
+use std::sync::Once;
+
+use plotters::style::{FontStyle, RGBColor};
+
+const FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+pub const SANS: &str = "sans-serif";
+
+pub const FULL_COLOR: RGBColor = RGBColor(150, 150, 150);
+pub const GATED_COLOR: RGBColor = RGBColor(31, 119, 180);
+pub const GATE_COLOR: RGBColor = RGBColor(214, 39, 40);
+pub const CACHE_COLOR: RGBColor = RGBColor(148, 103, 189);
+
+pub type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
+
+/// Registers the embedded font once, so plots have text without a system font.
+pub fn register_font() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        // The font is embedded and known to parse; a failure would only lose the labels.
+        if plotters::style::register_font(SANS, FontStyle::Normal, FONT).is_err() {
+            tracing::warn!("the embedded plot font did not load; plots will have no text");
+        }
+    });
+}
