@@ -1,6 +1,9 @@
 //! The scripted expert: reads the true scene state and moves above the target, descends,
-//! closes, lifts, carries, lowers, opens and lifts again; per-episode noise varies its speed,
-//! hover height and aim, so no two demos are the same.
+//! closes, lifts, carries, lowers, opens and lifts again; per-episode noise varies its hover
+//! height and aim, so no two demos are the same. Its speed is fixed and its steps carry no
+//! noise: a moving step is then always the same action token, which a policy can learn
+//! from one frame (per-step noise or per-episode speeds are invisible in a frame and only
+//! blur the targets).
 
 use serde::Serialize;
 
@@ -10,6 +13,8 @@ use crate::synthetic::SplitMix;
 
 /// Distance at which a waypoint counts as reached.
 const REACHED: f32 = 0.004;
+/// Share of the scene's largest step the expert takes.
+const SPEED: f32 = 0.8;
 /// Steps the gripper waits, still, to close or open.
 const GRIPPER_STEPS: usize = 2;
 
@@ -44,8 +49,6 @@ impl Phase {
 }
 
 pub struct Expert {
-    rng: SplitMix,
-    speed: f32,
     hover: f32,
     aim: [f32; 2],
     drop_aim: [f32; 2],
@@ -58,13 +61,10 @@ impl Expert {
     pub fn new(seed: u64) -> Self {
         let mut rng = SplitMix::new(seed ^ 0xE4E7_0000_5EED);
         let mut jitter = |scale: f32| scale * (2.0 * rng.uniform() - 1.0);
-        let speed = 0.8 + jitter(0.15);
         let hover = 0.13 + jitter(0.02);
         let aim = [jitter(0.005), jitter(0.005)];
         let drop_aim = [jitter(0.015), jitter(0.015)];
         Self {
-            rng,
-            speed,
             hover,
             aim,
             drop_aim,
@@ -187,12 +187,9 @@ impl Expert {
         };
         let mut action = [0.0f64; 7];
         if let Some(t) = target {
-            let max = MAX_STEP * self.speed;
+            let max = MAX_STEP * SPEED;
             for i in 0..3 {
-                let noise = 0.0008 * self.rng.normal();
-                // Noisy, but never beyond what the scene would execute.
-                let delta = (t[i] - g.pos[i]).clamp(-max, max) + noise;
-                action[i] = delta.clamp(-MAX_STEP, MAX_STEP) as f64;
+                action[i] = (t[i] - g.pos[i]).clamp(-max, max) as f64;
             }
         }
         action[6] = if close { 1.0 } else { 0.0 };

@@ -12,7 +12,7 @@ pub const SIZE: u32 = 224;
 const EYE: [f32; 3] = [0.0, -0.4, 0.62];
 const LOOK_AT: [f32; 3] = [0.0, 0.02, 0.0];
 /// Focal length in pixels: the workspace fills most of the frame.
-const FOCAL: f32 = 390.0;
+const FOCAL: f32 = 340.0;
 /// Standard deviation of the per-pixel sensor noise, in 8-bit levels.
 const NOISE: f32 = 2.0;
 
@@ -100,11 +100,11 @@ impl Renderer {
         let background = RgbImage::from_fn(SIZE, SIZE, |u, v| {
             let rgb = match camera.table_point(u as f32 + 0.5, v as f32 + 0.5) {
                 Some((x, y)) if y < 0.32 && x.abs() < 0.4 => {
-                    let grain = 0.06 * ((x * 90.0 + phase).sin() + (y * 37.0 + x * 8.0).sin());
+                    let grain = 0.02 * ((x * 90.0 + phase).sin() + (y * 37.0 + x * 8.0).sin());
                     let board = if ((x + 0.4) / 0.12) as i32 % 2 == 0 {
                         1.0
                     } else {
-                        0.93
+                        0.97
                     };
                     wood.map(|c| c * board * (1.0 + grain))
                 }
@@ -313,10 +313,17 @@ impl Canvas<'_> {
             0.018,
             [200.0, 120.0, 30.0],
         );
+        // The status light on the wrist, as on industrial grippers: green open, red closed.
+        let status = if g.closed {
+            [230.0, 30.0, 30.0]
+        } else {
+            [40.0, 210.0, 60.0]
+        };
+        self.cuboid([x, y, z + 0.048], [0.012, 0.012], 0.012, status);
         for side in [-1.0, 1.0] {
             self.cuboid(
                 [x + side * spread, y, z - 0.01],
-                [0.005, 0.012],
+                [0.007, 0.014],
                 0.042,
                 metal,
             );

@@ -191,9 +191,9 @@ impl Layout {
             holding: None,
         };
         let light_tint = [
-            self.range(0.92, 1.08),
-            self.range(0.92, 1.08),
-            self.range(0.92, 1.08),
+            self.range(0.95, 1.05),
+            self.range(0.95, 1.05),
+            self.range(0.95, 1.05),
         ];
         let angle = self.range(0.0, std::f32::consts::TAU);
         Scene {
@@ -202,7 +202,7 @@ impl Layout {
             plate,
             distractors,
             gripper,
-            light_gain: self.range(0.8, 1.15),
+            light_gain: self.range(0.88, 1.12),
             light_tint,
             light_dir: [angle.cos(), angle.sin()],
             steps: 0,
