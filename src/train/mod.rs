@@ -388,10 +388,16 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         ));
         if state.step.is_multiple_of(opts.eval_every.max(1)) || done {
             if let Some(entry) = evaluate(state.step)? {
-                bar.println(format!(
+                let line = format!(
                     "step {}: held-out loss {:.3}, token accuracy {:.3}, action accuracy {:.3}",
                     entry.step, entry.loss, entry.token_accuracy, entry.action_accuracy
-                ));
+                );
+                // A hidden bar (no terminal) prints nothing: the log still gets the line.
+                if bar.is_hidden() {
+                    tracing::info!("{line}");
+                } else {
+                    bar.println(line);
+                }
                 state.eval.push(entry);
             }
         }

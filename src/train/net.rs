@@ -17,6 +17,9 @@ use super::data::{IMAGE_SIZE, STATS_KEY};
 
 pub struct Preset {
     pub name: &'static str,
+    /// 28-pixel patches: an 8 x 8 grid, a quarter of OpenVLA's 256 tokens per image, which is
+    /// what lets a 2-core machine train it in an hour.
+    patch_size: usize,
     tower_dim: usize,
     /// Published depth; the last block is stored but never run (Prismatic reads the one before).
     tower_depth: usize,
@@ -30,15 +33,17 @@ pub struct Preset {
 pub const PRESETS: [Preset; 2] = [
     Preset {
         name: "sim-tiny",
-        tower_dim: 64,
+        patch_size: 28,
+        tower_dim: 48,
         tower_depth: 3,
         tower_heads: 2,
-        hidden: 128,
-        layers: 4,
-        heads: 4,
+        hidden: 96,
+        layers: 3,
+        heads: 3,
     },
     Preset {
         name: "micro",
+        patch_size: 28,
         tower_dim: 32,
         tower_depth: 2,
         tower_heads: 2,
@@ -70,7 +75,7 @@ pub fn config_json(preset: &Preset, base_vocab: usize, norm_stats: &Value) -> Va
     let t = preset;
     let tower = |registers: usize, dino: bool| {
         json!({"embed_dim": t.tower_dim, "depth": t.tower_depth, "num_heads": t.tower_heads,
-               "mlp_hidden_dim": 4 * t.tower_dim, "patch_size": 14, "image_size": IMAGE_SIZE,
+               "mlp_hidden_dim": 4 * t.tower_dim, "patch_size": t.patch_size, "image_size": IMAGE_SIZE,
                "num_reg_tokens": registers, "class_token": dino, "layer_scale": dino,
                "act_layer": "gelu"})
     };
