@@ -216,36 +216,35 @@ fn compressed_topic(names: &Names, raw: &str, compressed: &str) -> String {
 }
 
 /// Model-dependent defaults: an OpenVLA-OFT checkpoint takes the gated paper's OFT cache
-/// settings for every cache parameter the user did not set.
+/// settings, and a model whose patch grid is not 16 x 16 the patch counts scaled to it, for
+/// every cache parameter the user did not set.
 fn apply_model_defaults(
     engine: &Engine,
     explicit: &std::collections::BTreeSet<String>,
     settings: &mut Settings,
     values: &mut BTreeMap<String, ParameterValue>,
 ) -> Result<()> {
-    if engine.model().oft.is_none() {
-        return Ok(());
-    }
-    let oft = crate::policy::CacheConfig::oft_default();
-    let defaults = [
+    let model = engine.model();
+    let defaults = crate::policy::CacheConfig::for_model(model.oft.is_some(), model.num_patches());
+    let values_of = [
         (
             "margin_threshold",
-            ParameterValue::Double(f64::from(oft.margin_threshold)),
+            ParameterValue::Double(f64::from(defaults.margin_threshold)),
         ),
         (
             "max_reused_patches",
-            ParameterValue::Integer(oft.max_reused_patches as i64),
+            ParameterValue::Integer(defaults.max_reused_patches as i64),
         ),
         (
             "task_relevant_patches",
-            ParameterValue::Integer(oft.task_relevant_patches as i64),
+            ParameterValue::Integer(defaults.task_relevant_patches as i64),
         ),
     ];
-    for (name, value) in defaults {
+    for (name, value) in values_of {
         if !explicit.contains(name) {
             settings
                 .apply(name, &value)
-                .map_err(|e| anyhow::anyhow!("OpenVLA-OFT default of {name}: {e}"))?;
+                .map_err(|e| anyhow::anyhow!("model default of {name}: {e}"))?;
             values.insert(name.to_string(), value);
         }
     }

@@ -96,6 +96,9 @@ impl Default for CacheConfig {
     }
 }
 
+/// Patches per image that the papers' patch counts are given for (a 16 x 16 grid).
+const PAPER_PATCHES: usize = 256;
+
 impl CacheConfig {
     /// The gated paper's OpenVLA-OFT settings: θ_m 0.50, per image 150 static and 100
     /// task-relevant patches.
@@ -105,6 +108,23 @@ impl CacheConfig {
             max_reused_patches: 150,
             task_relevant_patches: 100,
             ..Self::default()
+        }
+    }
+
+    /// The defaults of a model family (OFT or OpenVLA), with the patch counts scaled from
+    /// the papers' 256 patches per image to the model's grid: 120 of 256 stays 120 of 256,
+    /// and becomes 30 of an 8 x 8 grid.
+    pub fn for_model(oft: bool, patches_per_image: usize) -> Self {
+        let base = if oft {
+            Self::oft_default()
+        } else {
+            Self::default()
+        };
+        let scale = |n: usize| (n * patches_per_image + PAPER_PATCHES / 2) / PAPER_PATCHES;
+        Self {
+            max_reused_patches: scale(base.max_reused_patches),
+            task_relevant_patches: scale(base.task_relevant_patches),
+            ..base
         }
     }
 }
