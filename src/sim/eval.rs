@@ -11,6 +11,7 @@ use serde::Serialize;
 use super::expert::Expert;
 use super::plots;
 use super::render::Renderer;
+use super::ros::RosPolicy;
 use super::scene::Scene;
 use super::tasks::{Suite, Task};
 use crate::policy::{CacheConfig, CacheMode, CacheState, Engine};
@@ -20,6 +21,8 @@ pub enum Policy<'a> {
     Engine(&'a mut Engine),
     /// The scripted expert in the loop: checks the plumbing without a trained model.
     Expert,
+    /// A running node, over DDS: one run, in whatever mode the node's parameters set.
+    Ros(&'a mut RosPolicy),
 }
 
 pub struct EvalOptions {
@@ -93,9 +96,14 @@ pub struct EvalOutcome {
 }
 
 fn specs(opts: &EvalOptions, policy: &Policy) -> Vec<RunSpec> {
-    if matches!(policy, Policy::Expert) {
+    let single = match policy {
+        Policy::Expert => Some("expert"),
+        Policy::Ros(_) => Some("node over DDS"),
+        Policy::Engine(_) => None,
+    };
+    if let Some(name) = single {
         return vec![RunSpec {
-            name: "expert".into(),
+            name: name.into(),
             mode: None,
             margin_threshold: None,
         }];
@@ -147,8 +155,10 @@ fn episode(
     let mut scene = task.scene.clone();
     let mut renderer = Renderer::new(&scene, seed);
     let mut expert = Expert::new(seed);
-    if let Policy::Engine(engine) = policy {
-        engine.reset();
+    match policy {
+        Policy::Engine(engine) => engine.reset(),
+        Policy::Ros(node) => node.start_episode(&task.instruction)?,
+        Policy::Expert => {}
     }
     let mut steps = Vec::new();
     let mut success = false;
@@ -167,6 +177,17 @@ fn episode(
                     gate_fired: report.cache_state == CacheState::Invalidated,
                     tflops: report.tflops,
                     tflops_full: report.tflops_full,
+                    phase,
+                }
+            }
+            Policy::Ros(node) => {
+                let answer = node.step(&frame)?;
+                scene.step(&answer.action);
+                StepTrace {
+                    margin: Some(answer.margin),
+                    gate_fired: answer.gate_fired,
+                    tflops: answer.tflops,
+                    tflops_full: answer.tflops_full,
                     phase,
                 }
             }
@@ -311,8 +332,10 @@ pub fn run(policy: &mut Policy, opts: &EvalOptions) -> Result<EvalOutcome> {
     let outcomes: Vec<serde_json::Value> = episodes
         .iter()
         .map(|e| {
+            let margins: Vec<Option<f32>> = e.steps.iter().map(|s| s.margin).collect();
             serde_json::json!({"run": e.run, "suite": e.suite, "seed": e.seed,
-                "instruction": e.instruction, "success": e.success, "steps": e.steps.len()})
+                "instruction": e.instruction, "success": e.success, "steps": e.steps.len(),
+                "margins": margins})
         })
         .collect();
     std::fs::write(

@@ -1,7 +1,7 @@
 //! A procedural tabletop for closed-loop evidence: a seeded scene with blocks, a bowl, a plate
 //! and a gripper ([`scene`]), a camera ([`render`]), LIBERO-like task suites ([`tasks`]), a
 //! scripted expert ([`expert`]), a demo dataset writer ([`dataset`]) and closed-loop evaluation
-//! of the policy engine ([`eval`], [`plots`]).
+//! of the policy engine, or of a running node over DDS ([`ros`]) ([`eval`], [`plots`]).
 //!
 //! Actions are the node's 7-DoF end-effector deltas `[dx, dy, dz, droll, dpitch, dyaw,
 //! gripper]`: translations in metres per step, clipped to [`scene::MAX_STEP`]; rotations are
@@ -15,6 +15,7 @@ pub mod eval;
 pub mod expert;
 pub mod plots;
 pub mod render;
+pub mod ros;
 pub mod scene;
 pub mod tasks;
 
