@@ -1,57 +1,41 @@
-//! The embedded demo: a tiny checkpoint in the published layout and a short episode of
-//! frames, so the tools run with no download. Written out once to a directory and then
-//! loaded through the normal checkpoint loader.
+//! The embedded default: the policy trained in this repository on the simulated tabletop
+//! (`gvla sim demos` + `gvla train`, a few MB in the published layout) and a demo episode
+//! rendered by the simulator, so the tools run with no download. The checkpoint is written
+//! out once to a directory and then loaded through the normal checkpoint loader.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use image::RgbImage;
 
-const FILES: [(&str, &[u8]); 6] = [
+use crate::sim::{dataset, tasks::Suite, EVAL_SEEDS};
+
+const FILES: [(&str, &[u8]); 3] = [
     (
         "config.json",
-        include_bytes!("../tests/fixtures/tiny-sharded/config.json"),
+        include_bytes!("../tests/fixtures/sim-policy/config.json"),
     ),
     (
-        "model.safetensors.index.json",
-        include_bytes!("../tests/fixtures/tiny-sharded/model.safetensors.index.json"),
-    ),
-    (
-        "model-00001-of-00002.safetensors",
-        include_bytes!("../tests/fixtures/tiny-sharded/model-00001-of-00002.safetensors"),
-    ),
-    (
-        "model-00002-of-00002.safetensors",
-        include_bytes!("../tests/fixtures/tiny-sharded/model-00002-of-00002.safetensors"),
+        "model.safetensors",
+        include_bytes!("../tests/fixtures/sim-policy/model.safetensors"),
     ),
     (
         "tokenizer.json",
-        include_bytes!("../tests/fixtures/tiny-sharded/tokenizer.json"),
-    ),
-    (
-        "preprocessor_config.json",
-        include_bytes!("../tests/fixtures/tiny-sharded/preprocessor_config.json"),
+        include_bytes!("../tests/fixtures/sim-policy/tokenizer.json"),
     ),
 ];
 
-const FRAMES: [&[u8]; 6] = [
-    include_bytes!("../tests/fixtures/frames/frame_000.png"),
-    include_bytes!("../tests/fixtures/frames/frame_001.png"),
-    include_bytes!("../tests/fixtures/frames/frame_002.png"),
-    include_bytes!("../tests/fixtures/frames/frame_003.png"),
-    include_bytes!("../tests/fixtures/frames/frame_004.png"),
-    include_bytes!("../tests/fixtures/frames/frame_005.png"),
-];
-
-/// The demo's Llama-like BPE tokenizer, also used by random-weight benchmark checkpoints.
+/// A Llama-like BPE tokenizer for random-weight benchmark checkpoints.
 pub const TOKENIZER_JSON: &[u8] = include_bytes!("../tests/fixtures/tiny-sharded/tokenizer.json");
 
-pub const DEMO_INSTRUCTION: &str = "Pick up the Red block and place it in the bowl";
+/// Steps between the demo episode's frames: they span approach, grasp and transport.
+const FRAME_STRIDE: usize = 6;
+const DEMO_FRAMES: usize = 6;
 
-/// Writes the demo checkpoint (if not there yet) and returns its directory.
+/// Writes the embedded checkpoint (if not there yet) and returns its directory.
 pub fn checkpoint_dir() -> Result<PathBuf> {
     let total: usize = FILES.iter().map(|(_, b)| b.len()).sum();
-    let dir = std::env::temp_dir().join(format!("gated-vla-demo-{total:x}"));
+    let dir = std::env::temp_dir().join(format!("gated-vla-sim-policy-{total:x}"));
     for (name, bytes) in FILES {
         let path = dir.join(name);
         if std::fs::metadata(&path).map(|m| m.len() as usize).ok() != Some(bytes.len()) {
@@ -67,10 +51,26 @@ pub fn checkpoint_dir() -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// The demo episode: a moving object on a static background, frame 3 repeats frame 2.
-pub fn frames() -> Result<Vec<RgbImage>> {
-    FRAMES
-        .iter()
-        .map(|bytes| Ok(image::load_from_memory(bytes)?.to_rgb8()))
-        .collect()
+/// The demo episode: the scripted expert on the first evaluation layout of the object
+/// suite (never seen in training), every few steps.
+pub struct DemoEpisode {
+    pub instruction: String,
+    pub frames: Vec<RgbImage>,
+    /// What the expert did at each frame, to set the policy's actions beside.
+    pub expert_actions: Vec<[f64; 7]>,
+}
+
+pub fn episode() -> DemoEpisode {
+    let demo = dataset::record(Suite::Object, EVAL_SEEDS);
+    let picks = (0..demo.frames.len())
+        .step_by(FRAME_STRIDE)
+        .take(DEMO_FRAMES);
+    let (frames, expert_actions) = picks
+        .map(|i| (demo.frames[i].clone(), demo.actions[i]))
+        .unzip();
+    DemoEpisode {
+        instruction: demo.task.instruction,
+        frames,
+        expert_actions,
+    }
 }

@@ -81,12 +81,23 @@ struct SimRenderArgs {
 
 #[derive(clap::Args)]
 struct SimEvalArgs {
-    /// Checkpoint directory (needed unless --policy expert).
+    /// Checkpoint directory (default: the embedded checkpoint, trained on this simulator).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
-    /// engine (the checkpoint's policy) or expert (the scripted expert, to check the loop).
+    /// engine (the checkpoint's policy, in this process), ros (a running gated_vla_node, over
+    /// DDS) or expert (the scripted expert, to check the loop).
     #[arg(long, default_value = "engine")]
     policy: String,
+    /// Same as --policy ros: publish the camera on /camera/image_raw and step on the node's
+    /// /vla/action (one run, in the node's cache mode; --modes and --thresholds do not apply).
+    #[arg(long)]
+    ros: bool,
+    /// The node to drive with --ros (its reset service is <node>/reset).
+    #[arg(long, default_value = "/gated_vla_node")]
+    node: String,
+    /// Seconds to wait for the node to appear, and for each action.
+    #[arg(long, default_value_t = 60.0)]
+    ros_timeout: f64,
     #[arg(long)]
     unnorm_key: Option<String>,
     #[arg(long, default_value = "f32", value_parser = parse_dtype)]
@@ -125,7 +136,7 @@ struct TrainArgs {
     /// Checkpoint directory written every --save-every steps and at the end.
     #[arg(long)]
     out: PathBuf,
-    /// Model shape: sim-tiny (towers 64 x 3, LLM 4 x 128) or micro (the tests' size).
+    /// Model shape: sim-tiny (towers 48 x 3, LLM 3 x 96, 28-pixel patches) or micro (the tests' size).
     #[arg(long, default_value = "sim-tiny")]
     preset: String,
     #[arg(long, default_value_t = 2000)]
@@ -208,10 +219,12 @@ struct CacheKnobs {
     margin_threshold: Option<f32>,
     #[arg(long, default_value_t = 0.996)]
     similarity_threshold: f32,
-    /// Static patches reused at most, per image (default 120; 150 for OpenVLA-OFT).
+    /// Static patches reused at most, per image (default 120; 150 for OpenVLA-OFT; both of
+    /// 256 patches, scaled to the model's patch grid).
     #[arg(long)]
     max_reused_patches: Option<usize>,
-    /// Task-relevant patches kept computed, per image (default 120; 100 for OpenVLA-OFT).
+    /// Task-relevant patches kept computed, per image (default 120; 100 for OpenVLA-OFT;
+    /// scaled likewise).
     #[arg(long)]
     task_relevant_patches: Option<usize>,
     /// LLM layer whose attention ranks task relevance (default: 15/32 of the depth).
@@ -225,13 +238,9 @@ struct CacheKnobs {
 }
 
 impl CacheKnobs {
-    /// The knobs given, over the defaults of the model family.
-    fn config(&self, mode: CacheMode, oft: bool) -> CacheConfig {
-        let defaults = if oft {
-            CacheConfig::oft_default()
-        } else {
-            CacheConfig::default()
-        };
+    /// The knobs given, over the defaults of the model family and patch grid.
+    fn config(&self, mode: CacheMode, oft: bool, patches_per_image: usize) -> CacheConfig {
+        let defaults = CacheConfig::for_model(oft, patches_per_image);
         CacheConfig {
             mode,
             margin_threshold: self.margin_threshold.unwrap_or(defaults.margin_threshold),
@@ -330,7 +339,8 @@ fn load_engine(model: &ModelArgs, knobs: &CacheKnobs, mode: CacheMode) -> Result
         None => demo::checkpoint_dir()?,
     };
     let ckpt = Checkpoint::open(&dir)?;
-    let cache = knobs.config(mode, ckpt.oft.is_some());
+    let patches = ckpt.config.vision_towers()?[0].num_patches();
+    let cache = knobs.config(mode, ckpt.oft.is_some(), patches);
     let vla = OpenVla::load(&ckpt, model.dtype, &Device::Cpu)?;
     tracing::info!(checkpoint = %dir.display(), dtype = ?model.dtype, "loaded");
     Engine::new(
@@ -344,17 +354,21 @@ fn load_engine(model: &ModelArgs, knobs: &CacheKnobs, mode: CacheMode) -> Result
     )
 }
 
+/// What the benchmark asks of its random-weight checkpoints.
+const BENCH_INSTRUCTION: &str = "Pick up the Red block and place it in the bowl";
+
 fn read_image(path: &PathBuf) -> Result<RgbImage> {
     let img = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
     Ok(img.to_rgb8())
 }
 
 fn predict(args: PredictArgs) -> Result<()> {
-    let demo = args.model.checkpoint.is_none();
-    let instruction = match (&args.instruction, demo) {
+    // The embedded checkpoint's demo episode fills in what is not given.
+    let demo = args.model.checkpoint.is_none().then(demo::episode);
+    let instruction = match (&args.instruction, &demo) {
         (Some(text), _) => text.clone(),
-        (None, true) => demo::DEMO_INSTRUCTION.to_string(),
-        (None, false) => bail!("--instruction is required with --checkpoint"),
+        (None, Some(demo)) => demo.instruction.clone(),
+        (None, None) => bail!("--instruction is required with --checkpoint"),
     };
     let frames = match (args.images.is_empty(), demo) {
         (false, _) => args
@@ -362,8 +376,8 @@ fn predict(args: PredictArgs) -> Result<()> {
             .iter()
             .map(read_image)
             .collect::<Result<Vec<_>>>()?,
-        (true, true) => demo::frames()?,
-        (true, false) => bail!("no IMAGE given"),
+        (true, Some(demo)) => demo.frames,
+        (true, None) => bail!("no IMAGE given"),
     };
     let mut engine = load_engine(&args.model, &args.cache, args.mode)?;
     let wrists = args
@@ -431,12 +445,15 @@ fn bench(args: BenchArgs) -> Result<()> {
     let options = BenchOptions {
         frames: args.frames,
         modes: args.modes.clone(),
-        cache: args
-            .cache
-            .config(CacheMode::Full, dir.join("oft_config.json").is_file()),
+        cache: {
+            let ckpt = Checkpoint::open(&dir)?;
+            let patches = ckpt.config.vision_towers()?[0].num_patches();
+            args.cache
+                .config(CacheMode::Full, ckpt.oft.is_some(), patches)
+        },
         dtype: args.dtype,
         unnorm_key: args.unnorm_key.clone(),
-        instruction: demo::DEMO_INSTRUCTION.to_string(),
+        instruction: BENCH_INSTRUCTION.to_string(),
         memory_steps: args.memory_steps,
     };
     let report = gated_vla::bench::run(&dir, &options)?;
@@ -479,9 +496,11 @@ fn replay(args: ReplayArgs) -> Result<()> {
         max_sync_skew: args.max_sync_skew,
         instruction: args.instruction,
         max_image_pixels: args.max_image_pixels,
-        cache: args
-            .cache
-            .config(CacheMode::Full, engine.model().oft.is_some()),
+        cache: args.cache.config(
+            CacheMode::Full,
+            engine.model().oft.is_some(),
+            engine.model().num_patches(),
+        ),
     };
     let outcome = gated_vla::replay::replay(&mut engine, &opts)?;
     let report = &outcome.report;
@@ -575,21 +594,35 @@ fn sim_render(args: SimRenderArgs) -> Result<()> {
 
 fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
     use gated_vla::sim::eval::{self, EvalOptions, Policy};
-    let mut engine = match (args.policy.as_str(), &args.checkpoint) {
-        ("expert", _) => None,
-        ("engine", Some(dir)) => {
+    use gated_vla::sim::ros::RosPolicy;
+    let policy = if args.ros {
+        "ros"
+    } else {
+        args.policy.as_str()
+    };
+    let mut engine = match policy {
+        "expert" | "ros" => None,
+        "engine" => {
             let model = ModelArgs {
-                checkpoint: Some(dir.clone()),
+                checkpoint: args.checkpoint.clone(),
                 unnorm_key: args.unnorm_key.clone(),
                 dtype: args.dtype,
                 center_crop: false,
             };
             Some(load_engine(&model, &args.cache, CacheMode::Full)?)
         }
-        ("engine", None) => bail!("--checkpoint is required (or --policy expert)"),
-        (other, _) => bail!("unknown --policy {other:?} (expected engine or expert)"),
+        other => bail!("unknown --policy {other:?} (expected engine, ros or expert)"),
     };
-    let oft = engine.as_ref().is_some_and(|e| e.model().oft.is_some());
+    let mut node = match policy {
+        "ros" => Some(RosPolicy::connect(
+            &args.node,
+            std::time::Duration::from_secs_f64(args.ros_timeout.max(0.1)),
+        )?),
+        _ => None,
+    };
+    let (oft, patches) = engine.as_ref().map_or((false, 256), |e| {
+        (e.model().oft.is_some(), e.model().num_patches())
+    });
     let opts = EvalOptions {
         suites: args.suites,
         episodes: args.episodes,
@@ -597,13 +630,14 @@ fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
         thresholds: args.thresholds,
         seed: args.seed,
         max_steps: args.max_steps,
-        cache: args.cache.config(CacheMode::Full, oft),
+        cache: args.cache.config(CacheMode::Full, oft, patches),
         out: args.out,
         progress: true,
     };
-    let mut policy = match engine.as_mut() {
-        Some(engine) => Policy::Engine(engine),
-        None => Policy::Expert,
+    let mut policy = match (engine.as_mut(), node.as_mut()) {
+        (Some(engine), _) => Policy::Engine(engine),
+        (None, Some(node)) => Policy::Ros(node),
+        (None, None) => Policy::Expert,
     };
     let outcome = eval::run(&mut policy, &opts)?;
     print!("{}", eval::markdown(&outcome.summaries));
@@ -651,7 +685,9 @@ fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+            // rustdds reports its own teardown (sim --ros) as errors.
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,ros2_client=warn,rustdds=off".into()),
         )
         .init();
     let cli = Cli::parse();

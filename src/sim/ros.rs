@@ -9,8 +9,8 @@ use anyhow::{anyhow, bail, Context as _, Result};
 use image::RgbImage;
 use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{
-    Client, Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions,
-    Publisher, QosProfile, ServiceMapping, ServiceTypeName, Subscription,
+    Client, Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher,
+    QosProfile, ServiceMapping, ServiceTypeName, Subscription,
 };
 
 use crate::msgs::{
@@ -83,7 +83,9 @@ impl RosPolicy {
             .create_publisher(&t, Some(latched.clone()))
             .map_err(create("instruction"))?;
         let t = topic(&me, "/vla/action", "gated_vla_msgs", "Action", &volatile)?;
-        let actions = me.create_subscription(&t, None).map_err(create("actions"))?;
+        let actions = me
+            .create_subscription(&t, None)
+            .map_err(create("actions"))?;
         let t = topic(
             &me,
             "/vla/cache_diagnostics",

@@ -38,6 +38,10 @@ PROFILE = os.environ.get("GATED_VLA_PROFILE", "debug")
 NODE_BIN = Path(os.environ.get("GATED_VLA_NODE_BIN", TARGET / PROFILE / "gated_vla_node"))
 GVLA_BIN = Path(os.environ.get("GVLA_BIN", TARGET / PROFILE / "gvla"))
 FRAMES_DIR = ROOT / "tests" / "fixtures" / "frames"
+# The node tests run the tiny random-weight fixture on the fixture frames (the embedded
+# default is the simulator policy, which test_sim.py drives).
+TINY = ROOT / "tests" / "fixtures" / "tiny-sharded"
+SIM_POLICY = ROOT / "tests" / "fixtures" / "sim-policy"
 DEMO_INSTRUCTION = "Pick up the Red block and place it in the bowl"
 
 _domains = itertools.count(int(os.environ.get("GATED_VLA_TEST_DOMAIN", "40")))
@@ -279,7 +283,9 @@ def start_node(tmp_path, domain):
     started = []
 
     def start(*ros_args, env=None, wait=True):
-        args = ["--ros-args", *ros_args] if ros_args else []
+        if not any(str(a).startswith("checkpoint:=") for a in ros_args):
+            ros_args = ("-p", f"checkpoint:={TINY}", *ros_args)
+        args = ["--ros-args", *ros_args]
         proc = NodeProcess(domain, args, tmp_path / f"node{len(started)}.log", env)
         started.append(proc)
         if wait:

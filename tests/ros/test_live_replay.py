@@ -10,7 +10,7 @@ from pathlib import Path
 
 from rosbags.highlevel import AnyReader
 
-from conftest import GVLA_BIN, ROOT
+from conftest import GVLA_BIN, ROOT, TINY
 
 GATED = ["-p", "cache_mode:=gated", "-p", "margin_threshold:=0.65", "-p", "stale_image_timeout:=0.0"]
 
@@ -40,7 +40,8 @@ def test_live_replay_gives_the_offline_tokens(start_node, domain, tmp_path):
 
     offline = tmp_path / "offline"
     subprocess.run(
-        [GVLA_BIN, "replay", "--bag", bag, "--modes", "gated", "--thresholds", "0.65", "--out", offline],
+        [GVLA_BIN, "replay", "--bag", bag, "--checkpoint", TINY, "--modes", "gated", "--thresholds", "0.65",
+         "--out", offline],
         check=True,
         capture_output=True,
     )

@@ -10,11 +10,14 @@ import numpy as np
 from PIL import Image as PILImage
 from rclpy.parameter import Parameter
 
-from conftest import DEMO_INSTRUCTION, GVLA_BIN, INBOX, RELIABLE, ROOT, Harness, demo_frames
+from conftest import DEMO_INSTRUCTION, FRAMES_DIR, GVLA_BIN, INBOX, RELIABLE, ROOT, TINY, Harness, demo_frames
 
 
 def gvla_predict(*args):
-    out = subprocess.run([str(GVLA_BIN), "predict", *args], check=True, capture_output=True, text=True)
+    """`gvla predict` on the tiny fixture and the fixture frames, as the node tests run."""
+    frames = sorted(str(p) for p in FRAMES_DIR.glob("frame_*.png"))
+    args = ["predict", "--checkpoint", str(TINY), "--instruction", DEMO_INSTRUCTION, *args, *frames]
+    out = subprocess.run([str(GVLA_BIN), *args], check=True, capture_output=True, text=True)
     return [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
 
 
