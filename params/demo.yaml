@@ -1,14 +1,15 @@
-# The embedded demo model: no checkpoint to download, gated VLA-Cache.
+# The embedded checkpoint (the simulator policy trained in this repository): no checkpoint to
+# download, gated VLA-Cache.
 #   launch_scripts/run_node.sh params/demo.yaml
 /**:
   ros__parameters:
-    checkpoint: ""            # empty: the embedded demo checkpoint
+    checkpoint: ""            # empty: the embedded checkpoint
     dtype: f32
     cache_mode: gated         # full | vla_cache | gated
-    margin_threshold: 0.39    # the demo model's margins are ~0.38-0.55: the cache works, the gate fires now and then
+    margin_threshold: 0.7     # the sim policy's margins are ~0.65-0.9: the gate fires on its least sure steps
     similarity_threshold: 0.996
-    max_reused_patches: 120
-    task_relevant_patches: 120
+    # max_reused_patches / task_relevant_patches unset: the papers' 120 of 256 scaled to the
+    # policy's 8 x 8 grid (30 of 64).
     stale_image_timeout: 1.0  # s
     image_qos_reliability: best_effort
     image_qos_depth: 1

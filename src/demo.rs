@@ -32,10 +32,20 @@ pub const TOKENIZER_JSON: &[u8] = include_bytes!("../tests/fixtures/tiny-sharded
 const FRAME_STRIDE: usize = 6;
 const DEMO_FRAMES: usize = 6;
 
+/// FNV-1a over every embedded byte: retrained weights have the same sizes, so the
+/// directory is named by content.
+fn fingerprint() -> u64 {
+    FILES
+        .iter()
+        .flat_map(|(_, bytes)| bytes.iter())
+        .fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+            (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+        })
+}
+
 /// Writes the embedded checkpoint (if not there yet) and returns its directory.
 pub fn checkpoint_dir() -> Result<PathBuf> {
-    let total: usize = FILES.iter().map(|(_, b)| b.len()).sum();
-    let dir = std::env::temp_dir().join(format!("gated-vla-sim-policy-{total:x}"));
+    let dir = std::env::temp_dir().join(format!("gated-vla-sim-policy-{:016x}", fingerprint()));
     for (name, bytes) in FILES {
         let path = dir.join(name);
         if std::fs::metadata(&path).map(|m| m.len() as usize).ok() != Some(bytes.len()) {
