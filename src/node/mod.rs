@@ -261,8 +261,10 @@ pub fn run(ros: RosArgs) -> Result<()> {
         explicit,
     } = startup_parameters(&ros, &fqn)?;
     let domain = domain_id()?;
-    let engine = load_engine(&settings)?;
+    let mut engine = load_engine(&settings)?;
     apply_model_defaults(&engine, &explicit, &mut settings, &mut values)?;
+    // The engine was built before the model's defaults were known.
+    engine.set_cache_config(settings.cache.clone())?;
     settings.depth = Some(engine.model().config.text_config.num_hidden_layers);
     let shared = Arc::new(Shared::new(settings.clone()));
     let started = Arc::new(AtomicBool::new(false));
