@@ -66,21 +66,18 @@ pub fn checkpoint_dir() -> Result<PathBuf> {
 pub struct DemoEpisode {
     pub instruction: String,
     pub frames: Vec<RgbImage>,
-    /// What the expert did at each frame, to set the policy's actions beside.
-    pub expert_actions: Vec<[f64; 7]>,
 }
 
 pub fn episode() -> DemoEpisode {
     let demo = dataset::record(Suite::Object, EVAL_SEEDS);
-    let picks = (0..demo.frames.len())
+    let frames = demo
+        .frames
+        .into_iter()
         .step_by(FRAME_STRIDE)
-        .take(DEMO_FRAMES);
-    let (frames, expert_actions) = picks
-        .map(|i| (demo.frames[i].clone(), demo.actions[i]))
-        .unzip();
+        .take(DEMO_FRAMES)
+        .collect();
     DemoEpisode {
         instruction: demo.task.instruction,
         frames,
-        expert_actions,
     }
 }

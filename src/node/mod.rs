@@ -133,7 +133,8 @@ fn subscription_qos(reliability: Reliability, depth: usize, transient_local: boo
     })
 }
 
-fn publisher_qos() -> QosProfile {
+/// Reliable, keep-last 10: what the node publishes with, and the simulator's loop too.
+pub fn publisher_qos() -> QosProfile {
     QosProfile::publisher_default()
         .reliability_reliable(WhenFull::DEFAULT)
         .history(History::KeepLast { depth: 10 })

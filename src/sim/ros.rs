@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context as _, Result};
 use image::RgbImage;
-use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::qos::Durability;
 use ros2_client::{
     Client, Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher,
     QosProfile, ServiceMapping, ServiceTypeName, Subscription,
@@ -16,6 +16,7 @@ use ros2_client::{
 use crate::msgs::{
     Action, CacheDiagnostics, Header, Image, StringMsg, Time, TriggerRequest, TriggerResponse,
 };
+use crate::node::publisher_qos;
 
 /// A frame the node did not answer (dropped as best-effort, or seen before the instruction)
 /// is sent again, with a fresh stamp, after this long.
@@ -29,7 +30,6 @@ pub struct NodeStep {
     pub gate_fired: bool,
     pub tflops: f64,
     pub tflops_full: f64,
-    pub mode: String,
 }
 
 pub struct RosPolicy {
@@ -41,17 +41,6 @@ pub struct RosPolicy {
     reset: Client<TriggerRequest, TriggerResponse>,
     /// How long a frame may wait for its action before the loop gives up.
     timeout: Duration,
-}
-
-fn qos(transient_local: bool) -> QosProfile {
-    let qos = QosProfile::publisher_default()
-        .reliability_reliable(WhenFull::DEFAULT)
-        .history(History::KeepLast { depth: 10 });
-    if transient_local {
-        qos.durability(Durability::TransientLocal)
-    } else {
-        qos
-    }
 }
 
 impl RosPolicy {
@@ -73,11 +62,11 @@ impl RosPolicy {
         let create = |what: &'static str| {
             move |e: ros2_client::ros2::CreateError| anyhow!("cannot create {what}: {e:?}")
         };
-        let volatile = qos(false);
+        let volatile = publisher_qos();
         let t = topic(&me, "/camera/image_raw", "sensor_msgs", "Image", &volatile)?;
         let image = me.create_publisher(&t, None).map_err(create("camera"))?;
         // Latched, as a task for late joiners should be.
-        let latched = qos(true);
+        let latched = publisher_qos().durability(Durability::TransientLocal);
         let t = topic(&me, "/vla/instruction", "std_msgs", "String", &latched)?;
         let instruction = me
             .create_publisher(&t, Some(latched.clone()))
@@ -194,7 +183,6 @@ impl RosPolicy {
                         gate_fired: d.gate_fired,
                         tflops: d.tflops,
                         tflops_full: d.tflops_full,
-                        mode: d.mode.clone(),
                     });
                 }
                 std::thread::sleep(POLL);
