@@ -5,7 +5,7 @@ use std::path::Path;
 use candle_core::{DType, Device};
 use gated_vla::model::{Checkpoint, OpenVla};
 use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig};
-use gated_vla::sim::dataset::{record, DemoWriter, EpisodeRecord};
+use gated_vla::sim::dataset::{record, record_perturbed, DemoWriter, EpisodeRecord};
 use gated_vla::sim::eval::{self, EvalOptions, Policy};
 use gated_vla::sim::expert::Expert;
 use gated_vla::sim::render::Renderer;
@@ -69,6 +69,38 @@ fn the_expert_solves_every_suite() {
         lengths.push((suite, total as f64 / 25.0));
     }
     eprintln!("mean expert episode length: {lengths:?}");
+}
+
+#[test]
+fn perturbed_demos_recover_and_keep_the_experts_clean_labels() {
+    for suite in Suite::ALL {
+        for seed in 0..3 {
+            let clean = record(suite, seed);
+            let demo = record_perturbed(suite, seed, 0.5);
+            assert!(
+                demo.success,
+                "{suite:?} seed {seed}: the expert recovers from the noise"
+            );
+            assert_ne!(
+                demo.actions, clean.actions,
+                "{suite:?} seed {seed}: the noise moved the arm"
+            );
+            // Executed actions are up to twice the largest step; the labels never are.
+            let largest = demo
+                .actions
+                .iter()
+                .flat_map(|a| a[..3].iter().map(|v| v.abs()))
+                .fold(0.0, f64::max);
+            assert!(
+                largest <= MAX_STEP as f64,
+                "{suite:?}: label {largest} is not the expert's"
+            );
+        }
+    }
+    assert_eq!(
+        record_perturbed(Suite::Goal, 4, 0.0).actions,
+        record(Suite::Goal, 4).actions
+    );
 }
 
 #[test]
@@ -294,7 +326,11 @@ fn eval_runs_the_engine_closed_loop_and_writes_the_table_and_plots() {
     let dir = tempfile::tempdir().unwrap();
     let mut engine = tiny_engine();
     let opts = options(dir.path(), Suite::ALL.to_vec(), Some(4));
-    let outcome = eval::run(&mut Policy::Engine(&mut engine), &opts).unwrap();
+    let outcome = eval::run(
+        &mut Policy::Engine(std::slice::from_mut(&mut engine)),
+        &opts,
+    )
+    .unwrap();
     let names: Vec<&str> = outcome
         .summaries
         .iter()
@@ -332,6 +368,30 @@ fn eval_runs_the_engine_closed_loop_and_writes_the_table_and_plots() {
             .unwrap();
     assert_eq!(json["runs"].as_array().unwrap().len(), 4);
     assert_eq!(json["episodes"].as_array().unwrap().len(), 16);
+}
+
+#[test]
+fn parallel_engines_give_the_same_episodes_as_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = EvalOptions {
+        episodes: 3,
+        ..options(dir.path(), vec![Suite::Object], Some(5))
+    };
+    let mut one = [tiny_engine()];
+    let mut two = [tiny_engine(), tiny_engine()];
+    let a = eval::run(&mut Policy::Engine(&mut one), &opts).unwrap();
+    let b = eval::run(&mut Policy::Engine(&mut two), &opts).unwrap();
+    let trace = |o: &eval::EvalOutcome| {
+        o.episodes
+            .iter()
+            .map(|e| {
+                let margins: Vec<_> = e.steps.iter().map(|s| (s.margin, s.gate_fired)).collect();
+                (e.run.clone(), e.seed, e.success, margins)
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(a.episodes.len(), 4 * 3);
+    assert_eq!(trace(&a), trace(&b));
 }
 
 #[test]

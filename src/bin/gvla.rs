@@ -65,6 +65,10 @@ struct SimDemosArgs {
     /// Episode i of each suite uses seed + i.
     #[arg(long, default_value_t = gated_vla::sim::TRAIN_SEEDS)]
     seed: u64,
+    /// Share of steps on which the arm executes a noisy version of the expert's action
+    /// (the label stays clean), so the demos show recoveries (DART).
+    #[arg(long, default_value_t = 0.0)]
+    perturb: f32,
     #[arg(long)]
     out: PathBuf,
 }
@@ -124,6 +128,9 @@ struct SimEvalArgs {
     max_steps: Option<usize>,
     #[command(flatten)]
     cache: CacheKnobs,
+    /// Episodes run in parallel, each on its own copy of the model (memory grows with it).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
+    jobs: u16,
     #[arg(long, default_value = "sim-eval")]
     out: PathBuf,
 }
@@ -546,14 +553,20 @@ fn replay(args: ReplayArgs) -> Result<()> {
 }
 
 fn sim_demos(args: SimDemosArgs) -> Result<()> {
-    use gated_vla::sim::dataset::{record, DemoWriter};
+    use gated_vla::sim::dataset::{record_perturbed, DemoWriter};
+    if !(0.0..=1.0).contains(&args.perturb) {
+        anyhow::bail!(
+            "--perturb is a share of steps, in [0, 1]; got {}",
+            args.perturb
+        );
+    }
     let started = std::time::Instant::now();
     let mut writer = DemoWriter::create(&args.out)?;
     let bar = indicatif::ProgressBar::new((args.suites.len() * args.episodes) as u64);
     let mut failed = 0;
     for &suite in &args.suites {
         for i in 0..args.episodes {
-            let demo = record(suite, args.seed + i as u64);
+            let demo = record_perturbed(suite, args.seed + i as u64, args.perturb);
             failed += usize::from(!demo.success);
             writer.push(&demo)?;
             bar.inc(1);
@@ -600,8 +613,8 @@ fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
     } else {
         args.policy.as_str()
     };
-    let mut engine = match policy {
-        "expert" | "ros" => None,
+    let mut engines = match policy {
+        "expert" | "ros" => Vec::new(),
         "engine" => {
             let model = ModelArgs {
                 checkpoint: args.checkpoint.clone(),
@@ -609,7 +622,9 @@ fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
                 dtype: args.dtype,
                 center_crop: false,
             };
-            Some(load_engine(&model, &args.cache, CacheMode::Full)?)
+            (0..args.jobs)
+                .map(|_| load_engine(&model, &args.cache, CacheMode::Full))
+                .collect::<Result<Vec<_>>>()?
         }
         other => bail!("unknown --policy {other:?} (expected engine, ros or expert)"),
     };
@@ -620,7 +635,7 @@ fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
         )?),
         _ => None,
     };
-    let (oft, patches) = engine.as_ref().map_or((false, 256), |e| {
+    let (oft, patches) = engines.first().map_or((false, 256), |e| {
         (e.model().oft.is_some(), e.model().num_patches())
     });
     let opts = EvalOptions {
@@ -634,10 +649,10 @@ fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
         out: args.out,
         progress: true,
     };
-    let mut policy = match (engine.as_mut(), node.as_mut()) {
-        (Some(engine), _) => Policy::Engine(engine),
-        (None, Some(node)) => Policy::Ros(node),
-        (None, None) => Policy::Expert,
+    let mut policy = match node.as_mut() {
+        _ if !engines.is_empty() => Policy::Engine(&mut engines),
+        Some(node) => Policy::Ros(node),
+        None => Policy::Expert,
     };
     let outcome = eval::run(&mut policy, &opts)?;
     print!("{}", eval::markdown(&outcome.summaries));

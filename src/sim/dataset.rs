@@ -13,8 +13,10 @@ use serde::{Deserialize, Serialize};
 
 use super::expert::{Expert, Phase};
 use super::render::{Renderer, SIZE};
+use super::scene::MAX_STEP;
 use super::tasks::{Suite, Task};
 use super::DATASET_NAME;
+use crate::synthetic::SplitMix;
 
 /// One expert episode: the frames it saw and the actions it took.
 pub struct Demo {
@@ -27,16 +29,31 @@ pub struct Demo {
 
 /// Runs the expert on `suite`'s task for `seed` until success or the step limit.
 pub fn record(suite: Suite, seed: u64) -> Demo {
+    record_perturbed(suite, seed, 0.0)
+}
+
+/// As `record`, but on a share `perturb` of the steps the arm executes the expert's action
+/// plus up to a full step of noise per axis, while the demo keeps the expert's clean action
+/// (DART, Laskey et al. 2017): the demos then show how to recover from the states a slightly
+/// wrong policy drives into, which clean demos never visit. The gripper is never perturbed.
+pub fn record_perturbed(suite: Suite, seed: u64, perturb: f32) -> Demo {
     let task = suite.task(seed);
     let mut scene = task.scene.clone();
     let mut renderer = Renderer::new(&scene, seed);
     let mut expert = Expert::new(seed);
+    let mut noise = SplitMix::new(seed ^ 0xDA27_0000_0015_E000);
     let (mut frames, mut actions, mut phases) = (Vec::new(), Vec::new(), Vec::new());
     let mut success = false;
     while !success && frames.len() < task.max_steps {
         frames.push(renderer.render(&scene));
         let (action, phase) = expert.act(&task, &scene);
-        scene.step(&action);
+        let mut executed = action;
+        if noise.uniform() < perturb {
+            for delta in &mut executed[..3] {
+                *delta += f64::from(MAX_STEP * (2.0 * noise.uniform() - 1.0));
+            }
+        }
+        scene.step(&executed);
         actions.push(action);
         phases.push(phase);
         success = task.success(&scene);

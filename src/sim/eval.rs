@@ -3,6 +3,7 @@
 //! sees the same seeds.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -18,7 +19,8 @@ use crate::policy::{CacheConfig, CacheMode, CacheState, Engine};
 
 /// What chooses the actions.
 pub enum Policy<'a> {
-    Engine(&'a mut Engine),
+    /// Engines on one checkpoint: each runs its own episodes, in parallel.
+    Engine(&'a mut [Engine]),
     /// The scripted expert in the loop: checks the plumbing without a trained model.
     Expert,
     /// A running node, over DDS: one run, in whatever mode the node's parameters set.
@@ -144,8 +146,15 @@ pub fn state_phase(task: &Task, scene: &Scene) -> &'static str {
     }
 }
 
+/// One episode's actor: an engine of `Policy::Engine`, or the policy itself.
+enum Worker<'b> {
+    Engine(&'b mut Engine),
+    Ros(&'b mut RosPolicy),
+    Expert,
+}
+
 fn episode(
-    policy: &mut Policy,
+    policy: &mut Worker,
     spec: &RunSpec,
     suite: Suite,
     seed: u64,
@@ -156,9 +165,9 @@ fn episode(
     let mut renderer = Renderer::new(&scene, seed);
     let mut expert = Expert::new(seed);
     match policy {
-        Policy::Engine(engine) => engine.reset(),
-        Policy::Ros(node) => node.start_episode(&task.instruction)?,
-        Policy::Expert => {}
+        Worker::Engine(engine) => engine.reset(),
+        Worker::Ros(node) => node.start_episode(&task.instruction)?,
+        Worker::Expert => {}
     }
     let mut steps = Vec::new();
     let mut success = false;
@@ -166,7 +175,7 @@ fn episode(
         let frame = renderer.render(&scene);
         let phase = state_phase(&task, &scene).to_string();
         let trace = match policy {
-            Policy::Engine(engine) => {
+            Worker::Engine(engine) => {
                 let report = engine.step(&frame, &task.instruction)?;
                 if report.action.len() < 7 {
                     bail!("the policy gave a {}-D action", report.action.len());
@@ -180,7 +189,7 @@ fn episode(
                     phase,
                 }
             }
-            Policy::Ros(node) => {
+            Worker::Ros(node) => {
                 let answer = node.step(&frame)?;
                 scene.step(&answer.action);
                 StepTrace {
@@ -191,7 +200,7 @@ fn episode(
                     phase,
                 }
             }
-            Policy::Expert => {
+            Worker::Expert => {
                 let (action, phase) = expert.act(&task, &scene);
                 scene.step(&action);
                 StepTrace {
@@ -288,6 +297,48 @@ pub fn markdown(summaries: &[RunSummary]) -> String {
     out
 }
 
+/// Runs the jobs on the engines, each engine taking the next job when it is free; results
+/// in job order, so the tables do not depend on the number of engines (every episode resets
+/// its engine).
+fn in_parallel<J: Sync, R: Send>(
+    engines: &mut [Engine],
+    jobs: &[J],
+    run: impl Fn(&mut Worker, &J) -> Result<R> + Sync,
+) -> Result<Vec<R>> {
+    let next = AtomicUsize::new(0);
+    let mut done: Vec<(usize, Result<R>)> = std::thread::scope(|scope| {
+        let workers: Vec<_> = engines
+            .iter_mut()
+            .map(|engine| {
+                let (next, run) = (&next, &run);
+                scope.spawn(move || {
+                    let mut worker = Worker::Engine(engine);
+                    let mut out = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(job) = jobs.get(i) else { break };
+                        let result = run(&mut worker, job);
+                        let failed = result.is_err();
+                        out.push((i, result));
+                        if failed {
+                            // The others stop at their next job.
+                            next.store(jobs.len(), Ordering::Relaxed);
+                            break;
+                        }
+                    }
+                    out
+                })
+            })
+            .collect();
+        workers
+            .into_iter()
+            .flat_map(|w| w.join().expect("an evaluation worker panicked"))
+            .collect()
+    });
+    done.sort_by_key(|(i, _)| *i);
+    done.into_iter().map(|(_, r)| r).collect()
+}
+
 pub fn run(policy: &mut Policy, opts: &EvalOptions) -> Result<EvalOutcome> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create {}", opts.out.display()))?;
@@ -305,19 +356,40 @@ pub fn run(policy: &mut Policy, opts: &EvalOptions) -> Result<EvalOutcome> {
     );
     let mut episodes = Vec::new();
     for spec in &specs {
-        if let (Policy::Engine(engine), Some(mode)) = (&mut *policy, spec.mode) {
-            engine.set_cache_config(CacheConfig {
-                mode,
-                margin_threshold: spec.margin_threshold.unwrap_or(opts.cache.margin_threshold),
-                ..opts.cache.clone()
-            })?;
-        }
-        for &suite in &opts.suites {
-            bar.set_message(format!("{} {}", spec.name, suite.name()));
-            for i in 0..opts.episodes {
-                let seed = opts.seed + i as u64;
-                episodes.push(episode(policy, spec, suite, seed, opts.max_steps)?);
-                bar.inc(1);
+        let jobs: Vec<(Suite, u64)> = opts
+            .suites
+            .iter()
+            .flat_map(|&suite| (0..opts.episodes).map(move |i| (suite, opts.seed + i as u64)))
+            .collect();
+        bar.set_message(spec.name.clone());
+        let run = |worker: &mut Worker, &(suite, seed): &(Suite, u64)| {
+            let result = episode(worker, spec, suite, seed, opts.max_steps);
+            bar.inc(1);
+            result
+        };
+        match policy {
+            Policy::Engine(engines) => {
+                for engine in engines.iter_mut() {
+                    engine.set_cache_config(CacheConfig {
+                        mode: spec.mode.unwrap_or(CacheMode::Full),
+                        margin_threshold: spec
+                            .margin_threshold
+                            .unwrap_or(opts.cache.margin_threshold),
+                        ..opts.cache.clone()
+                    })?;
+                }
+                episodes.extend(in_parallel(engines, &jobs, run)?);
+            }
+            Policy::Ros(node) => {
+                let mut worker = Worker::Ros(node);
+                for job in &jobs {
+                    episodes.push(run(&mut worker, job)?);
+                }
+            }
+            Policy::Expert => {
+                for job in &jobs {
+                    episodes.push(run(&mut Worker::Expert, job)?);
+                }
             }
         }
     }
