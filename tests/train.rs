@@ -237,3 +237,45 @@ fn resume_continues_the_step_count_and_the_same_losses() {
     .unwrap();
     assert_eq!(saved["step"], 6);
 }
+
+#[test]
+fn resume_keeps_the_vocabulary_and_refuses_data_its_weights_cannot_read() {
+    let data = tempfile::tempdir().unwrap();
+    square_dataset(data.path(), 3, 2, true);
+    let out = tempfile::tempdir().unwrap();
+    train(&TrainOptions {
+        stop_at: Some(2),
+        ..options(data.path(), out.path(), 4)
+    })
+    .unwrap();
+    let tokenizer = std::fs::read(out.path().join("tokenizer.json")).unwrap();
+    let episodes = data.path().join("episodes.json");
+    let original = std::fs::read_to_string(&episodes).unwrap();
+    let resume = |dataset: &Path| {
+        train(&TrainOptions {
+            resume: true,
+            ..options(dataset, out.path(), 4)
+        })
+    };
+
+    // Fewer words (every episode red): a vocabulary built from them would renumber the rest.
+    std::fs::write(
+        &episodes,
+        original.replace("green", "red").replace("blue", "red"),
+    )
+    .unwrap();
+    assert_eq!(resume(data.path()).unwrap().step, 4);
+    assert_eq!(
+        std::fs::read(out.path().join("tokenizer.json")).unwrap(),
+        tokenizer
+    );
+
+    std::fs::write(&episodes, original.replace("green", "purple")).unwrap();
+    let err = format!("{:#}", resume(data.path()).unwrap_err());
+    assert!(err.contains("\"purple\""), "{err}");
+
+    let other = tempfile::tempdir().unwrap();
+    square_dataset(other.path(), 2, 3, false);
+    let err = format!("{:#}", resume(other.path()).unwrap_err());
+    assert!(err.contains("action statistics"), "{err}");
+}

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::model::{OpenVlaConfig, PromptTokenizer};
 use crate::synthetic::SplitMix;
 use adamw::AdamW;
-use data::{action_tokens, Dataset, ACTION_DIM};
+use data::{action_tokens, Dataset, ACTION_DIM, STATS_KEY};
 use net::{Batch, TrainModel};
 
 const BINS: usize = 256;
@@ -196,6 +196,51 @@ fn permutation(n: usize, seed: u64) -> Vec<usize> {
     order
 }
 
+/// The base vocabulary of the checkpoint in `out`, after checking that resuming on `dataset`
+/// keeps what its weights were trained on: every instruction word a piece of its tokenizer,
+/// and the same action normalization (else every action token would move).
+fn resumable_vocabulary(out: &Path, dataset_dir: &Path, dataset: &Dataset) -> Result<usize> {
+    let config = OpenVlaConfig::from_json(&std::fs::read_to_string(out.join("config.json"))?)
+        .with_context(|| format!("cannot read the checkpoint config in {}", out.display()))?;
+    let trained = &config
+        .norm_stats
+        .get(STATS_KEY)
+        .with_context(|| {
+            format!(
+                "{}: config.json has no norm_stats.{STATS_KEY}",
+                out.display()
+            )
+        })?
+        .action;
+    let new = &dataset.stats;
+    if (
+        trained.q01.as_slice(),
+        trained.q99.as_slice(),
+        &trained.mask,
+    ) != (new.q01.as_slice(), new.q99.as_slice(), &new.mask)
+    {
+        bail!(
+            "cannot resume {} on {}: its action statistics (q01 {:?}, q99 {:?}) differ from \
+             the checkpoint's (q01 {:?}, q99 {:?}), so every action token would change meaning",
+            out.display(),
+            dataset_dir.display(),
+            new.q01,
+            new.q99,
+            trained.q01,
+            trained.q99
+        );
+    }
+    let instructions = dataset.episodes.iter().map(|e| e.instruction.as_str());
+    if let Some(word) = vocab::missing_word(&out.join("tokenizer.json"), instructions)? {
+        bail!(
+            "cannot resume {} on {}: the word {word:?} is not in the checkpoint's vocabulary",
+            out.display(),
+            dataset_dir.display()
+        );
+    }
+    Ok(config.base_vocab_size())
+}
+
 /// Trains (or resumes) and writes the checkpoint; returns the final state.
 pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let device = Device::Cpu;
@@ -207,12 +252,19 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create {}", opts.out.display()))?;
 
-    let built = vocab::build_tokenizer(
-        dataset.episodes.iter().map(|e| e.instruction.as_str()),
-        BINS,
-    )?;
-    std::fs::write(opts.out.join("tokenizer.json"), &built.json)?;
-    let config = net::config_json(preset, built.base_vocab, &dataset.stats_json);
+    let resuming = opts.resume && opts.out.join("train_state.json").is_file();
+    let base_vocab = if resuming {
+        // The trained embeddings and action bins belong to the checkpoint's ids: keep them.
+        resumable_vocabulary(&opts.out, &opts.dataset, &dataset)?
+    } else {
+        let built = vocab::build_tokenizer(
+            dataset.episodes.iter().map(|e| e.instruction.as_str()),
+            BINS,
+        )?;
+        std::fs::write(opts.out.join("tokenizer.json"), &built.json)?;
+        built.base_vocab
+    };
+    let config = net::config_json(preset, base_vocab, &dataset.stats_json);
     let config_text = serde_json::to_string_pretty(&config)?;
     std::fs::write(opts.out.join("config.json"), &config_text)?;
     let config = OpenVlaConfig::from_json(&config_text)?;
@@ -225,7 +277,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let targets = dataset
         .actions
         .iter()
-        .map(|a| action_tokens(a, &dataset.stats, built.base_vocab, BINS))
+        .map(|a| action_tokens(a, &dataset.stats, base_vocab, BINS))
         .collect();
     let patches = config.vision_towers()?[0].num_patches();
     let samples = Samples {
@@ -260,7 +312,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     };
     let mut optimizer = AdamW::new(&varmap, params)?;
     let state_file = opts.out.join("train_state.json");
-    let mut state = if opts.resume && state_file.is_file() {
+    let mut state = if resuming {
         let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_file)?)
             .with_context(|| format!("cannot parse {}", state_file.display()))?;
         let mut varmap = varmap.clone();

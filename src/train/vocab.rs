@@ -14,6 +14,29 @@ const SPACE: char = '\u{2581}';
 const TEMPLATE: &str = "In: What action should the robot take to ?\nOut:";
 const SPECIAL: [&str; 3] = ["<unk>", "<s>", "</s>"];
 
+/// The words of a text that become pieces: each space-separated run's alphanumeric start.
+fn words(text: &str) -> impl Iterator<Item = String> + '_ {
+    text.split(' ')
+        .map(|w| {
+            w.chars()
+                .take_while(|c| c.is_alphanumeric())
+                .collect::<String>()
+        })
+        .filter(|w| !w.is_empty())
+}
+
+/// The first word of the instructions that a tokenizer built here has no piece for.
+pub fn missing_word<'a>(
+    tokenizer: &std::path::Path,
+    instructions: impl Iterator<Item = &'a str>,
+) -> Result<Option<String>> {
+    let tokenizer = Tokenizer::from_file(tokenizer)
+        .map_err(|e| anyhow!("cannot load tokenizer {}: {e}", tokenizer.display()))?;
+    Ok(instructions
+        .flat_map(|i| words(&i.to_lowercase()).collect::<Vec<_>>())
+        .find(|w| tokenizer.token_to_id(&format!("{SPACE}{w}")).is_none()))
+}
+
 /// The tokenizer JSON (as the `tokenizers` crate writes it) and V, the vocabulary without padding.
 pub struct BuiltTokenizer {
     pub json: String,
@@ -38,16 +61,7 @@ pub fn build_tokenizer<'a>(
         .collect();
     pieces.push(SPACE.to_string());
     pieces.extend(chars.iter().map(char::to_string));
-    let words: BTreeSet<String> = texts
-        .iter()
-        .flat_map(|t| t.split(' '))
-        .map(|w| {
-            w.chars()
-                .take_while(|c| c.is_alphanumeric())
-                .collect::<String>()
-        })
-        .filter(|w| !w.is_empty())
-        .collect();
+    let words: BTreeSet<String> = texts.iter().flat_map(|t| words(t)).collect();
     let mut merges: Vec<(String, String)> = Vec::new();
     let mut known: BTreeSet<String> = pieces.iter().cloned().collect();
     for word in &words {
