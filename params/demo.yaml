@@ -6,7 +6,7 @@
     checkpoint: ""            # empty: the embedded checkpoint
     dtype: f32
     cache_mode: gated         # full | vla_cache | gated
-    margin_threshold: 0.7     # the sim policy's margins are ~0.65-0.9: the gate fires on its least sure steps
+    margin_threshold: 0.85    # the sim policy's margins: 5% 0.83, median 0.88 (goal suite): the gate fires on its least sure steps
     similarity_threshold: 0.996
     # max_reused_patches / task_relevant_patches unset: the papers' 120 of 256 scaled to the
     # policy's 8 x 8 grid (30 of 64).

@@ -411,3 +411,25 @@ fn eval_with_the_expert_in_the_loop_succeeds() {
     }
     assert!(dir.path().join("gating_trace.png").is_file());
 }
+
+/// The embedded checkpoint is a trained policy, not a shape: it completes goal-suite episodes
+/// it never saw (measured 10 episodes: see the README), where an untrained one completes none.
+#[test]
+fn the_shipped_policy_solves_unseen_goal_episodes_closed_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = Checkpoint::open(&gated_vla::demo::checkpoint_dir().unwrap()).unwrap();
+    let model = OpenVla::load(&ckpt, DType::F32, &Device::Cpu).unwrap();
+    let mut engine = Engine::new(model, &ckpt, EngineConfig::default()).unwrap();
+    let opts = EvalOptions {
+        episodes: 10,
+        modes: vec![CacheMode::Full],
+        ..options(dir.path(), vec![Suite::Goal], None)
+    };
+    let outcome = eval::run(
+        &mut Policy::Engine(std::slice::from_mut(&mut engine)),
+        &opts,
+    )
+    .unwrap();
+    let solved = outcome.episodes.iter().filter(|e| e.success).count();
+    assert!(solved >= 3, "{solved} of 10 goal episodes solved");
+}

@@ -240,9 +240,11 @@ pub fn write(
         .find(|s| s.spec.mode == Some(CacheMode::Gated))
         .or(summaries.first())
         .context("no runs to plot")?;
-    let shown = episodes
-        .iter()
-        .find(|e| e.run == traced.spec.name)
+    // A completed episode shows every manipulation phase; a failure often shows one.
+    let of_run = || episodes.iter().filter(|e| e.run == traced.spec.name);
+    let shown = of_run()
+        .find(|e| e.success)
+        .or_else(|| of_run().next())
         .context("the traced run has no episodes")?;
     let reference = summaries
         .iter()
