@@ -413,7 +413,8 @@ fn eval_with_the_expert_in_the_loop_succeeds() {
 }
 
 /// The embedded checkpoint is a trained policy, not a shape: it completes goal-suite episodes
-/// it never saw (measured 10 episodes: see the README), where an untrained one completes none.
+/// it never saw (9 of these 20 when measured: see the README), where an untrained one completes
+/// none. The bound leaves room for numerics that differ by machine.
 #[test]
 fn the_shipped_policy_solves_unseen_goal_episodes_closed_loop() {
     let dir = tempfile::tempdir().unwrap();
@@ -421,7 +422,7 @@ fn the_shipped_policy_solves_unseen_goal_episodes_closed_loop() {
     let model = OpenVla::load(&ckpt, DType::F32, &Device::Cpu).unwrap();
     let mut engine = Engine::new(model, &ckpt, EngineConfig::default()).unwrap();
     let opts = EvalOptions {
-        episodes: 10,
+        episodes: 20,
         modes: vec![CacheMode::Full],
         ..options(dir.path(), vec![Suite::Goal], None)
     };
@@ -431,5 +432,5 @@ fn the_shipped_policy_solves_unseen_goal_episodes_closed_loop() {
     )
     .unwrap();
     let solved = outcome.episodes.iter().filter(|e| e.success).count();
-    assert!(solved >= 3, "{solved} of 10 goal episodes solved");
+    assert!(solved >= 5, "{solved} of 20 goal episodes solved");
 }
