@@ -649,10 +649,12 @@ fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
         out: args.out,
         progress: true,
     };
-    let mut policy = match node.as_mut() {
-        _ if !engines.is_empty() => Policy::Engine(&mut engines),
-        Some(node) => Policy::Ros(node),
-        None => Policy::Expert,
+    let mut policy = if !engines.is_empty() {
+        Policy::Engine(&mut engines)
+    } else if let Some(node) = node.as_mut() {
+        Policy::Ros(node)
+    } else {
+        Policy::Expert
     };
     let outcome = eval::run(&mut policy, &opts)?;
     print!("{}", eval::markdown(&outcome.summaries));

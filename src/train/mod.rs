@@ -200,8 +200,11 @@ fn permutation(n: usize, seed: u64) -> Vec<usize> {
 /// keeps what its weights were trained on: every instruction word a piece of its tokenizer,
 /// and the same action normalization (else every action token would move).
 fn resumable_vocabulary(out: &Path, dataset_dir: &Path, dataset: &Dataset) -> Result<usize> {
-    let config = OpenVlaConfig::from_json(&std::fs::read_to_string(out.join("config.json"))?)
-        .with_context(|| format!("cannot read the checkpoint config in {}", out.display()))?;
+    let path = out.join("config.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let config = OpenVlaConfig::from_json(&text)
+        .with_context(|| format!("cannot parse {}", path.display()))?;
     let trained = &config
         .norm_stats
         .get(STATS_KEY)
