@@ -16,4 +16,5 @@ pub mod preprocess;
 pub mod replay;
 pub mod sim;
 pub mod synthetic;
+pub mod threads;
 pub mod train;

@@ -8,7 +8,7 @@ use candle_core::{DType, Device};
 use clap::{Parser, Subcommand};
 use image::RgbImage;
 
-use gated_vla::bench::BenchOptions;
+use gated_vla::bench::{BenchOptions, PeerOptions};
 use gated_vla::demo;
 use gated_vla::model::random_checkpoint;
 use gated_vla::model::{Checkpoint, OpenVla};
@@ -19,6 +19,10 @@ use gated_vla::sim::tasks::Suite;
 #[derive(Parser)]
 #[command(name = "gvla", version, about = "OpenVLA with gated VLA-Cache: tools")]
 struct Cli {
+    /// Inference threads (default: RAYON_NUM_THREADS, else every core). Leave cores to the
+    /// rest of the machine (DDS, a simulator) by giving fewer.
+    #[arg(long, global = true)]
+    threads: Option<usize>,
     #[command(subcommand)]
     command: Command,
 }
@@ -200,6 +204,13 @@ struct BenchArgs {
     /// Write the table as JSON here.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Alternate every frame with the same checkpoint in PyTorch eager, run by this Python
+    /// (a venv with torch, timm, transformers, safetensors), and print the ratio.
+    #[arg(long)]
+    peer: Option<PathBuf>,
+    /// The peer script (default: tests/reference/torch_peer.py of this source tree).
+    #[arg(long)]
+    peer_script: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -462,6 +473,13 @@ fn bench(args: BenchArgs) -> Result<()> {
         unnorm_key: args.unnorm_key.clone(),
         instruction: BENCH_INSTRUCTION.to_string(),
         memory_steps: args.memory_steps,
+        peer: args.peer.clone().map(|python| PeerOptions {
+            python,
+            script: args
+                .peer_script
+                .clone()
+                .unwrap_or_else(gated_vla::bench::peer::default_script),
+        }),
     };
     let report = gated_vla::bench::run(&dir, &options)?;
     print!("{}", gated_vla::bench::markdown(&report));
@@ -708,6 +726,12 @@ fn main() -> ExitCode {
         )
         .init();
     let cli = Cli::parse();
+    if let Some(n) = cli.threads {
+        if let Err(e) = gated_vla::threads::set_num_threads(n) {
+            eprintln!("error: {}", one_line(&e));
+            return ExitCode::FAILURE;
+        }
+    }
     let result = match cli.command {
         Command::Predict(args) => predict(args),
         Command::Bench(args) => bench(args),

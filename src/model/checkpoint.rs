@@ -2,6 +2,8 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicUsize;
+use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
@@ -10,6 +12,7 @@ use serde::Deserialize;
 
 use super::config::{DatasetStatistics, OpenVlaConfig};
 use super::oft::OftConfig;
+use super::weights::ShardReader;
 
 /// What a snapshot directory holds, validated but not yet loaded.
 pub struct Checkpoint {
@@ -74,11 +77,20 @@ impl Checkpoint {
         })
     }
 
-    /// Memory-mapped weights, converted to `dtype` tensor by tensor as they are read.
-    pub fn var_builder(&self, dtype: DType, device: &Device) -> Result<VarBuilder<'static>> {
-        // SAFETY: the files are memory-mapped read-only; they must not change while loaded.
-        unsafe { VarBuilder::from_mmaped_safetensors(&self.weight_files, dtype, device) }
-            .with_context(|| format!("cannot map the safetensors of {}", self.dir.display()))
+    /// The weights, read and converted to `dtype` tensor by tensor as the model asks for them,
+    /// with a counter of the bytes read so far.
+    pub fn var_builder(
+        &self,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<(VarBuilder<'static>, Arc<AtomicUsize>)> {
+        let reader = ShardReader::open(&self.weight_files)
+            .with_context(|| format!("cannot read the safetensors of {}", self.dir.display()))?;
+        let delivered = reader.delivered_bytes();
+        Ok((
+            VarBuilder::from_backend(Box::new(reader), dtype, device.clone()),
+            delivered,
+        ))
     }
 }
 

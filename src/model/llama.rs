@@ -5,9 +5,11 @@
 //! K/V already in the store), and gets RoPE at the true positions of non-contiguous rows.
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{embedding, linear_no_bias, rms_norm, Embedding, Linear, RmsNorm, VarBuilder};
+use candle_nn::{embedding, rms_norm, Embedding, RmsNorm, VarBuilder};
 
 use super::config::TextConfig;
+use super::kernels::silu_mul;
+use super::linear::{FusedLinear, Linear};
 
 /// Preallocated per-layer keys and values, `[1, kv_heads, capacity, head_dim]`, row = position.
 pub struct KvStore {
@@ -136,9 +138,8 @@ struct RowContext {
 }
 
 struct Attention {
-    q_proj: Linear,
-    k_proj: Linear,
-    v_proj: Linear,
+    /// q, k and v projections as one product.
+    qkv_proj: FusedLinear,
     o_proj: Linear,
     num_heads: usize,
     num_kv_heads: usize,
@@ -149,22 +150,37 @@ impl Attention {
     fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
         let (d, hd) = (cfg.hidden_size, cfg.head_dim());
         let kv_dim = cfg.num_kv_heads() * hd;
+        let q_dim = cfg.num_attention_heads * hd;
         Ok(Self {
-            q_proj: linear_no_bias(d, cfg.num_attention_heads * hd, vb.pp("q_proj"))?,
-            k_proj: linear_no_bias(d, kv_dim, vb.pp("k_proj"))?,
-            v_proj: linear_no_bias(d, kv_dim, vb.pp("v_proj"))?,
-            o_proj: linear_no_bias(cfg.num_attention_heads * hd, d, vb.pp("o_proj"))?,
+            qkv_proj: FusedLinear::load(
+                d,
+                &[
+                    (q_dim, vb.pp("q_proj")),
+                    (kv_dim, vb.pp("k_proj")),
+                    (kv_dim, vb.pp("v_proj")),
+                ],
+            )?,
+            o_proj: Linear::load(q_dim, d, false, vb.pp("o_proj"))?,
             num_heads: cfg.num_attention_heads,
             num_kv_heads: cfg.num_kv_heads(),
             head_dim: hd,
         })
     }
 
-    fn heads(&self, xs: &Tensor, num_heads: usize) -> Result<Tensor> {
-        let n = xs.dim(0)?;
-        xs.reshape((1, n, num_heads, self.head_dim))?
+    /// `[b, t, (heads + 2 kv_heads) * head_dim]` -> q, k, v as `[b, heads, t, head_dim]`, with
+    /// one copy for all three (each is then a contiguous slice of it).
+    fn split_heads(&self, qkv: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let (b, t, _) = qkv.dims3()?;
+        let (h, kv) = (self.num_heads, self.num_kv_heads);
+        let heads = qkv
+            .reshape((b, t, h + 2 * kv, self.head_dim))?
             .transpose(1, 2)?
-            .contiguous()
+            .contiguous()?;
+        Ok((
+            heads.narrow(1, 0, h)?,
+            heads.narrow(1, h, kv)?,
+            heads.narrow(1, h + kv, kv)?,
+        ))
     }
 
     /// Returns the attention output `[n, hidden]` and, if asked, head-mean probabilities.
@@ -177,9 +193,7 @@ impl Attention {
         values: &Tensor,
     ) -> Result<(Tensor, Option<Tensor>)> {
         let n = xs.dim(0)?;
-        let q = self.heads(&self.q_proj.forward(xs)?, self.num_heads)?;
-        let k = self.heads(&self.k_proj.forward(xs)?, self.num_kv_heads)?;
-        let v = self.heads(&self.v_proj.forward(xs)?, self.num_kv_heads)?;
+        let (q, k, v) = self.split_heads(&self.qkv_proj.forward(&xs.unsqueeze(0)?)?)?;
         let q = candle_nn::rotary_emb::rope(&q, &rows.cos, &rows.sin)?;
         let k = candle_nn::rotary_emb::rope(&k, &rows.cos, &rows.sin)?;
         match &rows.write {
@@ -232,14 +246,7 @@ impl Attention {
         mask: &Tensor,
     ) -> Result<Tensor> {
         let (b, t, _) = xs.dims3()?;
-        let heads = |x: Tensor, n: usize| {
-            x.reshape((b, t, n, self.head_dim))?
-                .transpose(1, 2)?
-                .contiguous()
-        };
-        let q = heads(self.q_proj.forward(xs)?, self.num_heads)?;
-        let k = heads(self.k_proj.forward(xs)?, self.num_kv_heads)?;
-        let v = heads(self.v_proj.forward(xs)?, self.num_kv_heads)?;
+        let (q, k, v) = self.split_heads(&self.qkv_proj.forward(xs)?)?;
         let q = candle_nn::rotary_emb::rope_slow(&q, cos, sin)?;
         let k = candle_nn::rotary_emb::rope_slow(&k, cos, sin)?;
         let group = self.num_heads / self.num_kv_heads;
@@ -264,26 +271,38 @@ impl Attention {
 }
 
 struct Mlp {
-    gate_proj: Linear,
-    up_proj: Linear,
+    /// gate and up projections as one product.
+    gate_up_proj: FusedLinear,
     down_proj: Linear,
+    intermediate: usize,
 }
 
 impl Mlp {
     fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
         let (d, m) = (cfg.hidden_size, cfg.intermediate_size);
         Ok(Self {
-            gate_proj: linear_no_bias(d, m, vb.pp("gate_proj"))?,
-            up_proj: linear_no_bias(d, m, vb.pp("up_proj"))?,
-            down_proj: linear_no_bias(m, d, vb.pp("down_proj"))?,
+            gate_up_proj: FusedLinear::load(d, &[(m, vb.pp("gate_proj")), (m, vb.pp("up_proj"))])?,
+            down_proj: Linear::load(m, d, false, vb.pp("down_proj"))?,
+            intermediate: m,
         })
     }
 }
 
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let gate = self.gate_proj.forward(xs)?.silu()?;
-        self.down_proj.forward(&(gate * self.up_proj.forward(xs)?)?)
+        let gate_up = self.gate_up_proj.forward(xs)?;
+        let hidden =
+            if gate_up.track_op() || gate_up.dtype() != DType::F32 || !gate_up.device().is_cpu() {
+                let m = self.intermediate;
+                (gate_up.narrow(D::Minus1, 0, m)?.silu()? * gate_up.narrow(D::Minus1, m, m)?)?
+            } else {
+                let rows = gate_up.elem_count() / (2 * self.intermediate);
+                let dims = gate_up.dims().to_vec();
+                let mut out_dims = dims.clone();
+                *out_dims.last_mut().expect("rank >= 1") = self.intermediate;
+                silu_mul(&gate_up.reshape((rows, 2 * self.intermediate))?)?.reshape(out_dims)?
+            };
+        self.down_proj.forward(&hidden)
     }
 }
 
@@ -326,7 +345,7 @@ impl Llama {
             embed_tokens: embedding(cfg.vocab_size, cfg.hidden_size, model.pp("embed_tokens"))?,
             layers,
             norm: rms_norm(cfg.hidden_size, cfg.rms_norm_eps, model.pp("norm"))?,
-            lm_head: linear_no_bias(cfg.hidden_size, cfg.vocab_size, vb.pp("lm_head"))?,
+            lm_head: Linear::load(cfg.hidden_size, cfg.vocab_size, false, vb.pp("lm_head"))?,
             rotary: RotaryTable::new(cfg, vb.dtype(), vb.device())?,
             cfg: cfg.clone(),
         })

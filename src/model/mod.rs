@@ -2,12 +2,15 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod kernels;
+pub mod linear;
 pub mod llama;
 pub mod oft;
 pub mod projector;
 pub mod prompt;
 pub mod random_checkpoint;
 pub mod vit;
+pub mod weights;
 
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Module, Tensor};
@@ -37,6 +40,8 @@ pub struct OpenVla {
     pub tokenizer: PromptTokenizer,
     /// The proprio projector and action head of an OpenVLA-OFT checkpoint.
     pub oft: Option<OftModules>,
+    /// Bytes of the towers', projector's and LLM's weights as loaded (OFT's heads aside).
+    pub weight_bytes: usize,
     dtype: DType,
     device: Device,
 }
@@ -45,7 +50,7 @@ impl OpenVla {
     /// Loads every tensor inference needs (converted to `dtype`); errors name the tensor.
     pub fn load(ckpt: &Checkpoint, dtype: DType, device: &Device) -> Result<Self> {
         let config = ckpt.config.clone();
-        let vb = ckpt.var_builder(dtype, device)?;
+        let (vb, loaded_bytes) = ckpt.var_builder(dtype, device)?;
         let tower_cfgs = config.vision_towers()?;
         let names = ["featurizer", "fused_featurizer"];
         let mut towers = Vec::new();
@@ -112,6 +117,7 @@ impl OpenVla {
             llm,
             tokenizer,
             oft,
+            weight_bytes: loaded_bytes.load(std::sync::atomic::Ordering::Relaxed),
             dtype,
             device: device.clone(),
         })

@@ -1,7 +1,9 @@
 //! Prismatic's MLP projector from vision features to LLM embeddings (exact GELU).
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::linear::Linear;
 
 /// `fused-gelu-mlp` (fc1-GELU-fc2-GELU-fc3) for fused towers, `gelu-mlp` (fc1-GELU-fc2) otherwise.
 pub struct Projector {
@@ -13,14 +15,14 @@ impl Projector {
         let layers = if fused {
             let initial = 4 * vision_dim;
             vec![
-                linear(vision_dim, initial, vb.pp("fc1"))?,
-                linear(initial, llm_dim, vb.pp("fc2"))?,
-                linear(llm_dim, llm_dim, vb.pp("fc3"))?,
+                Linear::load(vision_dim, initial, true, vb.pp("fc1"))?,
+                Linear::load(initial, llm_dim, true, vb.pp("fc2"))?,
+                Linear::load(llm_dim, llm_dim, true, vb.pp("fc3"))?,
             ]
         } else {
             vec![
-                linear(vision_dim, llm_dim, vb.pp("fc1"))?,
-                linear(llm_dim, llm_dim, vb.pp("fc2"))?,
+                Linear::load(vision_dim, llm_dim, true, vb.pp("fc1"))?,
+                Linear::load(llm_dim, llm_dim, true, vb.pp("fc2"))?,
             ]
         };
         Ok(Self { layers })
@@ -28,10 +30,7 @@ impl Projector {
 
     /// Multiply-accumulates per patch row.
     pub fn macs_per_row(&self) -> u64 {
-        self.layers
-            .iter()
-            .map(|l| l.weight().elem_count() as u64)
-            .sum()
+        self.layers.iter().map(|l| l.weight_elems() as u64).sum()
     }
 }
 

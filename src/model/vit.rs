@@ -4,9 +4,10 @@
 //! so the last block (and `norm`) are never loaded or run.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{layer_norm, linear, LayerNorm, LayerNormConfig, Linear, VarBuilder};
+use candle_nn::{layer_norm, LayerNorm, LayerNormConfig, VarBuilder};
 
 use super::config::{VisionTowerConfig, VitActivation};
+use super::linear::Linear;
 
 const LAYER_NORM_EPS: f64 = 1e-6;
 
@@ -48,8 +49,8 @@ impl Attention {
     fn new(cfg: &VisionTowerConfig, vb: VarBuilder) -> Result<Self> {
         let dim = cfg.embed_dim;
         Ok(Self {
-            qkv: linear(dim, 3 * dim, vb.pp("qkv"))?,
-            proj: linear(dim, dim, vb.pp("proj"))?,
+            qkv: Linear::load(dim, 3 * dim, true, vb.pp("qkv"))?,
+            proj: Linear::load(dim, dim, true, vb.pp("proj"))?,
             num_heads: cfg.num_heads,
             scale: ((dim / cfg.num_heads) as f64).powf(-0.5),
         })
@@ -85,8 +86,8 @@ struct Mlp {
 impl Mlp {
     fn new(cfg: &VisionTowerConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            fc1: linear(cfg.embed_dim, cfg.mlp_hidden_dim, vb.pp("fc1"))?,
-            fc2: linear(cfg.mlp_hidden_dim, cfg.embed_dim, vb.pp("fc2"))?,
+            fc1: Linear::load(cfg.embed_dim, cfg.mlp_hidden_dim, true, vb.pp("fc1"))?,
+            fc2: Linear::load(cfg.mlp_hidden_dim, cfg.embed_dim, true, vb.pp("fc2"))?,
             act: cfg.act,
         })
     }

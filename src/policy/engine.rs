@@ -347,6 +347,11 @@ impl Engine {
     }
 
     /// Images per observation: 1 for OpenVLA, OFT's `num_images_in_input`.
+    /// Action tokens decoded per step.
+    pub fn action_dim(&self) -> usize {
+        self.decoder.action_dim()
+    }
+
     pub fn images_per_observation(&self) -> usize {
         self.oft().map_or(1, |o| o.num_images_in_input)
     }

@@ -1,18 +1,30 @@
 //! `gvla bench`: every mode on the same synthetic episode, interleaved frame by frame so that
-//! the ratios to full are measured under the same machine load.
+//! the ratios to full are measured under the same machine load, and, with a PyTorch peer,
+//! alternated with the same checkpoint in PyTorch eager.
 
-use std::path::Path;
+pub mod peer;
+pub mod rates;
+
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use candle_core::{DType, Device};
 use serde::Serialize;
 
-use crate::model::{Checkpoint, OpenVla};
+use crate::model::{Checkpoint, OpenVla, PromptTokenizer};
 use crate::policy::engine::Observation;
 use crate::policy::static_patches::static_patches;
 use crate::policy::{CacheConfig, CacheMode, Engine, EngineConfig, StepReport};
 use crate::preprocess::prepare_frame;
 use crate::synthetic::SyntheticEpisode;
+use peer::TorchPeer;
+use rates::MachineRates;
+
+/// The PyTorch peer to alternate with: its interpreter and script.
+pub struct PeerOptions {
+    pub python: PathBuf,
+    pub script: PathBuf,
+}
 
 pub struct BenchOptions {
     pub frames: usize,
@@ -22,6 +34,7 @@ pub struct BenchOptions {
     pub unnorm_key: Option<String>,
     pub instruction: String,
     pub memory_steps: usize,
+    pub peer: Option<PeerOptions>,
 }
 
 #[derive(Debug, Serialize)]
@@ -29,7 +42,9 @@ pub struct ModeResult {
     pub mode: CacheMode,
     pub steps: usize,
     pub median_step_ms: f64,
+    pub median_vision_ms: f64,
     pub median_prefill_ms: f64,
+    pub median_decode_ms: f64,
     pub median_selection_ms: f64,
     /// Selection (stages 1-3 and the gate) as a share of the median step.
     pub selection_share: f64,
@@ -53,17 +68,52 @@ pub struct MemoryCheck {
     pub kv_store_mb: f64,
 }
 
+/// The peer's medians and ours over the same frames, alternated.
+#[derive(Debug, Serialize)]
+pub struct PeerResult {
+    pub torch: String,
+    pub threads: usize,
+    pub median_step_ms: f64,
+    pub median_vision_ms: f64,
+    pub median_prefill_ms: f64,
+    pub median_decode_ms: f64,
+    /// Median over frames of our full step over the peer's step on the same frame.
+    pub step_time_ratio: f64,
+}
+
+/// Full steps against the machine's own rates.
+#[derive(Debug, Serialize)]
+pub struct Bounds {
+    pub prefill_rows: usize,
+    pub prefill_gflop: f64,
+    pub prefill_gflops: f64,
+    /// Prefill GFLOP/s over the same-run GEMM rate at the prefill's shapes.
+    pub prefill_share_of_gemm: f64,
+    pub decode_ms_per_token: f64,
+    pub decode_weight_mb: f64,
+    /// Weights read per token over the measured bandwidth.
+    pub decode_bound_ms: f64,
+}
+
 #[derive(Debug, Serialize)]
 pub struct BenchReport {
     pub checkpoint: String,
     pub dtype: String,
     pub threads: usize,
+    pub rates: MachineRates,
+    pub bounds: Option<Bounds>,
+    pub peer: Option<PeerResult>,
     pub frames: usize,
     pub margin_threshold: f32,
     /// Share of patches whose cosine similarity to the previous frame is >= the threshold.
     pub mean_static_share: f64,
     pub modes: Vec<ModeResult>,
+    /// Peak RSS from loading the engines on (the bench's own buffers before it left out).
     pub peak_rss_mb: f64,
+    /// One engine's weights as loaded.
+    pub weights_mb: f64,
+    /// Engines loaded (one per mode), each with its own weights.
+    pub engines: usize,
     pub memory: Option<MemoryCheck>,
 }
 
@@ -98,8 +148,21 @@ fn mean(values: impl Iterator<Item = f64>) -> f64 {
     sum / n.max(1) as f64
 }
 
+/// Restarts the peak-RSS count (`VmHWM`), so that it covers what follows only.
+fn reset_peak_rss() {
+    // Linux: writing 5 to clear_refs resets the high-water mark; elsewhere the peak stays whole.
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
 pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
     let ckpt = Checkpoint::open(checkpoint)?;
+    let prompt_ids =
+        PromptTokenizer::from_file(&ckpt.tokenizer_file)?.encode(&options.instruction)?;
+    // OpenVLA's prompt: BOS, the patches, the rest of the text.
+    let prefill_rows = ckpt.config.vision_towers()?[0].num_patches() + prompt_ids.len();
+    // First, so that its buffers stay out of the model's peak RSS.
+    let rates = rates::measure(&ckpt.config.text_config, prefill_rows)?;
+    reset_peak_rss();
     let mut engines = options
         .modes
         .iter()
@@ -117,6 +180,24 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
             Engine::new(model, &ckpt, config)
         })
         .collect::<Result<Vec<_>>>()?;
+    let mut peer = match &options.peer {
+        Some(p) if engines[0].model().oft.is_some() => {
+            anyhow::bail!(
+                "the PyTorch peer runs OpenVLA checkpoints, not OpenVLA-OFT ({})",
+                p.script.display()
+            )
+        }
+        Some(p) => Some(TorchPeer::spawn(
+            &p.python,
+            &p.script,
+            checkpoint,
+            candle_core::utils::get_num_threads(),
+            &prompt_ids,
+            engines[0].action_dim(),
+        )?),
+        None => None,
+    };
+    let mut peer_steps = Vec::new();
     let episode = SyntheticEpisode::new(320, 240, options.frames, 7);
     // OpenVLA-OFT's second camera: the wrist view sees its own scene move.
     let wrist = SyntheticEpisode::new(320, 240, options.frames, 11);
@@ -151,8 +232,12 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
             out.push(engine.step_observation(&observation, &options.instruction)?);
             progress.inc(1);
         }
+        if let Some(peer) = &mut peer {
+            peer_steps.push(peer.step()?);
+        }
     }
     progress.finish_and_clear();
+    let peer_info = peer.take().map(|p| p.info.clone());
     let full_index = options.modes.iter().position(|&m| m == CacheMode::Full);
     let summaries: Vec<ModeResult> = options
         .modes
@@ -160,6 +245,23 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         .zip(&reports)
         .map(|(&mode, steps)| summarize(mode, steps, full_index.map(|i| &reports[i][..])))
         .collect();
+    let peer = match (peer_info, full_index) {
+        (Some(info), Some(i)) => Some(peer_result(info, &peer_steps, &reports[i])),
+        (Some(_), None) => anyhow::bail!("--peer compares with full: add full to --modes"),
+        _ => None,
+    };
+    let text = &engines[0].model().config.text_config;
+    let is_oft = engines[0].model().oft.is_some();
+    let bounds = full_index.filter(|_| !is_oft).map(|i| {
+        bounds(
+            &summaries[i],
+            &rates,
+            text,
+            prefill_rows,
+            engines[i].action_dim(),
+            options.dtype.size_in_bytes(),
+        )
+    });
     let memory = if options.memory_steps > 0 {
         let engine = engines.last_mut().context("no engine")?;
         Some(memory_check(engine, &episode, options)?)
@@ -170,18 +272,65 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         checkpoint: checkpoint.display().to_string(),
         dtype: format!("{:?}", options.dtype).to_lowercase(),
         threads: candle_core::utils::get_num_threads(),
+        rates,
+        bounds,
+        peer,
         frames: options.frames,
         margin_threshold: options.cache.margin_threshold,
         mean_static_share: mean(static_shares.into_iter()),
         modes: summaries,
         peak_rss_mb: rss_mb().1,
+        weights_mb: engines[0].model().weight_bytes as f64 / 1e6,
+        engines: engines.len(),
         memory,
     })
 }
 
+fn peer_result(info: peer::PeerInfo, peer: &[peer::PeerStep], full: &[StepReport]) -> PeerResult {
+    let med = |f: fn(&peer::PeerStep) -> f64| median(peer.iter().map(f).collect());
+    PeerResult {
+        torch: info.torch,
+        threads: info.threads,
+        median_step_ms: med(|s| s.step_ms),
+        median_vision_ms: med(|s| s.vision_ms),
+        median_prefill_ms: med(|s| s.prefill_ms),
+        median_decode_ms: med(|s| s.decode_ms),
+        step_time_ratio: median(
+            full.iter()
+                .zip(peer)
+                .map(|(ours, theirs)| ours.latency_ms.total / theirs.step_ms)
+                .collect(),
+        ),
+    }
+}
+
+fn bounds(
+    full: &ModeResult,
+    rates: &MachineRates,
+    text: &crate::model::config::TextConfig,
+    prefill_rows: usize,
+    action_dim: usize,
+    bytes_per_weight: usize,
+) -> Bounds {
+    let prefill_gflop = rates::prefill_flops(text, prefill_rows) / 1e9;
+    let prefill_gflops = prefill_gflop / (full.median_prefill_ms / 1e3);
+    let weight_bytes = (rates::decode_weights(text) * bytes_per_weight) as f64;
+    Bounds {
+        prefill_rows,
+        prefill_gflop,
+        prefill_gflops,
+        prefill_share_of_gemm: prefill_gflops / rates.gemm_gflops,
+        decode_ms_per_token: full.median_decode_ms / action_dim.saturating_sub(1).max(1) as f64,
+        decode_weight_mb: weight_bytes / 1e6,
+        decode_bound_ms: weight_bytes / (rates.memory_gbs * 1e9) * 1e3,
+    }
+}
+
 fn summarize(mode: CacheMode, steps: &[StepReport], full: Option<&[StepReport]>) -> ModeResult {
     let step_ms = median(steps.iter().map(|r| r.latency_ms.total).collect());
+    let vision_ms = median(steps.iter().map(|r| r.latency_ms.vision).collect());
     let prefill_ms = median(steps.iter().map(|r| r.latency_ms.prefill).collect());
+    let decode_ms = median(steps.iter().map(|r| r.latency_ms.decode).collect());
     let selection_ms = median(steps.iter().map(|r| r.latency_ms.selection).collect());
     let tflops = mean(steps.iter().map(|r| r.tflops));
     let tflops_complete = mean(steps.iter().map(|r| r.tflops_complete));
@@ -199,7 +348,9 @@ fn summarize(mode: CacheMode, steps: &[StepReport], full: Option<&[StepReport]>)
         mode,
         steps: steps.len(),
         median_step_ms: step_ms,
+        median_vision_ms: vision_ms,
         median_prefill_ms: prefill_ms,
+        median_decode_ms: decode_ms,
         median_selection_ms: selection_ms,
         selection_share: selection_ms / step_ms,
         tflops,
@@ -268,17 +419,39 @@ fn memory_check(
 /// The table as markdown.
 pub fn markdown(report: &BenchReport) -> String {
     let mut s = format!(
-        "checkpoint `{}`, {} x {} threads, {} frames, mean static share {:.2}, θ_m {}, peak RSS {:.0} MB\n\n",
-        report.checkpoint, report.dtype, report.threads, report.frames, report.mean_static_share, report.margin_threshold, report.peak_rss_mb
+        "checkpoint `{}`, {} x {} threads on {}, {} frames, mean static share {:.2}, θ_m {}, peak RSS {:.0} MB for {} engine(s) of {:.0} MB of weights ({:.2}x)\n\n",
+        report.checkpoint, report.dtype, report.threads, report.rates.cpu, report.frames,
+        report.mean_static_share, report.margin_threshold, report.peak_rss_mb, report.engines,
+        report.weights_mb, report.peak_rss_mb / (report.weights_mb * report.engines as f64)
     );
-    s.push_str("| mode | median step ms | prefill ms | selection ms (share) | TFLOPs (paper) | TFLOPs (complete) | gate rate | reused patches | agreement | step time / full | prefill time / full | TFLOPs / full | complete / full |\n");
-    s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    s.push_str("| mode | median step ms | vision ms | prefill ms | decode ms | selection ms (share) | TFLOPs (paper) | TFLOPs (complete) | gate rate | reused patches | agreement | step time / full | prefill time / full | TFLOPs / full | complete / full |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for m in &report.modes {
         s.push_str(&format!(
-            "| {} | {:.1} | {:.1} | {:.2} ({:.2}%) | {:.4} | {:.4} | {:.2} | {:.1} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
-            m.mode.as_str(), m.median_step_ms, m.median_prefill_ms, m.median_selection_ms, 100.0 * m.selection_share,
+            "| {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} ({:.2}%) | {:.4} | {:.4} | {:.2} | {:.1} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+            m.mode.as_str(), m.median_step_ms, m.median_vision_ms, m.median_prefill_ms, m.median_decode_ms,
+            m.median_selection_ms, 100.0 * m.selection_share,
             m.tflops, m.tflops_complete, m.gate_rate, m.mean_reused_patches, m.token_agreement_with_full,
             m.step_time_ratio, m.prefill_time_ratio, m.tflops_ratio, m.tflops_complete_ratio
+        ));
+    }
+    if let Some(p) = &report.peer {
+        s.push_str(&format!(
+            "| PyTorch {} eager ({} threads) | {:.1} | {:.1} | {:.1} | {:.1} | | | | | | | **full / PyTorch: {:.3}** | | | |\n",
+            p.torch, p.threads, p.median_step_ms, p.median_vision_ms, p.median_prefill_ms,
+            p.median_decode_ms, p.step_time_ratio
+        ));
+    }
+    s.push_str(&format!(
+        "\nmachine (same run): GEMM {:.1} GFLOP/s at the prefill's shapes, memory read {:.1} GB/s\n",
+        report.rates.gemm_gflops, report.rates.memory_gbs
+    ));
+    if let Some(b) = &report.bounds {
+        s.push_str(&format!(
+            "full prefill: {:.1} GFLOP over {} rows at {:.1} GFLOP/s = {:.0}% of the GEMM rate; decode: {:.1} ms a token, bound {:.1} ms ({:.0} MB of weights at the measured bandwidth) = {:.2}x the bound\n",
+            b.prefill_gflop, b.prefill_rows, b.prefill_gflops, 100.0 * b.prefill_share_of_gemm,
+            b.decode_ms_per_token, b.decode_bound_ms, b.decode_weight_mb,
+            b.decode_ms_per_token / b.decode_bound_ms
         ));
     }
     if let Some(mem) = &report.memory {
