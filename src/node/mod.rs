@@ -101,6 +101,9 @@ pub fn domain_id() -> Result<u16> {
 }
 
 fn load_engine(settings: &Settings) -> Result<Engine> {
+    if settings.num_threads > 0 {
+        crate::threads::set_num_threads(settings.num_threads)?;
+    }
     let dir = match &settings.checkpoint {
         Some(dir) => dir.clone(),
         None => demo::checkpoint_dir()?,

@@ -118,6 +118,14 @@ pub const SPECS: &[Spec] = &[
         default: || ParameterValue::String("f32".into()),
     },
     Spec {
+        name: "num_threads",
+        description:
+            "inference threads in [0, 1024]; 0: every core (leave some to DDS by giving fewer)",
+        when: When::Startup,
+        range: Range::Int(0, 1024),
+        default: || ParameterValue::Integer(0),
+    },
+    Spec {
         name: "center_crop",
         description: "center-crop 0.9 of the image area before resizing (the LIBERO convention)",
         when: When::Startup,
@@ -216,6 +224,8 @@ pub struct Settings {
     pub checkpoint: Option<PathBuf>,
     pub unnorm_key: Option<String>,
     pub dtype: DType,
+    /// 0: every core.
+    pub num_threads: usize,
     pub center_crop: bool,
     pub stale_image_timeout: f64,
     /// Hz; 0: frame-driven.
@@ -309,6 +319,7 @@ impl Default for Settings {
             checkpoint: None,
             unnorm_key: None,
             dtype: DType::F32,
+            num_threads: 0,
             center_crop: false,
             stale_image_timeout: 0.0,
             control_rate: 0.0,
@@ -408,6 +419,7 @@ impl Settings {
                     other => return Err(format!("dtype {other:?} is not f32 or f16")),
                 }
             }
+            "num_threads" => self.num_threads = integer(name, v, 0, 1024)? as usize,
             "center_crop" => match v {
                 ParameterValue::Boolean(b) => self.center_crop = *b,
                 other => return Err(wrong_type(name, "bool", other)),
