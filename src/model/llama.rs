@@ -176,10 +176,11 @@ impl Attention {
             .reshape((b, t, h + 2 * kv, self.head_dim))?
             .transpose(1, 2)?
             .contiguous()?;
+        // Each slice is contiguous for one sequence (no copy); a batch needs its own copy.
         Ok((
-            heads.narrow(1, 0, h)?,
-            heads.narrow(1, h, kv)?,
-            heads.narrow(1, h + kv, kv)?,
+            heads.narrow(1, 0, h)?.contiguous()?,
+            heads.narrow(1, h, kv)?.contiguous()?,
+            heads.narrow(1, h + kv, kv)?.contiguous()?,
         ))
     }
 
