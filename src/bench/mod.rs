@@ -155,6 +155,10 @@ fn reset_peak_rss() {
 }
 
 pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
+    let full_index = options.modes.iter().position(|&m| m == CacheMode::Full);
+    if options.peer.is_some() && full_index.is_none() {
+        anyhow::bail!("--peer compares with full: add full to --modes");
+    }
     let ckpt = Checkpoint::open(checkpoint)?;
     let prompt_ids =
         PromptTokenizer::from_file(&ckpt.tokenizer_file)?.encode(&options.instruction)?;
@@ -181,11 +185,8 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         })
         .collect::<Result<Vec<_>>>()?;
     let mut peer = match &options.peer {
-        Some(p) if engines[0].model().oft.is_some() => {
-            anyhow::bail!(
-                "the PyTorch peer runs OpenVLA checkpoints, not OpenVLA-OFT ({})",
-                p.script.display()
-            )
+        Some(_) if engines[0].model().oft.is_some() => {
+            anyhow::bail!("the PyTorch peer runs OpenVLA checkpoints, not OpenVLA-OFT")
         }
         Some(p) => Some(TorchPeer::spawn(
             &p.python,
@@ -238,18 +239,15 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
     }
     progress.finish_and_clear();
     let peer_info = peer.take().map(|p| p.info.clone());
-    let full_index = options.modes.iter().position(|&m| m == CacheMode::Full);
     let summaries: Vec<ModeResult> = options
         .modes
         .iter()
         .zip(&reports)
         .map(|(&mode, steps)| summarize(mode, steps, full_index.map(|i| &reports[i][..])))
         .collect();
-    let peer = match (peer_info, full_index) {
-        (Some(info), Some(i)) => Some(peer_result(info, &peer_steps, &reports[i])),
-        (Some(_), None) => anyhow::bail!("--peer compares with full: add full to --modes"),
-        _ => None,
-    };
+    let peer = peer_info
+        .zip(full_index)
+        .map(|(info, i)| peer_result(info, &peer_steps, &reports[i]));
     let text = &engines[0].model().config.text_config;
     let is_oft = engines[0].model().oft.is_some();
     let bounds = full_index.filter(|_| !is_oft).map(|i| {

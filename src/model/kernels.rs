@@ -8,7 +8,7 @@
 //! - [`transpose`]: a blocked, parallel 2-D transpose for laying out weights at load (candle's
 //!   strided copy walks one element at a time, seconds for a large checkpoint).
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
 fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
@@ -41,6 +41,7 @@ impl CustomOp2 for Gemv {
         if x.len() != k {
             candle_core::bail!("gemv: input of {} values for weights [{k}, {n}]", x.len());
         }
+        let axpy = axpy_kernel();
         let band = k.div_ceil(rayon::current_num_threads().max(1)).max(1);
         let partials: Vec<Vec<f32>> = x
             .par_chunks(band)
@@ -87,25 +88,22 @@ impl CustomOp1 for SiluMul {
     }
 }
 
-/// Square tiles of the transpose: both sides stay in L1.
-const TRANSPOSE_TILE: usize = 32;
+/// Source columns each task of the transpose takes: its 32 destination rows are written
+/// front to back together, so both sides stream through the cache.
+const TRANSPOSE_COLUMNS: usize = 32;
 
 struct Transpose2d;
 
 fn transpose_slice<T: Copy + Send + Sync + Default>(src: &[T], rows: usize, cols: usize) -> Vec<T> {
     let mut dst = vec![T::default(); rows * cols];
-    // Each task writes TILE whole destination rows (source columns c0..c0+TILE).
-    dst.par_chunks_mut(TRANSPOSE_TILE * rows)
+    dst.par_chunks_mut(TRANSPOSE_COLUMNS * rows)
         .enumerate()
         .for_each(|(block, dst)| {
-            let c0 = block * TRANSPOSE_TILE;
+            let c0 = block * TRANSPOSE_COLUMNS;
             let width = dst.len() / rows;
-            for r0 in (0..rows).step_by(TRANSPOSE_TILE) {
-                for r in r0..(r0 + TRANSPOSE_TILE).min(rows) {
-                    let row = &src[r * cols + c0..r * cols + c0 + width];
-                    for (c, &v) in row.iter().enumerate() {
-                        dst[c * rows + r] = v;
-                    }
+            for (r, row) in src.chunks_exact(cols).enumerate() {
+                for (c, &v) in row[c0..c0 + width].iter().enumerate() {
+                    dst[c * rows + r] = v;
                 }
             }
         });
@@ -145,21 +143,39 @@ pub fn transpose(t: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// The fused `silu(gate) * up` of a `[rows, 2m]` f32 tensor.
+/// `silu(gate) * up` of `[.., 2m]` (gate in the first half): one parallel pass for f32 on the
+/// CPU, the composed (differentiable) ops otherwise.
 pub fn silu_mul(gate_up: &Tensor) -> Result<Tensor> {
-    gate_up.contiguous()?.apply_op1_no_bwd(&SiluMul)
+    let width = gate_up.dim(D::Minus1)?;
+    let m = width / 2;
+    if gate_up.track_op() || gate_up.dtype() != DType::F32 || !gate_up.device().is_cpu() {
+        return gate_up.narrow(D::Minus1, 0, m)?.silu()? * gate_up.narrow(D::Minus1, m, m)?;
+    }
+    let mut dims = gate_up.dims().to_vec();
+    *dims.last_mut().expect("a last dim") = m;
+    gate_up
+        .reshape(((), width))?
+        .contiguous()?
+        .apply_op1_no_bwd(&SiluMul)?
+        .reshape(dims)
 }
 
-/// `out += a * x`.
-fn axpy(a: f32, x: &[f32], out: &mut [f32]) {
+type Axpy = fn(f32, &[f32], &mut [f32]);
+
+/// `out += a * x`, chosen once per product for this CPU.
+fn axpy_kernel() -> Axpy {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: the features the function is compiled for were detected at run time.
-            return unsafe { axpy_avx2(a, x, out) };
+            return |a, x, out| unsafe { axpy_avx2(a, x, out) };
         }
     }
+    axpy_portable
+}
+
+fn axpy_portable(a: f32, x: &[f32], out: &mut [f32]) {
     for (o, &v) in out.iter_mut().zip(x) {
         *o += a * v;
     }

@@ -85,18 +85,16 @@ pub enum FusedLinear {
 
 impl FusedLinear {
     pub fn load(in_dim: usize, parts: &[(usize, VarBuilder)]) -> Result<Self> {
-        let linears = parts
+        let weights = parts
             .iter()
-            .map(|(out, vb)| Linear::load(in_dim, *out, false, vb.clone()))
+            .map(|(out, vb)| vb.get((*out, in_dim), "weight"))
             .collect::<Result<Vec<_>>>()?;
-        if linears.iter().any(|l| l.weight_t.track_op()) {
-            return Ok(Self::Parts(linears));
+        if weights.iter().any(Tensor::is_variable) {
+            let parts = weights.into_iter().map(|w| Linear::new(w, None));
+            return Ok(Self::Parts(parts.collect::<Result<_>>()?));
         }
-        let weights: Vec<&Tensor> = linears.iter().map(|l| &l.weight_t).collect();
-        Ok(Self::Fused(Linear {
-            weight_t: Tensor::cat(&weights, 1)?,
-            bias: None,
-        }))
+        // Stacked in the published layout, then transposed once.
+        Ok(Self::Fused(Linear::new(Tensor::cat(&weights, 0)?, None)?))
     }
 }
 

@@ -275,7 +275,6 @@ struct Mlp {
     /// gate and up projections as one product.
     gate_up_proj: FusedLinear,
     down_proj: Linear,
-    intermediate: usize,
 }
 
 impl Mlp {
@@ -284,25 +283,13 @@ impl Mlp {
         Ok(Self {
             gate_up_proj: FusedLinear::load(d, &[(m, vb.pp("gate_proj")), (m, vb.pp("up_proj"))])?,
             down_proj: Linear::load(m, d, false, vb.pp("down_proj"))?,
-            intermediate: m,
         })
     }
 }
 
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let gate_up = self.gate_up_proj.forward(xs)?;
-        let hidden =
-            if gate_up.track_op() || gate_up.dtype() != DType::F32 || !gate_up.device().is_cpu() {
-                let m = self.intermediate;
-                (gate_up.narrow(D::Minus1, 0, m)?.silu()? * gate_up.narrow(D::Minus1, m, m)?)?
-            } else {
-                let rows = gate_up.elem_count() / (2 * self.intermediate);
-                let dims = gate_up.dims().to_vec();
-                let mut out_dims = dims.clone();
-                *out_dims.last_mut().expect("rank >= 1") = self.intermediate;
-                silu_mul(&gate_up.reshape((rows, 2 * self.intermediate))?)?.reshape(out_dims)?
-            };
+        let hidden = silu_mul(&self.gate_up_proj.forward(xs)?)?;
         self.down_proj.forward(&hidden)
     }
 }

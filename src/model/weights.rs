@@ -7,7 +7,7 @@
 use std::collections::HashMap;
 use std::fs::File;
 use std::os::unix::fs::FileExt;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
@@ -29,23 +29,6 @@ pub struct ShardReader {
     entries: HashMap<String, Entry>,
     /// Bytes of the tensors handed out, after conversion: the model's weights.
     delivered: Arc<AtomicUsize>,
-}
-
-fn dtype_of(dtype: safetensors::Dtype, name: &str, path: &Path) -> anyhow::Result<DType> {
-    use safetensors::Dtype as S;
-    Ok(match dtype {
-        S::F32 => DType::F32,
-        S::F16 => DType::F16,
-        S::BF16 => DType::BF16,
-        S::F64 => DType::F64,
-        S::U8 => DType::U8,
-        S::U32 => DType::U32,
-        S::I64 => DType::I64,
-        other => bail!(
-            "{}: tensor {name} has dtype {other:?}, not supported",
-            path.display()
-        ),
-    })
 }
 
 impl ShardReader {
@@ -74,6 +57,17 @@ impl ShardReader {
             let data_start = 8 + header_len as u64;
             for (name, info) in metadata.tensors() {
                 let (begin, end) = info.data_offsets;
+                let dtype = DType::try_from(info.dtype)
+                    .with_context(|| format!("{}: tensor {name}", path.display()))?;
+                let bytes = info.shape.iter().product::<usize>() * dtype.size_in_bytes();
+                if end < begin || end - begin != bytes {
+                    bail!(
+                        "{}: tensor {name}: offsets {begin}..{end} do not hold its {:?} {:?}",
+                        path.display(),
+                        dtype,
+                        info.shape
+                    );
+                }
                 if data_start + end as u64 > file_len {
                     bail!(
                         "{}: tensor {name} runs past the end of the file (truncated?)",
@@ -82,7 +76,7 @@ impl ShardReader {
                 }
                 let entry = Entry {
                     shard: i,
-                    dtype: dtype_of(info.dtype, &name, path)?,
+                    dtype,
                     shape: info.shape.clone(),
                     start: data_start + begin as u64,
                     len: end - begin,
@@ -162,6 +156,7 @@ impl SimpleBackend for ShardReader {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::Path;
 
     fn write_two(path: &Path) {
         let dev = Device::Cpu;

@@ -37,12 +37,14 @@ from torch import nn
 from transformers import LlamaConfig, LlamaForCausalLM
 
 
-def make_tower(vc: dict) -> VisionTransformer:
+def make_tower(vc: dict, attn_pool: bool) -> VisionTransformer:
     act = vc.get("act_layer", "gelu")
     act_layer = functools.partial(nn.GELU, approximate="tanh") if act == "gelu_tanh" else nn.GELU
+    # SigLIP checkpoints carry timm's attention-pool head (never run by Prismatic): build it so
+    # that its tensors load.
     kw = dict(img_size=vc["image_size"], patch_size=vc["patch_size"], embed_dim=vc["embed_dim"],
               depth=vc["depth"], num_heads=vc["num_heads"], mlp_ratio=vc["mlp_hidden_dim"] / vc["embed_dim"],
-              qkv_bias=True, num_classes=0, act_layer=act_layer, global_pool="")
+              qkv_bias=True, num_classes=0, act_layer=act_layer, global_pool="map" if attn_pool else "")
     kw.update(class_token=vc["class_token"], reg_tokens=vc["num_reg_tokens"],
               no_embed_class=vc["class_token"] or vc["num_reg_tokens"] > 0)
     if vc.get("layer_scale"):
@@ -94,8 +96,8 @@ def load(d: Path):
     sd = read_weights(d)
     towers, missing, never_run = [], set(), []
     for i, vc in enumerate(cfg["vision_configs"]):
-        m = make_tower(vc)
         prefix = "vision_backbone.featurizer." if i == 0 else "vision_backbone.fused_featurizer."
+        m = make_tower(vc, any(k.startswith(prefix + "attn_pool.") for k in sd))
         missing |= load_strict(m, sd, prefix, lambda k: k.replace(".scale_factor", ".gamma"))
         # Prismatic never runs a tower's last block or final norm: only those may be absent.
         never_run += [f"{prefix}blocks.{vc['depth'] - 1}.", f"{prefix}norm.", f"{prefix}attn_pool."]
