@@ -48,7 +48,12 @@ fn images(reference: &Reference) -> Vec<[RgbImage; 2]> {
 
 fn engine_at(dir: &std::path::Path, cache: CacheConfig) -> Engine {
     let ckpt = Checkpoint::open(dir).unwrap();
-    let model = OpenVla::load(&ckpt, DType::F32, &Device::Cpu).unwrap();
+    let model = OpenVla::load(
+        &ckpt,
+        &gated_vla::model::LoadOptions::float(DType::F32),
+        &Device::Cpu,
+    )
+    .unwrap();
     let config = EngineConfig {
         cache,
         center_crop: false,
@@ -149,7 +154,12 @@ fn intermediates_match_reference() {
     )
     .unwrap();
     let ckpt = Checkpoint::open(&dir).unwrap();
-    let model = OpenVla::load(&ckpt, DType::F32, &Device::Cpu).unwrap();
+    let model = OpenVla::load(
+        &ckpt,
+        &gated_vla::model::LoadOptions::float(DType::F32),
+        &Device::Cpu,
+    )
+    .unwrap();
     let [third, wrist] = &images(&reference)[0];
     let patches = Tensor::cat(
         &[

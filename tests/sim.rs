@@ -303,7 +303,12 @@ fn the_dataset_round_trips() {
 fn tiny_engine() -> Engine {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-sharded");
     let ckpt = Checkpoint::open(&dir).unwrap();
-    let model = OpenVla::load(&ckpt, DType::F32, &Device::Cpu).unwrap();
+    let model = OpenVla::load(
+        &ckpt,
+        &gated_vla::model::LoadOptions::float(DType::F32),
+        &Device::Cpu,
+    )
+    .unwrap();
     Engine::new(model, &ckpt, EngineConfig::default()).unwrap()
 }
 
@@ -419,7 +424,12 @@ fn eval_with_the_expert_in_the_loop_succeeds() {
 fn the_shipped_policy_solves_unseen_goal_episodes_closed_loop() {
     let dir = tempfile::tempdir().unwrap();
     let ckpt = Checkpoint::open(&gated_vla::demo::checkpoint_dir().unwrap()).unwrap();
-    let model = OpenVla::load(&ckpt, DType::F32, &Device::Cpu).unwrap();
+    let model = OpenVla::load(
+        &ckpt,
+        &gated_vla::model::LoadOptions::float(DType::F32),
+        &Device::Cpu,
+    )
+    .unwrap();
     let mut engine = Engine::new(model, &ckpt, EngineConfig::default()).unwrap();
     let opts = EvalOptions {
         episodes: 20,

@@ -179,7 +179,12 @@ fn overfitting_a_tiny_dataset_reproduces_its_targets_through_the_engine() {
     assert_eq!(state.log.last().unwrap().token_accuracy, 1.0);
 
     let ckpt = Checkpoint::open(out.path()).unwrap();
-    let model = OpenVla::load(&ckpt, DType::F32, &Device::Cpu).unwrap();
+    let model = OpenVla::load(
+        &ckpt,
+        &gated_vla::model::LoadOptions::float(DType::F32),
+        &Device::Cpu,
+    )
+    .unwrap();
     let base = model.config.base_vocab_size();
     let config = EngineConfig {
         cache: CacheConfig {

@@ -8,10 +8,11 @@ pub mod rates;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use candle_core::{DType, Device};
+use candle_core::Device;
+use image::RgbImage;
 use serde::Serialize;
 
-use crate::model::{Checkpoint, OpenVla, PromptTokenizer};
+use crate::model::{Checkpoint, LlmQuant, LoadOptions, OpenVla, PromptTokenizer};
 use crate::policy::engine::Observation;
 use crate::policy::static_patches::static_patches;
 use crate::policy::{CacheConfig, CacheMode, Engine, EngineConfig, StepReport};
@@ -30,7 +31,10 @@ pub struct BenchOptions {
     pub frames: usize,
     pub modes: Vec<CacheMode>,
     pub cache: CacheConfig,
-    pub dtype: DType,
+    pub load: LoadOptions,
+    /// With quantized weights: also run full in float, alternated on the same frames, and
+    /// report each mode's token agreement with it.
+    pub float_baseline: bool,
     pub unnorm_key: Option<String>,
     pub instruction: String,
     pub memory_steps: usize,
@@ -53,6 +57,8 @@ pub struct ModeResult {
     pub gate_rate: f64,
     pub mean_reused_patches: f64,
     pub token_agreement_with_full: f64,
+    /// Share of frames whose tokens equal float full's (a quantized run's baseline).
+    pub token_agreement_with_float: Option<f64>,
     /// Ratios to full: times as the median of per-frame ratios, TFLOPs as ratios of means.
     pub step_time_ratio: f64,
     pub prefill_time_ratio: f64,
@@ -99,6 +105,8 @@ pub struct Bounds {
 pub struct BenchReport {
     pub checkpoint: String,
     pub dtype: String,
+    /// The LLM's block format, if quantized.
+    pub quantization: Option<LlmQuant>,
     pub threads: usize,
     pub rates: MachineRates,
     pub bounds: Option<Bounds>,
@@ -108,6 +116,8 @@ pub struct BenchReport {
     /// Share of patches whose cosine similarity to the previous frame is >= the threshold.
     pub mean_static_share: f64,
     pub modes: Vec<ModeResult>,
+    /// Full in float beside quantized modes (`float_baseline`).
+    pub float_full: Option<ModeResult>,
     /// Peak RSS from loading the engines on (the bench's own buffers before it left out).
     pub peak_rss_mb: f64,
     /// One engine's weights as loaded.
@@ -154,6 +164,55 @@ fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
+fn bench_engine(
+    ckpt: &Checkpoint,
+    load: &LoadOptions,
+    mode: CacheMode,
+    options: &BenchOptions,
+) -> Result<Engine> {
+    let model = OpenVla::load(ckpt, load, &Device::Cpu)?;
+    let cache = CacheConfig {
+        mode,
+        ..options.cache.clone()
+    };
+    let config = EngineConfig {
+        cache,
+        center_crop: false,
+        unnorm_key: options.unnorm_key.clone(),
+    };
+    Engine::new(model, ckpt, config)
+}
+
+/// The bench's observations: a synthetic scene, OpenVLA-OFT's wrist view of its own moving
+/// scene, and a smooth proprio trajectory.
+struct BenchEpisode {
+    scene: SyntheticEpisode,
+    wrist: SyntheticEpisode,
+}
+
+impl BenchEpisode {
+    fn new(frames: usize) -> Self {
+        Self {
+            scene: SyntheticEpisode::new(320, 240, frames, 7),
+            wrist: SyntheticEpisode::new(320, 240, frames, 11),
+        }
+    }
+
+    fn images(&self, t: usize) -> [RgbImage; 2] {
+        [self.scene.frame(t), self.wrist.frame(t)]
+    }
+
+    fn step(&self, engine: &mut Engine, t: usize, instruction: &str) -> Result<StepReport> {
+        let images = self.images(t);
+        let proprio = synthetic_proprio(t);
+        let observation = Observation {
+            images: &images[..engine.images_per_observation()],
+            proprio: engine.needs_proprio().then_some(proprio.as_slice()),
+        };
+        engine.step_observation(&observation, instruction)
+    }
+}
+
 pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
     let full_index = options.modes.iter().position(|&m| m == CacheMode::Full);
     if options.peer.is_some() && full_index.is_none() {
@@ -164,26 +223,22 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         PromptTokenizer::from_file(&ckpt.tokenizer_file)?.encode(&options.instruction)?;
     // OpenVLA's prompt: BOS, the patches, the rest of the text.
     let prefill_rows = ckpt.config.vision_towers()?[0].num_patches() + prompt_ids.len();
+    let episode = BenchEpisode::new(options.frames);
     // First, so that its buffers stay out of the model's peak RSS.
     let rates = rates::measure(&ckpt.config.text_config, prefill_rows)?;
     reset_peak_rss();
     let mut engines = options
         .modes
         .iter()
-        .map(|&mode| {
-            let model = OpenVla::load(&ckpt, options.dtype, &Device::Cpu)?;
-            let cache = CacheConfig {
-                mode,
-                ..options.cache.clone()
-            };
-            let config = EngineConfig {
-                cache,
-                center_crop: false,
-                unnorm_key: options.unnorm_key.clone(),
-            };
-            Engine::new(model, &ckpt, config)
-        })
+        .map(|&mode| bench_engine(&ckpt, &options.load, mode, options))
         .collect::<Result<Vec<_>>>()?;
+    let mut float_engine = (options.float_baseline && options.load.quantize.is_some())
+        .then(|| {
+            let load = LoadOptions::float(options.load.dtype);
+            bench_engine(&ckpt, &load, CacheMode::Full, options)
+        })
+        .transpose()?;
+    let mut float_steps = Vec::new();
     let mut peer = match &options.peer {
         Some(_) if engines[0].model().oft.is_some() => {
             anyhow::bail!("the PyTorch peer runs OpenVLA checkpoints, not OpenVLA-OFT")
@@ -199,18 +254,15 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         None => None,
     };
     let mut peer_steps = Vec::new();
-    let episode = SyntheticEpisode::new(320, 240, options.frames, 7);
-    // OpenVLA-OFT's second camera: the wrist view sees its own scene move.
-    let wrist = SyntheticEpisode::new(320, 240, options.frames, 11);
-    let images = engines[0].images_per_observation();
     let progress = indicatif::ProgressBar::new((options.frames * engines.len()) as u64);
     let mut reports: Vec<Vec<StepReport>> = vec![Vec::new(); engines.len()];
     let mut static_shares = Vec::new();
     let mut previous = None;
     for t in 0..options.frames {
-        let frame = episode.frame(t);
+        let observed = episode.images(t);
+        let frame = &observed[0];
         let size = engines[0].model().image_size();
-        let prepared = prepare_frame(&frame, size, false)?;
+        let prepared = prepare_frame(frame, size, false)?;
         if let Some(prev) = &previous {
             let n = static_patches(
                 prev,
@@ -223,15 +275,12 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
             static_shares.push(n as f64 / engines[0].model().num_patches() as f64);
         }
         previous = Some(prepared);
-        let observed = [frame, wrist.frame(t)];
-        let proprio = synthetic_proprio(t);
-        let observation = Observation {
-            images: &observed[..images],
-            proprio: engines[0].needs_proprio().then_some(proprio.as_slice()),
-        };
         for (engine, out) in engines.iter_mut().zip(reports.iter_mut()) {
-            out.push(engine.step_observation(&observation, &options.instruction)?);
+            out.push(episode.step(engine, t, &options.instruction)?);
             progress.inc(1);
+        }
+        if let Some(engine) = &mut float_engine {
+            float_steps.push(episode.step(engine, t, &options.instruction)?);
         }
         if let Some(peer) = &mut peer {
             peer_steps.push(peer.step()?);
@@ -239,11 +288,22 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
     }
     progress.finish_and_clear();
     let peer_info = peer.take().map(|p| p.info.clone());
+    let float_full_present = float_engine.is_some();
+    let float_tokens: Option<Vec<Vec<u32>>> = float_engine
+        .is_some()
+        .then(|| float_steps.iter().map(|r| r.token_ids.clone()).collect());
     let summaries: Vec<ModeResult> = options
         .modes
         .iter()
         .zip(&reports)
-        .map(|(&mode, steps)| summarize(mode, steps, full_index.map(|i| &reports[i][..])))
+        .map(|(&mode, steps)| {
+            summarize(
+                mode,
+                steps,
+                full_index.map(|i| &reports[i][..]),
+                float_tokens.as_deref(),
+            )
+        })
         .collect();
     let peer = peer_info
         .zip(full_index)
@@ -257,18 +317,24 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
             text,
             prefill_rows,
             engines[i].action_dim(),
-            options.dtype.size_in_bytes(),
+            options
+                .load
+                .quantize
+                .map_or(options.load.dtype.size_in_bytes() as f64, |q| {
+                    q.bytes_per_weight()
+                }),
         )
     });
     let memory = if options.memory_steps > 0 {
         let engine = engines.last_mut().context("no engine")?;
-        Some(memory_check(engine, &episode, options)?)
+        Some(memory_check(engine, &episode.scene, options)?)
     } else {
         None
     };
     Ok(BenchReport {
         checkpoint: checkpoint.display().to_string(),
-        dtype: format!("{:?}", options.dtype).to_lowercase(),
+        dtype: format!("{:?}", options.load.dtype).to_lowercase(),
+        quantization: engines[0].model().quantization,
         threads: candle_core::utils::get_num_threads(),
         rates,
         bounds,
@@ -277,9 +343,17 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         margin_threshold: options.cache.margin_threshold,
         mean_static_share: mean(static_shares.into_iter()),
         modes: summaries,
+        float_full: float_engine.map(|_| {
+            summarize(
+                CacheMode::Full,
+                &float_steps,
+                full_index.map(|i| &reports[i][..]),
+                float_tokens.as_deref(),
+            )
+        }),
         peak_rss_mb: rss_mb().1,
         weights_mb: engines[0].model().weight_bytes as f64 / 1e6,
-        engines: engines.len(),
+        engines: engines.len() + usize::from(float_full_present),
         memory,
     })
 }
@@ -308,11 +382,11 @@ fn bounds(
     text: &crate::model::config::TextConfig,
     prefill_rows: usize,
     action_dim: usize,
-    bytes_per_weight: usize,
+    bytes_per_weight: f64,
 ) -> Bounds {
     let prefill_gflop = rates::prefill_flops(text, prefill_rows) / 1e9;
     let prefill_gflops = prefill_gflop / (full.median_prefill_ms / 1e3);
-    let weight_bytes = (rates::decode_weights(text) * bytes_per_weight) as f64;
+    let weight_bytes = rates::decode_weights(text) as f64 * bytes_per_weight;
     Bounds {
         prefill_rows,
         prefill_gflop,
@@ -324,7 +398,12 @@ fn bounds(
     }
 }
 
-fn summarize(mode: CacheMode, steps: &[StepReport], full: Option<&[StepReport]>) -> ModeResult {
+fn summarize(
+    mode: CacheMode,
+    steps: &[StepReport],
+    full: Option<&[StepReport]>,
+    float_tokens: Option<&[Vec<u32>]>,
+) -> ModeResult {
     let step_ms = median(steps.iter().map(|r| r.latency_ms.total).collect());
     let vision_ms = median(steps.iter().map(|r| r.latency_ms.vision).collect());
     let prefill_ms = median(steps.iter().map(|r| r.latency_ms.prefill).collect());
@@ -356,6 +435,14 @@ fn summarize(mode: CacheMode, steps: &[StepReport], full: Option<&[StepReport]>)
         gate_rate: mean(steps.iter().map(|r| f64::from(u8::from(r.gate_fired)))),
         mean_reused_patches: mean(steps.iter().map(|r| r.reused_patches as f64)),
         token_agreement_with_full: agreement,
+        token_agreement_with_float: float_tokens.map(|float| {
+            mean(
+                steps
+                    .iter()
+                    .zip(float)
+                    .map(|(a, b)| f64::from(u8::from(&a.token_ids == b))),
+            )
+        }),
         step_time_ratio: paired_ratio(steps, full, |r| r.latency_ms.total),
         prefill_time_ratio: paired_ratio(steps, full, |r| r.latency_ms.prefill),
         tflops_ratio: ratio(tflops, &|f| mean(f.iter().map(|r| r.tflops))),
@@ -416,9 +503,13 @@ fn memory_check(
 
 /// The table as markdown.
 pub fn markdown(report: &BenchReport) -> String {
+    let weights = match report.quantization {
+        Some(q) => format!("{} (LLM linear layers {q})", report.dtype),
+        None => report.dtype.clone(),
+    };
     let mut s = format!(
         "checkpoint `{}`, {} x {} threads on {}, {} frames, mean static share {:.2}, θ_m {}, peak RSS {:.0} MB for {} engine(s) of {:.0} MB of weights ({:.2}x)\n\n",
-        report.checkpoint, report.dtype, report.threads, report.rates.cpu, report.frames,
+        report.checkpoint, weights, report.threads, report.rates.cpu, report.frames,
         report.mean_static_share, report.margin_threshold, report.peak_rss_mb, report.engines,
         report.weights_mb, report.peak_rss_mb / (report.weights_mb * report.engines as f64)
     );
@@ -433,11 +524,32 @@ pub fn markdown(report: &BenchReport) -> String {
             m.step_time_ratio, m.prefill_time_ratio, m.tflops_ratio, m.tflops_complete_ratio
         ));
     }
+    if let Some(m) = &report.float_full {
+        s.push_str(&format!(
+            "| full, float weights | {:.1} | {:.1} | {:.1} | {:.1} | | {:.4} | {:.4} | | | | **quantized / float: {:.3}** | {:.3} | | |\n",
+            m.median_step_ms, m.median_vision_ms, m.median_prefill_ms, m.median_decode_ms,
+            m.tflops, m.tflops_complete, 1.0 / m.step_time_ratio, 1.0 / m.prefill_time_ratio
+        ));
+    }
     if let Some(p) = &report.peer {
         s.push_str(&format!(
             "| PyTorch {} eager ({} threads) | {:.1} | {:.1} | {:.1} | {:.1} | | | | | | | **full / PyTorch: {:.3}** | | | |\n",
             p.torch, p.threads, p.median_step_ms, p.median_vision_ms, p.median_prefill_ms,
             p.median_decode_ms, p.step_time_ratio
+        ));
+    }
+    let float: Vec<String> = report
+        .modes
+        .iter()
+        .filter_map(|m| {
+            m.token_agreement_with_float
+                .map(|a| format!("{} {a:.3}", m.mode.as_str()))
+        })
+        .collect();
+    if !float.is_empty() {
+        s.push_str(&format!(
+            "\ntoken agreement with float full on the same frames: {}\n",
+            float.join(", ")
         ));
     }
     s.push_str(&format!(

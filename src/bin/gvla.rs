@@ -11,7 +11,7 @@ use image::RgbImage;
 use gated_vla::bench::{BenchOptions, PeerOptions};
 use gated_vla::demo;
 use gated_vla::model::random_checkpoint;
-use gated_vla::model::{Checkpoint, OpenVla};
+use gated_vla::model::{Checkpoint, LlmQuant, LoadOptions, OpenVla};
 use gated_vla::policy::engine::Observation;
 use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig};
 use gated_vla::sim::tasks::Suite;
@@ -42,6 +42,36 @@ enum Command {
     /// Train a small OpenVLA on a simulator demo dataset; writes a checkpoint in the published
     /// layout (config.json, model.safetensors, tokenizer.json) plus the state to resume from.
     Train(TrainArgs),
+    /// Write a checkpoint whose LLM linear layers and lm_head are in ggml blocks (llm.gguf)
+    /// beside the other tensors as they were (model.safetensors); it loads without
+    /// re-quantizing.
+    Quantize(QuantizeArgs),
+    /// Write a random-weight checkpoint of a preset in the published layout (what `bench`
+    /// writes for itself when given no checkpoint).
+    RandomCheckpoint(RandomCheckpointArgs),
+}
+
+#[derive(clap::Args)]
+struct RandomCheckpointArgs {
+    /// tiny, mid, oft-mid or openvla-7b-shape (~15 GB of bf16 shards).
+    #[arg(long)]
+    preset: String,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 42)]
+    seed: u64,
+}
+
+#[derive(clap::Args)]
+struct QuantizeArgs {
+    /// A float checkpoint directory (Hugging Face layout).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    /// q8_0 (8.5 bits a weight; input widths a multiple of 32) or q4k (4.5 bits; of 256).
+    #[arg(long = "type")]
+    quant: LlmQuant,
 }
 
 #[derive(Subcommand)]
@@ -110,6 +140,10 @@ struct SimEvalArgs {
     unnorm_key: Option<String>,
     #[arg(long, default_value = "f32", value_parser = parse_dtype)]
     dtype: DType,
+    /// Quantize the LLM's linear layers and lm_head as they load: q8_0 or q4k (f32 only;
+    /// towers and projector stay in float). A `gvla quantize` checkpoint needs none.
+    #[arg(long)]
+    quantize: Option<LlmQuant>,
     #[arg(
         long,
         value_delimiter = ',',
@@ -184,13 +218,18 @@ struct BenchArgs {
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Random-weight preset: tiny (the fixtures' shape), mid (LLM 8 x 1024, two 4-layer
-    /// towers) or oft-mid (mid as OpenVLA-OFT: two cameras, proprio, L1 head).
+    /// towers), oft-mid (mid as OpenVLA-OFT: two cameras, proprio, L1 head) or
+    /// openvla-7b-shape (OpenVLA-7B's shapes, bf16: ~15 GB on disk; run it with --quantize q4k).
     #[arg(long, default_value = "mid")]
     preset: String,
     #[arg(long)]
     unnorm_key: Option<String>,
     #[arg(long, default_value = "f32", value_parser = parse_dtype)]
     dtype: DType,
+    /// Quantize the LLM's linear layers and lm_head as they load: q8_0 or q4k (f32 only;
+    /// towers and projector stay in float). A `gvla quantize` checkpoint needs none.
+    #[arg(long)]
+    quantize: Option<LlmQuant>,
     #[arg(long, default_value_t = 60)]
     frames: usize,
     /// Modes to compare (full is the baseline of the ratios).
@@ -211,6 +250,10 @@ struct BenchArgs {
     /// The peer script (default: tests/reference/torch_peer.py of this source tree).
     #[arg(long)]
     peer_script: Option<PathBuf>,
+    /// With --quantize: first run full in float on the same frames and report each mode's
+    /// token agreement with it.
+    #[arg(long)]
+    float_baseline: bool,
 }
 
 #[derive(clap::Args)]
@@ -224,6 +267,10 @@ struct ModelArgs {
     /// Compute dtype; bf16 weights are converted at load.
     #[arg(long, default_value = "f32", value_parser = parse_dtype)]
     dtype: DType,
+    /// Quantize the LLM's linear layers and lm_head as they load: q8_0 or q4k (f32 only;
+    /// towers and projector stay in float). A `gvla quantize` checkpoint needs none.
+    #[arg(long)]
+    quantize: Option<LlmQuant>,
     /// Center-crop 0.9 of the image area before resizing (the LIBERO convention).
     #[arg(long)]
     center_crop: bool,
@@ -359,8 +406,12 @@ fn load_engine(model: &ModelArgs, knobs: &CacheKnobs, mode: CacheMode) -> Result
     let ckpt = Checkpoint::open(&dir)?;
     let patches = ckpt.config.vision_towers()?[0].num_patches();
     let cache = knobs.config(mode, ckpt.oft.is_some(), patches);
-    let vla = OpenVla::load(&ckpt, model.dtype, &Device::Cpu)?;
-    tracing::info!(checkpoint = %dir.display(), dtype = ?model.dtype, "loaded");
+    let load = LoadOptions {
+        dtype: model.dtype,
+        quantize: model.quantize,
+    };
+    let vla = OpenVla::load(&ckpt, &load, &Device::Cpu)?;
+    tracing::info!(checkpoint = %dir.display(), dtype = ?model.dtype, quantization = ?vla.quantization, "loaded");
     Engine::new(
         vla,
         &ckpt,
@@ -452,7 +503,7 @@ fn bench(args: BenchArgs) -> Result<()> {
             let preset = random_checkpoint::preset(&args.preset)?;
             // Named by preset and seed; bump the suffix when the generator changes.
             let dir =
-                std::env::temp_dir().join(format!("gated-vla-bench-{}-seed42-v2", preset.name));
+                std::env::temp_dir().join(format!("gated-vla-bench-{}-seed42-v3", preset.name));
             if !dir.join("config.json").is_file() {
                 tracing::info!(dir = %dir.display(), "writing a random-weight {} checkpoint", preset.name);
                 random_checkpoint::write_random_checkpoint(&dir, preset, demo::TOKENIZER_JSON, 42)?;
@@ -469,7 +520,11 @@ fn bench(args: BenchArgs) -> Result<()> {
             args.cache
                 .config(CacheMode::Full, ckpt.oft.is_some(), patches)
         },
-        dtype: args.dtype,
+        load: LoadOptions {
+            dtype: args.dtype,
+            quantize: args.quantize,
+        },
+        float_baseline: args.float_baseline,
         unnorm_key: args.unnorm_key.clone(),
         instruction: BENCH_INSTRUCTION.to_string(),
         memory_steps: args.memory_steps,
@@ -602,6 +657,37 @@ fn sim_demos(args: SimDemosArgs) -> Result<()> {
     Ok(())
 }
 
+fn random_checkpoint_cmd(args: RandomCheckpointArgs) -> Result<()> {
+    let started = std::time::Instant::now();
+    let preset = random_checkpoint::preset(&args.preset)?;
+    random_checkpoint::write_random_checkpoint(&args.out, preset, demo::TOKENIZER_JSON, args.seed)?;
+    eprintln!(
+        "{}: random {} checkpoint in {:.1} s",
+        args.out.display(),
+        preset.name,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn quantize(args: QuantizeArgs) -> Result<()> {
+    let started = std::time::Instant::now();
+    let ckpt = Checkpoint::open(&args.checkpoint)?;
+    let written =
+        gated_vla::model::quant::write_quantized_checkpoint(&ckpt, &args.out, args.quant)?;
+    eprintln!(
+        "{}: {} tensors in {} blocks ({:.1} MB), {} tensors as they were ({:.1} MB), in {:.1} s",
+        args.out.display(),
+        written.quantized_tensors,
+        args.quant,
+        written.block_bytes as f64 / 1e6,
+        written.float_tensors,
+        written.float_bytes as f64 / 1e6,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
 fn sim_render(args: SimRenderArgs) -> Result<()> {
     let demo = gated_vla::sim::dataset::record(args.suite, args.seed);
     std::fs::create_dir_all(&args.out)
@@ -638,6 +724,7 @@ fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
                 checkpoint: args.checkpoint.clone(),
                 unnorm_key: args.unnorm_key.clone(),
                 dtype: args.dtype,
+                quantize: args.quantize,
                 center_crop: false,
             };
             (0..args.jobs)
@@ -740,6 +827,8 @@ fn main() -> ExitCode {
         Command::Sim(SimCommand::Render(args)) => sim_render(args),
         Command::Sim(SimCommand::Eval(args)) => sim_eval(args),
         Command::Train(args) => train(args),
+        Command::Quantize(args) => quantize(args),
+        Command::RandomCheckpoint(args) => random_checkpoint_cmd(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -26,6 +26,8 @@ pub struct Checkpoint {
     pub preprocessor: Option<PreprocessorConfig>,
     /// `oft_config.json`: present for OpenVLA-OFT checkpoints.
     pub oft: Option<OftConfig>,
+    /// The GGUF file of the LLM's quantized linear layers (a checkpoint `gvla quantize` wrote).
+    pub quantized_llm: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -66,7 +68,9 @@ impl Checkpoint {
             .is_file()
             .then(|| read_json::<OftConfig>(&oft_file))
             .transpose()?;
+        let gguf = dir.join(super::quant::GGUF_FILE);
         Ok(Self {
+            quantized_llm: gguf.is_file().then_some(gguf),
             dir: dir.to_path_buf(),
             config,
             weight_files,

@@ -1,10 +1,14 @@
 //! Linear layers for inference: projections of one input fused into a single product, and a
 //! memory-bound kernel for the one-row products of decoding.
 
+use std::sync::Arc;
+
+use candle_core::quantized::{QMatMul, QTensor};
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::kernels::{transpose, Gemv};
+use super::quant::{dequantize_rows, QuantSource};
 
 /// `y = x W^T (+ b)` for `W` published as `[out, in]`.
 ///
@@ -13,10 +17,27 @@ use super::kernels::{transpose, Gemv};
 /// shapes). Trainable weights stay the variables, used through a transposed view.
 #[derive(Clone)]
 pub struct Linear {
-    /// `[in, out]`.
-    weight_t: Tensor,
+    weight: Weight,
     bias: Option<Tensor>,
 }
+
+#[derive(Clone)]
+enum Weight {
+    /// `W^T`, `[in, out]`.
+    Float(Tensor),
+    /// `W` in ggml blocks along its `in` rows, `[out, in]`.
+    Quantized {
+        blocks: Arc<QTensor>,
+        matmul: QMatMul,
+    },
+}
+
+/// From this many input rows on, a quantized weight is dequantized for the float GEMM: the
+/// prefill is compute-bound, and without AVX512-VNNI candle's quantized kernels took 1.5x
+/// (q4k) and 4-5x (q8_0) the f32 GEMM's time at the prefill's shapes here, dequantizing and
+/// the GEMM 1.3-1.5x. Decoding's single rows stay quantized, where reading fewer bytes is the
+/// whole gain.
+const DEQUANTIZED_GEMM_ROWS: usize = 16;
 
 impl Linear {
     /// From a published `[out, in]` weight.
@@ -26,7 +47,10 @@ impl Linear {
         } else {
             transpose(&weight)?
         };
-        Ok(Self { weight_t, bias })
+        Ok(Self {
+            weight: Weight::Float(weight_t),
+            bias,
+        })
     }
 
     pub fn load(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
@@ -35,35 +59,80 @@ impl Linear {
         Self::new(weight, bias)
     }
 
+    /// A bias-free projection of the LLM: in ggml blocks when `quant` is given, in float
+    /// otherwise.
+    pub fn load_llm(
+        in_dim: usize,
+        out_dim: usize,
+        vb: VarBuilder,
+        quant: Option<&QuantSource>,
+    ) -> Result<Self> {
+        match quant {
+            Some(source) => Self::quantized(source, in_dim, &[(out_dim, vb)]),
+            None => Self::load(in_dim, out_dim, false, vb),
+        }
+    }
+
+    fn quantized(
+        source: &QuantSource,
+        in_dim: usize,
+        parts: &[(usize, VarBuilder)],
+    ) -> Result<Self> {
+        let blocks = Arc::new(source.blocks(in_dim, parts)?);
+        Ok(Self {
+            weight: Weight::Quantized {
+                matmul: QMatMul::from_arc(blocks.clone())?,
+                blocks,
+            },
+            bias: None,
+        })
+    }
+
+    /// `(in, out)`.
+    fn dims(&self) -> Result<(usize, usize)> {
+        match &self.weight {
+            Weight::Float(weight_t) => weight_t.dims2(),
+            Weight::Quantized { blocks, .. } => {
+                let (out, k) = blocks.shape().dims2()?;
+                Ok((k, out))
+            }
+        }
+    }
+
     /// Weights (multiply-accumulates per input row).
     pub fn weight_elems(&self) -> usize {
-        self.weight_t.elem_count()
+        self.dims().map_or(0, |(k, n)| k * n)
     }
 
     /// A single f32 CPU row against an inference weight takes the streaming kernel; anything
     /// that wants a gradient keeps candle's differentiable matmul.
-    fn is_gemv(&self, xs: &Tensor) -> bool {
-        xs.elem_count() == self.weight_t.dim(0).unwrap_or(0)
+    fn is_gemv(weight_t: &Tensor, xs: &Tensor) -> bool {
+        xs.elem_count() == weight_t.dim(0).unwrap_or(0)
             && xs.dtype() == DType::F32
-            && self.weight_t.dtype() == DType::F32
+            && weight_t.dtype() == DType::F32
             && matches!(xs.device(), Device::Cpu)
-            && self.weight_t.is_contiguous()
-            && !self.weight_t.track_op()
+            && weight_t.is_contiguous()
+            && !weight_t.track_op()
             && !xs.track_op()
     }
 }
 
 impl Module for Linear {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let (k, n) = self.weight_t.dims2()?;
+        let (k, n) = self.dims()?;
         let mut out_dims = xs.dims().to_vec();
         *out_dims.last_mut().expect("an input has a last dim") = n;
         let rows = xs.elem_count() / k;
         let xs = xs.reshape((rows, k))?;
-        let out = if self.is_gemv(&xs) {
-            xs.contiguous()?.apply_op2_no_bwd(&self.weight_t, &Gemv)?
-        } else {
-            xs.matmul(&self.weight_t)?
+        let out = match &self.weight {
+            Weight::Float(weight_t) if Self::is_gemv(weight_t, &xs) => {
+                xs.contiguous()?.apply_op2_no_bwd(weight_t, &Gemv)?
+            }
+            Weight::Float(weight_t) => xs.matmul(weight_t)?,
+            Weight::Quantized { blocks, .. } if rows >= DEQUANTIZED_GEMM_ROWS => {
+                xs.matmul(&dequantize_rows(blocks)?.t()?)?
+            }
+            Weight::Quantized { matmul, .. } => matmul.forward(&xs.contiguous()?)?,
         }
         .reshape(out_dims)?;
         match &self.bias {
@@ -84,7 +153,15 @@ pub enum FusedLinear {
 }
 
 impl FusedLinear {
-    pub fn load(in_dim: usize, parts: &[(usize, VarBuilder)]) -> Result<Self> {
+    /// In ggml blocks when `quant` is given.
+    pub fn load(
+        in_dim: usize,
+        parts: &[(usize, VarBuilder)],
+        quant: Option<&QuantSource>,
+    ) -> Result<Self> {
+        if let Some(source) = quant {
+            return Ok(Self::Fused(Linear::quantized(source, in_dim, parts)?));
+        }
         let weights = parts
             .iter()
             .map(|(out, vb)| vb.get((*out, in_dim), "weight"))
@@ -129,6 +206,48 @@ mod tests {
         let reference = x.broadcast_matmul(&w.t()?)?.broadcast_add(&b)?;
         let err = (ours - reference)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(err < 1e-4, "max |diff| {err}");
+        Ok(())
+    }
+
+    #[test]
+    fn quantized_projections_track_float() -> Result<()> {
+        use super::super::quant::{LlmQuant, QuantSource};
+        let dev = Device::Cpu;
+        let tensors = std::collections::HashMap::from([
+            (
+                "a.weight".to_string(),
+                Tensor::randn(0f32, 1., (96, 256), &dev)?,
+            ),
+            (
+                "b.weight".to_string(),
+                Tensor::randn(0f32, 1., (64, 256), &dev)?,
+            ),
+        ]);
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, &dev);
+        let parts = [(96, vb.pp("a")), (64, vb.pp("b"))];
+        let float = FusedLinear::load(256, &parts, None)?;
+        for rows in [1, 5, 40] {
+            let x = Tensor::randn(0f32, 1., (1, rows, 256), &dev)?;
+            let reference = float.forward(&x)?;
+            for quant in LlmQuant::ALL {
+                let quantized = FusedLinear::load(256, &parts, Some(&QuantSource::at_load(quant)))?;
+                let ours = quantized.forward(&x)?;
+                assert_eq!(ours.dims(), &[1, rows, 160]);
+                let err = (&ours - &reference)?
+                    .sqr()?
+                    .mean_all()?
+                    .sqrt()?
+                    .to_scalar::<f32>()?;
+                let scale = reference.sqr()?.mean_all()?.sqrt()?.to_scalar::<f32>()?;
+                // q8_0 keeps ~1%, q4k ~10% of the output's RMS.
+                let bound = if quant == LlmQuant::Q8_0 { 0.02 } else { 0.12 };
+                assert!(
+                    err / scale < bound,
+                    "{quant}, {rows} rows: relative RMS error {}",
+                    err / scale
+                );
+            }
+        }
         Ok(())
     }
 }

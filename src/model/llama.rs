@@ -10,6 +10,7 @@ use candle_nn::{embedding, rms_norm, Embedding, RmsNorm, VarBuilder};
 use super::config::TextConfig;
 use super::kernels::silu_mul;
 use super::linear::{FusedLinear, Linear};
+use super::quant::QuantSource;
 
 /// Preallocated per-layer keys and values, `[1, kv_heads, capacity, head_dim]`, row = position.
 pub struct KvStore {
@@ -147,7 +148,7 @@ struct Attention {
 }
 
 impl Attention {
-    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<&QuantSource>) -> Result<Self> {
         let (d, hd) = (cfg.hidden_size, cfg.head_dim());
         let kv_dim = cfg.num_kv_heads() * hd;
         let q_dim = cfg.num_attention_heads * hd;
@@ -159,8 +160,9 @@ impl Attention {
                     (kv_dim, vb.pp("k_proj")),
                     (kv_dim, vb.pp("v_proj")),
                 ],
+                quant,
             )?,
-            o_proj: Linear::load(q_dim, d, false, vb.pp("o_proj"))?,
+            o_proj: Linear::load_llm(q_dim, d, vb.pp("o_proj"), quant)?,
             num_heads: cfg.num_attention_heads,
             num_kv_heads: cfg.num_kv_heads(),
             head_dim: hd,
@@ -278,11 +280,12 @@ struct Mlp {
 }
 
 impl Mlp {
-    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<&QuantSource>) -> Result<Self> {
         let (d, m) = (cfg.hidden_size, cfg.intermediate_size);
+        let gate_up = [(m, vb.pp("gate_proj")), (m, vb.pp("up_proj"))];
         Ok(Self {
-            gate_up_proj: FusedLinear::load(d, &[(m, vb.pp("gate_proj")), (m, vb.pp("up_proj"))])?,
-            down_proj: Linear::load(m, d, false, vb.pp("down_proj"))?,
+            gate_up_proj: FusedLinear::load(d, &gate_up, quant)?,
+            down_proj: Linear::load_llm(m, d, vb.pp("down_proj"), quant)?,
         })
     }
 }
@@ -302,13 +305,13 @@ struct DecoderLayer {
 }
 
 impl DecoderLayer {
-    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<&QuantSource>) -> Result<Self> {
         let (d, eps) = (cfg.hidden_size, cfg.rms_norm_eps);
         Ok(Self {
             input_layernorm: rms_norm(d, eps, vb.pp("input_layernorm"))?,
-            self_attn: Attention::new(cfg, vb.pp("self_attn"))?,
+            self_attn: Attention::new(cfg, vb.pp("self_attn"), quant)?,
             post_attention_layernorm: rms_norm(d, eps, vb.pp("post_attention_layernorm"))?,
-            mlp: Mlp::new(cfg, vb.pp("mlp"))?,
+            mlp: Mlp::new(cfg, vb.pp("mlp"), quant)?,
         })
     }
 }
@@ -323,20 +326,46 @@ pub struct Llama {
 }
 
 impl Llama {
-    /// `vb` points at `language_model`.
-    pub fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+    /// `vb` points at `language_model`; with `quant`, the linear layers and lm_head are in
+    /// ggml blocks (embeddings and norms stay in float).
+    pub fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<&QuantSource>) -> Result<Self> {
         let model = vb.pp("model");
         let layers = (0..cfg.num_hidden_layers)
-            .map(|i| DecoderLayer::new(cfg, model.pp(format!("layers.{i}"))))
+            .map(|i| DecoderLayer::new(cfg, model.pp(format!("layers.{i}")), quant))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             embed_tokens: embedding(cfg.vocab_size, cfg.hidden_size, model.pp("embed_tokens"))?,
             layers,
             norm: rms_norm(cfg.hidden_size, cfg.rms_norm_eps, model.pp("norm"))?,
-            lm_head: Linear::load(cfg.hidden_size, cfg.vocab_size, false, vb.pp("lm_head"))?,
+            lm_head: Linear::load_llm(cfg.hidden_size, cfg.vocab_size, vb.pp("lm_head"), quant)?,
             rotary: RotaryTable::new(cfg, vb.dtype(), vb.device())?,
             cfg: cfg.clone(),
         })
+    }
+
+    /// The weights that `new` takes in ggml blocks when quantized, relative to
+    /// `language_model`: `(name, [out, in])`.
+    pub fn quantized_weights(cfg: &TextConfig) -> Vec<(String, [usize; 2])> {
+        let (d, m, hd) = (cfg.hidden_size, cfg.intermediate_size, cfg.head_dim());
+        let (q, kv) = (cfg.num_attention_heads * hd, cfg.num_kv_heads() * hd);
+        let per_layer = [
+            ("self_attn.q_proj", [q, d]),
+            ("self_attn.k_proj", [kv, d]),
+            ("self_attn.v_proj", [kv, d]),
+            ("self_attn.o_proj", [d, q]),
+            ("mlp.gate_proj", [m, d]),
+            ("mlp.up_proj", [m, d]),
+            ("mlp.down_proj", [d, m]),
+        ];
+        let mut names: Vec<_> = (0..cfg.num_hidden_layers)
+            .flat_map(|i| {
+                per_layer
+                    .iter()
+                    .map(move |(n, shape)| (format!("model.layers.{i}.{n}.weight"), *shape))
+            })
+            .collect();
+        names.push(("lm_head.weight".into(), [cfg.vocab_size, d]));
+        names
     }
 
     pub fn config(&self) -> &TextConfig {

@@ -8,6 +8,7 @@ pub mod llama;
 pub mod oft;
 pub mod projector;
 pub mod prompt;
+pub mod quant;
 pub mod random_checkpoint;
 pub mod vit;
 pub mod weights;
@@ -23,6 +24,8 @@ pub use llama::{KvStore, Llama, LlamaOutput, LlamaPass};
 use oft::OftModules;
 use projector::Projector;
 pub use prompt::PromptTokenizer;
+pub use quant::LlmQuant;
+use quant::QuantSource;
 use vit::VisionTransformer;
 
 /// A vision tower with the normalization its pixels get.
@@ -42,14 +45,63 @@ pub struct OpenVla {
     pub oft: Option<OftModules>,
     /// Bytes of the towers', projector's and LLM's weights as loaded (OFT's heads aside).
     pub weight_bytes: usize,
+    /// The block format of the LLM's linear layers, if quantized.
+    pub quantization: Option<LlmQuant>,
     dtype: DType,
     device: Device,
 }
 
+/// How the weights are held in memory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LoadOptions {
+    /// The compute dtype of every float tensor.
+    pub dtype: DType,
+    /// Quantize the LLM's linear layers as they load (a quantized checkpoint needs none).
+    pub quantize: Option<LlmQuant>,
+}
+
+impl LoadOptions {
+    pub fn float(dtype: DType) -> Self {
+        Self {
+            dtype,
+            quantize: None,
+        }
+    }
+}
+
+/// The blocks of a quantized checkpoint, or those a float one is quantized to.
+fn quant_source(ckpt: &Checkpoint, options: &LoadOptions) -> Result<Option<QuantSource>> {
+    let source = match (&ckpt.quantized_llm, options.quantize) {
+        (Some(gguf), wanted) => {
+            let stored = QuantSource::stored(gguf)?;
+            if let Some(wanted) = wanted.filter(|&w| w != stored.quant) {
+                bail!(
+                    "{} holds {} blocks; {wanted} needs the float checkpoint it was made from",
+                    ckpt.dir.display(),
+                    stored.quant
+                );
+            }
+            stored
+        }
+        (None, Some(quant)) => QuantSource::at_load(quant),
+        (None, None) => return Ok(None),
+    };
+    if options.dtype != DType::F32 {
+        bail!(
+            "quantized LLM weights run with f32 activations, not {:?}",
+            options.dtype
+        );
+    }
+    Ok(Some(source))
+}
+
 impl OpenVla {
-    /// Loads every tensor inference needs (converted to `dtype`); errors name the tensor.
-    pub fn load(ckpt: &Checkpoint, dtype: DType, device: &Device) -> Result<Self> {
+    /// Loads every tensor inference needs (floats converted to `options.dtype`, the LLM's
+    /// linear layers quantized if asked or stored so); errors name the tensor.
+    pub fn load(ckpt: &Checkpoint, options: &LoadOptions, device: &Device) -> Result<Self> {
         let config = ckpt.config.clone();
+        let dtype = options.dtype;
+        let quant = quant_source(ckpt, options)?;
         let (vb, loaded_bytes) = ckpt.var_builder(dtype, device)?;
         let tower_cfgs = config.vision_towers()?;
         let names = ["featurizer", "fused_featurizer"];
@@ -94,7 +146,7 @@ impl OpenVla {
             vb.pp("projector"),
         )
         .with_context(|| format!("{}: projector", ckpt.dir.display()))?;
-        let llm = Llama::new(&config.text_config, vb.pp("language_model"))
+        let llm = Llama::new(&config.text_config, vb.pp("language_model"), quant.as_ref())
             .with_context(|| format!("{}: language model", ckpt.dir.display()))?;
         let tokenizer = PromptTokenizer::from_file(&ckpt.tokenizer_file)?;
         let oft = ckpt
@@ -117,7 +169,10 @@ impl OpenVla {
             llm,
             tokenizer,
             oft,
-            weight_bytes: loaded_bytes.load(std::sync::atomic::Ordering::Relaxed),
+            weight_bytes: loaded_bytes.load(std::sync::atomic::Ordering::Relaxed)
+                - quant.as_ref().map_or(0, |q| q.float_bytes_read())
+                + quant.as_ref().map_or(0, |q| q.block_bytes()),
+            quantization: quant.map(|q| q.quant),
             dtype,
             device: device.clone(),
         })

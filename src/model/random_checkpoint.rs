@@ -5,7 +5,8 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
+use rayon::prelude::*;
 use serde_json::json;
 
 use crate::synthetic::SplitMix;
@@ -27,6 +28,10 @@ pub struct ModelPreset {
     /// OpenVLA-OFT: two images, proprio, L1-regression head over chunks of 8.
     oft: bool,
     towers: [TowerShape; 2],
+    /// The published towers: the config names their timm ids and no shapes.
+    published_towers: bool,
+    /// Weights on disk: bf16 as OpenVLA publishes them, or f32.
+    pub bf16: bool,
     hidden: usize,
     ffn: usize,
     layers: usize,
@@ -63,6 +68,8 @@ const MID: ModelPreset = ModelPreset {
     name: "mid",
     oft: false,
     towers: towers(512, 4, 8, 2048),
+    published_towers: false,
+    bf16: false,
     hidden: 1024,
     ffn: 2816,
     layers: 8,
@@ -70,13 +77,50 @@ const MID: ModelPreset = ModelPreset {
     vocab: 32064,
 };
 
+/// OpenVLA-7B: DINOv2 ViT-L/14 (4 registers) and SigLIP So400m/14 at 224 px, Llama-2 7B.
+const OPENVLA_7B: ModelPreset = ModelPreset {
+    name: "openvla-7b-shape",
+    oft: false,
+    towers: [
+        TowerShape {
+            id: "vit_large_patch14_reg4_dinov2.lvd142m",
+            dim: 1024,
+            depth: 24,
+            heads: 16,
+            mlp: 4096,
+            registers: 4,
+            class_token: true,
+            layer_scale: true,
+        },
+        TowerShape {
+            id: "vit_so400m_patch14_siglip_224",
+            dim: 1152,
+            depth: 27,
+            heads: 16,
+            mlp: 4304,
+            registers: 0,
+            class_token: false,
+            layer_scale: false,
+        },
+    ],
+    published_towers: true,
+    bf16: true,
+    hidden: 4096,
+    ffn: 11008,
+    layers: 32,
+    heads: 32,
+    vocab: 32064,
+};
+
 /// `tiny`: the fixtures' size; `mid`: LLM 8 layers x 1024 and two 4-layer towers; `oft-mid`:
-/// `mid` as an OpenVLA-OFT checkpoint.
-pub const PRESETS: [ModelPreset; 3] = [
+/// `mid` as an OpenVLA-OFT checkpoint; `openvla-7b-shape`: OpenVLA-7B's shapes in bf16.
+pub const PRESETS: [ModelPreset; 4] = [
     ModelPreset {
         name: "tiny",
         oft: false,
         towers: towers(32, 3, 2, 64),
+        published_towers: false,
+        bf16: false,
         hidden: 64,
         ffn: 128,
         layers: 4,
@@ -89,6 +133,7 @@ pub const PRESETS: [ModelPreset; 3] = [
         oft: true,
         ..MID
     },
+    OPENVLA_7B,
 ];
 
 const OFT_CHUNK: usize = 8;
@@ -109,23 +154,38 @@ pub fn preset(name: &str) -> Result<&'static ModelPreset> {
     }
 }
 
-struct Weights {
-    rng: SplitMix,
-    tensors: HashMap<String, Tensor>,
+/// How a random tensor is filled.
+#[derive(Clone, Copy)]
+enum Fill {
+    Normal(f32),
+    Constant(f32),
 }
 
+/// The tensors of a checkpoint, described first and generated shard by shard.
+struct Weights {
+    seed: u64,
+    specs: Vec<(String, Vec<usize>, Fill)>,
+}
+
+/// Shards of at most this many bytes, as Hugging Face splits large checkpoints.
+const MAX_SHARD_BYTES: usize = 2 << 30;
+
 impl Weights {
+    fn new(seed: u64) -> Self {
+        Self {
+            seed,
+            specs: Vec::new(),
+        }
+    }
+
     fn normal(&mut self, name: String, shape: &[usize], std: f32) -> Result<()> {
-        let n = shape.iter().product();
-        let data: Vec<f32> = (0..n).map(|_| self.rng.normal() * std).collect();
-        self.tensors
-            .insert(name, Tensor::from_vec(data, shape, &Device::Cpu)?);
+        self.specs.push((name, shape.to_vec(), Fill::Normal(std)));
         Ok(())
     }
 
     fn constant(&mut self, name: String, shape: &[usize], value: f32) -> Result<()> {
-        let t = Tensor::full(value, shape, &Device::Cpu)?;
-        self.tensors.insert(name, t);
+        self.specs
+            .push((name, shape.to_vec(), Fill::Constant(value)));
         Ok(())
     }
 
@@ -142,8 +202,70 @@ impl Weights {
         Ok(())
     }
 
-    fn save(self, path: &Path) -> Result<()> {
-        candle_core::safetensors::save(&self.tensors, path)
+    /// Tensor `index`'s values, from its own stream (so tensors generate in parallel).
+    fn generate(&self, index: usize, dtype: DType) -> Result<Tensor> {
+        let (_, shape, fill) = &self.specs[index];
+        let tensor = match *fill {
+            Fill::Constant(value) => Tensor::full(value, shape.as_slice(), &Device::Cpu)?,
+            Fill::Normal(std) => {
+                let n: usize = shape.iter().product();
+                const CHUNK: usize = 1 << 20;
+                let mut data = vec![0f32; n];
+                data.par_chunks_mut(CHUNK).enumerate().for_each(|(c, out)| {
+                    let stream = (self.seed << 32) ^ ((index as u64) << 16) ^ c as u64;
+                    let mut rng = SplitMix::new(stream);
+                    out.iter_mut().for_each(|v| *v = rng.normal() * std);
+                });
+                Tensor::from_vec(data, shape.as_slice(), &Device::Cpu)?
+            }
+        };
+        Ok(tensor.to_dtype(dtype)?)
+    }
+
+    /// `model.safetensors`, or `model-0000i-of-0000n.safetensors` with their index.
+    fn save(&self, dir: &Path, dtype: DType) -> Result<()> {
+        let mut shards: Vec<Vec<usize>> = vec![Vec::new()];
+        let mut bytes = 0;
+        for (i, (_, shape, _)) in self.specs.iter().enumerate() {
+            let size = shape.iter().product::<usize>() * dtype.size_in_bytes();
+            if bytes + size > MAX_SHARD_BYTES && bytes > 0 {
+                shards.push(Vec::new());
+                bytes = 0;
+            }
+            shards.last_mut().expect("one shard at least").push(i);
+            bytes += size;
+        }
+        if shards.len() == 1 {
+            return self.save_shard(&shards[0], &dir.join("model.safetensors"), dtype);
+        }
+        let progress = indicatif::ProgressBar::new(shards.len() as u64);
+        let mut weight_map = serde_json::Map::new();
+        for (k, shard) in shards.iter().enumerate() {
+            let file = format!("model-{:05}-of-{:05}.safetensors", k + 1, shards.len());
+            self.save_shard(shard, &dir.join(&file), dtype)?;
+            for &i in shard {
+                weight_map.insert(self.specs[i].0.clone(), file.clone().into());
+            }
+            progress.inc(1);
+        }
+        progress.finish_and_clear();
+        let total: usize = self
+            .specs
+            .iter()
+            .map(|(_, shape, _)| shape.iter().product::<usize>() * dtype.size_in_bytes())
+            .sum();
+        let index = json!({"metadata": {"total_size": total}, "weight_map": weight_map});
+        let path = dir.join("model.safetensors.index.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&index)?)
+            .with_context(|| format!("cannot write {}", path.display()))
+    }
+
+    fn save_shard(&self, indices: &[usize], path: &Path, dtype: DType) -> Result<()> {
+        let tensors = indices
+            .iter()
+            .map(|&i| Ok((self.specs[i].0.clone(), self.generate(i, dtype)?)))
+            .collect::<Result<HashMap<_, _>>>()?;
+        candle_core::safetensors::save(&tensors, path)
             .with_context(|| format!("cannot write {}", path.display()))
     }
 
@@ -192,10 +314,7 @@ pub fn write_random_checkpoint(
     seed: u64,
 ) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let mut w = Weights {
-        rng: SplitMix::new(seed),
-        tensors: HashMap::new(),
-    };
+    let mut w = Weights::new(seed);
     let names = [
         "vision_backbone.featurizer",
         "vision_backbone.fused_featurizer",
@@ -231,7 +350,7 @@ pub fn write_random_checkpoint(
         &[preset.vocab, d],
         8.0 / (d as f32).sqrt(),
     )?;
-    w.save(&dir.join("model.safetensors"))?;
+    w.save(dir, if preset.bf16 { DType::BF16 } else { DType::F32 })?;
     if preset.oft {
         write_oft_heads(dir, d, seed)?;
     }
@@ -245,7 +364,7 @@ pub fn write_random_checkpoint(
                    "class_token": t.class_token, "layer_scale": t.layer_scale, "act_layer": "gelu"})
         })
         .collect();
-    let config = json!({
+    let mut config = json!({
         "architectures": ["OpenVLAForActionPrediction"],
         "model_type": "openvla",
         "arch_specifier": "no-align+fused-gelu-mlp",
@@ -265,6 +384,12 @@ pub fn write_random_checkpoint(
                         "num_attention_heads": preset.heads, "max_position_embeddings": 2048},
         "vision_configs": vision_configs,
     });
+    if preset.published_towers {
+        config
+            .as_object_mut()
+            .expect("an object")
+            .remove("vision_configs");
+    }
     std::fs::write(
         dir.join("config.json"),
         serde_json::to_string_pretty(&config)?,
@@ -275,17 +400,15 @@ pub fn write_random_checkpoint(
 
 /// `oft_config.json`, the proprio projector and the L1-regression head, named as OFT's.
 fn write_oft_heads(dir: &Path, d: usize, seed: u64) -> Result<()> {
-    let mut proprio = Weights {
-        rng: SplitMix::new(seed ^ 1),
-        tensors: HashMap::new(),
-    };
+    let mut proprio = Weights::new(seed ^ 1);
     proprio.linear("fc1", PROPRIO_DIM, d, true)?;
     proprio.linear("fc2", d, d, true)?;
-    proprio.save(&dir.join("proprio_projector.safetensors"))?;
-    let mut head = Weights {
-        rng: SplitMix::new(seed ^ 2),
-        tensors: HashMap::new(),
-    };
+    proprio.save_shard(
+        &(0..proprio.specs.len()).collect::<Vec<_>>(),
+        &dir.join("proprio_projector.safetensors"),
+        DType::F32,
+    )?;
+    let mut head = Weights::new(seed ^ 2);
     head.layer_norm("model.layer_norm1", d * ACTION_DIM)?;
     head.linear("model.fc1", d * ACTION_DIM, d, true)?;
     for i in 0..2 {
@@ -294,7 +417,11 @@ fn write_oft_heads(dir: &Path, d: usize, seed: u64) -> Result<()> {
     }
     head.layer_norm("model.layer_norm2", d)?;
     head.linear("model.fc2", d, ACTION_DIM, true)?;
-    head.save(&dir.join("action_head.safetensors"))?;
+    head.save_shard(
+        &(0..head.specs.len()).collect::<Vec<_>>(),
+        &dir.join("action_head.safetensors"),
+        DType::F32,
+    )?;
     let config = json!({"num_images_in_input": 2, "chunk_size": OFT_CHUNK, "action_dim": ACTION_DIM,
                         "proprio_dim": PROPRIO_DIM, "use_proprio": true, "action_head": "l1_regression"});
     std::fs::write(

@@ -25,7 +25,7 @@ use ros2_client::{
 };
 
 use crate::demo;
-use crate::model::{Checkpoint, OpenVla};
+use crate::model::{Checkpoint, LoadOptions, OpenVla};
 use crate::msgs;
 use crate::policy::{Engine, EngineConfig};
 use args::{read_params_file, Names, ParamSource, RosArgs};
@@ -109,9 +109,18 @@ fn load_engine(settings: &Settings) -> Result<Engine> {
         None => demo::checkpoint_dir()?,
     };
     let ckpt = Checkpoint::open(&dir)?;
-    let vla = OpenVla::load(&ckpt, settings.dtype, &candle_core::Device::Cpu)
+    let load = LoadOptions {
+        dtype: settings.dtype,
+        quantize: settings.quantize,
+    };
+    let vla = OpenVla::load(&ckpt, &load, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot load the model from {}", dir.display()))?;
-    tracing::info!(checkpoint = %dir.display(), dtype = ?settings.dtype, "model loaded");
+    tracing::info!(
+        checkpoint = %dir.display(),
+        dtype = ?settings.dtype,
+        quantization = vla.quantization.map_or("none", |q| q.as_str()),
+        "model loaded"
+    );
     Engine::new(
         vla,
         &ckpt,

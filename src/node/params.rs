@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use candle_core::DType;
 use ros2_client::ParameterValue;
 
+use crate::model::LlmQuant;
 use crate::policy::CacheConfig;
 
 /// What may change while the node runs.
@@ -118,6 +119,14 @@ pub const SPECS: &[Spec] = &[
         default: || ParameterValue::String("f32".into()),
     },
     Spec {
+        name: "quantize",
+        description: "none | q8_0 | q4k: the LLM's linear layers in ggml blocks (f32 only); \
+                      a gvla quantize checkpoint is quantized already",
+        when: When::Startup,
+        range: Range::None,
+        default: || ParameterValue::String("none".into()),
+    },
+    Spec {
         name: "num_threads",
         description:
             "inference threads in [0, 1024]; 0: every core (leave some to DDS by giving fewer)",
@@ -224,6 +233,7 @@ pub struct Settings {
     pub checkpoint: Option<PathBuf>,
     pub unnorm_key: Option<String>,
     pub dtype: DType,
+    pub quantize: Option<LlmQuant>,
     /// 0: every core.
     pub num_threads: usize,
     pub center_crop: bool,
@@ -319,6 +329,7 @@ impl Default for Settings {
             checkpoint: None,
             unnorm_key: None,
             dtype: DType::F32,
+            quantize: None,
             num_threads: 0,
             center_crop: false,
             stale_image_timeout: 0.0,
@@ -417,6 +428,16 @@ impl Settings {
                     "f32" => DType::F32,
                     "f16" => DType::F16,
                     other => return Err(format!("dtype {other:?} is not f32 or f16")),
+                }
+            }
+            "quantize" => {
+                self.quantize = match string(name, v)? {
+                    "none" => None,
+                    other => Some(
+                        other
+                            .parse::<LlmQuant>()
+                            .map_err(|e| format!("{name}: {e}"))?,
+                    ),
                 }
             }
             "num_threads" => self.num_threads = integer(name, v, 0, 1024)? as usize,

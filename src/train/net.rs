@@ -162,7 +162,7 @@ impl TrainModel {
             true,
             vb.pp("projector"),
         )?;
-        let llm = Llama::new(&config.text_config, vb.pp("language_model"))?;
+        let llm = Llama::new(&config.text_config, vb.pp("language_model"), None)?;
         Ok(Self {
             towers,
             projector,

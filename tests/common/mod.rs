@@ -46,7 +46,12 @@ pub fn frames(reference: &Reference) -> Vec<RgbImage> {
 
 pub fn load(variant: &str, dtype: DType) -> (Checkpoint, OpenVla) {
     let ckpt = Checkpoint::open(&fixtures().join(variant)).unwrap();
-    let model = OpenVla::load(&ckpt, dtype, &Device::Cpu).unwrap();
+    let model = OpenVla::load(
+        &ckpt,
+        &gated_vla::model::LoadOptions::float(dtype),
+        &Device::Cpu,
+    )
+    .unwrap();
     (ckpt, model)
 }
 

@@ -1,0 +1,469 @@
+//! Quantized LLM weights: the language model's linear layers and lm_head in ggml block
+//! formats (candle's quantized matmul), the towers, projector, embeddings and norms in float.
+//!
+//! A float checkpoint is quantized as it loads; a checkpoint written by `gvla quantize`
+//! carries the blocks in a GGUF file beside a safetensors file of the float tensors, and loads
+//! without re-quantizing.
+
+use std::borrow::Cow;
+use std::fmt;
+use std::fs::File;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use anyhow::Context;
+use candle_core::quantized::{gguf_file, GgmlDType, QStorage, QTensor};
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::VarBuilder;
+use rayon::prelude::*;
+
+/// A block format for the LLM's linear layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum LlmQuant {
+    /// 8-bit, one f16 scale per 32 weights (8.5 bits a weight).
+    #[serde(rename = "q8_0")]
+    Q8_0,
+    /// 4-bit k-quants, super-blocks of 256 (4.5 bits a weight).
+    #[serde(rename = "q4k")]
+    Q4k,
+}
+
+impl LlmQuant {
+    pub const ALL: [LlmQuant; 2] = [LlmQuant::Q8_0, LlmQuant::Q4k];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Q8_0 => "q8_0",
+            Self::Q4k => "q4k",
+        }
+    }
+
+    pub fn ggml(self) -> GgmlDType {
+        match self {
+            Self::Q8_0 => GgmlDType::Q8_0,
+            Self::Q4k => GgmlDType::Q4K,
+        }
+    }
+
+    /// Bytes of a weight, its block's scales included.
+    pub fn bytes_per_weight(self) -> f64 {
+        self.ggml().type_size() as f64 / self.block_size() as f64
+    }
+
+    /// Input widths must be a multiple of this (blocks run along a weight row).
+    pub fn block_size(self) -> usize {
+        self.ggml().block_size()
+    }
+}
+
+impl fmt::Display for LlmQuant {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for LlmQuant {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|q| q.as_str() == s)
+            .ok_or_else(|| format!("unknown quantization {s:?} (expected q8_0 or q4k)"))
+    }
+}
+
+/// The GGUF file of a quantized checkpoint.
+pub const GGUF_FILE: &str = "llm.gguf";
+/// GGUF metadata key naming the block format.
+pub const GGUF_QUANT_KEY: &str = "gated_vla.quantization";
+
+/// Blocks stored by `gvla quantize`.
+struct StoredBlocks {
+    path: PathBuf,
+    content: gguf_file::Content,
+}
+
+/// Where the LLM's quantized linear weights come from, with the bytes it has handed out.
+pub struct QuantSource {
+    pub quant: LlmQuant,
+    stored: Option<StoredBlocks>,
+    /// Float bytes read through the VarBuilder only to be quantized (not kept).
+    float_bytes_read: AtomicUsize,
+    /// Bytes of the blocks kept.
+    block_bytes: AtomicUsize,
+}
+
+impl QuantSource {
+    /// Quantizes float weights as they load.
+    pub fn at_load(quant: LlmQuant) -> Self {
+        Self {
+            quant,
+            stored: None,
+            float_bytes_read: AtomicUsize::new(0),
+            block_bytes: AtomicUsize::new(0),
+        }
+    }
+
+    /// The blocks of a quantized checkpoint's GGUF file.
+    pub fn stored(path: &Path) -> anyhow::Result<Self> {
+        let content = read_gguf_header(path)?;
+        let quant = match content.metadata.get(GGUF_QUANT_KEY) {
+            Some(v) => v
+                .to_string()
+                .ok()
+                .and_then(|s| s.parse::<LlmQuant>().ok())
+                .with_context(|| format!("{}: bad {GGUF_QUANT_KEY}", path.display()))?,
+            None => anyhow::bail!(
+                "{}: no {GGUF_QUANT_KEY} metadata (not written by gvla quantize)",
+                path.display()
+            ),
+        };
+        Ok(Self {
+            quant,
+            stored: Some(StoredBlocks {
+                path: path.to_path_buf(),
+                content,
+            }),
+            float_bytes_read: AtomicUsize::new(0),
+            block_bytes: AtomicUsize::new(0),
+        })
+    }
+
+    pub fn float_bytes_read(&self) -> usize {
+        self.float_bytes_read.load(Ordering::Relaxed)
+    }
+
+    pub fn block_bytes(&self) -> usize {
+        self.block_bytes.load(Ordering::Relaxed)
+    }
+
+    /// The `[sum(outs), in]` blocks of the `(out, vb)` parts stacked in order; each part's
+    /// weight is `vb`'s `weight`.
+    pub fn blocks(&self, in_dim: usize, parts: &[(usize, VarBuilder)]) -> Result<QTensor> {
+        check_width(self.quant, in_dim, &parts[0].1.prefix())?;
+        let qtensor = match &self.stored {
+            Some(stored) => {
+                let blocks = parts
+                    .iter()
+                    .map(|(out, vb)| stored.blocks(&weight_name(vb), (*out, in_dim), self.quant))
+                    .collect::<Result<Vec<_>>>()?;
+                stack_rows(&blocks, in_dim, self.quant)?
+            }
+            None => {
+                let weights = parts
+                    .iter()
+                    .map(|(out, vb)| vb.get((*out, in_dim), "weight"))
+                    .collect::<Result<Vec<_>>>()?;
+                let bytes: usize = weights
+                    .iter()
+                    .map(|w| w.elem_count() * w.dtype().size_in_bytes())
+                    .sum();
+                self.float_bytes_read.fetch_add(bytes, Ordering::Relaxed);
+                let stacked = Tensor::cat(&weights, 0)?;
+                quantize_rows(&stacked, self.quant)?
+            }
+        };
+        self.block_bytes
+            .fetch_add(qtensor.storage_size_in_bytes(), Ordering::Relaxed);
+        Ok(qtensor)
+    }
+}
+
+impl StoredBlocks {
+    fn blocks(&self, name: &str, shape: (usize, usize), quant: LlmQuant) -> Result<QTensor> {
+        let mut file = BufReader::new(File::open(&self.path)?);
+        let t = self
+            .content
+            .tensor(&mut file, name, &Device::Cpu)
+            .map_err(|e| candle_core::Error::msg(format!("{}: {e}", self.path.display())))?;
+        if t.dtype() != quant.ggml() || t.shape().dims() != [shape.0, shape.1] {
+            candle_core::bail!(
+                "{}: tensor {name} is {:?} {:?}, expected {quant} {shape:?}",
+                self.path.display(),
+                t.dtype(),
+                t.shape().dims()
+            );
+        }
+        Ok(t)
+    }
+}
+
+fn weight_name(vb: &VarBuilder) -> String {
+    format!("{}.weight", vb.prefix())
+}
+
+pub fn read_gguf_header(path: &Path) -> anyhow::Result<gguf_file::Content> {
+    let mut file = BufReader::new(
+        File::open(path).with_context(|| format!("cannot open {}", path.display()))?,
+    );
+    gguf_file::Content::read(&mut file)
+        .with_context(|| format!("{}: not a readable GGUF file", path.display()))
+}
+
+fn check_width(quant: LlmQuant, in_dim: usize, name: &str) -> Result<()> {
+    if in_dim % quant.block_size() != 0 {
+        candle_core::bail!(
+            "{name}: input width {in_dim} is not a multiple of {quant}'s block of {}; \
+             this model's shapes do not allow {quant}",
+            quant.block_size()
+        );
+    }
+    Ok(())
+}
+
+/// Blocks run along rows, so row-stacking quantized tensors is concatenating their bytes.
+fn stack_rows(parts: &[QTensor], in_dim: usize, quant: LlmQuant) -> Result<QTensor> {
+    if parts.len() == 1 {
+        return qtensor_from_bytes(parts[0].data()?, parts[0].shape().dims2()?.0, in_dim, quant);
+    }
+    let rows = parts.iter().map(|p| p.shape().dims()[0]).sum();
+    let mut bytes = Vec::new();
+    for part in parts {
+        bytes.extend_from_slice(&part.data()?);
+    }
+    qtensor_from_bytes(Cow::Owned(bytes), rows, in_dim, quant)
+}
+
+fn qtensor_from_bytes(
+    bytes: Cow<[u8]>,
+    rows: usize,
+    cols: usize,
+    quant: LlmQuant,
+) -> Result<QTensor> {
+    let storage = QStorage::from_data(bytes, &Device::Cpu, quant.ggml())?;
+    QTensor::new(storage, (rows, cols))
+}
+
+/// Rows of weights per quantization task: bands small enough to spread over every thread.
+const QUANTIZE_BAND_ROWS: usize = 256;
+
+/// Quantizes a `[rows, cols]` f32 tensor, bands of rows in parallel (candle's quantizer is
+/// single-threaded, and a 7B has 6.5e9 weights to quantize).
+pub fn quantize_rows(weight: &Tensor, quant: LlmQuant) -> Result<QTensor> {
+    let (rows, cols) = weight.dims2()?;
+    check_width(quant, cols, "weight")?;
+    let weight = weight.to_dtype(DType::F32)?.contiguous()?;
+    let (storage, layout) = weight.storage_and_layout();
+    let (candle_core::Storage::Cpu(cpu), Some((start, end))) =
+        (&*storage, layout.contiguous_offsets())
+    else {
+        candle_core::bail!("quantizing needs a contiguous CPU weight");
+    };
+    let values = &cpu.as_slice::<f32>()?[start..end];
+    let bands = values
+        .par_chunks(QUANTIZE_BAND_ROWS * cols)
+        .map(|band| {
+            // Each band its own tensor: candle's quantizer reads the storage from its start,
+            // whatever a view's offset.
+            let band = Tensor::from_slice(band, (band.len() / cols, cols), &Device::Cpu)?;
+            Ok(QTensor::quantize(&band, quant.ggml())?.data()?.into_owned())
+        })
+        .collect::<Result<Vec<_>>>()?;
+    qtensor_from_bytes(Cow::Owned(bands.concat()), rows, cols, quant)
+}
+
+/// What `write_quantized_checkpoint` wrote.
+#[derive(Debug)]
+pub struct QuantizedCheckpoint {
+    pub quantized_tensors: usize,
+    pub block_bytes: u64,
+    pub float_tensors: usize,
+    pub float_bytes: u64,
+}
+
+/// Writes `ckpt` to `out` with the LLM's linear layers and lm_head in `quant` blocks
+/// (`llm.gguf`, the published tensor names) and every other tensor as it was
+/// (`model.safetensors`); the other files of the snapshot are copied.
+pub fn write_quantized_checkpoint(
+    ckpt: &super::Checkpoint,
+    out: &Path,
+    quant: LlmQuant,
+) -> anyhow::Result<QuantizedCheckpoint> {
+    if ckpt.quantized_llm.is_some() {
+        anyhow::bail!("{} is quantized already", ckpt.dir.display());
+    }
+    if out.canonicalize().ok() == ckpt.dir.canonicalize().ok() {
+        anyhow::bail!("--out must differ from the checkpoint directory");
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let quantized: Vec<(String, [usize; 2])> =
+        super::Llama::quantized_weights(&ckpt.config.text_config)
+            .into_iter()
+            .map(|(name, shape)| (format!("language_model.{name}"), shape))
+            .collect();
+    let blocks = quantize_tensors(ckpt, &quantized, quant)?;
+    let value = gguf_file::Value::String(quant.as_str().to_string());
+    let tensors: Vec<(&str, &QTensor)> = quantized
+        .iter()
+        .zip(&blocks)
+        .map(|((name, _), t)| (name.as_str(), t))
+        .collect();
+    let gguf = out.join(GGUF_FILE);
+    let mut file = std::io::BufWriter::new(
+        File::create(&gguf).with_context(|| format!("cannot create {}", gguf.display()))?,
+    );
+    gguf_file::write(&mut file, &[(GGUF_QUANT_KEY, &value)], &tensors)
+        .with_context(|| format!("cannot write {}", gguf.display()))?;
+    let skip: std::collections::HashSet<&str> = quantized.iter().map(|(n, _)| n.as_str()).collect();
+    let (float_tensors, float_bytes) =
+        copy_float_tensors(ckpt, &skip, &out.join("model.safetensors"))?;
+    copy_other_files(ckpt, out)?;
+    Ok(QuantizedCheckpoint {
+        quantized_tensors: blocks.len(),
+        block_bytes: blocks
+            .iter()
+            .map(|b| b.storage_size_in_bytes() as u64)
+            .sum(),
+        float_tensors,
+        float_bytes,
+    })
+}
+
+/// Each weight read in f32 and quantized in turn (one float weight in memory at a time).
+fn quantize_tensors(
+    ckpt: &super::Checkpoint,
+    names: &[(String, [usize; 2])],
+    quant: LlmQuant,
+) -> anyhow::Result<Vec<QTensor>> {
+    let (vb, _) = ckpt.var_builder(DType::F32, &Device::Cpu)?;
+    let progress = indicatif::ProgressBar::new(names.len() as u64);
+    let blocks = names
+        .iter()
+        .map(|(name, [rows, cols])| {
+            let weight = vb.get((*rows, *cols), name)?;
+            progress.inc(1);
+            quantize_rows(&weight, quant).with_context(|| format!("tensor {name}"))
+        })
+        .collect();
+    progress.finish_and_clear();
+    blocks
+}
+
+/// The tensors not in `skip`, bytes as they were, into one safetensors file.
+fn copy_float_tensors(
+    ckpt: &super::Checkpoint,
+    skip: &std::collections::HashSet<&str>,
+    path: &Path,
+) -> anyhow::Result<(usize, u64)> {
+    let maps = ckpt
+        .weight_files
+        .iter()
+        .map(|f| {
+            let file = File::open(f).with_context(|| format!("cannot open {}", f.display()))?;
+            // SAFETY: the shards are not modified while this copy runs.
+            unsafe { memmap2::Mmap::map(&file) }
+                .with_context(|| format!("cannot map {}", f.display()))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut views = Vec::new();
+    for (map, file) in maps.iter().zip(&ckpt.weight_files) {
+        let st = safetensors::SafeTensors::deserialize(map)
+            .with_context(|| format!("{}: bad safetensors", file.display()))?;
+        views.extend(
+            st.tensors()
+                .into_iter()
+                .filter(|(name, _)| !skip.contains(name.as_str())),
+        );
+    }
+    let count = views.len();
+    let bytes = views.iter().map(|(_, v)| v.data().len() as u64).sum();
+    safetensors::serialize_to_file(views, None, path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok((count, bytes))
+}
+
+/// Everything in the snapshot but its weight shards and their index (config, tokenizer,
+/// statistics, OFT's heads).
+fn copy_other_files(ckpt: &super::Checkpoint, out: &Path) -> anyhow::Result<()> {
+    for entry in std::fs::read_dir(&ckpt.dir)? {
+        let path = entry?.path();
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default();
+        if !path.is_file()
+            || ckpt.weight_files.contains(&path)
+            || name == "model.safetensors.index.json"
+        {
+            continue;
+        }
+        std::fs::copy(&path, out.join(name))
+            .with_context(|| format!("cannot copy {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// Rows of weights per dequantization task: a band's floats stay in L2 until copied out.
+const DEQUANTIZE_BAND_ROWS: usize = 32;
+
+/// `[rows, cols]` f32 of a quantized weight, bands of rows in parallel.
+pub fn dequantize_rows(weight: &QTensor) -> Result<Tensor> {
+    let (rows, cols) = weight.shape().dims2()?;
+    let dtype = weight.dtype();
+    let band_bytes = DEQUANTIZE_BAND_ROWS * cols / dtype.block_size() * dtype.type_size();
+    let bytes = weight.data()?;
+    let mut out = vec![0f32; rows * cols];
+    out.par_chunks_mut(DEQUANTIZE_BAND_ROWS * cols)
+        .zip(bytes.par_chunks(band_bytes))
+        .try_for_each(|(dst, blocks)| -> Result<()> {
+            let band = dtype.from_data(Cow::Borrowed(blocks));
+            match band.dequantize(dst.len())? {
+                candle_core::CpuStorage::F32(values) => dst.copy_from_slice(&values),
+                _ => candle_core::bail!("{dtype:?} did not dequantize to f32"),
+            }
+            Ok(())
+        })?;
+    Tensor::from_vec(out, (rows, cols), &Device::Cpu)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn banded_quantization_equals_whole_tensor() -> Result<()> {
+        let w = Tensor::randn(0f32, 1., (600, 256), &Device::Cpu)?;
+        for quant in LlmQuant::ALL {
+            let banded = quantize_rows(&w, quant)?;
+            let whole = QTensor::quantize(&w, quant.ggml())?;
+            assert_eq!(banded.data()?, whole.data()?, "{quant}");
+            assert_eq!(banded.shape().dims(), &[600, 256]);
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn banded_dequantization_equals_candles() -> Result<()> {
+        let w = Tensor::randn(0f32, 1., (100, 512), &Device::Cpu)?;
+        for quant in LlmQuant::ALL {
+            let q = quantize_rows(&w, quant)?;
+            let ours = dequantize_rows(&q)?;
+            let candle = q.dequantize(&Device::Cpu)?;
+            let diff = (ours - candle)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert_eq!(diff, 0.0, "{quant}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn width_not_a_block_multiple_is_refused() {
+        let w = Tensor::zeros((4, 96), DType::F32, &Device::Cpu).unwrap();
+        let err = quantize_rows(&w, LlmQuant::Q4k).unwrap_err().to_string();
+        assert!(
+            err.contains("not a multiple of q4k's block of 256"),
+            "{err}"
+        );
+        assert!(quantize_rows(&w, LlmQuant::Q8_0).is_ok());
+    }
+
+    #[test]
+    fn names_round_trip() {
+        for q in LlmQuant::ALL {
+            assert_eq!(q.as_str().parse::<LlmQuant>(), Ok(q));
+        }
+        assert!("q5".parse::<LlmQuant>().is_err());
+    }
+}
