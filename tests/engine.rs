@@ -73,6 +73,55 @@ fn gate_above_one_is_full_inference_and_gate_at_zero_is_vla_cache() {
     assert_ne!(tokens(&vla_cache), tokens(&full));
 }
 
+/// θ_m between two steps' margins: the step after the low margin runs full, the step after
+/// the high one reuses. The gate reads the previous step's margin, never the current one's.
+#[test]
+fn the_gate_reads_the_previous_steps_margin() {
+    let reference = reference(VARIANT);
+    let frames = frames(&reference);
+    let vla_cache = run(mode(CacheMode::VlaCache), &frames, &reference.instruction);
+    let mut margins: Vec<f32> = vla_cache.iter().map(|r| r.margin).collect();
+    margins.sort_by(f32::total_cmp);
+    margins.dedup();
+    assert!(
+        margins.len() >= 2,
+        "the fixture's steps need different margins"
+    );
+    let mut fired_after_low = false;
+    let mut reused_after_high = false;
+    for pair in margins.windows(2) {
+        let threshold = (pair[0] + pair[1]) / 2.0;
+        let gated = CacheConfig {
+            margin_threshold: threshold,
+            ..mode(CacheMode::Gated)
+        };
+        let steps = run(gated, &frames, &reference.instruction);
+        assert_eq!(steps[0].cache_state, CacheState::Cold);
+        for (before, step) in steps.iter().zip(&steps[1..]) {
+            assert_eq!(
+                step.gate_fired,
+                before.margin < threshold,
+                "θ_m {threshold}: previous margin {}, this margin {}",
+                before.margin,
+                step.margin
+            );
+            if step.gate_fired {
+                assert_eq!(step.cache_state, CacheState::Invalidated);
+                assert_eq!(step.reused_patches, 0);
+                assert_eq!(step.tflops, step.tflops_full);
+                fired_after_low = true;
+            } else {
+                assert_eq!(step.cache_state, CacheState::Reused);
+                reused_after_high |= step.reused_patches > 0;
+            }
+        }
+    }
+    assert!(
+        fired_after_low && reused_after_high,
+        "both outcomes must occur"
+    );
+}
+
 #[test]
 fn only_static_task_irrelevant_patches_are_reused() {
     let reference = reference(VARIANT);

@@ -59,6 +59,8 @@ pub struct ModeResult {
     pub token_agreement_with_full: f64,
     /// Share of frames whose tokens equal float full's (a quantized run's baseline).
     pub token_agreement_with_float: Option<f64>,
+    /// Share of action tokens equal to float full's, position by position.
+    pub tokens_equal_to_float: Option<f64>,
     /// Ratios to full: times as the median of per-frame ratios, TFLOPs as ratios of means.
     pub step_time_ratio: f64,
     pub prefill_time_ratio: f64,
@@ -219,6 +221,12 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         anyhow::bail!("--peer compares with full: add full to --modes");
     }
     let ckpt = Checkpoint::open(checkpoint)?;
+    if options.float_baseline && ckpt.quantized_llm.is_some() {
+        anyhow::bail!(
+            "{} is quantized: the float baseline needs the float checkpoint (and --quantize)",
+            checkpoint.display()
+        );
+    }
     let prompt_ids =
         PromptTokenizer::from_file(&ckpt.tokenizer_file)?.encode(&options.instruction)?;
     // OpenVLA's prompt: BOS, the patches, the rest of the text.
@@ -443,6 +451,14 @@ fn summarize(
                     .map(|(a, b)| f64::from(u8::from(&a.token_ids == b))),
             )
         }),
+        tokens_equal_to_float: float_tokens.map(|float| {
+            mean(steps.iter().zip(float).flat_map(|(a, b)| {
+                a.token_ids
+                    .iter()
+                    .zip(b)
+                    .map(|(x, y)| f64::from(u8::from(x == y)))
+            }))
+        }),
         step_time_ratio: paired_ratio(steps, full, |r| r.latency_ms.total),
         prefill_time_ratio: paired_ratio(steps, full, |r| r.latency_ms.prefill),
         tflops_ratio: ratio(tflops, &|f| mean(f.iter().map(|r| r.tflops))),
@@ -543,7 +559,8 @@ pub fn markdown(report: &BenchReport) -> String {
         .iter()
         .filter_map(|m| {
             m.token_agreement_with_float
-                .map(|a| format!("{} {a:.3}", m.mode.as_str()))
+                .zip(m.tokens_equal_to_float)
+                .map(|(a, t)| format!("{} {a:.3} of frames ({t:.3} of tokens)", m.mode.as_str()))
         })
         .collect();
     if !float.is_empty() {

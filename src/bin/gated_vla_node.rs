@@ -23,11 +23,10 @@ fn parameter_help() -> String {
             spec.name, spec.description
         ));
     }
-    text.push_str(
-        "\nTopics: /camera/image_raw (sensor_msgs/Image), /camera/image_raw/compressed, \
-         /vla/instruction (std_msgs/String) in; /vla/action, /vla/cache_diagnostics \
-         (gated_vla_msgs), /diagnostics out; service ~/reset (std_srvs/Trigger).",
-    );
+    text.push_str("\nTopics and services (remap with -r FROM:=TO):\n");
+    for (name, msg_type, role) in node::TOPICS {
+        text.push_str(&format!("  {name:<36} {msg_type:<32} {role}\n"));
+    }
     text
 }
 

@@ -3,12 +3,11 @@
 
 use std::sync::Arc;
 
-use candle_core::quantized::{QMatMul, QTensor};
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::kernels::{transpose, Gemv};
-use super::quant::{dequantize_rows, QuantSource};
+use super::quant::{BlockWeight, QuantSource};
 
 /// `y = x W^T (+ b)` for `W` published as `[out, in]`.
 ///
@@ -26,10 +25,7 @@ enum Weight {
     /// `W^T`, `[in, out]`.
     Float(Tensor),
     /// `W` in ggml blocks along its `in` rows, `[out, in]`.
-    Quantized {
-        blocks: Arc<QTensor>,
-        matmul: QMatMul,
-    },
+    Quantized(Arc<BlockWeight>),
 }
 
 /// From this many input rows on, a quantized weight is dequantized for the float GEMM: the
@@ -78,12 +74,9 @@ impl Linear {
         in_dim: usize,
         parts: &[(usize, VarBuilder)],
     ) -> Result<Self> {
-        let blocks = Arc::new(source.blocks(in_dim, parts)?);
+        let blocks = BlockWeight::new(&source.blocks(in_dim, parts)?)?;
         Ok(Self {
-            weight: Weight::Quantized {
-                matmul: QMatMul::from_arc(blocks.clone())?,
-                blocks,
-            },
+            weight: Weight::Quantized(Arc::new(blocks)),
             bias: None,
         })
     }
@@ -92,8 +85,8 @@ impl Linear {
     fn dims(&self) -> Result<(usize, usize)> {
         match &self.weight {
             Weight::Float(weight_t) => weight_t.dims2(),
-            Weight::Quantized { blocks, .. } => {
-                let (out, k) = blocks.shape().dims2()?;
+            Weight::Quantized(blocks) => {
+                let (out, k) = blocks.dims();
                 Ok((k, out))
             }
         }
@@ -129,10 +122,10 @@ impl Module for Linear {
                 xs.contiguous()?.apply_op2_no_bwd(weight_t, &Gemv)?
             }
             Weight::Float(weight_t) => xs.matmul(weight_t)?,
-            Weight::Quantized { blocks, .. } if rows >= DEQUANTIZED_GEMM_ROWS => {
-                xs.matmul(&dequantize_rows(blocks)?.t()?)?
+            Weight::Quantized(blocks) if rows >= DEQUANTIZED_GEMM_ROWS => {
+                xs.matmul(&blocks.dequantize()?.t()?)?
             }
-            Weight::Quantized { matmul, .. } => matmul.forward(&xs.contiguous()?)?,
+            Weight::Quantized(blocks) => blocks.matmul(&xs)?,
         }
         .reshape(out_dims)?;
         match &self.bias {

@@ -14,7 +14,8 @@ use std::str::FromStr;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::Context;
-use candle_core::quantized::{gguf_file, GgmlDType, QStorage, QTensor};
+use candle_core::quantized::k_quants::{BlockQ4K, BlockQ8_0, GgmlType};
+use candle_core::quantized::{gguf_file, GgmlDType, QStorage, QTensor, QuantizedType};
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
@@ -396,27 +397,92 @@ fn copy_other_files(ckpt: &super::Checkpoint, out: &Path) -> anyhow::Result<()> 
     Ok(())
 }
 
-/// Rows of weights per dequantization task: a band's floats stay in L2 until copied out.
+/// Rows of weights per dequantization task.
 const DEQUANTIZE_BAND_ROWS: usize = 32;
 
-/// `[rows, cols]` f32 of a quantized weight, bands of rows in parallel.
-pub fn dequantize_rows(weight: &QTensor) -> Result<Tensor> {
-    let (rows, cols) = weight.shape().dims2()?;
-    let dtype = weight.dtype();
-    let band_bytes = DEQUANTIZE_BAND_ROWS * cols / dtype.block_size() * dtype.type_size();
-    let bytes = weight.data()?;
-    let mut out = vec![0f32; rows * cols];
-    out.par_chunks_mut(DEQUANTIZE_BAND_ROWS * cols)
-        .zip(bytes.par_chunks(band_bytes))
-        .try_for_each(|(dst, blocks)| -> Result<()> {
-            let band = dtype.from_data(Cow::Borrowed(blocks));
-            match band.dequantize(dst.len())? {
-                candle_core::CpuStorage::F32(values) => dst.copy_from_slice(&values),
-                _ => candle_core::bail!("{dtype:?} did not dequantize to f32"),
-            }
-            Ok(())
-        })?;
-    Tensor::from_vec(out, (rows, cols), &Device::Cpu)
+/// A `[rows, cols]` weight in ggml blocks, multiplied by candle's quantized kernels.
+///
+/// Not a `QTensor`: on x86 a `QTensor` keeps a repacked copy of q4k blocks beside the blocks
+/// from its first product on (+1.3x the blocks' bytes: 12.8 GB peak for the 7B instead of
+/// 7.4), which a model that is quantized to fit cannot afford.
+pub struct BlockWeight {
+    blocks: Box<dyn QuantizedType>,
+    rows: usize,
+    cols: usize,
+}
+
+impl BlockWeight {
+    pub fn new(t: &QTensor) -> Result<Self> {
+        let (rows, cols) = t.shape().dims2()?;
+        let blocks = t.dtype().from_data(t.data()?);
+        Ok(Self { blocks, rows, cols })
+    }
+
+    /// `(rows, cols)`: `(out, in)`.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.rows, self.cols)
+    }
+
+    pub fn size_in_bytes(&self) -> usize {
+        self.blocks.storage_size_in_bytes()
+    }
+
+    fn bytes(&self) -> &[u8] {
+        // SAFETY: the pointer and length describe the blocks this struct owns, borrowed for as
+        // long as `self` (candle's `QTensor::data` reads its storage the same way).
+        unsafe {
+            std::slice::from_raw_parts(self.blocks.as_ptr(), self.blocks.storage_size_in_bytes())
+        }
+    }
+
+    /// `xs W^T` for `xs` `[m, cols]` f32: the activations quantized to the blocks' dot type.
+    pub fn matmul(&self, xs: &Tensor) -> Result<Tensor> {
+        let (m, k) = xs.dims2()?;
+        let xs = xs.to_dtype(DType::F32)?.contiguous()?;
+        let (storage, layout) = xs.storage_and_layout();
+        let (candle_core::Storage::Cpu(cpu), Some((start, end))) =
+            (&*storage, layout.contiguous_offsets())
+        else {
+            candle_core::bail!("quantized products run on the CPU");
+        };
+        let mut out = vec![0f32; m * self.rows];
+        self.blocks.matmul_t(
+            (m, k, self.rows),
+            &cpu.as_slice::<f32>()?[start..end],
+            &mut out,
+        )?;
+        Tensor::from_vec(out, (m, self.rows), &Device::Cpu)
+    }
+
+    /// The weight in f32, bands of rows in parallel, each block decoded straight into place.
+    pub fn dequantize(&self) -> Result<Tensor> {
+        let mut out = vec![0f32; self.rows * self.cols];
+        match self.blocks.dtype() {
+            GgmlDType::Q8_0 => self.dequantize_into::<BlockQ8_0>(&mut out)?,
+            GgmlDType::Q4K => self.dequantize_into::<BlockQ4K>(&mut out)?,
+            other => candle_core::bail!("no dequantization for {other:?}"),
+        }
+        Tensor::from_vec(out, (self.rows, self.cols), &Device::Cpu)
+    }
+
+    fn dequantize_into<T: GgmlType>(&self, out: &mut [f32]) -> Result<()> {
+        let bytes = self.bytes();
+        let count = bytes.len() / std::mem::size_of::<T>();
+        if T::DTYPE != self.blocks.dtype()
+            || count * T::BLCK_SIZE != out.len()
+            || bytes.as_ptr().align_offset(std::mem::align_of::<T>()) != 0
+        {
+            candle_core::bail!("blocks of {:?} do not hold {} weights", T::DTYPE, out.len());
+        }
+        // SAFETY: the bytes are candle's own `Vec<T>` of this dtype (checked above: dtype,
+        // length and alignment), borrowed for as long as `self`.
+        let blocks = unsafe { std::slice::from_raw_parts(bytes.as_ptr().cast::<T>(), count) };
+        let band = DEQUANTIZE_BAND_ROWS * self.cols;
+        out.par_chunks_mut(band)
+            .zip(blocks.par_chunks(band / T::BLCK_SIZE))
+            .for_each(|(dst, src)| T::to_float(src, dst));
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -440,7 +506,7 @@ mod tests {
         let w = Tensor::randn(0f32, 1., (100, 512), &Device::Cpu)?;
         for quant in LlmQuant::ALL {
             let q = quantize_rows(&w, quant)?;
-            let ours = dequantize_rows(&q)?;
+            let ours = BlockWeight::new(&q)?.dequantize()?;
             let candle = q.dequantize(&Device::Cpu)?;
             let diff = (ours - candle)?.abs()?.max_all()?.to_scalar::<f32>()?;
             assert_eq!(diff, 0.0, "{quant}");

@@ -38,6 +38,66 @@ const COMPRESSED_TOPIC: &str = "/camera/image_raw/compressed";
 const WRIST_TOPIC: &str = "/camera/wrist/image_raw";
 const WRIST_COMPRESSED_TOPIC: &str = "/camera/wrist/image_raw/compressed";
 const PROPRIO_TOPIC: &str = "/vla/proprio";
+const INSTRUCTION_TOPIC: &str = "/vla/instruction";
+const ACTION_TOPIC: &str = "/vla/action";
+const CHUNK_TOPIC: &str = "/vla/action_chunk";
+const CACHE_DIAGNOSTICS_TOPIC: &str = "/vla/cache_diagnostics";
+const DIAGNOSTICS_TOPIC: &str = "/diagnostics";
+
+/// Every topic the node reads and writes: (name, type, role), for `--help`.
+pub const TOPICS: [(&str, &str, &str); 11] = [
+    (IMAGE_TOPIC, "sensor_msgs/Image", "in: the camera"),
+    (
+        COMPRESSED_TOPIC,
+        "sensor_msgs/CompressedImage",
+        "in: the camera, JPEG/PNG",
+    ),
+    (
+        WRIST_TOPIC,
+        "sensor_msgs/Image",
+        "in: OpenVLA-OFT's wrist camera",
+    ),
+    (
+        WRIST_COMPRESSED_TOPIC,
+        "sensor_msgs/CompressedImage",
+        "in: the wrist camera, JPEG/PNG",
+    ),
+    (
+        PROPRIO_TOPIC,
+        "sensor_msgs/JointState",
+        "in: OpenVLA-OFT's proprio (position)",
+    ),
+    (
+        INSTRUCTION_TOPIC,
+        "std_msgs/String",
+        "in: the task instruction",
+    ),
+    (
+        ACTION_TOPIC,
+        "gated_vla_msgs/Action",
+        "out: the 7-DoF end-effector action",
+    ),
+    (
+        CHUNK_TOPIC,
+        "gated_vla_msgs/ActionChunk",
+        "out: OpenVLA-OFT's whole chunk",
+    ),
+    (
+        CACHE_DIAGNOSTICS_TOPIC,
+        "gated_vla_msgs/CacheDiagnostics",
+        "out: margin, cache state, reuse, TFLOPs, latency",
+    ),
+    (
+        DIAGNOSTICS_TOPIC,
+        "diagnostic_msgs/DiagnosticArray",
+        "out: health, every second",
+    ),
+    (
+        "~/reset",
+        "std_srvs/Trigger",
+        "service: start a new episode",
+    ),
+];
 
 impl Message for msgs::TriggerRequest {}
 impl Message for msgs::TriggerResponse {}
@@ -357,7 +417,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
         .map_err(create("proprio subscription"))?;
     let t = topic(
         &node,
-        "/vla/instruction",
+        INSTRUCTION_TOPIC,
         "std_msgs",
         "String",
         &instruction_qos,
@@ -366,13 +426,13 @@ pub fn run(ros: RosArgs) -> Result<()> {
         .create_subscription::<msgs::StringMsg>(&t, Some(instruction_qos.clone()))
         .map_err(create("instruction subscription"))?;
     let out_qos = publisher_qos();
-    let t = topic(&node, "/vla/action", "gated_vla_msgs", "Action", &out_qos)?;
+    let t = topic(&node, ACTION_TOPIC, "gated_vla_msgs", "Action", &out_qos)?;
     let action_pub = node
         .create_publisher::<msgs::Action>(&t, None)
         .map_err(create("action publisher"))?;
     let t = topic(
         &node,
-        "/vla/action_chunk",
+        CHUNK_TOPIC,
         "gated_vla_msgs",
         "ActionChunk",
         &out_qos,
@@ -382,7 +442,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
         .map_err(create("action chunk publisher"))?;
     let t = topic(
         &node,
-        "/vla/cache_diagnostics",
+        CACHE_DIAGNOSTICS_TOPIC,
         "gated_vla_msgs",
         "CacheDiagnostics",
         &out_qos,
@@ -392,7 +452,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
         .map_err(create("diagnostics publisher"))?;
     let t = topic(
         &node,
-        "/diagnostics",
+        DIAGNOSTICS_TOPIC,
         "diagnostic_msgs",
         "DiagnosticArray",
         &out_qos,
@@ -439,7 +499,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
         domain,
         image = %names.resolve(IMAGE_TOPIC),
         oft = engine_oft,
-        instruction = %names.resolve("/vla/instruction"),
+        instruction = %names.resolve(INSTRUCTION_TOPIC),
         "ready"
     );
 
@@ -475,6 +535,10 @@ pub fn run(ros: RosArgs) -> Result<()> {
             }
         }
     };
+    // Counted by topic from DDS discovery: ros2-client's per-subscription count logs an ERROR
+    // for a subscription that has never matched (node.rs:936-947), e.g. the compressed topic
+    // when only raw images are published.
+    let image_topics = [names.resolve(IMAGE_TOPIC), names.resolve(&compressed)];
     let diagnostics = async {
         let mut had_publishers = false;
         loop {
@@ -482,8 +546,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
             if let Err(e) = diag_pub.publish(shared.diagnostic_array(&fqn)) {
                 tracing::warn!("cannot publish /diagnostics: {e:?}");
             }
-            let publishers =
-                image_sub.get_publisher_count(&node) + compressed_sub.get_publisher_count(&node);
+            let publishers: usize = image_topics.iter().map(|t| node.publisher_count(t)).sum();
             if had_publishers && publishers == 0 {
                 shared.fault(Fault::PublisherLost, "every image publisher is gone".into());
             } else if !had_publishers && publishers > 0 {
@@ -509,9 +572,12 @@ pub fn run(ros: RosArgs) -> Result<()> {
             parameter_services.run(&node, &shared),
         )
     };
+    // The node signals its spinner to stop when dropped, over a channel the spinner owns
+    // (ros2-client node.rs:641-648, 1467-1474): the spinner must outlive the node.
+    let mut spin = Box::pin(spinner.spin().fuse());
     let result = smol::block_on(async {
         futures::select! {
-            r = spinner.spin().fuse() => r.map_err(|e| anyhow::anyhow!("the spinner stopped: {e:?}")),
+            r = spin => r.map_err(|e| anyhow::anyhow!("the spinner stopped: {e:?}")),
             _ = all.fuse() => Ok(()),
             _ = stop_rx.recv().fuse() => {
                 tracing::info!("shutting down");
@@ -523,5 +589,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
     if worker.join().is_err() {
         tracing::error!("the inference thread panicked");
     }
+    drop(node);
+    drop(spin);
     result
 }

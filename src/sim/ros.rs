@@ -20,6 +20,8 @@ use crate::node::publisher_qos;
 
 /// A frame the node did not answer (dropped as best-effort, or seen before the instruction)
 /// is sent again, with a fresh stamp, after this long.
+const IMAGE_TOPIC: &str = "/camera/image_raw";
+const ACTION_TOPIC: &str = "/vla/action";
 const RESEND_AFTER: Duration = Duration::from_millis(1500);
 const POLL: Duration = Duration::from_millis(1);
 
@@ -63,7 +65,7 @@ impl RosPolicy {
             move |e: ros2_client::ros2::CreateError| anyhow!("cannot create {what}: {e:?}")
         };
         let volatile = publisher_qos();
-        let t = topic(&me, "/camera/image_raw", "sensor_msgs", "Image", &volatile)?;
+        let t = topic(&me, IMAGE_TOPIC, "sensor_msgs", "Image", &volatile)?;
         let image = me.create_publisher(&t, None).map_err(create("camera"))?;
         // Latched, as a task for late joiners should be.
         let latched = publisher_qos().durability(Durability::TransientLocal);
@@ -71,7 +73,7 @@ impl RosPolicy {
         let instruction = me
             .create_publisher(&t, Some(latched.clone()))
             .map_err(create("instruction"))?;
-        let t = topic(&me, "/vla/action", "gated_vla_msgs", "Action", &volatile)?;
+        let t = topic(&me, ACTION_TOPIC, "gated_vla_msgs", "Action", &volatile)?;
         let actions = me
             .create_subscription(&t, None)
             .map_err(create("actions"))?;
@@ -117,8 +119,9 @@ impl RosPolicy {
 
     fn wait_for_node(&self, service: &str) -> Result<()> {
         let start = Instant::now();
-        while self.image.get_subscription_count(&self.node) == 0
-            || self.actions.get_publisher_count(&self.node) == 0
+        // By topic, from DDS discovery: the per-endpoint counts log an ERROR until they match.
+        while self.node.subscription_count(IMAGE_TOPIC) == 0
+            || self.node.publisher_count(ACTION_TOPIC) == 0
         {
             if start.elapsed() > self.timeout {
                 bail!(
