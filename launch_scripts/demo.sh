@@ -13,6 +13,8 @@ set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 cd "$ROOT"
 EPISODES=${1:-6}
+# ros2-client speaks Jazzy's wire types; without a ROS install nothing sets the distro.
+export ROS_DISTRO=${ROS_DISTRO:-jazzy}
 cargo build --release --quiet --bin gated_vla_node --bin gvla
 BIN=${CARGO_TARGET_DIR:-$ROOT/target}/release
 "$BIN/gated_vla_node" --ros-args --params-file params/demo.yaml &

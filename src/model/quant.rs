@@ -205,7 +205,7 @@ pub fn read_gguf_header(path: &Path) -> anyhow::Result<gguf_file::Content> {
 }
 
 fn check_width(quant: LlmQuant, in_dim: usize, name: &str) -> Result<()> {
-    if in_dim % quant.block_size() != 0 {
+    if !in_dim.is_multiple_of(quant.block_size()) {
         candle_core::bail!(
             "{name}: input width {in_dim} is not a multiple of {quant}'s block of {}; \
              this model's shapes do not allow {quant}",

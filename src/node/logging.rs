@@ -74,8 +74,11 @@ impl<S: Subscriber> Layer<S> for RosoutLayer {
 
 /// stderr with `RUST_LOG` (or `--log-level`) filtering, plus /rosout at info and above.
 pub fn init(log_level: Option<&str>) {
+    // ros2-client's own service clients send no related_sample_identity, and its server warns
+    // on every such request before using the request's own identity, which is right: nothing
+    // for a user to act on.
     let default = format!(
-        "{},ros2_client=warn,rustdds=error",
+        "{},ros2_client=warn,ros2_client::service::wrappers=error,rustdds=error",
         log_level.unwrap_or("info")
     );
     let filter = std::env::var("RUST_LOG")
