@@ -80,7 +80,7 @@ pub const TOPICS: [(&str, &str, &str); 11] = [
     (
         CHUNK_TOPIC,
         "gated_vla_msgs/ActionChunk",
-        "out: OpenVLA-OFT's whole chunk",
+        "out: the whole planned chunk (OpenVLA: one action)",
     ),
     (
         CACHE_DIAGNOSTICS_TOPIC,
