@@ -549,6 +549,23 @@ mod tests {
     }
 
     #[test]
+    fn quantize_takes_the_block_formats_or_none() {
+        let mut s = Settings::default();
+        assert_eq!(s.quantize, None);
+        s.apply("quantize", &ParameterValue::String("q4k".into()))
+            .unwrap();
+        assert_eq!(s.quantize, Some(LlmQuant::Q4k));
+        let err = s
+            .apply("quantize", &ParameterValue::String("q5_1".into()))
+            .unwrap_err();
+        assert!(err.contains("unknown quantization \"q5_1\""), "{err}");
+        assert_eq!(s.quantize, Some(LlmQuant::Q4k));
+        s.apply("quantize", &ParameterValue::String("none".into()))
+            .unwrap();
+        assert_eq!(s.quantize, None);
+    }
+
+    #[test]
     fn layers_are_checked_against_the_model_depth() {
         let mut s = Settings {
             depth: Some(4),
