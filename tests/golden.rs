@@ -31,8 +31,24 @@ fn full_inference_reproduces_reference_tokens_margins_and_actions() {
     for variant in VARIANTS {
         let reference = reference(variant);
         let mut engine = engine(variant, mode(CacheMode::Full));
-        for (i, (frame, expected)) in frames(&reference).iter().zip(&reference.steps).enumerate() {
+        let frames = frames(&reference);
+        assert_eq!(
+            frames.len(),
+            reference.steps.len(),
+            "{variant}: frames vs steps"
+        );
+        for (i, (frame, expected)) in frames.iter().zip(&reference.steps).enumerate() {
             let report = engine.step(frame, &reference.instruction).unwrap();
+            assert_eq!(
+                report.token_margins.len(),
+                expected.step_margins.len(),
+                "{variant} frame {i}"
+            );
+            assert_eq!(
+                report.action.len(),
+                expected.action.len(),
+                "{variant} frame {i}"
+            );
             assert_eq!(
                 report.token_ids, expected.token_ids,
                 "{variant} frame {i}: tokens"

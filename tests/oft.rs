@@ -100,6 +100,11 @@ fn parallel_decoding_reproduces_reference_tokens_margins_and_l1_actions() {
     let reference = reference();
     let dir = fixtures().join("tiny-oft");
     let reports = run(&dir, mode(CacheMode::Full), &[0, 1, 2, 3, 4, 5]);
+    assert_eq!(
+        reports.len(),
+        reference.steps.len(),
+        "steps vs reference steps"
+    );
     for (i, (report, expected)) in reports.iter().zip(&reference.steps).enumerate() {
         assert_eq!(report.token_ids, expected.token_ids, "frame {i}: tokens");
         assert!(
