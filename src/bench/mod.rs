@@ -246,7 +246,7 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
             bench_engine(&ckpt, &load, CacheMode::Full, options)
         })
         .transpose()?;
-    let mut float_steps = Vec::new();
+    let mut float_steps = float_engine.as_ref().map(|_| Vec::new());
     let mut peer = match &options.peer {
         Some(_) if engines[0].model().oft.is_some() => {
             anyhow::bail!("the PyTorch peer runs OpenVLA checkpoints, not OpenVLA-OFT")
@@ -287,8 +287,8 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
             out.push(episode.step(engine, t, &options.instruction)?);
             progress.inc(1);
         }
-        if let Some(engine) = &mut float_engine {
-            float_steps.push(episode.step(engine, t, &options.instruction)?);
+        if let (Some(engine), Some(steps)) = (&mut float_engine, &mut float_steps) {
+            steps.push(episode.step(engine, t, &options.instruction)?);
         }
         if let Some(peer) = &mut peer {
             peer_steps.push(peer.step()?);
@@ -296,10 +296,9 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
     }
     progress.finish_and_clear();
     let peer_info = peer.take().map(|p| p.info.clone());
-    let float_full_present = float_engine.is_some();
-    let float_tokens: Option<Vec<Vec<u32>>> = float_engine
-        .is_some()
-        .then(|| float_steps.iter().map(|r| r.token_ids.clone()).collect());
+    let float_tokens: Option<Vec<Vec<u32>>> = float_steps
+        .as_ref()
+        .map(|steps| steps.iter().map(|r| r.token_ids.clone()).collect());
     let summaries: Vec<ModeResult> = options
         .modes
         .iter()
@@ -325,9 +324,10 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
             text,
             prefill_rows,
             engines[i].action_dim(),
-            options
-                .load
-                .quantize
+            // The model's own format: a `gvla quantize` checkpoint is quantized unasked.
+            engines[i]
+                .model()
+                .quantization
                 .map_or(options.load.dtype.size_in_bytes() as f64, |q| {
                     q.bytes_per_weight()
                 }),
@@ -351,17 +351,17 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         margin_threshold: options.cache.margin_threshold,
         mean_static_share: mean(static_shares.into_iter()),
         modes: summaries,
-        float_full: float_engine.map(|_| {
+        float_full: float_steps.as_ref().map(|steps| {
             summarize(
                 CacheMode::Full,
-                &float_steps,
+                steps,
                 full_index.map(|i| &reports[i][..]),
                 float_tokens.as_deref(),
             )
         }),
         peak_rss_mb: rss_mb().1,
         weights_mb: engines[0].model().weight_bytes as f64 / 1e6,
-        engines: engines.len() + usize::from(float_full_present),
+        engines: engines.len() + usize::from(float_steps.is_some()),
         memory,
     })
 }
@@ -422,12 +422,7 @@ fn summarize(
     let ratio =
         |ours: f64, f: &dyn Fn(&[StepReport]) -> f64| full.map_or(f64::NAN, |full| ours / f(full));
     let agreement = full.map_or(f64::NAN, |full| {
-        mean(
-            steps
-                .iter()
-                .zip(full)
-                .map(|(a, b)| f64::from(u8::from(a.token_ids == b.token_ids))),
-        )
+        frames_agreeing(steps, full.iter().map(|r| r.token_ids.as_slice()))
     });
     ModeResult {
         mode,
@@ -443,14 +438,8 @@ fn summarize(
         gate_rate: mean(steps.iter().map(|r| f64::from(u8::from(r.gate_fired)))),
         mean_reused_patches: mean(steps.iter().map(|r| r.reused_patches as f64)),
         token_agreement_with_full: agreement,
-        token_agreement_with_float: float_tokens.map(|float| {
-            mean(
-                steps
-                    .iter()
-                    .zip(float)
-                    .map(|(a, b)| f64::from(u8::from(&a.token_ids == b))),
-            )
-        }),
+        token_agreement_with_float: float_tokens
+            .map(|float| frames_agreeing(steps, float.iter().map(Vec::as_slice))),
         tokens_equal_to_float: float_tokens.map(|float| {
             mean(steps.iter().zip(float).flat_map(|(a, b)| {
                 a.token_ids
@@ -466,6 +455,16 @@ fn summarize(
             mean(f.iter().map(|r| r.tflops_complete))
         }),
     }
+}
+
+/// Share of frames whose action tokens all equal the other run's on the same frame.
+fn frames_agreeing<'a>(steps: &[StepReport], other: impl Iterator<Item = &'a [u32]>) -> f64 {
+    mean(
+        steps
+            .iter()
+            .zip(other)
+            .map(|(a, b)| f64::from(u8::from(a.token_ids == b))),
+    )
 }
 
 /// Median over frames of this mode's time over full's on the same frame: the modes ran

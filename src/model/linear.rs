@@ -74,9 +74,8 @@ impl Linear {
         in_dim: usize,
         parts: &[(usize, VarBuilder)],
     ) -> Result<Self> {
-        let blocks = BlockWeight::new(&source.blocks(in_dim, parts)?)?;
         Ok(Self {
-            weight: Weight::Quantized(Arc::new(blocks)),
+            weight: Weight::Quantized(Arc::new(source.blocks(in_dim, parts)?)),
             bias: None,
         })
     }
@@ -232,7 +231,7 @@ mod tests {
                     .sqrt()?
                     .to_scalar::<f32>()?;
                 let scale = reference.sqr()?.mean_all()?.sqrt()?.to_scalar::<f32>()?;
-                // q8_0 keeps ~1%, q4k ~10% of the output's RMS.
+                // q8_0 keeps ~1%, q4k ~8% of the output's RMS.
                 let bound = if quant == LlmQuant::Q8_0 { 0.02 } else { 0.12 };
                 assert!(
                     err / scale < bound,

@@ -16,9 +16,11 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use anyhow::Context;
 use candle_core::quantized::k_quants::{BlockQ4K, BlockQ8_0, GgmlType};
 use candle_core::quantized::{gguf_file, GgmlDType, QStorage, QTensor, QuantizedType};
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
+
+use super::kernels::contiguous_f32;
 
 /// A block format for the LLM's linear layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -143,16 +145,19 @@ impl QuantSource {
 
     /// The `[sum(outs), in]` blocks of the `(out, vb)` parts stacked in order; each part's
     /// weight is `vb`'s `weight`.
-    pub fn blocks(&self, in_dim: usize, parts: &[(usize, VarBuilder)]) -> Result<QTensor> {
+    pub fn blocks(&self, in_dim: usize, parts: &[(usize, VarBuilder)]) -> Result<BlockWeight> {
         check_width(self.quant, in_dim, &parts[0].1.prefix())?;
-        let qtensor = match &self.stored {
-            Some(stored) => {
-                let blocks = parts
-                    .iter()
-                    .map(|(out, vb)| stored.blocks(&weight_name(vb), (*out, in_dim), self.quant))
-                    .collect::<Result<Vec<_>>>()?;
-                stack_rows(&blocks, in_dim, self.quant)?
-            }
+        let rows = parts.iter().map(|(out, _)| out).sum();
+        let bytes = match &self.stored {
+            // Blocks run along rows: row-stacking quantized tensors concatenates their bytes.
+            Some(stored) => parts
+                .iter()
+                .map(|(out, vb)| {
+                    let t = stored.blocks(&weight_name(vb), (*out, in_dim), self.quant)?;
+                    Ok(t.data()?.into_owned())
+                })
+                .collect::<Result<Vec<_>>>()?
+                .concat(),
             None => {
                 let weights = parts
                     .iter()
@@ -163,13 +168,13 @@ impl QuantSource {
                     .map(|w| w.elem_count() * w.dtype().size_in_bytes())
                     .sum();
                 self.float_bytes_read.fetch_add(bytes, Ordering::Relaxed);
-                let stacked = Tensor::cat(&weights, 0)?;
-                quantize_rows(&stacked, self.quant)?
+                quantized_bytes(&Tensor::cat(&weights, 0)?, self.quant)?
             }
         };
+        let weight = BlockWeight::from_bytes(&bytes, rows, in_dim, self.quant)?;
         self.block_bytes
-            .fetch_add(qtensor.storage_size_in_bytes(), Ordering::Relaxed);
-        Ok(qtensor)
+            .fetch_add(weight.size_in_bytes(), Ordering::Relaxed);
+        Ok(weight)
     }
 }
 
@@ -215,19 +220,6 @@ fn check_width(quant: LlmQuant, in_dim: usize, name: &str) -> Result<()> {
     Ok(())
 }
 
-/// Blocks run along rows, so row-stacking quantized tensors is concatenating their bytes.
-fn stack_rows(parts: &[QTensor], in_dim: usize, quant: LlmQuant) -> Result<QTensor> {
-    if parts.len() == 1 {
-        return qtensor_from_bytes(parts[0].data()?, parts[0].shape().dims2()?.0, in_dim, quant);
-    }
-    let rows = parts.iter().map(|p| p.shape().dims()[0]).sum();
-    let mut bytes = Vec::new();
-    for part in parts {
-        bytes.extend_from_slice(&part.data()?);
-    }
-    qtensor_from_bytes(Cow::Owned(bytes), rows, in_dim, quant)
-}
-
 fn qtensor_from_bytes(
     bytes: Cow<[u8]>,
     rows: usize,
@@ -241,20 +233,28 @@ fn qtensor_from_bytes(
 /// Rows of weights per quantization task: bands small enough to spread over every thread.
 const QUANTIZE_BAND_ROWS: usize = 256;
 
-/// Quantizes a `[rows, cols]` f32 tensor, bands of rows in parallel (candle's quantizer is
+/// Quantizes a `[rows, cols]` tensor, bands of rows in parallel (candle's quantizer is
 /// single-threaded, and a 7B has 6.5e9 weights to quantize).
 pub fn quantize_rows(weight: &Tensor, quant: LlmQuant) -> Result<QTensor> {
     let (rows, cols) = weight.dims2()?;
+    qtensor_from_bytes(
+        Cow::Owned(quantized_bytes(weight, quant)?),
+        rows,
+        cols,
+        quant,
+    )
+}
+
+/// The blocks of `quantize_rows`, as bytes.
+fn quantized_bytes(weight: &Tensor, quant: LlmQuant) -> Result<Vec<u8>> {
+    let (_, cols) = weight.dims2()?;
     check_width(quant, cols, "weight")?;
     let weight = weight.to_dtype(DType::F32)?.contiguous()?;
     let (storage, layout) = weight.storage_and_layout();
-    let (candle_core::Storage::Cpu(cpu), Some((start, end))) =
-        (&*storage, layout.contiguous_offsets())
-    else {
-        candle_core::bail!("quantizing needs a contiguous CPU weight");
+    let candle_core::Storage::Cpu(cpu) = &*storage else {
+        candle_core::bail!("quantizing needs a CPU weight");
     };
-    let values = &cpu.as_slice::<f32>()?[start..end];
-    let bands = values
+    let bands = contiguous_f32(cpu, layout, "quantize")?
         .par_chunks(QUANTIZE_BAND_ROWS * cols)
         .map(|band| {
             // Each band its own tensor: candle's quantizer reads the storage from its start,
@@ -263,7 +263,7 @@ pub fn quantize_rows(weight: &Tensor, quant: LlmQuant) -> Result<QTensor> {
             Ok(QTensor::quantize(&band, quant.ggml())?.data()?.into_owned())
         })
         .collect::<Result<Vec<_>>>()?;
-    qtensor_from_bytes(Cow::Owned(bands.concat()), rows, cols, quant)
+    Ok(bands.concat())
 }
 
 /// What `write_quantized_checkpoint` wrote.
@@ -412,9 +412,18 @@ pub struct BlockWeight {
 }
 
 impl BlockWeight {
-    pub fn new(t: &QTensor) -> Result<Self> {
-        let (rows, cols) = t.shape().dims2()?;
-        let blocks = t.dtype().from_data(t.data()?);
+    /// `[rows, cols]` weights in `quant` blocks, bytes as ggml lays them out.
+    pub fn from_bytes(bytes: &[u8], rows: usize, cols: usize, quant: LlmQuant) -> Result<Self> {
+        check_width(quant, cols, "weight")?;
+        let dtype = quant.ggml();
+        let expected = rows * cols / dtype.block_size() * dtype.type_size();
+        if bytes.len() != expected {
+            candle_core::bail!(
+                "{} bytes of {quant} blocks for [{rows}, {cols}] weights (expected {expected})",
+                bytes.len()
+            );
+        }
+        let blocks = dtype.from_data(Cow::Borrowed(bytes));
         Ok(Self { blocks, rows, cols })
     }
 
@@ -437,21 +446,7 @@ impl BlockWeight {
 
     /// `xs W^T` for `xs` `[m, cols]` f32: the activations quantized to the blocks' dot type.
     pub fn matmul(&self, xs: &Tensor) -> Result<Tensor> {
-        let (m, k) = xs.dims2()?;
-        let xs = xs.to_dtype(DType::F32)?.contiguous()?;
-        let (storage, layout) = xs.storage_and_layout();
-        let (candle_core::Storage::Cpu(cpu), Some((start, end))) =
-            (&*storage, layout.contiguous_offsets())
-        else {
-            candle_core::bail!("quantized products run on the CPU");
-        };
-        let mut out = vec![0f32; m * self.rows];
-        self.blocks.matmul_t(
-            (m, k, self.rows),
-            &cpu.as_slice::<f32>()?[start..end],
-            &mut out,
-        )?;
-        Tensor::from_vec(out, (m, self.rows), &Device::Cpu)
+        xs.contiguous()?.apply_op1_no_bwd(self)
     }
 
     /// The weight in f32, bands of rows in parallel, each block decoded straight into place.
@@ -485,6 +480,27 @@ impl BlockWeight {
     }
 }
 
+impl CustomOp1 for BlockWeight {
+    fn name(&self) -> &'static str {
+        "quantized-matmul"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (m, k) = layout.shape().dims2()?;
+        if k != self.cols {
+            candle_core::bail!(
+                "quantized-matmul: [{m}, {k}] input for [{}, {}] weights",
+                self.rows,
+                self.cols
+            );
+        }
+        let xs = contiguous_f32(storage, layout, "quantized-matmul")?;
+        let mut out = vec![0f32; m * self.rows];
+        self.blocks.matmul_t((m, k, self.rows), xs, &mut out)?;
+        Ok((CpuStorage::F32(out), Shape::from((m, self.rows))))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -506,7 +522,7 @@ mod tests {
         let w = Tensor::randn(0f32, 1., (100, 512), &Device::Cpu)?;
         for quant in LlmQuant::ALL {
             let q = quantize_rows(&w, quant)?;
-            let ours = BlockWeight::new(&q)?.dequantize()?;
+            let ours = BlockWeight::from_bytes(&q.data()?, 100, 512, quant)?.dequantize()?;
             let candle = q.dequantize(&Device::Cpu)?;
             let diff = (ours - candle)?.abs()?.max_all()?.to_scalar::<f32>()?;
             assert_eq!(diff, 0.0, "{quant}");

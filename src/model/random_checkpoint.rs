@@ -260,6 +260,12 @@ impl Weights {
             .with_context(|| format!("cannot write {}", path.display()))
     }
 
+    /// Every tensor, f32, in one file (OFT's head files).
+    fn save_file(&self, path: &Path) -> Result<()> {
+        let all: Vec<usize> = (0..self.specs.len()).collect();
+        self.save_shard(&all, path, DType::F32)
+    }
+
     fn save_shard(&self, indices: &[usize], path: &Path, dtype: DType) -> Result<()> {
         let tensors = indices
             .iter()
@@ -403,11 +409,7 @@ fn write_oft_heads(dir: &Path, d: usize, seed: u64) -> Result<()> {
     let mut proprio = Weights::new(seed ^ 1);
     proprio.linear("fc1", PROPRIO_DIM, d, true)?;
     proprio.linear("fc2", d, d, true)?;
-    proprio.save_shard(
-        &(0..proprio.specs.len()).collect::<Vec<_>>(),
-        &dir.join("proprio_projector.safetensors"),
-        DType::F32,
-    )?;
+    proprio.save_file(&dir.join("proprio_projector.safetensors"))?;
     let mut head = Weights::new(seed ^ 2);
     head.layer_norm("model.layer_norm1", d * ACTION_DIM)?;
     head.linear("model.fc1", d * ACTION_DIM, d, true)?;
@@ -417,11 +419,7 @@ fn write_oft_heads(dir: &Path, d: usize, seed: u64) -> Result<()> {
     }
     head.layer_norm("model.layer_norm2", d)?;
     head.linear("model.fc2", d, ACTION_DIM, true)?;
-    head.save_shard(
-        &(0..head.specs.len()).collect::<Vec<_>>(),
-        &dir.join("action_head.safetensors"),
-        DType::F32,
-    )?;
+    head.save_file(&dir.join("action_head.safetensors"))?;
     let config = json!({"num_images_in_input": 2, "chunk_size": OFT_CHUNK, "action_dim": ACTION_DIM,
                         "proprio_dim": PROPRIO_DIM, "use_proprio": true, "action_head": "l1_regression"});
     std::fs::write(
