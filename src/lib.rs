@@ -2,11 +2,11 @@
 //! for static, task-irrelevant patches and a confidence gate that drops the cache.
 //!
 //! Data flows one way: frame -> [`preprocess`] -> [`policy`] plan -> [`model`] forward ->
-//! [`action`] -> report.
+//! [`action`] -> [`runtime`] guard and step record -> [`msgs`] message. The front ends
+//! ([`node`], [`replay`], [`sim`], [`bench`], the `gvla` CLI) sit on [`runtime`].
 
 pub mod action;
 pub mod bench;
-pub mod demo;
 pub mod model;
 pub mod msgs;
 pub mod node;
@@ -14,6 +14,7 @@ mod plot_style;
 pub mod policy;
 pub mod preprocess;
 pub mod replay;
+pub mod runtime;
 pub mod sim;
 pub mod synthetic;
 pub mod threads;

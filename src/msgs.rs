@@ -7,6 +7,9 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::action::ACTION_DIM;
+use crate::runtime::{FrameStamp, StepRecord};
+
 /// builtin_interfaces/msg/Time.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Time {
@@ -18,6 +21,13 @@ impl Time {
     /// Nanoseconds since the epoch; negative stamps count backwards.
     pub fn as_nanos(&self) -> i64 {
         self.sec as i64 * 1_000_000_000 + self.nanosec as i64
+    }
+
+    pub fn from_nanos(ns: i64) -> Self {
+        Self {
+            sec: i32::try_from(ns.div_euclid(1_000_000_000)).unwrap_or(i32::MAX),
+            nanosec: ns.rem_euclid(1_000_000_000) as u32,
+        }
     }
 
     pub fn is_zero(&self) -> bool {
@@ -41,6 +51,28 @@ impl Time {
 pub struct Header {
     pub stamp: Time,
     pub frame_id: String,
+}
+
+impl Header {
+    pub fn stamp(&self) -> FrameStamp {
+        FrameStamp {
+            stamp_ns: self.stamp.as_nanos(),
+            frame_id: self.frame_id.clone(),
+        }
+    }
+
+    pub fn of(frame: &FrameStamp) -> Self {
+        Self {
+            stamp: Time::from_nanos(frame.stamp_ns),
+            frame_id: frame.frame_id.clone(),
+        }
+    }
+}
+
+/// rosgraph_msgs/msg/Clock: ROS time under `use_sim_time`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Clock {
+    pub clock: Time,
 }
 
 /// std_msgs/msg/String.
@@ -123,8 +155,8 @@ pub struct Action {
     /// Stamp and frame_id of the image the action was computed from.
     pub header: Header,
     /// x, y, z, roll, pitch, yaw, gripper; un-normalized.
-    pub action: [f64; 7],
-    pub token_ids: [u32; 7],
+    pub action: [f64; ACTION_DIM],
+    pub token_ids: [u32; ACTION_DIM],
     pub margin: f32,
     pub step: u64,
     pub episode: u64,
@@ -178,4 +210,69 @@ pub struct CacheDiagnostics {
     pub dropped_frames: u32,
     pub rejected_frames: u32,
     pub last_error: String,
+}
+
+impl Action {
+    /// Row `row` of what the guard let out of a step; `None` past the rows (or when it let
+    /// nothing out). Tokens are zero for a continuous head.
+    pub fn from_record(r: &StepRecord, row: usize) -> Option<Self> {
+        let action = r.published.get(row)?.as_slice().try_into().ok()?;
+        let token_ids = r
+            .row_tokens(row)
+            .and_then(|t| t.try_into().ok())
+            .unwrap_or([0; ACTION_DIM]);
+        Some(Self {
+            header: Header::of(&r.source),
+            action,
+            token_ids,
+            margin: r.report.margin,
+            step: r.report.step,
+            episode: r.report.episode,
+            chunk_index: row as u32,
+        })
+    }
+}
+
+impl ActionChunk {
+    /// Every row the guard let out of a step; `None` when it let nothing out.
+    pub fn from_record(r: &StepRecord) -> Option<Self> {
+        let dim = r.published.first()?.len();
+        Some(Self {
+            header: Header::of(&r.source),
+            chunk_size: r.published.len() as u32,
+            action_dim: dim as u32,
+            actions: r.published.iter().flatten().copied().collect(),
+            margin: r.report.margin,
+            step: r.report.step,
+            episode: r.report.episode,
+        })
+    }
+}
+
+impl CacheDiagnostics {
+    /// A step's diagnostics; the node adds its frame counters and last error.
+    pub fn from_record(r: &StepRecord) -> Self {
+        let sat = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
+        let s = &r.report;
+        Self {
+            header: Header::of(&r.source),
+            step: s.step,
+            episode: s.episode,
+            mode: s.mode.as_str().to_string(),
+            margin: s.margin,
+            margin_threshold: s.margin_threshold,
+            gate_fired: s.gate_fired,
+            cache_state: s.cache_state.as_str().to_string(),
+            static_patches: sat(s.static_patches),
+            task_relevant_patches: sat(s.task_relevant_patches),
+            reused_patches: sat(s.reused_patches),
+            layer_reuse: s.layer_reuse.clone(),
+            tflops: s.tflops,
+            tflops_full: s.tflops_full,
+            latency_ms: r.latency_ms.as_ref().map_or(0.0, |l| l.total as f32),
+            dropped_frames: 0,
+            rejected_frames: 0,
+            last_error: r.refusal.clone().unwrap_or_default(),
+        }
+    }
 }

@@ -41,13 +41,13 @@ fn repeated_frame_reuses_patches_and_decodes_the_full_tokens() {
 }
 
 #[test]
-fn gate_above_one_is_full_inference_and_gate_at_zero_is_vla_cache() {
+fn gate_at_one_is_full_inference_and_gate_at_zero_is_vla_cache() {
     let reference = reference(VARIANT);
     let frames = frames(&reference);
     let full = run(mode(CacheMode::Full), &frames, &reference.instruction);
     let vla_cache = run(mode(CacheMode::VlaCache), &frames, &reference.instruction);
     let always = CacheConfig {
-        margin_threshold: 1.01,
+        margin_threshold: 1.0,
         ..mode(CacheMode::Gated)
     };
     let never = CacheConfig {

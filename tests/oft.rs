@@ -214,9 +214,9 @@ fn gated_caching_per_image() {
     assert!(cached[1].static_patches <= 2 * 150 && cached[1].task_relevant_patches == 2 * 100);
     assert_eq!(cached[1].token_ids, reference.steps[3].token_ids);
     assert!(cached[1].tflops < cached[1].tflops_full);
-    // θ_m above 1 always runs in full; OFT's default θ_m is 0.50.
+    // θ_m 1 always runs in full; OFT's default θ_m is 0.50.
     let always = CacheConfig {
-        margin_threshold: 1.5,
+        margin_threshold: 1.0,
         ..mode(CacheMode::Gated)
     };
     let frames = [0, 1, 2, 3, 4, 5];

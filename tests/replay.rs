@@ -1,5 +1,5 @@
 //! `gvla replay` on bags written by the real `rosbags` library (launch_scripts/make_bag.py):
-//! figures against `gvla predict` on the same frames, the gate at θ_m > 1, determinism,
+//! figures against `gvla predict` on the same frames, the gate at θ_m = 1, determinism,
 //! the output bag read back by `rosbags`, and each kind of bad bag.
 //!
 //! Needs a Python venv with rosbags, numpy and pillow: $REPLAY_VENV (default
@@ -106,7 +106,7 @@ fn tokens(steps: &[Value]) -> Vec<Value> {
 }
 
 #[test]
-fn raw_bag_matches_predict_gate_above_one_is_full_and_reports_are_deterministic() {
+fn raw_bag_matches_predict_gate_at_one_is_full_and_reports_are_deterministic() {
     let Some(py) = python() else { return };
     let tmp = tempfile::tempdir().unwrap();
     let (bag, frames) = (tmp.path().join("bag"), tmp.path().join("frames"));
@@ -139,7 +139,7 @@ fn raw_bag_matches_predict_gate_above_one_is_full_and_reports_are_deterministic(
         "--image-topic",
         "/camera/image_raw",
         "--thresholds",
-        "0.5,1.01",
+        "0.5,1",
     ];
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
     let r = replay(&bag, &a, &args);
@@ -154,7 +154,7 @@ fn raw_bag_matches_predict_gate_above_one_is_full_and_reports_are_deterministic(
         .iter()
         .map(|r| r["name"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["full", "vla_cache", "gated_0_5", "gated_1_01"]);
+    assert_eq!(names, ["full", "vla_cache", "gated_0_5", "gated_1"]);
     for (i, ep) in episodes.iter().enumerate() {
         assert_eq!(report["episodes"][i]["instruction"], ep["instruction"]);
         assert_eq!(report["episodes"][i]["steps"], 6);
@@ -194,9 +194,9 @@ fn raw_bag_matches_predict_gate_above_one_is_full_and_reports_are_deterministic(
         agree as f64 / total as f64
     );
 
-    // θ_m > 1: the margin never reaches it, the gate fires on every step after the first of
+    // θ_m = 1: the margin stays below it, the gate fires on every step after the first of
     // an episode, and the run is full inference.
-    let g = run_summary(&report, "gated_1_01");
+    let g = run_summary(&report, "gated_1");
     assert_eq!(g["token_agreement"], 1.0);
     assert_eq!(g["gate_events"], 15);
     assert_eq!(g["tflops"]["ratio_to_full"], 1.0);
@@ -224,7 +224,7 @@ fn raw_bag_matches_predict_gate_above_one_is_full_and_reports_are_deterministic(
         );
     }
     let md = std::fs::read_to_string(a.join("report.md")).unwrap();
-    assert!(md.contains("| gated_1_01 | 1.01 | 18 | 3 |"), "{md}");
+    assert!(md.contains("| gated_1 | 1 | 18 | 3 |"), "{md}");
     let timing = json(&a.join("timing.json"));
     assert!(timing["frames_per_s"].as_f64().unwrap() > 0.0);
 
@@ -275,14 +275,14 @@ print(json.dumps(got))
             .unwrap();
         assert_eq!(diag.len(), 18, "{name}");
     }
-    let diag = &got["/replay/gated_1_01/cache_diagnostics"];
+    let diag = &got["/replay/gated_1/cache_diagnostics"];
     assert_eq!(
         diag[0],
-        serde_json::json!(["gated", false, "cold", 1.01f32 as f64])
+        serde_json::json!(["gated", false, "cold", 1.0f32 as f64])
     );
     assert_eq!(
         diag[1],
-        serde_json::json!(["gated", true, "invalidated", 1.01f32 as f64])
+        serde_json::json!(["gated", true, "invalidated", 1.0f32 as f64])
     );
 }
 

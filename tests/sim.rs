@@ -321,6 +321,7 @@ fn options(out: &Path, suites: Vec<Suite>, max_steps: Option<usize>) -> EvalOpti
         seed: EVAL_SEEDS,
         max_steps,
         cache: CacheConfig::default(),
+        guard: eval::default_guard(),
         out: out.to_path_buf(),
         progress: false,
     }
@@ -423,7 +424,7 @@ fn eval_with_the_expert_in_the_loop_succeeds() {
 #[test]
 fn the_shipped_policy_solves_unseen_goal_episodes_closed_loop() {
     let dir = tempfile::tempdir().unwrap();
-    let ckpt = Checkpoint::open(&gated_vla::demo::checkpoint_dir().unwrap()).unwrap();
+    let ckpt = Checkpoint::open(&gated_vla::runtime::embedded::checkpoint_dir().unwrap()).unwrap();
     let model = OpenVla::load(
         &ckpt,
         &gated_vla::model::LoadOptions::float(DType::F32),

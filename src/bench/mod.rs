@@ -12,11 +12,12 @@ use candle_core::Device;
 use image::RgbImage;
 use serde::Serialize;
 
-use crate::model::{Checkpoint, LlmQuant, LoadOptions, OpenVla, PromptTokenizer};
+use crate::model::{Checkpoint, LlmQuant, LoadOptions, PromptTokenizer};
 use crate::policy::engine::Observation;
 use crate::policy::static_patches::static_patches;
-use crate::policy::{CacheConfig, CacheMode, Engine, EngineConfig, StepReport};
+use crate::policy::{CacheMode, CacheOverrides, Engine, StepReport};
 use crate::preprocess::prepare_frame;
+use crate::runtime::EngineSpec;
 use crate::synthetic::SyntheticEpisode;
 use peer::TorchPeer;
 use rates::MachineRates;
@@ -30,7 +31,8 @@ pub struct PeerOptions {
 pub struct BenchOptions {
     pub frames: usize,
     pub modes: Vec<CacheMode>,
-    pub cache: CacheConfig,
+    /// The cache knobs set; the rest are the checkpoint family's defaults.
+    pub cache: CacheOverrides,
     pub load: LoadOptions,
     /// With quantized weights: also run full in float, alternated on the same frames, and
     /// report each mode's token agreement with it.
@@ -172,17 +174,17 @@ fn bench_engine(
     mode: CacheMode,
     options: &BenchOptions,
 ) -> Result<Engine> {
-    let model = OpenVla::load(ckpt, load, &Device::Cpu)?;
-    let cache = CacheConfig {
-        mode,
-        ..options.cache.clone()
-    };
-    let config = EngineConfig {
-        cache,
+    let spec = EngineSpec {
+        checkpoint: None,
+        load: *load,
+        cache: CacheOverrides {
+            mode: Some(mode),
+            ..options.cache.clone()
+        },
         center_crop: false,
         unnorm_key: options.unnorm_key.clone(),
     };
-    Engine::new(model, ckpt, config)
+    spec.build_from(ckpt, &Device::Cpu)
 }
 
 /// The bench's observations: a synthetic scene, OpenVLA-OFT's wrist view of its own moving
@@ -276,7 +278,7 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
                 prev,
                 &prepared,
                 engines[0].model().patch_size(),
-                options.cache.similarity_threshold,
+                engines[0].cache_config().similarity_threshold,
                 usize::MAX,
             )
             .len();
@@ -348,7 +350,7 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         bounds,
         peer,
         frames: options.frames,
-        margin_threshold: options.cache.margin_threshold,
+        margin_threshold: engines[0].cache_config().margin_threshold,
         mean_static_share: mean(static_shares.into_iter()),
         modes: summaries,
         float_full: float_steps.as_ref().map(|steps| {

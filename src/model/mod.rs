@@ -60,6 +60,13 @@ pub struct LoadOptions {
     pub quantize: Option<LlmQuant>,
 }
 
+impl Default for LoadOptions {
+    /// f32, not quantized: the reference's numerics.
+    fn default() -> Self {
+        Self::float(DType::F32)
+    }
+}
+
 impl LoadOptions {
     pub fn float(dtype: DType) -> Self {
         Self {

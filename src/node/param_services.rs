@@ -20,7 +20,7 @@ use ros2_client::{
 };
 
 use super::params::{self, Range, When};
-use super::worker::Shared;
+use super::shared::Shared;
 
 pub struct ParameterServices {
     get: Server<GetParametersRequest, GetParametersResponse>,
@@ -152,7 +152,17 @@ fn set_atomically(node: &Node, shared: &Shared, params: Vec<Parameter>) -> Resul
     }
     params
         .into_iter()
-        .try_for_each(|p| node.set_parameter(&p.name, p.value))
+        .try_for_each(|p| set_one(node, shared, p))
+}
+
+/// Sets one parameter. `use_sim_time` is handed to the worker here: ros2-client's store
+/// keeps it to itself, past the validator and the set action.
+fn set_one(node: &Node, shared: &Shared, p: Parameter) -> Result<(), String> {
+    node.set_parameter(&p.name, p.value.clone())?;
+    if p.name == "use_sim_time" {
+        shared.apply_setting(&p.name, &p.value)?;
+    }
+    Ok(())
 }
 
 impl ParameterServices {
@@ -204,7 +214,7 @@ impl ParameterServices {
                         .parameter
                         .into_iter()
                         .map(Parameter::from)
-                        .map(|p| node.set_parameter(&p.name, p.value).into())
+                        .map(|p| set_one(node, shared, p).into())
                         .collect(),
                 }
             }),

@@ -7,8 +7,12 @@ use std::path::PathBuf;
 use candle_core::DType;
 use ros2_client::ParameterValue;
 
+use crate::action::ACTION_DIM;
 use crate::model::LlmQuant;
+pub use crate::policy::cache_config::Range;
+use crate::policy::cache_config::{self as knob, Knob};
 use crate::policy::CacheConfig;
+use crate::runtime::GuardConfig;
 
 /// What may change while the node runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -19,14 +23,6 @@ pub enum When {
     Startup,
 }
 
-/// The numeric range `ros2 param describe` shows; values outside are refused.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Range {
-    None,
-    Float(f64, f64),
-    Int(i64, i64),
-}
-
 pub struct Spec {
     pub name: &'static str,
     pub description: &'static str,
@@ -35,67 +31,41 @@ pub struct Spec {
     pub default: fn() -> ParameterValue,
 }
 
+/// A cache knob as a live parameter: its name, description and range are the policy's.
+const fn cache_knob(knob: &'static Knob, default: fn() -> ParameterValue) -> Spec {
+    Spec {
+        name: knob.name,
+        description: knob.description,
+        when: When::Live,
+        range: knob.range,
+        default,
+    }
+}
+
 /// Frames above this are refused before decoding: 1920x1080.
 pub const DEFAULT_MAX_IMAGE_PIXELS: i64 = 1920 * 1080;
 
 pub const SPECS: &[Spec] = &[
-    Spec {
-        name: "margin_threshold",
-        description:
-            "θ_m in [0, 1]: the gate drops the cache when the previous step's margin is below it",
-        when: When::Live,
-        range: Range::Float(0.0, 1.0),
-        default: || ParameterValue::Double(0.65),
-    },
-    Spec {
-        name: "cache_mode",
-        description: "full | vla_cache | gated",
-        when: When::Live,
-        range: Range::None,
-        default: || ParameterValue::String("gated".into()),
-    },
-    Spec {
-        name: "similarity_threshold",
-        description: "in [0, 1]: patch cosine similarity above which a patch counts as static",
-        when: When::Live,
-        range: Range::Float(0.0, 1.0),
-        default: || ParameterValue::Double(0.996),
-    },
-    Spec {
-        name: "max_reused_patches",
-        description: "in [0, 4096]: at most this many patches reuse the cache per step",
-        when: When::Live,
-        range: Range::Int(0, 4096),
-        default: || ParameterValue::Integer(120),
-    },
-    Spec {
-        name: "task_relevant_patches",
-        description: "in [0, 4096]: the most attended patches, never reused",
-        when: When::Live,
-        range: Range::Int(0, 4096),
-        default: || ParameterValue::Integer(120),
-    },
-    Spec {
-        name: "attention_layer",
-        description: "LLM layer whose attention ranks task relevance; -1: 15/32 of the depth",
-        when: When::Live,
-        range: Range::Int(-1, 1 << 16),
-        default: || ParameterValue::Integer(-1),
-    },
-    Spec {
-        name: "reuse_layers",
-        description: "LLM layers (1..depth) where reuse applies; []: [2,6,9,11]/32 of the depth",
-        when: When::Live,
-        range: Range::None,
-        default: || ParameterValue::IntegerArray(vec![]),
-    },
-    Spec {
-        name: "growth_smoothing",
-        description: "in [0, 1]: smoothing of the per-layer reuse proportions",
-        when: When::Live,
-        range: Range::Float(0.0, 1.0),
-        default: || ParameterValue::Double(0.55),
-    },
+    cache_knob(&knob::MODE, || {
+        ParameterValue::String(CacheConfig::default().mode.as_str().into())
+    }),
+    cache_knob(&knob::MARGIN_THRESHOLD, || {
+        ParameterValue::Double(CacheConfig::default().margin_threshold.into())
+    }),
+    cache_knob(&knob::SIMILARITY_THRESHOLD, || {
+        ParameterValue::Double(CacheConfig::default().similarity_threshold.into())
+    }),
+    cache_knob(&knob::MAX_REUSED_PATCHES, || {
+        ParameterValue::Integer(CacheConfig::default().max_reused_patches as i64)
+    }),
+    cache_knob(&knob::TASK_RELEVANT_PATCHES, || {
+        ParameterValue::Integer(CacheConfig::default().task_relevant_patches as i64)
+    }),
+    cache_knob(&knob::ATTENTION_LAYER, || ParameterValue::Integer(-1)),
+    cache_knob(&knob::REUSE_LAYERS, || ParameterValue::IntegerArray(vec![])),
+    cache_knob(&knob::GROWTH_SMOOTHING, || {
+        ParameterValue::Double(CacheConfig::default().growth_smoothing.into())
+    }),
     Spec {
         name: "checkpoint",
         description:
@@ -180,6 +150,14 @@ pub const SPECS: &[Spec] = &[
         default: || ParameterValue::DoubleArray(vec![]),
     },
     Spec {
+        name: "use_sim_time",
+        description: "judge frame staleness by ROS time from /clock (rosgraph_msgs/Clock) \
+                      instead of the system clock",
+        when: When::Live,
+        range: Range::None,
+        default: || ParameterValue::Boolean(false),
+    },
+    Spec {
         name: "max_image_pixels",
         description: "in [1, 100000000]: frames with more pixels are refused before decoding",
         when: When::Live,
@@ -241,8 +219,10 @@ pub struct Settings {
     /// Hz; 0: frame-driven.
     pub control_rate: f64,
     pub max_sync_skew: f64,
-    pub action_low: Option<[f64; 7]>,
-    pub action_high: Option<[f64; 7]>,
+    pub action_low: Option<[f64; ACTION_DIM]>,
+    pub action_high: Option<[f64; ACTION_DIM]>,
+    /// Staleness by ROS time from /clock.
+    pub use_sim_time: bool,
     pub max_image_pixels: u64,
     pub image_reliability: Reliability,
     pub image_depth: usize,
@@ -287,6 +267,22 @@ fn integer(name: &str, v: &ParameterValue, lo: i64, hi: i64) -> Result<i64, Stri
     }
 }
 
+/// A double within the range its spec declares.
+fn float(name: &str, v: &ParameterValue) -> Result<f64, String> {
+    match spec(name).map(|s| s.range) {
+        Some(Range::Float(lo, hi)) => double(name, v, lo, hi),
+        _ => Err(format!("{name} has no float range")),
+    }
+}
+
+/// An integer within the range its spec declares.
+fn int(name: &str, v: &ParameterValue) -> Result<i64, String> {
+    match spec(name).map(|s| s.range) {
+        Some(Range::Int(lo, hi)) => integer(name, v, lo, hi),
+        _ => Err(format!("{name} has no integer range")),
+    }
+}
+
 fn string<'a>(name: &str, v: &'a ParameterValue) -> Result<&'a str, String> {
     match v {
         ParameterValue::String(s) => Ok(s),
@@ -302,7 +298,7 @@ fn reliability(name: &str, v: &ParameterValue) -> Result<Reliability, String> {
     }
 }
 
-fn bounds(name: &str, v: &ParameterValue) -> Result<Option<[f64; 7]>, String> {
+fn bounds(name: &str, v: &ParameterValue) -> Result<Option<[f64; ACTION_DIM]>, String> {
     let values: Vec<f64> = match v {
         ParameterValue::DoubleArray(d) => d.clone(),
         ParameterValue::IntegerArray(i) => i.iter().map(|&x| x as f64).collect(),
@@ -310,16 +306,20 @@ fn bounds(name: &str, v: &ParameterValue) -> Result<Option<[f64; 7]>, String> {
         ParameterValue::StringArray(s) if s.is_empty() => vec![],
         other => return Err(wrong_type(name, "double array", other)),
     };
-    match values.len() {
-        0 => Ok(None),
-        7 if values.iter().all(|x| x.is_finite()) => {
-            Ok(Some(values.try_into().unwrap_or([0.0; 7])))
-        }
-        7 => Err(format!("{name} must hold finite numbers")),
-        n => Err(format!(
-            "{name} must hold 7 values (x, y, z, roll, pitch, yaw, gripper) or none, got {n}"
-        )),
+    if values.is_empty() {
+        return Ok(None);
     }
+    let values: [f64; ACTION_DIM] = values.try_into().map_err(|v: Vec<f64>| {
+        format!(
+            "{name} must hold {ACTION_DIM} values (x, y, z, roll, pitch, yaw, gripper) or none, \
+             got {}",
+            v.len()
+        )
+    })?;
+    if values.iter().any(|x| !x.is_finite()) {
+        return Err(format!("{name} must hold finite numbers"));
+    }
+    Ok(Some(values))
 }
 
 impl Default for Settings {
@@ -337,6 +337,7 @@ impl Default for Settings {
             max_sync_skew: 0.0,
             action_low: None,
             action_high: None,
+            use_sim_time: false,
             max_image_pixels: 0,
             image_reliability: Reliability::BestEffort,
             image_depth: 1,
@@ -358,29 +359,18 @@ impl Settings {
         let mut next = self.clone();
         next.apply_unchecked(name, value)?;
         if let (Some(lo), Some(hi)) = (next.action_low, next.action_high) {
-            if let Some(i) = (0..7).find(|&i| lo[i] > hi[i]) {
+            if let Some(i) = (0..ACTION_DIM).find(|&i| lo[i] > hi[i]) {
                 return Err(format!(
                     "action_low[{i}] {} is above action_high[{i}] {}",
                     lo[i], hi[i]
                 ));
             }
         }
-        if let Some(depth) = next.depth {
-            if let Some(l) = next.cache.attention_layer.filter(|&l| l >= depth) {
-                return Err(format!(
-                    "attention_layer {l} is not a layer of this {depth}-layer LLM"
-                ));
-            }
-            if let Some(&l) = next
-                .cache
-                .reuse_layers
-                .iter()
-                .flatten()
-                .find(|&&l| l == 0 || l >= depth)
-            {
-                return Err(format!("reuse layer {l} is outside 1..{depth}"));
-            }
+        match next.depth {
+            Some(depth) => next.cache.validate(depth).map(|_| ()),
+            None => next.cache.check_ranges(),
         }
+        .map_err(|e| e.to_string())?;
         *self = next;
         Ok(())
     }
@@ -388,19 +378,17 @@ impl Settings {
     fn apply_unchecked(&mut self, name: &str, v: &ParameterValue) -> Result<(), String> {
         let c = &mut self.cache;
         match name {
-            "margin_threshold" => c.margin_threshold = double(name, v, 0.0, 1.0)? as f32,
+            "margin_threshold" => c.margin_threshold = float(name, v)? as f32,
             "cache_mode" => {
                 c.mode = string(name, v)?
                     .parse()
                     .map_err(|e: anyhow::Error| e.to_string())?
             }
-            "similarity_threshold" => c.similarity_threshold = double(name, v, 0.0, 1.0)? as f32,
-            "max_reused_patches" => c.max_reused_patches = integer(name, v, 0, 4096)? as usize,
-            "task_relevant_patches" => {
-                c.task_relevant_patches = integer(name, v, 0, 4096)? as usize
-            }
+            "similarity_threshold" => c.similarity_threshold = float(name, v)? as f32,
+            "max_reused_patches" => c.max_reused_patches = int(name, v)? as usize,
+            "task_relevant_patches" => c.task_relevant_patches = int(name, v)? as usize,
             "attention_layer" => {
-                c.attention_layer = usize::try_from(integer(name, v, -1, 1 << 16)?).ok();
+                c.attention_layer = usize::try_from(int(name, v)?).ok();
             }
             "reuse_layers" => {
                 let layers = match v {
@@ -414,7 +402,7 @@ impl Settings {
                 c.reuse_layers =
                     (!layers.is_empty()).then(|| layers.iter().map(|&l| l as usize).collect());
             }
-            "growth_smoothing" => c.growth_smoothing = double(name, v, 0.0, 1.0)? as f32,
+            "growth_smoothing" => c.growth_smoothing = float(name, v)? as f32,
             "checkpoint" => {
                 let s = string(name, v)?;
                 self.checkpoint = (!s.is_empty()).then(|| PathBuf::from(s));
@@ -440,19 +428,23 @@ impl Settings {
                     ),
                 }
             }
-            "num_threads" => self.num_threads = integer(name, v, 0, 1024)? as usize,
+            "num_threads" => self.num_threads = int(name, v)? as usize,
             "center_crop" => match v {
                 ParameterValue::Boolean(b) => self.center_crop = *b,
                 other => return Err(wrong_type(name, "bool", other)),
             },
-            "stale_image_timeout" => self.stale_image_timeout = double(name, v, 0.0, 3600.0)?,
-            "control_rate" => self.control_rate = double(name, v, 0.0, 1000.0)?,
-            "max_sync_skew" => self.max_sync_skew = double(name, v, 0.0, 10.0)?,
+            "stale_image_timeout" => self.stale_image_timeout = float(name, v)?,
+            "control_rate" => self.control_rate = float(name, v)?,
+            "max_sync_skew" => self.max_sync_skew = float(name, v)?,
             "action_low" => self.action_low = bounds(name, v)?,
             "action_high" => self.action_high = bounds(name, v)?,
-            "max_image_pixels" => self.max_image_pixels = integer(name, v, 1, 100_000_000)? as u64,
+            "use_sim_time" => match v {
+                ParameterValue::Boolean(b) => self.use_sim_time = *b,
+                other => return Err(wrong_type(name, "bool", other)),
+            },
+            "max_image_pixels" => self.max_image_pixels = int(name, v)? as u64,
             "image_qos_reliability" => self.image_reliability = reliability(name, v)?,
-            "image_qos_depth" => self.image_depth = integer(name, v, 1, 100)? as usize,
+            "image_qos_depth" => self.image_depth = int(name, v)? as usize,
             "instruction_qos_reliability" => self.instruction_reliability = reliability(name, v)?,
             "instruction_qos_durability" => {
                 self.instruction_transient_local = match string(name, v)? {
@@ -470,15 +462,13 @@ impl Settings {
         Ok(())
     }
 
-    /// Clips an action to `action_low` / `action_high`.
-    pub fn clip(&self, action: &mut [f64; 7]) {
-        for (i, a) in action.iter_mut().enumerate() {
-            if let Some(lo) = self.action_low {
-                *a = a.max(lo[i]);
-            }
-            if let Some(hi) = self.action_high {
-                *a = a.min(hi[i]);
-            }
+    /// The runtime's action guard, as these settings configure it.
+    pub fn guard_config(&self) -> GuardConfig {
+        GuardConfig {
+            action_dim: ACTION_DIM,
+            low: self.action_low.map(Vec::from),
+            high: self.action_high.map(Vec::from),
+            stale_timeout: self.stale_image_timeout,
         }
     }
 }
@@ -647,15 +637,26 @@ mod tests {
     }
 
     #[test]
-    fn clipping_and_coercion() {
+    fn bounds_configure_the_guard_and_values_are_coerced() {
         let mut s = Settings::default();
         s.apply("action_low", &ParameterValue::IntegerArray(vec![-1; 7]))
             .unwrap();
         s.apply("action_high", &ParameterValue::DoubleArray(vec![0.5; 7]))
             .unwrap();
-        let mut a = [-2.0, 0.0, 1.0, 0.2, -0.9, 3.0, 0.5];
-        s.clip(&mut a);
-        assert_eq!(a, [-1.0, 0.0, 0.5, 0.2, -0.9, 0.5, 0.5]);
+        s.apply("stale_image_timeout", &ParameterValue::Double(2.0))
+            .unwrap();
+        let guard = s.guard_config();
+        assert_eq!(guard.low, Some(vec![-1.0; 7]));
+        assert_eq!(guard.high, Some(vec![0.5; 7]));
+        assert_eq!((guard.action_dim, guard.stale_timeout), (7, 2.0));
+        assert!(s
+            .apply("action_low", &ParameterValue::DoubleArray(vec![0.0; 6]))
+            .unwrap_err()
+            .contains("7 values"));
+        assert!(s
+            .apply("action_low", &ParameterValue::DoubleArray(vec![1.0; 7]))
+            .unwrap_err()
+            .contains("above action_high"));
         assert_eq!(
             coerce(&ParameterValue::Double(0.0), ParameterValue::Integer(1)),
             ParameterValue::Double(1.0)

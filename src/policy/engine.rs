@@ -6,14 +6,12 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
 use image::RgbImage;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
+use super::cache_config::{CacheConfig, CacheMode};
 use super::flops::CostModel;
 use super::gate::MarginGate;
-use super::layer_schedule::{
-    default_attention_layer, default_reuse_layers, dropped_per_layer, layer_entropies,
-    reuse_proportions,
-};
+use super::layer_schedule::{dropped_per_layer, layer_entropies, reuse_proportions};
 use super::static_patches::static_patches;
 use super::task_relevance::{relevance_scores, task_relevant_patches};
 use crate::action::ActionDecoder;
@@ -22,40 +20,7 @@ use crate::model::oft::{OftConfig, PLACEHOLDER_TOKEN_ID, STOP_TOKEN_ID};
 use crate::model::{Checkpoint, KvStore, LlamaPass, OpenVla};
 use crate::preprocess::prepare_frame;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CacheMode {
-    /// Every step computes every token.
-    Full,
-    /// VLA-Cache: reuse whenever the previous step left a cache.
-    VlaCache,
-    /// VLA-Cache, but the margin gate drops the cache when confidence falls below θ_m.
-    Gated,
-}
-
-impl CacheMode {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Self::Full => "full",
-            Self::VlaCache => "vla_cache",
-            Self::Gated => "gated",
-        }
-    }
-}
-
-impl std::str::FromStr for CacheMode {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "full" => Ok(Self::Full),
-            "vla_cache" => Ok(Self::VlaCache),
-            "gated" => Ok(Self::Gated),
-            other => bail!("unknown cache mode {other:?} (expected full, vla_cache or gated)"),
-        }
-    }
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CacheState {
     /// First step of an episode: nothing to reuse.
@@ -65,66 +30,17 @@ pub enum CacheState {
     /// The gate fired: the cache was dropped and this step ran in full.
     Invalidated,
     /// Full mode: no cache is kept.
+    #[default]
     Disabled,
 }
 
-/// The knobs of VLA-Cache and the gate; `None` layers take the depth-scaled defaults.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CacheConfig {
-    pub mode: CacheMode,
-    pub margin_threshold: f32,
-    pub similarity_threshold: f32,
-    pub max_reused_patches: usize,
-    pub task_relevant_patches: usize,
-    pub attention_layer: Option<usize>,
-    pub reuse_layers: Option<Vec<usize>>,
-    pub growth_smoothing: f32,
-}
-
-impl Default for CacheConfig {
-    fn default() -> Self {
-        Self {
-            mode: CacheMode::Gated,
-            margin_threshold: 0.65,
-            similarity_threshold: 0.996,
-            max_reused_patches: 120,
-            task_relevant_patches: 120,
-            attention_layer: None,
-            reuse_layers: None,
-            growth_smoothing: 0.55,
-        }
-    }
-}
-
-/// Patches per image that the papers' patch counts are given for (a 16 x 16 grid).
-const PAPER_PATCHES: usize = 256;
-
-impl CacheConfig {
-    /// The gated paper's OpenVLA-OFT settings: θ_m 0.50, per image 150 static and 100
-    /// task-relevant patches.
-    pub fn oft_default() -> Self {
-        Self {
-            margin_threshold: 0.5,
-            max_reused_patches: 150,
-            task_relevant_patches: 100,
-            ..Self::default()
-        }
-    }
-
-    /// The defaults of a model family (OFT or OpenVLA), with the patch counts scaled from
-    /// the papers' 256 patches per image to the model's grid: 120 of 256 stays 120 of 256,
-    /// and becomes 30 of an 8 x 8 grid.
-    pub fn for_model(oft: bool, patches_per_image: usize) -> Self {
-        let base = if oft {
-            Self::oft_default()
-        } else {
-            Self::default()
-        };
-        let scale = |n: usize| (n * patches_per_image + PAPER_PATCHES / 2) / PAPER_PATCHES;
-        Self {
-            max_reused_patches: scale(base.max_reused_patches),
-            task_relevant_patches: scale(base.task_relevant_patches),
-            ..base
+impl CacheState {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Cold => "cold",
+            Self::Reused => "reused",
+            Self::Invalidated => "invalidated",
+            Self::Disabled => "disabled",
         }
     }
 }
@@ -154,8 +70,8 @@ pub struct Latency {
     pub total: f64,
 }
 
-/// What one step did and cost; the same record feeds `gvla predict`, the node and replay.
-#[derive(Debug, Clone, Serialize)]
+/// What one step did and cost; the runtime's step record carries it to every front end.
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct StepReport {
     pub episode: u64,
     pub step: u64,
@@ -183,7 +99,8 @@ pub struct StepReport {
     /// Everything the step runs, this step and a full step.
     pub tflops_complete: f64,
     pub tflops_complete_full: f64,
-    /// Milliseconds.
+    /// Milliseconds; serialized by the step record, which keeps it out of replay's files.
+    #[serde(skip)]
     pub latency_ms: Latency,
 }
 
@@ -295,6 +212,12 @@ impl Engine {
                     .mask
                     .clone()
                     .unwrap_or_else(|| vec![true; stats.q01.len()]);
+                if stats.q99.len() != stats.q01.len() || mask.len() != stats.q01.len() {
+                    bail!(
+                        "norm_stats[{:?}].proprio: q01, q99 and mask differ in length",
+                        decoder.unnorm_key
+                    );
+                }
                 Some((stats.q01.clone(), stats.q99.clone(), mask))
             }
             _ => None,
@@ -363,46 +286,15 @@ impl Engine {
 
     /// Validates and applies new knobs; they take effect from the next step on.
     pub fn set_cache_config(&mut self, cache: CacheConfig) -> Result<()> {
-        let depth = self.model.config.text_config.num_hidden_layers;
-        let attention_layer = cache
-            .attention_layer
-            .unwrap_or_else(|| default_attention_layer(depth));
-        let reuse_layers = cache
-            .reuse_layers
-            .clone()
-            .unwrap_or_else(|| default_reuse_layers(depth));
-        if attention_layer >= depth {
-            bail!("attention_layer {attention_layer} is not a layer of this {depth}-layer LLM");
-        }
-        if let Some(&bad) = reuse_layers.iter().find(|&&l| l == 0 || l >= depth) {
-            bail!("reuse layer {bad} is outside 1..{depth}");
-        }
-        if !(0.0..=1.0).contains(&cache.similarity_threshold) {
-            bail!(
-                "similarity_threshold {} is outside [0, 1]",
-                cache.similarity_threshold
-            );
-        }
-        if !(0.0..=1.0).contains(&cache.growth_smoothing) {
-            bail!(
-                "growth_smoothing {} is outside [0, 1]",
-                cache.growth_smoothing
-            );
-        }
-        if !cache.margin_threshold.is_finite() || cache.margin_threshold < 0.0 {
-            bail!(
-                "margin_threshold {} must be a finite number >= 0",
-                cache.margin_threshold
-            );
-        }
+        let layers = cache.validate(self.model.config.text_config.num_hidden_layers)?;
         // A mode without a cache leaves nothing the next cached step could trust.
         if cache.mode == CacheMode::Full {
             if let Some(ep) = self.episode.as_mut() {
                 ep.previous = None;
             }
         }
-        self.attention_layer = attention_layer;
-        self.reuse_layers = reuse_layers;
+        self.attention_layer = layers.attention_layer;
+        self.reuse_layers = layers.reuse_layers;
         self.cache = cache;
         Ok(())
     }
@@ -410,6 +302,12 @@ impl Engine {
     /// Starts a new episode at the next step: cold cache, step 0.
     pub fn reset(&mut self) {
         self.episode = None;
+    }
+
+    /// Forgets every episode: the next step starts episode 0 (a replay run, from the top).
+    pub fn restart(&mut self) {
+        self.episode = None;
+        self.episodes_started = 0;
     }
 
     /// Runs one control step of a single-camera policy.

@@ -1,6 +1,7 @@
 //! What to reuse and when: the three VLA-Cache stages, the margin gate, the FLOPs count,
 //! and the engine that runs one control step.
 
+pub mod cache_config;
 pub mod engine;
 pub mod flops;
 pub mod gate;
@@ -8,4 +9,5 @@ pub mod layer_schedule;
 pub mod static_patches;
 pub mod task_relevance;
 
-pub use engine::{CacheConfig, CacheMode, CacheState, Engine, EngineConfig, Latency, StepReport};
+pub use cache_config::{CacheConfig, CacheMode, CacheOverrides};
+pub use engine::{CacheState, Engine, EngineConfig, Latency, StepReport};

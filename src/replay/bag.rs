@@ -16,7 +16,7 @@ use thiserror::Error;
 use yaml_rust2::YamlLoader;
 
 use crate::msgs::{CompressedImage, Header, Image, JointState, StringMsg};
-use crate::node::decode::{decode_compressed, decode_image, DecodeError};
+use crate::runtime::image::{decode_compressed, decode_image, DecodeError};
 
 pub const IMAGE_TYPE: &str = "sensor_msgs/msg/Image";
 pub const COMPRESSED_TYPE: &str = "sensor_msgs/msg/CompressedImage";

@@ -16,8 +16,14 @@
 //! CacheDiagnostics carry the measured latency, so it is not byte-identical).
 //!
 //! A bad bag (truncated or damaged file, no image topic, a wrong message type on a topic,
-//! an image that does not decode, e.g. an unknown compression) stops the replay at the
-//! fault; everything is still written for the frames before it, marked "partial".
+//! an image that does not decode, e.g. an unknown compression) or a step the engine refuses
+//! (a JointState of the wrong length) stops the replay at the fault; everything is still
+//! written for the frames before it, marked "partial", with the fault in the report.
+//!
+//! Frames go through the node's runtime: OpenVLA-OFT's companions are paired as the node
+//! pairs them, and every action through the same guard (limits, finite values, staleness by
+//! the frame's log time plus the step's latency), so the figures describe what the node
+//! would publish.
 
 pub mod bag;
 pub mod out_bag;
@@ -25,15 +31,19 @@ pub mod plots;
 pub mod report;
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{Context, Result};
+use image::RgbImage;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use thiserror::Error;
 
 use self::bag::{choose_topics, for_each_event, Bag, BagError, Event, OftTopics, Topics};
-use self::report::{EpisodeInfo, FaultInfo, Report, RunResult, RunSpec, StepRecord, Timing};
+use self::report::{EpisodeInfo, FaultInfo, ReplayStep, Report, RunResult, RunSpec, Timing};
 use crate::policy::engine::Observation;
 use crate::policy::{CacheConfig, CacheMode, Engine};
+use crate::runtime::{self, ActionGuard, Clock, Companions, GuardConfig, Stamped, StepRecord};
 
 /// What to replay and how.
 #[derive(Debug, Clone)]
@@ -59,6 +69,8 @@ pub struct ReplayOptions {
     pub max_image_pixels: u64,
     /// The other cache knobs, shared by all runs.
     pub cache: CacheConfig,
+    /// The node's action guard.
+    pub guard: GuardConfig,
 }
 
 impl ReplayOptions {
@@ -82,16 +94,50 @@ impl ReplayOptions {
         }
         runs
     }
+
+    fn cache_config(&self, spec: &RunSpec) -> CacheConfig {
+        CacheConfig {
+            mode: spec.mode,
+            margin_threshold: spec.margin_threshold.unwrap_or(self.cache.margin_threshold),
+            ..self.cache.clone()
+        }
+    }
+}
+
+/// What stopped a replay before the bag's end.
+#[derive(Debug, Error)]
+pub enum ReplayFault {
+    #[error(transparent)]
+    Bag(#[from] BagError),
+    /// The engine refused a frame of the bag (e.g. proprio of the wrong length).
+    #[error("run {run}: frame {frame} of the bag: {message}")]
+    Step {
+        run: String,
+        frame: u64,
+        message: String,
+    },
+}
+
+impl ReplayFault {
+    fn info(&self) -> FaultInfo {
+        let kind = match self {
+            Self::Bag(b) => b.kind(),
+            Self::Step { .. } => "inference",
+        };
+        FaultInfo {
+            kind: kind.to_string(),
+            message: self.to_string(),
+        }
+    }
 }
 
 /// What a replay produced.
 #[derive(Debug)]
 pub struct Outcome {
     pub report: Report,
+    /// None when the bag could not be replayed at all.
     pub timing: Option<Timing>,
-    /// The fault that stopped the replay early, if any; the report still covers what came
-    /// before it.
-    pub fault: Option<BagError>,
+    pub fault: Option<ReplayFault>,
     pub files: Vec<PathBuf>,
 }
 
@@ -104,46 +150,110 @@ struct RunLog {
     empty_instructions_refused: u64,
 }
 
-/// OpenVLA-OFT's inputs beside the camera: the latest of each in bag order.
-#[derive(Default)]
-struct Companions {
-    wrist: Option<bag::Frame>,
-    proprio: Option<crate::msgs::JointState>,
+/// One run's state while it streams the bag.
+struct Run<'a> {
+    engine: &'a mut Engine,
+    opts: &'a ReplayOptions,
+    guard: ActionGuard,
+    result: RunResult,
+    log: RunLog,
+    instruction: Option<String>,
+    companions: Companions<RgbImage>,
 }
 
-impl Companions {
-    /// The wrist image and proprio that go with a camera frame, or why there are none.
-    fn for_frame(
-        &self,
-        engine: &Engine,
-        frame: &bag::Frame,
-        max_sync_skew: f64,
-    ) -> Result<(Option<&image::RgbImage>, Option<&[f64]>), String> {
-        let in_sync = |what: &str, stamp: &crate::msgs::Time| {
-            let skew = (stamp.as_nanos() - frame.header.stamp.as_nanos()).abs() as f64 * 1e-9;
-            if max_sync_skew > 0.0 && skew > max_sync_skew {
-                return Err(format!("{what} stamped {skew:.3} s from the frame"));
+impl Run<'_> {
+    /// Takes one event; `Err` stops the run at a step the engine refused.
+    fn event(&mut self, event: Event) -> Result<(), ReplayFault> {
+        match event {
+            Event::Instruction(text) if text.trim().is_empty() => {
+                self.log.empty_instructions_refused += 1;
             }
-            Ok(())
+            Event::Instruction(text) => self.instruction = Some(text),
+            Event::Wrist(wrist) => {
+                self.companions.wrist = Some(Stamped {
+                    stamp_ns: wrist.header.stamp.as_nanos(),
+                    value: wrist.image,
+                });
+            }
+            Event::Proprio(state) => {
+                self.companions.proprio = Some(Stamped {
+                    stamp_ns: state.header.stamp.as_nanos(),
+                    value: Arc::from(state.position),
+                });
+            }
+            Event::Frame(frame) => self.frame(frame)?,
+        }
+        Ok(())
+    }
+
+    fn frame(&mut self, frame: bag::Frame) -> Result<(), ReplayFault> {
+        let name = self.result.spec.name();
+        let Some(text) = self.instruction.clone() else {
+            self.log.frames_without_instruction += 1;
+            return Ok(());
         };
-        let wrist = if engine.images_per_observation() > 1 {
-            let w = self.wrist.as_ref().ok_or("no wrist image yet")?;
-            in_sync("wrist image", &w.header.stamp)?;
-            Some(&w.image)
-        } else {
-            None
+        let source = frame.header.stamp();
+        let needs = runtime::needs(self.engine);
+        let paired =
+            match self
+                .companions
+                .for_frame(needs, source.stamp_ns, self.opts.max_sync_skew)
+            {
+                Ok(paired) => paired,
+                Err(why) => {
+                    tracing::debug!(run = %name, frame = frame.index, "left out: {why}");
+                    self.log.frames_incomplete += 1;
+                    return Ok(());
+                }
+            };
+        let mut images = vec![frame.image];
+        images.extend(paired.wrist.cloned());
+        let observation = Observation {
+            images: &images,
+            proprio: paired.proprio,
         };
-        let proprio = if engine.needs_proprio() {
-            let p = self.proprio.as_ref().ok_or("no proprio yet")?;
-            in_sync("proprio", &p.header.stamp)?;
-            Some(p.position.as_slice())
-        } else {
-            None
-        };
-        Ok((wrist, proprio))
+        let t = Instant::now();
+        let report = self
+            .engine
+            .step_observation(&observation, &text)
+            .map_err(|e| ReplayFault::Step {
+                run: name.clone(),
+                frame: frame.index,
+                message: format!("{e:#}"),
+            })?;
+        self.result.inference_s += t.elapsed().as_secs_f64();
+        // The node would judge the frame's age when the step ends: received, plus inference.
+        let done = frame.log_time as i64 + (report.latency_ms.total * 1e6) as i64;
+        let guarded = self.guard.check(&report, source.stamp_ns, &Clock::At(done));
+        let record = StepRecord::new(source, report, &guarded);
+        self.count_episode(&text, frame.index, record.report.step);
+        tracing::debug!(run = %name, frame = frame.index, step = record.report.step, margin = record.report.margin, gate_fired = record.report.gate_fired, "step");
+        self.result.latencies.push(record.report.latency_ms.clone());
+        self.result.steps.push(ReplayStep {
+            run: name,
+            frame: frame.index,
+            log_time: frame.log_time,
+            record: record.without_latency(),
+        });
+        Ok(())
+    }
+
+    fn count_episode(&mut self, instruction: &str, frame: u64, step: u64) {
+        if step == 0 || self.log.episodes.is_empty() {
+            self.log.episodes.push(EpisodeInfo {
+                index: self.log.episodes.len() as u64,
+                instruction: instruction.to_string(),
+                first_frame: frame,
+                steps: 0,
+            });
+        }
+        if let Some(episode) = self.log.episodes.last_mut() {
+            episode.steps += 1;
+        }
     }
 }
 
+/// One configuration over the whole bag (or up to its first fault).
 fn run_one(
     engine: &mut Engine,
     bag: &Bag,
@@ -151,135 +261,46 @@ fn run_one(
     opts: &ReplayOptions,
     spec: RunSpec,
     progress: &ProgressBar,
-) -> Result<(RunResult, RunLog, Option<BagError>)> {
-    let mut cache = opts.cache.clone();
-    cache.mode = spec.mode;
-    if let Some(t) = spec.margin_threshold {
-        cache.margin_threshold = t;
-    }
-    engine.set_cache_config(cache)?;
-    engine.reset();
-    let name = spec.name();
-    progress.set_message(name.clone());
-    let mut result = RunResult {
-        spec,
-        steps: Vec::new(),
-        latencies: Vec::new(),
-        wall_s: 0.0,
-        inference_s: 0.0,
+) -> Result<(RunResult, RunLog, Option<ReplayFault>)> {
+    engine.set_cache_config(opts.cache_config(&spec))?;
+    engine.restart();
+    progress.set_message(spec.name());
+    let mut run = Run {
+        engine,
+        opts,
+        guard: ActionGuard::new(opts.guard.clone()),
+        result: RunResult {
+            spec,
+            steps: Vec::new(),
+            latencies: Vec::new(),
+            wall_s: 0.0,
+            inference_s: 0.0,
+        },
+        log: RunLog::default(),
+        instruction: opts.instruction.clone(),
+        companions: Companions::default(),
     };
-    let mut log = RunLog::default();
-    let mut instruction = opts.instruction.clone();
-    let mut companions = Companions::default();
-    let mut engine_error = None;
+    let mut step_fault = None;
     let start = Instant::now();
     let streamed = for_each_event(bag, topics, opts.max_image_pixels, |event| {
-        let frame = match event {
-            Event::Instruction(text) if text.trim().is_empty() => {
-                log.empty_instructions_refused += 1;
-                return Ok(true);
-            }
-            Event::Instruction(text) => {
-                instruction = Some(text);
-                return Ok(true);
-            }
-            Event::Wrist(wrist) => {
-                companions.wrist = Some(wrist);
-                return Ok(true);
-            }
-            Event::Proprio(state) => {
-                companions.proprio = Some(state);
-                return Ok(true);
-            }
-            Event::Frame(frame) => frame,
-        };
-        progress.inc(1);
-        let Some(text) = instruction.as_deref() else {
-            log.frames_without_instruction += 1;
-            return Ok(true);
-        };
-        let (wrist, proprio) = match companions.for_frame(engine, &frame, opts.max_sync_skew) {
-            Ok(inputs) => inputs,
-            Err(why) => {
-                tracing::debug!(run = %name, frame = frame.index, "left out: {why}");
-                log.frames_incomplete += 1;
-                return Ok(true);
-            }
-        };
-        let mut images = vec![frame.image];
-        images.extend(wrist.cloned());
-        let observation = Observation {
-            images: &images,
-            proprio,
-        };
-        let t = Instant::now();
-        let step = match engine.step_observation(&observation, text) {
-            Ok(step) => step,
-            Err(e) => {
-                engine_error =
-                    Some(e.context(format!("run {name}: frame {} of the bag", frame.index)));
-                return Ok(false);
-            }
-        };
-        result.inference_s += t.elapsed().as_secs_f64();
-        if step.step == 0 {
-            log.episodes.push(EpisodeInfo {
-                index: log.episodes.len() as u64,
-                instruction: text.to_string(),
-                first_frame: frame.index,
-                steps: 0,
-            });
+        if matches!(event, Event::Frame(_)) {
+            progress.inc(1);
         }
-        let Some(episode) = log.episodes.last_mut() else {
-            engine_error = Some(anyhow!(
-                "run {name}: frame {} continues an episode that never started",
-                frame.index
-            ));
-            return Ok(false);
-        };
-        episode.steps += 1;
-        tracing::debug!(run = %name, frame = frame.index, episode = episode.index, step = step.step, margin = step.margin, gate_fired = step.gate_fired, "step");
-        result.steps.push(StepRecord {
-            run: name.clone(),
-            frame: frame.index,
-            log_time: frame.log_time,
-            stamp: frame.header.stamp,
-            frame_id: frame.header.frame_id,
-            episode: episode.index,
-            step: step.step,
-            token_ids: step.token_ids,
-            action: step.action,
-            margin: step.margin,
-            gate_fired: step.gate_fired,
-            cache_state: step.cache_state,
-            static_patches: step.static_patches,
-            task_relevant_patches: step.task_relevant_patches,
-            reused_patches: step.reused_patches,
-            layer_reuse: step.layer_reuse,
-            tflops: step.tflops,
-            tflops_full: step.tflops_full,
-            tflops_complete: step.tflops_complete,
-            tflops_complete_full: step.tflops_complete_full,
-        });
-        result.latencies.push(step.latency_ms);
-        Ok(true)
+        match run.event(event) {
+            Ok(()) => Ok(true),
+            Err(fault) => {
+                step_fault = Some(fault);
+                Ok(false)
+            }
+        }
     });
-    result.wall_s = start.elapsed().as_secs_f64();
-    if let Some(e) = engine_error {
-        return Err(e);
-    }
-    let fault = streamed.err();
+    run.result.wall_s = start.elapsed().as_secs_f64();
+    let fault = step_fault.or(streamed.err().map(ReplayFault::from));
     if let Some(f) = &fault {
-        tracing::warn!(run = %name, steps = result.steps.len(), "stopped at a fault: {f}");
+        let (name, steps) = (run.result.spec.name(), run.result.steps.len());
+        tracing::warn!(run = %name, steps, "stopped at a fault: {f}");
     }
-    Ok((result, log, fault))
-}
-
-fn fault_info(f: &BagError) -> FaultInfo {
-    FaultInfo {
-        kind: f.kind().to_string(),
-        message: f.to_string(),
-    }
+    Ok((run.result, run.log, fault))
 }
 
 /// Removes a previous output bag (only the files a replay writes) so the new one can be made.
@@ -306,33 +327,104 @@ fn clear_output_bag(dir: &Path) -> Result<()> {
     })
 }
 
-fn failed_report(
+/// The report of a replay that stopped at `fault` (`None`: it did not) after `runs`.
+fn report_of(
     opts: &ReplayOptions,
-    fault: &BagError,
     topics: Option<&Topics>,
     frames_in_bag: u64,
+    log: RunLog,
+    runs: &[RunResult],
+    fault: Option<&ReplayFault>,
 ) -> Report {
+    let summaries: Vec<_> = match runs.first() {
+        Some(reference) => runs
+            .iter()
+            .map(|r| report::summarize(r, reference))
+            .collect(),
+        None => Vec::new(),
+    };
+    let frames_replayed = runs.first().map_or(0, |r| r.steps.len() as u64);
     Report {
         bag: opts.bag.display().to_string(),
-        status: "failed",
-        fault: Some(fault_info(fault)),
+        status: match (fault, frames_replayed) {
+            (None, _) => "complete",
+            (Some(_), 0) => "failed",
+            (Some(_), _) => "partial",
+        },
+        fault: fault.map(ReplayFault::info),
         image_topic: topics.map(|t| t.image.clone()),
         image_type: topics.map(|t| t.image_type.clone()),
         instruction_topic: topics.and_then(|t| t.instruction.clone()),
         frames_in_bag,
-        frames_replayed: 0,
-        frames_without_instruction: 0,
-        frames_incomplete: 0,
+        frames_replayed,
+        frames_without_instruction: log.frames_without_instruction,
+        frames_incomplete: log.frames_incomplete,
         wrist_topic: topics.and_then(|t| t.wrist.as_ref().map(|(w, _)| w.clone())),
         proprio_topic: topics.and_then(|t| t.proprio.clone()),
-        empty_instructions_refused: 0,
-        episodes: Vec::new(),
-        runs: Vec::new(),
+        empty_instructions_refused: log.empty_instructions_refused,
+        episodes: log.episodes,
+        runs: summaries,
     }
 }
 
+/// A replay that could not start: the report saying so.
+fn failed(opts: &ReplayOptions, fault: BagError) -> Result<Outcome> {
+    tracing::error!("{fault}");
+    let fault = ReplayFault::Bag(fault);
+    let report = report_of(opts, None, 0, RunLog::default(), &[], Some(&fault));
+    report::write(&opts.out, &report, &[])?;
+    Ok(Outcome {
+        report,
+        timing: None,
+        fault: Some(fault),
+        files: vec![opts.out.join("report.json"), opts.out.join("report.md")],
+    })
+}
+
+fn progress_bar(len: u64) -> Result<ProgressBar> {
+    let progress = ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr());
+    progress.set_style(
+        ProgressStyle::with_template(
+            "{spinner} {msg:>14} [{bar:40}] {pos}/{len} frames, {per_sec}, eta {eta}",
+        )
+        .context("progress bar template")?
+        .progress_chars("=> "),
+    );
+    Ok(progress)
+}
+
+/// Every run over the bag. The first run's fault stops the replay's figures there; the
+/// runs after it stop at the same frame, so all cover the same frames.
+fn run_all(
+    engine: &mut Engine,
+    bag: &Bag,
+    topics: &Topics,
+    opts: &ReplayOptions,
+    frames_in_bag: u64,
+) -> Result<(Vec<RunResult>, RunLog, Option<ReplayFault>)> {
+    let specs = opts.runs();
+    let depth = engine.model().config.text_config.num_hidden_layers;
+    // Every run's settings are checked before the first one spends time on the bag.
+    for spec in &specs {
+        opts.cache_config(spec)
+            .validate(depth)
+            .with_context(|| format!("run {}", spec.name()))?;
+    }
+    let progress = progress_bar(frames_in_bag * specs.len() as u64)?;
+    let mut runs = Vec::new();
+    let mut first = None;
+    for spec in specs {
+        let (run, log, fault) = run_one(engine, bag, topics, opts, spec, &progress)?;
+        first.get_or_insert((log, fault));
+        runs.push(run);
+    }
+    progress.finish_and_clear();
+    let (log, fault) = first.unwrap_or_default();
+    Ok((runs, log, fault))
+}
+
 /// Replays the bag with every configuration and writes the outputs into `opts.out`.
-/// Bag faults do not make this fail: they come back in `Outcome::fault`, with the report
+/// Faults do not make this fail: they come back in `Outcome::fault`, with the report
 /// covering what came before them. Errors are for what replay itself could not do.
 pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
     let started = Instant::now();
@@ -340,21 +432,9 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
         .with_context(|| format!("cannot create {}", opts.out.display()))?;
     let bag_dir = opts.out.join("bag");
     clear_output_bag(&bag_dir)?;
-    let finish_failed =
-        |fault: BagError, topics: Option<&Topics>, frames: u64| -> Result<Outcome> {
-            tracing::error!("{fault}");
-            let report = failed_report(opts, &fault, topics, frames);
-            report::write(&opts.out, &report, &[])?;
-            Ok(Outcome {
-                report,
-                timing: None,
-                fault: Some(fault),
-                files: vec![opts.out.join("report.json"), opts.out.join("report.md")],
-            })
-        };
     let bag = match Bag::open(&opts.bag) {
         Ok(bag) => bag,
-        Err(fault) => return finish_failed(fault, None, 0),
+        Err(fault) => return failed(opts, fault),
     };
     let (topic_list, scan_fault) = bag.scan();
     let scan_s = started.elapsed().as_secs_f64();
@@ -373,7 +453,7 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
     ) {
         Ok(t) => t,
         // A bag cut before its first image reads as one without the topic: say both.
-        Err(fault) => return finish_failed(scan_fault.unwrap_or(fault), None, 0),
+        Err(fault) => return failed(opts, scan_fault.unwrap_or(fault)),
     };
     let frames_in_bag: u64 = topic_list
         .iter()
@@ -390,98 +470,27 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
         frames = frames_in_bag,
         "replaying"
     );
-    let specs = opts.runs();
-    let progress = ProgressBar::with_draw_target(
-        Some(frames_in_bag * specs.len() as u64),
-        ProgressDrawTarget::stderr(),
-    );
-    progress.set_style(
-        ProgressStyle::with_template(
-            "{spinner} {msg:>14} [{bar:40}] {pos}/{len} frames, {per_sec}, eta {eta}",
-        )
-        .context("progress bar template")?
-        .progress_chars("=> "),
-    );
-    let mut runs = Vec::new();
-    let mut log = RunLog::default();
-    let mut fault = None;
-    for spec in specs {
-        let (run, run_log, run_fault) = run_one(engine, &bag, &topics, opts, spec, &progress)?;
-        if runs.is_empty() {
-            log = run_log;
-            fault = run_fault;
-        }
-        runs.push(run);
-    }
-    progress.finish_and_clear();
+    let (runs, log, fault) = run_all(engine, &bag, &topics, opts, frames_in_bag)?;
     let write_start = Instant::now();
-    let reference = &runs[0];
-    let summaries: Vec<_> = runs
-        .iter()
-        .map(|r| report::summarize(r, reference))
-        .collect();
-    let frames_replayed = reference.steps.len() as u64;
-    let report = Report {
-        bag: opts.bag.display().to_string(),
-        status: match (&fault, frames_replayed) {
-            (None, _) => "complete",
-            (Some(_), 0) => "failed",
-            (Some(_), _) => "partial",
-        },
-        fault: fault.as_ref().map(fault_info),
-        image_topic: Some(topics.image.clone()),
-        image_type: Some(topics.image_type.clone()),
-        instruction_topic: topics.instruction.clone(),
+    let report = report_of(
+        opts,
+        Some(&topics),
         frames_in_bag,
-        frames_replayed,
-        frames_without_instruction: log.frames_without_instruction,
-        frames_incomplete: log.frames_incomplete,
-        wrist_topic: topics.wrist.as_ref().map(|(t, _)| t.clone()),
-        proprio_topic: topics.proprio.clone(),
-        empty_instructions_refused: log.empty_instructions_refused,
-        episodes: log.episodes,
-        runs: summaries,
-    };
-    report::write(&opts.out, &report, &runs)?;
-    let mut files: Vec<PathBuf> = ["report.json", "report.md", "steps.jsonl"]
-        .iter()
-        .map(|f| opts.out.join(f))
-        .collect();
-    if frames_replayed > 0 {
-        files.extend(plots::write(
-            &opts.out,
-            &report.episodes,
-            &runs,
-            &report.runs,
-            opts.trace_threshold,
-        )?);
-    }
-    files.push(out_bag::write(&bag_dir, &runs)?);
-    let writing_s = write_start.elapsed().as_secs_f64();
-    let total_s = started.elapsed().as_secs_f64();
-    let frames: usize = runs.iter().map(|r| r.steps.len()).sum();
-    let inference_s: f64 = runs.iter().map(|r| r.inference_s).sum();
-    let timing = Timing {
-        total_s,
+        log,
+        &runs,
+        fault.as_ref(),
+    );
+    let files = write_outputs(opts, &bag_dir, &report, &runs)?;
+    let timing = report::timing(
+        &runs,
         scan_s,
-        writing_s,
-        frames_replayed: frames,
-        frames_per_s: if total_s > 0.0 {
-            frames as f64 / total_s
-        } else {
-            0.0
-        },
-        inference_s,
-        share_outside_inference: if total_s > 0.0 {
-            1.0 - inference_s / total_s
-        } else {
-            0.0
-        },
-        runs: runs.iter().map(report::run_timing).collect(),
-    };
+        write_start.elapsed().as_secs_f64(),
+        started.elapsed().as_secs_f64(),
+    );
     let path = opts.out.join("timing.json");
     std::fs::write(&path, serde_json::to_string_pretty(&timing)? + "\n")
         .with_context(|| format!("cannot write {}", path.display()))?;
+    let mut files = files;
     files.push(path);
     Ok(Outcome {
         report,
@@ -489,4 +498,29 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
         fault,
         files,
     })
+}
+
+/// report.json/md, steps.jsonl, the plots (when anything was replayed) and the output bag.
+fn write_outputs(
+    opts: &ReplayOptions,
+    bag_dir: &Path,
+    report: &Report,
+    runs: &[RunResult],
+) -> Result<Vec<PathBuf>> {
+    report::write(&opts.out, report, runs)?;
+    let mut files: Vec<PathBuf> = ["report.json", "report.md", "steps.jsonl"]
+        .iter()
+        .map(|f| opts.out.join(f))
+        .collect();
+    if report.frames_replayed > 0 {
+        files.extend(plots::write(
+            &opts.out,
+            &report.episodes,
+            runs,
+            &report.runs,
+            opts.trace_threshold,
+        )?);
+    }
+    files.push(out_bag::write(bag_dir, runs)?);
+    Ok(files)
 }

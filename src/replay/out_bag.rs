@@ -1,5 +1,6 @@
 //! The output bag: a rosbag2 directory (metadata.yaml + one MCAP file) holding, per run,
-//! the Action and CacheDiagnostics messages the node would have published, under
+//! the Action and CacheDiagnostics messages the node would have published (derived from the
+//! step records as the node derives them; no Action where the guard refused one), under
 //! `/replay/<run>/action` and `/replay/<run>/cache_diagnostics`, stamped with the input
 //! frames' log times. Schemas carry the `gated_vla_msgs` definitions as ros2msg, so readers
 //! such as `rosbags` need nothing registered beforehand.
@@ -12,8 +13,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 
 use super::bag::to_cdr;
-use super::report::{RunResult, StepRecord};
-use crate::msgs::{Action, CacheDiagnostics, Header};
+use super::report::RunResult;
+use crate::msgs::{Action, CacheDiagnostics};
 
 pub const ACTION_TYPE: &str = "gated_vla_msgs/msg/Action";
 pub const DIAGNOSTICS_TYPE: &str = "gated_vla_msgs/msg/CacheDiagnostics";
@@ -29,63 +30,6 @@ fn definition(main: &str) -> String {
         "{}\n{SEPARATOR}\n{HEADER_DEPS}{SEPARATOR}\n{TIME_DEPS}",
         main.trim_end()
     )
-}
-
-fn action_msg(s: &StepRecord) -> Result<Action> {
-    Ok(Action {
-        header: Header {
-            stamp: s.stamp,
-            frame_id: s.frame_id.clone(),
-        },
-        action: s
-            .action
-            .as_slice()
-            .try_into()
-            .context("the message has 7 action dimensions")?,
-        // OpenVLA-OFT: the chunk's first row, the action executed now.
-        token_ids: match s.token_ids.get(..7) {
-            Some(first) => first.try_into()?,
-            None => [0; 7],
-        },
-        margin: s.margin,
-        step: s.step,
-        episode: s.episode,
-        chunk_index: 0,
-    })
-}
-
-fn diagnostics_msg(
-    s: &StepRecord,
-    mode: &str,
-    threshold: f32,
-    latency_ms: f64,
-) -> CacheDiagnostics {
-    CacheDiagnostics {
-        header: Header {
-            stamp: s.stamp,
-            frame_id: s.frame_id.clone(),
-        },
-        step: s.step,
-        episode: s.episode,
-        mode: mode.to_string(),
-        margin: s.margin,
-        margin_threshold: threshold,
-        gate_fired: s.gate_fired,
-        cache_state: serde_json::to_value(s.cache_state)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_string))
-            .unwrap_or_default(),
-        static_patches: s.static_patches as u32,
-        task_relevant_patches: s.task_relevant_patches as u32,
-        reused_patches: s.reused_patches as u32,
-        layer_reuse: s.layer_reuse.clone(),
-        tflops: s.tflops,
-        tflops_full: s.tflops_full,
-        latency_ms: latency_ms as f32,
-        dropped_frames: 0,
-        rejected_frames: 0,
-        last_error: String::new(),
-    }
 }
 
 struct TopicCount {
@@ -147,12 +91,11 @@ pub fn write(dir: &Path, runs: &[RunResult]) -> Result<PathBuf> {
     let (mut start, mut end) = (u64::MAX, 0u64);
     for run in runs {
         let run_name = run.spec.name();
-        let mode = run.spec.mode.as_str();
-        let threshold = run.spec.margin_threshold.unwrap_or(0.0);
         let action_topic = format!("/replay/{run_name}/action");
         let diag_topic = format!("/replay/{run_name}/cache_diagnostics");
         let action_channel = writer.add_channel(action_schema, &action_topic, "cdr", &metadata)?;
         let diag_channel = writer.add_channel(diag_schema, &diag_topic, "cdr", &metadata)?;
+        let mut actions = 0u64;
         for (sequence, (step, latency)) in run.steps.iter().zip(&run.latencies).enumerate() {
             let header = |channel_id| mcap::records::MessageHeader {
                 channel_id,
@@ -160,17 +103,27 @@ pub fn write(dir: &Path, runs: &[RunResult]) -> Result<PathBuf> {
                 log_time: step.log_time,
                 publish_time: step.log_time,
             };
-            writer.write_to_known_channel(&header(action_channel), &to_cdr(&action_msg(step)?)?)?;
-            let diag = diagnostics_msg(step, mode, threshold, latency.total);
+            if let Some(action) = Action::from_record(&step.record, 0) {
+                writer.write_to_known_channel(&header(action_channel), &to_cdr(&action)?)?;
+                actions += 1;
+            }
+            let diag = CacheDiagnostics {
+                latency_ms: latency.total as f32,
+                ..CacheDiagnostics::from_record(&step.record)
+            };
             writer.write_to_known_channel(&header(diag_channel), &to_cdr(&diag)?)?;
             start = start.min(step.log_time);
             end = end.max(step.log_time);
         }
-        for (topic, msgtype) in [(action_topic, ACTION_TYPE), (diag_topic, DIAGNOSTICS_TYPE)] {
+        let counts = [
+            (action_topic, ACTION_TYPE, actions),
+            (diag_topic, DIAGNOSTICS_TYPE, run.steps.len() as u64),
+        ];
+        for (topic, msgtype, count) in counts {
             topics.push(TopicCount {
                 topic,
                 msgtype,
-                count: run.steps.len() as u64,
+                count,
             });
         }
     }

@@ -93,8 +93,9 @@ where
         let of = |run: &RunResult| -> Vec<(f64, f64, bool)> {
             run.steps
                 .iter()
-                .filter(|s| s.episode == ep.index)
-                .map(|s| (s.step as f64, s.margin as f64, s.gate_fired))
+                .map(|s| &s.record.report)
+                .filter(|r| r.episode == ep.index)
+                .map(|r| (r.step as f64, r.margin as f64, r.gate_fired))
                 .collect()
         };
         let full_pts = of(full);

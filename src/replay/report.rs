@@ -9,8 +9,8 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use crate::msgs::Time;
 use crate::policy::{CacheMode, CacheState, Latency};
+use crate::runtime::StepRecord;
 
 /// One configuration replayed over the whole bag.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -34,38 +34,23 @@ impl RunSpec {
     }
 }
 
-/// What one step did, without its latency.
+/// One step of a run: the runtime's step record (without its latency, which goes to
+/// timing.json) and where its frame sits in the bag.
 #[derive(Debug, Clone, Serialize)]
-pub struct StepRecord {
+pub struct ReplayStep {
     pub run: String,
     /// Index of the frame among the image topic's messages.
     pub frame: u64,
     pub log_time: u64,
-    pub stamp: Time,
-    pub frame_id: String,
-    pub episode: u64,
-    pub step: u64,
-    pub token_ids: Vec<u32>,
-    pub action: Vec<f64>,
-    pub margin: f32,
-    pub gate_fired: bool,
-    pub cache_state: CacheState,
-    pub static_patches: usize,
-    pub task_relevant_patches: usize,
-    pub reused_patches: usize,
-    /// Share of the image patches not computed at each LLM layer.
-    pub layer_reuse: Vec<f32>,
-    pub tflops: f64,
-    pub tflops_full: f64,
-    pub tflops_complete: f64,
-    pub tflops_complete_full: f64,
+    #[serde(flatten)]
+    pub record: StepRecord,
 }
 
 /// A run's steps and measured latencies.
 #[derive(Debug, Clone)]
 pub struct RunResult {
     pub spec: RunSpec,
-    pub steps: Vec<StepRecord>,
+    pub steps: Vec<ReplayStep>,
     pub latencies: Vec<Latency>,
     pub wall_s: f64,
     pub inference_s: f64,
@@ -114,6 +99,10 @@ pub struct RunSummary {
     pub gate_events: usize,
     /// Share of steps that consulted the previous step's K/V.
     pub reuse_rate: f64,
+    /// Steps whose action the guard refused (non-finite, stale, wrong shape).
+    pub refused: usize,
+    /// Action values the guard's limits clipped.
+    pub clipped: usize,
     pub mean_reused_patches: f64,
     /// VLA-Cache convention (LLM prefill).
     pub tflops: Compute,
@@ -168,8 +157,11 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[rank.min(sorted.len() - 1)]
 }
 
-fn margin_stats(steps: &[StepRecord]) -> MarginStats {
-    let mut xs: Vec<f64> = steps.iter().map(|s| s.margin as f64).collect();
+fn margin_stats(steps: &[ReplayStep]) -> MarginStats {
+    let mut xs: Vec<f64> = steps
+        .iter()
+        .map(|s| s.record.report.margin as f64)
+        .collect();
     xs.sort_by(f64::total_cmp);
     let m = mean(xs.iter().copied());
     MarginStats {
@@ -193,48 +185,53 @@ fn compute(this: impl Iterator<Item = f64>, full: impl Iterator<Item = f64>) -> 
 
 /// Summarizes `run` against the full run (`reference`) on the same frames.
 pub fn summarize(run: &RunResult, reference: &RunResult) -> RunSummary {
-    let steps = &run.steps;
+    let steps: Vec<&StepRecord> = run.steps.iter().map(|s| &s.record).collect();
     let n = steps.len();
     let share = |k: usize| if n == 0 { 0.0 } else { k as f64 / n as f64 };
     let pairs = || {
-        steps
+        run.steps
             .iter()
             .zip(&reference.steps)
             .filter(|(a, b)| a.frame == b.frame)
+            .map(|(a, b)| (&a.record, &b.record))
     };
-    let agreeing = pairs().filter(|(a, b)| a.token_ids == b.token_ids).count();
-    let dims = steps.first().map_or(0, |s| s.action.len());
-    let action_mad = (0..dims)
-        .map(|d| mean(pairs().map(|(a, b)| (a.action[d] - b.action[d]).abs())))
-        .collect();
-    let gate_events = steps.iter().filter(|s| s.gate_fired).count();
-    let reused = steps
-        .iter()
-        .filter(|s| s.cache_state == CacheState::Reused)
+    let agreeing = pairs()
+        .filter(|(a, b)| a.report.token_ids == b.report.token_ids)
         .count();
-    let episodes = steps.iter().filter(|s| s.step == 0).count();
+    // What would have been published: steps the guard refused on either side do not count.
+    let published = || pairs().filter_map(|(a, b)| a.action().zip(b.action()));
+    let dims = steps
+        .iter()
+        .find_map(|s| s.action())
+        .map_or(0, <[f64]>::len);
+    let action_mad = (0..dims)
+        .map(|d| mean(published().map(|(a, b)| (a[d] - b[d]).abs())))
+        .collect();
+    let count = |f: fn(&StepRecord) -> bool| steps.iter().filter(|s| f(s)).count();
+    let gate_events = count(|s| s.report.gate_fired);
+    let reused = count(|s| s.report.cache_state == CacheState::Reused);
+    let stat = |f: fn(&StepRecord) -> f64| steps.iter().map(move |s| f(s));
     RunSummary {
         name: run.spec.name(),
         mode: run.spec.mode,
         margin_threshold: run.spec.margin_threshold,
         steps: n,
-        episodes,
+        episodes: count(|s| s.report.step == 0),
         gate_rate: share(gate_events),
         gate_events,
         reuse_rate: share(reused),
-        mean_reused_patches: mean(steps.iter().map(|s| s.reused_patches as f64)),
-        tflops: compute(
-            steps.iter().map(|s| s.tflops),
-            steps.iter().map(|s| s.tflops_full),
-        ),
+        refused: count(|s| s.refusal.is_some()),
+        clipped: steps.iter().map(|s| s.clipped).sum(),
+        mean_reused_patches: mean(stat(|s| s.report.reused_patches as f64)),
+        tflops: compute(stat(|s| s.report.tflops), stat(|s| s.report.tflops_full)),
         tflops_complete: compute(
-            steps.iter().map(|s| s.tflops_complete),
-            steps.iter().map(|s| s.tflops_complete_full),
+            stat(|s| s.report.tflops_complete),
+            stat(|s| s.report.tflops_complete_full),
         ),
         token_agreement: share(agreeing),
         steps_agreeing: agreeing,
         action_mad,
-        margin: margin_stats(steps),
+        margin: margin_stats(&run.steps),
     }
 }
 
@@ -313,13 +310,13 @@ pub fn markdown(report: &Report) -> String {
         );
         let _ = writeln!(
             w,
-            "| run | θ_m | steps | episodes | gate rate | reuse rate | reused patches | TFLOPs prefill | / full | TFLOPs complete | / full | token agreement | margin mean | margin min | margin median |\n\
-             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+            "| run | θ_m | steps | episodes | gate rate | reuse rate | reused patches | TFLOPs prefill | / full | TFLOPs complete | / full | token agreement | margin mean | margin min | margin median | guard refused | clipped |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
         );
         for r in &report.runs {
             let _ = writeln!(
                 w,
-                "| {} | {} | {} | {} | {:.1}% | {:.1}% | {:.1} | {} | {:.3} | {} | {:.3} | {:.1}% ({}/{}) | {:.4} | {:.4} | {:.4} |",
+                "| {} | {} | {} | {} | {:.1}% | {:.1}% | {:.1} | {} | {:.3} | {} | {:.3} | {:.1}% ({}/{}) | {:.4} | {:.4} | {:.4} | {} | {} |",
                 r.name,
                 opt_threshold(r.margin_threshold),
                 r.steps,
@@ -337,6 +334,8 @@ pub fn markdown(report: &Report) -> String {
                 r.margin.mean,
                 r.margin.min,
                 r.margin.median,
+                r.refused,
+                r.clipped,
             );
         }
         let _ = writeln!(
@@ -411,7 +410,28 @@ pub struct Timing {
     pub runs: Vec<RunTiming>,
 }
 
-pub fn run_timing(run: &RunResult) -> RunTiming {
+/// timing.json's figures for the runs of one replay.
+pub fn timing(runs: &[RunResult], scan_s: f64, writing_s: f64, total_s: f64) -> Timing {
+    let frames: usize = runs.iter().map(|r| r.steps.len()).sum();
+    let inference_s: f64 = runs.iter().map(|r| r.inference_s).sum();
+    let per_s = |x: f64| if total_s > 0.0 { x / total_s } else { 0.0 };
+    Timing {
+        total_s,
+        scan_s,
+        writing_s,
+        frames_replayed: frames,
+        frames_per_s: per_s(frames as f64),
+        inference_s,
+        share_outside_inference: if total_s > 0.0 {
+            1.0 - inference_s / total_s
+        } else {
+            0.0
+        },
+        runs: runs.iter().map(run_timing).collect(),
+    }
+}
+
+fn run_timing(run: &RunResult) -> RunTiming {
     let l = &run.latencies;
     let mut totals: Vec<f64> = l.iter().map(|x| x.total).collect();
     totals.sort_by(f64::total_cmp);
@@ -446,6 +466,8 @@ pub fn run_timing(run: &RunResult) -> RunTiming {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::policy::StepReport;
+    use crate::runtime::{FrameStamp, GuardedChunk};
 
     fn step(
         frame: u64,
@@ -454,36 +476,36 @@ mod tests {
         action: [f64; 2],
         margin: f32,
         state: CacheState,
-    ) -> StepRecord {
-        StepRecord {
-            run: String::new(),
-            frame,
-            log_time: frame,
-            stamp: Time::default(),
-            frame_id: String::new(),
-            episode: 0,
+    ) -> ReplayStep {
+        let reused = state == CacheState::Reused;
+        let report = StepReport {
             step,
             token_ids: tokens.to_vec(),
             action: action.to_vec(),
+            action_chunk: vec![action.to_vec()],
             margin,
             gate_fired: state == CacheState::Invalidated,
             cache_state: state,
-            static_patches: 0,
-            task_relevant_patches: 0,
-            reused_patches: if state == CacheState::Reused { 10 } else { 0 },
-            layer_reuse: Vec::new(),
-            tflops: if state == CacheState::Reused {
-                1.0
-            } else {
-                2.0
-            },
+            reused_patches: if reused { 10 } else { 0 },
+            tflops: if reused { 1.0 } else { 2.0 },
             tflops_full: 2.0,
             tflops_complete: 3.0,
             tflops_complete_full: 3.0,
+            ..StepReport::default()
+        };
+        let published = Ok(GuardedChunk {
+            rows: report.action_chunk.clone(),
+            clipped: 0,
+        });
+        ReplayStep {
+            run: String::new(),
+            frame,
+            log_time: frame,
+            record: StepRecord::new(FrameStamp::default(), report, &published),
         }
     }
 
-    fn run(mode: CacheMode, steps: Vec<StepRecord>) -> RunResult {
+    fn run(mode: CacheMode, steps: Vec<ReplayStep>) -> RunResult {
         RunResult {
             spec: RunSpec {
                 mode,

@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
@@ -15,7 +15,9 @@ use super::render::Renderer;
 use super::ros::RosPolicy;
 use super::scene::Scene;
 use super::tasks::{Suite, Task};
-use crate::policy::{CacheConfig, CacheMode, CacheState, Engine};
+use crate::action::ACTION_DIM;
+use crate::policy::{CacheConfig, CacheMode, Engine};
+use crate::runtime::{ActionGuard, Clock, FrameStamp, GuardConfig, StepRecord};
 
 /// What chooses the actions.
 pub enum Policy<'a> {
@@ -38,6 +40,8 @@ pub struct EvalOptions {
     pub max_steps: Option<usize>,
     /// The knobs of VLA-Cache; `mode` and `margin_threshold` are set per run.
     pub cache: CacheConfig,
+    /// The node's action guard, applied to every step the engine takes.
+    pub guard: GuardConfig,
     pub out: PathBuf,
     pub progress: bool,
 }
@@ -58,6 +62,26 @@ pub struct StepTrace {
     pub tflops_full: f64,
     /// Expert phase, or for a policy what the scene shows: holding, closed, near target, open.
     pub phase: String,
+}
+
+impl StepTrace {
+    fn of(record: &StepRecord, phase: String) -> Self {
+        Self {
+            margin: Some(record.report.margin),
+            gate_fired: record.report.gate_fired,
+            tflops: record.report.tflops,
+            tflops_full: record.report.tflops_full,
+            phase,
+        }
+    }
+}
+
+/// The guard's default for the simulator: the action's size and finite values, no limits.
+pub fn default_guard() -> GuardConfig {
+    GuardConfig {
+        action_dim: ACTION_DIM,
+        ..GuardConfig::default()
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -153,13 +177,22 @@ enum Worker<'b> {
     Expert,
 }
 
+/// What the arm does when the guard lets no action out: it stays, the gripper as it is.
+fn hold(scene: &Scene) -> Vec<f64> {
+    let mut action = vec![0.0; ACTION_DIM];
+    action[ACTION_DIM - 1] = f64::from(u8::from(scene.gripper.closed));
+    action
+}
+
 fn episode(
     policy: &mut Worker,
     spec: &RunSpec,
     suite: Suite,
     seed: u64,
-    max_steps: Option<usize>,
+    opts: &EvalOptions,
 ) -> Result<EpisodeResult> {
+    let max_steps = opts.max_steps;
+    let guard = ActionGuard::new(opts.guard.clone());
     let task = suite.task(seed);
     let mut scene = task.scene.clone();
     let mut renderer = Renderer::new(&scene, seed);
@@ -176,18 +209,16 @@ fn episode(
         let phase = state_phase(&task, &scene).to_string();
         let trace = match policy {
             Worker::Engine(engine) => {
+                // Stamped as rendered: its age at the guard is the step's latency.
+                let stamp_ns = Clock::System.now_ns().unwrap_or(0);
                 let report = engine.step(&frame, &task.instruction)?;
-                if report.action.len() < 7 {
-                    bail!("the policy gave a {}-D action", report.action.len());
+                let guarded = guard.check(&report, stamp_ns, &Clock::System);
+                let record = StepRecord::new(FrameStamp::default(), report, &guarded);
+                match record.action() {
+                    Some(action) => scene.step(action),
+                    None => scene.step(&hold(&scene)),
                 }
-                scene.step(&report.action);
-                StepTrace {
-                    margin: Some(report.margin),
-                    gate_fired: report.cache_state == CacheState::Invalidated,
-                    tflops: report.tflops,
-                    tflops_full: report.tflops_full,
-                    phase,
-                }
+                StepTrace::of(&record, phase)
             }
             Worker::Ros(node) => {
                 let answer = node.step(&frame)?;
@@ -363,7 +394,7 @@ pub fn run(policy: &mut Policy, opts: &EvalOptions) -> Result<EvalOutcome> {
             .collect();
         bar.set_message(spec.name.clone());
         let run = |worker: &mut Worker, &(suite, seed): &(Suite, u64)| {
-            let result = episode(worker, spec, suite, seed, opts.max_steps);
+            let result = episode(worker, spec, suite, seed, opts);
             bar.inc(1);
             result
         };

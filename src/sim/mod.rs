@@ -26,3 +26,28 @@ pub const EVAL_SEEDS: u64 = 1_000_000;
 
 /// Key of the dataset statistics, and so of the trained checkpoint's `norm_stats`.
 pub const DATASET_NAME: &str = "sim_tabletop";
+
+/// Steps between the demo episode's frames: they span approach, grasp and transport.
+const DEMO_FRAME_STRIDE: usize = 6;
+const DEMO_FRAMES: usize = 6;
+
+/// The embedded policy's demo episode: the scripted expert on the first evaluation layout of
+/// the object suite (never seen in training), every few steps.
+pub struct DemoEpisode {
+    pub instruction: String,
+    pub frames: Vec<image::RgbImage>,
+}
+
+pub fn demo_episode() -> DemoEpisode {
+    let demo = dataset::record(tasks::Suite::Object, EVAL_SEEDS);
+    let frames = demo
+        .frames
+        .into_iter()
+        .step_by(DEMO_FRAME_STRIDE)
+        .take(DEMO_FRAMES)
+        .collect();
+    DemoEpisode {
+        instruction: demo.task.instruction,
+        frames,
+    }
+}

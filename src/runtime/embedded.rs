@@ -1,36 +1,32 @@
 //! The embedded default: the policy trained in this repository on the simulated tabletop
-//! (`gvla sim demos` + `gvla train`, a few MB in the published layout) and a demo episode
-//! rendered by the simulator, so the tools run with no download. The checkpoint is written
-//! out once to a directory and then loaded through the normal checkpoint loader.
+//! (`gvla sim demos` + `gvla train`, a few MB in the published layout), so the node and the
+//! tools run with no download. It is written out once to a directory and then loaded
+//! through the normal checkpoint loader. Its demo episode is the simulator's
+//! ([`crate::sim::demo_episode`]).
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{Context, Result};
-use image::RgbImage;
-
-use crate::sim::{dataset, tasks::Suite, EVAL_SEEDS};
 
 const FILES: [(&str, &[u8]); 3] = [
     (
         "config.json",
-        include_bytes!("../tests/fixtures/sim-policy/config.json"),
+        include_bytes!("../../tests/fixtures/sim-policy/config.json"),
     ),
     (
         "model.safetensors",
-        include_bytes!("../tests/fixtures/sim-policy/model.safetensors"),
+        include_bytes!("../../tests/fixtures/sim-policy/model.safetensors"),
     ),
     (
         "tokenizer.json",
-        include_bytes!("../tests/fixtures/sim-policy/tokenizer.json"),
+        include_bytes!("../../tests/fixtures/sim-policy/tokenizer.json"),
     ),
 ];
 
 /// A Llama-like BPE tokenizer for random-weight benchmark checkpoints.
-pub const TOKENIZER_JSON: &[u8] = include_bytes!("../tests/fixtures/tiny-sharded/tokenizer.json");
-
-/// Steps between the demo episode's frames: they span approach, grasp and transport.
-const FRAME_STRIDE: usize = 6;
-const DEMO_FRAMES: usize = 6;
+pub const TOKENIZER_JSON: &[u8] =
+    include_bytes!("../../tests/fixtures/tiny-sharded/tokenizer.json");
 
 /// FNV-1a over every embedded byte: retrained weights have the same sizes, so the
 /// directory is named by content.
@@ -51,7 +47,11 @@ pub fn checkpoint_dir() -> Result<PathBuf> {
         if std::fs::metadata(&path).map(|m| m.len() as usize).ok() != Some(bytes.len()) {
             std::fs::create_dir_all(&dir)
                 .with_context(|| format!("cannot create {}", dir.display()))?;
-            let tmp = dir.join(format!(".{name}.{}", std::process::id()));
+            // Unique per writer, so that threads writing at once never share a file; the
+            // rename then makes whichever finishes last the one in place, whole.
+            static WRITERS: AtomicU64 = AtomicU64::new(0);
+            let writer = WRITERS.fetch_add(1, Ordering::Relaxed);
+            let tmp = dir.join(format!(".{name}.{}.{writer}", std::process::id()));
             std::fs::write(&tmp, bytes)
                 .with_context(|| format!("cannot write {}", tmp.display()))?;
             std::fs::rename(&tmp, &path)
@@ -59,25 +59,4 @@ pub fn checkpoint_dir() -> Result<PathBuf> {
         }
     }
     Ok(dir)
-}
-
-/// The demo episode: the scripted expert on the first evaluation layout of the object
-/// suite (never seen in training), every few steps.
-pub struct DemoEpisode {
-    pub instruction: String,
-    pub frames: Vec<RgbImage>,
-}
-
-pub fn episode() -> DemoEpisode {
-    let demo = dataset::record(Suite::Object, EVAL_SEEDS);
-    let frames = demo
-        .frames
-        .into_iter()
-        .step_by(FRAME_STRIDE)
-        .take(DEMO_FRAMES)
-        .collect();
-    DemoEpisode {
-        instruction: demo.task.instruction,
-        frames,
-    }
 }

@@ -1,0 +1,99 @@
+//! What several commands take: the model to load and the cache knobs over its defaults.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use candle_core::DType;
+use image::RgbImage;
+
+use gated_vla::model::{LlmQuant, LoadOptions};
+use gated_vla::policy::cache_config as knob;
+use gated_vla::policy::{CacheMode, CacheOverrides, Engine};
+use gated_vla::runtime::EngineSpec;
+
+#[derive(clap::Args)]
+pub struct ModelArgs {
+    /// Checkpoint directory (Hugging Face layout). Default: the embedded demo checkpoint.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Key of norm_stats used to un-normalize actions (default: the only key).
+    #[arg(long)]
+    pub unnorm_key: Option<String>,
+    /// Compute dtype; bf16 weights are converted at load.
+    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+    pub dtype: DType,
+    /// Quantize the LLM's linear layers and lm_head as they load: q8_0 or q4k (f32 only;
+    /// towers and projector stay in float). A `gvla quantize` checkpoint needs none.
+    #[arg(long)]
+    pub quantize: Option<LlmQuant>,
+    /// Center-crop 0.9 of the image area before resizing (the LIBERO convention).
+    #[arg(long)]
+    pub center_crop: bool,
+}
+
+/// The cache knobs; their descriptions, ranges and defaults are the policy's
+/// (`policy::cache_config`), the same the node's parameters show.
+#[derive(clap::Args)]
+pub struct CacheKnobs {
+    #[arg(long, help = knob::MARGIN_THRESHOLD.description)]
+    pub margin_threshold: Option<f32>,
+    #[arg(long, help = knob::SIMILARITY_THRESHOLD.description)]
+    pub similarity_threshold: Option<f32>,
+    #[arg(long, help = knob::MAX_REUSED_PATCHES.description)]
+    pub max_reused_patches: Option<usize>,
+    #[arg(long, help = knob::TASK_RELEVANT_PATCHES.description)]
+    pub task_relevant_patches: Option<usize>,
+    #[arg(long, help = knob::ATTENTION_LAYER.description)]
+    pub attention_layer: Option<usize>,
+    /// Comma-separated.
+    #[arg(long, value_delimiter = ',', help = knob::REUSE_LAYERS.description)]
+    pub reuse_layers: Option<Vec<usize>>,
+    #[arg(long, help = knob::GROWTH_SMOOTHING.description)]
+    pub growth_smoothing: Option<f32>,
+}
+
+impl CacheKnobs {
+    /// The knobs given; the rest take the checkpoint family's defaults.
+    pub fn overrides(&self, mode: Option<CacheMode>) -> CacheOverrides {
+        CacheOverrides {
+            mode,
+            margin_threshold: self.margin_threshold,
+            similarity_threshold: self.similarity_threshold,
+            max_reused_patches: self.max_reused_patches,
+            task_relevant_patches: self.task_relevant_patches,
+            attention_layer: self.attention_layer,
+            reuse_layers: self.reuse_layers.clone(),
+            growth_smoothing: self.growth_smoothing,
+        }
+    }
+}
+
+pub fn parse_dtype(s: &str) -> Result<DType, String> {
+    match s {
+        "f32" => Ok(DType::F32),
+        "f16" => Ok(DType::F16),
+        other => Err(format!("unsupported dtype {other:?} (expected f32 or f16)")),
+    }
+}
+
+pub fn engine_spec(model: &ModelArgs, knobs: &CacheKnobs, mode: Option<CacheMode>) -> EngineSpec {
+    EngineSpec {
+        checkpoint: model.checkpoint.clone(),
+        load: LoadOptions {
+            dtype: model.dtype,
+            quantize: model.quantize,
+        },
+        cache: knobs.overrides(mode),
+        center_crop: model.center_crop,
+        unnorm_key: model.unnorm_key.clone(),
+    }
+}
+
+pub fn load_engine(model: &ModelArgs, knobs: &CacheKnobs, mode: CacheMode) -> Result<Engine> {
+    engine_spec(model, knobs, Some(mode)).build()
+}
+
+pub fn read_image(path: &Path) -> Result<RgbImage> {
+    let img = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    Ok(img.to_rgb8())
+}

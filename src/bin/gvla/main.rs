@@ -1,0 +1,117 @@
+//! `gvla`: tools around the policy (predict; bench; replay; the simulator; training).
+
+mod common;
+mod predict;
+mod replay;
+mod sim;
+mod tools;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use predict::{predict, PredictArgs};
+use replay::{replay, ReplayArgs};
+use sim::{sim_demos, sim_eval, sim_render, SimDemosArgs, SimEvalArgs, SimRenderArgs};
+use tools::{
+    bench, quantize, random_checkpoint_cmd, train, BenchArgs, QuantizeArgs, RandomCheckpointArgs,
+    TrainArgs,
+};
+
+#[derive(Parser)]
+#[command(name = "gvla", version, about = "OpenVLA with gated VLA-Cache: tools")]
+pub struct Cli {
+    /// Inference threads (default: RAYON_NUM_THREADS, else every core). Leave cores to the
+    /// rest of the machine (DDS, a simulator) by giving fewer.
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Predict actions for consecutive frames of one episode; one JSON object per frame.
+    Predict(PredictArgs),
+    /// Benchmark full, vla_cache and gated on a synthetic episode; prints a table, writes JSON.
+    Bench(BenchArgs),
+    /// Replay a recorded bag with full inference, VLA-Cache and the gate at each θ_m, and
+    /// report agreement with full, compute and gating (report.json/md, plots, an output bag).
+    Replay(ReplayArgs),
+    /// The simulated tabletop: expert demos, rendered episodes, closed-loop evaluation.
+    #[command(subcommand)]
+    Sim(SimCommand),
+    /// Train a small OpenVLA on a simulator demo dataset; writes a checkpoint in the published
+    /// layout (config.json, model.safetensors, tokenizer.json) plus the state to resume from.
+    Train(TrainArgs),
+    /// Write a checkpoint whose LLM linear layers and lm_head are in ggml blocks (llm.gguf)
+    /// beside the other tensors as they were (model.safetensors); it loads without
+    /// re-quantizing.
+    Quantize(QuantizeArgs),
+    /// Write a random-weight checkpoint of a preset in the published layout (what `bench`
+    /// writes for itself when given no checkpoint).
+    RandomCheckpoint(RandomCheckpointArgs),
+}
+
+#[derive(Subcommand)]
+pub enum SimCommand {
+    /// Run the scripted expert and write a demo dataset (demos.safetensors, episodes.json,
+    /// dataset_statistics.json). Training seeds start at 0, eval seeds at 1000000.
+    Demos(SimDemosArgs),
+    /// Write the expert's frames of one episode as PNGs.
+    Render(SimRenderArgs),
+    /// Closed-loop evaluation of the policy per suite and mode (table.md/json, plots).
+    Eval(Box<SimEvalArgs>),
+}
+
+/// The error chain on one line; candle appends a backtrace to some messages, which is dropped.
+fn one_line(error: &anyhow::Error) -> String {
+    error
+        .chain()
+        .map(|cause| {
+            cause
+                .to_string()
+                .lines()
+                .next()
+                .unwrap_or_default()
+                .to_string()
+        })
+        .collect::<Vec<_>>()
+        .join(": ")
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            // rustdds reports its own teardown (sim --ros) as errors.
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,ros2_client=warn,rustdds=off".into()),
+        )
+        .init();
+    let cli = Cli::parse();
+    if let Some(n) = cli.threads {
+        if let Err(e) = gated_vla::threads::set_num_threads(n) {
+            eprintln!("error: {}", one_line(&e));
+            return ExitCode::FAILURE;
+        }
+    }
+    let result = match cli.command {
+        Command::Predict(args) => predict(args),
+        Command::Bench(args) => bench(args),
+        Command::Replay(args) => replay(args),
+        Command::Sim(SimCommand::Demos(args)) => sim_demos(args),
+        Command::Sim(SimCommand::Render(args)) => sim_render(args),
+        Command::Sim(SimCommand::Eval(args)) => sim_eval(args),
+        Command::Train(args) => train(args),
+        Command::Quantize(args) => quantize(args),
+        Command::RandomCheckpoint(args) => random_checkpoint_cmd(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", one_line(&e));
+            ExitCode::FAILURE
+        }
+    }
+}

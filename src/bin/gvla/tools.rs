@@ -1,0 +1,241 @@
+//! `gvla bench`, `train`, `quantize` and `random-checkpoint`.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use candle_core::DType;
+
+use super::common::{parse_dtype, CacheKnobs};
+use gated_vla::bench::{BenchOptions, PeerOptions};
+use gated_vla::model::random_checkpoint;
+use gated_vla::model::{Checkpoint, LlmQuant, LoadOptions};
+use gated_vla::policy::CacheMode;
+use gated_vla::runtime::embedded;
+
+#[derive(clap::Args)]
+pub struct RandomCheckpointArgs {
+    /// tiny, mid, oft-mid or openvla-7b-shape (~15 GB of bf16 shards).
+    #[arg(long)]
+    preset: String,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 42)]
+    seed: u64,
+}
+
+#[derive(clap::Args)]
+pub struct QuantizeArgs {
+    /// A float checkpoint directory (Hugging Face layout).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    /// q8_0 (8.5 bits a weight; input widths a multiple of 32) or q4k (4.5 bits; of 256).
+    #[arg(long = "type")]
+    quant: LlmQuant,
+}
+
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// Dataset directory: demos.safetensors, episodes.json, dataset_statistics.json.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Checkpoint directory written every --save-every steps and at the end.
+    #[arg(long)]
+    out: PathBuf,
+    /// Model shape: sim-tiny (towers 48 x 3, LLM 3 x 96, 28-pixel patches) or micro (the tests' size).
+    #[arg(long, default_value = "sim-tiny")]
+    preset: String,
+    #[arg(long, default_value_t = 2000)]
+    steps: usize,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Peak learning rate (linear warmup, cosine decay to a tenth).
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 100)]
+    warmup: usize,
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue from the model, optimizer moments and step count in --out.
+    #[arg(long)]
+    resume: bool,
+    /// Stop at this step with a checkpoint (the schedule still spans --steps); --resume goes on.
+    #[arg(long)]
+    stop_at: Option<usize>,
+    #[arg(long, default_value_t = 250)]
+    save_every: usize,
+    #[arg(long, default_value_t = 250)]
+    eval_every: usize,
+    /// Share of the episodes held out for the token-accuracy evaluation.
+    #[arg(long, default_value_t = 0.05)]
+    holdout: f64,
+}
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    /// Checkpoint directory; without it, a random-weight checkpoint of --preset is written.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Random-weight preset: tiny (the fixtures' shape), mid (LLM 8 x 1024, two 4-layer
+    /// towers), oft-mid (mid as OpenVLA-OFT: two cameras, proprio, L1 head) or
+    /// openvla-7b-shape (OpenVLA-7B's shapes, bf16: ~15 GB on disk; run it with --quantize q4k).
+    #[arg(long, default_value = "mid")]
+    preset: String,
+    #[arg(long)]
+    unnorm_key: Option<String>,
+    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+    dtype: DType,
+    /// Quantize the LLM's linear layers and lm_head as they load: q8_0 or q4k (f32 only;
+    /// towers and projector stay in float). A `gvla quantize` checkpoint needs none.
+    #[arg(long)]
+    quantize: Option<LlmQuant>,
+    #[arg(long, default_value_t = 60)]
+    frames: usize,
+    /// Modes to compare (full is the baseline of the ratios).
+    #[arg(long, value_delimiter = ',', default_value = "full,vla_cache,gated")]
+    modes: Vec<CacheMode>,
+    #[command(flatten)]
+    cache: CacheKnobs,
+    /// After the timed episode, run this many more vla_cache/gated steps and compare RSS.
+    #[arg(long, default_value_t = 0)]
+    memory_steps: usize,
+    /// Write the table as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Alternate every frame with the same checkpoint in PyTorch eager, run by this Python
+    /// (a venv with torch, timm, transformers, safetensors), and print the ratio.
+    #[arg(long)]
+    peer: Option<PathBuf>,
+    /// The peer script (default: tests/reference/torch_peer.py of this source tree).
+    #[arg(long)]
+    peer_script: Option<PathBuf>,
+    /// With --quantize: first run full in float on the same frames and report each mode's
+    /// token agreement with it.
+    #[arg(long)]
+    float_baseline: bool,
+}
+
+/// What the benchmark asks of its random-weight checkpoints.
+pub const BENCH_INSTRUCTION: &str = "Pick up the Red block and place it in the bowl";
+
+pub fn bench(args: BenchArgs) -> Result<()> {
+    let dir = match &args.checkpoint {
+        Some(dir) => dir.clone(),
+        None => {
+            let preset = random_checkpoint::preset(&args.preset)?;
+            // Named by preset and seed; bump the suffix when the generator changes.
+            let dir =
+                std::env::temp_dir().join(format!("gated-vla-bench-{}-seed42-v3", preset.name));
+            if !dir.join("config.json").is_file() {
+                tracing::info!(dir = %dir.display(), "writing a random-weight {} checkpoint", preset.name);
+                random_checkpoint::write_random_checkpoint(
+                    &dir,
+                    preset,
+                    embedded::TOKENIZER_JSON,
+                    42,
+                )?;
+            }
+            dir
+        }
+    };
+    let options = BenchOptions {
+        frames: args.frames,
+        modes: args.modes.clone(),
+        cache: args.cache.overrides(None),
+        load: LoadOptions {
+            dtype: args.dtype,
+            quantize: args.quantize,
+        },
+        float_baseline: args.float_baseline,
+        unnorm_key: args.unnorm_key.clone(),
+        instruction: BENCH_INSTRUCTION.to_string(),
+        memory_steps: args.memory_steps,
+        peer: args.peer.clone().map(|python| PeerOptions {
+            python,
+            script: args
+                .peer_script
+                .clone()
+                .unwrap_or_else(gated_vla::bench::peer::default_script),
+        }),
+    };
+    let report = gated_vla::bench::run(&dir, &options)?;
+    print!("{}", gated_vla::bench::markdown(&report));
+    if let Some(out) = &args.out {
+        std::fs::write(out, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("cannot write {}", out.display()))?;
+    }
+    Ok(())
+}
+
+pub fn random_checkpoint_cmd(args: RandomCheckpointArgs) -> Result<()> {
+    let started = std::time::Instant::now();
+    let preset = random_checkpoint::preset(&args.preset)?;
+    random_checkpoint::write_random_checkpoint(
+        &args.out,
+        preset,
+        embedded::TOKENIZER_JSON,
+        args.seed,
+    )?;
+    eprintln!(
+        "{}: random {} checkpoint in {:.1} s",
+        args.out.display(),
+        preset.name,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+pub fn quantize(args: QuantizeArgs) -> Result<()> {
+    let started = std::time::Instant::now();
+    let ckpt = Checkpoint::open(&args.checkpoint)?;
+    let written =
+        gated_vla::model::quant::write_quantized_checkpoint(&ckpt, &args.out, args.quant)?;
+    eprintln!(
+        "{}: {} tensors in {} blocks ({:.1} MB), {} tensors as they were ({:.1} MB), in {:.1} s",
+        args.out.display(),
+        written.quantized_tensors,
+        args.quant,
+        written.block_bytes as f64 / 1e6,
+        written.float_tensors,
+        written.float_bytes as f64 / 1e6,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+pub fn train(args: TrainArgs) -> Result<()> {
+    let opts = gated_vla::train::TrainOptions {
+        dataset: args.dataset,
+        out: args.out,
+        preset: args.preset,
+        steps: args.steps,
+        batch: args.batch,
+        lr: args.lr,
+        warmup: args.warmup,
+        weight_decay: args.weight_decay,
+        seed: args.seed,
+        resume: args.resume,
+        stop_at: args.stop_at,
+        save_every: args.save_every,
+        eval_every: args.eval_every,
+        holdout: args.holdout,
+        ..Default::default()
+    };
+    let state = gated_vla::train::train(&opts)?;
+    let last = state.log.last();
+    eprintln!(
+        "trained {} steps ({:.1} samples/s); last loss {:.4}, token accuracy {:.3}; held-out: {}",
+        state.step,
+        state.samples_per_s,
+        last.map_or(f64::NAN, |l| l.loss),
+        last.map_or(f64::NAN, |l| l.token_accuracy),
+        state.eval.last().map_or("none".into(), |e| format!(
+            "token accuracy {:.3}, action accuracy {:.3}",
+            e.token_accuracy, e.action_accuracy
+        ))
+    );
+    Ok(())
+}

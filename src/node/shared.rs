@@ -1,0 +1,314 @@
+//! State shared between the DDS side, the parameter callbacks and the inference worker:
+//! one slot for the latest frame (no queue), OpenVLA-OFT's companions, the settings, and a
+//! counter for every frame's fate.
+//!
+//! Every camera frame received ends in exactly one counter: dropped (replaced in the slot
+//! before the worker took it), rejected (could not be decoded), stale, without an
+//! instruction, incomplete (OpenVLA-OFT's wrist image or proprio missing or out of sync),
+//! failed (the engine erred), non-finite, or planned (a chunk came of it). Once the worker
+//! is idle their sum is `frames_received`.
+
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use image::RgbImage;
+
+use super::params::Settings;
+use crate::msgs::{
+    self, CacheDiagnostics, DiagnosticArray, DiagnosticStatus, Header, KeyValue, Time,
+};
+use crate::runtime::image::{decode_compressed, decode_image, DecodeError};
+use crate::runtime::{Clock, Companions, Stamped};
+
+/// A frame as it came off the wire; decoded by the worker, never in a DDS callback.
+pub enum Frame {
+    Raw(msgs::Image),
+    Compressed(msgs::CompressedImage),
+}
+
+impl Frame {
+    pub fn header(&self) -> &Header {
+        match self {
+            Self::Raw(m) => &m.header,
+            Self::Compressed(m) => &m.header,
+        }
+    }
+
+    pub fn decode(&self, max_pixels: u64) -> Result<RgbImage, DecodeError> {
+        match self {
+            Self::Raw(m) => decode_image(m, max_pixels),
+            Self::Compressed(m) => decode_compressed(m, max_pixels),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct Counters {
+    pub frames_received: u64,
+    pub frames_dropped: u64,
+    pub frames_rejected: u64,
+    pub frames_stale: u64,
+    pub frames_without_instruction: u64,
+    pub frames_incomplete: u64,
+    pub frames_planned: u64,
+    pub steps_failed: u64,
+    pub actions_nonfinite: u64,
+    pub actions_published: u64,
+    pub instructions_rejected: u64,
+    pub messages_undecodable: u64,
+    pub image_publishers_lost: u64,
+}
+
+#[derive(Default)]
+pub(super) struct Status {
+    pub counters: Counters,
+    pub last_error: String,
+    last_error_at: Option<Instant>,
+    pub instruction: Option<String>,
+    pub last_step: Option<CacheDiagnostics>,
+    /// The last published action: DDS delivery of its frame to publication, less inference.
+    pub overhead_ms: Option<f64>,
+}
+
+#[derive(Default)]
+pub(super) struct Inbox {
+    /// The latest camera frame and when DDS delivered it.
+    pub frame: Option<(Frame, Instant)>,
+    /// OpenVLA-OFT's inputs beside the camera: the latest of each, kept until a newer one.
+    pub companions: Companions<Arc<Frame>>,
+    pub instruction: Option<String>,
+    pub reset: bool,
+    pub shutdown: bool,
+}
+
+/// State shared between the DDS side, the parameter callbacks and the worker.
+pub struct Shared {
+    pub(super) inbox: Mutex<Inbox>,
+    pub(super) wake: Condvar,
+    pub(super) status: Mutex<Status>,
+    settings: Mutex<Settings>,
+    pub(super) settings_generation: AtomicU64,
+    /// ROS time from /clock, for `use_sim_time`.
+    sim_now_ns: Arc<AtomicI64>,
+}
+
+pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic elsewhere must not take the node down with it: the data stays usable.
+    m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// Counter slots, so that errors name the counter they bump.
+#[derive(Debug, Clone, Copy)]
+pub enum Fault {
+    Rejected,
+    Stale,
+    Incomplete,
+    Failed,
+    NonFinite,
+    Instruction,
+    Undecodable,
+    PublisherLost,
+}
+
+impl Shared {
+    pub fn new(settings: Settings) -> Self {
+        Self {
+            inbox: Mutex::default(),
+            wake: Condvar::new(),
+            status: Mutex::default(),
+            settings: Mutex::new(settings),
+            settings_generation: AtomicU64::new(0),
+            sim_now_ns: Arc::new(AtomicI64::new(0)),
+        }
+    }
+
+    /// The clock frames are judged by: ROS time from /clock under `use_sim_time`.
+    pub fn clock(&self) -> Clock {
+        if lock(&self.settings).use_sim_time {
+            Clock::Simulated(Arc::clone(&self.sim_now_ns))
+        } else {
+            Clock::System
+        }
+    }
+
+    pub fn offer_clock(&self, clock: msgs::Clock) {
+        self.sim_now_ns
+            .store(clock.clock.as_nanos(), Ordering::SeqCst);
+    }
+
+    pub fn settings(&self) -> Settings {
+        lock(&self.settings).clone()
+    }
+
+    /// Checks a value against the current settings without applying it.
+    pub fn check_setting(
+        &self,
+        name: &str,
+        value: &ros2_client::ParameterValue,
+    ) -> Result<(), String> {
+        lock(&self.settings).clone().apply(name, value)
+    }
+
+    pub fn apply_setting(
+        &self,
+        name: &str,
+        value: &ros2_client::ParameterValue,
+    ) -> Result<(), String> {
+        lock(&self.settings).apply(name, value)?;
+        self.settings_generation.fetch_add(1, Ordering::SeqCst);
+        Ok(())
+    }
+
+    /// The latest frame wins: one still waiting is dropped and counted.
+    pub fn offer_frame(&self, frame: Frame) {
+        let replaced = lock(&self.inbox)
+            .frame
+            .replace((frame, Instant::now()))
+            .is_some();
+        let mut status = lock(&self.status);
+        status.counters.frames_received += 1;
+        if replaced {
+            status.counters.frames_dropped += 1;
+        }
+        drop(status);
+        self.wake.notify_one();
+    }
+
+    /// The wrist camera does not trigger a step: the camera frame does.
+    pub fn offer_wrist(&self, frame: Frame) {
+        let stamp_ns = frame.header().stamp.as_nanos();
+        lock(&self.inbox).companions.wrist = Some(Stamped {
+            stamp_ns,
+            value: Arc::new(frame),
+        });
+    }
+
+    pub fn offer_proprio(&self, state: msgs::JointState) {
+        lock(&self.inbox).companions.proprio = Some(Stamped {
+            stamp_ns: state.header.stamp.as_nanos(),
+            value: Arc::from(state.position),
+        });
+    }
+
+    pub fn offer_instruction(&self, text: String) {
+        if text.trim().is_empty() {
+            self.fault(
+                Fault::Instruction,
+                "empty instruction refused; the previous one stays".into(),
+            );
+            return;
+        }
+        lock(&self.inbox).instruction = Some(text);
+        self.wake.notify_one();
+    }
+
+    pub fn request_reset(&self) {
+        lock(&self.inbox).reset = true;
+        self.wake.notify_one();
+    }
+
+    pub fn shutdown(&self) {
+        lock(&self.inbox).shutdown = true;
+        self.wake.notify_one();
+    }
+
+    /// Counts a fault, keeps it as `last_error` and logs it.
+    pub fn fault(&self, fault: Fault, message: String) {
+        tracing::warn!(?fault, "{message}");
+        let mut status = lock(&self.status);
+        let c = &mut status.counters;
+        match fault {
+            Fault::Rejected => c.frames_rejected += 1,
+            Fault::Stale => c.frames_stale += 1,
+            Fault::Incomplete => c.frames_incomplete += 1,
+            Fault::Failed => c.steps_failed += 1,
+            Fault::NonFinite => c.actions_nonfinite += 1,
+            Fault::Instruction => c.instructions_rejected += 1,
+            Fault::Undecodable => c.messages_undecodable += 1,
+            Fault::PublisherLost => c.image_publishers_lost += 1,
+        }
+        status.last_error = message;
+        status.last_error_at = Some(Instant::now());
+    }
+
+    pub fn counters(&self) -> Counters {
+        lock(&self.status).counters.clone()
+    }
+
+    /// The /diagnostics view: every counter and the last step's figures as key/values.
+    pub fn diagnostic_array(&self, node: &str) -> DiagnosticArray {
+        let status = lock(&self.status);
+        let c = &status.counters;
+        let mut values: Vec<(&str, String)> = vec![
+            ("frames_received", c.frames_received.to_string()),
+            ("frames_dropped", c.frames_dropped.to_string()),
+            ("frames_rejected", c.frames_rejected.to_string()),
+            ("frames_stale", c.frames_stale.to_string()),
+            (
+                "frames_without_instruction",
+                c.frames_without_instruction.to_string(),
+            ),
+            ("frames_incomplete", c.frames_incomplete.to_string()),
+            ("frames_planned", c.frames_planned.to_string()),
+            ("steps_failed", c.steps_failed.to_string()),
+            ("actions_nonfinite", c.actions_nonfinite.to_string()),
+            ("actions_published", c.actions_published.to_string()),
+            ("instructions_rejected", c.instructions_rejected.to_string()),
+            ("messages_undecodable", c.messages_undecodable.to_string()),
+            ("image_publishers_lost", c.image_publishers_lost.to_string()),
+            (
+                "instruction",
+                status.instruction.clone().unwrap_or_default(),
+            ),
+            ("last_error", status.last_error.clone()),
+        ];
+        if let Some(d) = &status.last_step {
+            values.extend([
+                ("episode", d.episode.to_string()),
+                ("step", d.step.to_string()),
+                ("mode", d.mode.clone()),
+                ("margin", d.margin.to_string()),
+                ("margin_threshold", d.margin_threshold.to_string()),
+                ("gate_fired", d.gate_fired.to_string()),
+                ("cache_state", d.cache_state.clone()),
+                ("static_patches", d.static_patches.to_string()),
+                ("task_relevant_patches", d.task_relevant_patches.to_string()),
+                ("reused_patches", d.reused_patches.to_string()),
+                ("tflops", d.tflops.to_string()),
+                ("tflops_full", d.tflops_full.to_string()),
+                ("latency_ms", d.latency_ms.to_string()),
+            ]);
+        }
+        if let Some(ms) = status.overhead_ms {
+            values.push(("node_overhead_ms", format!("{ms:.3}")));
+        }
+        let recent_error = status
+            .last_error_at
+            .is_some_and(|t| t.elapsed() < Duration::from_secs(10));
+        let (level, message) = match (&status.last_step, recent_error) {
+            (_, true) => (DiagnosticStatus::WARN, status.last_error.clone()),
+            (None, false) => (DiagnosticStatus::OK, "waiting for frames".to_string()),
+            (Some(_), false) => (DiagnosticStatus::OK, "running".to_string()),
+        };
+        DiagnosticArray {
+            header: Header {
+                stamp: Time::now(),
+                frame_id: String::new(),
+            },
+            status: vec![DiagnosticStatus {
+                level,
+                name: format!("{node}: policy"),
+                message,
+                hardware_id: node.to_string(),
+                values: values
+                    .into_iter()
+                    .map(|(key, value)| KeyValue {
+                        key: key.to_string(),
+                        value,
+                    })
+                    .collect(),
+            }],
+        }
+    }
+}

@@ -1,0 +1,162 @@
+//! What the node starts with: parameter values (defaults, parameters files, `-p`), the
+//! engine built by the runtime with the user's cache settings over the model family's, and
+//! the node options that route every later parameter change through [`Settings::apply`].
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::Result;
+use ros2_client::{NodeOptions, ParameterValue};
+
+use super::args::{read_params_file, ParamSource, RosArgs};
+use super::params::{self, Settings, When};
+use super::shared::Shared;
+use crate::model::LoadOptions;
+use crate::policy::cache_config as knob;
+use crate::policy::{CacheConfig, CacheOverrides, Engine};
+use crate::runtime::EngineSpec;
+
+/// The parameter values the node starts with, and the names the user set.
+pub struct StartupParameters {
+    pub settings: Settings,
+    pub values: BTreeMap<String, ParameterValue>,
+    pub explicit: BTreeSet<String>,
+}
+
+/// The parameter values the node starts with: defaults, then parameters files, then `-p`.
+pub fn startup_parameters(ros: &RosArgs, fqn: &str) -> Result<StartupParameters> {
+    let mut settings = Settings::default();
+    let mut values: BTreeMap<String, ParameterValue> = params::SPECS
+        .iter()
+        .map(|s| (s.name.to_string(), (s.default)()))
+        .collect();
+    // As in rcl: parameters files in order, then `-p` in order, so `-p` wins.
+    let mut assignments = Vec::new();
+    for source in &ros.params {
+        if let ParamSource::File(path) = source {
+            assignments.extend(read_params_file(path, fqn)?);
+        }
+    }
+    for source in &ros.params {
+        if let ParamSource::Single(a) = source {
+            assignments.push(a.clone());
+        }
+    }
+    let mut explicit = BTreeSet::new();
+    for a in assignments {
+        let Some(declared) = values.get(&a.name) else {
+            tracing::warn!(origin = %a.origin, "ignoring unknown parameter {:?}", a.name);
+            continue;
+        };
+        let value = params::coerce(declared, a.value);
+        settings
+            .apply(&a.name, &value)
+            .map_err(|reason| anyhow::anyhow!("{}: {reason}", a.origin))?;
+        explicit.insert(a.name.clone());
+        values.insert(a.name, value);
+    }
+    Ok(StartupParameters {
+        settings,
+        values,
+        explicit,
+    })
+}
+
+/// The cache knobs the user set; the rest take the model family's defaults.
+fn cache_overrides(cache: &CacheConfig, explicit: &BTreeSet<String>) -> CacheOverrides {
+    let set = |k: &knob::Knob| explicit.contains(k.name);
+    CacheOverrides {
+        mode: set(&knob::MODE).then_some(cache.mode),
+        margin_threshold: set(&knob::MARGIN_THRESHOLD).then_some(cache.margin_threshold),
+        similarity_threshold: set(&knob::SIMILARITY_THRESHOLD)
+            .then_some(cache.similarity_threshold),
+        max_reused_patches: set(&knob::MAX_REUSED_PATCHES).then_some(cache.max_reused_patches),
+        task_relevant_patches: set(&knob::TASK_RELEVANT_PATCHES)
+            .then_some(cache.task_relevant_patches),
+        attention_layer: cache.attention_layer,
+        reuse_layers: cache.reuse_layers.clone(),
+        growth_smoothing: set(&knob::GROWTH_SMOOTHING).then_some(cache.growth_smoothing),
+    }
+}
+
+/// Builds the engine and makes the parameters show the cache settings it resolved (an
+/// OpenVLA-OFT checkpoint's θ_m 0.50, patch counts scaled to the model's grid).
+pub fn build_engine(startup: &mut StartupParameters) -> Result<Engine> {
+    let settings = &mut startup.settings;
+    if settings.num_threads > 0 {
+        crate::threads::set_num_threads(settings.num_threads)?;
+    }
+    let spec = EngineSpec {
+        checkpoint: settings.checkpoint.clone(),
+        load: LoadOptions {
+            dtype: settings.dtype,
+            quantize: settings.quantize,
+        },
+        cache: cache_overrides(&settings.cache, &startup.explicit),
+        center_crop: settings.center_crop,
+        unnorm_key: settings.unnorm_key.clone(),
+    };
+    let engine = spec.build()?;
+    let resolved = engine.cache_config();
+    let shown = [
+        (
+            knob::MARGIN_THRESHOLD.name,
+            ParameterValue::Double(resolved.margin_threshold.into()),
+        ),
+        (
+            knob::MAX_REUSED_PATCHES.name,
+            ParameterValue::Integer(resolved.max_reused_patches as i64),
+        ),
+        (
+            knob::TASK_RELEVANT_PATCHES.name,
+            ParameterValue::Integer(resolved.task_relevant_patches as i64),
+        ),
+    ];
+    for (name, value) in shown {
+        startup.values.insert(name.to_string(), value);
+    }
+    settings.cache = resolved.clone();
+    settings.depth = Some(engine.model().config.text_config.num_hidden_layers);
+    Ok(engine)
+}
+
+/// Declares every parameter with its start-up value; the validator refuses bad values and
+/// changes to start-up-only parameters, the set action hands good ones to the worker. The
+/// parameter services are ours ([`super::param_services`]), for descriptions and ranges.
+pub fn node_options(
+    values: &BTreeMap<String, ParameterValue>,
+    shared: &Arc<Shared>,
+    started: &Arc<AtomicBool>,
+) -> NodeOptions {
+    let mut options = NodeOptions::new()
+        .enable_rosout(true)
+        .start_parameter_services(false);
+    for (name, value) in values {
+        options = options.declare_parameter(name, value.clone());
+    }
+    let (check, is_started) = (Arc::clone(shared), Arc::clone(started));
+    let (apply, log) = (Arc::clone(shared), Arc::clone(started));
+    options
+        .parameter_validator(Box::new(move |name, value| {
+            let Some(spec) = params::spec(name) else {
+                return Ok(()); // Undeclared names: the store's own rules apply.
+            };
+            if spec.when == When::Startup && is_started.load(Ordering::SeqCst) {
+                return Err(format!(
+                    "{name} is read at start-up only; restart the node to change it"
+                ));
+            }
+            check.check_setting(name, value)
+        }))
+        .parameter_set_action(Box::new(move |name, value| {
+            if params::spec(name).is_none() {
+                return Ok(());
+            }
+            apply.apply_setting(name, value)?;
+            if log.load(Ordering::SeqCst) {
+                tracing::info!("parameter {name} = {value:?}");
+            }
+            Ok(())
+        }))
+}

@@ -1,0 +1,178 @@
+//! The worker without DDS: frames offered to [`Shared`] as the callbacks offer them, the
+//! embedded policy, and a recorder for what would be published.
+
+use std::sync::Mutex;
+
+use super::*;
+use crate::msgs::{Header, Image, Time};
+use crate::runtime::{EngineSpec, FrameStamp, GuardedChunk};
+
+const SECOND: i64 = 1_000_000_000;
+const SIDE: u32 = 64;
+
+#[derive(Default)]
+struct Recorder {
+    actions: Mutex<Vec<msgs::Action>>,
+    chunks: Mutex<Vec<msgs::ActionChunk>>,
+    diagnostics: Mutex<Vec<CacheDiagnostics>>,
+}
+
+impl Outputs for Arc<Recorder> {
+    fn action(&self, msg: msgs::Action) -> Result<(), String> {
+        self.actions.lock().unwrap().push(msg);
+        Ok(())
+    }
+
+    fn chunk(&self, msg: msgs::ActionChunk) -> Result<(), String> {
+        self.chunks.lock().unwrap().push(msg);
+        Ok(())
+    }
+
+    fn diagnostics(&self, msg: CacheDiagnostics) -> Result<(), String> {
+        self.diagnostics.lock().unwrap().push(msg);
+        Ok(())
+    }
+}
+
+fn worker(settings: Settings) -> (Worker<Arc<Recorder>>, Arc<Shared>, Arc<Recorder>) {
+    let engine = EngineSpec::default().build().unwrap();
+    let shared = Arc::new(Shared::new(settings));
+    let recorder = Arc::new(Recorder::default());
+    let worker = Worker::new(engine, Arc::clone(&shared), Arc::clone(&recorder));
+    (worker, shared, recorder)
+}
+
+fn now_ns() -> i64 {
+    crate::runtime::Clock::System.now_ns().unwrap()
+}
+
+fn frame(stamp_ns: i64, encoding: &str, shade: u8) -> Frame {
+    let data = (0..SIDE * SIDE * 3).map(|i| (i as u8) ^ shade).collect();
+    Frame::Raw(Image {
+        header: Header {
+            stamp: Time::from_nanos(stamp_ns),
+            frame_id: "cam".into(),
+        },
+        height: SIDE,
+        width: SIDE,
+        encoding: encoding.into(),
+        is_bigendian: 0,
+        step: SIDE * 3,
+        data,
+    })
+}
+
+/// What the worker would do with what was offered since the last call.
+fn handle_pending(worker: &mut Worker<Arc<Recorder>>) {
+    let work = worker.next().expect("work is pending");
+    worker.handle(work);
+}
+
+#[test]
+fn every_frame_received_ends_in_exactly_one_counter() {
+    let (mut w, shared, out) = worker(Settings::default());
+    shared.offer_frame(frame(now_ns(), "rgb8", 0));
+    handle_pending(&mut w);
+    assert_eq!(shared.counters().frames_without_instruction, 1);
+
+    shared.offer_instruction("pick up the red block".into());
+    shared.offer_frame(frame(now_ns(), "rgb8", 1));
+    handle_pending(&mut w);
+    assert_eq!(shared.counters().frames_planned, 1);
+    assert_eq!(out.actions.lock().unwrap().len(), 1);
+    assert_eq!(out.chunks.lock().unwrap().len(), 1);
+    assert_eq!(out.diagnostics.lock().unwrap().len(), 1);
+
+    // Three frames before the worker looks: the latest wins, two are dropped.
+    for shade in 2..5 {
+        shared.offer_frame(frame(now_ns(), "rgb8", shade));
+    }
+    handle_pending(&mut w);
+    shared.offer_frame(frame(now_ns(), "yuv422", 5));
+    handle_pending(&mut w);
+    shared.offer_frame(frame(now_ns() - 5 * SECOND, "rgb8", 6));
+    handle_pending(&mut w);
+
+    let c = shared.counters();
+    assert_eq!(
+        (
+            c.frames_dropped,
+            c.frames_rejected,
+            c.frames_stale,
+            c.frames_planned
+        ),
+        (2, 1, 1, 2)
+    );
+    let accounted = c.frames_dropped
+        + c.frames_rejected
+        + c.frames_stale
+        + c.frames_without_instruction
+        + c.frames_incomplete
+        + c.steps_failed
+        + c.actions_nonfinite
+        + c.frames_planned;
+    assert_eq!((accounted, c.frames_received), (7, 7));
+    let actions = out.actions.lock().unwrap();
+    assert_eq!(actions.len() as u64, c.actions_published);
+    assert_eq!(
+        (actions[1].episode, actions[1].step),
+        (actions[0].episode, 1),
+        "the same instruction continues the episode"
+    );
+}
+
+#[test]
+fn under_sim_time_staleness_follows_the_clock_topic() {
+    let (mut w, shared, out) = worker(Settings {
+        use_sim_time: true,
+        stale_image_timeout: 1.0,
+        ..Settings::default()
+    });
+    shared.offer_instruction("pick up the red block".into());
+    shared.offer_clock(msgs::Clock {
+        clock: Time::from_nanos(100 * SECOND),
+    });
+    // Stamped in sim time, decades behind the wall clock: fresh by /clock.
+    shared.offer_frame(frame(100 * SECOND - SECOND / 2, "rgb8", 0));
+    handle_pending(&mut w);
+    shared.offer_frame(frame(50 * SECOND, "rgb8", 1));
+    handle_pending(&mut w);
+    let c = shared.counters();
+    assert_eq!((c.frames_planned, c.frames_stale), (1, 1));
+    let actions = out.actions.lock().unwrap();
+    assert_eq!(
+        actions[0].header.stamp,
+        Time::from_nanos(100 * SECOND - SECOND / 2)
+    );
+}
+
+#[test]
+fn a_chunk_streams_one_row_per_control_tick() {
+    let (mut w, shared, out) = worker(Settings {
+        control_rate: 1000.0,
+        ..Settings::default()
+    });
+    let rows: Vec<Vec<f64>> = (0..3).map(|r| vec![r as f64; 7]).collect();
+    let report = StepReport {
+        action_chunk: rows.clone(),
+        token_ids: (0..21).collect(),
+        ..StepReport::default()
+    };
+    let guarded = Ok(GuardedChunk { rows, clipped: 0 });
+    let record = StepRecord::new(FrameStamp::default(), report, &guarded);
+    w.chunk = Some(Chunk { record, next: 1 });
+    for _ in 0..3 {
+        std::thread::sleep(Duration::from_millis(2));
+        w.tick();
+    }
+    let actions = out.actions.lock().unwrap();
+    let streamed: Vec<(u32, f64, u32)> = actions
+        .iter()
+        .map(|a| (a.chunk_index, a.action[0], a.token_ids[0]))
+        .collect();
+    // Rows 1 and 2 with their own tokens; then the chunk is spent and, with no frame in
+    // the inbox, nothing is planned.
+    assert_eq!(streamed, [(1, 1.0, 7), (2, 2.0, 14)]);
+    assert_eq!(shared.counters().actions_published, 2);
+    assert!(w.next_tick.is_some());
+}

@@ -1,0 +1,78 @@
+//! One way to build the engine, for every front end: open the checkpoint (or the embedded
+//! one), load the model, and resolve the cache settings — the model family's defaults, then
+//! what the user set.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+
+use super::embedded;
+use crate::model::{Checkpoint, LoadOptions, OpenVla};
+use crate::policy::{CacheConfig, CacheOverrides, Engine, EngineConfig};
+
+/// Everything that decides which engine a front end gets.
+#[derive(Debug, Clone, Default)]
+pub struct EngineSpec {
+    /// A checkpoint directory in the Hugging Face layout; `None`: the embedded policy.
+    pub checkpoint: Option<PathBuf>,
+    pub load: LoadOptions,
+    pub cache: CacheOverrides,
+    pub center_crop: bool,
+    pub unnorm_key: Option<String>,
+}
+
+/// The cache settings a model family starts from: OpenVLA's or OpenVLA-OFT's (θ_m 0.65 /
+/// 0.50), with the patch counts scaled to the checkpoint's patch grid.
+pub fn family_defaults(ckpt: &Checkpoint) -> Result<CacheConfig> {
+    let towers = ckpt.config.vision_towers()?;
+    let tower = towers
+        .first()
+        .context("the checkpoint has no vision tower")?;
+    Ok(CacheConfig::for_model(
+        ckpt.oft.is_some(),
+        tower.num_patches(),
+    ))
+}
+
+impl EngineSpec {
+    pub fn checkpoint_dir(&self) -> Result<PathBuf> {
+        match &self.checkpoint {
+            Some(dir) => Ok(dir.clone()),
+            None => embedded::checkpoint_dir(),
+        }
+    }
+
+    /// Opens the checkpoint and builds the engine on the CPU.
+    pub fn build(&self) -> Result<Engine> {
+        let dir = self.checkpoint_dir()?;
+        let ckpt = Checkpoint::open(&dir)?;
+        let engine = self
+            .build_from(&ckpt, &Device::Cpu)
+            .with_context(|| format!("cannot load the model from {}", dir.display()))?;
+        tracing::info!(
+            checkpoint = %dir.display(),
+            dtype = ?self.load.dtype,
+            quantization = engine.model().quantization.map_or("none", |q| q.as_str()),
+            "model loaded"
+        );
+        Ok(engine)
+    }
+
+    /// Builds an engine from an open checkpoint (the bench loads one checkpoint many times).
+    pub fn build_from(&self, ckpt: &Checkpoint, device: &Device) -> Result<Engine> {
+        let cache = self.cache.over(family_defaults(ckpt)?);
+        // Refused before the weights are read: a bad knob should not cost a 7B load.
+        cache.validate(ckpt.config.text_config.num_hidden_layers)?;
+        let model = OpenVla::load(ckpt, &self.load, device)?;
+        Engine::new(
+            model,
+            ckpt,
+            EngineConfig {
+                cache,
+                center_crop: self.center_crop,
+                unnorm_key: self.unnorm_key.clone(),
+            },
+        )
+    }
+}

@@ -1,0 +1,28 @@
+//! The layer between the policy and its front ends (the node, `gvla predict`, replay, the
+//! simulator, the bench), so that what replay and the simulator measure is what the robot
+//! gets: one way to build the engine ([`build`]), OpenVLA-OFT's companions of a camera frame
+//! ([`companions`]), the action guard and its clock ([`guard`]), one step record
+//! ([`record`]), image decoding ([`image`]) and the embedded policy ([`embedded`]).
+//! ROS-agnostic: it speaks the engine's API and plain message structs, never DDS.
+
+pub mod build;
+pub mod companions;
+pub mod embedded;
+pub mod guard;
+pub mod image;
+pub mod record;
+
+pub use build::{family_defaults, EngineSpec};
+pub use companions::{CompanionError, Companions, Needs, Stamped};
+pub use guard::{ActionGuard, Clock, GuardConfig, GuardedChunk, Refusal};
+pub use record::{FrameStamp, StepRecord};
+
+use crate::policy::Engine;
+
+/// What the engine's checkpoint takes beside the camera image.
+pub fn needs(engine: &Engine) -> Needs {
+    Needs {
+        wrist: engine.images_per_observation() > 1,
+        proprio: engine.needs_proprio(),
+    }
+}
