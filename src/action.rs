@@ -5,8 +5,7 @@ use anyhow::{bail, Result};
 use crate::model::config::{ActionStatistics, DatasetStatistics, OpenVlaConfig};
 use std::collections::BTreeMap;
 
-/// OpenVLA's end-effector action: x, y, z, roll, pitch, yaw, gripper (Action.msg's size).
-pub const ACTION_DIM: usize = 7;
+pub use crate::model::config::{ACTION_DIM, GRIPPER};
 
 /// De-tokenizes OpenVLA's action tokens and un-normalizes them with q01/q99 statistics.
 #[derive(Debug, Clone)]

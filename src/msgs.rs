@@ -8,7 +8,6 @@
 use serde::{Deserialize, Serialize};
 
 use crate::action::ACTION_DIM;
-use crate::runtime::{FrameStamp, StepRecord};
 
 /// builtin_interfaces/msg/Time.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -51,22 +50,6 @@ impl Time {
 pub struct Header {
     pub stamp: Time,
     pub frame_id: String,
-}
-
-impl Header {
-    pub fn stamp(&self) -> FrameStamp {
-        FrameStamp {
-            stamp_ns: self.stamp.as_nanos(),
-            frame_id: self.frame_id.clone(),
-        }
-    }
-
-    pub fn of(frame: &FrameStamp) -> Self {
-        Self {
-            stamp: Time::from_nanos(frame.stamp_ns),
-            frame_id: frame.frame_id.clone(),
-        }
-    }
 }
 
 /// rosgraph_msgs/msg/Clock: ROS time under `use_sim_time`.
@@ -210,69 +193,4 @@ pub struct CacheDiagnostics {
     pub dropped_frames: u32,
     pub rejected_frames: u32,
     pub last_error: String,
-}
-
-impl Action {
-    /// Row `row` of what the guard let out of a step; `None` past the rows (or when it let
-    /// nothing out). Tokens are zero for a continuous head.
-    pub fn from_record(r: &StepRecord, row: usize) -> Option<Self> {
-        let action = r.published.get(row)?.as_slice().try_into().ok()?;
-        let token_ids = r
-            .row_tokens(row)
-            .and_then(|t| t.try_into().ok())
-            .unwrap_or([0; ACTION_DIM]);
-        Some(Self {
-            header: Header::of(&r.source),
-            action,
-            token_ids,
-            margin: r.report.margin,
-            step: r.report.step,
-            episode: r.report.episode,
-            chunk_index: row as u32,
-        })
-    }
-}
-
-impl ActionChunk {
-    /// Every row the guard let out of a step; `None` when it let nothing out.
-    pub fn from_record(r: &StepRecord) -> Option<Self> {
-        let dim = r.published.first()?.len();
-        Some(Self {
-            header: Header::of(&r.source),
-            chunk_size: r.published.len() as u32,
-            action_dim: dim as u32,
-            actions: r.published.iter().flatten().copied().collect(),
-            margin: r.report.margin,
-            step: r.report.step,
-            episode: r.report.episode,
-        })
-    }
-}
-
-impl CacheDiagnostics {
-    /// A step's diagnostics; the node adds its frame counters and last error.
-    pub fn from_record(r: &StepRecord) -> Self {
-        let sat = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
-        let s = &r.report;
-        Self {
-            header: Header::of(&r.source),
-            step: s.step,
-            episode: s.episode,
-            mode: s.mode.as_str().to_string(),
-            margin: s.margin,
-            margin_threshold: s.margin_threshold,
-            gate_fired: s.gate_fired,
-            cache_state: s.cache_state.as_str().to_string(),
-            static_patches: sat(s.static_patches),
-            task_relevant_patches: sat(s.task_relevant_patches),
-            reused_patches: sat(s.reused_patches),
-            layer_reuse: s.layer_reuse.clone(),
-            tflops: s.tflops,
-            tflops_full: s.tflops_full,
-            latency_ms: r.latency_ms.as_ref().map_or(0.0, |l| l.total as f32),
-            dropped_frames: 0,
-            rejected_frames: 0,
-            last_error: r.refusal.clone().unwrap_or_default(),
-        }
-    }
 }

@@ -193,6 +193,15 @@ pub struct VisionTowerConfig {
 
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// OpenVLA's end-effector action, one token each: x, y, z, roll, pitch, yaw, gripper
+/// (Action.msg's size).
+pub const ACTION_DIM: usize = 7;
+/// The gripper's place in the action: last.
+pub const GRIPPER: usize = ACTION_DIM - 1;
+
+/// The side of the square image every published OpenVLA tower takes.
+pub const OPENVLA_IMAGE_SIZE: usize = 224;
 pub const SIGLIP_MEAN: [f32; 3] = [0.5, 0.5, 0.5];
 pub const SIGLIP_STD: [f32; 3] = [0.5, 0.5, 0.5];
 
@@ -208,7 +217,7 @@ impl VisionTowerConfig {
                 num_heads: 16,
                 mlp_hidden_dim: 4096,
                 patch_size: 14,
-                image_size: 224,
+                image_size: OPENVLA_IMAGE_SIZE,
                 num_reg_tokens: 4,
                 class_token: true,
                 layer_scale: true,
@@ -223,7 +232,7 @@ impl VisionTowerConfig {
                 num_heads: 16,
                 mlp_hidden_dim: 4304,
                 patch_size: 14,
-                image_size: 224,
+                image_size: OPENVLA_IMAGE_SIZE,
                 num_reg_tokens: 0,
                 class_token: false,
                 layer_scale: false,

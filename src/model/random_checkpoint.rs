@@ -9,6 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use rayon::prelude::*;
 use serde_json::json;
 
+use super::config::{ACTION_DIM, OPENVLA_IMAGE_SIZE};
 use crate::synthetic::SplitMix;
 
 /// A vision tower shape: (timm id, embed_dim, depth, heads, mlp, registers, class token, LayerScale).
@@ -137,7 +138,6 @@ pub const PRESETS: [ModelPreset; 4] = [
 ];
 
 const OFT_CHUNK: usize = 8;
-const ACTION_DIM: usize = 7;
 const PROPRIO_DIM: usize = 8;
 
 pub fn preset(name: &str) -> Result<&'static ModelPreset> {
@@ -366,7 +366,7 @@ pub fn write_random_checkpoint(
         .iter()
         .map(|t| {
             json!({"embed_dim": t.dim, "depth": t.depth, "num_heads": t.heads, "mlp_hidden_dim": t.mlp,
-                   "patch_size": 14, "image_size": 224, "num_reg_tokens": t.registers,
+                   "patch_size": 14, "image_size": OPENVLA_IMAGE_SIZE, "num_reg_tokens": t.registers,
                    "class_token": t.class_token, "layer_scale": t.layer_scale, "act_layer": "gelu"})
         })
         .collect();
@@ -375,7 +375,7 @@ pub fn write_random_checkpoint(
         "model_type": "openvla",
         "arch_specifier": "no-align+fused-gelu-mlp",
         "timm_model_ids": preset.towers.iter().map(|t| t.id).collect::<Vec<_>>(),
-        "image_sizes": [224, 224],
+        "image_sizes": [OPENVLA_IMAGE_SIZE, OPENVLA_IMAGE_SIZE],
         "use_fused_vision_backbone": true,
         "n_action_bins": 256,
         "pad_to_multiple_of": 64,

@@ -9,7 +9,7 @@
 //! A camera frame's path: [`wiring`] (DDS callback) -> [`shared::Shared::offer_frame`] ->
 //! [`worker`] (decode with `runtime::image`, pair with `runtime::companions`) ->
 //! `policy::Engine::step_observation` -> `runtime::guard` -> `runtime::StepRecord` ->
-//! `msgs::Action::from_record` -> the publisher.
+//! `StepRecord::action_msg` (a `msgs::Action`) -> the publisher.
 
 pub mod args;
 pub mod logging;

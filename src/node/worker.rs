@@ -18,7 +18,7 @@ use super::shared::{lock, Fault, Frame, Inbox, Shared};
 use crate::msgs::{self, CacheDiagnostics};
 use crate::policy::engine::Observation as EngineObservation;
 use crate::policy::{Engine, StepReport};
-use crate::runtime::{self, ActionGuard, Companions, Refusal, StepRecord};
+use crate::runtime::{self, ActionGuard, Companions, FrameStamp, Refusal, StepRecord};
 
 /// Where the worker's messages go: DDS publishers in the node, a recorder in tests.
 pub trait Outputs {
@@ -192,7 +192,7 @@ impl<O: Outputs> Worker<O> {
             return;
         };
         let next_action = self.chunk.as_mut().and_then(|chunk| {
-            let action = msgs::Action::from_record(&chunk.record, chunk.next)?;
+            let action = chunk.record.action_msg(chunk.next)?;
             chunk.next += 1;
             Some(action)
         });
@@ -221,7 +221,7 @@ impl<O: Outputs> Worker<O> {
         self.chunk = None;
         let settings = self.shared.settings();
         let clock = self.shared.clock();
-        let frame = observation.frame.header().stamp();
+        let frame = FrameStamp::of(observation.frame.header());
         if let Err(refusal) = self.guard.check_fresh(frame.stamp_ns, &clock) {
             return self.shared.fault(Fault::Stale, refusal.to_string());
         }
@@ -302,12 +302,12 @@ impl<O: Outputs> Worker<O> {
     }
 
     fn publish_chunk(&self, record: &StepRecord) {
-        if let Some(chunk) = msgs::ActionChunk::from_record(record) {
+        if let Some(chunk) = record.chunk_msg() {
             if let Err(e) = self.outputs.chunk(chunk) {
                 tracing::warn!("cannot publish the action chunk: {e}");
             }
         }
-        if let Some(action) = msgs::Action::from_record(record, 0) {
+        if let Some(action) = record.action_msg(0) {
             self.publish_action(action);
         }
     }
@@ -320,7 +320,7 @@ impl<O: Outputs> Worker<O> {
     }
 
     fn publish_diagnostics(&self, record: &StepRecord) {
-        let mut diagnostics = CacheDiagnostics::from_record(record);
+        let mut diagnostics = record.diagnostics_msg();
         let mut status = lock(&self.shared.status);
         let sat = |n: u64| u32::try_from(n).unwrap_or(u32::MAX);
         diagnostics.dropped_frames = sat(status.counters.frames_dropped);

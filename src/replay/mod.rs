@@ -43,7 +43,9 @@ use self::bag::{choose_topics, for_each_event, Bag, BagError, Event, OftTopics, 
 use self::report::{EpisodeInfo, FaultInfo, ReplayStep, Report, RunResult, RunSpec, Timing};
 use crate::policy::engine::Observation;
 use crate::policy::{CacheConfig, CacheMode, Engine};
-use crate::runtime::{self, ActionGuard, Clock, Companions, GuardConfig, Stamped, StepRecord};
+use crate::runtime::{
+    self, ActionGuard, Clock, Companions, FrameStamp, GuardConfig, Stamped, StepRecord,
+};
 
 /// What to replay and how.
 #[derive(Debug, Clone)]
@@ -192,7 +194,7 @@ impl Run<'_> {
             self.log.frames_without_instruction += 1;
             return Ok(());
         };
-        let source = frame.header.stamp();
+        let source = FrameStamp::of(&frame.header);
         let needs = runtime::needs(self.engine);
         let paired =
             match self

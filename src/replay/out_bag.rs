@@ -14,7 +14,7 @@ use anyhow::{Context, Result};
 
 use super::bag::to_cdr;
 use super::report::RunResult;
-use crate::msgs::{Action, CacheDiagnostics};
+use crate::msgs::CacheDiagnostics;
 
 pub const ACTION_TYPE: &str = "gated_vla_msgs/msg/Action";
 pub const DIAGNOSTICS_TYPE: &str = "gated_vla_msgs/msg/CacheDiagnostics";
@@ -103,13 +103,13 @@ pub fn write(dir: &Path, runs: &[RunResult]) -> Result<PathBuf> {
                 log_time: step.log_time,
                 publish_time: step.log_time,
             };
-            if let Some(action) = Action::from_record(&step.record, 0) {
+            if let Some(action) = step.record.action_msg(0) {
                 writer.write_to_known_channel(&header(action_channel), &to_cdr(&action)?)?;
                 actions += 1;
             }
             let diag = CacheDiagnostics {
                 latency_ms: latency.total as f32,
-                ..CacheDiagnostics::from_record(&step.record)
+                ..step.record.diagnostics_msg()
             };
             writer.write_to_known_channel(&header(diag_channel), &to_cdr(&diag)?)?;
             start = start.min(step.log_time);

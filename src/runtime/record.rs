@@ -1,10 +1,12 @@
 //! One step record: the engine's report, the frame it came from, and what the guard let
-//! out. The node's messages (Action, ActionChunk, CacheDiagnostics: `msgs`), replay's
-//! steps.jsonl, output bag and plots, and the simulator's traces are all derived from it.
+//! out. The node's messages (Action, ActionChunk, CacheDiagnostics), replay's steps.jsonl,
+//! output bag and plots, and the simulator's traces are all derived from it.
 
 use serde::Serialize;
 
 use super::guard::{GuardedChunk, Refusal};
+use crate::action::ACTION_DIM;
+use crate::msgs::{self, Header, Time};
 use crate::policy::{Latency, StepReport};
 
 /// Where a step's camera frame came from.
@@ -13,6 +15,22 @@ pub struct FrameStamp {
     /// The frame's header stamp, nanoseconds.
     pub stamp_ns: i64,
     pub frame_id: String,
+}
+
+impl FrameStamp {
+    pub fn of(header: &Header) -> Self {
+        Self {
+            stamp_ns: header.stamp.as_nanos(),
+            frame_id: header.frame_id.clone(),
+        }
+    }
+
+    pub fn header(&self) -> Header {
+        Header {
+            stamp: Time::from_nanos(self.stamp_ns),
+            frame_id: self.frame_id.clone(),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -70,6 +88,65 @@ impl StepRecord {
         Self {
             latency_ms: None,
             ..self
+        }
+    }
+
+    /// Row `row` of what the guard let out, as Action.msg; `None` past the rows (or when
+    /// it let nothing out). Tokens are zero for a continuous head.
+    pub fn action_msg(&self, row: usize) -> Option<msgs::Action> {
+        let action = self.published.get(row)?.as_slice().try_into().ok()?;
+        let token_ids = self
+            .row_tokens(row)
+            .and_then(|t| t.try_into().ok())
+            .unwrap_or([0; ACTION_DIM]);
+        Some(msgs::Action {
+            header: self.source.header(),
+            action,
+            token_ids,
+            margin: self.report.margin,
+            step: self.report.step,
+            episode: self.report.episode,
+            chunk_index: row as u32,
+        })
+    }
+
+    /// Every row the guard let out, as ActionChunk.msg; `None` when it let nothing out.
+    pub fn chunk_msg(&self) -> Option<msgs::ActionChunk> {
+        let dim = self.published.first()?.len();
+        Some(msgs::ActionChunk {
+            header: self.source.header(),
+            chunk_size: self.published.len() as u32,
+            action_dim: dim as u32,
+            actions: self.published.iter().flatten().copied().collect(),
+            margin: self.report.margin,
+            step: self.report.step,
+            episode: self.report.episode,
+        })
+    }
+
+    /// The step as CacheDiagnostics.msg; the node adds its frame counters and last error.
+    pub fn diagnostics_msg(&self) -> msgs::CacheDiagnostics {
+        let sat = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
+        let s = &self.report;
+        msgs::CacheDiagnostics {
+            header: self.source.header(),
+            step: s.step,
+            episode: s.episode,
+            mode: s.mode.as_str().to_string(),
+            margin: s.margin,
+            margin_threshold: s.margin_threshold,
+            gate_fired: s.gate_fired,
+            cache_state: s.cache_state.as_str().to_string(),
+            static_patches: sat(s.static_patches),
+            task_relevant_patches: sat(s.task_relevant_patches),
+            reused_patches: sat(s.reused_patches),
+            layer_reuse: s.layer_reuse.clone(),
+            tflops: s.tflops,
+            tflops_full: s.tflops_full,
+            latency_ms: self.latency_ms.as_ref().map_or(0.0, |l| l.total as f32),
+            dropped_frames: 0,
+            rejected_frames: 0,
+            last_error: self.refusal.clone().unwrap_or_default(),
         }
     }
 }

@@ -16,13 +16,14 @@ use super::render::{Renderer, SIZE};
 use super::scene::MAX_STEP;
 use super::tasks::{Suite, Task};
 use super::DATASET_NAME;
+use crate::action::{ACTION_DIM, GRIPPER};
 use crate::synthetic::SplitMix;
 
 /// One expert episode: the frames it saw and the actions it took.
 pub struct Demo {
     pub task: Task,
     pub frames: Vec<RgbImage>,
-    pub actions: Vec<[f64; 7]>,
+    pub actions: Vec<[f64; ACTION_DIM]>,
     pub phases: Vec<Phase>,
     pub success: bool,
 }
@@ -104,7 +105,7 @@ fn quantile(sorted: &[f32], q: f64) -> f32 {
 }
 
 /// OpenVLA's statistics over raw actions; the gripper (last) dimension is not normalized.
-pub fn statistics(actions: &[[f32; 7]], trajectories: usize) -> DatasetStatistics {
+pub fn statistics(actions: &[[f32; ACTION_DIM]], trajectories: usize) -> DatasetStatistics {
     let n = actions.len().max(1) as f64;
     let mut s = ActionStatistics {
         q01: vec![],
@@ -113,9 +114,9 @@ pub fn statistics(actions: &[[f32; 7]], trajectories: usize) -> DatasetStatistic
         std: vec![],
         min: vec![],
         max: vec![],
-        mask: (0..7).map(|d| d < 6).collect(),
+        mask: (0..ACTION_DIM).map(|d| d < GRIPPER).collect(),
     };
-    for d in 0..7 {
+    for d in 0..ACTION_DIM {
         let mut v: Vec<f32> = actions.iter().map(|a| a[d]).collect();
         v.sort_by(f32::total_cmp);
         if v.is_empty() {
@@ -142,7 +143,7 @@ pub struct DemoWriter {
     dir: PathBuf,
     scratch: PathBuf,
     images: BufWriter<File>,
-    actions: Vec<[f32; 7]>,
+    actions: Vec<[f32; ACTION_DIM]>,
     episode: Vec<u32>,
     episodes: Vec<EpisodeRecord>,
 }
@@ -208,7 +209,7 @@ impl DemoWriter {
         let action_end = image_end + action_bytes.len();
         let header = serde_json::json!({
             "images": {"dtype": "U8", "shape": [n, SIZE, SIZE, 3], "data_offsets": [0, image_end]},
-            "actions": {"dtype": "F32", "shape": [n, 7], "data_offsets": [image_end, action_end]},
+            "actions": {"dtype": "F32", "shape": [n, ACTION_DIM], "data_offsets": [image_end, action_end]},
             "episode": {"dtype": "U32", "shape": [n],
                         "data_offsets": [action_end, action_end + episode_bytes.len()]},
         });

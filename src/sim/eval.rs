@@ -15,7 +15,7 @@ use super::render::Renderer;
 use super::ros::RosPolicy;
 use super::scene::Scene;
 use super::tasks::{Suite, Task};
-use crate::action::ACTION_DIM;
+use crate::action::{ACTION_DIM, GRIPPER};
 use crate::policy::{CacheConfig, CacheMode, Engine};
 use crate::runtime::{ActionGuard, Clock, FrameStamp, GuardConfig, StepRecord};
 
@@ -180,7 +180,7 @@ enum Worker<'b> {
 /// What the arm does when the guard lets no action out: it stays, the gripper as it is.
 fn hold(scene: &Scene) -> Vec<f64> {
     let mut action = vec![0.0; ACTION_DIM];
-    action[ACTION_DIM - 1] = f64::from(u8::from(scene.gripper.closed));
+    action[GRIPPER] = f64::from(u8::from(scene.gripper.closed));
     action
 }
 

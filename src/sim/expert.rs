@@ -9,6 +9,7 @@ use serde::Serialize;
 
 use super::scene::{Scene, BOWL_FLOOR, MAX_STEP, PLATE_TOP};
 use super::tasks::{Place, Task};
+use crate::action::{ACTION_DIM, GRIPPER};
 use crate::synthetic::SplitMix;
 
 /// Distance at which a waypoint counts as reached.
@@ -79,11 +80,11 @@ impl Expert {
     }
 
     /// The next action, and the phase it belongs to.
-    pub fn act(&mut self, task: &Task, scene: &Scene) -> ([f64; 7], Phase) {
+    pub fn act(&mut self, task: &Task, scene: &Scene) -> ([f64; ACTION_DIM], Phase) {
         let Some(goal) = task.goals.get(self.goal).copied() else {
             self.phase = Phase::Done;
-            let mut still = [0.0; 7];
-            still[6] = if scene.gripper.closed { 1.0 } else { 0.0 };
+            let mut still = [0.0; ACTION_DIM];
+            still[GRIPPER] = if scene.gripper.closed { 1.0 } else { 0.0 };
             return (still, Phase::Done);
         };
         let g = &scene.gripper;
@@ -185,14 +186,14 @@ impl Expert {
                 Phase::Done => break (None, g.closed),
             }
         };
-        let mut action = [0.0f64; 7];
+        let mut action = [0.0f64; ACTION_DIM];
         if let Some(t) = target {
             let max = MAX_STEP * SPEED;
             for i in 0..3 {
                 action[i] = (t[i] - g.pos[i]).clamp(-max, max) as f64;
             }
         }
-        action[6] = if close { 1.0 } else { 0.0 };
+        action[GRIPPER] = if close { 1.0 } else { 0.0 };
         (action, self.phase)
     }
 }

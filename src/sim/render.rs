@@ -7,7 +7,8 @@ use image::{Rgb, RgbImage};
 use super::scene::{Distractor, Scene, Shape, BOWL_RIM, PLATE_TOP};
 use crate::synthetic::SplitMix;
 
-pub const SIZE: u32 = 224;
+/// The camera renders what the policy takes.
+pub const SIZE: u32 = crate::model::config::OPENVLA_IMAGE_SIZE as u32;
 
 const EYE: [f32; 3] = [0.0, -0.4, 0.62];
 const LOOK_AT: [f32; 3] = [0.0, 0.02, 0.0];

@@ -13,6 +13,7 @@ use ros2_client::{
     QosProfile, ServiceMapping, ServiceTypeName, Subscription,
 };
 
+use crate::action::ACTION_DIM;
 use crate::msgs::{
     Action, CacheDiagnostics, Header, Image, StringMsg, Time, TriggerRequest, TriggerResponse,
 };
@@ -27,7 +28,7 @@ const POLL: Duration = Duration::from_millis(1);
 
 /// What the node answered to one frame.
 pub struct NodeStep {
-    pub action: [f64; 7],
+    pub action: [f64; ACTION_DIM],
     pub margin: f32,
     pub gate_fired: bool,
     pub tflops: f64,

@@ -3,6 +3,8 @@
 
 use serde::Serialize;
 
+use crate::action::{ACTION_DIM, GRIPPER};
+
 /// Largest translation per step, per axis.
 pub const MAX_STEP: f32 = 0.02;
 /// Reach of the gripper, in x, y and z.
@@ -165,14 +167,18 @@ impl Scene {
 
     /// Applies one 7-DoF action; rotations are ignored.
     pub fn step(&mut self, action: &[f64]) {
-        assert!(action.len() >= 7, "a 7-DoF action, got {}", action.len());
+        assert!(
+            action.len() >= ACTION_DIM,
+            "a {ACTION_DIM}-DoF action, got {}",
+            action.len()
+        );
         for axis in 0..3 {
             let delta = (action[axis] as f32).clamp(-MAX_STEP, MAX_STEP);
             let delta = if delta.is_finite() { delta } else { 0.0 };
             let [lo, hi] = WORKSPACE[axis];
             self.gripper.pos[axis] = (self.gripper.pos[axis] + delta).clamp(lo, hi);
         }
-        let close = action[6] >= 0.5;
+        let close = action[GRIPPER] >= 0.5;
         if close && !self.gripper.closed {
             self.gripper.holding = self.graspable(self.gripper.pos);
         } else if !close {

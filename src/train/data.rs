@@ -13,8 +13,8 @@ use crate::model::config::{ActionStatistics, DatasetStatistics};
 
 /// The `dataset_statistics.json` (and `norm_stats`) key of the simulator's data.
 pub const STATS_KEY: &str = "sim_tabletop";
-pub const IMAGE_SIZE: usize = 224;
-pub const ACTION_DIM: usize = 7;
+pub use crate::action::ACTION_DIM;
+pub use crate::model::config::OPENVLA_IMAGE_SIZE as IMAGE_SIZE;
 const FRAME_BYTES: usize = IMAGE_SIZE * IMAGE_SIZE * 3;
 
 /// One `episodes.json` entry.
@@ -48,7 +48,7 @@ impl Dataset {
         let shape = frames.get("images")?.shape().to_vec();
         if shape.len() != 4 || shape[1..] != [IMAGE_SIZE, IMAGE_SIZE, 3] {
             bail!(
-                "{}: images has shape {shape:?}, expected [N, 224, 224, 3] u8",
+                "{}: images has shape {shape:?}, expected [N, {IMAGE_SIZE}, {IMAGE_SIZE}, 3] u8",
                 demos.display()
             );
         }
@@ -56,7 +56,7 @@ impl Dataset {
         let actions = frames.load("actions", &Device::Cpu)?;
         if actions.dims() != [n, ACTION_DIM] {
             bail!(
-                "{}: actions has shape {:?}, expected [{n}, 7]",
+                "{}: actions has shape {:?}, expected [{n}, {ACTION_DIM}]",
                 demos.display(),
                 actions.dims()
             );

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::model::{OpenVlaConfig, PromptTokenizer};
 use crate::synthetic::SplitMix;
 use adamw::AdamW;
-use data::{action_tokens, Dataset, ACTION_DIM, STATS_KEY};
+use data::{action_tokens, Dataset, ACTION_DIM, IMAGE_SIZE, STATS_KEY};
 use net::{Batch, TrainModel};
 
 const BINS: usize = 256;
@@ -143,7 +143,7 @@ impl Samples<'_> {
         let mut ids = Vec::with_capacity(frames.len() * text_len);
         let mut rows = Vec::new();
         let mut targets = Vec::new();
-        let mut pixels = Vec::with_capacity(frames.len() * 224 * 224 * 3);
+        let mut pixels = Vec::with_capacity(frames.len() * IMAGE_SIZE * IMAGE_SIZE * 3);
         for (b, (&i, t)) in frames.iter().zip(&text).enumerate() {
             ids.extend(t.iter().copied().chain(std::iter::repeat(0)).take(text_len));
             // Text id k >= 1 sits at position patches + k: the last prompt row predicts token 0.
@@ -155,7 +155,8 @@ impl Samples<'_> {
         }
         let n = frames.len();
         Ok(Batch {
-            frames: Tensor::from_vec(pixels, (n, 224, 224, 3), device)?.to_dtype(DType::F32)?,
+            frames: Tensor::from_vec(pixels, (n, IMAGE_SIZE, IMAGE_SIZE, 3), device)?
+                .to_dtype(DType::F32)?,
             ids,
             text_len,
             rows: Tensor::new(rows, device)?,

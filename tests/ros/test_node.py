@@ -306,3 +306,42 @@ def test_bad_start_up_values_exit_with_a_reason(start_node):
     node = start_node("-p", "margin_threshold:=7.0", wait=False)
     assert node.proc.wait(60) != 0
     assert "margin_threshold 7 is outside [0, 1]" in node.text(), node.text()
+
+
+def test_under_use_sim_time_frames_age_by_the_clock_topic(start_node, harness):
+    """rclpy publishes rosgraph_msgs/Clock at 100 s and frames stamped in that time: the
+    node judges their age by /clock, not by the wall clock (decades ahead), and goes back
+    to the wall clock when use_sim_time is set false."""
+    from builtin_interfaces.msg import Time
+    from rosgraph_msgs.msg import Clock
+
+    start_node("-p", "use_sim_time:=true", "-p", "stale_image_timeout:=1.0",
+               "-p", "image_qos_reliability:=reliable")
+    h = harness(image_qos=RELIABLE)
+    clock_pub = h.node.create_publisher(Clock, "/clock", 10)
+    h.wait_matched()
+    assert h.spin_until(lambda: clock_pub.get_subscription_count() > 0, 10), "/clock not matched"
+    h.instruct()
+    sim_now = 100_000_000_000
+    for _ in range(5):  # The node reads /clock best effort, as rclcpp's ClockQoS does.
+        clock_pub.publish(Clock(clock=Time(sec=100)))
+        h.spin_until(lambda: False, 0.05)
+    rgb = demo_frames()[0]
+
+    fresh = sim_now - 500_000_000
+    h.image_pub.publish(Harness.image(rgb, fresh))
+    assert h.wait_for(h.actions, fresh) is not None, "a frame 0.5 s old in sim time is acted on"
+    stale = sim_now - 5_000_000_000
+    h.image_pub.publish(Harness.image(rgb, stale))
+    h.spin_until(lambda: False, 0.5)
+    assert h.wait_for(h.actions, stale, timeout=0.5) is None
+    kv = h.last_diagnostics(time.time_ns())
+    assert kv["frames_stale"] == "1" and "stale_image_timeout" in kv["last_error"], kv
+
+    (ok,) = h.set_params(use_sim_time=False)
+    assert ok.successful, ok.reason
+    h.image_pub.publish(Harness.image(rgb, fresh + 1))
+    h.spin_until(lambda: False, 0.5)
+    assert h.wait_for(h.actions, fresh + 1, timeout=0.5) is None, "by the wall clock it is old"
+    kv = h.last_diagnostics(time.time_ns())
+    assert kv["frames_stale"] == "2", kv
