@@ -10,7 +10,7 @@ pub mod bench;
 pub mod model;
 pub mod msgs;
 pub mod node;
-mod plot_style;
+mod plots;
 pub mod policy;
 pub mod preprocess;
 pub mod replay;

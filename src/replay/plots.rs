@@ -9,9 +9,8 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use super::report::{EpisodeInfo, RunResult, RunSummary};
-use crate::plot_style::{
-    register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS,
-};
+use crate::plots::gating_trace::{draw as draw_trace, GatingTrace, Panel, Series, TracePoint};
+use crate::plots::{register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, SANS};
 use crate::policy::CacheMode;
 
 /// Most episodes drawn in the gating trace; the caption says when some are left out.
@@ -59,21 +58,11 @@ pub fn trace_run(runs: &[RunResult], trace_threshold: f32) -> Option<&RunResult>
         })
 }
 
-fn gating_trace<DB: DrawingBackend>(
-    root: &DrawingArea<DB, Shift>,
-    episodes: &[EpisodeInfo],
-    full: &RunResult,
-    gated: Option<&RunResult>,
-) -> DrawResult
-where
-    DB::ErrorType: 'static,
-{
-    root.fill(&WHITE)?;
-    let title = match gated {
-        Some(g) => format!(
-            "Gating trace: margin per step, gated θ_m = {}",
-            g.spec.margin_threshold.unwrap_or(0.0)
-        ),
+/// The gating trace of the gated run against full, one panel per episode.
+fn trace(episodes: &[EpisodeInfo], full: &RunResult, gated: Option<&RunResult>) -> GatingTrace {
+    let theta = gated.and_then(|g| g.spec.margin_threshold);
+    let title = match theta {
+        Some(t) => format!("Gating trace: margin per step, gated θ_m = {t}"),
         None => "Margin per step (no gated run)".to_string(),
     };
     let more = episodes.len().saturating_sub(MAX_TRACE_EPISODES);
@@ -82,98 +71,31 @@ where
     } else {
         title
     };
-    let area = root.titled(&title, (SANS, 22))?;
-    let shown = &episodes[..episodes.len().min(MAX_TRACE_EPISODES)];
-    let panels = area.split_evenly((shown.len().max(1), 1));
-    let theta = gated.and_then(|g| g.spec.margin_threshold).unwrap_or(0.0);
-    let threshold = theta as f64;
-    // Headroom above the highest possible margin (1) for the legend.
-    let y_max = 1.4f64.max(threshold + 0.1);
-    for (i, (panel, ep)) in panels.iter().zip(shown).enumerate() {
-        let of = |run: &RunResult| -> Vec<(f64, f64, bool)> {
-            run.steps
-                .iter()
-                .map(|s| &s.record.report)
-                .filter(|r| r.episode == ep.index)
-                .map(|r| (r.step as f64, r.margin as f64, r.gate_fired))
-                .collect()
-        };
-        let full_pts = of(full);
-        let x_max = (full_pts.len().max(2) - 1) as f64;
-        let mut chart = ChartBuilder::on(panel)
-            .caption(
-                format!("episode {}: \"{}\"", ep.index, ep.instruction),
-                (SANS, 16),
-            )
-            .margin(10)
-            .x_label_area_size(32)
-            .y_label_area_size(52)
-            .build_cartesian_2d(-0.3f64..x_max + 0.3, 0f64..y_max)?;
-        chart
-            .configure_mesh()
-            .x_desc("step")
-            .y_desc("margin")
-            .x_labels(full_pts.len().clamp(2, 20))
-            .x_label_formatter(&|x| format!("{x:.0}"))
-            .y_label_formatter(&|y| format!("{y:.1}"))
-            .light_line_style(TRANSPARENT)
-            .label_style((SANS, 13))
-            .draw()?;
-        chart
-            .draw_series(LineSeries::new(
-                full_pts.iter().map(|&(x, y, _)| (x, y)),
-                FULL_COLOR.stroke_width(2),
-            ))?
-            .label("full (reference)")
-            .legend(|(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], FULL_COLOR.stroke_width(2))
-            });
-        if let Some(g) = gated {
-            let pts = of(g);
-            chart
-                .draw_series(LineSeries::new(
-                    pts.iter().map(|&(x, y, _)| (x, y)),
-                    GATED_COLOR.stroke_width(2),
-                ))?
-                .label("gated")
-                .legend(|(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], GATED_COLOR.stroke_width(2))
-                });
-            chart.draw_series(
-                pts.iter()
-                    .map(|&(x, y, _)| Circle::new((x, y), 3, GATED_COLOR.filled())),
-            )?;
-            chart
-                .draw_series(DashedLineSeries::new(
-                    [(-0.3, threshold), (x_max + 0.3, threshold)],
-                    8,
-                    5,
-                    GATE_COLOR.stroke_width(1),
-                ))?
-                .label(format!("θ_m = {theta}"))
-                .legend(|(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], GATE_COLOR.stroke_width(1))
-                });
-            chart
-                .draw_series(
-                    pts.iter()
-                        .filter(|p| p.2)
-                        .map(|&(x, y, _)| TriangleMarker::new((x, y), 8, GATE_COLOR.filled())),
-                )?
-                .label("gate fired: cache dropped, step ran in full")
-                .legend(|(x, y)| TriangleMarker::new((x + 10, y), 6, GATE_COLOR.filled()));
-        }
-        if i == 0 {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .label_font((SANS, 13))
-                .background_style(WHITE.mix(0.9))
-                .border_style(BLACK.mix(0.4))
-                .draw()?;
-        }
+    let series = |run: &RunResult, label: &str, episode: u64| Series {
+        label: label.to_string(),
+        points: run
+            .steps
+            .iter()
+            .map(|s| &s.record.report)
+            .filter(|r| r.episode == episode)
+            .map(TracePoint::of)
+            .collect(),
+    };
+    let panels = episodes
+        .iter()
+        .take(MAX_TRACE_EPISODES)
+        .map(|ep| Panel {
+            caption: format!("episode {}: \"{}\"", ep.index, ep.instruction),
+            reference: Some(series(full, "full (reference)", ep.index)),
+            shown: gated.map(|g| series(g, "gated", ep.index)),
+            bands: Vec::new(),
+        })
+        .collect();
+    GatingTrace {
+        title,
+        theta,
+        panels,
     }
-    Ok(())
 }
 
 fn threshold_sensitivity<DB: DrawingBackend>(
@@ -365,15 +287,14 @@ pub fn write(
         .context("no full run to plot against")?;
     let gated = trace_run(runs, trace_threshold);
     let shown = episodes.len().clamp(1, MAX_TRACE_EPISODES) as u32;
+    let trace = trace(episodes, full, gated);
     let mut paths = Vec::new();
     paths.extend(render!(
         out,
         "gating_trace",
         (1100, 60 + 260 * shown),
-        gating_trace,
-        episodes,
-        full,
-        gated
+        draw_trace,
+        &trace
     )?);
     paths.extend(render!(
         out,

@@ -8,9 +8,10 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use super::eval::{EpisodeResult, RunSummary};
-use crate::plot_style::{
-    register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS,
+use crate::plots::gating_trace::{
+    draw as draw_trace, Band, GatingTrace, Panel, Series, TracePoint,
 };
+use crate::plots::{register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, SANS};
 use crate::policy::CacheMode;
 
 const GATED_COLORS: [RGBColor; 5] = [
@@ -20,18 +21,6 @@ const GATED_COLORS: [RGBColor; 5] = [
     RGBColor(23, 190, 207),
     RGBColor(188, 189, 34),
 ];
-const PHASE_COLORS: [RGBColor; 9] = [
-    RGBColor(255, 187, 120),
-    RGBColor(152, 223, 138),
-    RGBColor(174, 199, 232),
-    RGBColor(255, 152, 150),
-    RGBColor(197, 176, 213),
-    RGBColor(196, 156, 148),
-    RGBColor(247, 182, 210),
-    RGBColor(219, 219, 141),
-    RGBColor(158, 218, 229),
-];
-
 type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 
 fn save_png(path: &Path, (w, h): (u32, u32), draw: impl Fn(&Area) -> DrawResult) -> Result<()> {
@@ -107,120 +96,54 @@ fn accuracy_compute(root: &Area, summaries: &[RunSummary]) -> DrawResult {
     Ok(())
 }
 
-fn gating_trace(
-    root: &Area,
+/// The gating trace of one episode against full on the same seed, over its phases.
+fn episode_trace(
     shown: &EpisodeResult,
     reference: Option<&EpisodeResult>,
     theta: Option<f32>,
-) -> DrawResult {
-    root.fill(&WHITE)?;
-    let title = format!(
-        "Gating trace: {} on {} seed {} ({})",
-        shown.run,
-        shown.suite.name(),
-        shown.seed,
-        if shown.success { "success" } else { "failure" }
-    );
-    let area = root.titled(&title, (SANS, 22))?;
-    let x_max = shown.steps.len().max(2) as f64;
-    let mut chart = ChartBuilder::on(&area)
-        .caption(format!("\"{}\"", shown.instruction), (SANS, 16))
-        .margin(10)
-        .x_label_area_size(32)
-        .y_label_area_size(52)
-        .build_cartesian_2d(-0.5f64..x_max, -0.12f64..1.45)?;
-    chart
-        .configure_mesh()
-        .x_desc("step")
-        .y_desc("margin")
-        .x_label_formatter(&|x| format!("{x:.0}"))
-        .y_label_formatter(&|y| format!("{y:.1}"))
-        .light_line_style(TRANSPARENT)
-        .label_style((SANS, 13))
-        .draw()?;
-    // The phase band under the margins.
-    let mut phases: Vec<&str> = Vec::new();
-    for s in &shown.steps {
-        if !phases.contains(&s.phase.as_str()) {
-            phases.push(&s.phase);
-        }
-    }
-    for (k, phase) in phases.iter().enumerate() {
-        let color = PHASE_COLORS[k % PHASE_COLORS.len()];
-        chart
-            .draw_series(
-                shown
-                    .steps
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, s)| s.phase == *phase)
-                    .map(|(i, _)| {
-                        let x = i as f64;
-                        Rectangle::new([(x - 0.5, -0.11), (x + 0.5, -0.02)], color.filled())
-                    }),
-            )?
-            .label(format!("phase: {phase}"))
-            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], color.filled()));
-    }
-    let points = |e: &EpisodeResult| -> Vec<(f64, f64)> {
-        e.steps
+) -> GatingTrace {
+    let series = |e: &EpisodeResult, label: String| Series {
+        label,
+        points: e
+            .steps
             .iter()
             .enumerate()
-            .filter_map(|(i, s)| s.margin.map(|m| (i as f64, m as f64)))
-            .collect()
+            .filter_map(|(i, s)| {
+                s.margin.map(|m| TracePoint {
+                    step: i as f64,
+                    margin: f64::from(m),
+                    gate_fired: s.gate_fired,
+                })
+            })
+            .collect(),
     };
-    if let Some(r) = reference {
-        chart
-            .draw_series(LineSeries::new(points(r), FULL_COLOR.stroke_width(2)))?
-            .label(format!("{} (same seed)", r.run))
-            .legend(|(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], FULL_COLOR.stroke_width(2))
-            });
+    let mut bands: Vec<Band> = Vec::new();
+    for (i, s) in shown.steps.iter().enumerate() {
+        let label = format!("phase: {}", s.phase);
+        match bands.iter_mut().find(|b| b.label == label) {
+            Some(band) => band.steps.push(i),
+            None => bands.push(Band {
+                label,
+                steps: vec![i],
+            }),
+        }
     }
-    let pts = points(shown);
-    chart
-        .draw_series(LineSeries::new(pts.clone(), GATED_COLOR.stroke_width(2)))?
-        .label(shown.run.clone())
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GATED_COLOR.stroke_width(2)));
-    chart.draw_series(
-        pts.iter()
-            .map(|&(x, y)| Circle::new((x, y), 2, GATED_COLOR.filled())),
-    )?;
-    if let Some(t) = theta {
-        chart
-            .draw_series(DashedLineSeries::new(
-                [(-0.5, t as f64), (x_max, t as f64)],
-                8,
-                5,
-                GATE_COLOR.stroke_width(1),
-            ))?
-            .label(format!("θ_m = {t}"))
-            .legend(|(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], GATE_COLOR.stroke_width(1))
-            });
+    GatingTrace {
+        title: format!(
+            "Gating trace: {} on {} seed {} ({})",
+            shown.run,
+            shown.suite.name(),
+            shown.seed,
+            if shown.success { "success" } else { "failure" }
+        ),
+        theta,
+        panels: vec![Panel {
+            caption: format!("\"{}\"", shown.instruction),
+            reference: reference.map(|r| series(r, format!("{} (same seed)", r.run))),
+            shown: Some(series(shown, shown.run.clone())),
+            bands,
+        }],
     }
-    chart
-        .draw_series(
-            shown
-                .steps
-                .iter()
-                .enumerate()
-                .filter(|(_, s)| s.gate_fired)
-                .map(|(i, s)| {
-                    let y = s.margin.unwrap_or(0.0) as f64;
-                    TriangleMarker::new((i as f64, y), 7, GATE_COLOR.filled())
-                }),
-        )?
-        .label("cache dropped: previous margin < θ_m")
-        .legend(|(x, y)| TriangleMarker::new((x + 10, y), 6, GATE_COLOR.filled()));
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .label_font((SANS, 13))
-        .background_style(WHITE.mix(0.9))
-        .border_style(BLACK.mix(0.4))
-        .draw()?;
-    Ok(())
 }
 
 /// Writes `accuracy_compute.png` and `gating_trace.png`; the trace shows the first episode
@@ -256,7 +179,10 @@ pub fn write(
         });
     let trace = out.join("gating_trace.png");
     save_png(&trace, (1100, 520), |root| {
-        gating_trace(root, shown, reference, traced.spec.margin_threshold)
+        draw_trace(
+            root,
+            &episode_trace(shown, reference, traced.spec.margin_threshold),
+        )
     })?;
     Ok(vec![accuracy, trace])
 }

@@ -1,10 +1,13 @@
-//! What the replay and simulator plots share: the embedded font and the palette.
+//! What the replay and simulator plots share: the embedded font, the palette, and the
+//! gating trace ([`gating_trace`]), drawn the same way from both front ends' step records.
+
+pub mod gating_trace;
 
 use std::sync::Once;
 
 use plotters::style::{FontStyle, RGBColor};
 
-const FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 pub const SANS: &str = "sans-serif";
 
 pub const FULL_COLOR: RGBColor = RGBColor(150, 150, 150);
