@@ -49,8 +49,7 @@ def test_live_replay_gives_the_offline_tokens(start_node, domain, tmp_path):
     for line in (offline / "steps.jsonl").read_text().splitlines():
         step = json.loads(line)
         if step["run"] == "gated_0_65":
-            stamp = step["stamp"]["sec"] * 1_000_000_000 + step["stamp"]["nanosec"]
-            expected[stamp] = (step["token_ids"], step["episode"], step["step"], step["cache_state"])
+            expected[step["stamp_ns"]] = (step["token_ids"], step["episode"], step["step"], step["cache_state"])
     assert len(expected) == 10
 
     got, diagnostics = {}, {}
