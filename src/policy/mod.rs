@@ -7,7 +7,9 @@ pub mod flops;
 pub mod gate;
 pub mod layer_schedule;
 pub mod static_patches;
+pub mod step_report;
 pub mod task_relevance;
 
 pub use cache_config::{CacheConfig, CacheMode, CacheOverrides};
-pub use engine::{CacheState, Engine, EngineConfig, Latency, StepReport};
+pub use engine::{Engine, EngineConfig};
+pub use step_report::{CacheState, Latency, StepReport};

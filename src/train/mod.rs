@@ -245,21 +245,16 @@ fn resumable_vocabulary(out: &Path, dataset_dir: &Path, dataset: &Dataset) -> Re
     Ok(config.base_vocab_size())
 }
 
-/// Trains (or resumes) and writes the checkpoint; returns the final state.
-pub fn train(opts: &TrainOptions) -> Result<TrainState> {
-    let device = Device::Cpu;
-    let dataset = Dataset::open(&opts.dataset)?;
-    if dataset.is_empty() {
-        bail!("{}: the dataset has no frames", opts.dataset.display());
-    }
-    let preset = net::preset(&opts.preset)?;
-    std::fs::create_dir_all(&opts.out)
-        .with_context(|| format!("cannot create {}", opts.out.display()))?;
-
-    let resuming = opts.resume && opts.out.join("train_state.json").is_file();
+/// The checkpoint's tokenizer and config: kept from the checkpoint when resuming (its
+/// embeddings and action bins belong to its ids), else built from the dataset.
+fn write_vocabulary_and_config(
+    opts: &TrainOptions,
+    dataset: &Dataset,
+    preset: &net::Preset,
+    resuming: bool,
+) -> Result<(OpenVlaConfig, usize)> {
     let base_vocab = if resuming {
-        // The trained embeddings and action bins belong to the checkpoint's ids: keep them.
-        resumable_vocabulary(&opts.out, &opts.dataset, &dataset)?
+        resumable_vocabulary(&opts.out, &opts.dataset, dataset)?
     } else {
         let built = vocab::build_tokenizer(
             dataset.episodes.iter().map(|e| e.instruction.as_str()),
@@ -271,40 +266,218 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let config = net::config_json(preset, base_vocab, &dataset.stats_json);
     let config_text = serde_json::to_string_pretty(&config)?;
     std::fs::write(opts.out.join("config.json"), &config_text)?;
-    let config = OpenVlaConfig::from_json(&config_text)?;
+    Ok((OpenVlaConfig::from_json(&config_text)?, base_vocab))
+}
+
+/// Which frames train and which evaluate: whole episodes held out, drawn from the seed.
+struct Split {
+    train_frames: Vec<usize>,
+    eval_episodes: Vec<usize>,
+    /// At most [`MAX_EVAL_FRAMES`] of the held-out frames, evenly spread.
+    eval_frames: Vec<usize>,
+}
+
+impl Split {
+    fn new(dataset: &Dataset, holdout: f64, seed: u64) -> Self {
+        let episodes = dataset.episodes.len();
+        let held = ((episodes as f64 * holdout).round() as usize).min(episodes.saturating_sub(1));
+        let mut eval_episodes = permutation(episodes, seed)[..held].to_vec();
+        eval_episodes.sort();
+        let is_eval = |i: &usize| {
+            eval_episodes
+                .binary_search(&(dataset.episode_of[*i] as usize))
+                .is_ok()
+        };
+        let train_frames: Vec<usize> = (0..dataset.len()).filter(|i| !is_eval(i)).collect();
+        let all_eval: Vec<usize> = (0..dataset.len()).filter(is_eval).collect();
+        let stride = all_eval.len().div_ceil(MAX_EVAL_FRAMES).max(1);
+        let eval_frames = all_eval.iter().copied().step_by(stride).collect();
+        Self {
+            train_frames,
+            eval_episodes,
+            eval_frames,
+        }
+    }
+}
+
+/// One order of the training frames per epoch, from the seed: resuming replays it.
+struct EpochOrder {
+    seed: u64,
+    current: Option<(usize, Vec<usize>)>,
+}
+
+impl EpochOrder {
+    /// The training frame at sample position `pos` (step x batch + j).
+    fn frame(&mut self, frames: &[usize], pos: usize) -> usize {
+        let epoch = pos / frames.len();
+        if self.current.as_ref().is_none_or(|(e, _)| *e != epoch) {
+            let salt = (epoch as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            self.current = Some((epoch, permutation(frames.len(), self.seed ^ salt)));
+        }
+        let perm = self.current.as_ref().map_or(&[][..], |(_, p)| p.as_slice());
+        frames[perm[pos % frames.len()]]
+    }
+}
+
+/// Loss and token hits since the last log entry.
+#[derive(Default)]
+struct Window {
+    loss: f64,
+    hits: usize,
+    tokens: usize,
+    steps: usize,
+}
+
+impl Window {
+    fn add(&mut self, loss: f64, hits: &[bool]) {
+        self.loss += loss;
+        self.hits += hits.iter().filter(|&&x| x).count();
+        self.tokens += hits.len();
+        self.steps += 1;
+    }
+
+    fn take(&mut self, step: usize, lr: f64) -> LogEntry {
+        let w = std::mem::take(self);
+        LogEntry {
+            step,
+            loss: w.loss / w.steps as f64,
+            token_accuracy: w.hits as f64 / w.tokens as f64,
+            lr,
+        }
+    }
+}
+
+/// Held-out loss, token accuracy and whole-action accuracy.
+fn evaluate(
+    model: &TrainModel,
+    samples: &Samples,
+    frames: &[usize],
+    batch: usize,
+    step: usize,
+) -> Result<Option<EvalEntry>> {
+    if frames.is_empty() {
+        return Ok(None);
+    }
+    let (mut loss, mut hits, mut all_right) = (0f64, 0usize, 0usize);
+    for chunk in frames.chunks(batch.max(1)) {
+        let batch = samples.batch(chunk, &Device::Cpu)?;
+        let (l, h) = loss_and_hits(&model.forward(&batch)?, &batch.targets)?;
+        loss += l.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+        hits += h.iter().filter(|&&x| x).count();
+        all_right += h
+            .chunks(ACTION_DIM)
+            .filter(|a| a.iter().all(|&x| x))
+            .count();
+    }
+    let n = frames.len();
+    Ok(Some(EvalEntry {
+        step,
+        loss: loss / n as f64,
+        token_accuracy: hits as f64 / (n * ACTION_DIM) as f64,
+        action_accuracy: all_right as f64 / n as f64,
+        frames: n,
+    }))
+}
+
+/// The state to continue from: the saved one (weights and optimizer moments loaded), or a
+/// fresh one.
+fn start_state(
+    opts: &TrainOptions,
+    resuming: bool,
+    varmap: &VarMap,
+    optimizer: &mut AdamW,
+) -> Result<TrainState> {
+    let state_file = opts.out.join("train_state.json");
+    if !resuming {
+        if opts.resume {
+            tracing::warn!(
+                "nothing to resume in {}: starting afresh",
+                opts.out.display()
+            );
+        }
+        return Ok(TrainState::default());
+    }
+    let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_file)?)
+        .with_context(|| format!("cannot parse {}", state_file.display()))?;
+    let mut varmap = varmap.clone();
+    varmap.load(opts.out.join("model.safetensors"))?;
+    optimizer.load(&opts.out.join("train_state.safetensors"), state.step)?;
+    tracing::info!(step = state.step, "resumed");
+    Ok(state)
+}
+
+/// Writes the weights, the optimizer's moments, train_state.json and training_log.json.
+fn save(
+    opts: &TrainOptions,
+    preset: &str,
+    split: &Split,
+    varmap: &VarMap,
+    optimizer: &AdamW,
+    state: &TrainState,
+) -> Result<()> {
+    varmap.save(opts.out.join("model.safetensors"))?;
+    optimizer.save(&opts.out.join("train_state.safetensors"))?;
+    std::fs::write(
+        opts.out.join("train_state.json"),
+        serde_json::to_string_pretty(state)?,
+    )?;
+    let log = TrainingLog {
+        preset,
+        dataset: &opts.dataset,
+        batch: opts.batch,
+        lr: opts.lr,
+        train_frames: split.train_frames.len(),
+        eval_episodes: &split.eval_episodes,
+        state,
+    };
+    std::fs::write(
+        opts.out.join("training_log.json"),
+        serde_json::to_string_pretty(&log)?,
+    )?;
+    Ok(())
+}
+
+fn progress_bar(opts: &TrainOptions, at: usize) -> Result<ProgressBar> {
+    let bar = if opts.progress {
+        ProgressBar::new(opts.steps as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(ProgressStyle::with_template(
+        "{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]",
+    )?);
+    bar.set_position(at as u64);
+    Ok(bar)
+}
+
+/// Trains (or resumes) and writes the checkpoint; returns the final state.
+pub fn train(opts: &TrainOptions) -> Result<TrainState> {
+    let device = Device::Cpu;
+    let dataset = Dataset::open(&opts.dataset)?;
+    if dataset.is_empty() {
+        bail!("{}: the dataset has no frames", opts.dataset.display());
+    }
+    let preset = net::preset(&opts.preset)?;
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("cannot create {}", opts.out.display()))?;
+    let resuming = opts.resume && opts.out.join("train_state.json").is_file();
+    let (config, base_vocab) = write_vocabulary_and_config(opts, &dataset, preset, resuming)?;
     let tokenizer = PromptTokenizer::from_file(&opts.out.join("tokenizer.json"))?;
-    let prompts = dataset
-        .episodes
-        .iter()
-        .map(|e| tokenizer.encode(&e.instruction))
-        .collect::<Result<Vec<_>>>()?;
-    let targets = dataset
-        .actions
-        .iter()
-        .map(|a| action_tokens(a, &dataset.stats, base_vocab, BINS))
-        .collect();
-    let patches = config.vision_towers()?[0].num_patches();
     let samples = Samples {
         dataset: &dataset,
-        prompts,
-        targets,
-        patches,
+        prompts: dataset
+            .episodes
+            .iter()
+            .map(|e| tokenizer.encode(&e.instruction))
+            .collect::<Result<Vec<_>>>()?,
+        targets: dataset
+            .actions
+            .iter()
+            .map(|a| action_tokens(a, &dataset.stats, base_vocab, BINS))
+            .collect(),
+        patches: config.vision_towers()?[0].num_patches(),
     };
-
-    // Held-out episodes, drawn from the seed.
-    let episodes = dataset.episodes.len();
-    let held = ((episodes as f64 * opts.holdout).round() as usize).min(episodes.saturating_sub(1));
-    let mut eval_episodes = permutation(episodes, opts.seed)[..held].to_vec();
-    eval_episodes.sort();
-    let is_eval = |i: &usize| {
-        eval_episodes
-            .binary_search(&(dataset.episode_of[*i] as usize))
-            .is_ok()
-    };
-    let train_frames: Vec<usize> = (0..dataset.len()).filter(|i| !is_eval(i)).collect();
-    let all_eval: Vec<usize> = (0..dataset.len()).filter(is_eval).collect();
-    let stride = all_eval.len().div_ceil(MAX_EVAL_FRAMES).max(1);
-    let eval_frames: Vec<usize> = all_eval.iter().copied().step_by(stride).collect();
+    let split = Split::new(&dataset, opts.holdout, opts.seed);
 
     let varmap = VarMap::new();
     let model = TrainModel::new(&config, &varmap, &device)?;
@@ -315,100 +488,26 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         ..Default::default()
     };
     let mut optimizer = AdamW::new(&varmap, params)?;
-    let state_file = opts.out.join("train_state.json");
-    let mut state = if resuming {
-        let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_file)?)
-            .with_context(|| format!("cannot parse {}", state_file.display()))?;
-        let mut varmap = varmap.clone();
-        varmap.load(opts.out.join("model.safetensors"))?;
-        optimizer.load(&opts.out.join("train_state.safetensors"), state.step)?;
-        tracing::info!(step = state.step, "resumed");
-        state
-    } else {
-        if opts.resume {
-            tracing::warn!(
-                "nothing to resume in {}: starting afresh",
-                opts.out.display()
-            );
-        }
-        TrainState::default()
+    let mut state = start_state(opts, resuming, &varmap, &mut optimizer)?;
+    let save = |state: &TrainState, optimizer: &AdamW| {
+        save(opts, preset.name, &split, &varmap, optimizer, state)
     };
 
-    let bar = if opts.progress {
-        ProgressBar::new(opts.steps as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(ProgressStyle::with_template(
-        "{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]",
-    )?);
-    bar.set_position(state.step as u64);
+    let bar = progress_bar(opts, state.step)?;
     let run_start = Instant::now();
     // Wall time over every run of this training, resumed ones included.
     let wall_before = state.wall_s;
     let (mut train_time, mut run_samples) = (0f64, 0usize);
-    let (mut window_loss, mut window_hits, mut window_tokens, mut window_steps) =
-        (0f64, 0usize, 0usize, 0usize);
-    let mut order: Option<(usize, Vec<usize>)> = None;
-    let save = |state: &TrainState, optimizer: &AdamW| -> Result<()> {
-        varmap.save(opts.out.join("model.safetensors"))?;
-        optimizer.save(&opts.out.join("train_state.safetensors"))?;
-        std::fs::write(&state_file, serde_json::to_string_pretty(state)?)?;
-        let log = TrainingLog {
-            preset: preset.name,
-            dataset: &opts.dataset,
-            batch: opts.batch,
-            lr: opts.lr,
-            train_frames: train_frames.len(),
-            eval_episodes: &eval_episodes,
-            state,
-        };
-        std::fs::write(
-            opts.out.join("training_log.json"),
-            serde_json::to_string_pretty(&log)?,
-        )?;
-        Ok(())
+    let mut window = Window::default();
+    let mut order = EpochOrder {
+        seed: opts.seed,
+        current: None,
     };
-    let evaluate = |step: usize| -> Result<Option<EvalEntry>> {
-        if eval_frames.is_empty() {
-            return Ok(None);
-        }
-        let (mut loss, mut hits, mut all_right) = (0f64, 0usize, 0usize);
-        for chunk in eval_frames.chunks(opts.batch.max(1)) {
-            let batch = samples.batch(chunk, &device)?;
-            let (l, h) = loss_and_hits(&model.forward(&batch)?, &batch.targets)?;
-            loss += l.to_scalar::<f32>()? as f64 * chunk.len() as f64;
-            hits += h.iter().filter(|&&x| x).count();
-            all_right += h
-                .chunks(ACTION_DIM)
-                .filter(|a| a.iter().all(|&x| x))
-                .count();
-        }
-        let n = eval_frames.len();
-        Ok(Some(EvalEntry {
-            step,
-            loss: loss / n as f64,
-            token_accuracy: hits as f64 / (n * ACTION_DIM) as f64,
-            action_accuracy: all_right as f64 / n as f64,
-            frames: n,
-        }))
-    };
-
     let end = opts.stop_at.unwrap_or(opts.steps).min(opts.steps);
     while state.step < end {
         let step_start = Instant::now();
         let picks: Vec<usize> = (0..opts.batch)
-            .map(|j| {
-                let pos = state.step * opts.batch + j;
-                let epoch = pos / train_frames.len();
-                if order.as_ref().is_none_or(|(e, _)| *e != epoch) {
-                    // One order per epoch, from the seed: resuming replays the same order.
-                    let salt = (epoch as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-                    order = Some((epoch, permutation(train_frames.len(), opts.seed ^ salt)));
-                }
-                let perm = &order.as_ref().map(|(_, p)| p).expect("set above");
-                train_frames[perm[pos % train_frames.len()]]
-            })
+            .map(|j| order.frame(&split.train_frames, state.step * opts.batch + j))
             .collect();
         let batch = samples.batch(&picks, &device)?;
         let lr = learning_rate(opts, state.step);
@@ -423,27 +522,21 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         state.step += 1;
         train_time += step_start.elapsed().as_secs_f64();
         run_samples += picks.len();
-        window_loss += loss;
-        window_hits += hits.iter().filter(|&&x| x).count();
-        window_tokens += hits.len();
-        window_steps += 1;
+        window.add(loss, &hits);
         let done = state.step == end;
-        if state.step.is_multiple_of(opts.log_every.max(1)) || done {
-            state.log.push(LogEntry {
-                step: state.step,
-                loss: window_loss / window_steps as f64,
-                token_accuracy: window_hits as f64 / window_tokens as f64,
-                lr,
-            });
-            (window_loss, window_hits, window_tokens, window_steps) = (0.0, 0, 0, 0);
+        let due = |every: usize| state.step.is_multiple_of(every.max(1)) || done;
+        if due(opts.log_every) {
+            state.log.push(window.take(state.step, lr));
         }
         bar.set_position(state.step as u64);
         bar.set_message(format!(
             "loss {loss:.3} {:.2} step/s",
             run_samples as f64 / opts.batch as f64 / train_time
         ));
-        if state.step.is_multiple_of(opts.eval_every.max(1)) || done {
-            if let Some(entry) = evaluate(state.step)? {
+        if due(opts.eval_every) {
+            if let Some(entry) =
+                evaluate(&model, &samples, &split.eval_frames, opts.batch, state.step)?
+            {
                 let line = format!(
                     "step {}: held-out loss {:.3}, token accuracy {:.3}, action accuracy {:.3}",
                     entry.step, entry.loss, entry.token_accuracy, entry.action_accuracy
@@ -457,7 +550,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
                 state.eval.push(entry);
             }
         }
-        if state.step.is_multiple_of(opts.save_every.max(1)) || done {
+        if due(opts.save_every) {
             state.samples_per_s = run_samples as f64 / train_time;
             state.wall_s = wall_before + run_start.elapsed().as_secs_f64();
             save(&state, &optimizer)?;

@@ -3,47 +3,23 @@
 
 use std::time::Instant;
 
+mod plan;
+
 use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
 use image::RgbImage;
-use serde::Serialize;
 
 use super::cache_config::{CacheConfig, CacheMode};
 use super::flops::CostModel;
-use super::gate::MarginGate;
-use super::layer_schedule::{dropped_per_layer, layer_entropies, reuse_proportions};
-use super::static_patches::static_patches;
-use super::task_relevance::{relevance_scores, task_relevant_patches};
+use super::layer_schedule::{layer_entropies, reuse_proportions};
+use super::step_report::{Latency, StepReport};
+use super::task_relevance::relevance_scores;
 use crate::action::ActionDecoder;
 use crate::model::llama::{argmax, top2_margin, LlamaOutput};
 use crate::model::oft::{OftConfig, PLACEHOLDER_TOKEN_ID, STOP_TOKEN_ID};
 use crate::model::{Checkpoint, KvStore, LlamaPass, OpenVla};
 use crate::preprocess::prepare_frame;
-
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CacheState {
-    /// First step of an episode: nothing to reuse.
-    Cold,
-    /// The previous step's K/V were consulted (`reused_patches` may be 0).
-    Reused,
-    /// The gate fired: the cache was dropped and this step ran in full.
-    Invalidated,
-    /// Full mode: no cache is kept.
-    #[default]
-    Disabled,
-}
-
-impl CacheState {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Self::Cold => "cold",
-            Self::Reused => "reused",
-            Self::Invalidated => "invalidated",
-            Self::Disabled => "disabled",
-        }
-    }
-}
+use plan::{layer_positions, Plan};
 
 /// What the policy sees at one control step.
 pub struct Observation<'a> {
@@ -58,50 +34,6 @@ pub struct EngineConfig {
     pub cache: CacheConfig,
     pub center_crop: bool,
     pub unnorm_key: Option<String>,
-}
-
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct Latency {
-    pub preprocess: f64,
-    pub vision: f64,
-    pub selection: f64,
-    pub prefill: f64,
-    pub decode: f64,
-    pub total: f64,
-}
-
-/// What one step did and cost; the runtime's step record carries it to every front end.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct StepReport {
-    pub episode: u64,
-    pub step: u64,
-    pub token_ids: Vec<u32>,
-    /// The action to execute now (the first of the chunk for OpenVLA-OFT).
-    pub action: Vec<f64>,
-    /// OpenVLA-OFT's whole action chunk (one row per control tick); OpenVLA's single action.
-    pub action_chunk: Vec<Vec<f64>>,
-    pub margin: f32,
-    pub token_margins: Vec<f32>,
-    pub margin_threshold: f32,
-    pub mode: CacheMode,
-    pub gate_fired: bool,
-    pub cache_state: CacheState,
-    pub static_patches: usize,
-    pub task_relevant_patches: usize,
-    pub reused_patches: usize,
-    /// Row-major indices of the reused patches (those dropped at the last reuse layer).
-    pub reused_patch_ids: Vec<usize>,
-    /// Share of the image patches not computed at each LLM layer.
-    pub layer_reuse: Vec<f32>,
-    /// VLA-Cache convention (LLM prefill), this step and a full step.
-    pub tflops: f64,
-    pub tflops_full: f64,
-    /// Everything the step runs, this step and a full step.
-    pub tflops_complete: f64,
-    pub tflops_complete_full: f64,
-    /// Milliseconds; serialized by the step record, which keeps it out of replay's files.
-    #[serde(skip)]
-    pub latency_ms: Latency,
 }
 
 /// What the next step needs from this one.
@@ -149,16 +81,6 @@ struct Episode {
     prompt_ids: Vec<u32>,
     layout: SequenceLayout,
     previous: Option<PreviousStep>,
-}
-
-/// The reuse decision for one step.
-struct Plan {
-    cache_state: CacheState,
-    gate_fired: bool,
-    static_patches: usize,
-    task_relevant_patches: usize,
-    /// Positions (ascending) not computed at each layer.
-    dropped: Vec<Vec<usize>>,
 }
 
 /// Tokens, margins and hidden states of the action positions.
@@ -496,72 +418,6 @@ impl Engine {
         Ok(Tensor::cat(&[prompt, placeholders.contiguous()?, stop], 0)?)
     }
 
-    fn full_plan(&self, cache_state: CacheState, gate_fired: bool) -> Plan {
-        let depth = self.model.config.text_config.num_hidden_layers;
-        Plan {
-            cache_state,
-            gate_fired,
-            static_patches: 0,
-            task_relevant_patches: 0,
-            dropped: vec![Vec::new(); depth],
-        }
-    }
-
-    /// Stages 1-3 and the gate; stages 1 and 2 run per image.
-    fn plan(
-        &self,
-        frames: &[RgbImage],
-        previous: Option<&PreviousStep>,
-        layout: &SequenceLayout,
-    ) -> Plan {
-        let previous = match (self.cache.mode, previous) {
-            (CacheMode::Full, _) => return self.full_plan(CacheState::Disabled, false),
-            (_, None) => return self.full_plan(CacheState::Cold, false),
-            (mode, Some(prev)) => {
-                let gate = MarginGate {
-                    threshold: self.cache.margin_threshold,
-                };
-                if mode == CacheMode::Gated && gate.fires(prev.margin) {
-                    return self.full_plan(CacheState::Invalidated, true);
-                }
-                prev
-            }
-        };
-        let (mut statics, mut relevant) = (0, 0);
-        let mut reusable = Vec::new();
-        for (image, (frame, before)) in frames.iter().zip(&previous.frames).enumerate() {
-            let static_ids = static_patches(
-                before,
-                frame,
-                self.model.patch_size(),
-                self.cache.similarity_threshold,
-                self.cache.max_reused_patches,
-            );
-            let relevant_ids =
-                task_relevant_patches(&previous.relevance[image], self.cache.task_relevant_patches);
-            statics += static_ids.len();
-            relevant += relevant_ids.len();
-            reusable.extend(
-                static_ids
-                    .iter()
-                    .filter(|p| !relevant_ids.contains(&p.index))
-                    .map(|p| layout.patch_position(image, p.index)),
-            );
-        }
-        reusable.sort_unstable();
-        let depth = self.model.config.text_config.num_hidden_layers;
-        let counts = dropped_per_layer(&previous.reuse, &self.reuse_layers, reusable.len(), depth);
-        // Prefixes of the ascending reusable set: every layer's dropped set is ascending.
-        let dropped = counts.iter().map(|&k| reusable[..k].to_vec()).collect();
-        Plan {
-            cache_state: CacheState::Reused,
-            gate_fired: false,
-            static_patches: statics,
-            task_relevant_patches: relevant,
-            dropped,
-        }
-    }
-
     fn prefill(
         &mut self,
         embeddings: &Tensor,
@@ -753,16 +609,4 @@ impl Engine {
             latency_ms: Latency::default(),
         }
     }
-}
-
-/// Positions computed at each layer: the sequence minus that layer's dropped patches.
-fn layer_positions(plan: &Plan, len: usize) -> Vec<Vec<u32>> {
-    plan.dropped
-        .iter()
-        .map(|dropped| {
-            (0..len as u32)
-                .filter(|&p| dropped.binary_search(&(p as usize)).is_err())
-                .collect()
-        })
-        .collect()
 }

@@ -1,0 +1,101 @@
+//! The reuse decision of one step: the margin gate, then VLA-Cache's stages 1 and 2 per
+//! image (static patches, less the task-relevant ones) and stage 3's layer schedule.
+
+use image::RgbImage;
+
+use super::{Engine, PreviousStep, SequenceLayout};
+use crate::policy::gate::MarginGate;
+use crate::policy::layer_schedule::dropped_per_layer;
+use crate::policy::static_patches::static_patches;
+use crate::policy::task_relevance::task_relevant_patches;
+use crate::policy::{CacheMode, CacheState};
+
+/// The reuse decision for one step.
+pub(super) struct Plan {
+    pub cache_state: CacheState,
+    pub gate_fired: bool,
+    pub static_patches: usize,
+    pub task_relevant_patches: usize,
+    /// Positions (ascending) not computed at each layer.
+    pub dropped: Vec<Vec<usize>>,
+}
+
+impl Engine {
+    fn full_plan(&self, cache_state: CacheState, gate_fired: bool) -> Plan {
+        let depth = self.model.config.text_config.num_hidden_layers;
+        Plan {
+            cache_state,
+            gate_fired,
+            static_patches: 0,
+            task_relevant_patches: 0,
+            dropped: vec![Vec::new(); depth],
+        }
+    }
+
+    /// Stages 1-3 and the gate; stages 1 and 2 run per image.
+    pub(super) fn plan(
+        &self,
+        frames: &[RgbImage],
+        previous: Option<&PreviousStep>,
+        layout: &SequenceLayout,
+    ) -> Plan {
+        let previous = match (self.cache.mode, previous) {
+            (CacheMode::Full, _) => return self.full_plan(CacheState::Disabled, false),
+            (_, None) => return self.full_plan(CacheState::Cold, false),
+            (mode, Some(prev)) => {
+                let gate = MarginGate {
+                    threshold: self.cache.margin_threshold,
+                };
+                if mode == CacheMode::Gated && gate.fires(prev.margin) {
+                    return self.full_plan(CacheState::Invalidated, true);
+                }
+                prev
+            }
+        };
+        let (mut statics, mut relevant) = (0, 0);
+        let mut reusable = Vec::new();
+        for (image, (frame, before)) in frames.iter().zip(&previous.frames).enumerate() {
+            let static_ids = static_patches(
+                before,
+                frame,
+                self.model.patch_size(),
+                self.cache.similarity_threshold,
+                self.cache.max_reused_patches,
+            );
+            let relevant_ids =
+                task_relevant_patches(&previous.relevance[image], self.cache.task_relevant_patches);
+            statics += static_ids.len();
+            relevant += relevant_ids.len();
+            reusable.extend(
+                static_ids
+                    .iter()
+                    .filter(|p| !relevant_ids.contains(&p.index))
+                    .map(|p| layout.patch_position(image, p.index)),
+            );
+        }
+        reusable.sort_unstable();
+        let depth = self.model.config.text_config.num_hidden_layers;
+        let counts = dropped_per_layer(&previous.reuse, &self.reuse_layers, reusable.len(), depth);
+        // Prefixes of the ascending reusable set: every layer's dropped set is ascending.
+        let dropped = counts.iter().map(|&k| reusable[..k].to_vec()).collect();
+        Plan {
+            cache_state: CacheState::Reused,
+            gate_fired: false,
+            static_patches: statics,
+            task_relevant_patches: relevant,
+            dropped,
+        }
+    }
+}
+
+/// Positions computed at each layer: the sequence minus that layer's dropped patches.
+pub(super) fn layer_positions(plan: &Plan, len: usize) -> Vec<Vec<u32>> {
+    plan.dropped
+        .iter()
+        .map(|dropped| {
+            (0..len as u32)
+                .filter(|&p| dropped.binary_search(&(p as usize)).is_err())
+                .collect()
+        })
+        .collect()
+}

@@ -1,0 +1,75 @@
+//! What one control step did and cost: the engine's report, which the runtime's step record
+//! carries to every front end.
+
+use serde::Serialize;
+
+use super::cache_config::CacheMode;
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CacheState {
+    /// First step of an episode: nothing to reuse.
+    Cold,
+    /// The previous step's K/V were consulted (`reused_patches` may be 0).
+    Reused,
+    /// The gate fired: the cache was dropped and this step ran in full.
+    Invalidated,
+    /// Full mode: no cache is kept.
+    #[default]
+    Disabled,
+}
+
+impl CacheState {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Cold => "cold",
+            Self::Reused => "reused",
+            Self::Invalidated => "invalidated",
+            Self::Disabled => "disabled",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Latency {
+    pub preprocess: f64,
+    pub vision: f64,
+    pub selection: f64,
+    pub prefill: f64,
+    pub decode: f64,
+    pub total: f64,
+}
+
+/// What one step did and cost; the runtime's step record carries it to every front end.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StepReport {
+    pub episode: u64,
+    pub step: u64,
+    pub token_ids: Vec<u32>,
+    /// The action to execute now (the first of the chunk for OpenVLA-OFT).
+    pub action: Vec<f64>,
+    /// OpenVLA-OFT's whole action chunk (one row per control tick); OpenVLA's single action.
+    pub action_chunk: Vec<Vec<f64>>,
+    pub margin: f32,
+    pub token_margins: Vec<f32>,
+    pub margin_threshold: f32,
+    pub mode: CacheMode,
+    pub gate_fired: bool,
+    pub cache_state: CacheState,
+    pub static_patches: usize,
+    pub task_relevant_patches: usize,
+    pub reused_patches: usize,
+    /// Row-major indices of the reused patches (those dropped at the last reuse layer).
+    pub reused_patch_ids: Vec<usize>,
+    /// Share of the image patches not computed at each LLM layer.
+    pub layer_reuse: Vec<f32>,
+    /// VLA-Cache convention (LLM prefill), this step and a full step.
+    pub tflops: f64,
+    pub tflops_full: f64,
+    /// Everything the step runs, this step and a full step.
+    pub tflops_complete: f64,
+    pub tflops_complete_full: f64,
+    /// Milliseconds; serialized by the step record, which keeps it out of replay's files.
+    #[serde(skip)]
+    pub latency_ms: Latency,
+}
