@@ -6,7 +6,7 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::{DrawResult, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS};
+use super::{draw_legend, DrawResult, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS};
 use crate::policy::StepReport;
 
 const BAND_COLORS: [RGBColor; 9] = [
@@ -182,13 +182,7 @@ where
             .legend(|(x, y)| TriangleMarker::new((x + 10, y), 6, GATE_COLOR.filled()));
     }
     if legend {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font((SANS, 13))
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK.mix(0.4))
-            .draw()?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     }
     Ok(())
 }

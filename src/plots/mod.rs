@@ -5,6 +5,9 @@ pub mod gating_trace;
 
 use std::sync::Once;
 
+use plotters::chart::{ChartContext, SeriesLabelPosition};
+use plotters::coord::CoordTranslate;
+use plotters::prelude::{Color, DrawingBackend, BLACK, WHITE};
 use plotters::style::{FontStyle, RGBColor};
 
 const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
@@ -26,4 +29,22 @@ pub fn register_font() {
             tracing::warn!("the embedded plot font did not load; plots will have no text");
         }
     });
+}
+
+/// The legend every plot draws: the series' labels in a white box at `position`.
+pub fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    position: SeriesLabelPosition,
+) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .position(position)
+        .label_font((SANS, 13))
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK.mix(0.4))
+        .draw()?;
+    Ok(())
 }

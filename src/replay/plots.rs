@@ -10,7 +10,9 @@ use plotters::prelude::*;
 
 use super::report::{EpisodeInfo, RunResult, RunSummary};
 use crate::plots::gating_trace::{draw as draw_trace, GatingTrace, Panel, Series, TracePoint};
-use crate::plots::{register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, SANS};
+use crate::plots::{
+    draw_legend, register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, SANS,
+};
 use crate::policy::CacheMode;
 
 /// Most episodes drawn in the gating trace; the caption says when some are left out.
@@ -191,13 +193,7 @@ where
                 });
         }
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
-        .label_font((SANS, 13))
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK.mix(0.4))
-        .draw()?;
+    draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
     Ok(())
 }
 

@@ -68,15 +68,8 @@ pub fn record_perturbed(suite: Suite, seed: u64, perturb: f32) -> Demo {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeRecord {
-    pub suite: String,
-    pub seed: u64,
-    pub instruction: String,
-    pub start: usize,
-    pub len: usize,
-    pub success: bool,
-}
+/// One `episodes.json` entry: the trainer reads the same type.
+pub use crate::train::data::EpisodeInfo as EpisodeRecord;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ActionStatistics {

@@ -11,7 +11,9 @@ use super::eval::{EpisodeResult, RunSummary};
 use crate::plots::gating_trace::{
     draw as draw_trace, Band, GatingTrace, Panel, Series, TracePoint,
 };
-use crate::plots::{register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, SANS};
+use crate::plots::{
+    draw_legend, register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, SANS,
+};
 use crate::policy::CacheMode;
 
 const GATED_COLORS: [RGBColor; 5] = [
@@ -86,13 +88,7 @@ fn accuracy_compute(root: &Area, summaries: &[RunSummary]) -> DrawResult {
             ))
             .legend(move |(lx, ly)| Circle::new((lx + 10, ly), 5, color.filled()));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .label_font((SANS, 13))
-        .background_style(WHITE.mix(0.9))
-        .border_style(BLACK.mix(0.4))
-        .draw()?;
+    draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
     Ok(())
 }
 

@@ -17,8 +17,8 @@ pub use crate::action::ACTION_DIM;
 pub use crate::model::config::OPENVLA_IMAGE_SIZE as IMAGE_SIZE;
 const FRAME_BYTES: usize = IMAGE_SIZE * IMAGE_SIZE * 3;
 
-/// One `episodes.json` entry.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+/// One `episodes.json` entry (the simulator's dataset writer makes them).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeInfo {
     pub suite: String,
     pub seed: u64,

@@ -19,6 +19,16 @@ pub struct ModelArgs {
     /// Key of norm_stats used to un-normalize actions (default: the only key).
     #[arg(long)]
     pub unnorm_key: Option<String>,
+    #[command(flatten)]
+    pub load: LoadArgs,
+    /// Center-crop 0.9 of the image area before resizing (the LIBERO convention).
+    #[arg(long)]
+    pub center_crop: bool,
+}
+
+/// How the weights are held.
+#[derive(clap::Args)]
+pub struct LoadArgs {
     /// Compute dtype; bf16 weights are converted at load.
     #[arg(long, default_value = "f32", value_parser = parse_dtype)]
     pub dtype: DType,
@@ -26,9 +36,15 @@ pub struct ModelArgs {
     /// towers and projector stay in float). A `gvla quantize` checkpoint needs none.
     #[arg(long)]
     pub quantize: Option<LlmQuant>,
-    /// Center-crop 0.9 of the image area before resizing (the LIBERO convention).
-    #[arg(long)]
-    pub center_crop: bool,
+}
+
+impl LoadArgs {
+    pub fn options(&self) -> LoadOptions {
+        LoadOptions {
+            dtype: self.dtype,
+            quantize: self.quantize,
+        }
+    }
 }
 
 /// The cache knobs; their descriptions, ranges and defaults are the policy's
@@ -79,10 +95,7 @@ pub fn parse_dtype(s: &str) -> Result<DType, String> {
 pub fn engine_spec(model: &ModelArgs, knobs: &CacheKnobs, mode: Option<CacheMode>) -> EngineSpec {
     EngineSpec {
         checkpoint: model.checkpoint.clone(),
-        load: LoadOptions {
-            dtype: model.dtype,
-            quantize: model.quantize,
-        },
+        load: model.load.options(),
         cache: knobs.overrides(mode),
         center_crop: model.center_crop,
         unnorm_key: model.unnorm_key.clone(),

@@ -3,10 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use candle_core::DType;
 
-use super::common::{load_engine, parse_dtype, CacheKnobs, ModelArgs};
-use gated_vla::model::LlmQuant;
+use super::common::{load_engine, CacheKnobs, ModelArgs};
 use gated_vla::policy::{CacheConfig, CacheMode};
 use gated_vla::sim::tasks::Suite;
 
@@ -44,9 +42,10 @@ pub struct SimRenderArgs {
 
 #[derive(clap::Args)]
 pub struct SimEvalArgs {
-    /// Checkpoint directory (default: the embedded checkpoint, trained on this simulator).
-    #[arg(long)]
-    checkpoint: Option<PathBuf>,
+    /// The policy (--policy engine); default: the embedded checkpoint, trained on this
+    /// simulator.
+    #[command(flatten)]
+    model: ModelArgs,
     /// engine (the checkpoint's policy, in this process), ros (a running gated_vla_node, over
     /// DDS) or expert (the scripted expert, to check the loop).
     #[arg(long, default_value = "engine")]
@@ -61,14 +60,6 @@ pub struct SimEvalArgs {
     /// Seconds to wait for the node to appear, and for each action.
     #[arg(long, default_value_t = 60.0)]
     ros_timeout: f64,
-    #[arg(long)]
-    unnorm_key: Option<String>,
-    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
-    dtype: DType,
-    /// Quantize the LLM's linear layers and lm_head as they load: q8_0 or q4k (f32 only;
-    /// towers and projector stay in float). A `gvla quantize` checkpoint needs none.
-    #[arg(long)]
-    quantize: Option<LlmQuant>,
     #[arg(
         long,
         value_delimiter = ',',
@@ -161,18 +152,9 @@ pub fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
     };
     let mut engines = match policy {
         "expert" | "ros" => Vec::new(),
-        "engine" => {
-            let model = ModelArgs {
-                checkpoint: args.checkpoint.clone(),
-                unnorm_key: args.unnorm_key.clone(),
-                dtype: args.dtype,
-                quantize: args.quantize,
-                center_crop: false,
-            };
-            (0..args.jobs)
-                .map(|_| load_engine(&model, &args.cache, CacheMode::Full))
-                .collect::<Result<Vec<_>>>()?
-        }
+        "engine" => (0..args.jobs)
+            .map(|_| load_engine(&args.model, &args.cache, CacheMode::Full))
+            .collect::<Result<Vec<_>>>()?,
         other => bail!("unknown --policy {other:?} (expected engine, ros or expert)"),
     };
     let mut node = match policy {

@@ -3,12 +3,11 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use candle_core::DType;
 
-use super::common::{parse_dtype, CacheKnobs};
+use super::common::{CacheKnobs, LoadArgs};
 use gated_vla::bench::{BenchOptions, PeerOptions};
 use gated_vla::model::random_checkpoint;
-use gated_vla::model::{Checkpoint, LlmQuant, LoadOptions};
+use gated_vla::model::{Checkpoint, LlmQuant};
 use gated_vla::policy::CacheMode;
 use gated_vla::runtime::embedded;
 
@@ -86,12 +85,8 @@ pub struct BenchArgs {
     preset: String,
     #[arg(long)]
     unnorm_key: Option<String>,
-    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
-    dtype: DType,
-    /// Quantize the LLM's linear layers and lm_head as they load: q8_0 or q4k (f32 only;
-    /// towers and projector stay in float). A `gvla quantize` checkpoint needs none.
-    #[arg(long)]
-    quantize: Option<LlmQuant>,
+    #[command(flatten)]
+    load: LoadArgs,
     #[arg(long, default_value_t = 60)]
     frames: usize,
     /// Modes to compare (full is the baseline of the ratios).
@@ -145,10 +140,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         frames: args.frames,
         modes: args.modes.clone(),
         cache: args.cache.overrides(None),
-        load: LoadOptions {
-            dtype: args.dtype,
-            quantize: args.quantize,
-        },
+        load: args.load.options(),
         float_baseline: args.float_baseline,
         unnorm_key: args.unnorm_key.clone(),
         instruction: BENCH_INSTRUCTION.to_string(),
