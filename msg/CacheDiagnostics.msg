@@ -5,8 +5,11 @@ uint64 step
 uint64 episode
 string mode
 float32 margin
+# The θ_m in force (margin_threshold_mode quantile: the running quantile).
 float32 margin_threshold
 bool gate_fired
+# gate_mode verify: the cached pass's own margin fell below θ_m and the step ran again in full.
+bool recomputed
 string cache_state
 uint32 static_patches
 uint32 task_relevant_patches

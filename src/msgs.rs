@@ -182,6 +182,7 @@ pub struct CacheDiagnostics {
     pub margin: f32,
     pub margin_threshold: f32,
     pub gate_fired: bool,
+    pub recomputed: bool,
     pub cache_state: String,
     pub static_patches: u32,
     pub task_relevant_patches: u32,

@@ -5,7 +5,7 @@ mod common;
 
 use common::*;
 use gated_vla::policy::static_patches::static_patches;
-use gated_vla::policy::{CacheConfig, CacheMode, CacheState, StepReport};
+use gated_vla::policy::{CacheConfig, CacheMode, CacheState, GateMode, StepReport, ThresholdMode};
 use image::RgbImage;
 
 const VARIANT: &str = "tiny-sharded";
@@ -244,5 +244,79 @@ fn reused_step_saves_the_flops_its_schedule_says() {
         assert_eq!(report.layer_reuse[0], 0.0);
         assert!(report.layer_reuse.windows(2).all(|w| w[1] >= w[0]));
         assert!(report.tflops_complete < report.tflops_complete_full);
+    }
+}
+
+/// A long synthetic episode at the fixture's shape (a scene that moves and holds still).
+fn synthetic_frames(n: usize) -> Vec<RgbImage> {
+    let episode = gated_vla::synthetic::SyntheticEpisode::new(96, 96, n, 3);
+    (0..n).map(|t| episode.frame(t)).collect()
+}
+
+#[test]
+fn verify_publishes_no_cached_step_below_theta_and_recomputes_as_full_does() {
+    let reference = reference(VARIANT);
+    let frames = synthetic_frames(24);
+    let full = run(mode(CacheMode::Full), &frames, &reference.instruction);
+    // θ_m between the margins this model gives, so that some cached steps fall below it.
+    let mut margins: Vec<f32> = full.iter().map(|r| r.margin).collect();
+    margins.sort_by(f32::total_cmp);
+    let mut recomputed = 0;
+    for theta in margins.windows(2).map(|w| (w[0] + w[1]) / 2.0) {
+        let verify = CacheConfig {
+            margin_threshold: theta,
+            gate_mode: GateMode::Verify,
+            ..mode(CacheMode::Gated)
+        };
+        for (step, f) in run(verify, &frames, &reference.instruction)
+            .iter()
+            .zip(&full)
+        {
+            assert_eq!(step.margin_threshold, theta);
+            if step.recomputed {
+                recomputed += 1;
+                // The full pass on the same frame: its tokens and margin, and it cost more
+                // than full inference alone.
+                assert_eq!(step.token_ids, f.token_ids, "step {}", step.step);
+                assert!((step.margin - f.margin).abs() < 1e-5);
+                assert_eq!(step.cache_state, CacheState::Invalidated);
+                assert!(step.tflops > step.tflops_full);
+                assert!(step.tflops_complete > step.tflops_complete_full);
+            }
+            // Whatever is published below θ_m was computed in full.
+            if step.margin < theta {
+                assert_ne!(step.cache_state, CacheState::Reused, "step {}", step.step);
+            }
+        }
+    }
+    assert!(recomputed > 0, "no θ_m of the grid made verify recompute");
+}
+
+#[test]
+fn the_quantile_threshold_gates_its_target_share_of_a_long_episode() {
+    let reference = reference(VARIANT);
+    let frames = synthetic_frames(160);
+    for rate in [0.2f32, 0.5] {
+        let quantile = CacheConfig {
+            margin_threshold_mode: ThresholdMode::Quantile,
+            target_gate_rate: rate,
+            margin_window: 40,
+            margin_threshold_floor: 0.0,
+            margin_threshold_ceiling: 1.0,
+            ..mode(CacheMode::Gated)
+        };
+        let steps = run(quantile, &frames, &reference.instruction);
+        // Past the warm-up, the gate fires on about the target share of steps.
+        let judged = &steps[10..];
+        let fired = judged.iter().filter(|s| s.gate_fired).count() as f32 / judged.len() as f32;
+        assert!(
+            (fired - rate).abs() < 0.1,
+            "target {rate}: fired on {fired}"
+        );
+        let thetas: Vec<f32> = judged.iter().map(|s| s.margin_threshold).collect();
+        assert!(
+            thetas.iter().any(|&t| t != thetas[0]),
+            "θ_m in force follows the margins"
+        );
     }
 }

@@ -318,6 +318,8 @@ fn options(out: &Path, suites: Vec<Suite>, max_steps: Option<usize>) -> EvalOpti
         episodes: 1,
         modes: vec![CacheMode::Full, CacheMode::VlaCache, CacheMode::Gated],
         thresholds: vec![0.3, 0.4],
+        verify_thresholds: vec![],
+        target_gate_rates: vec![],
         seed: EVAL_SEEDS,
         max_steps,
         cache: CacheConfig::default(),

@@ -77,6 +77,17 @@ fn cache_overrides(cache: &CacheConfig, explicit: &BTreeSet<String>) -> CacheOve
         attention_layer: cache.attention_layer,
         reuse_layers: cache.reuse_layers.clone(),
         growth_smoothing: set(&knob::GROWTH_SMOOTHING).then_some(cache.growth_smoothing),
+        margin_threshold_mode: set(&knob::MARGIN_THRESHOLD_MODE)
+            .then_some(cache.margin_threshold_mode),
+        gate_mode: set(&knob::GATE_MODE).then_some(cache.gate_mode),
+        target_gate_rate: set(&knob::TARGET_GATE_RATE).then_some(cache.target_gate_rate),
+        margin_window: set(&knob::MARGIN_WINDOW).then_some(cache.margin_window),
+        margin_threshold_floor: set(&knob::MARGIN_THRESHOLD_FLOOR)
+            .then_some(cache.margin_threshold_floor),
+        margin_threshold_ceiling: set(&knob::MARGIN_THRESHOLD_CEILING)
+            .then_some(cache.margin_threshold_ceiling),
+        margin_window_per_episode: set(&knob::MARGIN_WINDOW_PER_EPISODE)
+            .then_some(cache.margin_window_per_episode),
     }
 }
 

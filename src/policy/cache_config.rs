@@ -41,6 +41,61 @@ impl std::str::FromStr for CacheMode {
     }
 }
 
+/// How θ_m is set.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ThresholdMode {
+    /// The configured θ_m, as in the paper.
+    #[default]
+    Fixed,
+    /// A running quantile of the recent margins, so that `target_gate_rate` of the steps
+    /// recompute.
+    Quantile,
+}
+
+/// Which margin decides a step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GateMode {
+    /// The previous step's margin decides whether this step may reuse (the paper; a one-step
+    /// lag).
+    #[default]
+    Previous,
+    /// As `previous`, and a cached step whose own margin falls below θ_m is recomputed in
+    /// full before its action is published.
+    Verify,
+}
+
+macro_rules! snake_case_from_str {
+    ($ty:ty, $($name:literal => $variant:expr),+) => {
+        impl $ty {
+            pub fn as_str(&self) -> &'static str {
+                match self {
+                    $(x if *x == $variant => $name,)+
+                    _ => unreachable!(),
+                }
+            }
+        }
+
+        impl std::str::FromStr for $ty {
+            type Err = anyhow::Error;
+            fn from_str(s: &str) -> Result<Self> {
+                match s {
+                    $($name => Ok($variant),)+
+                    other => bail!(
+                        "unknown {} {other:?} (expected {})",
+                        stringify!($ty),
+                        [$($name),+].join(" or ")
+                    ),
+                }
+            }
+        }
+    };
+}
+
+snake_case_from_str!(ThresholdMode, "fixed" => ThresholdMode::Fixed, "quantile" => ThresholdMode::Quantile);
+snake_case_from_str!(GateMode, "previous" => GateMode::Previous, "verify" => GateMode::Verify);
+
 /// The values a knob takes; `ros2 param describe` shows the numeric ones.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Range {
@@ -121,7 +176,47 @@ pub const GROWTH_SMOOTHING: Knob = Knob {
     range: Range::Float(0.0, 1.0),
 };
 
-pub const KNOBS: [&Knob; 8] = [
+pub const MARGIN_THRESHOLD_MODE: Knob = Knob {
+    name: "margin_threshold_mode",
+    description: "fixed | quantile: θ_m as set, or a running quantile of the recent margins \
+                  so that target_gate_rate of the steps recompute (default fixed)",
+    range: Range::None,
+};
+pub const GATE_MODE: Knob = Knob {
+    name: "gate_mode",
+    description: "previous | verify: the previous step's margin gates this one (the paper), \
+                  or also recompute in full a cached step whose own margin is below θ_m \
+                  before publishing it (default previous)",
+    range: Range::None,
+};
+pub const TARGET_GATE_RATE: Knob = Knob {
+    name: "target_gate_rate",
+    description: "in [0, 1]: quantile mode's share of steps that recompute (default 0.2)",
+    range: Range::Float(0.0, 1.0),
+};
+pub const MARGIN_WINDOW: Knob = Knob {
+    name: "margin_window",
+    description: "in [1, 100000]: quantile mode's window, in steps (default 100)",
+    range: Range::Int(1, 100_000),
+};
+pub const MARGIN_THRESHOLD_FLOOR: Knob = Knob {
+    name: "margin_threshold_floor",
+    description: "in [0, 1]: quantile mode's lowest θ_m (default 0.05)",
+    range: Range::Float(0.0, 1.0),
+};
+pub const MARGIN_THRESHOLD_CEILING: Knob = Knob {
+    name: "margin_threshold_ceiling",
+    description: "in [0, 1]: quantile mode's highest θ_m (default 0.95)",
+    range: Range::Float(0.0, 1.0),
+};
+pub const MARGIN_WINDOW_PER_EPISODE: Knob = Knob {
+    name: "margin_window_per_episode",
+    description: "quantile mode: start each episode with an empty window (default true), \
+                  or carry the margins over",
+    range: Range::None,
+};
+
+pub const KNOBS: [&Knob; 15] = [
     &MODE,
     &MARGIN_THRESHOLD,
     &SIMILARITY_THRESHOLD,
@@ -130,6 +225,13 @@ pub const KNOBS: [&Knob; 8] = [
     &ATTENTION_LAYER,
     &REUSE_LAYERS,
     &GROWTH_SMOOTHING,
+    &MARGIN_THRESHOLD_MODE,
+    &GATE_MODE,
+    &TARGET_GATE_RATE,
+    &MARGIN_WINDOW,
+    &MARGIN_THRESHOLD_FLOOR,
+    &MARGIN_THRESHOLD_CEILING,
+    &MARGIN_WINDOW_PER_EPISODE,
 ];
 
 /// The knobs of VLA-Cache and the gate; `None` layers take the depth-scaled defaults.
@@ -143,6 +245,13 @@ pub struct CacheConfig {
     pub attention_layer: Option<usize>,
     pub reuse_layers: Option<Vec<usize>>,
     pub growth_smoothing: f32,
+    pub margin_threshold_mode: ThresholdMode,
+    pub gate_mode: GateMode,
+    pub target_gate_rate: f32,
+    pub margin_window: usize,
+    pub margin_threshold_floor: f32,
+    pub margin_threshold_ceiling: f32,
+    pub margin_window_per_episode: bool,
 }
 
 impl Default for CacheConfig {
@@ -157,6 +266,13 @@ impl Default for CacheConfig {
             attention_layer: None,
             reuse_layers: None,
             growth_smoothing: 0.55,
+            margin_threshold_mode: ThresholdMode::Fixed,
+            gate_mode: GateMode::Previous,
+            target_gate_rate: 0.2,
+            margin_window: 100,
+            margin_threshold_floor: 0.05,
+            margin_threshold_ceiling: 0.95,
+            margin_window_per_episode: true,
         }
     }
 }
@@ -208,9 +324,26 @@ impl CacheConfig {
             (&MAX_REUSED_PATCHES, self.max_reused_patches as f64),
             (&TASK_RELEVANT_PATCHES, self.task_relevant_patches as f64),
             (&GROWTH_SMOOTHING, f64::from(self.growth_smoothing)),
+            (&TARGET_GATE_RATE, f64::from(self.target_gate_rate)),
+            (&MARGIN_WINDOW, self.margin_window as f64),
+            (
+                &MARGIN_THRESHOLD_FLOOR,
+                f64::from(self.margin_threshold_floor),
+            ),
+            (
+                &MARGIN_THRESHOLD_CEILING,
+                f64::from(self.margin_threshold_ceiling),
+            ),
         ];
         for (knob, value) in values {
             knob.range.check(knob.name, value)?;
+        }
+        if self.margin_threshold_floor > self.margin_threshold_ceiling {
+            bail!(
+                "margin_threshold_floor {} is above margin_threshold_ceiling {}",
+                self.margin_threshold_floor,
+                self.margin_threshold_ceiling
+            );
         }
         Ok(())
     }
@@ -250,6 +383,13 @@ pub struct CacheOverrides {
     pub attention_layer: Option<usize>,
     pub reuse_layers: Option<Vec<usize>>,
     pub growth_smoothing: Option<f32>,
+    pub margin_threshold_mode: Option<ThresholdMode>,
+    pub gate_mode: Option<GateMode>,
+    pub target_gate_rate: Option<f32>,
+    pub margin_window: Option<usize>,
+    pub margin_threshold_floor: Option<f32>,
+    pub margin_threshold_ceiling: Option<f32>,
+    pub margin_window_per_episode: Option<bool>,
 }
 
 impl CacheOverrides {
@@ -270,7 +410,106 @@ impl CacheOverrides {
             attention_layer: self.attention_layer.or(defaults.attention_layer),
             reuse_layers: self.reuse_layers.clone().or(defaults.reuse_layers),
             growth_smoothing: self.growth_smoothing.unwrap_or(defaults.growth_smoothing),
+            margin_threshold_mode: self
+                .margin_threshold_mode
+                .unwrap_or(defaults.margin_threshold_mode),
+            gate_mode: self.gate_mode.unwrap_or(defaults.gate_mode),
+            target_gate_rate: self.target_gate_rate.unwrap_or(defaults.target_gate_rate),
+            margin_window: self.margin_window.unwrap_or(defaults.margin_window),
+            margin_threshold_floor: self
+                .margin_threshold_floor
+                .unwrap_or(defaults.margin_threshold_floor),
+            margin_threshold_ceiling: self
+                .margin_threshold_ceiling
+                .unwrap_or(defaults.margin_threshold_ceiling),
+            margin_window_per_episode: self
+                .margin_window_per_episode
+                .unwrap_or(defaults.margin_window_per_episode),
         }
+    }
+}
+
+/// One gated configuration that replay, calibration and the simulator evaluate: the paper's
+/// gate at a fixed θ_m, the same-step verification at a fixed θ_m, or a quantile θ_m.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "gate", rename_all = "snake_case")]
+pub enum GatedRun {
+    Previous { margin_threshold: f32 },
+    Verify { margin_threshold: f32 },
+    Quantile { target_gate_rate: f32 },
+}
+
+impl GatedRun {
+    /// `base` with this run's gate.
+    pub fn apply(&self, base: &CacheConfig) -> CacheConfig {
+        let gated = CacheConfig {
+            mode: CacheMode::Gated,
+            ..base.clone()
+        };
+        match *self {
+            Self::Previous { margin_threshold } => CacheConfig {
+                margin_threshold,
+                margin_threshold_mode: ThresholdMode::Fixed,
+                gate_mode: GateMode::Previous,
+                ..gated
+            },
+            Self::Verify { margin_threshold } => CacheConfig {
+                margin_threshold,
+                margin_threshold_mode: ThresholdMode::Fixed,
+                gate_mode: GateMode::Verify,
+                ..gated
+            },
+            Self::Quantile { target_gate_rate } => CacheConfig {
+                target_gate_rate,
+                margin_threshold_mode: ThresholdMode::Quantile,
+                gate_mode: GateMode::Previous,
+                ..gated
+            },
+        }
+    }
+
+    /// The fixed θ_m, if this run has one.
+    pub fn fixed_threshold(&self) -> Option<f32> {
+        match *self {
+            Self::Previous { margin_threshold } | Self::Verify { margin_threshold } => {
+                Some(margin_threshold)
+            }
+            Self::Quantile { .. } => None,
+        }
+    }
+
+    /// A name usable in ROS topic names: `gated_0_65`, `verify_0_65`, `quantile_0_2`.
+    pub fn name(&self) -> String {
+        let (prefix, value) = match *self {
+            Self::Previous { margin_threshold } => ("gated", margin_threshold),
+            Self::Verify { margin_threshold } => ("verify", margin_threshold),
+            Self::Quantile { target_gate_rate } => ("quantile", target_gate_rate),
+        };
+        format!("{prefix}_{}", format!("{value}").replace(['.', '-'], "_"))
+    }
+
+    /// For tables and legends: `gated θ_m=0.65`, `verify θ_m=0.65`, `quantile rate=0.2`.
+    pub fn label(&self) -> String {
+        match *self {
+            Self::Previous { margin_threshold } => format!("gated θ_m={margin_threshold}"),
+            Self::Verify { margin_threshold } => format!("verify θ_m={margin_threshold}"),
+            Self::Quantile { target_gate_rate } => format!("quantile rate={target_gate_rate}"),
+        }
+    }
+
+    /// The runs of a grid: the paper's gate at each θ_m, verify at each of its θ_m, the
+    /// quantile at each target rate.
+    pub fn grid(thresholds: &[f32], verify: &[f32], rates: &[f32]) -> Vec<Self> {
+        let previous = thresholds
+            .iter()
+            .map(|&margin_threshold| Self::Previous { margin_threshold });
+        let verified = verify
+            .iter()
+            .map(|&margin_threshold| Self::Verify { margin_threshold });
+        let quantile = rates
+            .iter()
+            .map(|&target_gate_rate| Self::Quantile { target_gate_rate });
+        previous.chain(verified).chain(quantile).collect()
     }
 }
 

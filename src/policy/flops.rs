@@ -42,9 +42,6 @@ impl CostModel {
         logit_rows: usize,
         decode_steps: usize,
     ) -> f64 {
-        let vision: f64 =
-            self.towers.iter().map(|t| self.tower_macs(t)).sum::<f64>() * self.images() as f64;
-        let projector = (self.projector_macs_per_row * self.num_patches as u64) as f64;
         let prefill: f64 = computed_per_layer
             .iter()
             .map(|&n| self.llm_layer_macs(n, prompt_len))
@@ -56,7 +53,16 @@ impl CostModel {
                 self.text.num_hidden_layers as f64 * self.llm_layer_macs(1, kv_len) + lm_head
             })
             .sum();
-        (vision + projector + prefill + logit_rows as f64 * lm_head + decode) / TERA
+        self.vision_tflops() + (prefill + logit_rows as f64 * lm_head + decode) / TERA
+    }
+
+    /// The vision towers and the projector: what a second pass over the same observation
+    /// (verify mode's recompute) does not run again.
+    pub fn vision_tflops(&self) -> f64 {
+        let vision: f64 =
+            self.towers.iter().map(|t| self.tower_macs(t)).sum::<f64>() * self.images() as f64;
+        let projector = (self.projector_macs_per_row * self.num_patches as u64) as f64;
+        (vision + projector) / TERA
     }
 
     /// Images per step (OpenVLA-OFT feeds two).

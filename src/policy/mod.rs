@@ -9,7 +9,8 @@ pub mod layer_schedule;
 pub mod static_patches;
 pub mod step_report;
 pub mod task_relevance;
+pub mod threshold;
 
-pub use cache_config::{CacheConfig, CacheMode, CacheOverrides};
+pub use cache_config::{CacheConfig, CacheMode, CacheOverrides, GateMode, GatedRun, ThresholdMode};
 pub use engine::{Engine, EngineConfig};
 pub use step_report::{CacheState, Latency, StepReport};

@@ -52,9 +52,13 @@ pub struct StepReport {
     pub action_chunk: Vec<Vec<f64>>,
     pub margin: f32,
     pub token_margins: Vec<f32>,
+    /// The θ_m in force at this step (quantile mode: the running quantile).
     pub margin_threshold: f32,
     pub mode: CacheMode,
     pub gate_fired: bool,
+    /// Verify mode: the cached pass's own margin fell below θ_m, so the step ran again in
+    /// full and this report is the full pass's (its FLOPs and latency include both).
+    pub recomputed: bool,
     pub cache_state: CacheState,
     pub static_patches: usize,
     pub task_relevant_patches: usize,

@@ -26,6 +26,7 @@
 //! would publish.
 
 pub mod bag;
+pub mod calibrate;
 pub mod out_bag;
 pub mod plots;
 pub mod report;
@@ -42,7 +43,7 @@ use thiserror::Error;
 use self::bag::{choose_topics, for_each_event, Bag, BagError, Event, OftTopics, Topics};
 use self::report::{EpisodeInfo, FaultInfo, ReplayStep, Report, RunResult, RunSpec, Timing};
 use crate::policy::engine::Observation;
-use crate::policy::{CacheConfig, CacheMode, Engine};
+use crate::policy::{CacheConfig, CacheMode, Engine, GatedRun};
 use crate::runtime::{
     self, ActionGuard, Clock, Companions, FrameStamp, GuardConfig, Stamped, StepRecord,
 };
@@ -54,8 +55,12 @@ pub struct ReplayOptions {
     pub out: PathBuf,
     /// Modes besides full, which always runs: it is the reference.
     pub modes: Vec<CacheMode>,
-    /// θ_m values; each gives one gated run.
+    /// θ_m values; each gives one run of the paper's gate.
     pub thresholds: Vec<f32>,
+    /// θ_m values; each gives one run of the same-step verification.
+    pub verify_thresholds: Vec<f32>,
+    /// Target gate rates; each gives one run of the quantile θ_m.
+    pub target_gate_rates: Vec<f32>,
     /// The gating trace shows the gated run with the θ_m nearest to this.
     pub trace_threshold: f32,
     pub image_topic: Option<String>,
@@ -76,32 +81,35 @@ pub struct ReplayOptions {
 }
 
 impl ReplayOptions {
-    /// full first (the reference), then vla_cache, then gated at each θ_m, in the order given.
+    /// full first (the reference), then vla_cache, then gated: the paper's gate at each θ_m,
+    /// verify at each of its θ_m, the quantile at each target rate, in the order given.
     pub fn runs(&self) -> Vec<RunSpec> {
-        let mut runs = vec![RunSpec {
-            mode: CacheMode::Full,
-            margin_threshold: None,
-        }];
+        let ungated = |mode| RunSpec { mode, gated: None };
+        let mut runs = vec![ungated(CacheMode::Full)];
         if self.modes.contains(&CacheMode::VlaCache) {
-            runs.push(RunSpec {
-                mode: CacheMode::VlaCache,
-                margin_threshold: None,
-            });
+            runs.push(ungated(CacheMode::VlaCache));
         }
         if self.modes.contains(&CacheMode::Gated) {
-            runs.extend(self.thresholds.iter().map(|&t| RunSpec {
+            let grid = GatedRun::grid(
+                &self.thresholds,
+                &self.verify_thresholds,
+                &self.target_gate_rates,
+            );
+            runs.extend(grid.into_iter().map(|g| RunSpec {
                 mode: CacheMode::Gated,
-                margin_threshold: Some(t),
+                gated: Some(g),
             }));
         }
         runs
     }
 
     fn cache_config(&self, spec: &RunSpec) -> CacheConfig {
-        CacheConfig {
-            mode: spec.mode,
-            margin_threshold: spec.margin_threshold.unwrap_or(self.cache.margin_threshold),
-            ..self.cache.clone()
+        match spec.gated {
+            Some(g) => g.apply(&self.cache),
+            None => CacheConfig {
+                mode: spec.mode,
+                ..self.cache.clone()
+            },
         }
     }
 }
@@ -141,6 +149,8 @@ pub struct Outcome {
     pub timing: Option<Timing>,
     pub fault: Option<ReplayFault>,
     pub files: Vec<PathBuf>,
+    /// Every run's steps, full first.
+    pub runs: Vec<RunResult>,
 }
 
 /// Counts and episodes of a run, the same for every run over the same frames.
@@ -380,6 +390,7 @@ fn failed(opts: &ReplayOptions, fault: BagError) -> Result<Outcome> {
         timing: None,
         fault: Some(fault),
         files: vec![opts.out.join("report.json"), opts.out.join("report.md")],
+        runs: Vec::new(),
     })
 }
 
@@ -499,6 +510,7 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
         timing: Some(timing),
         fault,
         files,
+        runs,
     })
 }
 

@@ -13,7 +13,7 @@ use crate::plots::gating_trace::{draw as draw_trace, GatingTrace, Panel, Series,
 use crate::plots::{
     draw_legend, register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, SANS,
 };
-use crate::policy::CacheMode;
+use crate::policy::{CacheMode, GatedRun};
 
 /// Most episodes drawn in the gating trace; the caption says when some are left out.
 pub const MAX_TRACE_EPISODES: usize = 8;
@@ -52,17 +52,17 @@ macro_rules! render {
 /// The gated run whose θ_m is nearest to `trace_threshold`.
 pub fn trace_run(runs: &[RunResult], trace_threshold: f32) -> Option<&RunResult> {
     runs.iter()
-        .filter(|r| r.spec.mode == CacheMode::Gated)
+        .filter(|r| r.spec.paper_threshold().is_some())
         .min_by(|a, b| {
             let d =
-                |r: &RunResult| (r.spec.margin_threshold.unwrap_or(0.0) - trace_threshold).abs();
+                |r: &RunResult| (r.spec.paper_threshold().unwrap_or(0.0) - trace_threshold).abs();
             d(a).total_cmp(&d(b))
         })
 }
 
 /// The gating trace of the gated run against full, one panel per episode.
 fn trace(episodes: &[EpisodeInfo], full: &RunResult, gated: Option<&RunResult>) -> GatingTrace {
-    let theta = gated.and_then(|g| g.spec.margin_threshold);
+    let theta = gated.and_then(|g| g.spec.paper_threshold());
     let title = match theta {
         Some(t) => format!("Gating trace: margin per step, gated θ_m = {t}"),
         None => "Margin per step (no gated run)".to_string(),
@@ -108,9 +108,10 @@ where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE)?;
+    // The paper's gate only: verify and the quantile are other curves.
     let gated: Vec<&RunSummary> = summaries
         .iter()
-        .filter(|s| s.mode == CacheMode::Gated)
+        .filter(|s| matches!(s.gate, Some(GatedRun::Previous { .. })))
         .collect();
     let xs: Vec<f64> = gated
         .iter()
@@ -235,10 +236,7 @@ where
     // point and one label.
     let mut spots: Vec<(f64, f64, CacheMode, Vec<String>)> = Vec::new();
     for &(x, y, s) in &pts {
-        let label = match s.margin_threshold {
-            Some(t) => format!("gated θ_m={t}"),
-            None => s.name.clone(),
-        };
+        let label = s.gate.map_or_else(|| s.name.clone(), |g| g.label());
         match spots
             .iter_mut()
             .find(|p| (p.0 - x).abs() < 0.05 && (p.1 - y).abs() < 0.05)

@@ -9,27 +9,37 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use crate::policy::{CacheMode, CacheState, Latency};
+use crate::policy::{CacheMode, CacheState, GatedRun, Latency};
 use crate::runtime::StepRecord;
 
 /// One configuration replayed over the whole bag.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RunSpec {
     pub mode: CacheMode,
-    /// θ_m; only the gated mode uses it.
-    pub margin_threshold: Option<f32>,
+    /// The gate of a gated run.
+    pub gated: Option<GatedRun>,
 }
 
 impl RunSpec {
-    /// A name usable in ROS topic names: `full`, `vla_cache`, `gated_0_65`.
+    /// A name usable in ROS topic names: `full`, `vla_cache`, `gated_0_65`, `verify_0_65`,
+    /// `quantile_0_2`.
     pub fn name(&self) -> String {
-        match self.margin_threshold {
-            Some(t) => format!(
-                "{}_{}",
-                self.mode.as_str(),
-                format!("{t}").replace(['.', '-'], "_")
-            ),
+        match self.gated {
+            Some(g) => g.name(),
             None => self.mode.as_str().to_string(),
+        }
+    }
+
+    /// The fixed θ_m of a gated run (none for full, vla_cache and the quantile).
+    pub fn margin_threshold(&self) -> Option<f32> {
+        self.gated.and_then(|g| g.fixed_threshold())
+    }
+
+    /// θ_m of a run of the paper's gate: what the threshold plots sweep.
+    pub fn paper_threshold(&self) -> Option<f32> {
+        match self.gated {
+            Some(GatedRun::Previous { margin_threshold }) => Some(margin_threshold),
+            _ => None,
         }
     }
 }
@@ -91,7 +101,10 @@ pub struct MarginStats {
 pub struct RunSummary {
     pub name: String,
     pub mode: CacheMode,
+    /// The fixed θ_m of a gated run.
     pub margin_threshold: Option<f32>,
+    /// The gate of a gated run: previous, verify or quantile.
+    pub gate: Option<GatedRun>,
     pub steps: usize,
     pub episodes: usize,
     /// Share of steps where the gate dropped the cache.
@@ -99,6 +112,10 @@ pub struct RunSummary {
     pub gate_events: usize,
     /// Share of steps that consulted the previous step's K/V.
     pub reuse_rate: f64,
+    /// Verify mode: steps whose cached pass was recomputed in full.
+    pub recomputed: usize,
+    /// The mean θ_m in force (the quantile's moves).
+    pub mean_margin_threshold: f64,
     /// Steps whose action the guard refused (non-finite, stale, wrong shape).
     pub refused: usize,
     /// Action values the guard's limits clipped.
@@ -214,7 +231,10 @@ pub fn summarize(run: &RunResult, reference: &RunResult) -> RunSummary {
     RunSummary {
         name: run.spec.name(),
         mode: run.spec.mode,
-        margin_threshold: run.spec.margin_threshold,
+        margin_threshold: run.spec.margin_threshold(),
+        gate: run.spec.gated,
+        recomputed: count(|s| s.report.recomputed),
+        mean_margin_threshold: mean(stat(|s| f64::from(s.report.margin_threshold))),
         steps: n,
         episodes: count(|s| s.report.step == 0),
         gate_rate: share(gate_events),
@@ -509,7 +529,9 @@ mod tests {
         RunResult {
             spec: RunSpec {
                 mode,
-                margin_threshold: (mode == CacheMode::Gated).then_some(0.5),
+                gated: (mode == CacheMode::Gated).then_some(GatedRun::Previous {
+                    margin_threshold: 0.5,
+                }),
             },
             steps,
             latencies: Vec::new(),

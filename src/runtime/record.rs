@@ -136,6 +136,7 @@ impl StepRecord {
             margin: s.margin,
             margin_threshold: s.margin_threshold,
             gate_fired: s.gate_fired,
+            recomputed: s.recomputed,
             cache_state: s.cache_state.as_str().to_string(),
             static_patches: sat(s.static_patches),
             task_relevant_patches: sat(s.task_relevant_patches),

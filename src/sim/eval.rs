@@ -16,7 +16,7 @@ use super::ros::RosPolicy;
 use super::scene::Scene;
 use super::tasks::{Suite, Task};
 use crate::action::{ACTION_DIM, GRIPPER};
-use crate::policy::{CacheConfig, CacheMode, Engine};
+use crate::policy::{CacheConfig, CacheMode, Engine, GatedRun};
 use crate::runtime::{ActionGuard, Clock, FrameStamp, GuardConfig, StepRecord};
 
 /// What chooses the actions.
@@ -34,6 +34,10 @@ pub struct EvalOptions {
     pub episodes: usize,
     pub modes: Vec<CacheMode>,
     pub thresholds: Vec<f32>,
+    /// θ_m values for runs with same-step verification.
+    pub verify_thresholds: Vec<f32>,
+    /// Target gate rates for runs with the quantile θ_m.
+    pub target_gate_rates: Vec<f32>,
     /// Episode `i` of every suite and run uses seed `seed + i`.
     pub seed: u64,
     /// Overrides each suite's step limit.
@@ -50,7 +54,8 @@ pub struct EvalOptions {
 pub struct RunSpec {
     pub name: String,
     pub mode: Option<CacheMode>,
-    pub margin_threshold: Option<f32>,
+    /// The gate of a gated run.
+    pub gated: Option<GatedRun>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -131,22 +136,27 @@ fn specs(opts: &EvalOptions, policy: &Policy) -> Vec<RunSpec> {
         return vec![RunSpec {
             name: name.into(),
             mode: None,
-            margin_threshold: None,
+            gated: None,
         }];
     }
     let mut out = Vec::new();
     for &mode in &opts.modes {
         if mode == CacheMode::Gated {
-            out.extend(opts.thresholds.iter().map(|&t| RunSpec {
-                name: format!("gated θ_m={t}"),
+            let grid = GatedRun::grid(
+                &opts.thresholds,
+                &opts.verify_thresholds,
+                &opts.target_gate_rates,
+            );
+            out.extend(grid.into_iter().map(|g| RunSpec {
+                name: g.label(),
                 mode: Some(mode),
-                margin_threshold: Some(t),
+                gated: Some(g),
             }));
         } else {
             out.push(RunSpec {
                 name: mode.as_str().into(),
                 mode: Some(mode),
-                margin_threshold: None,
+                gated: None,
             });
         }
     }
@@ -401,12 +411,12 @@ pub fn run(policy: &mut Policy, opts: &EvalOptions) -> Result<EvalOutcome> {
         match policy {
             Policy::Engine(engines) => {
                 for engine in engines.iter_mut() {
-                    engine.set_cache_config(CacheConfig {
-                        mode: spec.mode.unwrap_or(CacheMode::Full),
-                        margin_threshold: spec
-                            .margin_threshold
-                            .unwrap_or(opts.cache.margin_threshold),
-                        ..opts.cache.clone()
+                    engine.set_cache_config(match spec.gated {
+                        Some(g) => g.apply(&opts.cache),
+                        None => CacheConfig {
+                            mode: spec.mode.unwrap_or(CacheMode::Full),
+                            ..opts.cache.clone()
+                        },
                     })?;
                 }
                 episodes.extend(in_parallel(engines, &jobs, run)?);

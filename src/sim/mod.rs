@@ -23,6 +23,9 @@ pub mod tasks;
 pub const TRAIN_SEEDS: u64 = 0;
 /// Seeds of the evaluation episodes start here (`gvla sim eval --seed 1000000`).
 pub const EVAL_SEEDS: u64 = 1_000_000;
+/// Seeds for choosing checkpoints and θ_m start here (`gvla calibrate --sim`), apart from
+/// both: what is chosen on them is then reported on the evaluation seeds.
+pub const SELECTION_SEEDS: u64 = 2_000_000;
 
 /// Key of the dataset statistics, and so of the trained checkpoint's `norm_stats`.
 pub const DATASET_NAME: &str = "sim_tabletop";

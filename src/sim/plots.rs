@@ -177,7 +177,11 @@ pub fn write(
     save_png(&trace, (1100, 520), |root| {
         draw_trace(
             root,
-            &episode_trace(shown, reference, traced.spec.margin_threshold),
+            &episode_trace(
+                shown,
+                reference,
+                traced.spec.gated.and_then(|g| g.fixed_threshold()),
+            ),
         )
     })?;
     Ok(vec![accuracy, trace])

@@ -8,7 +8,7 @@ use image::RgbImage;
 
 use gated_vla::model::{LlmQuant, LoadOptions};
 use gated_vla::policy::cache_config as knob;
-use gated_vla::policy::{CacheMode, CacheOverrides, Engine};
+use gated_vla::policy::{CacheMode, CacheOverrides, Engine, GateMode, ThresholdMode};
 use gated_vla::runtime::EngineSpec;
 
 #[derive(clap::Args)]
@@ -66,6 +66,20 @@ pub struct CacheKnobs {
     pub reuse_layers: Option<Vec<usize>>,
     #[arg(long, help = knob::GROWTH_SMOOTHING.description)]
     pub growth_smoothing: Option<f32>,
+    #[arg(long, help = knob::MARGIN_THRESHOLD_MODE.description)]
+    pub margin_threshold_mode: Option<ThresholdMode>,
+    #[arg(long, help = knob::GATE_MODE.description)]
+    pub gate_mode: Option<GateMode>,
+    #[arg(long, help = knob::TARGET_GATE_RATE.description)]
+    pub target_gate_rate: Option<f32>,
+    #[arg(long, help = knob::MARGIN_WINDOW.description)]
+    pub margin_window: Option<usize>,
+    #[arg(long, help = knob::MARGIN_THRESHOLD_FLOOR.description)]
+    pub margin_threshold_floor: Option<f32>,
+    #[arg(long, help = knob::MARGIN_THRESHOLD_CEILING.description)]
+    pub margin_threshold_ceiling: Option<f32>,
+    #[arg(long, help = knob::MARGIN_WINDOW_PER_EPISODE.description)]
+    pub margin_window_per_episode: Option<bool>,
 }
 
 impl CacheKnobs {
@@ -80,8 +94,26 @@ impl CacheKnobs {
             attention_layer: self.attention_layer,
             reuse_layers: self.reuse_layers.clone(),
             growth_smoothing: self.growth_smoothing,
+            margin_threshold_mode: self.margin_threshold_mode,
+            gate_mode: self.gate_mode,
+            target_gate_rate: self.target_gate_rate,
+            margin_window: self.margin_window,
+            margin_threshold_floor: self.margin_threshold_floor,
+            margin_threshold_ceiling: self.margin_threshold_ceiling,
+            margin_window_per_episode: self.margin_window_per_episode,
         }
     }
+}
+
+/// Gated runs beyond the paper's gate, for the commands that compare runs (replay, sim eval).
+#[derive(clap::Args)]
+pub struct GateRunArgs {
+    /// θ_m values for runs with same-step verification (gate_mode verify).
+    #[arg(long, value_delimiter = ',')]
+    pub verify_thresholds: Vec<f32>,
+    /// Target gate rates for runs with the quantile θ_m (margin_threshold_mode quantile).
+    #[arg(long, value_delimiter = ',')]
+    pub target_gate_rates: Vec<f32>,
 }
 
 pub fn parse_dtype(s: &str) -> Result<DType, String> {

@@ -1,5 +1,6 @@
 //! `gvla`: tools around the policy (predict; bench; replay; the simulator; training).
 
+mod calibrate;
 mod common;
 mod predict;
 mod replay;
@@ -10,6 +11,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+use calibrate::{calibrate_cmd, CalibrateArgs};
 use predict::{predict, PredictArgs};
 use replay::{replay, ReplayArgs};
 use sim::{sim_demos, sim_eval, sim_render, SimDemosArgs, SimEvalArgs, SimRenderArgs};
@@ -34,10 +36,14 @@ pub enum Command {
     /// Predict actions for consecutive frames of one episode; one JSON object per frame.
     Predict(PredictArgs),
     /// Benchmark full, vla_cache and gated on a synthetic episode; prints a table, writes JSON.
-    Bench(BenchArgs),
+    Bench(Box<BenchArgs>),
     /// Replay a recorded bag with full inference, VLA-Cache and the gate at each θ_m, and
     /// report agreement with full, compute and gating (report.json/md, plots, an output bag).
-    Replay(ReplayArgs),
+    Replay(Box<ReplayArgs>),
+    /// Calibrate θ_m on a bag or on the simulator's expert episodes: full inference and the
+    /// gate at every θ_m of a grid, the one that meets the target, its curve, a plot and a
+    /// params file for the node.
+    Calibrate(Box<CalibrateArgs>),
     /// The simulated tabletop: expert demos, rendered episodes, closed-loop evaluation.
     #[command(subcommand)]
     Sim(SimCommand),
@@ -98,8 +104,9 @@ fn main() -> ExitCode {
     }
     let result = match cli.command {
         Command::Predict(args) => predict(args),
-        Command::Bench(args) => bench(args),
-        Command::Replay(args) => replay(args),
+        Command::Bench(args) => bench(*args),
+        Command::Replay(args) => replay(*args),
+        Command::Calibrate(args) => calibrate_cmd(*args),
         Command::Sim(SimCommand::Demos(args)) => sim_demos(args),
         Command::Sim(SimCommand::Render(args)) => sim_render(args),
         Command::Sim(SimCommand::Eval(args)) => sim_eval(args),

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 
-use super::common::{load_engine, CacheKnobs, ModelArgs};
+use super::common::{load_engine, CacheKnobs, GateRunArgs, ModelArgs};
 use gated_vla::action::ACTION_DIM;
 use gated_vla::policy::CacheMode;
 use gated_vla::runtime::GuardConfig;
@@ -56,9 +56,11 @@ pub struct ReplayArgs {
     /// Modes to compare; full always runs, as the reference.
     #[arg(long, value_delimiter = ',', default_value = "full,vla_cache,gated")]
     modes: Vec<CacheMode>,
-    /// θ_m values for the gated runs.
+    /// θ_m values for runs of the paper's gate (the previous step's margin decides).
     #[arg(long, value_delimiter = ',', default_value = "0.3,0.5,0.65,0.8,0.95")]
     thresholds: Vec<f32>,
+    #[command(flatten)]
+    gates: GateRunArgs,
     /// The gating trace shows the gated run with the θ_m nearest to this.
     #[arg(long, default_value_t = 0.65)]
     trace_threshold: f32,
@@ -99,6 +101,8 @@ pub fn replay(args: ReplayArgs) -> Result<()> {
         out: args.out,
         modes: args.modes,
         thresholds: args.thresholds,
+        verify_thresholds: args.gates.verify_thresholds,
+        target_gate_rates: args.gates.target_gate_rates,
         trace_threshold: args.trace_threshold,
         image_topic: args.image_topic,
         instruction_topic: args.instruction_topic,

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 
-use super::common::{load_engine, CacheKnobs, ModelArgs};
+use super::common::{load_engine, CacheKnobs, GateRunArgs, ModelArgs};
 use gated_vla::policy::{CacheConfig, CacheMode};
 use gated_vla::sim::tasks::Suite;
 
@@ -74,6 +74,8 @@ pub struct SimEvalArgs {
     /// θ_m values for the gated runs.
     #[arg(long, value_delimiter = ',', default_value = "0.3,0.4")]
     thresholds: Vec<f32>,
+    #[command(flatten)]
+    gates: GateRunArgs,
     /// Episode i of each suite uses seed + i, for every run.
     #[arg(long, default_value_t = gated_vla::sim::EVAL_SEEDS)]
     seed: u64,
@@ -173,6 +175,8 @@ pub fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
         episodes: args.episodes,
         modes: args.modes,
         thresholds: args.thresholds,
+        verify_thresholds: args.gates.verify_thresholds,
+        target_gate_rates: args.gates.target_gate_rates,
         seed: args.seed,
         max_steps: args.max_steps,
         cache,

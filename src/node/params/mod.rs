@@ -102,6 +102,23 @@ fn int(name: &str, v: &ParameterValue) -> Result<i64, String> {
     }
 }
 
+fn boolean(name: &str, v: &ParameterValue) -> Result<bool, String> {
+    match v {
+        ParameterValue::Boolean(b) => Ok(*b),
+        other => Err(wrong_type(name, "bool", other)),
+    }
+}
+
+/// A string naming one of a knob's modes.
+fn parsed<T: std::str::FromStr<Err = anyhow::Error>>(
+    name: &str,
+    v: &ParameterValue,
+) -> Result<T, String> {
+    string(name, v)?
+        .parse()
+        .map_err(|e: anyhow::Error| format!("{name}: {e}"))
+}
+
 fn string<'a>(name: &str, v: &'a ParameterValue) -> Result<&'a str, String> {
     match v {
         ParameterValue::String(s) => Ok(s),
@@ -198,11 +215,7 @@ impl Settings {
         let c = &mut self.cache;
         match name {
             "margin_threshold" => c.margin_threshold = float(name, v)? as f32,
-            "cache_mode" => {
-                c.mode = string(name, v)?
-                    .parse()
-                    .map_err(|e: anyhow::Error| e.to_string())?
-            }
+            "cache_mode" => c.mode = parsed(name, v)?,
             "similarity_threshold" => c.similarity_threshold = float(name, v)? as f32,
             "max_reused_patches" => c.max_reused_patches = int(name, v)? as usize,
             "task_relevant_patches" => c.task_relevant_patches = int(name, v)? as usize,
@@ -222,6 +235,13 @@ impl Settings {
                     (!layers.is_empty()).then(|| layers.iter().map(|&l| l as usize).collect());
             }
             "growth_smoothing" => c.growth_smoothing = float(name, v)? as f32,
+            "margin_threshold_mode" => c.margin_threshold_mode = parsed(name, v)?,
+            "gate_mode" => c.gate_mode = parsed(name, v)?,
+            "target_gate_rate" => c.target_gate_rate = float(name, v)? as f32,
+            "margin_window" => c.margin_window = int(name, v)? as usize,
+            "margin_threshold_floor" => c.margin_threshold_floor = float(name, v)? as f32,
+            "margin_threshold_ceiling" => c.margin_threshold_ceiling = float(name, v)? as f32,
+            "margin_window_per_episode" => c.margin_window_per_episode = boolean(name, v)?,
             "checkpoint" => {
                 let s = string(name, v)?;
                 self.checkpoint = (!s.is_empty()).then(|| PathBuf::from(s));
@@ -248,19 +268,13 @@ impl Settings {
                 }
             }
             "num_threads" => self.num_threads = int(name, v)? as usize,
-            "center_crop" => match v {
-                ParameterValue::Boolean(b) => self.center_crop = *b,
-                other => return Err(wrong_type(name, "bool", other)),
-            },
+            "center_crop" => self.center_crop = boolean(name, v)?,
             "stale_image_timeout" => self.stale_image_timeout = float(name, v)?,
             "control_rate" => self.control_rate = float(name, v)?,
             "max_sync_skew" => self.max_sync_skew = float(name, v)?,
             "action_low" => self.action_low = bounds(name, v)?,
             "action_high" => self.action_high = bounds(name, v)?,
-            "use_sim_time" => match v {
-                ParameterValue::Boolean(b) => self.use_sim_time = *b,
-                other => return Err(wrong_type(name, "bool", other)),
-            },
+            "use_sim_time" => self.use_sim_time = boolean(name, v)?,
             "max_image_pixels" => self.max_image_pixels = int(name, v)? as u64,
             "image_qos_reliability" => self.image_reliability = reliability(name, v)?,
             "image_qos_depth" => self.image_depth = int(name, v)? as usize,

@@ -60,6 +60,27 @@ pub const SPECS: &[Spec] = &[
     cache_knob(&knob::GROWTH_SMOOTHING, || {
         ParameterValue::Double(CacheConfig::default().growth_smoothing.into())
     }),
+    cache_knob(&knob::MARGIN_THRESHOLD_MODE, || {
+        ParameterValue::String(CacheConfig::default().margin_threshold_mode.as_str().into())
+    }),
+    cache_knob(&knob::GATE_MODE, || {
+        ParameterValue::String(CacheConfig::default().gate_mode.as_str().into())
+    }),
+    cache_knob(&knob::TARGET_GATE_RATE, || {
+        ParameterValue::Double(CacheConfig::default().target_gate_rate.into())
+    }),
+    cache_knob(&knob::MARGIN_WINDOW, || {
+        ParameterValue::Integer(CacheConfig::default().margin_window as i64)
+    }),
+    cache_knob(&knob::MARGIN_THRESHOLD_FLOOR, || {
+        ParameterValue::Double(CacheConfig::default().margin_threshold_floor.into())
+    }),
+    cache_knob(&knob::MARGIN_THRESHOLD_CEILING, || {
+        ParameterValue::Double(CacheConfig::default().margin_threshold_ceiling.into())
+    }),
+    cache_knob(&knob::MARGIN_WINDOW_PER_EPISODE, || {
+        ParameterValue::Boolean(CacheConfig::default().margin_window_per_episode)
+    }),
     Spec {
         name: "checkpoint",
         description:

@@ -9,11 +9,12 @@ use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
 use image::RgbImage;
 
-use super::cache_config::{CacheConfig, CacheMode};
+use super::cache_config::{CacheConfig, CacheMode, GateMode};
 use super::flops::CostModel;
 use super::layer_schedule::{layer_entropies, reuse_proportions};
-use super::step_report::{Latency, StepReport};
+use super::step_report::{CacheState, Latency, StepReport};
 use super::task_relevance::relevance_scores;
+use super::threshold::MarginHistory;
 use crate::action::ActionDecoder;
 use crate::model::llama::{argmax, top2_margin, LlamaOutput};
 use crate::model::oft::{OftConfig, PLACEHOLDER_TOKEN_ID, STOP_TOKEN_ID};
@@ -83,6 +84,17 @@ struct Episode {
     previous: Option<PreviousStep>,
 }
 
+/// One prefill and decode, and what they cost.
+struct Pass {
+    plan: Plan,
+    layer_positions: Vec<Vec<u32>>,
+    prefill: LlamaOutput,
+    decoded: Decoded,
+    margin: f32,
+    prefill_ms: f64,
+    decode_ms: f64,
+}
+
 /// Tokens, margins and hidden states of the action positions.
 struct Decoded {
     token_ids: Vec<u32>,
@@ -104,6 +116,8 @@ pub struct Engine {
     store: Option<KvStore>,
     episode: Option<Episode>,
     episodes_started: u64,
+    /// The margins the quantile θ_m follows.
+    margins: MarginHistory,
 }
 
 impl Engine {
@@ -162,6 +176,7 @@ impl Engine {
             store: None,
             episode: None,
             episodes_started: 0,
+            margins: MarginHistory::default(),
         };
         engine.set_cache_config(config.cache)?;
         Ok(engine)
@@ -226,10 +241,12 @@ impl Engine {
         self.episode = None;
     }
 
-    /// Forgets every episode: the next step starts episode 0 (a replay run, from the top).
+    /// Forgets every episode and margin: the next step starts episode 0 (a replay run, from
+    /// the top).
     pub fn restart(&mut self) {
         self.episode = None;
         self.episodes_started = 0;
+        self.margins.clear();
     }
 
     /// Runs one control step of a single-camera policy.
@@ -270,31 +287,69 @@ impl Engine {
         let embeddings =
             self.sequence_embeddings(&prepared, observation.proprio, &prompt_ids, &layout)?;
         let t_vision = Instant::now();
-        let plan = self.plan(&prepared, previous.as_ref(), &layout);
+        let theta = self.margins.threshold(&self.cache);
+        let plan = self.plan(&prepared, previous.as_ref(), &layout, theta);
         let t_plan = Instant::now();
-        let layer_positions = layer_positions(&plan, layout.len);
-        let prefill = self.prefill(&embeddings, &layer_positions, &layout)?;
-        let t_prefill = Instant::now();
-        let decoded = self.decode(&prefill, &layout)?;
+        let mut pass = self.pass(&embeddings, plan, &layout)?;
+        let mut first_pass = None;
+        if self.verifies(&pass, theta) {
+            // Verify mode: this cached step's own margin is below θ_m, so it runs again in
+            // full before anything is published; its K/V refresh the cache.
+            let full = self.full_plan(CacheState::Invalidated, true);
+            first_pass = Some(std::mem::replace(
+                &mut pass,
+                self.pass(&embeddings, full, &layout)?,
+            ));
+        }
         let t_decode = Instant::now();
-        let margin = decoded.token_margins.iter().sum::<f32>() / decoded.token_margins.len() as f32;
+        self.margins.observe(pass.margin, self.cache.margin_window);
         if self.cache.mode != CacheMode::Full {
-            let next = self.summarize(prepared, margin, &prefill, &layout)?;
+            let next = self.summarize(prepared, pass.margin, &pass.prefill, &layout)?;
             self.episode.as_mut().context("no episode")?.previous = Some(next);
         }
         let t_summary = Instant::now();
-        let mut report = self.report(plan, &layer_positions, &layout, decoded, margin);
+        let mut report = self.report(&pass, &layout, theta);
+        if let Some(first) = &first_pass {
+            self.add_verified_pass(&mut report, first, &layout);
+        }
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         report.latency_ms = Latency {
             preprocess: ms(start, t_pre),
             vision: ms(t_pre, t_vision),
             selection: ms(t_vision, t_plan) + ms(t_decode, t_summary),
-            prefill: ms(t_plan, t_prefill),
-            decode: ms(t_prefill, t_decode),
+            prefill: pass.prefill_ms + first_pass.as_ref().map_or(0.0, |p| p.prefill_ms),
+            decode: pass.decode_ms + first_pass.as_ref().map_or(0.0, |p| p.decode_ms),
             total: ms(start, Instant::now()),
         };
         self.episode.as_mut().context("no episode")?.step += 1;
         Ok(report)
+    }
+
+    /// Prefill and decode of one plan.
+    fn pass(&mut self, embeddings: &Tensor, plan: Plan, layout: &SequenceLayout) -> Result<Pass> {
+        let t0 = Instant::now();
+        let layer_positions = layer_positions(&plan, layout.len);
+        let prefill = self.prefill(embeddings, &layer_positions, layout)?;
+        let t1 = Instant::now();
+        let decoded = self.decode(&prefill, layout)?;
+        let margin = decoded.token_margins.iter().sum::<f32>() / decoded.token_margins.len() as f32;
+        Ok(Pass {
+            plan,
+            layer_positions,
+            prefill,
+            decoded,
+            margin,
+            prefill_ms: (t1 - t0).as_secs_f64() * 1e3,
+            decode_ms: t1.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+
+    /// Whether verify mode recomputes this pass: a cached step less confident than θ_m.
+    fn verifies(&self, pass: &Pass, theta: f32) -> bool {
+        self.cache.mode == CacheMode::Gated
+            && self.cache.gate_mode == GateMode::Verify
+            && pass.plan.cache_state == CacheState::Reused
+            && pass.margin < theta
     }
 
     fn check_observation(&self, observation: &Observation) -> Result<()> {
@@ -362,6 +417,9 @@ impl Engine {
             )?);
         }
         self.episodes_started += 1;
+        if self.cache.margin_window_per_episode {
+            self.margins.clear();
+        }
         self.episode = Some(Episode {
             index: self.episodes_started - 1,
             step: 0,
@@ -535,24 +593,38 @@ impl Engine {
         })
     }
 
-    fn report(
+    /// Verify mode's report: the full pass's, costing the cached pass too (all of it but the
+    /// vision towers and projector, whose output both passes share).
+    fn add_verified_pass(&self, report: &mut StepReport, first: &Pass, layout: &SequenceLayout) {
+        let computed: Vec<usize> = first.layer_positions.iter().map(Vec::len).collect();
+        let (logit_rows, decode_steps) = self.logit_rows_and_decode_steps(layout, &first.decoded);
+        report.recomputed = true;
+        report.tflops += self.cost.paper_tflops(&computed);
+        report.tflops_complete +=
+            self.cost
+                .complete_tflops(&computed, layout.len, logit_rows, decode_steps)
+                - self.cost.vision_tflops();
+    }
+
+    /// OpenVLA decodes all but its first token one by one; OFT reads its chunk from one pass.
+    fn logit_rows_and_decode_steps(
         &self,
-        plan: Plan,
-        layer_positions: &[Vec<u32>],
         layout: &SequenceLayout,
-        decoded: Decoded,
-        margin: f32,
-    ) -> StepReport {
-        let depth = layer_positions.len();
-        let computed: Vec<usize> = layer_positions.iter().map(Vec::len).collect();
-        let full = vec![layout.len; depth];
-        let oft = layout.action_rows > 0;
-        // OpenVLA decodes all but its first token one by one; OFT reads its chunk from one pass.
-        let (logit_rows, decode_steps) = if oft {
+        decoded: &Decoded,
+    ) -> (usize, usize) {
+        if layout.action_rows > 0 {
             (layout.action_rows, 0)
         } else {
             (1, decoded.token_ids.len() - 1)
-        };
+        }
+    }
+
+    fn report(&self, pass: &Pass, layout: &SequenceLayout, theta: f32) -> StepReport {
+        let (plan, layer_positions, decoded) = (&pass.plan, &pass.layer_positions, &pass.decoded);
+        let depth = layer_positions.len();
+        let computed: Vec<usize> = layer_positions.iter().map(Vec::len).collect();
+        let full = vec![layout.len; depth];
+        let (logit_rows, decode_steps) = self.logit_rows_and_decode_steps(layout, decoded);
         let action_chunk = match &decoded.regressed {
             Some(rows) => rows
                 .iter()
@@ -572,12 +644,13 @@ impl Engine {
             step: ep.map_or(0, |e| e.step),
             action: action_chunk.first().cloned().unwrap_or_default(),
             action_chunk,
-            token_ids: decoded.token_ids,
-            margin,
-            token_margins: decoded.token_margins,
-            margin_threshold: self.cache.margin_threshold,
+            token_ids: decoded.token_ids.clone(),
+            margin: pass.margin,
+            token_margins: decoded.token_margins.clone(),
+            margin_threshold: theta,
             mode: self.cache.mode,
             gate_fired: plan.gate_fired,
+            recomputed: false,
             cache_state: plan.cache_state,
             static_patches: plan.static_patches,
             task_relevant_patches: plan.task_relevant_patches,

@@ -1,4 +1,4 @@
-//! The reuse decision of one step: the margin gate, then VLA-Cache's stages 1 and 2 per
+//! The reuse decision of one step: the margin gate (at the θ_m in force), then VLA-Cache's stages 1 and 2 per
 //! image (static patches, less the task-relevant ones) and stage 3's layer schedule.
 
 use image::RgbImage;
@@ -21,7 +21,7 @@ pub(super) struct Plan {
 }
 
 impl Engine {
-    fn full_plan(&self, cache_state: CacheState, gate_fired: bool) -> Plan {
+    pub(super) fn full_plan(&self, cache_state: CacheState, gate_fired: bool) -> Plan {
         let depth = self.model.config.text_config.num_hidden_layers;
         Plan {
             cache_state,
@@ -38,14 +38,13 @@ impl Engine {
         frames: &[RgbImage],
         previous: Option<&PreviousStep>,
         layout: &SequenceLayout,
+        theta: f32,
     ) -> Plan {
         let previous = match (self.cache.mode, previous) {
             (CacheMode::Full, _) => return self.full_plan(CacheState::Disabled, false),
             (_, None) => return self.full_plan(CacheState::Cold, false),
             (mode, Some(prev)) => {
-                let gate = MarginGate {
-                    threshold: self.cache.margin_threshold,
-                };
+                let gate = MarginGate { threshold: theta };
                 if mode == CacheMode::Gated && gate.fires(prev.margin) {
                     return self.full_plan(CacheState::Invalidated, true);
                 }

@@ -18,6 +18,7 @@ use crate::runtime::image::DecodeError;
 
 mod events;
 mod topics;
+pub mod write;
 
 pub use events::{for_each_event, Event, Frame};
 pub use topics::{choose_topics, OftTopics, Topics};

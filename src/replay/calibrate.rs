@@ -1,0 +1,330 @@
+//! Calibration of θ_m from data: the frames of a bag (or of the simulator's expert episodes,
+//! written as one) through full inference and the gate at every θ_m of a grid, with replay's
+//! machinery; the θ_m that meets the target is written with the curve it came from, the margin
+//! distribution of full inference, a plot and a params file the node loads. The paper tunes
+//! θ_m per model family by grid search; this is that search, on the user's own frames.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use plotters::prelude::*;
+use serde::Serialize;
+
+use super::report::{MarginStats, RunSummary};
+use super::{replay, Outcome, ReplayOptions};
+use crate::plots::{draw_legend, register_font, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS};
+use crate::policy::{CacheMode, Engine, GatedRun};
+
+/// What the chosen θ_m must achieve.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Target {
+    /// The lowest θ_m (the least recompute) whose token agreement with full is at least this.
+    Agreement(f64),
+    /// The highest θ_m whose gate rate is at most this.
+    GateRate(f64),
+    /// The highest θ_m (the most recompute) whose TFLOPs, as a share of full's, are at most this.
+    MaxTflopsRatio(f64),
+}
+
+/// One θ_m of the grid.
+#[derive(Debug, Clone, Serialize)]
+pub struct CurvePoint {
+    pub margin_threshold: f32,
+    pub token_agreement: f64,
+    pub gate_rate: f64,
+    /// VLA-Cache convention (LLM prefill).
+    pub tflops_ratio: f64,
+    /// Everything a step runs.
+    pub tflops_complete_ratio: f64,
+}
+
+/// Full inference's margins: what makes a θ_m right for one model and not another.
+#[derive(Debug, Clone, Serialize)]
+pub struct MarginDistribution {
+    pub stats: MarginStats,
+    /// Steps per bin of width 0.05 over [0, 1].
+    pub histogram: Vec<usize>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Calibration {
+    pub bag: String,
+    pub target: Target,
+    /// `None`: no θ_m of the grid meets the target.
+    pub margin_threshold: Option<f32>,
+    pub steps: usize,
+    pub curve: Vec<CurvePoint>,
+    pub full_margins: MarginDistribution,
+}
+
+const HISTOGRAM_BINS: usize = 20;
+
+/// The θ_m of `curve` (ascending) that meets `target`, by its rule.
+pub fn choose(curve: &[CurvePoint], target: Target) -> Option<f32> {
+    let mut meeting = curve.iter().filter(|p| match target {
+        Target::Agreement(a) => p.token_agreement >= a,
+        Target::GateRate(r) => p.gate_rate <= r,
+        Target::MaxTflopsRatio(x) => p.tflops_ratio <= x,
+    });
+    let point = match target {
+        Target::Agreement(_) => meeting.next(),
+        Target::GateRate(_) | Target::MaxTflopsRatio(_) => meeting.next_back(),
+    };
+    point.map(|p| p.margin_threshold)
+}
+
+fn curve(runs: &[RunSummary]) -> Vec<CurvePoint> {
+    let mut points: Vec<CurvePoint> = runs
+        .iter()
+        .filter_map(|r| match r.gate {
+            Some(GatedRun::Previous { margin_threshold }) => Some(CurvePoint {
+                margin_threshold,
+                token_agreement: r.token_agreement,
+                gate_rate: r.gate_rate,
+                tflops_ratio: r.tflops.ratio_to_full,
+                tflops_complete_ratio: r.tflops_complete.ratio_to_full,
+            }),
+            _ => None,
+        })
+        .collect();
+    points.sort_by(|a, b| a.margin_threshold.total_cmp(&b.margin_threshold));
+    points
+}
+
+fn distribution(outcome: &Outcome, full: &RunSummary) -> MarginDistribution {
+    let mut histogram = vec![0; HISTOGRAM_BINS];
+    let steps = outcome.runs.first().map_or(&[][..], |r| r.steps.as_slice());
+    for s in steps {
+        let m = s.record.report.margin;
+        let bin = ((m * HISTOGRAM_BINS as f32) as usize).min(HISTOGRAM_BINS - 1);
+        histogram[bin] += 1;
+    }
+    MarginDistribution {
+        stats: full.margin.clone(),
+        histogram,
+    }
+}
+
+/// Runs the grid over the bag in `opts` and writes calibration.json, calibration.md,
+/// calibration.png and calibrated.yaml into `out` (replay's own outputs go to `out/replay`).
+pub fn calibrate(
+    engine: &mut Engine,
+    opts: &ReplayOptions,
+    target: Target,
+    out: &Path,
+) -> Result<(Calibration, Vec<PathBuf>)> {
+    let replay_opts = ReplayOptions {
+        out: out.join("replay"),
+        modes: vec![CacheMode::Gated],
+        verify_thresholds: Vec::new(),
+        target_gate_rates: Vec::new(),
+        ..opts.clone()
+    };
+    let outcome = replay(engine, &replay_opts)?;
+    if let Some(fault) = &outcome.fault {
+        bail!(
+            "the bag could not be replayed to its end ({fault}); calibrating on part of it would \
+             mislead: see {}",
+            replay_opts.out.display()
+        );
+    }
+    let runs = &outcome.report.runs;
+    let full = runs.first().context("no full run")?;
+    let curve = curve(runs);
+    let calibration = Calibration {
+        bag: opts.bag.display().to_string(),
+        target,
+        margin_threshold: choose(&curve, target),
+        steps: full.steps,
+        full_margins: distribution(&outcome, full),
+        curve,
+    };
+    let files = write(out, &calibration)?;
+    Ok((calibration, files))
+}
+
+/// The node's parameters for the chosen θ_m.
+fn params_yaml(c: &Calibration, theta: f32) -> String {
+    format!(
+        "# gvla calibrate on {} ({} steps), target {:?}\n/**:\n  ros__parameters:\n    \
+         cache_mode: gated\n    margin_threshold: {theta}\n",
+        c.bag, c.steps, c.target
+    )
+}
+
+fn markdown(c: &Calibration) -> String {
+    let mut md = format!("# θ_m calibration: {}\n\n", c.bag);
+    let _ = writeln!(
+        md,
+        "Target: {:?}. Chosen θ_m: **{}** (over {} steps).\n",
+        c.target,
+        c.margin_threshold
+            .map_or("none of the grid meets it".into(), |t| t.to_string()),
+        c.steps
+    );
+    let _ = writeln!(
+        md,
+        "| θ_m | token agreement | gate rate | TFLOPs / full (prefill) | TFLOPs / full (complete) |\n|---:|---:|---:|---:|---:|"
+    );
+    for p in &c.curve {
+        let _ = writeln!(
+            md,
+            "| {} | {:.1}% | {:.1}% | {:.3} | {:.3} |",
+            p.margin_threshold,
+            100.0 * p.token_agreement,
+            100.0 * p.gate_rate,
+            p.tflops_ratio,
+            p.tflops_complete_ratio
+        );
+    }
+    let s = &c.full_margins.stats;
+    let _ = writeln!(
+        md,
+        "\nFull inference's margins: mean {:.3}, min {:.3}, p10 {:.3}, median {:.3}, max {:.3}.\n\n![calibration](calibration.png)",
+        s.mean, s.min, s.p10, s.median, s.max
+    );
+    md
+}
+
+fn write(out: &Path, c: &Calibration) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut files = Vec::new();
+    let mut put = |name: &str, text: String| -> Result<()> {
+        let path = out.join(name);
+        std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))?;
+        files.push(path);
+        Ok(())
+    };
+    put("calibration.json", serde_json::to_string_pretty(c)? + "\n")?;
+    put("calibration.md", markdown(c))?;
+    if let Some(theta) = c.margin_threshold {
+        put("calibrated.yaml", params_yaml(c, theta))?;
+    }
+    let png = out.join("calibration.png");
+    plot(&png, c)?;
+    files.push(png);
+    Ok(files)
+}
+
+/// The curve against θ_m over the histogram of full inference's margins.
+fn plot(path: &Path, c: &Calibration) -> Result<()> {
+    register_font();
+    let (w, h) = (1000u32, 620u32);
+    let mut buf = vec![0u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        draw(&root, c).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        root.present()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    }
+    image::RgbImage::from_raw(w, h, buf)
+        .context("plot buffer size")?
+        .save(path)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn draw<DB: DrawingBackend>(
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+    c: &Calibration,
+) -> crate::plots::DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(root)
+        .caption(
+            "θ_m calibration: the gate against full inference",
+            (SANS, 22),
+        )
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..1f64, 0f64..105f64)?;
+    chart
+        .configure_mesh()
+        .x_desc("θ_m (margin threshold); bars: full inference's margins, % of steps")
+        .y_desc("%")
+        .light_line_style(TRANSPARENT)
+        .label_style((SANS, 14))
+        .draw()?;
+    let total = c.full_margins.histogram.iter().sum::<usize>().max(1) as f64;
+    let width = 1.0 / HISTOGRAM_BINS as f64;
+    chart
+        .draw_series(c.full_margins.histogram.iter().enumerate().map(|(i, &n)| {
+            let x = i as f64 * width;
+            let y = 100.0 * n as f64 / total;
+            Rectangle::new([(x, 0.0), (x + width, y)], FULL_COLOR.mix(0.5).filled())
+        }))?
+        .label("full inference's margins")
+        .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], FULL_COLOR.filled()));
+    type Figure = fn(&CurvePoint) -> f64;
+    let series: [(&str, RGBColor, Figure); 3] = [
+        ("token agreement with full", GATED_COLOR, |p| {
+            p.token_agreement
+        }),
+        ("gate rate", GATE_COLOR, |p| p.gate_rate),
+        ("TFLOPs / full (prefill)", RGBColor(255, 127, 14), |p| {
+            p.tflops_ratio
+        }),
+    ];
+    for (label, color, f) in series {
+        let pts: Vec<(f64, f64)> = c
+            .curve
+            .iter()
+            .map(|p| (f64::from(p.margin_threshold), 100.0 * f(p)))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
+            .label(label)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, color.filled())))?;
+    }
+    if let Some(t) = c.margin_threshold {
+        let t = f64::from(t);
+        chart
+            .draw_series(DashedLineSeries::new(
+                [(t, 0.0), (t, 105.0)],
+                8,
+                5,
+                BLACK.stroke_width(1),
+            ))?
+            .label(format!("chosen θ_m = {t}"))
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(1)));
+    }
+    draw_legend(&mut chart, SeriesLabelPosition::MiddleRight)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn point(t: f32, agreement: f64, gate_rate: f64, tflops_ratio: f64) -> CurvePoint {
+        CurvePoint {
+            margin_threshold: t,
+            token_agreement: agreement,
+            gate_rate,
+            tflops_ratio,
+            tflops_complete_ratio: tflops_ratio,
+        }
+    }
+
+    #[test]
+    fn each_target_picks_by_its_rule() {
+        let curve = [
+            point(0.1, 0.70, 0.05, 0.60),
+            point(0.3, 0.85, 0.20, 0.70),
+            point(0.5, 0.95, 0.45, 0.85),
+            point(0.7, 1.00, 0.80, 0.97),
+        ];
+        assert_eq!(choose(&curve, Target::Agreement(0.9)), Some(0.5));
+        assert_eq!(choose(&curve, Target::Agreement(0.5)), Some(0.1));
+        assert_eq!(choose(&curve, Target::Agreement(1.01)), None);
+        assert_eq!(choose(&curve, Target::GateRate(0.25)), Some(0.3));
+        assert_eq!(choose(&curve, Target::GateRate(0.01)), None);
+        assert_eq!(choose(&curve, Target::MaxTflopsRatio(0.9)), Some(0.5));
+    }
+}
