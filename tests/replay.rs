@@ -555,3 +555,164 @@ fn two_camera_bag_with_proprio_matches_predict_for_openvla_oft() {
         "{stderr}"
     );
 }
+
+fn calibrate(out: &Path, args: &[&str]) -> Output {
+    run(Command::new(GVLA)
+        .arg("calibrate")
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .env("RUST_LOG", "warn"))
+}
+
+#[test]
+fn calibration_picks_the_theta_its_target_names_and_writes_a_params_file() {
+    let Some(py) = python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let bag = tmp.path().join("bag");
+    make_bag(
+        &py,
+        &bag,
+        &["--episodes", "3", "--frames", "6", "--topics", "raw"],
+    );
+    let grid = "0,0.2,0.4,0.6,0.8,1";
+    let out = tmp.path().join("agreement");
+    let bag_arg = bag.to_str().unwrap();
+    let r = calibrate(
+        &out,
+        &[
+            "--bag",
+            bag_arg,
+            "--thresholds",
+            grid,
+            "--target-agreement",
+            "1",
+        ],
+    );
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let c = json(&out.join("calibration.json"));
+    let curve = c["curve"].as_array().unwrap();
+    assert_eq!(curve.len(), 6);
+    // θ_m = 1 fires the gate on every step after an episode's first: full inference.
+    assert_eq!(curve[5]["token_agreement"], 1.0);
+    assert_eq!(curve[0]["gate_rate"], 0.0);
+    let chosen = c["margin_threshold"].as_f64().unwrap();
+    for p in curve {
+        let (t, agreement) = (
+            p["margin_threshold"].as_f64().unwrap(),
+            p["token_agreement"].as_f64().unwrap(),
+        );
+        if t < chosen - 1e-6 {
+            assert!(
+                agreement < 1.0,
+                "θ_m {t} below the chosen {chosen} already agrees"
+            );
+        }
+        if (t - chosen).abs() < 1e-6 {
+            assert_eq!(agreement, 1.0);
+        }
+    }
+    let histogram: u64 = c["full_margins"]["histogram"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n.as_u64().unwrap())
+        .sum();
+    assert_eq!((histogram, c["steps"].as_u64().unwrap()), (18, 18));
+    let yaml = std::fs::read_to_string(out.join("calibrated.yaml")).unwrap();
+    assert!(
+        yaml.contains(&format!("margin_threshold: {}", chosen as f32)),
+        "{yaml}"
+    );
+    assert!(out.join("calibration.png").is_file() && out.join("calibration.md").is_file());
+
+    // A gate-rate budget of 0 takes the highest θ_m whose gate never fires.
+    let out = tmp.path().join("rate");
+    let r = calibrate(
+        &out,
+        &[
+            "--bag",
+            bag_arg,
+            "--thresholds",
+            grid,
+            "--max-gate-rate",
+            "0",
+        ],
+    );
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let c = json(&out.join("calibration.json"));
+    let chosen = c["margin_threshold"].as_f64().unwrap();
+    for p in c["curve"].as_array().unwrap() {
+        let (t, rate) = (
+            p["margin_threshold"].as_f64().unwrap(),
+            p["gate_rate"].as_f64().unwrap(),
+        );
+        if (t - chosen).abs() < 1e-6 {
+            assert_eq!(rate, 0.0);
+        } else if t > chosen {
+            assert!(rate > 0.0, "θ_m {t} above the chosen {chosen} never fires");
+        }
+    }
+
+    // Two targets at once is refused.
+    let r = calibrate(
+        &tmp.path().join("two"),
+        &[
+            "--bag",
+            bag_arg,
+            "--max-gate-rate",
+            "0",
+            "--target-agreement",
+            "1",
+        ],
+    );
+    assert!(!r.status.success());
+}
+
+#[test]
+fn replay_runs_the_verify_and_quantile_gates_beside_the_papers() {
+    let Some(py) = python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let bag = tmp.path().join("bag");
+    make_bag(
+        &py,
+        &bag,
+        &["--episodes", "2", "--frames", "8", "--topics", "raw"],
+    );
+    let out = tmp.path().join("out");
+    let args = [
+        "--thresholds",
+        "0.5",
+        "--verify-thresholds",
+        "0.5",
+        "--target-gate-rates",
+        "0.5",
+    ];
+    let r = replay(&bag, &out, &args);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let report = json(&out.join("report.json"));
+    let names: Vec<&str> = report["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "full",
+            "vla_cache",
+            "gated_0_5",
+            "verify_0_5",
+            "quantile_0_5"
+        ]
+    );
+    for s in steps(&out, "verify_0_5") {
+        if s["margin"].as_f64().unwrap() < 0.5 {
+            assert_ne!(s["cache_state"], "reused", "{s}");
+        }
+    }
+    let quantile = run_summary(&report, "quantile_0_5");
+    assert_eq!(quantile["gate"]["gate"], "quantile");
+    assert_eq!(quantile["gate"]["target_gate_rate"], 0.5);
+}

@@ -39,7 +39,7 @@ pub struct CalibrateArgs {
     target_agreement: Option<f64>,
     /// The highest θ_m whose gate rate is at most this.
     #[arg(long, group = "target")]
-    target_gate_rate: Option<f64>,
+    max_gate_rate: Option<f64>,
     /// The highest θ_m whose TFLOPs (prefill) are at most this share of full's.
     #[arg(long, group = "target")]
     max_tflops_ratio: Option<f64>,
@@ -58,15 +58,15 @@ impl CalibrateArgs {
     fn target(&self) -> Result<Target> {
         match (
             self.target_agreement,
-            self.target_gate_rate,
+            self.max_gate_rate,
             self.max_tflops_ratio,
         ) {
             (Some(a), None, None) => Ok(Target::Agreement(a)),
             (None, Some(r), None) => Ok(Target::GateRate(r)),
             (None, None, Some(x)) => Ok(Target::MaxTflopsRatio(x)),
-            _ => bail!(
-                "give one target: --target-agreement, --target-gate-rate or --max-tflops-ratio"
-            ),
+            _ => {
+                bail!("give one target: --target-agreement, --max-gate-rate or --max-tflops-ratio")
+            }
         }
     }
 
