@@ -173,3 +173,17 @@ fn unreadable_image_is_named() {
         "{stderr}"
     );
 }
+
+#[test]
+fn proprio_statistics_of_mismatched_lengths_are_refused_at_load() {
+    let dir = copy_checkpoint("tiny-oft");
+    edit_config(dir.path(), |c| {
+        let stats = &mut c["norm_stats"]["libero_spatial_no_noops"]["proprio"];
+        stats["q99"].as_array_mut().unwrap().pop();
+    });
+    assert_error(
+        dir.path(),
+        &[],
+        &["libero_spatial_no_noops", "proprio", "differ in length"],
+    );
+}
