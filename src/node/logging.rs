@@ -8,9 +8,10 @@ use ros2_client::builtin_interfaces::Time;
 use ros2_client::log::LogLevel;
 use ros2_client::rosout::{NodeLoggingHandle, RosoutRaw};
 use tracing::field::{Field, Visit};
+use tracing::Metadata;
 use tracing::{Event, Level, Subscriber};
-use tracing_subscriber::filter::{EnvFilter, LevelFilter};
-use tracing_subscriber::layer::{Context, SubscriberExt};
+use tracing_subscriber::filter::{EnvFilter, FilterExt, LevelFilter};
+use tracing_subscriber::layer::{Context, Filter, SubscriberExt};
 use tracing_subscriber::util::SubscriberInitExt;
 use tracing_subscriber::{Layer, Registry};
 
@@ -72,6 +73,32 @@ impl<S: Subscriber> Layer<S> for RosoutLayer {
     }
 }
 
+/// Drops the one error RustDDS logs for the node's own two readers of /clock: ours as
+/// rosgraph_msgs/Clock, which ROS publishers match, and ros2-client's spinner's as
+/// builtin_interfaces/Time (the same bytes, a type name no ROS publisher matches). Nothing a
+/// user can act on; any other inconsistent topic still shows.
+struct OwnClockReaders;
+
+impl<S> Filter<S> for OwnClockReaders {
+    fn enabled(&self, _meta: &Metadata<'_>, _cx: &Context<'_, S>) -> bool {
+        true
+    }
+
+    fn event_enabled(&self, event: &Event<'_>, _cx: &Context<'_, S>) -> bool {
+        // RustDDS logs through `log`: bridged events carry the target "log", so the text
+        // alone, specific as it is, tells this one apart.
+        if *event.metadata().level() != Level::ERROR {
+            return true;
+        }
+        let mut message = Message::default();
+        event.record(&mut message);
+        let m = &message.0;
+        !(m.contains("Inconsistent topic update")
+            && m.contains("rosgraph_msgs::msg::dds_::Clock_")
+            && m.contains("builtin_interfaces::msg::dds_::Time_"))
+    }
+}
+
 /// stderr with `RUST_LOG` (or `--log-level`) filtering, plus /rosout at info and above.
 pub fn init(log_level: Option<&str>) {
     // ros2-client's own service clients send no related_sample_identity, and its server warns
@@ -87,7 +114,48 @@ pub fn init(log_level: Option<&str>) {
         .unwrap_or_else(|| EnvFilter::new(default));
     let stderr = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
-        .with_filter(filter);
+        .with_filter(filter.and(OwnClockReaders));
     let rosout = RosoutLayer.with_filter(LevelFilter::INFO);
     Registry::default().with(stderr).with(rosout).init();
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Arc;
+
+    use super::*;
+
+    struct Count(Arc<AtomicUsize>);
+
+    impl<S: Subscriber> Layer<S> for Count {
+        fn on_event(&self, _event: &Event<'_>, _ctx: Context<'_, S>) {
+            self.0.fetch_add(1, Ordering::SeqCst);
+        }
+    }
+
+    #[test]
+    fn only_the_nodes_own_clock_readers_are_left_unsaid() {
+        let seen = Arc::new(AtomicUsize::new(0));
+        let subscriber =
+            Registry::default().with(Count(Arc::clone(&seen)).with_filter(OwnClockReaders));
+        tracing::subscriber::with_default(subscriber, || {
+            tracing::error!(
+                target: "rustdds::discovery::discovery_db",
+                "Inconsistent topic update from {}: type was: {:?} new type: {:?}",
+                "us",
+                "rosgraph_msgs::msg::dds_::Clock_",
+                "builtin_interfaces::msg::dds_::Time_"
+            );
+            tracing::error!(
+                target: "rustdds::discovery::discovery_db",
+                "Inconsistent topic update from {}: type was: {:?} new type: {:?}",
+                "us",
+                "std_msgs::msg::dds_::String_",
+                "sensor_msgs::msg::dds_::Image_"
+            );
+            tracing::info!("ours");
+        });
+        assert_eq!(seen.load(Ordering::SeqCst), 2);
+    }
 }
