@@ -415,6 +415,10 @@ mod tests {
     fn declared_ranges_are_the_ones_enforced() {
         for spec in SPECS {
             let mut s = Settings::default();
+            // The quantile's floor and ceiling bound each other: widest apart, each takes
+            // its whole range.
+            s.cache.margin_threshold_floor = 0.0;
+            s.cache.margin_threshold_ceiling = 1.0;
             match spec.range {
                 Range::Float(lo, hi) => {
                     assert!(
