@@ -136,14 +136,14 @@ def test_parameters_set_refuse_and_switch_live(start_node, harness):
     (bad,) = h.set_params(gate_mode="sometimes")
     assert not bad.successful and "previous or verify" in bad.reason, bad.reason
     (ok,) = h.set_params(cache_mode="gated")
-    (verify,) = h.set_params(gate_mode="verify", margin_threshold=1.0)
-    assert ok.successful and verify.successful, verify.reason
+    verify, strict = h.set_params(gate_mode="verify", margin_threshold=1.0)
+    assert ok.successful and verify.successful and strict.successful, (verify.reason, strict.reason)
     for frame in rgb[4:6]:
         _, a = h.send_and_wait(Harness.image(frame, time.time_ns()))
     _, diag = h.wait_for(h.cache, Harness.stamp_of(a))
     assert diag.cache_state in ("invalidated", "cold") and diag.margin < 1.0
-    (quantile,) = h.set_params(margin_threshold_mode="quantile", target_gate_rate=0.3)
-    assert quantile.successful, quantile.reason
+    quantile, rate = h.set_params(margin_threshold_mode="quantile", target_gate_rate=0.3)
+    assert quantile.successful and rate.successful, (quantile.reason, rate.reason)
     (floor,) = h.set_params(margin_threshold_floor=0.99)
     assert not floor.successful and "above margin_threshold_ceiling" in floor.reason, floor.reason
 
