@@ -233,10 +233,11 @@ impl<O: Outputs> Worker<O> {
             return;
         };
         let guarded = self.guard.check(&report, frame.stamp_ns, &clock);
-        let record = StepRecord::new(frame, report, &guarded);
+        let refused = guarded.as_ref().err().cloned();
+        let record = StepRecord::new(frame, report, guarded);
         // The actions go out first; the diagnostics then carry any refusal.
-        match guarded {
-            Ok(_) => {
+        match refused {
+            None => {
                 self.publish_chunk(&record);
                 let node_ms = observation.received.elapsed().as_secs_f64() * 1e3
                     - record.report.latency_ms.total;
@@ -244,7 +245,7 @@ impl<O: Outputs> Worker<O> {
                 status.counters.frames_planned += 1;
                 status.overhead_ms = Some(node_ms);
             }
-            Err(refusal) => {
+            Some(refusal) => {
                 let step = format!(
                     "episode {} step {}",
                     record.report.episode, record.report.step

@@ -67,12 +67,11 @@ pub enum GateMode {
 }
 
 macro_rules! snake_case_from_str {
-    ($ty:ty, $($name:literal => $variant:expr),+) => {
+    ($ty:ty, $($name:literal => $variant:path),+) => {
         impl $ty {
             pub fn as_str(&self) -> &'static str {
                 match self {
-                    $(x if *x == $variant => $name,)+
-                    _ => unreachable!(),
+                    $($variant => $name,)+
                 }
             }
         }

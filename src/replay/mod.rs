@@ -237,7 +237,7 @@ impl Run<'_> {
         // The node would judge the frame's age when the step ends: received, plus inference.
         let done = frame.log_time as i64 + (report.latency_ms.total * 1e6) as i64;
         let guarded = self.guard.check(&report, source.stamp_ns, &Clock::At(done));
-        let record = StepRecord::new(source, report, &guarded);
+        let record = StepRecord::new(source, report, guarded);
         self.count_episode(&text, frame.index, record.report.step);
         tracing::debug!(run = %name, frame = frame.index, step = record.report.step, margin = record.report.margin, gate_fired = record.report.gate_fired, "step");
         self.result.latencies.push(record.report.latency_ms.clone());

@@ -521,7 +521,7 @@ mod tests {
             run: String::new(),
             frame,
             log_time: frame,
-            record: StepRecord::new(FrameStamp::default(), report, &published),
+            record: StepRecord::new(FrameStamp::default(), report, published),
         }
     }
 

@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 use thiserror::Error;
 
+use crate::msgs::Time;
 use crate::policy::StepReport;
 
 /// "Now" for staleness, in nanoseconds of the clock that stamps the frames.
@@ -30,12 +31,7 @@ impl Clock {
 
     pub fn now_ns(&self) -> Option<i64> {
         match self {
-            Self::System => {
-                let since = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .unwrap_or_default();
-                Some(i64::try_from(since.as_nanos()).unwrap_or(i64::MAX))
-            }
+            Self::System => Some(Time::now().as_nanos()),
             Self::Simulated(now) => Some(now.load(Ordering::SeqCst)).filter(|&t| t != 0),
             Self::At(t) => Some(*t),
         }

@@ -55,10 +55,10 @@ impl StepRecord {
     pub fn new(
         source: FrameStamp,
         report: StepReport,
-        guarded: &Result<GuardedChunk, Refusal>,
+        guarded: Result<GuardedChunk, Refusal>,
     ) -> Self {
         let (published, clipped, refusal) = match guarded {
-            Ok(chunk) => (chunk.rows.clone(), chunk.clipped, None),
+            Ok(chunk) => (chunk.rows, chunk.clipped, None),
             Err(refusal) => (Vec::new(), 0, Some(refusal.to_string())),
         };
         let latency_ms = Some(report.latency_ms.clone());

@@ -223,7 +223,7 @@ fn episode(
                 let stamp_ns = Clock::System.now_ns().unwrap_or(0);
                 let report = engine.step(&frame, &task.instruction)?;
                 let guarded = guard.check(&report, stamp_ns, &Clock::System);
-                let record = StepRecord::new(FrameStamp::default(), report, &guarded);
+                let record = StepRecord::new(FrameStamp::default(), report, guarded);
                 match record.action() {
                     Some(action) => scene.step(action),
                     None => scene.step(&hold(&scene)),

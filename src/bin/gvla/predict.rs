@@ -91,7 +91,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         let report = engine.step_observation(&observation, &instruction)?;
         // What the node would publish from this frame, with no limits configured.
         let guarded = guard.check(&report, 0, &Clock::System);
-        let record = StepRecord::new(FrameStamp::default(), report, &guarded);
+        let record = StepRecord::new(FrameStamp::default(), report, guarded);
         println!("{}", serde_json::to_string(&record)?);
     }
     Ok(())

@@ -159,7 +159,7 @@ fn a_chunk_streams_one_row_per_control_tick() {
         ..StepReport::default()
     };
     let guarded = Ok(GuardedChunk { rows, clipped: 0 });
-    let record = StepRecord::new(FrameStamp::default(), report, &guarded);
+    let record = StepRecord::new(FrameStamp::default(), report, guarded);
     w.chunk = Some(Chunk { record, next: 1 });
     for _ in 0..3 {
         std::thread::sleep(Duration::from_millis(2));
