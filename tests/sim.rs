@@ -4,6 +4,7 @@ use std::path::Path;
 
 use candle_core::{DType, Device};
 use gated_vla::model::{Checkpoint, OpenVla};
+use gated_vla::policy::static_patches::patch_similarities;
 use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig};
 use gated_vla::sim::dataset::{record, record_perturbed, DemoWriter, EpisodeRecord};
 use gated_vla::sim::eval::{self, EvalOptions, Policy};
@@ -100,6 +101,69 @@ fn perturbed_demos_recover_and_keep_the_experts_clean_labels() {
     assert_eq!(
         record_perturbed(Suite::Goal, 4, 0.0).actions,
         record(Suite::Goal, 4).actions
+    );
+}
+
+/// The signal suite's point: its ready light fades in so slowly that the static-patch test
+/// takes its patch for unchanged at every step, though the light goes from dark to lit.
+#[test]
+fn the_ready_light_fades_in_under_the_static_patch_test_and_the_arm_must_wait_for_it() {
+    let task = Suite::Signal.task(EVAL_SEEDS);
+    let light = task
+        .scene
+        .ready_light
+        .expect("the signal suite has a ready light");
+    let mut scene = task.scene.clone();
+    let mut renderer = Renderer::new(&scene, task.seed);
+    let mut expert = Expert::new(task.seed);
+    let mut frames = Vec::new();
+    while scene.steps < light.start + light.ramp {
+        frames.push(renderer.render(&scene));
+        let (action, _) = expert.act(&task, &scene);
+        if !scene.ready() {
+            assert_eq!(action[..3], [0.0; 3], "the expert waits for the light");
+        }
+        scene.step(&action);
+    }
+    let (dark, lit) = (&frames[light.start], &frames[frames.len() - 1]);
+    for patch in [14, 28] {
+        let over_ramp = patch_similarities(dark, lit, patch);
+        let lamp = (0..over_ramp.len())
+            .min_by(|&a, &b| over_ramp[a].total_cmp(&over_ramp[b]))
+            .unwrap();
+        assert!(
+            over_ramp[lamp] < 0.98,
+            "{patch}px: dark to lit is a change ({})",
+            over_ramp[lamp]
+        );
+        for t in light.start + 1..light.start + light.ramp / 2 {
+            let step = patch_similarities(&frames[t - 1], &frames[t], patch)[lamp];
+            assert!(
+                step >= 0.996,
+                "{patch}px, step {t}: one step of the fade looks static ({step})"
+            );
+        }
+    }
+
+    // Leaving before the light glows fails the episode; once it glows, the arm may go.
+    let mut early = task.scene.clone();
+    for _ in 0..3 {
+        early.step(&[0.0, 0.0, -0.02, 0.0, 0.0, 0.0, 0.0]);
+    }
+    assert!(early.steps < light.start && task.failed(&early));
+    assert!(!task.failed(&task.scene));
+    let mut late = scene.clone();
+    late.step(&[0.0, 0.0, -0.02, 0.0, 0.0, 0.0, 0.0]);
+    late.gripper.pos[2] -= 0.05;
+    assert!(!task.failed(&late), "after the light, moving is the task");
+    let goal = Suite::Goal.task(0);
+    let mut moved = goal.scene.clone();
+    for _ in 0..3 {
+        moved.step(&[0.0, 0.0, -0.02, 0.0, 0.0, 0.0, 0.0]);
+    }
+    assert!(
+        goal.scene.ready_light.is_none() && !goal.failed(&moved),
+        "no light, no jump start"
     );
 }
 

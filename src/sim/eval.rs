@@ -166,6 +166,9 @@ fn specs(opts: &EvalOptions, policy: &Policy) -> Vec<RunSpec> {
 /// What a rollout's state shows, for the gating trace.
 pub fn state_phase(task: &Task, scene: &Scene) -> &'static str {
     let g = &scene.gripper;
+    if !scene.ready() {
+        return "waiting";
+    }
     if g.holding.is_some() {
         return "holding";
     }
@@ -214,7 +217,7 @@ fn episode(
     }
     let mut steps = Vec::new();
     let mut success = false;
-    while !success && steps.len() < max_steps.unwrap_or(task.max_steps) {
+    while !success && !task.failed(&scene) && steps.len() < max_steps.unwrap_or(task.max_steps) {
         let frame = renderer.render(&scene);
         let phase = state_phase(&task, &scene).to_string();
         let trace = match policy {

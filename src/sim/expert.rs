@@ -22,6 +22,8 @@ const GRIPPER_STEPS: usize = 2;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Phase {
+    /// Still, until the ready light is on (the signal suite).
+    Wait,
     Approach,
     Descend,
     Grasp,
@@ -36,6 +38,7 @@ pub enum Phase {
 impl Phase {
     pub fn name(self) -> &'static str {
         match self {
+            Self::Wait => "wait",
             Self::Approach => "approach",
             Self::Descend => "descend",
             Self::Grasp => "grasp",
@@ -87,6 +90,10 @@ impl Expert {
             still[GRIPPER] = if scene.gripper.closed { 1.0 } else { 0.0 };
             return (still, Phase::Done);
         };
+        if !scene.ready() {
+            self.phase = Phase::Wait;
+            return ([0.0; ACTION_DIM], Phase::Wait);
+        }
         let g = &scene.gripper;
         let block = &scene.blocks[goal.block];
         let holding = g.holding == Some(goal.block);
@@ -112,6 +119,7 @@ impl Expert {
         }
         let (target, close) = loop {
             match self.phase {
+                Phase::Wait => self.phase = Phase::Approach,
                 Phase::Approach => {
                     let t = [grasp_xy[0], grasp_xy[1], hover];
                     if !at(t) {

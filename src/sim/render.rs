@@ -4,7 +4,7 @@
 
 use image::{Rgb, RgbImage};
 
-use super::scene::{Distractor, Scene, Shape, BOWL_RIM, PLATE_TOP};
+use super::scene::{Distractor, ReadyLight, Scene, Shape, BOWL_RIM, PLATE_TOP};
 use crate::synthetic::SplitMix;
 
 /// The camera renders what the policy takes.
@@ -16,6 +16,9 @@ const LOOK_AT: [f32; 3] = [0.0, 0.02, 0.0];
 const FOCAL: f32 = 340.0;
 /// Standard deviation of the per-pixel sensor noise, in 8-bit levels.
 const NOISE: f32 = 2.0;
+/// The ready light's colour unlit and fully lit.
+const LAMP_OFF: [f32; 3] = [70.0, 80.0, 70.0];
+const LAMP_ON: [f32; 3] = [90.0, 235.0, 110.0];
 
 type Point = (f32, f32);
 
@@ -177,6 +180,10 @@ impl Canvas<'_> {
         let inner = self.circle([plate.x, plate.y, PLATE_TOP], 0.72 * plate.radius);
         self.fill(&inner, [240.0, 240.0, 245.0], 1.0);
 
+        if let Some(light) = scene.ready_light {
+            self.ready_light(&light, scene.steps);
+        }
+
         let g = &scene.gripper;
         let under = scene.support_height(g.pos[0], g.pos[1]);
         let lift = (g.pos[2] - under).max(0.0);
@@ -237,6 +244,16 @@ impl Canvas<'_> {
                 self.at([c[0] + r * a.cos(), c[1] + r * a.sin(), c[2]])
             })
             .collect()
+    }
+
+    /// A lamp flush with the table in a dark housing, from unlit grey to bright green.
+    fn ready_light(&mut self, light: &ReadyLight, steps: usize) {
+        let housing = self.circle([light.x, light.y, 0.001], 1.3 * light.radius);
+        self.fill(&housing, [35.0, 35.0, 40.0], 1.0);
+        let level = light.level(steps);
+        let rgb = std::array::from_fn(|c| LAMP_OFF[c] + level * (LAMP_ON[c] - LAMP_OFF[c]));
+        let lamp = self.circle([light.x, light.y, 0.002], light.radius);
+        self.fill(&lamp, rgb, 1.0);
     }
 
     fn bowl(&mut self, scene: &Scene) {

@@ -150,10 +150,41 @@ pub struct Scene {
     pub light_gain: f32,
     pub light_tint: [f32; 3],
     pub light_dir: [f32; 2],
+    /// The signal suite's ready light; None elsewhere.
+    pub ready_light: Option<ReadyLight>,
     pub steps: usize,
 }
 
+/// A ready light on the table, like a work cell's go lamp: dark until step `start`, then it
+/// fades in over `ramp` steps, so that consecutive frames differ by a sliver of its contrast
+/// (a slow drift of light). The arm must wait for it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ReadyLight {
+    pub x: f32,
+    pub y: f32,
+    pub radius: f32,
+    pub start: usize,
+    pub ramp: usize,
+}
+
+impl ReadyLight {
+    /// Brightness at step `steps`: 0 dark, 1 fully lit.
+    pub fn level(&self, steps: usize) -> f32 {
+        (steps.saturating_sub(self.start) as f32 / self.ramp as f32).min(1.0)
+    }
+}
+
 impl Scene {
+    /// Light level of the ready light; None when the scene has none.
+    pub fn ready_level(&self) -> Option<f32> {
+        self.ready_light.map(|light| light.level(self.steps))
+    }
+
+    /// Whether the arm may go: no ready light, or one at least half lit.
+    pub fn ready(&self) -> bool {
+        self.ready_level().is_none_or(|level| level >= 0.5)
+    }
+
     /// Height of whatever a block centred at (x, y) rests on.
     pub fn support_height(&self, x: f32, y: f32) -> f32 {
         if self.bowl.contains(x, y, 0.0) {

@@ -4,7 +4,9 @@
 use anyhow::bail;
 use serde::Serialize;
 
-use super::scene::{Block, Color, Distractor, Gripper, Receptacle, Scene, Shape, WORKSPACE};
+use super::scene::{
+    Block, Color, Distractor, Gripper, ReadyLight, Receptacle, Scene, Shape, WORKSPACE,
+};
 use crate::synthetic::SplitMix;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -18,10 +20,19 @@ pub enum Suite {
     Goal,
     /// Two pick-and-place steps in one episode.
     Long,
+    /// The goal suite's tasks behind a ready light that fades in slowly: the arm waits for
+    /// it, and moving off while it is still dark fails the episode.
+    Signal,
 }
 
 impl Suite {
-    pub const ALL: [Suite; 4] = [Self::Spatial, Self::Object, Self::Goal, Self::Long];
+    pub const ALL: [Suite; 5] = [
+        Self::Spatial,
+        Self::Object,
+        Self::Goal,
+        Self::Long,
+        Self::Signal,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -29,6 +40,7 @@ impl Suite {
             Self::Object => "object",
             Self::Goal => "goal",
             Self::Long => "long",
+            Self::Signal => "signal",
         }
     }
 
@@ -36,6 +48,8 @@ impl Suite {
     pub fn max_steps(self) -> usize {
         match self {
             Self::Long => 300,
+            // The goal suite's limit, plus the longest wait for the light.
+            Self::Signal => 150 + READY_START[1] + READY_RAMP,
             _ => 150,
         }
     }
@@ -46,6 +60,7 @@ impl Suite {
             Self::Object => object(seed),
             Self::Goal => goal(seed),
             Self::Long => long(seed),
+            Self::Signal => signal(seed),
         }
     }
 }
@@ -55,7 +70,7 @@ impl std::str::FromStr for Suite {
     fn from_str(s: &str) -> anyhow::Result<Self> {
         match Self::ALL.into_iter().find(|suite| suite.name() == s) {
             Some(suite) => Ok(suite),
-            None => bail!("unknown suite {s:?} (expected spatial, object, goal or long)"),
+            None => bail!("unknown suite {s:?} (expected spatial, object, goal, long or signal)"),
         }
     }
 }
@@ -101,6 +116,16 @@ impl Task {
         self.goals.iter().all(|g| g.done(scene))
     }
 
+    /// A jump start: the arm left its start while the ready light was still dark.
+    pub fn failed(&self, scene: &Scene) -> bool {
+        let start = self.scene.gripper.pos;
+        let moved = (0..3)
+            .map(|i| (scene.gripper.pos[i] - start[i]).powi(2))
+            .sum::<f32>()
+            .sqrt();
+        scene.ready_level() == Some(0.0) && moved > JUMP_START_DISTANCE
+    }
+
     /// The first goal not yet met (the last when all are).
     pub fn current_goal(&self, scene: &Scene) -> Goal {
         *self
@@ -110,6 +135,9 @@ impl Task {
             .unwrap_or(self.goals.last().expect("a task has goals"))
     }
 }
+
+/// How far the arm may wander from its start before the ready light comes on.
+const JUMP_START_DISTANCE: f32 = 0.03;
 
 /// Footprints placed without overlap, by rejection sampling inside the table area.
 struct Layout {
@@ -205,6 +233,7 @@ impl Layout {
             light_gain: self.range(0.88, 1.12),
             light_tint,
             light_dir: [angle.cos(), angle.sin()],
+            ready_light: None,
             steps: 0,
         }
     }
@@ -310,6 +339,32 @@ fn object(seed: u64) -> Task {
 const GOAL_LAYOUT_SEED: u64 = 0x60A1;
 
 fn goal(seed: u64) -> Task {
+    goal_layout(Suite::Goal, seed)
+}
+
+/// Steps before the ready light starts to glow, and over which it fades in: its green
+/// channel rises by about 6.5 grey levels a step, far under what the static-patch test sees
+/// between two frames (its cosine similarity stays above the paper's 0.996; see tests/sim.rs).
+const READY_START: [usize; 2] = [4, 30];
+const READY_RAMP: usize = 24;
+
+fn signal(seed: u64) -> Task {
+    let mut task = goal_layout(Suite::Signal, seed);
+    let mut rng = SplitMix::new(seed ^ 0x5167_4A11);
+    let start =
+        READY_START[0] + (rng.next_u64() % (READY_START[1] - READY_START[0]) as u64) as usize;
+    // Always at the same spot, at the table's near right, clear of the goal layout.
+    task.scene.ready_light = Some(ReadyLight {
+        x: 0.165,
+        y: -0.125,
+        radius: 0.025,
+        start,
+        ramp: READY_RAMP,
+    });
+    task
+}
+
+fn goal_layout(suite: Suite, seed: u64) -> Task {
     let mut rng = seeded(Suite::Goal, seed);
     let mut base = SplitMix::new(GOAL_LAYOUT_SEED);
     let looks = shuffled_looks(&mut base);
@@ -330,12 +385,12 @@ fn goal(seed: u64) -> Task {
     let block = (rng.next_u64() % 3) as usize;
     let place = pick(&mut rng, &[Place::Bowl, Place::Plate, Place::Lifted]);
     Task {
-        suite: Suite::Goal,
+        suite,
         seed,
         instruction: pick_and_place(&name(&scene.blocks[block]), place),
         scene,
         goals: vec![Goal { block, place }],
-        max_steps: Suite::Goal.max_steps(),
+        max_steps: suite.max_steps(),
     }
 }
 

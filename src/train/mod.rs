@@ -40,6 +40,10 @@ pub struct TrainOptions {
     pub max_grad_norm: f64,
     pub seed: u64,
     pub resume: bool,
+    /// Start from this trained checkpoint's weights and vocabulary with fresh optimizer
+    /// moments and a schedule of its own (fine-tuning; the moments of a published
+    /// checkpoint are not kept with it).
+    pub init_from: Option<PathBuf>,
     /// Stop at this step (with a checkpoint), as if interrupted: `resume` continues the same run.
     pub stop_at: Option<usize>,
     /// Write the checkpoint every this many steps (and at the end).
@@ -65,6 +69,7 @@ impl Default for TrainOptions {
             max_grad_norm: 1.0,
             seed: 0,
             resume: false,
+            init_from: None,
             stop_at: None,
             save_every: 250,
             log_every: 10,
@@ -388,6 +393,11 @@ fn start_state(
     optimizer: &mut AdamW,
 ) -> Result<TrainState> {
     let state_file = opts.out.join("train_state.json");
+    if opts.init_from.is_some() {
+        varmap.clone().load(opts.out.join("model.safetensors"))?;
+        tracing::info!("fine-tuning from the trained weights, optimizer moments fresh");
+        return Ok(TrainState::default());
+    }
     if !resuming {
         if opts.resume {
             tracing::warn!(
@@ -404,6 +414,22 @@ fn start_state(
     optimizer.load(&opts.out.join("train_state.safetensors"), state.step)?;
     tracing::info!(step = state.step, "resumed");
     Ok(state)
+}
+
+/// The files of a trained checkpoint that fine-tuning starts from: its weights, and the
+/// config and tokenizer whose vocabulary the new dataset must fit.
+fn copy_trained(from: &Path, out: &Path) -> Result<()> {
+    if out.join("train_state.json").is_file() {
+        bail!(
+            "{} already holds a training run: fine-tune into a new directory, or --resume it",
+            out.display()
+        );
+    }
+    for file in ["config.json", "tokenizer.json", "model.safetensors"] {
+        std::fs::copy(from.join(file), out.join(file))
+            .with_context(|| format!("cannot copy {} from {}", file, from.display()))?;
+    }
+    Ok(())
 }
 
 /// Writes the weights, the optimizer's moments, train_state.json and training_log.json.
@@ -461,7 +487,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create {}", opts.out.display()))?;
     let resuming = opts.resume && opts.out.join("train_state.json").is_file();
-    let (config, base_vocab) = write_vocabulary_and_config(opts, &dataset, preset, resuming)?;
+    if let Some(from) = &opts.init_from {
+        copy_trained(from, &opts.out)?;
+    }
+    let keep_vocabulary = resuming || opts.init_from.is_some();
+    let (config, base_vocab) =
+        write_vocabulary_and_config(opts, &dataset, preset, keep_vocabulary)?;
     let tokenizer = PromptTokenizer::from_file(&opts.out.join("tokenizer.json"))?;
     let samples = Samples {
         dataset: &dataset,

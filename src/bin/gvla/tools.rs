@@ -61,6 +61,10 @@ pub struct TrainArgs {
     /// Continue from the model, optimizer moments and step count in --out.
     #[arg(long)]
     resume: bool,
+    /// Fine-tune: start from this trained checkpoint's weights and vocabulary (fresh optimizer
+    /// moments, a schedule of --steps of its own); --out must be a new directory.
+    #[arg(long, conflicts_with = "resume")]
+    init_from: Option<PathBuf>,
     /// Stop at this step with a checkpoint (the schedule still spans --steps); --resume goes on.
     #[arg(long)]
     stop_at: Option<usize>,
@@ -210,6 +214,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         weight_decay: args.weight_decay,
         seed: args.seed,
         resume: args.resume,
+        init_from: args.init_from,
         stop_at: args.stop_at,
         save_every: args.save_every,
         eval_every: args.eval_every,
