@@ -284,3 +284,53 @@ fn resume_keeps_the_vocabulary_and_refuses_data_its_weights_cannot_read() {
     let err = format!("{:#}", resume(other.path()).unwrap_err());
     assert!(err.contains("action statistics"), "{err}");
 }
+
+#[test]
+fn fine_tuning_starts_from_the_trained_weights_and_vocabulary_with_a_schedule_of_its_own() {
+    let data = tempfile::tempdir().unwrap();
+    square_dataset(data.path(), 2, 3, true);
+    let trained = tempfile::tempdir().unwrap();
+    train(&options(data.path(), trained.path(), 20)).unwrap();
+
+    // At a zero learning rate the fine-tune's weights stay the trained ones exactly.
+    let tuned = tempfile::tempdir().unwrap();
+    let fine_tune = |lr: f64| {
+        train(&TrainOptions {
+            init_from: Some(trained.path().to_path_buf()),
+            lr,
+            ..options(data.path(), tuned.path(), 3)
+        })
+    };
+    let state = fine_tune(0.0).unwrap();
+    let steps: Vec<usize> = state.log.iter().map(|l| l.step).collect();
+    assert_eq!(steps, [1, 2, 3], "a schedule of its own");
+    let read = |dir: &Path, file: &str| std::fs::read(dir.join(file)).unwrap();
+    assert_eq!(
+        read(tuned.path(), "tokenizer.json"),
+        read(trained.path(), "tokenizer.json")
+    );
+    let weights = |dir: &Path| {
+        candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap()
+    };
+    let (before, after) = (weights(trained.path()), weights(tuned.path()));
+    assert_eq!(before.len(), after.len());
+    for (name, t) in &before {
+        let diff = (t - &after[name]).unwrap().abs().unwrap();
+        let max = diff.flatten_all().unwrap().max(0).unwrap();
+        assert_eq!(max.to_scalar::<f32>().unwrap(), 0.0, "{name} changed");
+    }
+
+    // The trained weights' loss, not a fresh model's.
+    let fresh = tempfile::tempdir().unwrap();
+    let scratch = train(&options(data.path(), fresh.path(), 3)).unwrap();
+    assert!(
+        state.log[0].loss < 0.5 * scratch.log[0].loss,
+        "{} vs {}",
+        state.log[0].loss,
+        scratch.log[0].loss
+    );
+
+    // A directory that holds a run is resumed, not overwritten.
+    let err = format!("{:#}", fine_tune(1e-3).unwrap_err());
+    assert!(err.contains("already holds a training run"), "{err}");
+}
