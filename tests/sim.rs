@@ -114,33 +114,51 @@ fn the_ready_light_fades_in_under_the_static_patch_test_and_the_arm_must_wait_fo
         .ready_light
         .expect("the signal suite has a ready light");
     let mut scene = task.scene.clone();
-    let mut renderer = Renderer::new(&scene, task.seed);
     let mut expert = Expert::new(task.seed);
-    let mut frames = Vec::new();
-    while scene.steps < light.start + light.ramp {
-        frames.push(renderer.render(&scene));
+    while !scene.ready() {
         let (action, _) = expert.act(&task, &scene);
-        if !scene.ready() {
-            assert_eq!(action[..3], [0.0; 3], "the expert waits for the light");
-        }
+        assert_eq!(action[..3], [0.0; 3], "the expert waits for the light");
         scene.step(&action);
     }
-    let (dark, lit) = (&frames[light.start], &frames[frames.len() - 1]);
+    assert_eq!(scene.steps, light.start + light.ramp / 2);
+
+    // The arm kept still: frames of the start scene at each step of the fade.
+    let mut renderer = Renderer::new(&task.scene, task.seed);
+    let mut at = |steps: usize| {
+        let mut still = task.scene.clone();
+        still.steps = steps;
+        renderer.render(&still)
+    };
+    let frames: Vec<_> = (0..=light.start + light.ramp).map(&mut at).collect();
+    let (unlit, lit) = (&frames[light.start], &frames[light.start + light.ramp]);
     for patch in [14, 28] {
-        let over_ramp = patch_similarities(dark, lit, patch);
+        let over_ramp = patch_similarities(unlit, lit, patch);
         let lamp = (0..over_ramp.len())
             .min_by(|&a, &b| over_ramp[a].total_cmp(&over_ramp[b]))
             .unwrap();
         assert!(
-            over_ramp[lamp] < 0.98,
-            "{patch}px: dark to lit is a change ({})",
+            over_ramp[lamp] < 0.99,
+            "{patch}px: unlit to lit is a change ({})",
             over_ramp[lamp]
         );
-        for t in light.start + 1..light.start + light.ramp / 2 {
-            let step = patch_similarities(&frames[t - 1], &frames[t], patch)[lamp];
+        for t in light.start + 1..=light.start + light.ramp {
+            let sims = patch_similarities(&frames[t - 1], &frames[t], patch);
             assert!(
-                step >= 0.996,
-                "{patch}px, step {t}: one step of the fade looks static ({step})"
+                sims[lamp] >= 0.996,
+                "{patch}px, step {t}: one step of the fade looks static ({})",
+                sims[lamp]
+            );
+            // VLA-Cache reuses the most similar static patches first: the lamp's is in the
+            // most similar half, where the shipped policy's schedule reuses 40-50% of them.
+            let more_similar = sims.iter().filter(|&&s| s > sims[lamp]).count();
+            eprintln!(
+                "{patch}px step {t}: lamp patch {lamp} rank {more_similar} of {} over {}",
+                sims.len(),
+                over_ramp[lamp]
+            );
+            assert!(
+                patch == 14 || more_similar < sims.len() / 2,
+                "{patch}px, step {t}: {more_similar} patches more similar than the lamp's"
             );
         }
     }

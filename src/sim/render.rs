@@ -16,9 +16,13 @@ const LOOK_AT: [f32; 3] = [0.0, 0.02, 0.0];
 const FOCAL: f32 = 340.0;
 /// Standard deviation of the per-pixel sensor noise, in 8-bit levels.
 const NOISE: f32 = 2.0;
-/// The ready light's colour unlit and fully lit.
-const LAMP_OFF: [f32; 3] = [70.0, 80.0, 70.0];
-const LAMP_ON: [f32; 3] = [90.0, 235.0, 110.0];
+/// The ready light on the back wall, top right in the image: centre and radius in pixels,
+/// a frosted white lens unlit, pale green lit. The wall is the image's brightest, plainest
+/// part, where the static-patch test ranks patches most similar.
+const LAMP_CENTRE: Point = (185.0, 13.0);
+const LAMP_RADIUS: f32 = 8.0;
+const LAMP_OFF: [f32; 3] = [210.0, 212.0, 208.0];
+const LAMP_ON: [f32; 3] = [140.0, 250.0, 150.0];
 
 type Point = (f32, f32);
 
@@ -246,14 +250,21 @@ impl Canvas<'_> {
             .collect()
     }
 
-    /// A lamp flush with the table in a dark housing, from unlit grey to bright green.
+    /// The lamp in its dark housing on the wall, drawn in image space (the wall has no
+    /// geometry); its lens fades from frosted white to green.
     fn ready_light(&mut self, light: &ReadyLight, steps: usize) {
-        let housing = self.circle([light.x, light.y, 0.001], 1.3 * light.radius);
-        self.fill(&housing, [35.0, 35.0, 40.0], 1.0);
+        let disc = |r: f32| -> Vec<Point> {
+            (0..24)
+                .map(|k| {
+                    let a = k as f32 / 24.0 * std::f32::consts::TAU;
+                    (LAMP_CENTRE.0 + r * a.cos(), LAMP_CENTRE.1 + r * a.sin())
+                })
+                .collect()
+        };
+        self.fill(&disc(1.3 * LAMP_RADIUS), [172.0, 174.0, 180.0], 1.0);
         let level = light.level(steps);
         let rgb = std::array::from_fn(|c| LAMP_OFF[c] + level * (LAMP_ON[c] - LAMP_OFF[c]));
-        let lamp = self.circle([light.x, light.y, 0.002], light.radius);
-        self.fill(&lamp, rgb, 1.0);
+        self.fill(&disc(LAMP_RADIUS), rgb, 1.0);
     }
 
     fn bowl(&mut self, scene: &Scene) {

@@ -155,14 +155,11 @@ pub struct Scene {
     pub steps: usize,
 }
 
-/// A ready light on the table, like a work cell's go lamp: dark until step `start`, then it
-/// fades in over `ramp` steps, so that consecutive frames differ by a sliver of its contrast
-/// (a slow drift of light). The arm must wait for it.
+/// A ready light on the back wall, like a work cell's go lamp: unlit until step `start`, then
+/// it fades in over `ramp` steps, so that consecutive frames differ by a sliver of its
+/// contrast (a slow drift of light). The arm must wait for it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ReadyLight {
-    pub x: f32,
-    pub y: f32,
-    pub radius: f32,
     pub start: usize,
     pub ramp: usize,
 }

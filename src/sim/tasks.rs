@@ -342,9 +342,9 @@ fn goal(seed: u64) -> Task {
     goal_layout(Suite::Goal, seed)
 }
 
-/// Steps before the ready light starts to glow, and over which it fades in: its green
-/// channel rises by about 6.5 grey levels a step, far under what the static-patch test sees
-/// between two frames (its cosine similarity stays above the paper's 0.996; see tests/sim.rs).
+/// Steps before the ready light starts to glow, and over which it fades in: a few grey
+/// levels a step, far under what the static-patch test sees between two frames (its cosine
+/// similarity stays above the paper's 0.996; see tests/sim.rs).
 const READY_START: [usize; 2] = [4, 30];
 const READY_RAMP: usize = 24;
 
@@ -353,11 +353,7 @@ fn signal(seed: u64) -> Task {
     let mut rng = SplitMix::new(seed ^ 0x5167_4A11);
     let start =
         READY_START[0] + (rng.next_u64() % (READY_START[1] - READY_START[0]) as u64) as usize;
-    // Always at the same spot, at the table's near right, clear of the goal layout.
     task.scene.ready_light = Some(ReadyLight {
-        x: 0.165,
-        y: -0.125,
-        radius: 0.025,
         start,
         ramp: READY_RAMP,
     });
