@@ -9,6 +9,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use gated_vla::node::args::read_params_file;
+use gated_vla::node::params::Settings;
 use serde_json::Value;
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
@@ -619,11 +621,31 @@ fn calibration_picks_the_theta_its_target_names_and_writes_a_params_file() {
         .map(|n| n.as_u64().unwrap())
         .sum();
     assert_eq!((histogram, c["steps"].as_u64().unwrap()), (18, 18));
-    let yaml = std::fs::read_to_string(out.join("calibrated.yaml")).unwrap();
-    assert!(
-        yaml.contains(&format!("margin_threshold: {}", chosen as f32)),
-        "{yaml}"
+    // The node reads the params file, every value applies, and it carries the patch
+    // selection the θ_m was chosen under, not only θ_m.
+    let assignments = read_params_file(&out.join("calibrated.yaml"), "/gated_vla_node").unwrap();
+    let mut settings = Settings::default();
+    for a in &assignments {
+        settings.apply(&a.name, &a.value).unwrap();
+    }
+    assert_eq!(settings.cache.margin_threshold, chosen as f32);
+    let selection = &c["selection"];
+    assert_eq!(
+        settings.cache.reuse_layers.as_deref().map(|l| l.to_vec()),
+        Some(
+            selection["reuse_layers"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|l| l.as_u64().unwrap() as usize)
+                .collect()
+        )
     );
+    assert_eq!(
+        settings.cache.similarity_threshold,
+        selection["similarity_threshold"].as_f64().unwrap() as f32
+    );
+    assert_eq!(assignments.len(), 8, "{assignments:?}");
     assert!(out.join("calibration.png").is_file() && out.join("calibration.md").is_file());
 
     // A gate-rate budget of 0 takes the highest θ_m whose gate never fires.

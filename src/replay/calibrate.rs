@@ -48,10 +48,37 @@ pub struct MarginDistribution {
     pub histogram: Vec<usize>,
 }
 
+/// The patch selection a θ_m was calibrated under: it holds only with the same settings, so
+/// the params file carries them (layers resolved for the model's depth).
+#[derive(Debug, Clone, Serialize)]
+pub struct SelectionSettings {
+    pub similarity_threshold: f32,
+    pub max_reused_patches: usize,
+    pub task_relevant_patches: usize,
+    pub attention_layer: usize,
+    pub reuse_layers: Vec<usize>,
+    pub growth_smoothing: f32,
+}
+
+impl SelectionSettings {
+    fn of(engine: &Engine) -> Self {
+        let cache = engine.cache_config();
+        Self {
+            similarity_threshold: cache.similarity_threshold,
+            max_reused_patches: cache.max_reused_patches,
+            task_relevant_patches: cache.task_relevant_patches,
+            attention_layer: engine.attention_layer(),
+            reuse_layers: engine.reuse_layers().to_vec(),
+            growth_smoothing: cache.growth_smoothing,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Calibration {
     pub bag: String,
     pub target: Target,
+    pub selection: SelectionSettings,
     /// `None`: no θ_m of the grid meets the target.
     pub margin_threshold: Option<f32>,
     pub steps: usize,
@@ -136,6 +163,7 @@ pub fn calibrate(
     let calibration = Calibration {
         bag: opts.bag.display().to_string(),
         target,
+        selection: SelectionSettings::of(engine),
         margin_threshold: choose(&curve, target),
         steps: full.steps,
         full_margins: distribution(&outcome, full),
@@ -145,12 +173,27 @@ pub fn calibrate(
     Ok((calibration, files))
 }
 
-/// The node's parameters for the chosen θ_m.
+/// The node's parameters for the chosen θ_m, with the patch selection it was chosen under.
+/// Floats are written with a decimal point (`1.0`, not `1`): ROS refuses an integer for a
+/// double parameter.
 fn params_yaml(c: &Calibration, theta: f32) -> String {
+    let s = &c.selection;
     format!(
         "# gvla calibrate on {} ({} steps), target {:?}\n/**:\n  ros__parameters:\n    \
-         cache_mode: gated\n    margin_threshold: {theta}\n",
-        c.bag, c.steps, c.target
+         cache_mode: gated\n    margin_threshold: {theta:?}\n    \
+         # the patch selection θ_m was calibrated under\n    \
+         similarity_threshold: {:?}\n    max_reused_patches: {}\n    \
+         task_relevant_patches: {}\n    attention_layer: {}\n    reuse_layers: {:?}\n    \
+         growth_smoothing: {:?}\n",
+        c.bag,
+        c.steps,
+        c.target,
+        s.similarity_threshold,
+        s.max_reused_patches,
+        s.task_relevant_patches,
+        s.attention_layer,
+        s.reuse_layers,
+        s.growth_smoothing
     )
 }
 
