@@ -20,9 +20,9 @@ const NOISE: f32 = 2.0;
 /// a frosted white lens unlit, pale green lit. The wall is the image's brightest, plainest
 /// part, where the static-patch test ranks patches most similar.
 const LAMP_CENTRE: Point = (185.0, 13.0);
-const LAMP_RADIUS: f32 = 8.0;
-const LAMP_OFF: [f32; 3] = [210.0, 212.0, 208.0];
-const LAMP_ON: [f32; 3] = [140.0, 250.0, 150.0];
+const LAMP_RADIUS: f32 = 9.0;
+const LAMP_OFF: [f32; 3] = [225.0, 225.0, 222.0];
+const LAMP_ON: [f32; 3] = [115.0, 255.0, 125.0];
 
 type Point = (f32, f32);
 

@@ -346,7 +346,7 @@ fn goal(seed: u64) -> Task {
 /// levels a step, far under what the static-patch test sees between two frames (its cosine
 /// similarity stays above the paper's 0.996; see tests/sim.rs).
 const READY_START: [usize; 2] = [4, 30];
-const READY_RAMP: usize = 24;
+const READY_RAMP: usize = 36;
 
 fn signal(seed: u64) -> Task {
     let mut task = goal_layout(Suite::Signal, seed);
