@@ -16,10 +16,11 @@ const LOOK_AT: [f32; 3] = [0.0, 0.02, 0.0];
 const FOCAL: f32 = 340.0;
 /// Standard deviation of the per-pixel sensor noise, in 8-bit levels.
 const NOISE: f32 = 2.0;
-/// The ready light on the back wall, top right in the image: centre and radius in pixels,
-/// a frosted white lens unlit, pale green lit. The wall is the image's brightest, plainest
-/// part, where the static-patch test ranks patches most similar.
-const LAMP_CENTRE: Point = (185.0, 13.0);
+/// The ready light, flush with the table at the near right (image space: centre and radius
+/// in pixels, inside one 28-pixel patch): a frosted white lens unlit, green lit. Bright, so
+/// that its patch ranks among the most similar under sensor noise, where VLA-Cache reuses
+/// first (a dark lamp's patch ranked among the least similar and was never reused).
+const LAMP_CENTRE: Point = (182.0, 182.0);
 const LAMP_RADIUS: f32 = 9.0;
 const LAMP_OFF: [f32; 3] = [225.0, 225.0, 222.0];
 const LAMP_ON: [f32; 3] = [115.0, 255.0, 125.0];
@@ -250,8 +251,8 @@ impl Canvas<'_> {
             .collect()
     }
 
-    /// The lamp in its dark housing on the wall, drawn in image space (the wall has no
-    /// geometry); its lens fades from frosted white to green.
+    /// The lamp in its grey housing, drawn in image space; its lens fades from frosted white
+    /// to green.
     fn ready_light(&mut self, light: &ReadyLight, steps: usize) {
         let disc = |r: f32| -> Vec<Point> {
             (0..24)

@@ -155,7 +155,7 @@ pub struct Scene {
     pub steps: usize,
 }
 
-/// A ready light on the back wall, like a work cell's go lamp: unlit until step `start`, then
+/// A ready light on the table, like a work cell's go lamp: unlit until step `start`, then
 /// it fades in over `ramp` steps, so that consecutive frames differ by a sliver of its
 /// contrast (a slow drift of light). The arm must wait for it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
