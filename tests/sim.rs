@@ -430,7 +430,8 @@ fn eval_runs_the_engine_closed_loop_and_writes_the_table_and_plots() {
         names,
         ["full", "vla_cache", "gated θ_m=0.3", "gated θ_m=0.4"]
     );
-    assert_eq!(outcome.episodes.len(), 4 * 4);
+    let suites = Suite::ALL.len();
+    assert_eq!(outcome.episodes.len(), 4 * suites);
     for e in &outcome.episodes {
         assert!(!e.steps.is_empty() && e.steps.len() <= 4);
         assert!(e.steps.iter().all(|s| s.margin.is_some() && s.tflops > 0.0));
@@ -440,7 +441,7 @@ fn eval_runs_the_engine_closed_loop_and_writes_the_table_and_plots() {
     assert_eq!(full.gate_rate, 0.0);
     assert!(outcome.summaries[1].ratio_to_full <= 1.0);
     for s in &outcome.summaries {
-        assert_eq!(s.suites.len(), 4);
+        assert_eq!(s.suites.len(), suites);
     }
     for file in [
         "table.md",
@@ -451,13 +452,13 @@ fn eval_runs_the_engine_closed_loop_and_writes_the_table_and_plots() {
         assert!(dir.path().join(file).is_file(), "{file}");
     }
     let md = std::fs::read_to_string(dir.path().join("table.md")).unwrap();
-    assert!(md.contains("| Method | spatial | object | goal | long | Average |"));
+    assert!(md.contains("| Method | spatial | object | goal | long | signal | Average |"));
     assert!(md.contains("| gated θ_m=0.4 |"));
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("table.json")).unwrap())
             .unwrap();
     assert_eq!(json["runs"].as_array().unwrap().len(), 4);
-    assert_eq!(json["episodes"].as_array().unwrap().len(), 16);
+    assert_eq!(json["episodes"].as_array().unwrap().len(), 4 * suites);
 }
 
 #[test]
