@@ -104,6 +104,51 @@ fn perturbed_demos_recover_and_keep_the_experts_clean_labels() {
     );
 }
 
+/// The shipped policy's engine at the aggressive settings reuses the lamp's patch (keeps its
+/// unlit K/V) on most steps of the fade's first half, where the expert decides to go: the
+/// reusable set is taken in ascending patch order, and the lamp sits in the grid's second row.
+fn assert_reused_through_the_fade(
+    instruction: &str,
+    frames: &[image::RgbImage],
+    lamp: usize,
+    light: &gated_vla::sim::scene::ReadyLight,
+) {
+    let ckpt = Checkpoint::open(&gated_vla::runtime::embedded::checkpoint_dir().unwrap()).unwrap();
+    let model = OpenVla::load(
+        &ckpt,
+        &gated_vla::model::LoadOptions::float(DType::F32),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let cache = CacheConfig {
+        mode: CacheMode::VlaCache,
+        similarity_threshold: 0.98,
+        max_reused_patches: 56,
+        task_relevant_patches: 8,
+        reuse_layers: Some(vec![1, 2]),
+        ..CacheConfig::default()
+    };
+    let config = EngineConfig {
+        cache,
+        ..EngineConfig::default()
+    };
+    let mut engine = Engine::new(model, &ckpt, config).unwrap();
+    engine.reset();
+    let deciding = light.start + 1..=light.start + light.ramp / 2;
+    let mut reused = 0;
+    for (t, frame) in frames.iter().enumerate() {
+        let report = engine.step(frame, instruction).unwrap();
+        if deciding.contains(&t) && report.reused_patch_ids.contains(&lamp) {
+            reused += 1;
+        }
+    }
+    let steps = deciding.count();
+    assert!(
+        4 * reused >= 3 * steps,
+        "the lamp's patch {lamp} reused on {reused} of {steps} steps"
+    );
+}
+
 /// The signal suite's point: its ready light fades in so slowly that the static-patch test
 /// takes its patch for unchanged at every step, though the light goes from dark to lit.
 #[test]
@@ -148,18 +193,9 @@ fn the_ready_light_fades_in_under_the_static_patch_test_and_the_arm_must_wait_fo
                 "{patch}px, step {t}: one step of the fade looks static ({})",
                 sims[lamp]
             );
-            // VLA-Cache reuses the most similar static patches first: the lamp's is in the
-            // most similar half, where the shipped policy's schedule reuses 40-50% of them.
-            let more_similar = sims.iter().filter(|&&s| s > sims[lamp]).count();
-            eprintln!(
-                "{patch}px step {t}: lamp patch {lamp} rank {more_similar} of {} over {}",
-                sims.len(),
-                over_ramp[lamp]
-            );
-            assert!(
-                patch == 14 || more_similar < sims.len() / 2,
-                "{patch}px, step {t}: {more_similar} patches more similar than the lamp's"
-            );
+        }
+        if patch == 28 {
+            assert_reused_through_the_fade(&task.instruction, &frames, lamp, &light);
         }
     }
 

@@ -16,11 +16,11 @@ const LOOK_AT: [f32; 3] = [0.0, 0.02, 0.0];
 const FOCAL: f32 = 340.0;
 /// Standard deviation of the per-pixel sensor noise, in 8-bit levels.
 const NOISE: f32 = 2.0;
-/// The ready light, flush with the table at the near right (image space: centre and radius
-/// in pixels, inside one 28-pixel patch): a frosted white lens unlit, green lit. Bright, so
-/// that its patch ranks among the most similar under sensor noise, where VLA-Cache reuses
-/// first (a dark lamp's patch ranked among the least similar and was never reused).
-const LAMP_CENTRE: Point = (182.0, 182.0);
+/// The ready light, flush with the table at the far right (image space: centre and radius
+/// in pixels, inside one 28-pixel patch of the grid's second row): a frosted white lens
+/// unlit, green lit. VLA-Cache's layer schedule drops the reusable patches in ascending
+/// order, so the top rows are reused first; a lamp at the near right (row 7) never was.
+const LAMP_CENTRE: Point = (210.0, 42.0);
 const LAMP_RADIUS: f32 = 9.0;
 const LAMP_OFF: [f32; 3] = [225.0, 225.0, 222.0];
 const LAMP_ON: [f32; 3] = [115.0, 255.0, 125.0];
