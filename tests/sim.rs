@@ -113,13 +113,6 @@ fn assert_reused_through_the_fade(
     lamp: usize,
     light: &gated_vla::sim::scene::ReadyLight,
 ) {
-    let ckpt = Checkpoint::open(&gated_vla::runtime::embedded::checkpoint_dir().unwrap()).unwrap();
-    let model = OpenVla::load(
-        &ckpt,
-        &gated_vla::model::LoadOptions::float(DType::F32),
-        &Device::Cpu,
-    )
-    .unwrap();
     let cache = CacheConfig {
         mode: CacheMode::VlaCache,
         similarity_threshold: 0.98,
@@ -128,11 +121,10 @@ fn assert_reused_through_the_fade(
         reuse_layers: Some(vec![1, 2]),
         ..CacheConfig::default()
     };
-    let config = EngineConfig {
+    let mut engine = shipped_engine(EngineConfig {
         cache,
         ..EngineConfig::default()
-    };
-    let mut engine = Engine::new(model, &ckpt, config).unwrap();
+    });
     engine.reset();
     let deciding = light.start + 1..=light.start + light.ramp / 2;
     let mut reused = 0;
@@ -418,16 +410,29 @@ fn the_dataset_round_trips() {
     assert_eq!((s.min[6], s.max[6]), (0.0, 1.0), "gripper open and closed");
 }
 
-fn tiny_engine() -> Engine {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-sharded");
-    let ckpt = Checkpoint::open(&dir).unwrap();
+/// An f32 engine on the checkpoint in `dir`.
+fn engine_on(dir: &Path, config: EngineConfig) -> Engine {
+    let ckpt = Checkpoint::open(dir).unwrap();
     let model = OpenVla::load(
         &ckpt,
         &gated_vla::model::LoadOptions::float(DType::F32),
         &Device::Cpu,
     )
     .unwrap();
-    Engine::new(model, &ckpt, EngineConfig::default()).unwrap()
+    Engine::new(model, &ckpt, config).unwrap()
+}
+
+/// The embedded checkpoint: the shipped simulator policy.
+fn shipped_engine(config: EngineConfig) -> Engine {
+    engine_on(
+        &gated_vla::runtime::embedded::checkpoint_dir().unwrap(),
+        config,
+    )
+}
+
+fn tiny_engine() -> Engine {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-sharded");
+    engine_on(&dir, EngineConfig::default())
 }
 
 fn options(out: &Path, suites: Vec<Suite>, max_steps: Option<usize>) -> EvalOptions {
@@ -545,14 +550,7 @@ fn eval_with_the_expert_in_the_loop_succeeds() {
 #[test]
 fn the_shipped_policy_solves_unseen_goal_episodes_closed_loop() {
     let dir = tempfile::tempdir().unwrap();
-    let ckpt = Checkpoint::open(&gated_vla::runtime::embedded::checkpoint_dir().unwrap()).unwrap();
-    let model = OpenVla::load(
-        &ckpt,
-        &gated_vla::model::LoadOptions::float(DType::F32),
-        &Device::Cpu,
-    )
-    .unwrap();
-    let mut engine = Engine::new(model, &ckpt, EngineConfig::default()).unwrap();
+    let mut engine = shipped_engine(EngineConfig::default());
     let opts = EvalOptions {
         episodes: 20,
         modes: vec![CacheMode::Full],
