@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Builds the ROS 2 message package gated_vla_msgs (msg/) for rclpy with pip-installed
-# tooling only: no colcon, no system ROS. Needs a venv with the ROS 2 Jazzy wheels
+# tooling only: no colcon, no system ROS; and, into the same prefix, control_msgs'
+# GripperCommand (tests/ros/control_msgs), which has no PyPI wheel, for the rclpy tests. Needs a venv with the ROS 2 Jazzy wheels
 # (tests/ros/requirements.txt), cmake from pip, and a C/C++ compiler.
 #
 #   ROS_VENV=.venv-ros launch_scripts/build_msgs.sh [OUT_DIR]
@@ -24,9 +25,14 @@ NPINC=$("$PY" -c 'import numpy; print(numpy.get_include())')
         -e "s#/opt/python/cp3[0-9]+-cp3[0-9]+/lib/python3\.[0-9]+/site-packages/numpy/_core/include#$NPINC#g"
 
 export AMENT_PREFIX_PATH=$VENV CMAKE_PREFIX_PATH=$VENV PATH=$VENV/bin:$PATH
-cmake -S "$ROOT/msg" -B "$OUT/build" -DCMAKE_INSTALL_PREFIX="$OUT/install" \
-    -DPython3_EXECUTABLE="$PY" -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release > "$OUT.cmake.log" 2>&1 ||
-    { cat "$OUT.cmake.log"; exit 1; }
-cmake --build "$OUT/build" -j "$(nproc)" > "$OUT.build.log" 2>&1 || { tail -50 "$OUT.build.log"; exit 1; }
-cmake --install "$OUT/build" > /dev/null
-echo "gated_vla_msgs installed in $OUT/install"
+build() { # SOURCE_DIR NAME
+    local log=$OUT/$2
+    cmake -S "$1" -B "$OUT/build-$2" -DCMAKE_INSTALL_PREFIX="$OUT/install" \
+        -DPython3_EXECUTABLE="$PY" -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release > "$log.cmake.log" 2>&1 ||
+        { cat "$log.cmake.log"; exit 1; }
+    cmake --build "$OUT/build-$2" -j "$(nproc)" > "$log.build.log" 2>&1 || { tail -50 "$log.build.log"; exit 1; }
+    cmake --install "$OUT/build-$2" > /dev/null
+}
+build "$ROOT/msg" gated_vla_msgs
+build "$ROOT/tests/ros/control_msgs" control_msgs
+echo "gated_vla_msgs and control_msgs installed in $OUT/install"

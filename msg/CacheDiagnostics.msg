@@ -21,3 +21,7 @@ float32 latency_ms
 uint32 dropped_frames
 uint32 rejected_frames
 string last_error
+# false while enable_output is false: the step was computed, no command was sent
+bool commands_enabled
+# action values the guard's step limits or workspace box changed on this step
+uint32 limited_values

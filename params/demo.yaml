@@ -4,6 +4,7 @@
 /**:
   ros__parameters:
     checkpoint: ""            # empty: the embedded checkpoint
+    enable_output: true       # the demo drives a simulated arm
     dtype: f32
     cache_mode: gated         # full | vla_cache | gated
     margin_threshold: 0.85    # the sim policy's margins: 5% 0.83, median 0.88 (goal suite): the gate fires on its least sure steps

@@ -3,6 +3,12 @@
 # (or override it: -p checkpoint:=/path/to/snapshot).
 /**:
   ros__parameters:
+    # A real robot: commands stay off until you have watched /vla/cache_diagnostics and
+    # /vla/action and set them on (ros2 param set <node> enable_output true); start with
+    # the actions scaled down, as OpenVLA advises for a new robot.
+    enable_output: false
+    action_scale: 0.5
+    watchdog_timeout: 0.5     # s without a frame: a zero twist, the chunk stopped
     checkpoint: /models/openvla-7b-finetuned-libero-spatial
     unnorm_key: libero_spatial
     dtype: f16                # 7B in f32 needs ~30 GB of memory

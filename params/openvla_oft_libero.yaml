@@ -3,6 +3,12 @@
 # autoregressive model. Point `checkpoint` at the snapshot directory.
 /**:
   ros__parameters:
+    # A real robot: commands stay off until you have watched /vla/cache_diagnostics and
+    # /vla/action and set them on (ros2 param set <node> enable_output true); start with
+    # the actions scaled down, as OpenVLA advises for a new robot.
+    enable_output: false
+    action_scale: 0.5
+    watchdog_timeout: 0.5     # s without a frame: a zero twist, the chunk stopped
     checkpoint: /models/openvla-7b-oft-finetuned-libero-spatial
     unnorm_key: libero_spatial
     dtype: f16

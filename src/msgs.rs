@@ -1,7 +1,8 @@
 //! The ROS 2 message types the node speaks, as plain serde structs in CDR field order.
 //!
 //! Field order and widths follow the `.msg` definitions exactly (CDR has no field names):
-//! `std_msgs`, `sensor_msgs`, `diagnostic_msgs`, `std_srvs/Trigger` and our own
+//! `std_msgs`, `sensor_msgs`, `geometry_msgs`, `diagnostic_msgs`, `std_srvs/Trigger`,
+//! `control_msgs/GripperCommand` and our own
 //! `gated_vla_msgs` (`msg/Action.msg`, `msg/ActionChunk.msg`, `msg/CacheDiagnostics.msg`). Shared by the node and
 //! by anything that reads recorded topics.
 
@@ -194,4 +195,102 @@ pub struct CacheDiagnostics {
     pub dropped_frames: u32,
     pub rejected_frames: u32,
     pub last_error: String,
+    pub commands_enabled: bool,
+    pub limited_values: u32,
+}
+
+/// std_msgs/msg/Float64: the gripper command topic.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Float64 {
+    pub data: f64,
+}
+
+/// geometry_msgs/msg/Vector3 (also the layout of Point).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Vector3 {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+impl From<[f64; 3]> for Vector3 {
+    fn from([x, y, z]: [f64; 3]) -> Self {
+        Self { x, y, z }
+    }
+}
+
+impl From<Vector3> for [f64; 3] {
+    fn from(v: Vector3) -> Self {
+        [v.x, v.y, v.z]
+    }
+}
+
+/// geometry_msgs/msg/Quaternion.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Quaternion {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub w: f64,
+}
+
+impl Default for Quaternion {
+    fn default() -> Self {
+        Self {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        }
+    }
+}
+
+/// geometry_msgs/msg/Twist.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Twist {
+    pub linear: Vector3,
+    pub angular: Vector3,
+}
+
+/// geometry_msgs/msg/TwistStamped: MoveIt Servo's `delta_twist_cmds`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TwistStamped {
+    pub header: Header,
+    pub twist: Twist,
+}
+
+/// geometry_msgs/msg/Pose (`position` is a Point, laid out as a Vector3).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    pub position: Vector3,
+    pub orientation: Quaternion,
+}
+
+/// geometry_msgs/msg/PoseStamped: the end-effector pose in, the pose target out.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PoseStamped {
+    pub header: Header,
+    pub pose: Pose,
+}
+
+/// control_msgs/msg/GripperCommand.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct GripperCommand {
+    pub position: f64,
+    pub max_effort: f64,
+}
+
+/// control_msgs/action/GripperCommand's goal.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct GripperCommandGoal {
+    pub command: GripperCommand,
+}
+
+/// control_msgs/action/GripperCommand's result and (same fields) feedback.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct GripperCommandResult {
+    pub position: f64,
+    pub effort: f64,
+    pub stalled: bool,
+    pub reached_goal: bool,
 }

@@ -12,6 +12,7 @@
 //! `StepRecord::action_msg` (a `msgs::Action`) -> the publisher.
 
 pub mod args;
+pub mod commands;
 pub mod logging;
 pub mod param_services;
 pub mod params;
@@ -51,9 +52,15 @@ const CHUNK_TOPIC: &str = "/vla/action_chunk";
 const CACHE_DIAGNOSTICS_TOPIC: &str = "/vla/cache_diagnostics";
 const DIAGNOSTICS_TOPIC: &str = "/diagnostics";
 const CLOCK_TOPIC: &str = "/clock";
+const EE_POSE_TOPIC: &str = "/vla/ee_pose";
+const TWIST_TOPIC: &str = "/vla/twist_cmd";
+const POSE_TOPIC: &str = "/vla/pose_cmd";
+const GRIPPER_TOPIC: &str = "/vla/gripper_cmd";
+/// ros2_control's gripper_action_controller serves `<controller>/gripper_cmd`.
+const GRIPPER_ACTION: &str = "/gripper_controller/gripper_cmd";
 
 /// Every topic the node reads and writes: (name, type, role), for `--help`.
-pub const TOPICS: [(&str, &str, &str); 12] = [
+pub const TOPICS: [(&str, &str, &str); 17] = [
     (IMAGE_TOPIC, "sensor_msgs/Image", "in: the camera"),
     (
         COMPRESSED_TOPIC,
@@ -84,6 +91,31 @@ pub const TOPICS: [(&str, &str, &str); 12] = [
         CLOCK_TOPIC,
         "rosgraph_msgs/Clock",
         "in: ROS time, with use_sim_time",
+    ),
+    (
+        EE_POSE_TOPIC,
+        "geometry_msgs/PoseStamped",
+        "in: the end-effector pose (workspace box, pose target)",
+    ),
+    (
+        TWIST_TOPIC,
+        "geometry_msgs/TwistStamped",
+        "out, with twist_output: delta / period (MoveIt Servo)",
+    ),
+    (
+        POSE_TOPIC,
+        "geometry_msgs/PoseStamped",
+        "out, with pose_output: the pose target",
+    ),
+    (
+        GRIPPER_TOPIC,
+        "std_msgs/Float64",
+        "out, with gripper_output: the gripper value",
+    ),
+    (
+        GRIPPER_ACTION,
+        "control_msgs/action/GripperCommand",
+        "action client, with gripper_action: goals on state changes",
     ),
     (
         ACTION_TOPIC,
@@ -216,7 +248,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
         names: &names,
     };
     let inputs = Inputs::subscribe(&mut w, &settings)?;
-    let outputs = DdsOutputs::advertise(&mut w)?;
+    let (outputs, gripper_client) = DdsOutputs::advertise(&mut w, &settings)?;
     let diagnostics = w.advertise(DIAGNOSTICS_TOPIC, ("diagnostic_msgs", "DiagnosticArray"))?;
     let resets = reset_server(&mut w)?;
     let parameter_services = param_services::ParameterServices::new(&mut node, &fqn)?;
@@ -252,6 +284,11 @@ pub fn run(ros: RosArgs) -> Result<()> {
             serve_resets(&resets, &shared),
             watch(&node, &shared, &diagnostics, &inputs.image_topics, &fqn),
             parameter_services.run(&node, &shared),
+            async {
+                if let Some(client) = &gripper_client {
+                    client.run().await;
+                }
+            },
         )
     };
     // The node signals its spinner to stop when dropped, over a channel the spinner owns

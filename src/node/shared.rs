@@ -58,6 +58,15 @@ pub struct Counters {
     pub instructions_rejected: u64,
     pub messages_undecodable: u64,
     pub image_publishers_lost: u64,
+    /// Chunks the step limits or the workspace box refused (limit_violation refuse, or no
+    /// end-effector pose for the box).
+    pub actions_refused: u64,
+    /// Action values the step limits or the workspace box clipped.
+    pub values_clipped: u64,
+    /// Zero twists the watchdog sent.
+    pub watchdog_stops: u64,
+    /// GripperCommand goals sent.
+    pub gripper_goals: u64,
 }
 
 #[derive(Default)]
@@ -78,6 +87,11 @@ pub(super) struct Inbox {
     /// OpenVLA-OFT's inputs beside the camera: the latest of each, kept until a newer one.
     pub companions: Companions<Arc<Frame>>,
     pub instruction: Option<String>,
+    /// The latest end-effector pose (/vla/ee_pose): the workspace box's and the pose
+    /// target's origin.
+    pub ee_pose: Option<msgs::PoseStamped>,
+    /// When the latest camera frame arrived, for the watchdog.
+    pub last_frame_at: Option<Instant>,
     pub reset: bool,
     pub shutdown: bool,
 }
@@ -109,6 +123,7 @@ pub enum Fault {
     Instruction,
     Undecodable,
     PublisherLost,
+    Limited,
 }
 
 impl Shared {
@@ -162,10 +177,11 @@ impl Shared {
 
     /// The latest frame wins: one still waiting is dropped and counted.
     pub fn offer_frame(&self, frame: Frame) {
-        let replaced = lock(&self.inbox)
-            .frame
-            .replace((frame, Instant::now()))
-            .is_some();
+        let now = Instant::now();
+        let mut inbox = lock(&self.inbox);
+        inbox.last_frame_at = Some(now);
+        let replaced = inbox.frame.replace((frame, now)).is_some();
+        drop(inbox);
         let mut status = lock(&self.status);
         status.counters.frames_received += 1;
         if replaced {
@@ -189,6 +205,10 @@ impl Shared {
             stamp_ns: state.header.stamp.as_nanos(),
             value: Arc::from(state.position),
         });
+    }
+
+    pub fn offer_ee_pose(&self, pose: msgs::PoseStamped) {
+        lock(&self.inbox).ee_pose = Some(pose);
     }
 
     pub fn offer_instruction(&self, text: String) {
@@ -227,6 +247,7 @@ impl Shared {
             Fault::Instruction => c.instructions_rejected += 1,
             Fault::Undecodable => c.messages_undecodable += 1,
             Fault::PublisherLost => c.image_publishers_lost += 1,
+            Fault::Limited => c.actions_refused += 1,
         }
         status.last_error = message;
         status.last_error_at = Some(Instant::now());
@@ -257,6 +278,10 @@ impl Shared {
             ("instructions_rejected", c.instructions_rejected.to_string()),
             ("messages_undecodable", c.messages_undecodable.to_string()),
             ("image_publishers_lost", c.image_publishers_lost.to_string()),
+            ("actions_refused", c.actions_refused.to_string()),
+            ("values_clipped", c.values_clipped.to_string()),
+            ("watchdog_stops", c.watchdog_stops.to_string()),
+            ("gripper_goals", c.gripper_goals.to_string()),
             (
                 "instruction",
                 status.instruction.clone().unwrap_or_default(),
@@ -278,6 +303,7 @@ impl Shared {
                 ("tflops", d.tflops.to_string()),
                 ("tflops_full", d.tflops_full.to_string()),
                 ("latency_ms", d.latency_ms.to_string()),
+                ("commands_enabled", d.commands_enabled.to_string()),
             ]);
         }
         if let Some(ms) = status.overhead_ms {

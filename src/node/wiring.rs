@@ -2,17 +2,24 @@
 //! /clock), its publishers, and the tasks that hand every message to [`Shared`].
 
 use anyhow::Result;
-use futures::{pin_mut, StreamExt};
+use std::time::Duration;
+
+use futures::{pin_mut, FutureExt, StreamExt};
+use ros2_client::action::{ActionClient, ActionClientQosPolicies};
 use ros2_client::qos::{Durability, History, WhenFull};
-use ros2_client::{MessageTypeName, Name, Node, Publisher, QosProfile, Subscription};
+use ros2_client::{
+    ActionTypeName, Message, MessageTypeName, Name, Node, Publisher, QosProfile, ServiceMapping,
+    Subscription,
+};
 
 use super::args::Names;
 use super::params::{Reliability, Settings};
 use super::shared::{Fault, Frame, Shared};
 use super::worker::Outputs;
 use super::{
-    ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CHUNK_TOPIC, CLOCK_TOPIC, COMPRESSED_TOPIC, IMAGE_TOPIC,
-    INSTRUCTION_TOPIC, PROPRIO_TOPIC, WRIST_COMPRESSED_TOPIC, WRIST_TOPIC,
+    ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CHUNK_TOPIC, CLOCK_TOPIC, COMPRESSED_TOPIC,
+    EE_POSE_TOPIC, GRIPPER_ACTION, GRIPPER_TOPIC, IMAGE_TOPIC, INSTRUCTION_TOPIC, POSE_TOPIC,
+    PROPRIO_TOPIC, TWIST_TOPIC, WRIST_COMPRESSED_TOPIC, WRIST_TOPIC,
 };
 use crate::msgs;
 
@@ -99,6 +106,7 @@ pub struct Inputs {
     wrist: Subscription<msgs::Image>,
     wrist_compressed: Subscription<msgs::CompressedImage>,
     proprio: Subscription<msgs::JointState>,
+    ee_pose: Subscription<msgs::PoseStamped>,
     instruction: Subscription<msgs::StringMsg>,
     clock: Subscription<msgs::Clock>,
     /// The resolved camera topics, raw and compressed, for the publisher count.
@@ -106,6 +114,7 @@ pub struct Inputs {
 }
 
 const IMAGE: (&str, &str) = ("sensor_msgs", "Image");
+const POSE_STAMPED: (&str, &str) = ("geometry_msgs", "PoseStamped");
 const COMPRESSED: (&str, &str) = ("sensor_msgs", "CompressedImage");
 
 impl Inputs {
@@ -129,6 +138,7 @@ impl Inputs {
             wrist: w.subscribe(WRIST_TOPIC, IMAGE, &image_qos)?,
             wrist_compressed: w.subscribe(&wrist_compressed, COMPRESSED, &image_qos)?,
             proprio: w.subscribe(PROPRIO_TOPIC, ("sensor_msgs", "JointState"), &proprio_qos)?,
+            ee_pose: w.subscribe(EE_POSE_TOPIC, POSE_STAMPED, &proprio_qos)?,
             instruction: w.subscribe(
                 INSTRUCTION_TOPIC,
                 ("std_msgs", "String"),
@@ -151,6 +161,12 @@ impl Inputs {
             forward(&self.wrist_compressed, shared, "wrist image", |s, m| s
                 .offer_wrist(Frame::Compressed(m))),
             forward(&self.proprio, shared, "proprio", Shared::offer_proprio),
+            forward(
+                &self.ee_pose,
+                shared,
+                "end-effector pose",
+                Shared::offer_ee_pose
+            ),
             forward(&self.instruction, shared, "instruction", |s, m| s
                 .offer_instruction(m.data)),
             forward(&self.clock, shared, "clock", Shared::offer_clock),
@@ -178,22 +194,57 @@ async fn forward<M: serde::de::DeserializeOwned + 'static>(
     }
 }
 
-/// The worker's outputs as DDS publishers.
+/// The worker's outputs as DDS publishers; the command outputs exist when configured.
 pub struct DdsOutputs {
     action: Publisher<msgs::Action>,
     chunk: Publisher<msgs::ActionChunk>,
     diagnostics: Publisher<msgs::CacheDiagnostics>,
+    twist: Option<Publisher<msgs::TwistStamped>>,
+    pose: Option<Publisher<msgs::PoseStamped>>,
+    gripper: Option<Publisher<msgs::Float64>>,
+    /// To the task that sends GripperCommand goals ([`GripperClient::run`]).
+    gripper_goals: Option<smol::channel::Sender<msgs::GripperCommandGoal>>,
 }
 
 const OURS: &str = "gated_vla_msgs";
 
 impl DdsOutputs {
-    pub fn advertise(w: &mut Wiring) -> Result<Self> {
-        Ok(Self {
+    /// The publishers, and the gripper action client when `gripper_action` is set.
+    pub fn advertise(w: &mut Wiring, settings: &Settings) -> Result<(Self, Option<GripperClient>)> {
+        let c = &settings.commands;
+        let gripper_client = c
+            .gripper_action
+            .then(|| GripperClient::new(w))
+            .transpose()?;
+        let outputs = Self {
             action: w.advertise(ACTION_TOPIC, (OURS, "Action"))?,
             chunk: w.advertise(CHUNK_TOPIC, (OURS, "ActionChunk"))?,
             diagnostics: w.advertise(CACHE_DIAGNOSTICS_TOPIC, (OURS, "CacheDiagnostics"))?,
-        })
+            twist: c
+                .twist_output
+                .then(|| w.advertise(TWIST_TOPIC, ("geometry_msgs", "TwistStamped")))
+                .transpose()?,
+            pose: c
+                .pose_output
+                .then(|| w.advertise(POSE_TOPIC, POSE_STAMPED))
+                .transpose()?,
+            gripper: c
+                .gripper_output
+                .then(|| w.advertise(GRIPPER_TOPIC, ("std_msgs", "Float64")))
+                .transpose()?,
+            gripper_goals: gripper_client.as_ref().map(|g| g.goals.0.clone()),
+        };
+        Ok((outputs, gripper_client))
+    }
+}
+
+fn publish<M: serde::Serialize + std::fmt::Debug>(
+    publisher: &Option<Publisher<M>>,
+    msg: M,
+) -> Result<(), String> {
+    match publisher {
+        Some(p) => p.publish(msg).map_err(|e| format!("{e:?}")),
+        None => Ok(()),
     }
 }
 
@@ -208,5 +259,101 @@ impl Outputs for DdsOutputs {
 
     fn diagnostics(&self, msg: msgs::CacheDiagnostics) -> Result<(), String> {
         self.diagnostics.publish(msg).map_err(|e| format!("{e:?}"))
+    }
+
+    fn twist(&self, msg: msgs::TwistStamped) -> Result<(), String> {
+        publish(&self.twist, msg)
+    }
+
+    fn pose(&self, msg: msgs::PoseStamped) -> Result<(), String> {
+        publish(&self.pose, msg)
+    }
+
+    fn gripper(&self, msg: msgs::Float64) -> Result<(), String> {
+        publish(&self.gripper, msg)
+    }
+
+    fn gripper_goal(&self, goal: msgs::GripperCommandGoal) -> Result<(), String> {
+        match &self.gripper_goals {
+            Some(goals) => goals
+                .try_send(goal)
+                .map_err(|_| "the gripper action client is behind: goal dropped".to_string()),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Message for msgs::GripperCommandGoal {}
+impl Message for msgs::GripperCommandResult {}
+
+type GripperAction =
+    ActionClient<msgs::GripperCommandGoal, msgs::GripperCommandResult, msgs::GripperCommandResult>;
+
+/// control_msgs/action/GripperCommand's client: sends the worker's goals in order, each
+/// once its server has answered the one before (a controller takes one goal at a time).
+pub struct GripperClient {
+    client: GripperAction,
+    goals: (
+        smol::channel::Sender<msgs::GripperCommandGoal>,
+        smol::channel::Receiver<msgs::GripperCommandGoal>,
+    ),
+    name: String,
+}
+
+/// How long a goal waits for the server's answer before the next is sent.
+const GOAL_ANSWER_TIMEOUT: Duration = Duration::from_secs(2);
+
+impl GripperClient {
+    fn new(w: &mut Wiring) -> Result<Self> {
+        let name = ros_name(w.names, GRIPPER_ACTION)?;
+        let qos = publisher_qos();
+        let policies = ActionClientQosPolicies {
+            goal_service: qos.clone(),
+            result_service: qos.clone(),
+            cancel_service: qos.clone(),
+            feedback_subscription: qos.clone(),
+            status_subscription: qos,
+        };
+        let client = w
+            .node
+            .create_action_client(
+                ServiceMapping::Enhanced,
+                &name,
+                &ActionTypeName::new("control_msgs", "GripperCommand"),
+                policies,
+            )
+            .map_err(|e| {
+                anyhow::anyhow!("cannot create the gripper action client {name}: {e:?}")
+            })?;
+        Ok(Self {
+            client,
+            goals: smol::channel::bounded(4),
+            name: name.to_string(),
+        })
+    }
+
+    /// Sends every goal the worker queues until the node stops.
+    pub async fn run(&self) {
+        let mut said_unanswered = false;
+        while let Ok(goal) = self.goals.1.recv().await {
+            let send = self.client.async_send_goal(goal).fuse();
+            let timeout = FutureExt::fuse(smol::Timer::after(GOAL_ANSWER_TIMEOUT));
+            pin_mut!(send, timeout);
+            futures::select! {
+                answer = send => match answer {
+                    Ok((_, response)) if response.accepted => said_unanswered = false,
+                    Ok(_) => tracing::warn!(action = %self.name, "the gripper controller rejected a goal"),
+                    Err(e) => tracing::warn!(action = %self.name, "cannot send a gripper goal: {e:?}"),
+                },
+                _ = timeout => if !said_unanswered {
+                    said_unanswered = true;
+                    tracing::warn!(
+                        action = %self.name,
+                        "no gripper action server answered within 2 s: is the gripper controller \
+                         running, or does gripper_cmd need a remap?"
+                    );
+                },
+            }
+        }
     }
 }

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use image::RgbImage;
 
+use super::commands::Commander;
 use super::params::Settings;
 use super::shared::{lock, Fault, Frame, Inbox, Shared};
 use crate::msgs::{self, CacheDiagnostics};
@@ -25,6 +26,10 @@ pub trait Outputs {
     fn action(&self, msg: msgs::Action) -> Result<(), String>;
     fn chunk(&self, msg: msgs::ActionChunk) -> Result<(), String>;
     fn diagnostics(&self, msg: CacheDiagnostics) -> Result<(), String>;
+    fn twist(&self, msg: msgs::TwistStamped) -> Result<(), String>;
+    fn pose(&self, msg: msgs::PoseStamped) -> Result<(), String>;
+    fn gripper(&self, msg: msgs::Float64) -> Result<(), String>;
+    fn gripper_goal(&self, goal: msgs::GripperCommandGoal) -> Result<(), String>;
 }
 
 /// One camera frame with OpenVLA-OFT's companions as the inbox held them.
@@ -38,6 +43,8 @@ struct Work {
     observation: Option<Observation>,
     instruction: Option<String>,
     reset: bool,
+    /// Frames stopped arriving after a command: stop the arm.
+    watchdog: bool,
 }
 
 /// The planned chunk being streamed, one row per control tick.
@@ -62,6 +69,7 @@ pub struct Worker<O: Outputs> {
     chunk: Option<Chunk>,
     /// The next control tick, while `control_rate` > 0.
     next_tick: Option<Instant>,
+    commander: Commander,
 }
 
 /// Takes the latest frame, with the latest companions beside it.
@@ -79,6 +87,7 @@ fn fault_of(refusal: &Refusal) -> Fault {
         Refusal::Shape(_) => Fault::Failed,
         Refusal::NonFinite(_) => Fault::NonFinite,
         Refusal::Stale { .. } => Fault::Stale,
+        Refusal::StepLimit { .. } | Refusal::Workspace { .. } | Refusal::NoPose => Fault::Limited,
     }
 }
 
@@ -96,7 +105,16 @@ impl<O: Outputs> Worker<O> {
             generation,
             chunk: None,
             next_tick,
+            commander: Commander::default(),
         }
+    }
+
+    /// When the watchdog fires unless a frame arrives: armed by a command, at
+    /// `watchdog_timeout` after the latest frame.
+    fn watchdog_deadline(&self, inbox: &Inbox) -> Option<Instant> {
+        let timeout = self.shared.settings().commands.watchdog_timeout;
+        let last = inbox.last_frame_at?;
+        (self.commander.armed && timeout > 0.0).then(|| last + Duration::from_secs_f64(timeout))
     }
 
     /// Waits for an instruction, a reset, or: frame-driven, a frame; rate-driven, the next
@@ -107,17 +125,30 @@ impl<O: Outputs> Worker<O> {
             if inbox.shutdown {
                 return None;
             }
-            let tick_due = self.next_tick.map(|t| Instant::now() >= t);
+            let now = Instant::now();
+            let tick_due = self.next_tick.map(|t| now >= t);
             let frame_due = tick_due.is_none() && inbox.frame.is_some();
-            if frame_due || tick_due == Some(true) || inbox.instruction.is_some() || inbox.reset {
+            let watchdog = self.watchdog_deadline(&inbox);
+            let watchdog_due = watchdog.is_some_and(|t| now >= t);
+            if frame_due
+                || tick_due == Some(true)
+                || watchdog_due
+                || inbox.instruction.is_some()
+                || inbox.reset
+            {
                 let observation = frame_due.then(|| take_observation(&mut inbox)).flatten();
                 return Some(Work {
                     observation,
                     instruction: inbox.instruction.take(),
                     reset: std::mem::take(&mut inbox.reset),
+                    watchdog: watchdog_due,
                 });
             }
-            inbox = match self.next_tick {
+            let wake_at = match (self.next_tick, watchdog) {
+                (Some(a), Some(b)) => Some(a.min(b)),
+                (a, b) => a.or(b),
+            };
+            inbox = match wake_at {
                 Some(t) => {
                     let wait = t.saturating_duration_since(Instant::now());
                     let woken = self.shared.wake.wait_timeout(inbox, wait);
@@ -144,7 +175,11 @@ impl<O: Outputs> Worker<O> {
         if work.reset {
             self.engine.reset();
             self.chunk = None;
+            self.commander.reset();
             tracing::info!("reset: the next frame starts a new episode");
+        }
+        if work.watchdog {
+            self.stop_for_watchdog();
         }
         if let Some(text) = work.instruction {
             self.set_instruction(text);
@@ -158,6 +193,25 @@ impl<O: Outputs> Worker<O> {
             self.plan(observation);
         }
         self.tick();
+    }
+
+    /// Frames stopped: the chunk planned from the last one is dropped and the arm told to
+    /// stop, once per outage.
+    fn stop_for_watchdog(&mut self) {
+        let settings = self.shared.settings();
+        self.chunk = None;
+        self.commander.stop(&self.outputs, &settings, self.now());
+        lock(&self.shared.status).counters.watchdog_stops += 1;
+        tracing::warn!(
+            timeout_s = settings.commands.watchdog_timeout,
+            "no camera frame within watchdog_timeout: sent a zero twist, holding until frames return"
+        );
+    }
+
+    /// Now by the node's clock (ROS time under use_sim_time), for command stamps.
+    fn now(&self) -> msgs::Time {
+        let now = self.shared.clock().now_ns();
+        now.map_or_else(msgs::Time::now, msgs::Time::from_nanos)
     }
 
     fn set_instruction(&mut self, text: String) {
@@ -191,6 +245,9 @@ impl<O: Outputs> Worker<O> {
         let Some(due) = self.next_tick.filter(|&t| Instant::now() >= t) else {
             return;
         };
+        if !self.shared.settings().commands.enable_output {
+            self.chunk = None;
+        }
         let next_action = self.chunk.as_mut().and_then(|chunk| {
             let action = chunk.record.action_msg(chunk.next)?;
             chunk.next += 1;
@@ -232,13 +289,23 @@ impl<O: Outputs> Worker<O> {
         let Some(report) = self.step(&inputs) else {
             return;
         };
-        let guarded = self.guard.check(&report, frame.stamp_ns, &clock);
+        let ee_position = lock(&self.shared.inbox)
+            .ee_pose
+            .as_ref()
+            .map(|p| p.pose.position.into());
+        let guarded = self
+            .guard
+            .check(&report, frame.stamp_ns, &clock, ee_position);
         let refused = guarded.as_ref().err().cloned();
         let record = StepRecord::new(frame, report, guarded);
+        let enabled = settings.commands.enable_output;
+        lock(&self.shared.status).counters.values_clipped += record.clipped as u64;
         // The actions go out first; the diagnostics then carry any refusal.
         match refused {
             None => {
-                self.publish_chunk(&record);
+                if enabled {
+                    self.publish_chunk(&record);
+                }
                 let node_ms = observation.received.elapsed().as_secs_f64() * 1e3
                     - record.report.latency_ms.total;
                 let mut status = lock(&self.shared.status);
@@ -254,8 +321,8 @@ impl<O: Outputs> Worker<O> {
                     .fault(fault_of(&refusal), format!("{step}: {refusal}"));
             }
         }
-        self.publish_diagnostics(&record);
-        if !record.published.is_empty() {
+        self.publish_diagnostics(&record, enabled);
+        if enabled && !record.published.is_empty() {
             self.chunk = Some(Chunk { record, next: 1 });
         }
     }
@@ -302,7 +369,7 @@ impl<O: Outputs> Worker<O> {
         }
     }
 
-    fn publish_chunk(&self, record: &StepRecord) {
+    fn publish_chunk(&mut self, record: &StepRecord) {
         if let Some(chunk) = record.chunk_msg() {
             if let Err(e) = self.outputs.chunk(chunk) {
                 tracing::warn!("cannot publish the action chunk: {e}");
@@ -313,15 +380,25 @@ impl<O: Outputs> Worker<O> {
         }
     }
 
-    fn publish_action(&self, action: msgs::Action) {
+    /// The Action, and beside it every command configured.
+    fn publish_action(&mut self, action: msgs::Action) {
+        let settings = self.shared.settings();
+        let ee_pose = lock(&self.shared.inbox).ee_pose.clone();
+        let now = self.now();
+        let goal_sent =
+            self.commander
+                .send(&self.outputs, &settings, &action, ee_pose.as_ref(), now);
         if let Err(e) = self.outputs.action(action) {
             tracing::warn!("cannot publish the action: {e}");
         }
-        lock(&self.shared.status).counters.actions_published += 1;
+        let mut status = lock(&self.shared.status);
+        status.counters.actions_published += 1;
+        status.counters.gripper_goals += u64::from(goal_sent);
     }
 
-    fn publish_diagnostics(&self, record: &StepRecord) {
+    fn publish_diagnostics(&self, record: &StepRecord, commands_enabled: bool) {
         let mut diagnostics = record.diagnostics_msg();
+        diagnostics.commands_enabled = commands_enabled;
         let mut status = lock(&self.shared.status);
         let sat = |n: u64| u32::try_from(n).unwrap_or(u32::MAX);
         diagnostics.dropped_frames = sat(status.counters.frames_dropped);

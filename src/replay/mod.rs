@@ -236,7 +236,9 @@ impl Run<'_> {
         self.result.inference_s += t.elapsed().as_secs_f64();
         // The node would judge the frame's age when the step ends: received, plus inference.
         let done = frame.log_time as i64 + (report.latency_ms.total * 1e6) as i64;
-        let guarded = self.guard.check(&report, source.stamp_ns, &Clock::At(done));
+        let guarded = self
+            .guard
+            .check(&report, source.stamp_ns, &Clock::At(done), None);
         let record = StepRecord::new(source, report, guarded);
         self.count_episode(&text, frame.index, record.report.step);
         tracing::debug!(run = %name, frame = frame.index, step = record.report.step, margin = record.report.margin, gate_fired = record.report.gate_fired, "step");

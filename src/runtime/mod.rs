@@ -1,11 +1,13 @@
 //! The layer between the policy and its front ends (the node, `gvla predict`, replay, the
 //! simulator, the bench), so that what replay and the simulator measure is what the robot
 //! gets: one way to build the engine ([`build`]), OpenVLA-OFT's companions of a camera frame
-//! ([`companions`]), the action guard and its clock ([`guard`]), one step record
+//! ([`companions`]), the action guard and its clock ([`guard`]), the commands a controller
+//! takes ([`commands`]), one step record
 //! ([`record`]), image decoding ([`image`]) and the embedded policy ([`embedded`]).
 //! ROS-agnostic: it speaks the engine's API and plain message structs, never DDS.
 
 pub mod build;
+pub mod commands;
 pub mod companions;
 pub mod embedded;
 pub mod guard;
@@ -14,7 +16,7 @@ pub mod record;
 
 pub use build::{family_defaults, EngineSpec};
 pub use companions::{CompanionError, Companions, Needs, Stamped};
-pub use guard::{ActionGuard, Clock, GuardConfig, GuardedChunk, Refusal};
+pub use guard::{ActionGuard, Clock, GuardConfig, GuardedChunk, Refusal, Violation, Workspace};
 pub use record::{FrameStamp, StepRecord};
 
 use crate::policy::Engine;

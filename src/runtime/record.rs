@@ -124,7 +124,8 @@ impl StepRecord {
         })
     }
 
-    /// The step as CacheDiagnostics.msg; the node adds its frame counters and last error.
+    /// The step as CacheDiagnostics.msg; the node adds its frame counters, last error and
+    /// whether commands are enabled.
     pub fn diagnostics_msg(&self) -> msgs::CacheDiagnostics {
         let sat = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
         let s = &self.report;
@@ -148,6 +149,8 @@ impl StepRecord {
             dropped_frames: 0,
             rejected_frames: 0,
             last_error: self.refusal.clone().unwrap_or_default(),
+            commands_enabled: true,
+            limited_values: sat(self.clipped),
         }
     }
 }

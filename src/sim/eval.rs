@@ -225,7 +225,8 @@ fn episode(
                 // Stamped as rendered: its age at the guard is the step's latency.
                 let stamp_ns = Clock::System.now_ns().unwrap_or(0);
                 let report = engine.step(&frame, &task.instruction)?;
-                let guarded = guard.check(&report, stamp_ns, &Clock::System);
+                let ee = scene.gripper.pos.map(f64::from);
+                let guarded = guard.check(&report, stamp_ns, &Clock::System, Some(ee));
                 let record = StepRecord::new(FrameStamp::default(), report, guarded);
                 match record.action() {
                     Some(action) => scene.step(action),

@@ -285,6 +285,9 @@ def start_node(tmp_path, domain):
     def start(*ros_args, env=None, wait=True):
         if not any(str(a).startswith("checkpoint:=") for a in ros_args):
             ros_args = ("-p", f"checkpoint:={TINY}", *ros_args)
+        # Commands are off by default (a real robot's safe start); the tests read them.
+        if not any(str(a).startswith("enable_output:=") for a in ros_args):
+            ros_args = ("-p", "enable_output:=true", *ros_args)
         args = ["--ros-args", *ros_args]
         proc = NodeProcess(domain, args, tmp_path / f"node{len(started)}.log", env)
         started.append(proc)

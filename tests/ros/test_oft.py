@@ -47,7 +47,9 @@ def matched(h):
 def test_chunk_streams_one_action_per_tick_and_replans_when_it_runs_out(start_node, harness):
     expected = [predict_chunk(0), predict_chunk(1)]
     rate = 20.0
-    node = start_node(*RELIABLE_IMAGES, "-p", "cache_mode:=full", "-p", f"control_rate:={rate}")
+    # The test's camera sends two frames only: no watchdog cuts the second chunk short.
+    node = start_node(*RELIABLE_IMAGES, "-p", "cache_mode:=full", "-p", f"control_rate:={rate}",
+                      "-p", "watchdog_timeout:=0.0")
     h = harness(image_qos=RELIABLE)
     matched(h)
     # OpenVLA-OFT's cache defaults, since none was given.

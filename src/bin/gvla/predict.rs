@@ -90,7 +90,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         };
         let report = engine.step_observation(&observation, &instruction)?;
         // What the node would publish from this frame, with no limits configured.
-        let guarded = guard.check(&report, 0, &Clock::System);
+        let guarded = guard.check(&report, 0, &Clock::System, None);
         let record = StepRecord::new(FrameStamp::default(), report, guarded);
         println!("{}", serde_json::to_string(&record)?);
     }

@@ -11,7 +11,8 @@ use crate::action::ACTION_DIM;
 use crate::model::LlmQuant;
 pub use crate::policy::cache_config::Range;
 use crate::policy::CacheConfig;
-use crate::runtime::GuardConfig;
+use crate::runtime::commands::{GripperConvention, GripperState, TwistScale};
+use crate::runtime::{GuardConfig, Violation, Workspace};
 
 mod specs;
 
@@ -40,6 +41,7 @@ pub struct Settings {
     pub max_sync_skew: f64,
     pub action_low: Option<[f64; ACTION_DIM]>,
     pub action_high: Option<[f64; ACTION_DIM]>,
+    pub commands: CommandSettings,
     /// Staleness by ROS time from /clock.
     pub use_sim_time: bool,
     pub max_image_pixels: u64,
@@ -49,6 +51,41 @@ pub struct Settings {
     pub instruction_transient_local: bool,
     /// LLM depth, once a model is loaded: layer parameters are checked against it.
     pub depth: Option<usize>,
+}
+
+/// What the node sends a controller, and the interlocks in front of it.
+#[derive(Debug, Clone, Default)]
+pub struct CommandSettings {
+    pub enable_output: bool,
+    pub action_scale: f64,
+    pub limit_violation: Violation,
+    pub workspace_min: Option<[f64; 3]>,
+    pub workspace_max: Option<[f64; 3]>,
+    /// Seconds; 0: none.
+    pub watchdog_timeout: f64,
+    pub twist_output: bool,
+    pub frame_id: String,
+    pub twist_scale: TwistScale,
+    pub pose_output: bool,
+    pub gripper_output: bool,
+    pub gripper_action: bool,
+    pub gripper_convention: GripperConvention,
+    pub gripper_threshold: f64,
+    pub gripper_hysteresis: f64,
+    pub gripper_open_position: f64,
+    pub gripper_closed_position: f64,
+    pub gripper_max_effort: f64,
+}
+
+impl CommandSettings {
+    /// The gripper's position and effort for a GripperCommand goal.
+    pub fn gripper_goal(&self, state: GripperState) -> (f64, f64) {
+        let position = match state {
+            GripperState::Open => self.gripper_open_position,
+            GripperState::Closed => self.gripper_closed_position,
+        };
+        (position, self.gripper_max_effort)
+    }
 }
 
 fn type_name(v: &ParameterValue) -> &'static str {
@@ -135,6 +172,19 @@ fn reliability(name: &str, v: &ParameterValue) -> Result<Reliability, String> {
 }
 
 fn bounds(name: &str, v: &ParameterValue) -> Result<Option<[f64; ACTION_DIM]>, String> {
+    values(name, v, "x, y, z, roll, pitch, yaw, gripper")
+}
+
+fn xyz(name: &str, v: &ParameterValue) -> Result<Option<[f64; 3]>, String> {
+    values(name, v, "x, y, z")
+}
+
+/// `N` finite numbers, or none.
+fn values<const N: usize>(
+    name: &str,
+    v: &ParameterValue,
+    axes: &str,
+) -> Result<Option<[f64; N]>, String> {
     let values: Vec<f64> = match v {
         ParameterValue::DoubleArray(d) => d.clone(),
         ParameterValue::IntegerArray(i) => i.iter().map(|&x| x as f64).collect(),
@@ -145,10 +195,9 @@ fn bounds(name: &str, v: &ParameterValue) -> Result<Option<[f64; ACTION_DIM]>, S
     if values.is_empty() {
         return Ok(None);
     }
-    let values: [f64; ACTION_DIM] = values.try_into().map_err(|v: Vec<f64>| {
+    let values: [f64; N] = values.try_into().map_err(|v: Vec<f64>| {
         format!(
-            "{name} must hold {ACTION_DIM} values (x, y, z, roll, pitch, yaw, gripper) or none, \
-             got {}",
+            "{name} must hold {N} values ({axes}) or none, got {}",
             v.len()
         )
     })?;
@@ -173,6 +222,7 @@ impl Default for Settings {
             max_sync_skew: 0.0,
             action_low: None,
             action_high: None,
+            commands: CommandSettings::default(),
             use_sim_time: false,
             max_image_pixels: 0,
             image_reliability: Reliability::BestEffort,
@@ -189,19 +239,37 @@ impl Default for Settings {
     }
 }
 
+/// `{what}_min` (or `_low`) no greater than its upper bound, axis by axis.
+fn ordered<const N: usize>(
+    what: &str,
+    low: Option<[f64; N]>,
+    high: Option<[f64; N]>,
+) -> Result<(), String> {
+    let (Some(lo), Some(hi)) = (low, high) else {
+        return Ok(());
+    };
+    let (l, h) = if what == "action" {
+        ("low", "high")
+    } else {
+        ("min", "max")
+    };
+    match (0..N).find(|&i| lo[i] > hi[i]) {
+        Some(i) => Err(format!(
+            "{what}_{l}[{i}] {} is above {what}_{h}[{i}] {}",
+            lo[i], hi[i]
+        )),
+        None => Ok(()),
+    }
+}
+
 impl Settings {
     /// Checks one value and applies it; on error nothing changes.
     pub fn apply(&mut self, name: &str, value: &ParameterValue) -> Result<(), String> {
         let mut next = self.clone();
         next.apply_unchecked(name, value)?;
-        if let (Some(lo), Some(hi)) = (next.action_low, next.action_high) {
-            if let Some(i) = (0..ACTION_DIM).find(|&i| lo[i] > hi[i]) {
-                return Err(format!(
-                    "action_low[{i}] {} is above action_high[{i}] {}",
-                    lo[i], hi[i]
-                ));
-            }
-        }
+        ordered("action", next.action_low, next.action_high)?;
+        let c = &next.commands;
+        ordered("workspace", c.workspace_min, c.workspace_max)?;
         match next.depth {
             Some(depth) => next.cache.validate(depth).map(|_| ()),
             None => next.cache.check_ranges(),
@@ -275,6 +343,9 @@ impl Settings {
             "action_low" => self.action_low = bounds(name, v)?,
             "action_high" => self.action_high = bounds(name, v)?,
             "use_sim_time" => self.use_sim_time = boolean(name, v)?,
+            _ if name.starts_with("gripper_") || COMMAND_PARAMETERS.contains(&name) => {
+                self.commands.apply(name, v)?
+            }
             "max_image_pixels" => self.max_image_pixels = int(name, v)? as u64,
             "image_qos_reliability" => self.image_reliability = reliability(name, v)?,
             "image_qos_depth" => self.image_depth = int(name, v)? as usize,
@@ -302,8 +373,63 @@ impl Settings {
             low: self.action_low.map(Vec::from),
             high: self.action_high.map(Vec::from),
             stale_timeout: self.stale_image_timeout,
+            action_scale: self.commands.action_scale,
+            on_violation: self.commands.limit_violation,
+            workspace: self
+                .commands
+                .workspace_min
+                .zip(self.commands.workspace_max)
+                .map(|(min, max)| Workspace { min, max }),
         }
     }
+}
+
+/// The command parameters not named `gripper_*`.
+const COMMAND_PARAMETERS: [&str; 11] = [
+    "enable_output",
+    "action_scale",
+    "limit_violation",
+    "workspace_min",
+    "workspace_max",
+    "watchdog_timeout",
+    "twist_output",
+    "twist_frame_id",
+    "linear_scale",
+    "angular_scale",
+    "pose_output",
+];
+
+impl CommandSettings {
+    fn apply(&mut self, name: &str, v: &ParameterValue) -> Result<(), String> {
+        match name {
+            "enable_output" => self.enable_output = boolean(name, v)?,
+            "action_scale" => self.action_scale = float(name, v)?,
+            "limit_violation" => self.limit_violation = parsed(name, v)?,
+            "workspace_min" => self.workspace_min = xyz(name, v)?,
+            "workspace_max" => self.workspace_max = xyz(name, v)?,
+            "watchdog_timeout" => self.watchdog_timeout = float(name, v)?,
+            "twist_output" => self.twist_output = boolean(name, v)?,
+            "twist_frame_id" => self.frame_id = string(name, v)?.to_string(),
+            "linear_scale" => self.twist_scale.linear = scale(name, v)?,
+            "angular_scale" => self.twist_scale.angular = scale(name, v)?,
+            "pose_output" => self.pose_output = boolean(name, v)?,
+            "gripper_output" => self.gripper_output = boolean(name, v)?,
+            "gripper_action" => self.gripper_action = boolean(name, v)?,
+            "gripper_convention" => self.gripper_convention = parsed(name, v)?,
+            "gripper_threshold" => self.gripper_threshold = float(name, v)?,
+            "gripper_hysteresis" => self.gripper_hysteresis = float(name, v)?,
+            "gripper_open_position" => self.gripper_open_position = float(name, v)?,
+            "gripper_closed_position" => self.gripper_closed_position = float(name, v)?,
+            "gripper_max_effort" => self.gripper_max_effort = float(name, v)?,
+            other => return Err(format!("unknown parameter {other:?}")),
+        }
+        Ok(())
+    }
+}
+
+/// Three per-axis factors (none is not an option: 1 is no scaling).
+fn scale(name: &str, v: &ParameterValue) -> Result<[f64; 3], String> {
+    xyz(name, v)?.ok_or_else(|| format!("{name} must hold 3 values (x, y, z)"))
 }
 
 /// A start-up value in the declared type: ROS tools write `1` for a double, `[]` for any

@@ -15,6 +15,10 @@ struct Recorder {
     actions: Mutex<Vec<msgs::Action>>,
     chunks: Mutex<Vec<msgs::ActionChunk>>,
     diagnostics: Mutex<Vec<CacheDiagnostics>>,
+    twists: Mutex<Vec<msgs::TwistStamped>>,
+    poses: Mutex<Vec<msgs::PoseStamped>>,
+    grippers: Mutex<Vec<f64>>,
+    gripper_goals: Mutex<Vec<msgs::GripperCommandGoal>>,
 }
 
 impl Outputs for Arc<Recorder> {
@@ -32,6 +36,45 @@ impl Outputs for Arc<Recorder> {
         self.diagnostics.lock().unwrap().push(msg);
         Ok(())
     }
+
+    fn twist(&self, msg: msgs::TwistStamped) -> Result<(), String> {
+        self.twists.lock().unwrap().push(msg);
+        Ok(())
+    }
+
+    fn pose(&self, msg: msgs::PoseStamped) -> Result<(), String> {
+        self.poses.lock().unwrap().push(msg);
+        Ok(())
+    }
+
+    fn gripper(&self, msg: msgs::Float64) -> Result<(), String> {
+        self.grippers.lock().unwrap().push(msg.data);
+        Ok(())
+    }
+
+    fn gripper_goal(&self, goal: msgs::GripperCommandGoal) -> Result<(), String> {
+        self.gripper_goals.lock().unwrap().push(goal);
+        Ok(())
+    }
+}
+
+/// The defaults with commands enabled (the parameter's default is off).
+fn enabled() -> Settings {
+    let mut s = Settings::default();
+    s.commands.enable_output = true;
+    s
+}
+
+/// Every command output on, as a robot wired to MoveIt Servo and a gripper controller.
+fn wired() -> Settings {
+    let mut s = enabled();
+    let c = &mut s.commands;
+    c.twist_output = true;
+    c.pose_output = true;
+    c.gripper_output = true;
+    c.gripper_action = true;
+    c.twist_scale.linear = [1.0, 2.0, 1.0];
+    s
 }
 
 fn worker(settings: Settings) -> (Worker<Arc<Recorder>>, Arc<Shared>, Arc<Recorder>) {
@@ -70,7 +113,7 @@ fn handle_pending(worker: &mut Worker<Arc<Recorder>>) {
 
 #[test]
 fn every_frame_received_ends_in_exactly_one_counter() {
-    let (mut w, shared, out) = worker(Settings::default());
+    let (mut w, shared, out) = worker(enabled());
     shared.offer_frame(frame(now_ns(), "rgb8", 0));
     handle_pending(&mut w);
     assert_eq!(shared.counters().frames_without_instruction, 1);
@@ -126,7 +169,7 @@ fn under_sim_time_staleness_follows_the_clock_topic() {
     let (mut w, shared, out) = worker(Settings {
         use_sim_time: true,
         stale_image_timeout: 1.0,
-        ..Settings::default()
+        ..enabled()
     });
     shared.offer_instruction("pick up the red block".into());
     shared.offer_clock(msgs::Clock {
@@ -150,7 +193,7 @@ fn under_sim_time_staleness_follows_the_clock_topic() {
 fn a_chunk_streams_one_row_per_control_tick() {
     let (mut w, shared, out) = worker(Settings {
         control_rate: 1000.0,
-        ..Settings::default()
+        ..enabled()
     });
     let rows: Vec<Vec<f64>> = (0..3).map(|r| vec![r as f64; 7]).collect();
     let report = StepReport {
@@ -175,4 +218,98 @@ fn a_chunk_streams_one_row_per_control_tick() {
     assert_eq!(streamed, [(1, 1.0, 7), (2, 2.0, 14)]);
     assert_eq!(shared.counters().actions_published, 2);
     assert!(w.next_tick.is_some());
+}
+
+#[test]
+fn commands_follow_each_action_and_none_goes_out_while_output_is_disabled() {
+    let mut settings = wired();
+    settings.commands.enable_output = false;
+    let (mut w, shared, out) = worker(settings);
+    shared.offer_instruction("pick up the red block".into());
+    let t0 = now_ns();
+    shared.offer_frame(frame(t0, "rgb8", 0));
+    handle_pending(&mut w);
+    assert!(out.actions.lock().unwrap().is_empty());
+    assert!(out.twists.lock().unwrap().is_empty() && out.grippers.lock().unwrap().is_empty());
+    let diagnostics = out.diagnostics.lock().unwrap().clone();
+    assert_eq!(diagnostics.len(), 1, "diagnostics go out while disabled");
+    assert!(!diagnostics[0].commands_enabled);
+
+    shared
+        .apply_setting("enable_output", &ros2_client::ParameterValue::Boolean(true))
+        .unwrap();
+    let ee = msgs::PoseStamped {
+        header: Header::default(),
+        pose: msgs::Pose {
+            position: [0.4, 0.0, 0.3].into(),
+            orientation: msgs::Quaternion::default(),
+        },
+    };
+    shared.offer_ee_pose(ee);
+    for (i, dt) in [(1u8, 0), (2, SECOND / 5)] {
+        shared.offer_frame(frame(t0 + SECOND + dt, "rgb8", i));
+        handle_pending(&mut w);
+    }
+    let actions = out.actions.lock().unwrap().clone();
+    assert_eq!(actions.len(), 2);
+    let twists = out.twists.lock().unwrap().clone();
+    assert_eq!(twists.len(), 1, "the first frame's period is not known yet");
+    let a = actions[1].action;
+    let t = twists[0].twist;
+    let want = [
+        a[0] / 0.2,
+        2.0 * a[1] / 0.2,
+        a[2] / 0.2,
+        a[3] / 0.2,
+        a[4] / 0.2,
+        a[5] / 0.2,
+    ];
+    let got = [
+        t.linear.x,
+        t.linear.y,
+        t.linear.z,
+        t.angular.x,
+        t.angular.y,
+        t.angular.z,
+    ];
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() < 1e-9, "{got:?} vs {want:?}");
+    }
+    assert_eq!(twists[0].header.frame_id, "base_link");
+    let poses = out.poses.lock().unwrap().clone();
+    assert_eq!(poses.len(), 2);
+    let p = poses[1].pose.position;
+    assert!((p.x - (0.4 + a[0])).abs() < 1e-12 && (p.z - (0.3 + a[2])).abs() < 1e-12);
+    let grippers = out.grippers.lock().unwrap().clone();
+    assert_eq!(grippers, [actions[0].action[6], a[6]]);
+    let goals = out.gripper_goals.lock().unwrap().len();
+    assert!(
+        (1..=2).contains(&goals),
+        "the first value sets the gripper's state"
+    );
+    assert_eq!(shared.counters().gripper_goals, goals as u64);
+}
+
+#[test]
+fn the_watchdog_stops_the_arm_once_when_frames_stop() {
+    let mut settings = wired();
+    settings.commands.watchdog_timeout = 0.05;
+    settings.control_rate = 0.0;
+    let (mut w, shared, out) = worker(settings);
+    shared.offer_instruction("pick up the red block".into());
+    shared.offer_frame(frame(now_ns(), "rgb8", 0));
+    handle_pending(&mut w);
+    let last_frame = Instant::now();
+    shared.offer_frame(frame(now_ns(), "rgb8", 1));
+    handle_pending(&mut w);
+    assert_eq!(out.twists.lock().unwrap().len(), 1);
+    let work = w.next().expect("the watchdog wakes the worker");
+    assert!(work.watchdog && work.observation.is_none());
+    assert!(last_frame.elapsed() >= Duration::from_millis(50));
+    w.handle(work);
+    let twists = out.twists.lock().unwrap().clone();
+    assert_eq!(twists.len(), 2);
+    assert_eq!(twists[1].twist, msgs::Twist::default(), "a zero twist");
+    assert_eq!(shared.counters().watchdog_stops, 1);
+    assert!(!w.commander.armed, "once per outage");
 }
