@@ -7,6 +7,7 @@ project(gated_vla_msgs)
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(std_msgs REQUIRED)
+find_package(action_msgs REQUIRED)
 
 # Interface paths are "base:relative" tuples: rosidl wants them under a msg/ directory
 # of the base, and the base here is the repository root.
@@ -15,7 +16,9 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "${_base}:msg/Action.msg"
   "${_base}:msg/ActionChunk.msg"
   "${_base}:msg/CacheDiagnostics.msg"
-  DEPENDENCIES std_msgs
+  # rosidl wants an action under a directory named action/: msg/action/ here.
+  "${CMAKE_CURRENT_SOURCE_DIR}:action/RunPolicy.action"
+  DEPENDENCIES std_msgs action_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

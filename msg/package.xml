@@ -3,13 +3,14 @@
 <package format="3">
   <name>gated_vla_msgs</name>
   <version>0.1.0</version>
-  <description>Messages of gated_vla_node: Action and CacheDiagnostics</description>
+  <description>Messages of gated_vla_node: Action, ActionChunk, CacheDiagnostics and the RunPolicy action</description>
   <maintainer email="gated-vla@example.invalid">gated_vla</maintainer>
   <license>Apache-2.0</license>
 
   <buildtool_depend>ament_cmake</buildtool_depend>
   <buildtool_depend>rosidl_default_generators</buildtool_depend>
   <depend>std_msgs</depend>
+  <depend>action_msgs</depend>
   <exec_depend>rosidl_default_runtime</exec_depend>
   <member_of_group>rosidl_interface_packages</member_of_group>
 

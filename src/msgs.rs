@@ -294,3 +294,50 @@ pub struct GripperCommandResult {
     pub stalled: bool,
     pub reached_goal: bool,
 }
+
+/// std_msgs/msg/Bool: the task-success input of RunPolicy.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Bool {
+    pub data: bool,
+}
+
+/// gated_vla_msgs/action/RunPolicy's goal.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunPolicyGoal {
+    pub instruction: String,
+    /// Policy steps; 0: no limit.
+    pub max_steps: u32,
+    /// Seconds; 0: no limit.
+    pub max_duration: f64,
+}
+
+/// gated_vla_msgs/action/RunPolicy's result.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunPolicyResult {
+    /// One of [`RunPolicyOutcome`].
+    pub outcome: u8,
+    pub steps: u32,
+    pub message: String,
+}
+
+/// RunPolicy's outcome constants, as the .action file numbers them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum RunPolicyOutcome {
+    Succeeded = 0,
+    MaxSteps = 1,
+    TimedOut = 2,
+    Canceled = 3,
+    Preempted = 4,
+    Fault = 5,
+}
+
+/// gated_vla_msgs/action/RunPolicy's feedback.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunPolicyFeedback {
+    pub step: u32,
+    pub margin: f32,
+    pub cache_state: String,
+    pub gate_rate: f32,
+    pub last_action: [f64; ACTION_DIM],
+}

@@ -16,6 +16,7 @@ pub mod commands;
 pub mod logging;
 pub mod param_services;
 pub mod params;
+pub mod run_policy;
 pub mod shared;
 pub mod startup;
 pub mod wiring;
@@ -34,6 +35,7 @@ use ros2_client::{
 
 use crate::msgs;
 use args::{Names, RosArgs};
+use run_policy::RunPolicyServer;
 use shared::{Fault, Shared};
 use startup::{build_engine, node_options, startup_parameters};
 pub use wiring::publisher_qos;
@@ -60,7 +62,7 @@ const GRIPPER_TOPIC: &str = "/vla/gripper_cmd";
 const GRIPPER_ACTION: &str = "/gripper_controller/gripper_cmd";
 
 /// Every topic the node reads and writes: (name, type, role), for `--help`.
-pub const TOPICS: [(&str, &str, &str); 17] = [
+pub const TOPICS: [(&str, &str, &str); 19] = [
     (IMAGE_TOPIC, "sensor_msgs/Image", "in: the camera"),
     (
         COMPRESSED_TOPIC,
@@ -141,6 +143,16 @@ pub const TOPICS: [(&str, &str, &str); 17] = [
         "~/reset",
         "std_srvs/Trigger",
         "service: start a new episode",
+    ),
+    (
+        "~/run_policy",
+        "gated_vla_msgs/action/RunPolicy",
+        "action: run an instruction until success, max steps or time",
+    ),
+    (
+        run_policy::SUCCESS_TOPIC,
+        "std_msgs/Bool",
+        "in: true ends the running RunPolicy goal as succeeded",
     ),
 ];
 
@@ -248,7 +260,8 @@ pub fn run(ros: RosArgs) -> Result<()> {
         names: &names,
     };
     let inputs = Inputs::subscribe(&mut w, &settings)?;
-    let (outputs, gripper_client) = DdsOutputs::advertise(&mut w, &settings)?;
+    let (run_policy, step_events) = RunPolicyServer::new(&mut w)?;
+    let (outputs, gripper_client) = DdsOutputs::advertise(&mut w, &settings, step_events)?;
     let diagnostics = w.advertise(DIAGNOSTICS_TOPIC, ("diagnostic_msgs", "DiagnosticArray"))?;
     let resets = reset_server(&mut w)?;
     let parameter_services = param_services::ParameterServices::new(&mut node, &fqn)?;
@@ -289,6 +302,7 @@ pub fn run(ros: RosArgs) -> Result<()> {
                     client.run().await;
                 }
             },
+            run_policy.run(&shared),
         )
     };
     // The node signals its spinner to stop when dropped, over a channel the spinner owns

@@ -93,6 +93,8 @@ pub(super) struct Inbox {
     /// When the latest camera frame arrived, for the watchdog.
     pub last_frame_at: Option<Instant>,
     pub reset: bool,
+    /// A RunPolicy goal ended: no instruction, no command, until the next.
+    pub stop_task: bool,
     pub shutdown: bool,
 }
 
@@ -103,6 +105,9 @@ pub struct Shared {
     pub(super) status: Mutex<Status>,
     settings: Mutex<Settings>,
     pub(super) settings_generation: AtomicU64,
+    /// Bumped when a RunPolicy goal starts or ends: a step planned under an older one is
+    /// not published.
+    pub(super) task_generation: AtomicU64,
     /// ROS time from /clock, for `use_sim_time`.
     sim_now_ns: Arc<AtomicI64>,
 }
@@ -134,6 +139,7 @@ impl Shared {
             status: Mutex::default(),
             settings: Mutex::new(settings),
             settings_generation: AtomicU64::new(0),
+            task_generation: AtomicU64::new(0),
             sim_now_ns: Arc::new(AtomicI64::new(0)),
         }
     }
@@ -220,6 +226,28 @@ impl Shared {
             return;
         }
         lock(&self.inbox).instruction = Some(text);
+        self.wake.notify_one();
+    }
+
+    /// A RunPolicy goal starts: its instruction, as a new episode.
+    pub fn start_task(&self, instruction: String) {
+        let mut inbox = lock(&self.inbox);
+        self.task_generation.fetch_add(1, Ordering::SeqCst);
+        inbox.instruction = Some(instruction);
+        inbox.reset = true;
+        inbox.stop_task = false;
+        drop(inbox);
+        self.wake.notify_one();
+    }
+
+    /// A RunPolicy goal ended: from now on nothing planned before is published, and the
+    /// worker stops the arm.
+    pub fn stop_task(&self) {
+        let mut inbox = lock(&self.inbox);
+        self.task_generation.fetch_add(1, Ordering::SeqCst);
+        inbox.instruction = None;
+        inbox.stop_task = true;
+        drop(inbox);
         self.wake.notify_one();
     }
 

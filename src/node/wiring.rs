@@ -14,6 +14,7 @@ use ros2_client::{
 
 use super::args::Names;
 use super::params::{Reliability, Settings};
+use super::run_policy::{StepEvent, StepEvents};
 use super::shared::{Fault, Frame, Shared};
 use super::worker::Outputs;
 use super::{
@@ -66,7 +67,7 @@ pub struct Wiring<'a> {
 }
 
 impl Wiring<'_> {
-    fn subscribe<M: 'static>(
+    pub fn subscribe<M: 'static>(
         &mut self,
         name: &str,
         (pkg, ty): (&str, &str),
@@ -204,13 +205,19 @@ pub struct DdsOutputs {
     gripper: Option<Publisher<msgs::Float64>>,
     /// To the task that sends GripperCommand goals ([`GripperClient::run`]).
     gripper_goals: Option<smol::channel::Sender<msgs::GripperCommandGoal>>,
+    /// Every step and action, to the RunPolicy action server.
+    events: StepEvents,
 }
 
 const OURS: &str = "gated_vla_msgs";
 
 impl DdsOutputs {
     /// The publishers, and the gripper action client when `gripper_action` is set.
-    pub fn advertise(w: &mut Wiring, settings: &Settings) -> Result<(Self, Option<GripperClient>)> {
+    pub fn advertise(
+        w: &mut Wiring,
+        settings: &Settings,
+        events: StepEvents,
+    ) -> Result<(Self, Option<GripperClient>)> {
         let c = &settings.commands;
         let gripper_client = c
             .gripper_action
@@ -233,6 +240,7 @@ impl DdsOutputs {
                 .then(|| w.advertise(GRIPPER_TOPIC, ("std_msgs", "Float64")))
                 .transpose()?,
             gripper_goals: gripper_client.as_ref().map(|g| g.goals.0.clone()),
+            events,
         };
         Ok((outputs, gripper_client))
     }
@@ -250,6 +258,7 @@ fn publish<M: serde::Serialize + std::fmt::Debug>(
 
 impl Outputs for DdsOutputs {
     fn action(&self, msg: msgs::Action) -> Result<(), String> {
+        let _ = self.events.try_send(StepEvent::Action(msg.clone()));
         self.action.publish(msg).map_err(|e| format!("{e:?}"))
     }
 
@@ -258,6 +267,7 @@ impl Outputs for DdsOutputs {
     }
 
     fn diagnostics(&self, msg: msgs::CacheDiagnostics) -> Result<(), String> {
+        let _ = self.events.try_send(StepEvent::Step(msg.clone()));
         self.diagnostics.publish(msg).map_err(|e| format!("{e:?}"))
     }
 

@@ -45,6 +45,8 @@ struct Work {
     reset: bool,
     /// Frames stopped arriving after a command: stop the arm.
     watchdog: bool,
+    /// A RunPolicy goal ended: drop the instruction and stop the arm.
+    stop_task: bool,
 }
 
 /// The planned chunk being streamed, one row per control tick.
@@ -70,6 +72,8 @@ pub struct Worker<O: Outputs> {
     /// The next control tick, while `control_rate` > 0.
     next_tick: Option<Instant>,
     commander: Commander,
+    /// The RunPolicy goal (start or end) this worker last saw.
+    task_generation: u64,
 }
 
 /// Takes the latest frame, with the latest companions beside it.
@@ -106,7 +110,14 @@ impl<O: Outputs> Worker<O> {
             chunk: None,
             next_tick,
             commander: Commander::default(),
+            task_generation: 0,
         }
+    }
+
+    /// False once a RunPolicy goal has started or ended since this worker last looked: what
+    /// it planned belongs to the goal before.
+    fn task_current(&self) -> bool {
+        self.shared.task_generation.load(Ordering::SeqCst) == self.task_generation
     }
 
     /// When the watchdog fires unless a frame arrives: armed by a command, at
@@ -135,6 +146,7 @@ impl<O: Outputs> Worker<O> {
                 || watchdog_due
                 || inbox.instruction.is_some()
                 || inbox.reset
+                || inbox.stop_task
             {
                 let observation = frame_due.then(|| take_observation(&mut inbox)).flatten();
                 return Some(Work {
@@ -142,6 +154,7 @@ impl<O: Outputs> Worker<O> {
                     instruction: inbox.instruction.take(),
                     reset: std::mem::take(&mut inbox.reset),
                     watchdog: watchdog_due,
+                    stop_task: std::mem::take(&mut inbox.stop_task),
                 });
             }
             let wake_at = match (self.next_tick, watchdog) {
@@ -172,6 +185,10 @@ impl<O: Outputs> Worker<O> {
     }
 
     fn handle(&mut self, work: Work) {
+        self.task_generation = self.shared.task_generation.load(Ordering::SeqCst);
+        if work.stop_task {
+            self.stop_task();
+        }
         if work.reset {
             self.engine.reset();
             self.chunk = None;
@@ -206,6 +223,17 @@ impl<O: Outputs> Worker<O> {
             timeout_s = settings.commands.watchdog_timeout,
             "no camera frame within watchdog_timeout: sent a zero twist, holding until frames return"
         );
+    }
+
+    /// A RunPolicy goal ended (succeeded, canceled, preempted, out of steps or time): no
+    /// instruction until the next one, the chunk dropped, the arm stopped.
+    fn stop_task(&mut self) {
+        let settings = self.shared.settings();
+        self.instruction = None;
+        lock(&self.shared.status).instruction = None;
+        self.chunk = None;
+        self.commander.stop(&self.outputs, &settings, self.now());
+        tracing::info!("the goal ended: commands stopped until the next instruction");
     }
 
     /// Now by the node's clock (ROS time under use_sim_time), for command stamps.
@@ -245,7 +273,7 @@ impl<O: Outputs> Worker<O> {
         let Some(due) = self.next_tick.filter(|&t| Instant::now() >= t) else {
             return;
         };
-        if !self.shared.settings().commands.enable_output {
+        if !self.shared.settings().commands.enable_output || !self.task_current() {
             self.chunk = None;
         }
         let next_action = self.chunk.as_mut().and_then(|chunk| {
@@ -289,6 +317,10 @@ impl<O: Outputs> Worker<O> {
         let Some(report) = self.step(&inputs) else {
             return;
         };
+        if !self.task_current() {
+            tracing::debug!("a goal started or ended during the step: not published");
+            return;
+        }
         let ee_position = lock(&self.shared.inbox)
             .ee_pose
             .as_ref()

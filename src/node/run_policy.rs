@@ -1,0 +1,262 @@
+//! The `RunPolicy` action (gated_vla_msgs/action/RunPolicy): "run this instruction until
+//! done". A goal starts a new episode on its instruction; each planned step is feedback;
+//! it ends on a true on `/vla/task_success` (succeeded), at `max_steps` or `max_duration`,
+//! on cancel, or when a new goal preempts it. Its end stops commands at once: the worker
+//! publishes nothing planned before it ([`Shared::stop_task`]) and sends a zero twist.
+
+use std::pin::Pin;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use futures::stream::FuturesUnordered;
+use futures::{pin_mut, FutureExt, StreamExt};
+use ros2_client::action::{
+    ActionServerQosPolicies, AsyncActionServer, ExecutingGoalHandle, GoalEndStatus,
+};
+use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::{ActionTypeName, Message, QosProfile, ServiceMapping, Subscription};
+
+use super::shared::Shared;
+use super::wiring::{publisher_qos, ros_name, Wiring};
+use crate::action::ACTION_DIM;
+use crate::msgs::{self, RunPolicyFeedback, RunPolicyGoal, RunPolicyOutcome, RunPolicyResult};
+
+impl Message for RunPolicyGoal {}
+impl Message for RunPolicyResult {}
+impl Message for RunPolicyFeedback {}
+
+type Server = AsyncActionServer<RunPolicyGoal, RunPolicyResult, RunPolicyFeedback>;
+type Handle = ExecutingGoalHandle<RunPolicyGoal>;
+
+/// What the worker published, forwarded by the DDS outputs.
+#[derive(Debug, Clone)]
+pub enum StepEvent {
+    Step(msgs::CacheDiagnostics),
+    Action(msgs::Action),
+}
+
+pub type StepEvents = smol::channel::Sender<StepEvent>;
+
+/// The goal being run.
+struct Running {
+    handle: Handle,
+    goal: RunPolicyGoal,
+    started: Instant,
+    steps: u32,
+    gate_fired: u32,
+    last_action: [f64; ACTION_DIM],
+}
+
+impl Running {
+    fn deadline(&self) -> Option<Instant> {
+        let d = self.goal.max_duration;
+        (d > 0.0).then(|| self.started + Duration::from_secs_f64(d))
+    }
+}
+
+pub struct RunPolicyServer {
+    server: Server,
+    success: Subscription<msgs::Bool>,
+    events: smol::channel::Receiver<StepEvent>,
+}
+
+const ACTION: &str = "~/run_policy";
+pub const SUCCESS_TOPIC: &str = "/vla/task_success";
+
+type Pending<'a> = Pin<Box<dyn std::future::Future<Output = ()> + 'a>>;
+
+impl RunPolicyServer {
+    /// The action server on `~/run_policy`, its success topic, and the sender the DDS
+    /// outputs forward each step to.
+    pub fn new(w: &mut Wiring) -> Result<(Self, StepEvents)> {
+        let name = ros_name(w.names, ACTION)?;
+        let qos = publisher_qos();
+        let policies = ActionServerQosPolicies {
+            goal_service: qos.clone(),
+            result_service: qos.clone(),
+            cancel_service: qos.clone(),
+            feedback_publisher: qos.clone(),
+            // rcl's action status QoS: a client subscribes transient-local, keep last 1,
+            // and counts the server available only once it has matched this publisher.
+            status_publisher: QosProfile::publisher_default()
+                .reliability_reliable(WhenFull::DEFAULT)
+                .durability(Durability::TransientLocal)
+                .history(History::KeepLast { depth: 1 }),
+        };
+        let server = w
+            .node
+            .create_action_server(
+                ServiceMapping::Enhanced,
+                &name,
+                &ActionTypeName::new("gated_vla_msgs", "RunPolicy"),
+                policies,
+            )
+            .map_err(|e| anyhow::anyhow!("cannot create the RunPolicy action {name}: {e:?}"))?;
+        let success = w.subscribe(SUCCESS_TOPIC, ("std_msgs", "Bool"), &qos)?;
+        let (events_tx, events) = smol::channel::unbounded();
+        let server = Self {
+            server: AsyncActionServer::new(server),
+            success,
+            events,
+        };
+        Ok((server, events_tx))
+    }
+
+    /// Serves goals until the node stops.
+    pub async fn run(&self, shared: &Shared) {
+        let mut running: Option<Running> = None;
+        // Results wait for the client's result request: never in the loop's way.
+        let mut results: FuturesUnordered<Pending> = FuturesUnordered::new();
+        let success = self.success.async_stream();
+        pin_mut!(success);
+        loop {
+            let deadline = running.as_ref().and_then(Running::deadline);
+            let timer = async move {
+                match deadline {
+                    Some(t) => {
+                        smol::Timer::at(t).await;
+                    }
+                    None => futures::future::pending::<()>().await,
+                }
+            };
+            futures::select! {
+                goal = self.server.receive_new_goal().fuse() => {
+                    let Ok(new) = goal else { continue };
+                    if let Some(old) = running.take() {
+                        results.push(self.finish(shared, old, RunPolicyOutcome::Preempted,
+                            "preempted by a new goal".into()));
+                    }
+                    running = self.start(shared, new).await;
+                }
+                cancel = self.server.receive_cancel_request().fuse() => {
+                    let Ok(cancel) = cancel else { continue };
+                    let ours = running.as_ref().filter(|r| cancel.contains_goal(&r.handle.goal_id()));
+                    let ids: Vec<_> = ours.map(|r| r.handle.goal_id()).into_iter().collect();
+                    if !ids.is_empty() {
+                        // Stop first: nothing planned before the cancel goes out.
+                        shared.stop_task();
+                    }
+                    if let Err(e) = self.server.respond_to_cancel_requests(&cancel, ids.into_iter()).await {
+                        tracing::warn!("cannot answer a RunPolicy cancel request: {e:?}");
+                    }
+                    if ours.is_some() {
+                        let r = running.take().expect("the goal being canceled");
+                        results.push(self.finish(shared, r, RunPolicyOutcome::Canceled,
+                            "canceled".into()));
+                    }
+                }
+                event = self.events.recv().fuse() => {
+                    let (Ok(event), Some(r)) = (event, running.as_mut()) else { continue };
+                    if let Some(outcome) = self.on_event(r, event).await {
+                        let r = running.take().expect("the goal that ran out of steps");
+                        let message = format!("{} steps", r.steps);
+                        results.push(self.finish(shared, r, outcome, message));
+                    }
+                }
+                done = success.next() => {
+                    let is_true = matches!(done, Some(Ok((msgs::Bool { data: true }, _))));
+                    if let (true, Some(r)) = (is_true, running.take()) {
+                        let message = format!("true on {SUCCESS_TOPIC}");
+                        results.push(self.finish(shared, r, RunPolicyOutcome::Succeeded, message));
+                    }
+                }
+                _ = timer.fuse() => {
+                    if let Some(r) = running.take() {
+                        let message = format!("max_duration {} s", r.goal.max_duration);
+                        results.push(self.finish(shared, r, RunPolicyOutcome::TimedOut, message));
+                    }
+                }
+                _ = results.select_next_some() => {}
+            }
+        }
+    }
+
+    /// Accepts a goal and starts its episode; `None` when the goal was refused.
+    async fn start(
+        &self,
+        shared: &Shared,
+        new: ros2_client::action::NewGoalHandle<RunPolicyGoal>,
+    ) -> Option<Running> {
+        let goal = self.server.get_new_goal(new.clone())?;
+        let bad_duration = goal.max_duration.is_nan() || goal.max_duration < 0.0;
+        if goal.instruction.trim().is_empty() || bad_duration {
+            tracing::warn!("RunPolicy goal refused: it needs an instruction and max_duration >= 0");
+            let _ = self.server.reject_goal(new).await;
+            return None;
+        }
+        let accepted = self.server.accept_goal(new).await.ok()?;
+        let handle = self.server.start_executing_goal(accepted).await.ok()?;
+        tracing::info!(instruction = %goal.instruction, max_steps = goal.max_steps,
+            max_duration = goal.max_duration, "RunPolicy goal accepted");
+        shared.start_task(goal.instruction.clone());
+        Some(Running {
+            handle,
+            goal,
+            started: Instant::now(),
+            steps: 0,
+            gate_fired: 0,
+            last_action: [0.0; ACTION_DIM],
+        })
+    }
+
+    /// Counts a step and sends its feedback; the outcome when it was the goal's last.
+    async fn on_event(&self, r: &mut Running, event: StepEvent) -> Option<RunPolicyOutcome> {
+        match event {
+            StepEvent::Action(action) => {
+                r.last_action = action.action;
+                None
+            }
+            StepEvent::Step(d) => {
+                r.steps += 1;
+                r.gate_fired += u32::from(d.gate_fired);
+                let feedback = RunPolicyFeedback {
+                    step: r.steps,
+                    margin: d.margin,
+                    cache_state: d.cache_state,
+                    gate_rate: r.gate_fired as f32 / r.steps as f32,
+                    last_action: r.last_action,
+                };
+                if let Err(e) = self
+                    .server
+                    .publish_feedback(r.handle.clone(), feedback)
+                    .await
+                {
+                    tracing::warn!("cannot publish RunPolicy feedback: {e:?}");
+                }
+                let max = r.goal.max_steps;
+                (max > 0 && r.steps >= max).then_some(RunPolicyOutcome::MaxSteps)
+            }
+        }
+    }
+
+    /// Ends a goal: commands stop now; the result goes out when the client asks for it.
+    fn finish<'a>(
+        &'a self,
+        shared: &Shared,
+        r: Running,
+        outcome: RunPolicyOutcome,
+        message: String,
+    ) -> Pending<'a> {
+        shared.stop_task();
+        tracing::info!(?outcome, steps = r.steps, "RunPolicy goal ended: {message}");
+        let status = match outcome {
+            RunPolicyOutcome::Succeeded => GoalEndStatus::Succeeded,
+            RunPolicyOutcome::Canceled => GoalEndStatus::Canceled,
+            _ => GoalEndStatus::Aborted,
+        };
+        let result = RunPolicyResult {
+            outcome: outcome as u8,
+            steps: r.steps,
+            message,
+        };
+        Box::pin(async move {
+            if let Err(e) = self
+                .server
+                .send_result_response(r.handle, status, result)
+                .await
+            {
+                tracing::warn!("cannot send the RunPolicy result: {e:?}");
+            }
+        })
+    }
+}
