@@ -17,7 +17,7 @@ EPISODES=${1:-6}
 export ROS_DISTRO=${ROS_DISTRO:-jazzy}
 cargo build --release --quiet --bin gated_vla_node --bin gvla
 BIN=${CARGO_TARGET_DIR:-$ROOT/target}/release
-"$BIN/gated_vla_node" --ros-args --params-file params/demo.yaml &
+"$BIN/gated_vla_node" --autostart --ros-args --params-file params/demo.yaml &
 NODE_PID=$!
 trap 'kill -INT $NODE_PID 2>/dev/null; wait $NODE_PID' EXIT
 "$BIN/gvla" sim eval --ros --suites "${SUITES:-goal}" --episodes "$EPISODES" --out "${DEMO_OUT:-sim-demo}"

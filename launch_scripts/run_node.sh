@@ -10,4 +10,6 @@ if [ -z "$NODE" ]; then
     cargo build --release --quiet --manifest-path "$ROOT/Cargo.toml" --bin gated_vla_node
     NODE=${CARGO_TARGET_DIR:-$ROOT/target}/release/gated_vla_node
 fi
-exec "$NODE" --ros-args --params-file "$PARAMS" "$@"
+# --autostart: configure and activate at once (without it the node waits, unconfigured,
+# for a lifecycle manager).
+exec "$NODE" --autostart --ros-args --params-file "$PARAMS" "$@"

@@ -10,13 +10,14 @@ fn parameter_help() -> String {
     let mut text = String::from(
         "ROS arguments (after --ros-args): -p NAME:=VALUE, --params-file FILE, -r FROM:=TO \
          (also __node:=NAME, __ns:=/NS), --log-level LEVEL. ROS_DOMAIN_ID selects the domain.\n\n\
-         Parameters (* : changes live, from the next step on):\n",
+         Parameters (* : changes live, from the next step on; c : while unconfigured, read at\n\
+         configure):\n",
     );
     for spec in SPECS {
-        let live = if spec.when == node::params::When::Live {
-            "*"
-        } else {
-            " "
+        let live = match spec.when {
+            node::params::When::Live => "*",
+            node::params::When::Configure => "c",
+            node::params::When::Startup => " ",
         };
         text.push_str(&format!(
             "  {live} {:<28} {}\n",
@@ -37,7 +38,13 @@ fn parameter_help() -> String {
     about = "OpenVLA with gated VLA-Cache as a ROS 2 node",
     after_help = parameter_help()
 )]
-struct Cli {}
+struct Cli {
+    /// Configure and activate at start (the one-command use; a checkpoint that does not
+    /// load ends the node). Without it the node starts unconfigured, as a managed node,
+    /// and waits for ~/change_state.
+    #[arg(long)]
+    autostart: bool,
+}
 
 fn main() -> ExitCode {
     let argv: Vec<String> = std::env::args().skip(1).collect();
@@ -48,9 +55,9 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    Cli::parse_from(std::iter::once("gated_vla_node".to_string()).chain(own));
+    let cli = Cli::parse_from(std::iter::once("gated_vla_node".to_string()).chain(own));
     node::logging::init(ros.log_level.as_deref());
-    match node::run(ros) {
+    match node::run(ros, cli.autostart) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");

@@ -13,7 +13,9 @@
 
 pub mod args;
 pub mod commands;
+pub mod lifecycle;
 pub mod logging;
+pub mod managed;
 pub mod param_services;
 pub mod params;
 pub mod run_policy;
@@ -35,12 +37,13 @@ use ros2_client::{
 
 use crate::msgs;
 use args::{Names, RosArgs};
+use lifecycle::Transition;
+use managed::Managed;
 use run_policy::RunPolicyServer;
 use shared::{Fault, Shared};
-use startup::{build_engine, node_options, startup_parameters};
+use startup::{node_options, startup_parameters};
 pub use wiring::publisher_qos;
 use wiring::{ros_name, DdsOutputs, Inputs, Wiring};
-use worker::Worker;
 
 pub const DEFAULT_NODE_NAME: &str = "gated_vla_node";
 const IMAGE_TOPIC: &str = "/camera/image_raw";
@@ -62,7 +65,7 @@ const GRIPPER_TOPIC: &str = "/vla/gripper_cmd";
 const GRIPPER_ACTION: &str = "/gripper_controller/gripper_cmd";
 
 /// Every topic the node reads and writes: (name, type, role), for `--help`.
-pub const TOPICS: [(&str, &str, &str); 19] = [
+pub const TOPICS: [(&str, &str, &str); 21] = [
     (IMAGE_TOPIC, "sensor_msgs/Image", "in: the camera"),
     (
         COMPRESSED_TOPIC,
@@ -143,6 +146,16 @@ pub const TOPICS: [(&str, &str, &str); 19] = [
         "~/reset",
         "std_srvs/Trigger",
         "service: start a new episode",
+    ),
+    (
+        "~/change_state",
+        "lifecycle_msgs/ChangeState",
+        "service: configure, activate, deactivate, cleanup, shutdown (and the four queries)",
+    ),
+    (
+        "~/transition_event",
+        "lifecycle_msgs/TransitionEvent",
+        "out: every lifecycle step",
     ),
     (
         "~/run_policy",
@@ -234,13 +247,14 @@ async fn watch(
     }
 }
 
-/// Runs the node until Ctrl-C (SIGINT) or SIGTERM.
-pub fn run(ros: RosArgs) -> Result<()> {
+/// Runs the node until Ctrl-C (SIGINT) or SIGTERM. It starts unconfigured and waits for
+/// `~/change_state`; with `autostart` it configures and activates itself, and a checkpoint
+/// that does not load ends it.
+pub fn run(ros: RosArgs, autostart: bool) -> Result<()> {
     let names = Names::new(DEFAULT_NODE_NAME, &ros);
     let fqn = names.fully_qualified_node();
-    let mut startup = startup_parameters(&ros, &fqn)?;
+    let startup = startup_parameters(&ros, &fqn)?;
     let domain = domain_id()?;
-    let engine = build_engine(&mut startup)?;
     let settings = startup.settings.clone();
     let shared = Arc::new(Shared::new(settings.clone()));
     let started = Arc::new(AtomicBool::new(false));
@@ -264,6 +278,12 @@ pub fn run(ros: RosArgs) -> Result<()> {
     let (outputs, gripper_client) = DdsOutputs::advertise(&mut w, &settings, step_events)?;
     let diagnostics = w.advertise(DIAGNOSTICS_TOPIC, ("diagnostic_msgs", "DiagnosticArray"))?;
     let resets = reset_server(&mut w)?;
+    let banner = format!(
+        "node {fqn}, domain {domain}, image {}, instruction {}",
+        names.resolve(IMAGE_TOPIC),
+        names.resolve(INSTRUCTION_TOPIC)
+    );
+    let managed = Managed::new(&mut w, Arc::clone(&shared), startup, outputs, banner)?;
     let parameter_services = param_services::ParameterServices::new(&mut node, &fqn)?;
     let spinner = node
         .spinner()
@@ -276,21 +296,25 @@ pub fn run(ros: RosArgs) -> Result<()> {
     })
     .context("cannot install the Ctrl-C handler")?;
 
-    let oft = engine.model().oft.is_some();
-    let worker = Worker::new(engine, Arc::clone(&shared), outputs);
-    let worker = std::thread::Builder::new()
-        .name("inference".into())
-        .spawn(move || worker.run())
-        .context("cannot start the inference thread")?;
-    tracing::info!(
-        node = %fqn,
-        domain,
-        image = %names.resolve(IMAGE_TOPIC),
-        oft,
-        instruction = %names.resolve(INSTRUCTION_TOPIC),
-        "ready"
-    );
-
+    // The node signals its spinner to stop when dropped, over a channel the spinner owns
+    // (ros2-client node.rs:641-648, 1467-1474): the spinner must outlive the node.
+    let mut spin = Box::pin(spinner.spin().fuse());
+    let start = async {
+        if !autostart {
+            tracing::info!(
+                node = %fqn,
+                "unconfigured: configure and activate it on {fqn}/change_state \
+                 (ros2 lifecycle set {fqn} configure), or start with --autostart"
+            );
+            return Ok(());
+        }
+        for t in [Transition::Configure, Transition::Activate] {
+            if !managed.change(&node, &t.msg()).await {
+                bail!("{} failed (see above)", t.label());
+            }
+        }
+        Ok(())
+    };
     let all = async {
         futures::join!(
             inputs.forward_all(&shared),
@@ -303,25 +327,20 @@ pub fn run(ros: RosArgs) -> Result<()> {
                 }
             },
             run_policy.run(&shared),
+            managed.serve(&node),
         )
     };
-    // The node signals its spinner to stop when dropped, over a channel the spinner owns
-    // (ros2-client node.rs:641-648, 1467-1474): the spinner must outlive the node.
-    let mut spin = Box::pin(spinner.spin().fuse());
     let result = smol::block_on(async {
         futures::select! {
             r = spin => r.map_err(|e| anyhow::anyhow!("the spinner stopped: {e:?}")),
-            _ = all.fuse() => Ok(()),
+            r = async { start.await?; all.await; Ok(()) }.fuse() => r,
             _ = stop_rx.recv().fuse() => {
                 tracing::info!("shutting down");
                 Ok(())
             }
         }
     });
-    shared.shutdown();
-    if worker.join().is_err() {
-        tracing::error!("the inference thread panicked");
-    }
+    smol::block_on(managed.finish());
     drop(node);
     drop(spin);
     result

@@ -95,7 +95,7 @@ fn describe(node: &Node, name: &str) -> ParameterDescriptor {
         param_type: value.to_parameter_type(),
         description: spec.description.to_string(),
         additional_constraints: String::new(),
-        read_only: spec.when == When::Startup,
+        read_only: spec.when != When::Live,
         dynamic_typing: false,
         range,
     }
@@ -141,12 +141,7 @@ fn set_atomically(node: &Node, shared: &Shared, params: Vec<Parameter>) -> Resul
             return Err(format!("parameter {} cannot change its type", p.name));
         }
         if let Some(spec) = params::spec(&p.name) {
-            if spec.when == When::Startup {
-                return Err(format!(
-                    "{} is read at start-up only; restart the node to change it",
-                    p.name
-                ));
-            }
+            params::changeable(spec, shared.is_unconfigured())?;
             settings.apply(&p.name, &p.value)?;
         }
     }

@@ -178,6 +178,11 @@ impl RunPolicyServer {
         new: ros2_client::action::NewGoalHandle<RunPolicyGoal>,
     ) -> Option<Running> {
         let goal = self.server.get_new_goal(new.clone())?;
+        if !shared.is_active() {
+            tracing::warn!("RunPolicy goal refused: the node is not active (lifecycle activate)");
+            let _ = self.server.reject_goal(new).await;
+            return None;
+        }
         let bad_duration = goal.max_duration.is_nan() || goal.max_duration < 0.0;
         if goal.instruction.trim().is_empty() || bad_duration {
             tracing::warn!("RunPolicy goal refused: it needs an instruction and max_duration >= 0");

@@ -8,7 +8,7 @@
 //! failed (the engine erred), non-finite, or planned (a chunk came of it). Once the worker
 //! is idle their sum is `frames_received`.
 
-use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -78,6 +78,7 @@ pub(super) struct Status {
     pub last_step: Option<CacheDiagnostics>,
     /// The last published action: DDS delivery of its frame to publication, less inference.
     pub overhead_ms: Option<f64>,
+    pub lifecycle_state: &'static str,
 }
 
 #[derive(Default)]
@@ -108,6 +109,7 @@ pub struct Shared {
     /// Bumped when a RunPolicy goal starts or ends: a step planned under an older one is
     /// not published.
     pub(super) task_generation: AtomicU64,
+    active: AtomicBool,
     /// ROS time from /clock, for `use_sim_time`.
     sim_now_ns: Arc<AtomicI64>,
 }
@@ -140,6 +142,7 @@ impl Shared {
             settings: Mutex::new(settings),
             settings_generation: AtomicU64::new(0),
             task_generation: AtomicU64::new(0),
+            active: AtomicBool::new(false),
             sim_now_ns: Arc::new(AtomicI64::new(0)),
         }
     }
@@ -256,9 +259,38 @@ impl Shared {
         self.wake.notify_one();
     }
 
-    pub fn shutdown(&self) {
+    /// Ends the worker's loop (deactivate, shutdown).
+    pub fn stop_worker(&self) {
         lock(&self.inbox).shutdown = true;
         self.wake.notify_one();
+    }
+
+    /// Before a worker starts: frames that arrived while none ran are not acted on.
+    pub fn prepare_worker(&self) {
+        let mut inbox = lock(&self.inbox);
+        inbox.shutdown = false;
+        inbox.frame = None;
+    }
+
+    /// The settings a configured model resolved (the family's cache defaults, its depth).
+    pub fn replace_settings(&self, settings: Settings) {
+        *lock(&self.settings) = settings;
+        self.settings_generation.fetch_add(1, Ordering::SeqCst);
+    }
+
+    pub fn set_lifecycle_state(&self, label: &'static str, active: bool) {
+        lock(&self.status).lifecycle_state = label;
+        self.active.store(active, Ordering::SeqCst);
+    }
+
+    /// Configure-time parameters may change only now.
+    pub fn is_unconfigured(&self) -> bool {
+        lock(&self.status).lifecycle_state == "unconfigured"
+    }
+
+    /// Whether the node is active (a worker runs): RunPolicy goals need it.
+    pub fn is_active(&self) -> bool {
+        self.active.load(Ordering::SeqCst)
     }
 
     /// Counts a fault, keeps it as `last_error` and logs it.
@@ -315,6 +347,7 @@ impl Shared {
                 status.instruction.clone().unwrap_or_default(),
             ),
             ("last_error", status.last_error.clone()),
+            ("lifecycle_state", status.lifecycle_state.to_string()),
         ];
         if let Some(d) = &status.last_step {
             values.extend([
@@ -341,6 +374,7 @@ impl Shared {
             .last_error_at
             .is_some_and(|t| t.elapsed() < Duration::from_secs(10));
         let (level, message) = match (&status.last_step, recent_error) {
+            _ if !self.is_active() => (DiagnosticStatus::OK, status.lifecycle_state.to_string()),
             (_, true) => (DiagnosticStatus::WARN, status.last_error.clone()),
             (None, false) => (DiagnosticStatus::OK, "waiting for frames".to_string()),
             (Some(_), false) => (DiagnosticStatus::OK, "running".to_string()),

@@ -10,7 +10,7 @@ use anyhow::Result;
 use ros2_client::{NodeOptions, ParameterValue};
 
 use super::args::{read_params_file, ParamSource, RosArgs};
-use super::params::{self, Settings, When};
+use super::params::{self, Settings};
 use super::shared::Shared;
 use crate::model::LoadOptions;
 use crate::policy::cache_config as knob;
@@ -18,6 +18,7 @@ use crate::policy::{CacheConfig, CacheOverrides, Engine};
 use crate::runtime::EngineSpec;
 
 /// The parameter values the node starts with, and the names the user set.
+#[derive(Clone)]
 pub struct StartupParameters {
     pub settings: Settings,
     pub values: BTreeMap<String, ParameterValue>,
@@ -153,10 +154,8 @@ pub fn node_options(
             let Some(spec) = params::spec(name) else {
                 return Ok(()); // Undeclared names: the store's own rules apply.
             };
-            if spec.when == When::Startup && is_started.load(Ordering::SeqCst) {
-                return Err(format!(
-                    "{name} is read at start-up only; restart the node to change it"
-                ));
+            if is_started.load(Ordering::SeqCst) {
+                params::changeable(spec, check.is_unconfigured())?;
             }
             check.check_setting(name, value)
         }))

@@ -176,12 +176,18 @@ impl<O: Outputs> Worker<O> {
         }
     }
 
-    /// Runs until [`Shared::shutdown`].
-    pub fn run(mut self) {
+    /// Runs until [`Shared::stop_worker`]; the arm is told to stop, and the engine and the
+    /// outputs come back for the next activation.
+    pub fn run(mut self) -> (Engine, O) {
         while let Some(work) = self.next() {
             self.handle(work);
         }
+        if self.commander.armed {
+            let settings = self.shared.settings();
+            self.commander.stop(&self.outputs, &settings, self.now());
+        }
         tracing::info!("worker stopped");
+        (self.engine, self.outputs)
     }
 
     fn handle(&mut self, work: Work) {

@@ -78,10 +78,10 @@ class NodeProcess:
     def text(self):
         return self.log_path.read_text(errors="replace")
 
-    def wait_ready(self, timeout=60.0):
+    def wait_ready(self, line=" ready", timeout=60.0):
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if " ready" in self.text():
+            if line in self.text():
                 return
             if self.proc.poll() is not None:
                 raise AssertionError(f"node exited with {self.proc.returncode}:\n{self.text()}")
@@ -282,17 +282,17 @@ def domain():
 def start_node(tmp_path, domain):
     started = []
 
-    def start(*ros_args, env=None, wait=True):
+    def start(*ros_args, env=None, wait=True, autostart=True):
         if not any(str(a).startswith("checkpoint:=") for a in ros_args):
             ros_args = ("-p", f"checkpoint:={TINY}", *ros_args)
         # Commands are off by default (a real robot's safe start); the tests read them.
         if not any(str(a).startswith("enable_output:=") for a in ros_args):
             ros_args = ("-p", "enable_output:=true", *ros_args)
-        args = ["--ros-args", *ros_args]
+        args = [*(["--autostart"] if autostart else []), "--ros-args", *ros_args]
         proc = NodeProcess(domain, args, tmp_path / f"node{len(started)}.log", env)
         started.append(proc)
         if wait:
-            proc.wait_ready()
+            proc.wait_ready(" ready" if autostart else "unconfigured:")
         return proc
 
     yield start

@@ -16,7 +16,7 @@ use crate::runtime::{GuardConfig, Violation, Workspace};
 
 mod specs;
 
-pub use specs::{spec, Spec, When, DEFAULT_MAX_IMAGE_PIXELS, SPECS};
+pub use specs::{changeable, spec, Spec, When, DEFAULT_MAX_IMAGE_PIXELS, SPECS};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Reliability {

@@ -13,7 +13,9 @@ use crate::policy::CacheConfig;
 pub enum When {
     /// From the next step on.
     Live,
-    /// Read at start-up only; a later set is refused.
+    /// Read when the node configures (loads the model): settable while it is unconfigured.
+    Configure,
+    /// Read at start-up only (DDS entities are made from it); a later set is refused.
     Startup,
 }
 
@@ -85,21 +87,21 @@ pub const SPECS: &[Spec] = &[
         name: "checkpoint",
         description:
             "OpenVLA checkpoint directory (Hugging Face layout); empty: the embedded demo model",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::String(String::new()),
     },
     Spec {
         name: "unnorm_key",
         description: "norm_stats key that un-normalizes actions; empty: the checkpoint's only key",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::String(String::new()),
     },
     Spec {
         name: "dtype",
         description: "f32 | f16: compute dtype",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::String("f32".into()),
     },
@@ -107,7 +109,7 @@ pub const SPECS: &[Spec] = &[
         name: "quantize",
         description: "none | q8_0 | q4k: the LLM's linear layers in ggml blocks (f32 only); \
                       a gvla quantize checkpoint is quantized already",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::String("none".into()),
     },
@@ -115,14 +117,14 @@ pub const SPECS: &[Spec] = &[
         name: "num_threads",
         description:
             "inference threads in [0, 1024]; 0: every core (leave some to DDS by giving fewer)",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::Int(0, 1024),
         default: || ParameterValue::Integer(0),
     },
     Spec {
         name: "center_crop",
         description: "center-crop 0.9 of the image area before resizing (the LIBERO convention)",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
@@ -349,6 +351,23 @@ pub const SPECS: &[Spec] = &[
         default: || ParameterValue::String("volatile".into()),
     },
 ];
+
+/// Whether a parameter may change now: live ones always, configure-time ones while the node
+/// is unconfigured, start-up ones never once the node runs.
+pub fn changeable(spec: &Spec, unconfigured: bool) -> Result<(), String> {
+    match spec.when {
+        When::Live => Ok(()),
+        When::Configure if unconfigured => Ok(()),
+        When::Configure => Err(format!(
+            "{} is read when the node configures; deactivate and clean it up, then set it",
+            spec.name
+        )),
+        When::Startup => Err(format!(
+            "{} is read at start-up only; restart the node to change it",
+            spec.name
+        )),
+    }
+}
 
 pub fn spec(name: &str) -> Option<&'static Spec> {
     SPECS.iter().find(|s| s.name == name)

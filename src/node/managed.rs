@@ -1,0 +1,329 @@
+//! The node as a managed (lifecycle) node: what each transition does to the engine and the
+//! worker ([`lifecycle`](super::lifecycle) has the graph), the lifecycle_msgs services that
+//! request them, and `~/transition_event`.
+
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+
+use anyhow::{anyhow, Context as _, Result};
+use futures::{pin_mut, StreamExt};
+use ros2_client::{Message, Node, Publisher, Server, ServiceMapping, ServiceTypeName};
+
+use super::lifecycle::{self, State, Transition};
+use super::shared::{lock, Shared};
+use super::startup::{build_engine, StartupParameters};
+use super::wiring::{publisher_qos, ros_name, DdsOutputs, Wiring};
+use super::worker::Worker;
+use crate::msgs::{self, ChangeStateRequest, ChangeStateResponse, TriggerRequest};
+use crate::policy::cache_config as knob;
+use crate::policy::Engine;
+
+impl Message for ChangeStateRequest {}
+impl Message for ChangeStateResponse {}
+impl Message for msgs::GetStateResponse {}
+impl Message for msgs::GetAvailableStatesResponse {}
+impl Message for msgs::GetAvailableTransitionsResponse {}
+
+/// The cache knobs a model family resolves when the user left them unset.
+const RESOLVED: [&str; 3] = [
+    knob::MARGIN_THRESHOLD.name,
+    knob::MAX_REUSED_PATCHES.name,
+    knob::TASK_RELEVANT_PATCHES.name,
+];
+
+/// What the node holds in each primary state.
+enum Phase {
+    Unconfigured(Box<DdsOutputs>),
+    Inactive(Box<Engine>, Box<DdsOutputs>),
+    Active(JoinHandle<(Engine, DdsOutputs)>),
+    /// The publishers stay until the process ends: dropping DDS writers inside the
+    /// executor stalls it.
+    Finalized {
+        _kept: Option<Box<DdsOutputs>>,
+    },
+}
+
+type LifecycleServer<Resp> = Server<TriggerRequest, Resp>;
+
+pub struct Managed {
+    shared: Arc<Shared>,
+    startup: StartupParameters,
+    /// What the "ready" line names: the node, its domain and topics.
+    banner: String,
+    /// `None` while a transition runs.
+    phase: Mutex<Option<Phase>>,
+    state: Mutex<State>,
+    events: Publisher<msgs::TransitionEvent>,
+    change_state: Server<ChangeStateRequest, ChangeStateResponse>,
+    get_state: LifecycleServer<msgs::GetStateResponse>,
+    available_states: LifecycleServer<msgs::GetAvailableStatesResponse>,
+    available_transitions: LifecycleServer<msgs::GetAvailableTransitionsResponse>,
+    transition_graph: LifecycleServer<msgs::GetAvailableTransitionsResponse>,
+}
+
+fn service<Req, Resp>(w: &mut Wiring, name: &str, ty: &str) -> Result<Server<Req, Resp>>
+where
+    Req: Message + Clone + 'static,
+    Resp: Message + 'static,
+{
+    let qos = publisher_qos();
+    let ros = ros_name(w.names, name)?;
+    w.node
+        .create_server(
+            ServiceMapping::Enhanced,
+            &ros,
+            &ServiceTypeName::new("lifecycle_msgs", ty),
+            qos.clone(),
+            qos,
+        )
+        .map_err(|e| anyhow!("cannot create the {name} service: {e:?}"))
+}
+
+/// Answers every request of one service until the stream ends.
+async fn serve<Req, Resp, F>(server: &Server<Req, Resp>, what: &str, answer: impl Fn(Req) -> F)
+where
+    Req: Message + Clone + 'static,
+    Resp: Message + 'static,
+    F: std::future::Future<Output = Resp>,
+{
+    let stream = server.receive_request_stream();
+    pin_mut!(stream);
+    while let Some(item) = stream.next().await {
+        match item {
+            Ok((id, request)) => {
+                let response = answer(request).await;
+                if let Err(e) = server.async_send_response(id, response).await {
+                    tracing::warn!("cannot answer {what}: {e:?}");
+                }
+            }
+            Err(e) => tracing::warn!("bad {what} request: {e:?}"),
+        }
+    }
+}
+
+impl Managed {
+    pub fn new(
+        w: &mut Wiring,
+        shared: Arc<Shared>,
+        startup: StartupParameters,
+        outputs: DdsOutputs,
+        banner: String,
+    ) -> Result<Self> {
+        shared.set_lifecycle_state(State::Unconfigured.label(), false);
+        Ok(Self {
+            shared,
+            startup,
+            banner,
+            phase: Mutex::new(Some(Phase::Unconfigured(Box::new(outputs)))),
+            state: Mutex::new(State::Unconfigured),
+            events: w.advertise("~/transition_event", ("lifecycle_msgs", "TransitionEvent"))?,
+            change_state: service(w, "~/change_state", "ChangeState")?,
+            get_state: service(w, "~/get_state", "GetState")?,
+            available_states: service(w, "~/get_available_states", "GetAvailableStates")?,
+            available_transitions: service(
+                w,
+                "~/get_available_transitions",
+                "GetAvailableTransitions",
+            )?,
+            transition_graph: service(w, "~/get_transition_graph", "GetAvailableTransitions")?,
+        })
+    }
+
+    pub fn state(&self) -> State {
+        *lock(&self.state)
+    }
+
+    fn enter(&self, transition: msgs::LifecycleTransition, to: State) {
+        let from = std::mem::replace(&mut *lock(&self.state), to);
+        self.shared
+            .set_lifecycle_state(to.label(), to == State::Active);
+        let event = msgs::TransitionEvent {
+            timestamp: msgs::Time::now().as_nanos().max(0) as u64,
+            transition,
+            start_state: from.msg(),
+            goal_state: to.msg(),
+        };
+        if let Err(e) = self.events.publish(event) {
+            tracing::warn!("cannot publish the transition event: {e:?}");
+        }
+    }
+
+    /// Runs a requested transition; false (and the state it started from) when it is not
+    /// available or its work failed.
+    pub async fn change(&self, node: &Node, request: &msgs::LifecycleTransition) -> bool {
+        let state = self.state();
+        let Some((transition, through, to)) = Transition::requested(state, request) else {
+            tracing::warn!(
+                "transition {} {:?} is not available from {}",
+                request.id,
+                request.label,
+                state.label()
+            );
+            return false;
+        };
+        self.enter(transition.msg(), through);
+        let phase = lock(&self.phase).take().expect("one transition at a time");
+        let (result, phase) = self.run(transition, phase, node).await;
+        let lost = matches!(phase, Phase::Finalized { .. });
+        *lock(&self.phase) = Some(phase);
+        let success = result.is_ok();
+        match result {
+            Ok(()) => tracing::info!("lifecycle: {} -> {}", state.label(), to.label()),
+            Err(e) => tracing::error!("lifecycle: {} failed: {e:#}", transition.label()),
+        }
+        let now = match (success, lost) {
+            (true, _) => to,
+            (false, true) => State::Finalized,
+            (false, false) => state,
+        };
+        self.enter(transition.outcome(success), now);
+        if now == State::Active {
+            tracing::info!("ready: {}", self.banner);
+        }
+        success
+    }
+
+    /// The work of one transition: the phase it leaves, or the phase it started from.
+    async fn run(&self, transition: Transition, phase: Phase, node: &Node) -> (Result<()>, Phase) {
+        match (transition, phase) {
+            (Transition::Configure, Phase::Unconfigured(outputs)) => {
+                match self.configure(node).await {
+                    Ok(engine) => (Ok(()), Phase::Inactive(Box::new(engine), outputs)),
+                    Err(e) => (Err(e), Phase::Unconfigured(outputs)),
+                }
+            }
+            (Transition::Activate, Phase::Inactive(engine, outputs)) => {
+                match self.activate(*engine, *outputs) {
+                    Ok(worker) => (Ok(()), Phase::Active(worker)),
+                    Err(e) => (Err(e), Phase::Finalized { _kept: None }),
+                }
+            }
+            (Transition::Deactivate, Phase::Active(worker)) => {
+                let (mut engine, outputs) = self.stop(worker).await;
+                engine.reset();
+                (Ok(()), Phase::Inactive(Box::new(engine), Box::new(outputs)))
+            }
+            (Transition::Cleanup, Phase::Inactive(engine, outputs)) => {
+                drop(engine);
+                (Ok(()), Phase::Unconfigured(outputs))
+            }
+            // The shutdowns.
+            (_, Phase::Active(worker)) => {
+                let (_, outputs) = self.stop(worker).await;
+                (
+                    Ok(()),
+                    Phase::Finalized {
+                        _kept: Some(Box::new(outputs)),
+                    },
+                )
+            }
+            (_, Phase::Inactive(_, outputs) | Phase::Unconfigured(outputs)) => (
+                Ok(()),
+                Phase::Finalized {
+                    _kept: Some(outputs),
+                },
+            ),
+            (_, finalized) => (Ok(()), finalized),
+        }
+    }
+
+    /// Loads the checkpoint off the executor (a 7B takes minutes), then shows the settings
+    /// it resolved (the family's θ_m and patch counts) in the parameters.
+    async fn configure(&self, node: &Node) -> Result<Engine> {
+        // The parameters as they are now: configure-time ones may have changed since start.
+        let mut startup = self.startup.clone();
+        startup.settings = self.shared.settings();
+        let (engine, startup) = smol::unblock(move || {
+            let engine = build_engine(&mut startup)?;
+            anyhow::Ok((engine, startup))
+        })
+        .await?;
+        self.shared.replace_settings(startup.settings.clone());
+        for name in RESOLVED {
+            let value = &startup.values[name];
+            if node.get_parameter(name).as_ref() != Some(value) {
+                node.set_parameter(name, value.clone())
+                    .map_err(|e| anyhow!("cannot show the resolved {name}: {e}"))?;
+            }
+        }
+        Ok(engine)
+    }
+
+    /// Starts the worker thread; a failure to spawn it (the system is out of threads)
+    /// loses the engine and finalizes the node.
+    fn activate(
+        &self,
+        engine: Engine,
+        outputs: DdsOutputs,
+    ) -> Result<JoinHandle<(Engine, DdsOutputs)>> {
+        self.shared.prepare_worker();
+        let worker = Worker::new(engine, Arc::clone(&self.shared), outputs);
+        std::thread::Builder::new()
+            .name("inference".into())
+            .spawn(move || worker.run())
+            .context("cannot start the inference thread")
+    }
+
+    /// Ends the worker (it stops the arm) and takes the engine back.
+    async fn stop(&self, worker: JoinHandle<(Engine, DdsOutputs)>) -> (Engine, DdsOutputs) {
+        self.shared.stop_worker();
+        smol::unblock(move || worker.join())
+            .await
+            .unwrap_or_else(|_| panic!("the inference thread panicked"))
+    }
+
+    /// Serves the lifecycle services until the node stops.
+    pub async fn serve(&self, node: &Node) {
+        futures::join!(
+            serve(
+                &self.change_state,
+                "~/change_state",
+                |r: ChangeStateRequest| async move {
+                    ChangeStateResponse {
+                        success: self.change(node, &r.transition).await,
+                    }
+                }
+            ),
+            serve(&self.get_state, "~/get_state", |_| async {
+                msgs::GetStateResponse {
+                    current_state: self.state().msg(),
+                }
+            }),
+            serve(
+                &self.available_states,
+                "~/get_available_states",
+                |_| async {
+                    msgs::GetAvailableStatesResponse {
+                        available_states: State::PRIMARY.iter().map(|s| s.msg()).collect(),
+                    }
+                }
+            ),
+            serve(
+                &self.available_transitions,
+                "~/get_available_transitions",
+                |_| async {
+                    msgs::GetAvailableTransitionsResponse {
+                        available_transitions: lifecycle::available(self.state()),
+                    }
+                }
+            ),
+            serve(
+                &self.transition_graph,
+                "~/get_transition_graph",
+                |_| async {
+                    msgs::GetAvailableTransitionsResponse {
+                        available_transitions: lifecycle::graph(),
+                    }
+                }
+            ),
+        );
+    }
+
+    /// At exit: an active worker is stopped (the arm told to stop) and joined.
+    pub async fn finish(&self) {
+        let phase = lock(&self.phase).take();
+        if let Some(Phase::Active(worker)) = phase {
+            self.stop(worker).await;
+        }
+    }
+}
