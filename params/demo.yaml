@@ -5,6 +5,7 @@
   ros__parameters:
     checkpoint: ""            # empty: the embedded checkpoint
     enable_output: true       # the demo drives a simulated arm
+    watchdog_timeout: 0.0     # it steps only on actions: nothing moves between frames
     dtype: f32
     cache_mode: gated         # full | vla_cache | gated
     margin_threshold: 0.85    # the sim policy's margins: 5% 0.83, median 0.88 (goal suite): the gate fires on its least sure steps

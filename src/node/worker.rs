@@ -224,11 +224,19 @@ impl<O: Outputs> Worker<O> {
         let settings = self.shared.settings();
         self.chunk = None;
         self.commander.stop(&self.outputs, &settings, self.now());
-        lock(&self.shared.status).counters.watchdog_stops += 1;
-        tracing::warn!(
-            timeout_s = settings.commands.watchdog_timeout,
-            "no camera frame within watchdog_timeout: sent a zero twist, holding until frames return"
-        );
+        let stops = {
+            let mut status = lock(&self.shared.status);
+            status.counters.watchdog_stops += 1;
+            status.counters.watchdog_stops
+        };
+        // Said once; later outages are counted in /diagnostics (watchdog_stops).
+        if stops == 1 {
+            tracing::warn!(
+                timeout_s = settings.commands.watchdog_timeout,
+                "no camera frame within watchdog_timeout: sent a zero twist, holding until \
+                 frames return (counted as watchdog_stops from now on)"
+            );
+        }
     }
 
     /// A RunPolicy goal ended (succeeded, canceled, preempted, out of steps or time): no

@@ -50,8 +50,13 @@ class Controller:
         msg.header.frame_id = "base_link"
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = xyz
         msg.pose.orientation.w = 1.0
-        self.ee_pub.publish(msg)
-        assert self.ee_pub.wait_for_all_acked(Duration(seconds=5)), "ee pose not acked"
+        # Reliable, but a loaded machine may take a while to acknowledge: send again.
+        for _ in range(3):
+            self.ee_pub.publish(msg)
+            if self.ee_pub.wait_for_all_acked(Duration(seconds=5)):
+                break
+        else:
+            raise AssertionError("the end-effector pose was never acknowledged")
         self.h.spin_until(lambda: False, 0.05)
 
 

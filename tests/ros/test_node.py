@@ -103,7 +103,9 @@ def test_parameters_set_refuse_and_switch_live(start_node, harness):
     (mode,) = h.set_params(cache_mode="lru")
     assert not mode.successful and "unknown cache mode" in mode.reason, mode.reason
     (ro,) = h.set_params(checkpoint="/elsewhere")
-    assert not ro.successful and "start-up only" in ro.reason, ro.reason
+    assert not ro.successful and "read when the node configures" in ro.reason, ro.reason
+    (qos,) = h.set_params(image_qos_depth=5)
+    assert not qos.successful and "start-up only" in qos.reason, qos.reason
     assert h.get_param("margin_threshold") == 0.5
     assert h.get_param("cache_mode") == "gated"
 

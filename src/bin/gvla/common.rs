@@ -2,14 +2,15 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::DType;
 use image::RgbImage;
 
+use gated_vla::action::ACTION_DIM;
 use gated_vla::model::{LlmQuant, LoadOptions};
 use gated_vla::policy::cache_config as knob;
 use gated_vla::policy::{CacheMode, CacheOverrides, Engine, GateMode, ThresholdMode};
-use gated_vla::runtime::EngineSpec;
+use gated_vla::runtime::{EngineSpec, GuardConfig, Violation};
 
 #[derive(clap::Args)]
 pub struct ModelArgs {
@@ -141,4 +142,53 @@ pub fn load_engine(model: &ModelArgs, knobs: &CacheKnobs, mode: CacheMode) -> Re
 pub fn read_image(path: &Path) -> Result<RgbImage> {
     let img = image::open(path).with_context(|| format!("cannot read image {}", path.display()))?;
     Ok(img.to_rgb8())
+}
+
+/// The node's action guard, as replay and the simulator apply it: what the node would
+/// publish.
+#[derive(clap::Args)]
+pub struct GuardArgs {
+    /// Factor on the end-effector deltas before the limits, as the node's action_scale.
+    #[arg(long, default_value_t = 1.0)]
+    action_scale: f64,
+    /// clip | refuse: what an action past its step limits gets, as the node's
+    /// limit_violation.
+    #[arg(long, default_value = "clip")]
+    limit_violation: Violation,
+    /// Comma-separated per-axis step limits (lower bounds), as the node's action_low.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    action_low: Option<Vec<f64>>,
+    /// Comma-separated upper bounds, as the node's action_high.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    action_high: Option<Vec<f64>>,
+    /// Seconds from a frame's stamp to its action (its log time plus the step's latency)
+    /// past which the node would not publish it; 0: no limit (bags replayed out of their
+    /// time keep every step).
+    #[arg(long, default_value_t = 0.0)]
+    stale_image_timeout: f64,
+}
+
+impl GuardArgs {
+    pub fn config(&self) -> Result<GuardConfig> {
+        for (name, bounds) in [("low", &self.action_low), ("high", &self.action_high)] {
+            if let Some(b) = bounds.as_ref().filter(|b| b.len() != ACTION_DIM) {
+                bail!("--action-{name} takes {ACTION_DIM} values, got {}", b.len());
+            }
+        }
+        if self.stale_image_timeout.is_nan() || self.stale_image_timeout < 0.0 {
+            bail!("--stale-image-timeout must be >= 0");
+        }
+        if !(0.0..=1.0).contains(&self.action_scale) {
+            bail!("--action-scale must be in [0, 1]");
+        }
+        Ok(GuardConfig {
+            action_dim: ACTION_DIM,
+            action_scale: self.action_scale,
+            low: self.action_low.clone(),
+            high: self.action_high.clone(),
+            on_violation: self.limit_violation,
+            stale_timeout: self.stale_image_timeout,
+            workspace: None,
+        })
+    }
 }

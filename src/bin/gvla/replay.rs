@@ -2,60 +2,10 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 
-use super::common::{load_engine, CacheKnobs, GateRunArgs, ModelArgs};
-use gated_vla::action::ACTION_DIM;
+use super::common::{load_engine, CacheKnobs, GateRunArgs, GuardArgs, ModelArgs};
 use gated_vla::policy::CacheMode;
-use gated_vla::runtime::{GuardConfig, Violation};
-
-/// The node's action guard, as replay applies it: what the node would publish.
-#[derive(clap::Args)]
-pub struct GuardArgs {
-    /// Factor on the end-effector deltas before the limits, as the node's action_scale.
-    #[arg(long, default_value_t = 1.0)]
-    action_scale: f64,
-    /// clip | refuse: what an action past its step limits gets, as the node's
-    /// limit_violation.
-    #[arg(long, default_value = "clip")]
-    limit_violation: Violation,
-    /// Comma-separated per-axis step limits (lower bounds), as the node's action_low.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
-    action_low: Option<Vec<f64>>,
-    /// Comma-separated upper bounds, as the node's action_high.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
-    action_high: Option<Vec<f64>>,
-    /// Seconds from a frame's stamp to its action (its log time plus the step's latency)
-    /// past which the node would not publish it; 0: no limit (bags replayed out of their
-    /// time keep every step).
-    #[arg(long, default_value_t = 0.0)]
-    stale_image_timeout: f64,
-}
-
-impl GuardArgs {
-    fn config(&self) -> Result<GuardConfig> {
-        for (name, bounds) in [("low", &self.action_low), ("high", &self.action_high)] {
-            if let Some(b) = bounds.as_ref().filter(|b| b.len() != ACTION_DIM) {
-                bail!("--action-{name} takes {ACTION_DIM} values, got {}", b.len());
-            }
-        }
-        if self.stale_image_timeout.is_nan() || self.stale_image_timeout < 0.0 {
-            bail!("--stale-image-timeout must be >= 0");
-        }
-        if !(0.0..=1.0).contains(&self.action_scale) {
-            bail!("--action-scale must be in [0, 1]");
-        }
-        Ok(GuardConfig {
-            action_dim: ACTION_DIM,
-            action_scale: self.action_scale,
-            low: self.action_low.clone(),
-            high: self.action_high.clone(),
-            on_violation: self.limit_violation,
-            stale_timeout: self.stale_image_timeout,
-            workspace: None,
-        })
-    }
-}
 
 #[derive(clap::Args)]
 pub struct ReplayArgs {

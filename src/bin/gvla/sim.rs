@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 
-use super::common::{load_engine, CacheKnobs, GateRunArgs, ModelArgs};
+use super::common::{load_engine, CacheKnobs, GateRunArgs, GuardArgs, ModelArgs};
 use gated_vla::policy::{CacheConfig, CacheMode};
 use gated_vla::sim::tasks::Suite;
 
@@ -46,6 +46,9 @@ pub struct SimEvalArgs {
     /// simulator.
     #[command(flatten)]
     model: ModelArgs,
+    /// The action guard's interlocks, as the node's parameters (scale, step limits).
+    #[command(flatten)]
+    guard: GuardArgs,
     /// engine (the checkpoint's policy, in this process), ros (a running gated_vla_node, over
     /// DDS) or expert (the scripted expert, to check the loop).
     #[arg(long, default_value = "engine")]
@@ -180,7 +183,7 @@ pub fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
         seed: args.seed,
         max_steps: args.max_steps,
         cache,
-        guard: eval::default_guard(),
+        guard: args.guard.config()?,
         out: args.out,
         progress: true,
     };
