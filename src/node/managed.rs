@@ -257,7 +257,7 @@ impl Managed {
         outputs: DdsOutputs,
     ) -> Result<JoinHandle<(Engine, DdsOutputs)>> {
         self.shared.prepare_worker();
-        let worker = Worker::new(engine, Arc::clone(&self.shared), outputs);
+        let worker = Worker::new(engine, Arc::clone(&self.shared), outputs)?;
         std::thread::Builder::new()
             .name("inference".into())
             .spawn(move || worker.run())

@@ -18,6 +18,7 @@ pub mod logging;
 pub mod managed;
 pub mod param_services;
 pub mod params;
+pub mod planner;
 pub mod run_policy;
 pub mod shared;
 pub mod startup;

@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 use image::RgbImage;
 
 use super::params::Settings;
+use super::planner::StepOutcome;
 use crate::msgs::{
     self, CacheDiagnostics, DiagnosticArray, DiagnosticStatus, Header, KeyValue, Time,
 };
@@ -67,6 +68,8 @@ pub struct Counters {
     pub watchdog_stops: u64,
     /// GripperCommand goals sent.
     pub gripper_goals: u64,
+    /// Rows of new chunks skipped because their time passed while they were planned.
+    pub actions_skipped: u64,
 }
 
 #[derive(Default)]
@@ -96,6 +99,8 @@ pub(super) struct Inbox {
     pub reset: bool,
     /// A RunPolicy goal ended: no instruction, no command, until the next.
     pub stop_task: bool,
+    /// A plan the planner finished while the worker streamed: its id and outcome.
+    pub planned: Option<(u64, StepOutcome)>,
     pub shutdown: bool,
 }
 
@@ -259,6 +264,12 @@ impl Shared {
         self.wake.notify_one();
     }
 
+    /// The planner finished a step the worker dispatched.
+    pub fn deliver_plan(&self, id: u64, outcome: StepOutcome) {
+        lock(&self.inbox).planned = Some((id, outcome));
+        self.wake.notify_one();
+    }
+
     /// Ends the worker's loop (deactivate, shutdown).
     pub fn stop_worker(&self) {
         lock(&self.inbox).shutdown = true;
@@ -342,6 +353,7 @@ impl Shared {
             ("values_clipped", c.values_clipped.to_string()),
             ("watchdog_stops", c.watchdog_stops.to_string()),
             ("gripper_goals", c.gripper_goals.to_string()),
+            ("actions_skipped", c.actions_skipped.to_string()),
             (
                 "instruction",
                 status.instruction.clone().unwrap_or_default(),

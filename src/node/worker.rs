@@ -6,20 +6,17 @@
 //! 0 a control tick streams the current chunk one action at a time and plans the next
 //! from the latest frame when it runs out, as OpenVLA-OFT executes open loop.
 
-use std::panic::AssertUnwindSafe;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use image::RgbImage;
-
 use super::commands::Commander;
 use super::params::Settings;
+use super::planner::{Inputs, Planner, StepOutcome};
 use super::shared::{lock, Fault, Frame, Inbox, Shared};
 use crate::msgs::{self, CacheDiagnostics};
-use crate::policy::engine::Observation as EngineObservation;
-use crate::policy::{Engine, StepReport};
-use crate::runtime::{self, ActionGuard, Companions, FrameStamp, Refusal, StepRecord};
+use crate::policy::Engine;
+use crate::runtime::{ActionGuard, Companions, FrameStamp, Refusal, StepRecord};
 
 /// Where the worker's messages go: DDS publishers in the node, a recorder in tests.
 pub trait Outputs {
@@ -47,6 +44,8 @@ struct Work {
     watchdog: bool,
     /// A RunPolicy goal ended: drop the instruction and stop the arm.
     stop_task: bool,
+    /// A chunk planned while the current one streamed.
+    planned: Option<(u64, StepOutcome)>,
 }
 
 /// The planned chunk being streamed, one row per control tick.
@@ -55,14 +54,24 @@ struct Chunk {
     next: usize,
 }
 
-/// What the checkpoint takes for one step, decoded.
-struct Inputs {
-    images: Vec<RgbImage>,
-    proprio: Option<Vec<f64>>,
+/// A step the planner works on while the current chunk streams.
+struct Pending {
+    id: u64,
+    frame: FrameStamp,
+    received: Instant,
+    /// Actions sent when it was dispatched: those sent since are the time it took.
+    ticks: u64,
+}
+
+/// A planned step, ready to go through the guard.
+struct Planned {
+    frame: FrameStamp,
+    received: Instant,
+    outcome: StepOutcome,
 }
 
 pub struct Worker<O: Outputs> {
-    engine: Engine,
+    planner: Planner,
     shared: Arc<Shared>,
     outputs: O,
     guard: ActionGuard,
@@ -74,6 +83,9 @@ pub struct Worker<O: Outputs> {
     commander: Commander,
     /// The RunPolicy goal (start or end) this worker last saw.
     task_generation: u64,
+    pending: Option<Pending>,
+    /// Actions streamed from chunks, for latency compensation.
+    ticks: u64,
 }
 
 /// Takes the latest frame, with the latest companions beside it.
@@ -96,12 +108,12 @@ fn fault_of(refusal: &Refusal) -> Fault {
 }
 
 impl<O: Outputs> Worker<O> {
-    pub fn new(engine: Engine, shared: Arc<Shared>, outputs: O) -> Self {
+    pub fn new(engine: Engine, shared: Arc<Shared>, outputs: O) -> anyhow::Result<Self> {
         let generation = shared.settings_generation.load(Ordering::SeqCst);
         let settings = shared.settings();
         let next_tick = (settings.control_rate > 0.0).then(Instant::now);
-        Self {
-            engine,
+        Ok(Self {
+            planner: Planner::start(engine, Arc::clone(&shared))?,
             shared,
             outputs,
             guard: ActionGuard::new(settings.guard_config()),
@@ -111,7 +123,9 @@ impl<O: Outputs> Worker<O> {
             next_tick,
             commander: Commander::default(),
             task_generation: 0,
-        }
+            pending: None,
+            ticks: 0,
+        })
     }
 
     /// False once a RunPolicy goal has started or ended since this worker last looked: what
@@ -147,6 +161,7 @@ impl<O: Outputs> Worker<O> {
                 || inbox.instruction.is_some()
                 || inbox.reset
                 || inbox.stop_task
+                || inbox.planned.is_some()
             {
                 let observation = frame_due.then(|| take_observation(&mut inbox)).flatten();
                 return Some(Work {
@@ -155,6 +170,7 @@ impl<O: Outputs> Worker<O> {
                     reset: std::mem::take(&mut inbox.reset),
                     watchdog: watchdog_due,
                     stop_task: std::mem::take(&mut inbox.stop_task),
+                    planned: inbox.planned.take(),
                 });
             }
             let wake_at = match (self.next_tick, watchdog) {
@@ -187,7 +203,7 @@ impl<O: Outputs> Worker<O> {
             self.commander.stop(&self.outputs, &settings, self.now());
         }
         tracing::info!("worker stopped");
-        (self.engine, self.outputs)
+        (self.planner.finish(), self.outputs)
     }
 
     fn handle(&mut self, work: Work) {
@@ -196,8 +212,9 @@ impl<O: Outputs> Worker<O> {
             self.stop_task();
         }
         if work.reset {
-            self.engine.reset();
+            self.planner.reset();
             self.chunk = None;
+            self.pending = None;
             self.commander.reset();
             tracing::info!("reset: the next frame starts a new episode");
         }
@@ -212,6 +229,9 @@ impl<O: Outputs> Worker<O> {
             self.generation = generation;
             self.apply_settings();
         }
+        if let Some((id, outcome)) = work.planned {
+            self.arrived(id, outcome);
+        }
         if let Some(observation) = work.observation {
             self.plan(observation);
         }
@@ -223,6 +243,7 @@ impl<O: Outputs> Worker<O> {
     fn stop_for_watchdog(&mut self) {
         let settings = self.shared.settings();
         self.chunk = None;
+        self.pending = None;
         self.commander.stop(&self.outputs, &settings, self.now());
         let stops = {
             let mut status = lock(&self.shared.status);
@@ -246,6 +267,7 @@ impl<O: Outputs> Worker<O> {
         self.instruction = None;
         lock(&self.shared.status).instruction = None;
         self.chunk = None;
+        self.pending = None;
         self.commander.stop(&self.outputs, &settings, self.now());
         tracing::info!("the goal ended: commands stopped until the next instruction");
     }
@@ -264,11 +286,12 @@ impl<O: Outputs> Worker<O> {
         lock(&self.shared.status).instruction = Some(text.clone());
         self.instruction = Some(text);
         self.chunk = None;
+        self.pending = None;
     }
 
     fn apply_settings(&mut self) {
         let settings = self.shared.settings();
-        if let Err(e) = self.engine.set_cache_config(settings.cache.clone()) {
+        if let Err(e) = self.planner.set_cache_config(settings.cache.clone()) {
             self.shared.fault(
                 Fault::Failed,
                 format!("cannot apply the cache settings: {e:#}"),
@@ -282,7 +305,8 @@ impl<O: Outputs> Worker<O> {
         };
     }
 
-    /// A control tick, if one is due: the chunk's next action, or a new plan.
+    /// A control tick, if one is due: the chunk's next action; the next chunk is planned
+    /// once `replan_remaining` actions or fewer are left (0: when it runs out).
     fn tick(&mut self) {
         let Some(due) = self.next_tick.filter(|&t| Instant::now() >= t) else {
             return;
@@ -295,18 +319,23 @@ impl<O: Outputs> Worker<O> {
             chunk.next += 1;
             Some(action)
         });
-        match next_action {
-            Some(action) => self.publish_action(action),
-            None => {
-                let observation = take_observation(&mut lock(&self.shared.inbox));
-                if let Some(observation) = observation {
-                    self.plan(observation);
-                }
+        if let Some(action) = next_action {
+            self.ticks += 1;
+            self.publish_action(action);
+        }
+        let settings = self.shared.settings();
+        let left = self
+            .chunk
+            .as_ref()
+            .map_or(0, |c| c.record.published.len().saturating_sub(c.next));
+        if self.pending.is_none() && left <= settings.replan_remaining {
+            let observation = take_observation(&mut lock(&self.shared.inbox));
+            if let Some(observation) = observation {
+                self.plan(observation);
             }
         }
-        // A tick that overran (planning is slower than a tick) does not make the next
-        // actions come in a burst: they keep a period apart.
-        let settings = self.shared.settings();
+        // A tick that overran does not make the next actions come in a burst: they keep a
+        // period apart.
         if settings.control_rate > 0.0 {
             let period = Duration::from_secs_f64(1.0 / settings.control_rate);
             let now = Instant::now();
@@ -315,26 +344,81 @@ impl<O: Outputs> Worker<O> {
         }
     }
 
-    /// Plans a chunk from one observation and sends its first action.
+    /// Plans a chunk from one observation. Frame-driven, it waits for the step and sends
+    /// the first action; rate-driven, the planner works while the ticks stream the current
+    /// chunk, and [`Self::arrived`] takes it over.
     fn plan(&mut self, observation: Observation) {
-        self.chunk = None;
         let settings = self.shared.settings();
-        let clock = self.shared.clock();
         let frame = FrameStamp::of(observation.frame.header());
-        if let Err(refusal) = self.guard.check_fresh(frame.stamp_ns, &clock) {
+        if let Err(refusal) = self.guard.check_fresh(frame.stamp_ns, &self.shared.clock()) {
             return self.shared.fault(Fault::Stale, refusal.to_string());
         }
         let inputs = match self.inputs(&observation, &settings) {
             Ok(inputs) => inputs,
             Err((fault, msg)) => return self.shared.fault(fault, msg),
         };
-        let Some(report) = self.step(&inputs) else {
+        let Some(instruction) = self.instruction.clone() else {
+            let mut status = lock(&self.shared.status);
+            status.counters.frames_without_instruction += 1;
+            if status.counters.frames_without_instruction == 1 {
+                tracing::info!(
+                    "frames arrive but no instruction yet: waiting for /vla/instruction"
+                );
+            }
             return;
+        };
+        let received = observation.received;
+        if settings.control_rate > 0.0 {
+            let id = self.planner.dispatch(inputs, instruction);
+            self.pending = Some(Pending {
+                id,
+                frame,
+                received,
+                ticks: self.ticks,
+            });
+            return;
+        }
+        self.chunk = None;
+        let outcome = self.planner.step(inputs, instruction);
+        self.finish(
+            Planned {
+                frame,
+                received,
+                outcome,
+            },
+            0,
+        );
+    }
+
+    /// A dispatched plan is back: the actions whose time passed while it was planned (those
+    /// the current chunk sent meanwhile) are skipped, so the arm neither waits nor goes back.
+    fn arrived(&mut self, id: u64, outcome: StepOutcome) {
+        let Some(pending) = self.pending.take_if(|p| p.id == id) else {
+            return; // Planned before a reset, a new instruction or goal: dropped.
+        };
+        let elapsed = (self.ticks - pending.ticks) as usize;
+        let planned = Planned {
+            frame: pending.frame,
+            received: pending.received,
+            outcome,
+        };
+        self.finish(planned, elapsed);
+    }
+
+    /// A planned step through the guard: its chunk (from row `skip`) and its diagnostics go
+    /// out. The first row is sent at once unless a chunk is still streaming.
+    fn finish(&mut self, planned: Planned, skip: usize) {
+        let report = match planned.outcome {
+            Ok(report) => report,
+            Err((fault, msg)) => return self.shared.fault(fault, msg),
         };
         if !self.task_current() {
             tracing::debug!("a goal started or ended during the step: not published");
             return;
         }
+        let settings = self.shared.settings();
+        let clock = self.shared.clock();
+        let frame = planned.frame;
         let ee_position = lock(&self.shared.inbox)
             .ee_pose
             .as_ref()
@@ -346,16 +430,21 @@ impl<O: Outputs> Worker<O> {
         let record = StepRecord::new(frame, report, guarded);
         let enabled = settings.commands.enable_output;
         lock(&self.shared.status).counters.values_clipped += record.clipped as u64;
+        let streaming = self
+            .chunk
+            .as_ref()
+            .is_some_and(|c| c.next < c.record.published.len());
         // The actions go out first; the diagnostics then carry any refusal.
         match refused {
             None => {
                 if enabled {
-                    self.publish_chunk(&record);
+                    self.publish_chunk(&record, (!streaming).then_some(skip));
                 }
-                let node_ms = observation.received.elapsed().as_secs_f64() * 1e3
-                    - record.report.latency_ms.total;
+                let node_ms =
+                    planned.received.elapsed().as_secs_f64() * 1e3 - record.report.latency_ms.total;
                 let mut status = lock(&self.shared.status);
                 status.counters.frames_planned += 1;
+                status.counters.actions_skipped += skip as u64;
                 status.overhead_ms = Some(node_ms);
             }
             Some(refusal) => {
@@ -368,60 +457,26 @@ impl<O: Outputs> Worker<O> {
             }
         }
         self.publish_diagnostics(&record, enabled);
-        if enabled && !record.published.is_empty() {
-            self.chunk = Some(Chunk { record, next: 1 });
-        }
-    }
-
-    /// Runs the engine on one step; a failure or panic becomes a counted fault.
-    fn step(&mut self, inputs: &Inputs) -> Option<StepReport> {
-        let Some(instruction) = self.instruction.as_deref() else {
-            let mut status = lock(&self.shared.status);
-            status.counters.frames_without_instruction += 1;
-            if status.counters.frames_without_instruction == 1 {
-                tracing::info!(
-                    "frames arrive but no instruction yet: waiting for /vla/instruction"
-                );
-            }
-            return None;
-        };
-        let observation = EngineObservation {
-            images: &inputs.images,
-            proprio: inputs.proprio.as_deref(),
-        };
-        // A panic inside the engine must not end the worker: it becomes a counted fault, and
-        // the episode restarts cold rather than trust state left half-written.
-        let step = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            self.engine.step_observation(&observation, instruction)
-        }));
-        match step {
-            Ok(Ok(report)) => Some(report),
-            Ok(Err(e)) => {
-                let msg = format!("inference failed: {e:#}");
-                self.shared.fault(Fault::Failed, msg);
-                None
-            }
-            Err(panic) => {
-                self.engine.reset();
-                let what = panic
-                    .downcast_ref::<String>()
-                    .map(String::as_str)
-                    .or_else(|| panic.downcast_ref::<&str>().copied())
-                    .unwrap_or("unknown panic");
-                let msg = format!("inference panicked: {what}; episode reset");
-                self.shared.fault(Fault::Failed, msg);
-                None
+        if enabled && skip < record.published.len() {
+            let next = if streaming { skip } else { skip + 1 };
+            self.chunk = Some(Chunk { record, next });
+            if !streaming {
+                if let Some(period) = settings.control_period() {
+                    self.next_tick = Some(Instant::now() + period);
+                }
             }
         }
     }
 
-    fn publish_chunk(&mut self, record: &StepRecord) {
+    /// The chunk message, and row `first` (when given) as the action sent now.
+    fn publish_chunk(&mut self, record: &StepRecord, first: Option<usize>) {
         if let Some(chunk) = record.chunk_msg() {
             if let Err(e) = self.outputs.chunk(chunk) {
                 tracing::warn!("cannot publish the action chunk: {e}");
             }
         }
-        if let Some(action) = record.action_msg(0) {
+        if let Some(action) = first.and_then(|row| record.action_msg(row)) {
+            self.ticks += 1;
             self.publish_action(action);
         }
     }
@@ -472,11 +527,7 @@ impl<O: Outputs> Worker<O> {
         let stamp_ns = observation.frame.header().stamp.as_nanos();
         let paired = observation
             .companions
-            .for_frame(
-                runtime::needs(&self.engine),
-                stamp_ns,
-                settings.max_sync_skew,
-            )
+            .for_frame(self.planner.needs, stamp_ns, settings.max_sync_skew)
             .map_err(|e| (Fault::Incomplete, e.to_string()))?;
         let mut images = vec![decode(&observation.frame, "frame")?];
         if let Some(wrist) = paired.wrist {

@@ -1,10 +1,12 @@
 """gated_vla_node with an OpenVLA-OFT checkpoint over DDS: two cameras and proprio in, the
 whole chunk on /vla/action_chunk, its actions streamed one per control tick, the next chunk
-planned only when the current one runs out."""
+planned when the current one runs out, or while it streams (replan_remaining)."""
 
 import json
+import os
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 from PIL import Image as PILImage
@@ -121,3 +123,59 @@ def test_missing_unsynced_or_misshapen_inputs_are_counted_not_fatal(start_node, 
     h.spin_until(lambda: False, 0.5)
     assert sum(Harness.stamp_of(m) == t for _, m in h.actions) == 1
     assert node.alive()
+
+
+CHUNK_CHECKPOINT = os.environ.get("GATED_VLA_CHUNK_CHECKPOINT", str(OFT))
+CHUNK_SECONDS = float(os.environ.get("GATED_VLA_CHUNK_SECONDS", "5"))
+CHUNK_RATE = float(os.environ.get("GATED_VLA_CHUNK_RATE", "20"))
+CHUNK_REPLAN = int(os.environ.get("GATED_VLA_CHUNK_REPLAN", "6"))
+
+
+def stream_at_30hz(h, seconds):
+    """Camera, wrist camera and proprio at 30 Hz, each frame stamped as sent."""
+    period, start, i = 1 / 30, time.monotonic(), 0
+    while time.monotonic() - start < seconds:
+        k = i % 6
+        ns = time.time_ns()
+        h.wrist_pub.publish(Harness.image(rgb(f"wrist_{k:03d}.png"), ns, frame_id="wrist"))
+        h.proprio_pub.publish(Harness.joint_state(REFERENCE["proprio"][k], ns))
+        h.image_pub.publish(Harness.image(rgb(f"frame_{k:03d}.png"), ns))
+        i += 1
+        h.spin_until(lambda: False, max(0.0, start + i * period - time.monotonic()))
+
+
+def test_chunks_execute_on_time_with_early_planning(start_node, harness):
+    """A 30 Hz camera drives the node at control_rate; with replan_remaining the next chunk
+    is planned while the current one streams. No action goes out twice or out of order;
+    the command gaps (median, p99, max) are figures, with and without early planning
+    (GATED_VLA_CHUNK_CHECKPOINT=<oft-mid> for the measured ones)."""
+    from test_load import record
+
+    figures = {}
+    for replan in (0, CHUNK_REPLAN):
+        node = start_node("-p", f"checkpoint:={CHUNK_CHECKPOINT}", "-p", "stale_image_timeout:=0.0",
+                          "-p", f"control_rate:={CHUNK_RATE}", "-p", f"replan_remaining:={replan}",
+                          "-p", "watchdog_timeout:=0.0")
+        h = harness()
+        matched(h)
+        h.instruct(REFERENCE["instruction"])
+        stream_at_30hz(h, CHUNK_SECONDS)
+        kv = h.last_diagnostics(time.time_ns())
+        node.stop()
+        actions = [(t, m) for t, m in h.actions]
+        assert len(actions) > 10, f"{len(actions)} actions in {CHUNK_SECONDS} s"
+        order = [(m.step, m.chunk_index) for _, m in actions]
+        assert len(set(order)) == len(order), "an action went out twice"
+        assert order == sorted(order), "an action went out of order"
+        gaps = np.diff([t for t, _ in actions]) * 1e-9
+        figures[f"replan_remaining={replan}"] = {
+            "actions": len(actions),
+            "chunks": int(kv["frames_planned"]),
+            "skipped": int(kv["actions_skipped"]),
+            "gap_ms_median": round(float(np.median(gaps)) * 1e3, 1),
+            "gap_ms_p99": round(float(np.percentile(gaps, 99)) * 1e3, 1),
+            "gap_ms_max": round(float(gaps.max()) * 1e3, 1),
+        }
+        if replan == 0:
+            assert kv["actions_skipped"] == "0", "without early planning nothing is skipped"
+    record(f"chunk_timing {Path(CHUNK_CHECKPOINT).name} at {CHUNK_RATE:g} Hz", figures)

@@ -38,6 +38,8 @@ pub struct Settings {
     pub stale_image_timeout: f64,
     /// Hz; 0: frame-driven.
     pub control_rate: f64,
+    /// Actions left of a chunk when the next is planned; 0: when it runs out.
+    pub replan_remaining: usize,
     pub max_sync_skew: f64,
     pub action_low: Option<[f64; ACTION_DIM]>,
     pub action_high: Option<[f64; ACTION_DIM]>,
@@ -219,6 +221,7 @@ impl Default for Settings {
             center_crop: false,
             stale_image_timeout: 0.0,
             control_rate: 0.0,
+            replan_remaining: 0,
             max_sync_skew: 0.0,
             action_low: None,
             action_high: None,
@@ -339,6 +342,7 @@ impl Settings {
             "center_crop" => self.center_crop = boolean(name, v)?,
             "stale_image_timeout" => self.stale_image_timeout = float(name, v)?,
             "control_rate" => self.control_rate = float(name, v)?,
+            "replan_remaining" => self.replan_remaining = int(name, v)? as usize,
             "max_sync_skew" => self.max_sync_skew = float(name, v)?,
             "action_low" => self.action_low = bounds(name, v)?,
             "action_high" => self.action_high = bounds(name, v)?,
@@ -364,6 +368,12 @@ impl Settings {
             other => return Err(format!("unknown parameter {other:?}")),
         }
         Ok(())
+    }
+
+    /// One control tick, when `control_rate` sets one.
+    pub fn control_period(&self) -> Option<std::time::Duration> {
+        (self.control_rate > 0.0)
+            .then(|| std::time::Duration::from_secs_f64(1.0 / self.control_rate))
     }
 
     /// The runtime's action guard, as these settings configure it.

@@ -145,6 +145,15 @@ pub const SPECS: &[Spec] = &[
         default: || ParameterValue::Double(0.0),
     },
     Spec {
+        name: "replan_remaining",
+        description: "in [0, 1000]: with control_rate > 0, plan the next chunk once this many \
+                      actions are left of the current one (while it streams); its actions \
+                      whose time passed meanwhile are skipped. 0: plan when it runs out",
+        when: When::Live,
+        range: Range::Int(0, 1000),
+        default: || ParameterValue::Integer(0),
+    },
+    Spec {
         name: "max_sync_skew",
         description: "seconds in [0, 10]: OpenVLA-OFT's wrist image and proprio must be stamped \
                       this close to the camera image; 0: no check",

@@ -5,6 +5,7 @@ use std::sync::Mutex;
 
 use super::*;
 use crate::msgs::{Header, Image, Time};
+use crate::policy::StepReport;
 use crate::runtime::{EngineSpec, FrameStamp, GuardedChunk};
 
 const SECOND: i64 = 1_000_000_000;
@@ -81,7 +82,7 @@ fn worker(settings: Settings) -> (Worker<Arc<Recorder>>, Arc<Shared>, Arc<Record
     let engine = EngineSpec::default().build().unwrap();
     let shared = Arc::new(Shared::new(settings));
     let recorder = Arc::new(Recorder::default());
-    let worker = Worker::new(engine, Arc::clone(&shared), Arc::clone(&recorder));
+    let worker = Worker::new(engine, Arc::clone(&shared), Arc::clone(&recorder)).unwrap();
     (worker, shared, recorder)
 }
 
@@ -312,4 +313,80 @@ fn the_watchdog_stops_the_arm_once_when_frames_stop() {
     assert_eq!(twists[1].twist, msgs::Twist::default(), "a zero twist");
     assert_eq!(shared.counters().watchdog_stops, 1);
     assert!(!w.commander.armed, "once per outage");
+}
+
+/// A chunk of `n` rows whose x is `base + row`: each action names its chunk and row.
+fn chunk_record(base: f64, n: usize) -> (StepReport, Vec<Vec<f64>>) {
+    let rows: Vec<Vec<f64>> = (0..n)
+        .map(|r| {
+            let mut row = vec![0.0; 7];
+            row[0] = base + r as f64;
+            row
+        })
+        .collect();
+    let report = StepReport {
+        action_chunk: rows.clone(),
+        token_ids: vec![0; 7 * n],
+        ..StepReport::default()
+    };
+    (report, rows)
+}
+
+#[test]
+fn a_chunk_planned_early_takes_over_without_a_gap_or_a_step_back() {
+    let mut settings = enabled();
+    settings.control_rate = 1000.0;
+    settings.replan_remaining = 3;
+    let (mut w, shared, out) = worker(settings);
+    let (report, rows) = chunk_record(100.0, 4);
+    let record = StepRecord::new(
+        FrameStamp::default(),
+        report,
+        Ok(GuardedChunk { rows, clipped: 0 }),
+    );
+    w.chunk = Some(Chunk { record, next: 1 });
+    // The next chunk is being planned from here (as a tick with a frame would dispatch it).
+    let fresh = FrameStamp {
+        stamp_ns: now_ns(),
+        frame_id: "cam".into(),
+    };
+    w.pending = Some(Pending {
+        id: 7,
+        frame: fresh,
+        received: Instant::now(),
+        ticks: w.ticks,
+    });
+    for _ in 0..2 {
+        std::thread::sleep(Duration::from_millis(2));
+        w.tick();
+    }
+    // Two actions of the old chunk went out while it was planned: its rows 0 and 1 are
+    // history, and row 2 follows the old chunk's row 2 on the next tick.
+    let (report, _) = chunk_record(200.0, 8);
+    w.arrived(7, Ok(report));
+    assert_eq!(w.chunk.as_ref().map(|c| c.next), Some(2));
+    for _ in 0..3 {
+        std::thread::sleep(Duration::from_millis(2));
+        w.tick();
+    }
+    let sent: Vec<f64> = out
+        .actions
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|a| a.action[0])
+        .collect();
+    assert_eq!(sent, [101.0, 102.0, 202.0, 203.0, 204.0]);
+    assert_eq!(shared.counters().actions_skipped, 2);
+    assert_eq!(
+        out.chunks.lock().unwrap().len(),
+        1,
+        "the new chunk's message"
+    );
+    // A plan that was overtaken (a reset, an instruction) is dropped when it comes back.
+    w.arrived(8, Ok(chunk_record(300.0, 8).0));
+    assert_eq!(
+        w.chunk.as_ref().map(|c| c.record.published[0][0]),
+        Some(200.0)
+    );
 }
