@@ -238,6 +238,25 @@ impl<O: Outputs> Worker<O> {
         self.tick();
     }
 
+    /// The next chunk is planned from the latest frame once `replan_remaining` actions or
+    /// fewer are left (0: when it runs out).
+    fn replan_when_low(&mut self) {
+        let settings = self.shared.settings();
+        if self.pending.is_some() {
+            return;
+        }
+        let left = self
+            .chunk
+            .as_ref()
+            .map_or(0, |c| c.record.published.len().saturating_sub(c.next));
+        if left <= settings.replan_remaining {
+            let observation = take_observation(&mut lock(&self.shared.inbox));
+            if let Some(observation) = observation {
+                self.plan(observation);
+            }
+        }
+    }
+
     /// Frames stopped: the chunk planned from the last one is dropped and the arm told to
     /// stop, once per outage.
     fn stop_for_watchdog(&mut self) {
@@ -305,8 +324,7 @@ impl<O: Outputs> Worker<O> {
         };
     }
 
-    /// A control tick, if one is due: the chunk's next action; the next chunk is planned
-    /// once `replan_remaining` actions or fewer are left (0: when it runs out).
+    /// A control tick, if one is due: the chunk's next action.
     fn tick(&mut self) {
         let Some(due) = self.next_tick.filter(|&t| Instant::now() >= t) else {
             return;
@@ -323,17 +341,8 @@ impl<O: Outputs> Worker<O> {
             self.ticks += 1;
             self.publish_action(action);
         }
+        self.replan_when_low();
         let settings = self.shared.settings();
-        let left = self
-            .chunk
-            .as_ref()
-            .map_or(0, |c| c.record.published.len().saturating_sub(c.next));
-        if self.pending.is_none() && left <= settings.replan_remaining {
-            let observation = take_observation(&mut lock(&self.shared.inbox));
-            if let Some(observation) = observation {
-                self.plan(observation);
-            }
-        }
         // A tick that overran does not make the next actions come in a burst: they keep a
         // period apart.
         if settings.control_rate > 0.0 {
@@ -403,6 +412,11 @@ impl<O: Outputs> Worker<O> {
             outcome,
         };
         self.finish(planned, elapsed);
+        // One that arrived late may already be short: the next is planned now, not a tick
+        // later.
+        if self.chunk.is_some() {
+            self.replan_when_low();
+        }
     }
 
     /// A planned step through the guard: its chunk (from row `skip`) and its diagnostics go

@@ -390,3 +390,36 @@ fn a_chunk_planned_early_takes_over_without_a_gap_or_a_step_back() {
         Some(200.0)
     );
 }
+
+#[test]
+fn a_chunk_that_arrives_short_has_the_next_planned_at_once() {
+    let mut settings = enabled();
+    settings.control_rate = 1000.0;
+    settings.replan_remaining = 3;
+    let (mut w, shared, _out) = worker(settings);
+    w.instruction = Some("pick up the block".into());
+    w.pending = Some(Pending {
+        id: 7,
+        frame: FrameStamp::default(),
+        received: Instant::now(),
+        ticks: w.ticks,
+    });
+    let (report, rows) = chunk_record(100.0, 3);
+    let record = StepRecord::new(
+        FrameStamp::default(),
+        report,
+        Ok(GuardedChunk { rows, clipped: 0 }),
+    );
+    w.chunk = Some(Chunk { record, next: 0 });
+    for _ in 0..2 {
+        std::thread::sleep(Duration::from_millis(2));
+        w.tick();
+    }
+    shared.offer_frame(frame(now_ns(), "rgb8", 0));
+    // The planning took two actions' time: of its four rows two are left, fewer than
+    // replan_remaining, so the next plan starts now rather than a tick later.
+    w.arrived(7, Ok(chunk_record(200.0, 4).0));
+    assert_eq!(w.chunk.as_ref().map(|c| c.next), Some(2));
+    assert!(w.pending.as_ref().is_some_and(|p| p.id != 7));
+    assert!(lock(&shared.inbox).frame.is_none(), "planned from the frame");
+}
