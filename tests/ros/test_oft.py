@@ -175,6 +175,7 @@ def test_chunks_execute_on_time_with_early_planning(start_node, harness):
             "gap_ms_median": round(float(np.median(gaps)) * 1e3, 1),
             "gap_ms_p99": round(float(np.percentile(gaps, 99)) * 1e3, 1),
             "gap_ms_max": round(float(gaps.max()) * 1e3, 1),
+            "plan_ms_median": round(float(np.median([m.latency_ms for _, m in h.cache])), 1),
         }
         if replan == 0:
             assert kv["actions_skipped"] == "0", "without early planning nothing is skipped"
