@@ -7,6 +7,10 @@
 //!   pass and on every thread (candle's unary and binary maps run on one thread).
 //! - [`transpose`]: a blocked, parallel 2-D transpose for laying out weights at load (candle's
 //!   strided copy walks one element at a time, seconds for a large checkpoint).
+//! - [`bias_epilogue`]: a product's bias, and the ViT MLP's GELU after it, in one parallel
+//!   pass (candle's broadcast add and its erf run on one thread, the erf at ~10 ns a value).
+//! - [`scaled_softmax`]: attention's `softmax(scores * scale + mask)` in one parallel pass
+//!   (candle's scale and mask broadcast are two single-threaded passes over every score).
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
@@ -164,6 +168,202 @@ pub fn silu_mul(gate_up: &Tensor) -> Result<Tensor> {
         .reshape(dims)
 }
 
+/// What follows a product with a bias.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Epilogue {
+    Bias,
+    /// `gelu(x + b)`, erf form (DINOv2's `nn.GELU`).
+    BiasGeluErf,
+    /// `gelu(x + b)`, tanh form (SigLIP's `gelu_pytorch_tanh`).
+    BiasGeluTanh,
+}
+
+/// candle's own constant, so that the fused pass gives the composed ops' values exactly.
+const SQRT_TWO_OVER_PI: f32 = 0.797_884_6;
+
+impl Epilogue {
+    #[inline(always)]
+    fn apply(self, x: f32, b: f32) -> f32 {
+        let v = x + b;
+        match self {
+            Self::Bias => v,
+            Self::BiasGeluErf => {
+                (candle_core::cpu::erf::erf_f32(v * std::f32::consts::FRAC_1_SQRT_2) + 1.) * 0.5 * v
+            }
+            Self::BiasGeluTanh => {
+                0.5 * v * (1.0 + f32::tanh(SQRT_TWO_OVER_PI * v * (1.0 + 0.044715 * v * v)))
+            }
+        }
+    }
+
+    fn composed(self, xs: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let v = xs.broadcast_add(bias)?;
+        match self {
+            Self::Bias => Ok(v),
+            Self::BiasGeluErf => v.gelu_erf(),
+            Self::BiasGeluTanh => v.gelu(),
+        }
+    }
+}
+
+impl CustomOp2 for Epilogue {
+    fn name(&self) -> &'static str {
+        "bias-epilogue"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        x_layout: &Layout,
+        bias: &CpuStorage,
+        bias_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let src = contiguous_f32(x, x_layout, "bias-epilogue")?;
+        let bias = contiguous_f32(bias, bias_layout, "bias-epilogue")?;
+        let n = bias.len();
+        if n == 0 || src.len() % n != 0 {
+            candle_core::bail!("bias-epilogue: {} values for a bias of {n}", src.len());
+        }
+        let mut out = vec![0f32; src.len()];
+        // Bands of whole rows, a few per thread, so that short rows are not one task each.
+        let band = n
+            * (src.len() / n)
+                .div_ceil(4 * rayon::current_num_threads().max(1))
+                .max(1);
+        let epilogue = *self;
+        out.par_chunks_mut(band)
+            .zip(src.par_chunks(band))
+            .for_each(|(out, src)| {
+                for (out, src) in out.chunks_exact_mut(n).zip(src.chunks_exact(n)) {
+                    for ((o, &x), &b) in out.iter_mut().zip(src).zip(bias) {
+                        *o = epilogue.apply(x, b);
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), x_layout.shape().clone()))
+    }
+}
+
+/// `epilogue(xs + bias)` with `bias` along the last dim: one parallel pass for f32 on the
+/// CPU, the composed (differentiable) ops otherwise.
+pub fn bias_epilogue(xs: &Tensor, bias: &Tensor, epilogue: Epilogue) -> Result<Tensor> {
+    let fused = xs.dtype() == DType::F32
+        && bias.dtype() == DType::F32
+        && xs.device().is_cpu()
+        && !xs.track_op()
+        && !bias.track_op();
+    if !fused {
+        return epilogue.composed(xs, bias);
+    }
+    xs.contiguous()?
+        .apply_op2_no_bwd(&bias.contiguous()?, &epilogue)
+}
+
+/// `softmax(scores * scale + mask)` over the last dim; the mask `[n, kv_len]` is shared by
+/// every head (the second-to-last dim of the scores is its `n`).
+struct ScaledSoftmax {
+    scale: f32,
+}
+
+impl ScaledSoftmax {
+    /// candle's softmax row by row (max, exp, a sequential sum, divide), so its values stay.
+    fn run(&self, scores: &[f32], kv_len: usize, mask: Option<&[f32]>) -> Vec<f32> {
+        let mut out = vec![0f32; scores.len()];
+        let mask_rows = mask.map_or(1, |m| m.len() / kv_len);
+        out.par_chunks_mut(kv_len)
+            .zip(scores.par_chunks(kv_len))
+            .enumerate()
+            .for_each(|(row, (out, src))| {
+                let mask = mask.map(|m| {
+                    let r = row % mask_rows;
+                    &m[r * kv_len..(r + 1) * kv_len]
+                });
+                let mut max = f32::NEG_INFINITY;
+                for (i, (o, &s)) in out.iter_mut().zip(src).enumerate() {
+                    *o = s * self.scale + mask.map_or(0.0, |m| m[i]);
+                    max = max.max(*o);
+                }
+                let mut sum = 0f32;
+                for o in out.iter_mut() {
+                    *o = (*o - max).exp();
+                    sum += *o;
+                }
+                for o in out.iter_mut() {
+                    *o /= sum;
+                }
+            });
+        out
+    }
+}
+
+impl CustomOp1 for ScaledSoftmax {
+    fn name(&self) -> &'static str {
+        "scaled-softmax"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let scores = contiguous_f32(storage, layout, "scaled-softmax")?;
+        let kv_len = layout.shape().dims().last().copied().unwrap_or(0).max(1);
+        let out = self.run(scores, kv_len, None);
+        Ok((CpuStorage::F32(out), layout.shape().clone()))
+    }
+}
+
+impl CustomOp2 for ScaledSoftmax {
+    fn name(&self) -> &'static str {
+        "scaled-masked-softmax"
+    }
+
+    fn cpu_fwd(
+        &self,
+        scores: &CpuStorage,
+        scores_layout: &Layout,
+        mask: &CpuStorage,
+        mask_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let scores = contiguous_f32(scores, scores_layout, "scaled-softmax")?;
+        let mask = contiguous_f32(mask, mask_layout, "scaled-softmax")?;
+        let dims = scores_layout.shape().dims();
+        let (n, kv_len) = match dims {
+            [.., n, kv_len] => (*n, *kv_len),
+            _ => candle_core::bail!("scaled-softmax: scores of shape {dims:?}"),
+        };
+        if mask.len() != n * kv_len {
+            candle_core::bail!(
+                "scaled-softmax: a mask of {} values for {n} x {kv_len} scores",
+                mask.len()
+            );
+        }
+        let out = self.run(scores, kv_len, Some(mask));
+        Ok((CpuStorage::F32(out), scores_layout.shape().clone()))
+    }
+}
+
+/// `softmax(scores * scale + mask)` over the last dim, in f32: one parallel pass for f32 on
+/// the CPU; otherwise the composed ops (the scale in the scores' dtype, then f32).
+pub fn scaled_softmax(scores: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
+    let fused = scores.dtype() == DType::F32
+        && scores.device().is_cpu()
+        && !scores.track_op()
+        && mask.is_none_or(|m| m.dtype() == DType::F32 && !m.track_op());
+    if !fused {
+        let scaled = (scores * scale)?.to_dtype(DType::F32)?;
+        let masked = match mask {
+            Some(mask) => scaled.broadcast_add(mask)?,
+            None => scaled,
+        };
+        return candle_nn::ops::softmax_last_dim(&masked);
+    }
+    let op = ScaledSoftmax {
+        scale: scale as f32,
+    };
+    let scores = scores.contiguous()?;
+    match mask {
+        Some(mask) => scores.apply_op2_no_bwd(&mask.contiguous()?, &op),
+        None => scores.apply_op1_no_bwd(&op),
+    }
+}
+
 type Axpy = fn(f32, &[f32], &mut [f32]);
 
 /// `out += a * x`, chosen once per product for this CPU.
@@ -227,6 +427,65 @@ mod tests {
                 .to_dtype(DType::F32)?
                 .to_vec2::<f32>()?
         );
+        Ok(())
+    }
+
+    #[test]
+    fn bias_epilogues_equal_the_composed_ops_exactly() -> Result<()> {
+        let dev = Device::Cpu;
+        // Rows that do not split evenly into the bands.
+        let xs = Tensor::randn(0f32, 3., (2, 37, 29), &dev)?;
+        let bias = Tensor::randn(0f32, 1., 29, &dev)?;
+        for epilogue in [
+            Epilogue::Bias,
+            Epilogue::BiasGeluErf,
+            Epilogue::BiasGeluTanh,
+        ] {
+            let fused = bias_epilogue(&xs, &bias, epilogue)?;
+            assert_eq!(fused.dims(), xs.dims());
+            assert_eq!(
+                fused.flatten_all()?.to_vec1::<f32>()?,
+                epilogue
+                    .composed(&xs, &bias)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?,
+                "{epilogue:?}"
+            );
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn scaled_softmax_equals_the_composed_ops() -> Result<()> {
+        let dev = Device::Cpu;
+        let (heads, n, kv_len) = (3, 5, 11);
+        let scores = Tensor::randn(0f32, 4., (1, heads, n, kv_len), &dev)?;
+        // A causal mask as the prefill's: -inf above the diagonal of the last n positions.
+        let mask: Vec<f32> = (0..n * kv_len)
+            .map(|i| {
+                let (r, c) = (i / kv_len, i % kv_len);
+                if c > kv_len - n + r {
+                    f32::NEG_INFINITY
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let mask = Tensor::from_vec(mask, (n, kv_len), &dev)?;
+        let scale = 0.125;
+        for mask in [None, Some(&mask)] {
+            let composed = {
+                let scaled = (&scores * scale)?;
+                let masked = match mask {
+                    Some(m) => scaled.broadcast_add(m)?,
+                    None => scaled,
+                };
+                candle_nn::ops::softmax_last_dim(&masked)?
+            };
+            let fused = scaled_softmax(&scores, scale, mask)?;
+            let err = (fused - composed)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(err < 1e-6, "max |diff| {err}");
+        }
         Ok(())
     }
 

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::kernels::{transpose, Gemv};
+use super::kernels::{bias_epilogue, transpose, Epilogue, Gemv};
 use super::quant::{BlockWeight, QuantSource};
 
 /// `y = x W^T (+ b)` for `W` published as `[out, in]`.
@@ -109,8 +109,19 @@ impl Linear {
     }
 }
 
-impl Module for Linear {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+impl Linear {
+    /// `epilogue(x W^T + b)`, the bias and the activation after it in one pass.
+    pub fn forward_then(&self, xs: &Tensor, epilogue: Epilogue) -> Result<Tensor> {
+        let out = self.product(xs)?;
+        match (&self.bias, epilogue) {
+            (Some(bias), _) => bias_epilogue(&out, bias, epilogue),
+            (None, Epilogue::Bias) => Ok(out),
+            (None, _) => candle_core::bail!("{epilogue:?} needs a layer with a bias"),
+        }
+    }
+
+    /// `x W^T`, by the kernel the weight and the rows call for.
+    fn product(&self, xs: &Tensor) -> Result<Tensor> {
         let (k, n) = self.dims()?;
         let mut out_dims = xs.dims().to_vec();
         *out_dims.last_mut().expect("an input has a last dim") = n;
@@ -125,12 +136,14 @@ impl Module for Linear {
                 xs.matmul(&blocks.dequantize()?.t()?)?
             }
             Weight::Quantized(blocks) => blocks.matmul(&xs)?,
-        }
-        .reshape(out_dims)?;
-        match &self.bias {
-            Some(bias) => out.broadcast_add(bias),
-            None => Ok(out),
-        }
+        };
+        out.reshape(out_dims)
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.forward_then(xs, Epilogue::Bias)
     }
 }
 

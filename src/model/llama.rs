@@ -8,7 +8,7 @@ use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{embedding, rms_norm, Embedding, RmsNorm, VarBuilder};
 
 use super::config::TextConfig;
-use super::kernels::silu_mul;
+use super::kernels::{scaled_softmax, silu_mul};
 use super::linear::{FusedLinear, Linear};
 use super::quant::QuantSource;
 
@@ -215,14 +215,10 @@ impl Attention {
         let group = self.num_heads / self.num_kv_heads;
         let q = q.reshape((1, self.num_kv_heads, group * n, self.head_dim))?;
         let scale = (self.head_dim as f64).powf(-0.5);
-        let scores = (q.matmul(&all_keys.t()?)? * scale)?
-            .reshape((1, self.num_heads, n, kv_len))?
-            .to_dtype(DType::F32)?;
-        let scores = match &rows.mask {
-            Some(mask) => scores.broadcast_add(mask)?,
-            None => scores,
-        };
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let scores = q
+            .matmul(&all_keys.t()?)?
+            .reshape((1, self.num_heads, n, kv_len))?;
+        let probs = scaled_softmax(&scores, scale, rows.mask.as_ref())?;
         let head_mean = match &rows.attention_pick {
             Some((pick, _)) => Some(head_mean(&probs)?.index_select(pick, 0)?),
             None => None,

@@ -3,6 +3,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use super::kernels::Epilogue;
 use super::linear::Linear;
 
 /// `fused-gelu-mlp` (fc1-GELU-fc2-GELU-fc3) for fused towers, `gelu-mlp` (fc1-GELU-fc2) otherwise.
@@ -39,10 +40,12 @@ impl Module for Projector {
         let last = self.layers.len() - 1;
         let mut xs = xs.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            xs = layer.forward(&xs)?;
-            if i < last {
-                xs = xs.gelu_erf()?;
-            }
+            let epilogue = if i < last {
+                Epilogue::BiasGeluErf
+            } else {
+                Epilogue::Bias
+            };
+            xs = layer.forward_then(&xs, epilogue)?;
         }
         Ok(xs)
     }

@@ -7,6 +7,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{layer_norm, LayerNorm, LayerNormConfig, VarBuilder};
 
 use super::config::{VisionTowerConfig, VitActivation};
+use super::kernels::{scaled_softmax, Epilogue};
 use super::linear::Linear;
 
 const LAYER_NORM_EPS: f64 = 1e-6;
@@ -67,10 +68,11 @@ impl Attention {
         let q = qkv.get(0)?.contiguous()?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
-        let scores = (q.matmul(&k.t()?)? * self.scale)?;
+        let scores = q.matmul(&k.t()?)?;
         let probs = match kernels {
-            Kernels::Fused => candle_nn::ops::softmax_last_dim(&scores)?,
-            Kernels::Differentiable => candle_nn::ops::softmax(&scores, D::Minus1)?,
+            // In f32 whatever the compute dtype, then back to it.
+            Kernels::Fused => scaled_softmax(&scores, self.scale, None)?.to_dtype(v.dtype())?,
+            Kernels::Differentiable => candle_nn::ops::softmax(&(scores * self.scale)?, D::Minus1)?,
         };
         let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, dim))?;
         self.proj.forward(&out)
@@ -93,11 +95,11 @@ impl Mlp {
     }
 
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let hidden = self.fc1.forward(xs)?;
-        let hidden = match self.act {
-            VitActivation::Gelu => hidden.gelu_erf()?,
-            VitActivation::GeluTanh => hidden.gelu()?,
+        let epilogue = match self.act {
+            VitActivation::Gelu => Epilogue::BiasGeluErf,
+            VitActivation::GeluTanh => Epilogue::BiasGeluTanh,
         };
+        let hidden = self.fc1.forward_then(xs, epilogue)?;
         self.fc2.forward(&hidden)
     }
 }

@@ -421,5 +421,8 @@ fn a_chunk_that_arrives_short_has_the_next_planned_at_once() {
     w.arrived(7, Ok(chunk_record(200.0, 4).0));
     assert_eq!(w.chunk.as_ref().map(|c| c.next), Some(2));
     assert!(w.pending.as_ref().is_some_and(|p| p.id != 7));
-    assert!(lock(&shared.inbox).frame.is_none(), "planned from the frame");
+    assert!(
+        lock(&shared.inbox).frame.is_none(),
+        "planned from the frame"
+    );
 }
