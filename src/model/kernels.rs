@@ -3,6 +3,7 @@
 //! - [`Gemv`]: one row times a `[k, n]` weight. candle's GEMM packs the weight for every
 //!   product and reads it at a fraction of the memory bandwidth; a decode token is exactly such
 //!   products, so this one streams the weight once, split over the thread pool.
+//! - [`RowDot`]: the same for a weight kept as published, `[n, k]` (the LM head).
 //! - [`SiluMul`]: Llama's `silu(gate) * up` over a fused `[rows, 2m]` gate/up output, in one
 //!   pass and on every thread (candle's unary and binary maps run on one thread).
 //! - [`transpose`]: a blocked, parallel 2-D transpose for laying out weights at load (candle's
@@ -67,6 +68,46 @@ impl CustomOp2 for Gemv {
         for partial in parts {
             axpy(1.0, &partial, &mut out);
         }
+        Ok((CpuStorage::F32(out), Shape::from((1, n))))
+    }
+}
+
+/// `x [1, k] @ weight [n, k]^T -> [1, n]`, f32, both contiguous: for a weight kept as
+/// published (the LM head), each thread takes a band of its rows, one dot product a row,
+/// and the weight is read once, front to back.
+pub struct RowDot;
+
+impl CustomOp2 for RowDot {
+    fn name(&self) -> &'static str {
+        "row-dot"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        x_layout: &Layout,
+        w: &CpuStorage,
+        w_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(x, x_layout, "row-dot")?;
+        let w = contiguous_f32(w, w_layout, "row-dot")?;
+        let (n, k) = w_layout.shape().dims2()?;
+        if x.len() != k {
+            candle_core::bail!(
+                "row-dot: input of {} values for weights [{n}, {k}]",
+                x.len()
+            );
+        }
+        let dot = dot_kernel();
+        let band = n.div_ceil(4 * rayon::current_num_threads().max(1)).max(1);
+        let mut out = vec![0f32; n];
+        out.par_chunks_mut(band)
+            .zip(w.par_chunks(band * k))
+            .for_each(|(out, rows)| {
+                for (o, row) in out.iter_mut().zip(rows.chunks_exact(k)) {
+                    *o = dot(x, row);
+                }
+            });
         Ok((CpuStorage::F32(out), Shape::from((1, n))))
     }
 }
@@ -377,6 +418,54 @@ fn axpy_kernel() -> Axpy {
         }
     }
     axpy_portable
+}
+
+type Dot = fn(&[f32], &[f32]) -> f32;
+
+/// `x . y`, chosen once per product for this CPU.
+fn dot_kernel() -> Dot {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the features the function is compiled for were detected at run time.
+            return |x, y| unsafe { dot_avx2(x, y) };
+        }
+    }
+    dot_portable
+}
+
+/// Lanes of independent partial sums: a float sum in one accumulator cannot be vectorized
+/// (its order is fixed), eight can.
+const DOT_LANES: usize = 8;
+
+#[inline(always)]
+fn dot_lanes(x: &[f32], y: &[f32]) -> f32 {
+    let mut acc = [0f32; DOT_LANES];
+    let (xs, ys) = (x.chunks_exact(DOT_LANES), y.chunks_exact(DOT_LANES));
+    let tail: f32 = xs
+        .remainder()
+        .iter()
+        .zip(ys.remainder())
+        .map(|(a, b)| a * b)
+        .sum();
+    for (a, b) in xs.zip(ys) {
+        for lane in 0..DOT_LANES {
+            acc[lane] = a[lane].mul_add(b[lane], acc[lane]);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+fn dot_portable(x: &[f32], y: &[f32]) -> f32 {
+    dot_lanes(x, y)
+}
+
+/// The same loop, compiled for AVX2 + FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dot_avx2(x: &[f32], y: &[f32]) -> f32 {
+    dot_lanes(x, y)
 }
 
 fn axpy_portable(a: f32, x: &[f32], out: &mut [f32]) {

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::kernels::{bias_epilogue, transpose, Epilogue, Gemv};
+use super::kernels::{bias_epilogue, transpose, Epilogue, Gemv, RowDot};
 use super::quant::{BlockWeight, QuantSource};
 
 /// `y = x W^T (+ b)` for `W` published as `[out, in]`.
@@ -24,6 +24,10 @@ pub struct Linear {
 enum Weight {
     /// `W^T`, `[in, out]`.
     Float(Tensor),
+    /// `W` as published, `[out, in]`: the LM head, whose transpose at load would be the
+    /// largest transient copy of a checkpoint (131 MB at vocab 32064 x 1024, the step from
+    /// 1.1x to 1.24x the weights' bytes in peak RSS). Its decode row takes [`RowDot`].
+    Rows(Tensor),
     /// `W` in ggml blocks along its `in` rows, `[out, in]`.
     Quantized(Arc<BlockWeight>),
 }
@@ -55,6 +59,22 @@ impl Linear {
         Self::new(weight, bias)
     }
 
+    /// The LM head: in ggml blocks when `quant` is given, in float kept as published.
+    pub fn load_head(
+        in_dim: usize,
+        out_dim: usize,
+        vb: VarBuilder,
+        quant: Option<&QuantSource>,
+    ) -> Result<Self> {
+        match quant {
+            Some(source) => Self::quantized(source, in_dim, &[(out_dim, vb)]),
+            None => Ok(Self {
+                weight: Weight::Rows(vb.get((out_dim, in_dim), "weight")?),
+                bias: None,
+            }),
+        }
+    }
+
     /// A bias-free projection of the LLM: in ggml blocks when `quant` is given, in float
     /// otherwise.
     pub fn load_llm(
@@ -84,6 +104,7 @@ impl Linear {
     fn dims(&self) -> Result<(usize, usize)> {
         match &self.weight {
             Weight::Float(weight_t) => weight_t.dims2(),
+            Weight::Rows(weight) => weight.dims2().map(|(out, k)| (k, out)),
             Weight::Quantized(blocks) => {
                 let (out, k) = blocks.dims();
                 Ok((k, out))
@@ -98,13 +119,13 @@ impl Linear {
 
     /// A single f32 CPU row against an inference weight takes the streaming kernel; anything
     /// that wants a gradient keeps candle's differentiable matmul.
-    fn is_gemv(weight_t: &Tensor, xs: &Tensor) -> bool {
-        xs.elem_count() == weight_t.dim(0).unwrap_or(0)
+    fn is_gemv(weight: &Tensor, k: usize, xs: &Tensor) -> bool {
+        xs.elem_count() == k
             && xs.dtype() == DType::F32
-            && weight_t.dtype() == DType::F32
+            && weight.dtype() == DType::F32
             && matches!(xs.device(), Device::Cpu)
-            && weight_t.is_contiguous()
-            && !weight_t.track_op()
+            && weight.is_contiguous()
+            && !weight.track_op()
             && !xs.track_op()
     }
 }
@@ -128,10 +149,14 @@ impl Linear {
         let rows = xs.elem_count() / k;
         let xs = xs.reshape((rows, k))?;
         let out = match &self.weight {
-            Weight::Float(weight_t) if Self::is_gemv(weight_t, &xs) => {
+            Weight::Float(weight_t) if Self::is_gemv(weight_t, k, &xs) => {
                 xs.contiguous()?.apply_op2_no_bwd(weight_t, &Gemv)?
             }
             Weight::Float(weight_t) => xs.matmul(weight_t)?,
+            Weight::Rows(weight) if Self::is_gemv(weight, k, &xs) => {
+                xs.contiguous()?.apply_op2_no_bwd(weight, &RowDot)?
+            }
+            Weight::Rows(weight) => xs.matmul(&weight.t()?)?,
             Weight::Quantized(blocks) if rows >= DEQUANTIZED_GEMM_ROWS => {
                 xs.matmul(&blocks.dequantize()?.t()?)?
             }
@@ -175,8 +200,11 @@ impl FusedLinear {
             let parts = weights.into_iter().map(|w| Linear::new(w, None));
             return Ok(Self::Parts(parts.collect::<Result<_>>()?));
         }
-        // Stacked in the published layout, then transposed once.
-        Ok(Self::Fused(Linear::new(Tensor::cat(&weights, 0)?, None)?))
+        // Stacked in the published layout, then transposed once (the parts dropped first, so
+        // that at most two copies of the stack are alive).
+        let stacked = Tensor::cat(&weights, 0)?;
+        drop(weights);
+        Ok(Self::Fused(Linear::new(stacked, None)?))
     }
 }
 
@@ -211,6 +239,29 @@ mod tests {
         let reference = x.broadcast_matmul(&w.t()?)?.broadcast_add(&b)?;
         let err = (ours - reference)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(err < 1e-4, "max |diff| {err}");
+        Ok(())
+    }
+
+    #[test]
+    fn a_head_kept_as_published_equals_the_transposed_layer() -> Result<()> {
+        let dev = Device::Cpu;
+        // Rows that do not split evenly over the threads, a width not a multiple of 8.
+        let w = Tensor::randn(0f32, 1., (301, 99), &dev)?;
+        let vb = VarBuilder::from_tensors(
+            std::collections::HashMap::from([("weight".to_string(), w.clone())]),
+            DType::F32,
+            &dev,
+        );
+        let head = Linear::load_head(99, 301, vb, None)?;
+        let transposed = Linear::new(w, None)?;
+        for rows in [1, 3] {
+            let x = Tensor::randn(0f32, 1., (rows, 99), &dev)?;
+            let err = (head.forward(&x)? - transposed.forward(&x)?)?
+                .abs()?
+                .max_all()?
+                .to_scalar::<f32>()?;
+            assert!(err < 1e-4, "{rows} rows: max |diff| {err}");
+        }
         Ok(())
     }
 

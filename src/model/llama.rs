@@ -333,7 +333,7 @@ impl Llama {
             embed_tokens: embedding(cfg.vocab_size, cfg.hidden_size, model.pp("embed_tokens"))?,
             layers,
             norm: rms_norm(cfg.hidden_size, cfg.rms_norm_eps, model.pp("norm"))?,
-            lm_head: Linear::load_llm(cfg.hidden_size, cfg.vocab_size, vb.pp("lm_head"), quant)?,
+            lm_head: Linear::load_head(cfg.hidden_size, cfg.vocab_size, vb.pp("lm_head"), quant)?,
             rotary: RotaryTable::new(cfg, vb.dtype(), vb.device())?,
             cfg: cfg.clone(),
         })
