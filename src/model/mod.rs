@@ -212,8 +212,9 @@ impl OpenVla {
 
     /// Per-tower patch features of a prepared frame, concatenated: `[patches, sum of D]`.
     pub fn vision_features(&self, frame: &RgbImage) -> Result<Vec<Tensor>> {
+        use rayon::prelude::*;
         self.towers
-            .iter()
+            .par_iter()
             .map(|tower| {
                 let pixels =
                     normalized_pixels(frame, tower.mean, tower.std, self.dtype, &self.device)?;
