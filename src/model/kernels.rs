@@ -16,6 +16,8 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
+use super::vexp;
+
 pub(super) fn contiguous_f32<'a>(
     storage: &'a CpuStorage,
     layout: &Layout,
@@ -125,13 +127,12 @@ impl CustomOp1 for SiluMul {
         let (rows, width) = layout.shape().dims2()?;
         let m = width / 2;
         let mut out = vec![0f32; rows * m];
+        let silu_mul_row = vexp::silu_mul_row();
         out.par_chunks_mut(m)
             .zip(src.par_chunks(width))
             .for_each(|(out, row)| {
                 let (gate, up) = row.split_at(m);
-                for ((o, &g), &u) in out.iter_mut().zip(gate).zip(up) {
-                    *o = g / (1.0 + (-g).exp()) * u;
-                }
+                silu_mul_row(gate, up, out);
             });
         Ok((CpuStorage::F32(out), Shape::from((rows, m))))
     }
@@ -307,10 +308,11 @@ struct ScaledSoftmax {
 }
 
 impl ScaledSoftmax {
-    /// candle's softmax row by row (max, exp, a sequential sum, divide), so its values stay.
+    /// Row by row, with [`vexp`]'s exp.
     fn run(&self, scores: &[f32], kv_len: usize, mask: Option<&[f32]>) -> Vec<f32> {
         let mut out = vec![0f32; scores.len()];
         let mask_rows = mask.map_or(1, |m| m.len() / kv_len);
+        let softmax_row = vexp::softmax_row();
         out.par_chunks_mut(kv_len)
             .zip(scores.par_chunks(kv_len))
             .enumerate()
@@ -319,19 +321,7 @@ impl ScaledSoftmax {
                     let r = row % mask_rows;
                     &m[r * kv_len..(r + 1) * kv_len]
                 });
-                let mut max = f32::NEG_INFINITY;
-                for (i, (o, &s)) in out.iter_mut().zip(src).enumerate() {
-                    *o = s * self.scale + mask.map_or(0.0, |m| m[i]);
-                    max = max.max(*o);
-                }
-                let mut sum = 0f32;
-                for o in out.iter_mut() {
-                    *o = (*o - max).exp();
-                    sum += *o;
-                }
-                for o in out.iter_mut() {
-                    *o /= sum;
-                }
+                softmax_row(self.scale, src, mask, out);
             });
         out
     }

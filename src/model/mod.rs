@@ -10,6 +10,7 @@ pub mod projector;
 pub mod prompt;
 pub mod quant;
 pub mod random_checkpoint;
+pub mod vexp;
 pub mod vit;
 pub mod weights;
 
