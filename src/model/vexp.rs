@@ -172,12 +172,8 @@ mod tests {
         }
         assert!(a[31..].iter().all(|&p| p == 0.0), "masked scores get 0");
         assert!((a.iter().sum::<f32>() - 1.0).abs() < 1e-6);
-        silu_mul_row()(
-            &src,
-            &mask[..37].iter().map(|_| 2.0).collect::<Vec<_>>(),
-            &mut a,
-        );
-        silu_mul_row_body(&src, &vec![2.0; 37], &mut b);
+        silu_mul_row()(&src, &[2.0; 37], &mut a);
+        silu_mul_row_body(&src, &[2.0; 37], &mut b);
         for (x, y) in a.iter().zip(&b) {
             assert!((x - y).abs() < 1e-6, "{x} vs {y}");
         }
