@@ -29,6 +29,24 @@ pub(super) fn contiguous_f32<'a>(
     }
 }
 
+/// One row `x` of `k` values and a weight, both contiguous f32.
+fn one_row_inputs<'a>(
+    op: &str,
+    (x, x_layout): (&'a CpuStorage, &Layout),
+    (w, w_layout): (&'a CpuStorage, &Layout),
+    k: usize,
+) -> Result<(&'a [f32], &'a [f32])> {
+    let x = contiguous_f32(x, x_layout, op)?;
+    if x.len() != k {
+        candle_core::bail!(
+            "{op}: input of {} values for weights {:?}",
+            x.len(),
+            w_layout.dims()
+        );
+    }
+    Ok((x, contiguous_f32(w, w_layout, op)?))
+}
+
 /// `x [1, k] @ weight_t [k, n] -> [1, n]`, f32, both contiguous: each thread streams one
 /// contiguous band of weight rows into its own partial sum (reads stay sequential, which a
 /// column split with its page-sized strides was not), then the partials are added.
@@ -46,12 +64,8 @@ impl CustomOp2 for Gemv {
         w: &CpuStorage,
         w_layout: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(x, x_layout, "gemv")?;
-        let w = contiguous_f32(w, w_layout, "gemv")?;
         let (k, n) = w_layout.shape().dims2()?;
-        if x.len() != k {
-            candle_core::bail!("gemv: input of {} values for weights [{k}, {n}]", x.len());
-        }
+        let (x, w) = one_row_inputs("gemv", (x, x_layout), (w, w_layout), k)?;
         let axpy = axpy_kernel();
         let band = k.div_ceil(rayon::current_num_threads().max(1)).max(1);
         let partials: Vec<Vec<f32>> = x
@@ -91,15 +105,8 @@ impl CustomOp2 for RowDot {
         w: &CpuStorage,
         w_layout: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(x, x_layout, "row-dot")?;
-        let w = contiguous_f32(w, w_layout, "row-dot")?;
         let (n, k) = w_layout.shape().dims2()?;
-        if x.len() != k {
-            candle_core::bail!(
-                "row-dot: input of {} values for weights [{n}, {k}]",
-                x.len()
-            );
-        }
+        let (x, w) = one_row_inputs("row-dot", (x, x_layout), (w, w_layout), k)?;
         let dot = dot_kernel();
         let band = n.div_ceil(4 * rayon::current_num_threads().max(1)).max(1);
         let mut out = vec![0f32; n];
@@ -401,8 +408,7 @@ type Axpy = fn(f32, &[f32], &mut [f32]);
 fn axpy_kernel() -> Axpy {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
+        if vexp::has_avx2_fma() {
             // SAFETY: the features the function is compiled for were detected at run time.
             return |a, x, out| unsafe { axpy_avx2(a, x, out) };
         }
@@ -416,9 +422,8 @@ type Dot = fn(&[f32], &[f32]) -> f32;
 fn dot_kernel() -> Dot {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the features the function is compiled for were detected at run time.
+        if vexp::has_avx2_fma() {
+            // SAFETY: as above.
             return |x, y| unsafe { dot_avx2(x, y) };
         }
     }
@@ -574,11 +579,12 @@ mod tests {
         let gate_up = Tensor::randn(0f32, 2., (5, 2 * 37), &dev)?;
         let (gate, up) = (gate_up.narrow(1, 0, 37)?, gate_up.narrow(1, 37, 37)?);
         let reference = (candle_nn::ops::silu(&gate)? * up)?;
-        let err = (silu_mul(&gate_up)? - reference)?
-            .abs()?
-            .max_all()?
-            .to_scalar::<f32>()?;
-        assert!(err < 1e-6, "max |diff| {err}");
+        // vexp's exp is within 2 ulp of libm's, so each value is within a few ulp of the
+        // composed ops': the bound is relative to its size (values reach ~50 here).
+        let ours = silu_mul(&gate_up)?.flatten_all()?.to_vec1::<f32>()?;
+        for (o, r) in ours.iter().zip(reference.flatten_all()?.to_vec1::<f32>()?) {
+            assert!((o - r).abs() <= 1e-6 * r.abs().max(1.0), "{o} vs {r}");
+        }
         Ok(())
     }
 }

@@ -66,13 +66,13 @@ impl Linear {
         vb: VarBuilder,
         quant: Option<&QuantSource>,
     ) -> Result<Self> {
-        match quant {
-            Some(source) => Self::quantized(source, in_dim, &[(out_dim, vb)]),
-            None => Ok(Self {
-                weight: Weight::Rows(vb.get((out_dim, in_dim), "weight")?),
-                bias: None,
-            }),
+        if quant.is_some() {
+            return Self::load_llm(in_dim, out_dim, vb, quant);
         }
+        Ok(Self {
+            weight: Weight::Rows(vb.get((out_dim, in_dim), "weight")?),
+            bias: None,
+        })
     }
 
     /// A bias-free projection of the LLM: in ggml blocks when `quant` is given, in float

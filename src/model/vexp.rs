@@ -118,8 +118,10 @@ pub fn silu_mul_row() -> SiluMulRow {
     silu_mul_row_body
 }
 
+/// Whether this CPU runs the kernels compiled for AVX2 + FMA (the default target stops at
+/// SSE2); every run-time choice of a row loop asks here.
 #[cfg(target_arch = "x86_64")]
-fn has_avx2_fma() -> bool {
+pub(super) fn has_avx2_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
