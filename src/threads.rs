@@ -1,16 +1,40 @@
-//! The inference thread count: candle's kernels and GEMM both run on rayon's global pool and
-//! read `RAYON_NUM_THREADS` for their split, so one setting governs all of them.
+//! The inference thread pool. candle's GEMM, our kernels and the quantized products run on
+//! rayon's global pool and read `RAYON_NUM_THREADS` for their split. candle's elementwise
+//! kernels would take a barrier pool of their own, whose workers spin 25,000 rounds after
+//! every op on the very cores the next GEMM wants (the vision towers at the `mid` preset took
+//! 110 ms instead of 91 on 2 cores); that pool is kept empty, so those ops run on the thread
+//! that calls them and one setting governs every parallel kernel.
+
+use std::sync::OnceLock;
 
 use anyhow::{bail, Context, Result};
 
-/// Sets the thread count for every kernel; call once, before the first inference.
-pub fn set_num_threads(n: usize) -> Result<()> {
+static THREADS: OnceLock<usize> = OnceLock::new();
+
+/// Puts every kernel on rayon's pool, of `threads` threads (rayon's default, one per CPU,
+/// when `None`). Call before the first inference; again with the same count it does nothing
+/// (a node configured a second time), with another it fails: the pool cannot be rebuilt.
+pub fn configure(threads: Option<usize>) -> Result<()> {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+    let Some(n) = threads else {
+        return Ok(());
+    };
     if n == 0 {
         bail!("the thread count must be at least 1");
+    }
+    if let Some(&running) = THREADS.get() {
+        if running != n {
+            bail!("the inference pool runs {running} threads already; {n} needs a restart");
+        }
+        return Ok(());
     }
     std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     rayon::ThreadPoolBuilder::new()
         .num_threads(n)
         .build_global()
-        .context("the inference thread pool was already started")
+        .context("the inference thread pool was already started")?;
+    THREADS.set(n).ok();
+    Ok(())
 }

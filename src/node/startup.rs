@@ -96,9 +96,7 @@ fn cache_overrides(cache: &CacheConfig, explicit: &BTreeSet<String>) -> CacheOve
 /// OpenVLA-OFT checkpoint's θ_m 0.50, patch counts scaled to the model's grid).
 pub fn build_engine(startup: &mut StartupParameters) -> Result<Engine> {
     let settings = &mut startup.settings;
-    if settings.num_threads > 0 {
-        crate::threads::set_num_threads(settings.num_threads)?;
-    }
+    crate::threads::configure((settings.num_threads > 0).then_some(settings.num_threads))?;
     let spec = EngineSpec {
         checkpoint: settings.checkpoint.clone(),
         load: LoadOptions {

@@ -96,11 +96,9 @@ fn main() -> ExitCode {
         )
         .init();
     let cli = Cli::parse();
-    if let Some(n) = cli.threads {
-        if let Err(e) = gated_vla::threads::set_num_threads(n) {
-            eprintln!("error: {}", one_line(&e));
-            return ExitCode::FAILURE;
-        }
+    if let Err(e) = gated_vla::threads::configure(cli.threads) {
+        eprintln!("error: {}", one_line(&e));
+        return ExitCode::FAILURE;
     }
     let result = match cli.command {
         Command::Predict(args) => predict(args),
