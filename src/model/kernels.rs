@@ -9,7 +9,8 @@
 //! - [`transpose`]: a blocked, parallel 2-D transpose for laying out weights at load (candle's
 //!   strided copy walks one element at a time, seconds for a large checkpoint).
 //! - [`bias_epilogue`]: a product's bias, and the ViT MLP's GELU after it, in one parallel
-//!   pass (candle's broadcast add and its erf run on one thread, the erf at ~10 ns a value).
+//!   pass (candle's broadcast add and its erf run on one thread, the erf at ~10 ns a value;
+//!   ours vectorizes, see [`vexp`]).
 //! - [`scaled_softmax`]: attention's `softmax(scores * scale + mask)` in one parallel pass
 //!   (candle's scale and mask broadcast are two single-threaded passes over every score).
 
@@ -227,21 +228,13 @@ pub enum Epilogue {
     BiasGeluTanh,
 }
 
-/// candle's own constant, so that the fused pass gives the composed ops' values exactly.
-const SQRT_TWO_OVER_PI: f32 = 0.797_884_6;
-
 impl Epilogue {
-    #[inline(always)]
-    fn apply(self, x: f32, b: f32) -> f32 {
-        let v = x + b;
+    /// The activation after the bias, in place on a row.
+    fn activation(self) -> Option<vexp::ActivationRow> {
         match self {
-            Self::Bias => v,
-            Self::BiasGeluErf => {
-                (candle_core::cpu::erf::erf_f32(v * std::f32::consts::FRAC_1_SQRT_2) + 1.) * 0.5 * v
-            }
-            Self::BiasGeluTanh => {
-                0.5 * v * (1.0 + f32::tanh(SQRT_TWO_OVER_PI * v * (1.0 + 0.044715 * v * v)))
-            }
+            Self::Bias => None,
+            Self::BiasGeluErf => Some(vexp::gelu_erf_row()),
+            Self::BiasGeluTanh => Some(vexp::gelu_tanh_row()),
         }
     }
 
@@ -279,13 +272,16 @@ impl CustomOp2 for Epilogue {
             * (src.len() / n)
                 .div_ceil(4 * rayon::current_num_threads().max(1))
                 .max(1);
-        let epilogue = *self;
+        let activation = self.activation();
         out.par_chunks_mut(band)
             .zip(src.par_chunks(band))
             .for_each(|(out, src)| {
                 for (out, src) in out.chunks_exact_mut(n).zip(src.chunks_exact(n)) {
                     for ((o, &x), &b) in out.iter_mut().zip(src).zip(bias) {
-                        *o = epilogue.apply(x, b);
+                        *o = x + b;
+                    }
+                    if let Some(activation) = activation {
+                        activation(out);
                     }
                 }
             });
@@ -515,11 +511,14 @@ mod tests {
     }
 
     #[test]
-    fn bias_epilogues_equal_the_composed_ops_exactly() -> Result<()> {
+    fn bias_epilogues_match_the_composed_ops() -> Result<()> {
         let dev = Device::Cpu;
         // Rows that do not split evenly into the bands.
         let xs = Tensor::randn(0f32, 3., (2, 37, 29), &dev)?;
         let bias = Tensor::randn(0f32, 1., 29, &dev)?;
+        let values = (&xs.broadcast_add(&bias)?)
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         for epilogue in [
             Epilogue::Bias,
             Epilogue::BiasGeluErf,
@@ -527,14 +526,22 @@ mod tests {
         ] {
             let fused = bias_epilogue(&xs, &bias, epilogue)?;
             assert_eq!(fused.dims(), xs.dims());
-            assert_eq!(
-                fused.flatten_all()?.to_vec1::<f32>()?,
-                epilogue
-                    .composed(&xs, &bias)?
-                    .flatten_all()?
-                    .to_vec1::<f32>()?,
-                "{epilogue:?}"
-            );
+            let fused = fused.flatten_all()?.to_vec1::<f32>()?;
+            let composed = epilogue
+                .composed(&xs, &bias)?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            if epilogue == Epilogue::Bias {
+                assert_eq!(fused, composed);
+                continue;
+            }
+            // Both within ~1.5e-7 max(1, |v|) of the exact GELU (vexp's tests bound ours).
+            for ((f, c), v) in fused.iter().zip(&composed).zip(&values) {
+                assert!(
+                    (f - c).abs() <= 3e-7 * v.abs().max(1.0),
+                    "{epilogue:?} at {v}: {f} vs {c}"
+                );
+            }
         }
         Ok(())
     }

@@ -1,7 +1,8 @@
-//! e^x for f32 without a call per value, and the two row loops that spend most of their time
-//! in it: attention's softmax and Llama's SiLU. libm's `expf` took 3 ns a score of the
-//! prefill's softmax here (4 ms a layer); a branch-free polynomial lets the loops vectorize
-//! (8 lanes under AVX2 + FMA, chosen at run time like the GEMV's axpy).
+//! e^x for f32 without a call per value, and the row loops that spend most of their time in
+//! it: attention's softmax, Llama's SiLU and the towers' GELUs. libm's `expf` took 3 ns a
+//! score of the prefill's softmax here (4 ms a layer), its `erff` a fifth of the vision
+//! towers' and projector's time; branch-free polynomials let the loops vectorize (8 lanes
+//! under AVX2 + FMA, chosen at run time like the GEMV's axpy).
 
 /// Inputs below this underflow to 0 (e^x < the smallest normal f32); above the upper bound
 /// 2^n would leave the exponent's range.
@@ -91,7 +92,56 @@ fn silu_mul_row_body(gate: &[f32], up: &[f32], out: &mut [f32]) {
     }
 }
 
+/// erfc(z) for z >= 0 within 2e-5 relative everywhere (9e-8 where z < 4): the Chebyshev
+/// fit of Numerical Recipes' `erfcc` (fractional error < 1.2e-7 in exact arithmetic) on our
+/// exp. Relative accuracy in the tail is the point: 1 + erf(x) for negative x is erfc(-x).
+#[inline(always)]
+fn erfc_nonnegative(z: f32) -> f32 {
+    const C: [f32; 10] = [
+        -1.265_512_2,
+        1.000_023_7,
+        0.374_091_96,
+        0.096_784_18,
+        -0.186_288_06,
+        0.278_868_07,
+        -1.135_204,
+        1.488_515_9,
+        -0.822_152_24,
+        0.170_872_77,
+    ];
+    let t = 1.0 / 0.5f32.mul_add(z, 1.0);
+    let mut p = C[9];
+    for &c in C[1..9].iter().rev() {
+        p = p.mul_add(t, c);
+    }
+    t * exp(t.mul_add(p, (-z).mul_add(z, C[0])))
+}
+
+/// `gelu(x) = x/2 (1 + erf(x/sqrt 2))` in place: within 1.1e-7 max(1, |x|) of the exact
+/// value and 2e-5 of it relative (PyTorch's f32 GELU: 1.6e-7, and no relative bound in the
+/// negative tail, where its 1 + erf cancels).
+#[inline(always)]
+fn gelu_erf_row_body(xs: &mut [f32]) {
+    for x in xs.iter_mut() {
+        let c = erfc_nonnegative(x.abs() * std::f32::consts::FRAC_1_SQRT_2);
+        let one_plus_erf = if *x >= 0.0 { 2.0 - c } else { c };
+        *x = 0.5 * *x * one_plus_erf;
+    }
+}
+
+/// `gelu_tanh(x) = x/2 (1 + tanh(u))`, `u = sqrt(2/pi) (x + 0.044715 x^3)`, in place, as
+/// `x / (1 + e^(-2u))` (the same function; no cancellation in the negative tail).
+#[inline(always)]
+fn gelu_tanh_row_body(xs: &mut [f32]) {
+    const SQRT_TWO_OVER_PI: f32 = 0.797_884_6;
+    for x in xs.iter_mut() {
+        let u = SQRT_TWO_OVER_PI * (0.044_715 * *x * *x).mul_add(*x, *x);
+        *x /= 1.0 + exp(-2.0 * u);
+    }
+}
+
 pub type SoftmaxRow = fn(f32, &[f32], Option<&[f32]>, &mut [f32]);
+pub type ActivationRow = fn(&mut [f32]);
 pub type SiluMulRow = fn(&[f32], &[f32], &mut [f32]);
 
 /// The softmax row loop for this CPU.
@@ -118,6 +168,30 @@ pub fn silu_mul_row() -> SiluMulRow {
     silu_mul_row_body
 }
 
+/// The erf GELU's row loop for this CPU.
+pub fn gelu_erf_row() -> ActivationRow {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: as above.
+            return |xs| unsafe { gelu_erf_row_avx2(xs) };
+        }
+    }
+    gelu_erf_row_body
+}
+
+/// The tanh GELU's row loop for this CPU.
+pub fn gelu_tanh_row() -> ActivationRow {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: as above.
+            return |xs| unsafe { gelu_tanh_row_avx2(xs) };
+        }
+    }
+    gelu_tanh_row_body
+}
+
 /// Whether this CPU runs the kernels compiled for AVX2 + FMA (the default target stops at
 /// SSE2); every run-time choice of a row loop asks here.
 #[cfg(target_arch = "x86_64")]
@@ -135,6 +209,18 @@ unsafe fn softmax_row_avx2(scale: f32, src: &[f32], mask: Option<&[f32]>, out: &
 #[target_feature(enable = "avx2,fma")]
 unsafe fn silu_mul_row_avx2(gate: &[f32], up: &[f32], out: &mut [f32]) {
     silu_mul_row_body(gate, up, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gelu_erf_row_avx2(xs: &mut [f32]) {
+    gelu_erf_row_body(xs)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gelu_tanh_row_avx2(xs: &mut [f32]) {
+    gelu_tanh_row_body(xs)
 }
 
 #[cfg(test)]
@@ -178,6 +264,39 @@ mod tests {
         silu_mul_row_body(&src, &[2.0; 37], &mut b);
         for (x, y) in a.iter().zip(&b) {
             assert!((x - y).abs() < 1e-6, "{x} vs {y}");
+        }
+    }
+
+    /// Both GELUs against the exact functions in f64 on a grid from -12 to 12, through the
+    /// loop this CPU dispatches to.
+    #[test]
+    fn gelus_are_within_their_bounds_of_the_exact_values() {
+        let xs: Vec<f32> = (0..48_001).map(|i| -12.0 + i as f32 * 5e-4).collect();
+        let exact_erf = |x: f64| 0.5 * x * candle_core::cpu::erf::erfc_f64(-x / 2f64.sqrt());
+        // 1 + tanh(u) = 2 / (1 + e^(-2u)); the tanh form cancels even in f64 in the tail.
+        let exact_tanh = |x: f64| {
+            let u = (2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x);
+            x / (1.0 + (-2.0 * u).exp())
+        };
+        let cases: [(ActivationRow, &dyn Fn(f64) -> f64, f64); 2] = [
+            (gelu_erf_row(), &exact_erf, 2e-5),
+            (gelu_tanh_row(), &exact_tanh, 1e-5),
+        ];
+        for (row, exact, relative) in cases {
+            let mut ours = xs.clone();
+            row(&mut ours);
+            for (&x, &y) in xs.iter().zip(&ours) {
+                let e = exact(x as f64);
+                let err = (y as f64 - e).abs();
+                assert!(
+                    err <= 1.2e-7 * (x.abs() as f64).max(1.0),
+                    "gelu({x}) = {y}, exact {e}"
+                );
+                // Relative only where the value is a normal f32 (the far tail underflows).
+                if e.abs() > 1e-30 {
+                    assert!(err <= relative * e.abs(), "gelu({x}) = {y}, exact {e}");
+                }
+            }
         }
     }
 }
