@@ -516,9 +516,7 @@ mod tests {
         // Rows that do not split evenly into the bands.
         let xs = Tensor::randn(0f32, 3., (2, 37, 29), &dev)?;
         let bias = Tensor::randn(0f32, 1., 29, &dev)?;
-        let values = (&xs.broadcast_add(&bias)?)
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let values = xs.broadcast_add(&bias)?.flatten_all()?.to_vec1::<f32>()?;
         for epilogue in [
             Epilogue::Bias,
             Epilogue::BiasGeluErf,

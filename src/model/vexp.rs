@@ -278,7 +278,8 @@ mod tests {
             let u = (2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x);
             x / (1.0 + (-2.0 * u).exp())
         };
-        let cases: [(ActivationRow, &dyn Fn(f64) -> f64, f64); 2] = [
+        type Exact<'a> = &'a dyn Fn(f64) -> f64;
+        let cases: [(ActivationRow, Exact, f64); 2] = [
             (gelu_erf_row(), &exact_erf, 2e-5),
             (gelu_tanh_row(), &exact_tanh, 1e-5),
         ];
