@@ -57,11 +57,6 @@ fn main() -> ExitCode {
     };
     let cli = Cli::parse_from(std::iter::once("gated_vla_node".to_string()).chain(own));
     node::logging::init(ros.log_level.as_deref());
-    // Before any thread but main exists: the count itself is a node parameter.
-    if let Err(e) = gated_vla::threads::configure(None) {
-        eprintln!("error: {e:#}");
-        return ExitCode::FAILURE;
-    }
     match node::run(ros, cli.autostart) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

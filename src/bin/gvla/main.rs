@@ -23,7 +23,7 @@ use tools::{
 #[derive(Parser)]
 #[command(name = "gvla", version, about = "OpenVLA with gated VLA-Cache: tools")]
 pub struct Cli {
-    /// Inference threads (default: RAYON_NUM_THREADS, else every core). Leave cores to the
+    /// Inference threads (default: RAYON_NUM_THREADS, else one per physical core). Leave cores to the
     /// rest of the machine (DDS, a simulator) by giving fewer.
     #[arg(long, global = true)]
     threads: Option<usize>,

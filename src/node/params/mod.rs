@@ -32,7 +32,7 @@ pub struct Settings {
     pub unnorm_key: Option<String>,
     pub dtype: DType,
     pub quantize: Option<LlmQuant>,
-    /// 0: every core.
+    /// 0: one per physical core.
     pub num_threads: usize,
     pub center_crop: bool,
     pub stale_image_timeout: f64,

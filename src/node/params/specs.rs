@@ -116,7 +116,8 @@ pub const SPECS: &[Spec] = &[
     Spec {
         name: "num_threads",
         description:
-            "inference threads in [0, 1024]; 0: every core (leave some to DDS by giving fewer)",
+            "inference threads in [0, 1024]; 0: one per physical core (leave some to DDS by \
+             giving fewer)",
         when: When::Configure,
         range: Range::Int(0, 1024),
         default: || ParameterValue::Integer(0),
