@@ -7,6 +7,7 @@
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{embedding, rms_norm, Embedding, RmsNorm, VarBuilder};
 
+use super::attention::Attention as FusedAttention;
 use super::config::TextConfig;
 use super::kernels::{scaled_softmax, silu_mul};
 use super::linear::{FusedLinear, Linear};
@@ -132,10 +133,13 @@ struct RowContext {
     positions: Vec<u32>,
     cos: Tensor,
     sin: Tensor,
+    /// Whether a row sees only the keys up to its own position.
+    causal: bool,
+    /// The additive form of that, for the composed path.
     mask: Option<Tensor>,
     write: KvWrite,
     /// Indices (into `positions`) of the requested attention rows, and their positions.
-    attention_pick: Option<(Tensor, Vec<u32>)>,
+    attention_pick: Option<(Vec<u32>, Vec<u32>)>,
 }
 
 struct Attention {
@@ -195,7 +199,6 @@ impl Attention {
         keys: &Tensor,
         values: &Tensor,
     ) -> Result<(Tensor, Option<Tensor>)> {
-        let n = xs.dim(0)?;
         let (q, k, v) = self.split_heads(&self.qkv_proj.forward(&xs.unsqueeze(0)?)?)?;
         let q = candle_nn::rotary_emb::rope(&q, &rows.cos, &rows.sin)?;
         let k = candle_nn::rotary_emb::rope(&k, &rows.cos, &rows.sin)?;
@@ -209,30 +212,66 @@ impl Attention {
                 values.scatter_set(index, &v, 2)?;
             }
         }
+        let scale = (self.head_dim as f64).powf(-0.5);
+        let fused = FusedAttention {
+            q: &q,
+            keys,
+            values,
+            kv_len,
+            scale: scale as f32,
+            causal_positions: rows.causal.then_some(rows.positions.as_slice()),
+            probs_of_rows: rows.attention_pick.as_ref().map_or(&[], |(rows, _)| rows),
+        };
+        let (out, head_mean) = if fused.fusable() {
+            let fused = fused.forward()?;
+            (
+                fused.out,
+                rows.attention_pick.is_some().then_some(fused.head_mean),
+            )
+        } else {
+            self.composed_attention(&q, rows, kv_len, scale, keys, values)?
+        };
+        Ok((self.o_proj.forward(&out)?, head_mean))
+    }
+
+    /// `forward`'s attention through candle's ops (f16/bf16 compute): `[n, hidden]` and the
+    /// head-mean probabilities of the requested rows.
+    fn composed_attention(
+        &self,
+        q: &Tensor,
+        rows: &RowContext,
+        kv_len: usize,
+        scale: f64,
+        keys: &Tensor,
+        values: &Tensor,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let n = q.dim(2)?;
         let all_keys = keys.narrow(2, 0, kv_len)?;
         let all_values = values.narrow(2, 0, kv_len)?;
         // Grouped-query attention without copying K/V: fold the query heads of a group into rows.
         let group = self.num_heads / self.num_kv_heads;
         let q = q.reshape((1, self.num_kv_heads, group * n, self.head_dim))?;
-        let scale = (self.head_dim as f64).powf(-0.5);
         let scores = q
             .matmul(&all_keys.t()?)?
             .reshape((1, self.num_heads, n, kv_len))?;
         let probs = scaled_softmax(&scores, scale, rows.mask.as_ref())?;
         let head_mean = match &rows.attention_pick {
-            Some((pick, _)) => Some(head_mean(&probs)?.index_select(pick, 0)?),
+            Some((pick, _)) => {
+                let pick = Tensor::new(pick.as_slice(), q.device())?;
+                Some(head_mean(&probs)?.index_select(&pick, 0)?)
+            }
             None => None,
         };
         let probs =
             probs
-                .to_dtype(xs.dtype())?
+                .to_dtype(q.dtype())?
                 .reshape((1, self.num_kv_heads, group * n, kv_len))?;
         let out = probs
             .matmul(&all_values)?
             .reshape((1, self.num_heads, n, self.head_dim))?
             .transpose(1, 2)?
             .reshape((n, self.num_heads * self.head_dim))?;
-        Ok((self.o_proj.forward(&out)?, head_mean))
+        Ok((out, head_mean))
     }
 
     /// Causal attention over whole sequences `[b, t, hidden]` without a store, through
@@ -497,8 +536,7 @@ impl Llama {
                     .copied()
                     .filter(|p| positions.binary_search(p).is_ok())
                     .collect();
-                let pick = subset_indices(&positions, &present)?;
-                Some((Tensor::new(pick, device)?, present))
+                Some((subset_indices(&positions, &present)?, present))
             }
             None => None,
         };
@@ -506,6 +544,7 @@ impl Llama {
             positions,
             cos,
             sin,
+            causal: pass.causal,
             mask,
             write,
             attention_pick,

@@ -1,5 +1,6 @@
 //! OpenVLA (Prismatic) in candle: vision towers, projector, Llama, prompt, and loading.
 
+pub mod attention;
 pub mod checkpoint;
 pub mod config;
 pub mod kernels;

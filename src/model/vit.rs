@@ -6,6 +6,7 @@
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{layer_norm, LayerNorm, LayerNormConfig, VarBuilder};
 
+use super::attention::Attention as FusedAttention;
 use super::config::{VisionTowerConfig, VitActivation};
 use super::kernels::{scaled_softmax, Epilogue};
 use super::linear::Linear;
@@ -68,13 +69,28 @@ impl Attention {
         let q = qkv.get(0)?.contiguous()?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
-        let scores = q.matmul(&k.t()?)?;
-        let probs = match kernels {
-            // In f32 whatever the compute dtype, then back to it.
-            Kernels::Fused => scaled_softmax(&scores, self.scale, None)?.to_dtype(v.dtype())?,
-            Kernels::Differentiable => candle_nn::ops::softmax(&(scores * self.scale)?, D::Minus1)?,
+        let fused = FusedAttention {
+            q: &q,
+            keys: &k,
+            values: &v,
+            kv_len: n,
+            scale: self.scale as f32,
+            causal_positions: None,
+            probs_of_rows: &[],
         };
-        let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, dim))?;
+        let out = if kernels == Kernels::Fused && fused.fusable() {
+            fused.forward()?.out.reshape((b, n, dim))?
+        } else {
+            let scores = q.matmul(&k.t()?)?;
+            let probs = match kernels {
+                // In f32 whatever the compute dtype, then back to it.
+                Kernels::Fused => scaled_softmax(&scores, self.scale, None)?.to_dtype(v.dtype())?,
+                Kernels::Differentiable => {
+                    candle_nn::ops::softmax(&(scores * self.scale)?, D::Minus1)?
+                }
+            };
+            probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, dim))?
+        };
         self.proj.forward(&out)
     }
 }
