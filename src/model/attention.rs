@@ -144,31 +144,14 @@ impl Attention<'_> {
         let kv_len = self.kv_len;
         let rows = q.len() / head_dim;
         let mut scores = vec![0f32; rows * kv_len];
-        // SAFETY: every pointer and stride describes a slice above of the stated shape: q
-        // `[rows, head_dim]` and the keys read as their transpose `[head_dim, kv_len]`.
-        unsafe {
-            gemm(
-                rows,
-                kv_len,
-                head_dim,
-                scores.as_mut_ptr(),
-                1,
-                kv_len as isize,
-                false,
-                q.as_ptr(),
-                1,
-                head_dim as isize,
-                keys.as_ptr(),
-                head_dim as isize,
-                1,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                Parallelism::None,
-            )
-        };
+        // The keys read as their transpose `[head_dim, kv_len]`.
+        product(
+            &mut scores,
+            kv_len,
+            (q, head_dim, 1),
+            (keys, 1, head_dim),
+            head_dim,
+        );
         let softmax_row = vexp::softmax_row();
         let mut probs = vec![0f32; rows * kv_len];
         for (i, (p, s)) in probs
@@ -183,31 +166,13 @@ impl Attention<'_> {
             softmax_row(self.scale, &s[..visible], None, &mut p[..visible]);
         }
         let mut out = vec![0f32; rows * head_dim];
-        // SAFETY: probabilities `[rows, kv_len]`, values `[kv_len, head_dim]`, out
-        // `[rows, head_dim]`, all row-major slices above.
-        unsafe {
-            gemm(
-                rows,
-                head_dim,
-                kv_len,
-                out.as_mut_ptr(),
-                1,
-                head_dim as isize,
-                false,
-                probs.as_ptr(),
-                1,
-                kv_len as isize,
-                values.as_ptr(),
-                1,
-                head_dim as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                Parallelism::None,
-            )
-        };
+        product(
+            &mut out,
+            head_dim,
+            (&probs, kv_len, 1),
+            (values, head_dim, 1),
+            kv_len,
+        );
         let picked = self
             .probs_of_rows
             .iter()
@@ -226,6 +191,81 @@ impl Attention<'_> {
             picked,
         }
     }
+}
+
+/// `dst [m, n] = a [m, k] b [k, n]` on this thread, `dst` row-major, `a` and `b` as
+/// `(values, row stride, column stride)`.
+fn product(
+    dst: &mut [f32],
+    n: usize,
+    a: (&[f32], usize, usize),
+    b: (&[f32], usize, usize),
+    k: usize,
+) {
+    let m = dst.len() / n;
+    let last = |(values, rs, cs): (&[f32], usize, usize), rows: usize, cols: usize| {
+        assert!(
+            (rows - 1) * rs + (cols - 1) * cs < values.len(),
+            "attention: product out of bounds"
+        );
+    };
+    last(a, m, k);
+    last(b, k, n);
+    // SAFETY: every index gemm reads is within `a` and `b` (checked above) and it writes the
+    // `m x n` of `dst`.
+    unsafe {
+        gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.0.as_ptr(),
+            a.2 as isize,
+            a.1 as isize,
+            b.0.as_ptr(),
+            b.2 as isize,
+            b.1 as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        )
+    }
+}
+
+/// `[n, kv_len]` additive mask: a row at position p sees keys at positions <= p (`None`
+/// where every row sees them all), for candle's composed attention.
+pub(super) fn causal_mask(
+    positions: &[u32],
+    kv_len: usize,
+    causal: bool,
+    device: &Device,
+) -> Result<Option<Tensor>> {
+    if !causal || positions.iter().all(|&p| p as usize + 1 >= kv_len) {
+        return Ok(None);
+    }
+    let mask: Vec<f32> = positions
+        .iter()
+        .flat_map(|&p| {
+            (0..kv_len).map(move |j| {
+                if j <= p as usize {
+                    0.0
+                } else {
+                    f32::NEG_INFINITY
+                }
+            })
+        })
+        .collect();
+    Ok(Some(Tensor::from_vec(
+        mask,
+        (positions.len(), kv_len),
+        device,
+    )?))
 }
 
 /// The contiguous f32 values of a CPU tensor.
@@ -262,20 +302,9 @@ mod tests {
         };
         let (k, v) = (expand(keys)?, expand(values)?);
         let mut scores = (q.matmul(&k.t()?)? * scale)?;
-        if let Some(positions) = causal {
-            let mask: Vec<f32> = positions
-                .iter()
-                .flat_map(|&p| {
-                    (0..kv_len).map(move |j| {
-                        if j <= p as usize {
-                            0.0
-                        } else {
-                            f32::NEG_INFINITY
-                        }
-                    })
-                })
-                .collect();
-            scores = scores.broadcast_add(&Tensor::from_vec(mask, (n, kv_len), q.device())?)?;
+        let mask = causal_mask(causal.unwrap_or(&[]), kv_len, causal.is_some(), q.device())?;
+        if let Some(mask) = mask {
+            scores = scores.broadcast_add(&mask)?;
         }
         let probs = candle_nn::ops::softmax(&scores, D::Minus1)?;
         let out = probs

@@ -7,7 +7,7 @@
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{embedding, rms_norm, Embedding, RmsNorm, VarBuilder};
 
-use super::attention::Attention as FusedAttention;
+use super::attention::{causal_mask, Attention as FusedAttention};
 use super::config::TextConfig;
 use super::kernels::{scaled_softmax, silu_mul};
 use super::linear::{FusedLinear, Linear};
@@ -559,35 +559,6 @@ fn head_mean(probs: &Tensor) -> Result<Tensor> {
     weights
         .matmul(&probs.reshape((heads, n * kv_len))?)?
         .reshape((n, kv_len))
-}
-
-/// `[n, kv_len]` additive mask: a row at position p sees keys at positions <= p.
-fn causal_mask(
-    positions: &[u32],
-    kv_len: usize,
-    causal: bool,
-    device: &Device,
-) -> Result<Option<Tensor>> {
-    if !causal || positions.iter().all(|&p| p as usize + 1 >= kv_len) {
-        return Ok(None);
-    }
-    let mask: Vec<f32> = positions
-        .iter()
-        .flat_map(|&p| {
-            (0..kv_len).map(move |j| {
-                if j <= p as usize {
-                    0.0
-                } else {
-                    f32::NEG_INFINITY
-                }
-            })
-        })
-        .collect();
-    Ok(Some(Tensor::from_vec(
-        mask,
-        (positions.len(), kv_len),
-        device,
-    )?))
 }
 
 /// Indices into `all` (ascending) of each element of `subset` (ascending).
