@@ -135,8 +135,6 @@ struct RowContext {
     sin: Tensor,
     /// Whether a row sees only the keys up to its own position.
     causal: bool,
-    /// The additive form of that, for the composed path.
-    mask: Option<Tensor>,
     write: KvWrite,
     /// Indices (into `positions`) of the requested attention rows, and their positions.
     attention_pick: Option<(Vec<u32>, Vec<u32>)>,
@@ -254,7 +252,8 @@ impl Attention {
         let scores = q
             .matmul(&all_keys.t()?)?
             .reshape((1, self.num_heads, n, kv_len))?;
-        let probs = scaled_softmax(&scores, scale, rows.mask.as_ref())?;
+        let mask = causal_mask(&rows.positions, kv_len, rows.causal, q.device())?;
+        let probs = scaled_softmax(&scores, scale, mask.as_ref())?;
         let head_mean = match &rows.attention_pick {
             Some((pick, _)) => {
                 let pick = Tensor::new(pick.as_slice(), q.device())?;
@@ -528,7 +527,6 @@ impl Llama {
                     .contiguous()?,
             )
         };
-        let mask = causal_mask(&positions, pass.kv_len, pass.causal, device)?;
         let attention_pick = match pass.attention_rows {
             Some(wanted) => {
                 let present: Vec<u32> = wanted
@@ -545,7 +543,6 @@ impl Llama {
             cos,
             sin,
             causal: pass.causal,
-            mask,
             write,
             attention_pick,
         })

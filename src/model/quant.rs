@@ -1,5 +1,6 @@
 //! Quantized LLM weights: the language model's linear layers and lm_head in ggml block
-//! formats (candle's block types and dot kernels), the towers, projector, embeddings and norms in float.
+//! formats (candle's block types and dot kernels), the towers, projector, embeddings and
+//! norms in float.
 //!
 //! A float checkpoint is quantized as it loads; a checkpoint written by `gvla quantize`
 //! carries the blocks in a GGUF file beside a safetensors file of the float tensors, and loads
@@ -404,7 +405,7 @@ const DEQUANTIZE_BAND_ROWS: usize = 32;
 /// four-column dot kernels, small enough that a 1024-wide layer still splits 8 ways.
 const DOT_BAND_COLUMNS: usize = 128;
 
-/// A `[rows, cols]` weight in ggml blocks, multiplied by candle's quantized kernels.
+/// A `[rows, cols]` weight in ggml blocks, multiplied with candle's block dot kernels.
 ///
 /// Not a `QTensor`: on x86 a `QTensor` keeps a repacked copy of q4k blocks beside the blocks
 /// from its first product on (+1.3x the blocks' bytes: 12.8 GB peak for the 7B instead of
