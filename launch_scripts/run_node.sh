@@ -7,6 +7,7 @@ PARAMS=${1:-$ROOT/params/demo.yaml}
 shift || true
 NODE=${GATED_VLA_NODE:-}
 if [ -z "$NODE" ]; then
+    . "$ROOT/launch_scripts/build_deps.sh"
     cargo build --release --quiet --manifest-path "$ROOT/Cargo.toml" --bin gated_vla_node
     NODE=${CARGO_TARGET_DIR:-$ROOT/target}/release/gated_vla_node
 fi

@@ -7,6 +7,7 @@
 #     namespace (tests/ros/run.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. launch_scripts/build_deps.sh
 . tests/replay/venv.sh
 cargo test --all-targets
 tests/ros/run.sh

@@ -7,6 +7,9 @@
     enable_output: true       # the demo drives a simulated arm
     watchdog_timeout: 0.0     # it steps only on actions: nothing moves between frames
     dtype: f32
+    # The simulator renders 224x224, the policy's size: both pipelines pass its frames as
+    # they are. hf_processor is what the policy was trained with.
+    image_pipeline: hf_processor
     cache_mode: gated         # full | vla_cache | gated
     margin_threshold: 0.85    # the sim policy's margins: 5% 0.83, median 0.88 (goal suite): the gate fires on its least sure steps
     similarity_threshold: 0.996

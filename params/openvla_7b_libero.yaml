@@ -12,7 +12,12 @@
     checkpoint: /models/openvla-7b-finetuned-libero-spatial
     unnorm_key: libero_spatial
     dtype: f16                # 7B in f32 needs ~30 GB of memory
-    center_crop: true         # LIBERO evaluation crops 0.9 of the area
+    # The pixels the checkpoint was trained and scored on: LIBERO renders 256x256 and the
+    # evaluation script (run_libero_eval -> resize_image) JPEG-round-trips and lanczos3-resizes
+    # it, as the RLDS builder stored the training frames; then crops 0.9 of the area (the
+    # checkpoints were trained with random crops).
+    image_pipeline: tf_eval
+    center_crop: true
     cache_mode: gated
     margin_threshold: 0.65
     similarity_threshold: 0.996

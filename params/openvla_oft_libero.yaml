@@ -12,6 +12,9 @@
     checkpoint: /models/openvla-7b-oft-finetuned-libero-spatial
     unnorm_key: libero_spatial
     dtype: f16
+    # As OFT's run_libero_eval (prepare_images_for_vla): frames not at 224x224 get the RLDS
+    # builder's JPEG round trip and TF lanczos3, then the 0.9-area center crop.
+    image_pipeline: tf_eval
     center_crop: true
     cache_mode: gated
     margin_threshold: 0.50

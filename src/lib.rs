@@ -5,6 +5,9 @@
 //! [`action`] -> [`runtime`] guard and step record -> [`msgs`] message. The front ends
 //! ([`node`], [`replay`], [`sim`], [`bench`], the `gvla` CLI) sit on [`runtime`].
 
+#[macro_use]
+mod text_enum;
+
 pub mod action;
 pub mod bench;
 pub mod model;

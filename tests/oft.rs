@@ -56,7 +56,7 @@ fn engine_at(dir: &std::path::Path, cache: CacheConfig) -> Engine {
     .unwrap();
     let config = EngineConfig {
         cache,
-        center_crop: false,
+        preprocessing: Default::default(),
         unnorm_key: Some(reference().unnorm_key),
     };
     Engine::new(model, &ckpt, config).unwrap()

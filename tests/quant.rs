@@ -28,7 +28,7 @@ fn run_full(variant: &str, dir: &std::path::Path, quantize: Option<LlmQuant>) ->
     let reference = reference(variant);
     let config = EngineConfig {
         cache: mode(CacheMode::Full),
-        center_crop: false,
+        preprocessing: Default::default(),
         unnorm_key: Some(reference.unnorm_key.clone()),
     };
     let mut engine = Engine::new(model, &ckpt, config).unwrap();

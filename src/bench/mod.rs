@@ -2,6 +2,7 @@
 //! the ratios to full are measured under the same machine load, and, with a PyTorch peer,
 //! alternated with the same checkpoint in PyTorch eager.
 
+pub mod frames;
 pub mod peer;
 pub mod rates;
 
@@ -181,7 +182,7 @@ fn bench_engine(
             mode: Some(mode),
             ..options.cache.clone()
         },
-        center_crop: false,
+        preprocessing: Default::default(),
         unnorm_key: options.unnorm_key.clone(),
     };
     spec.build_from(ckpt, &Device::Cpu)
@@ -272,7 +273,7 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         let observed = episode.images(t);
         let frame = &observed[0];
         let size = engines[0].model().image_size();
-        let prepared = prepare_frame(frame, size, false)?;
+        let prepared = prepare_frame(frame, size, Default::default())?;
         if let Some(prev) = &previous {
             let n = static_patches(
                 prev,

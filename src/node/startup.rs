@@ -104,7 +104,7 @@ pub fn build_engine(startup: &mut StartupParameters) -> Result<Engine> {
             quantize: settings.quantize,
         },
         cache: cache_overrides(&settings.cache, &startup.explicit),
-        center_crop: settings.center_crop,
+        preprocessing: settings.preprocessing,
         unnorm_key: settings.unnorm_key.clone(),
     };
     let engine = spec.build()?;

@@ -66,32 +66,6 @@ pub enum GateMode {
     Verify,
 }
 
-macro_rules! snake_case_from_str {
-    ($ty:ty, $($name:literal => $variant:path),+) => {
-        impl $ty {
-            pub fn as_str(&self) -> &'static str {
-                match self {
-                    $($variant => $name,)+
-                }
-            }
-        }
-
-        impl std::str::FromStr for $ty {
-            type Err = anyhow::Error;
-            fn from_str(s: &str) -> Result<Self> {
-                match s {
-                    $($name => Ok($variant),)+
-                    other => bail!(
-                        "unknown {} {other:?} (expected {})",
-                        stringify!($ty),
-                        [$($name),+].join(" or ")
-                    ),
-                }
-            }
-        }
-    };
-}
-
 snake_case_from_str!(ThresholdMode, "fixed" => ThresholdMode::Fixed, "quantile" => ThresholdMode::Quantile);
 snake_case_from_str!(GateMode, "previous" => GateMode::Previous, "verify" => GateMode::Verify);
 

@@ -10,6 +10,7 @@ use candle_core::Device;
 use super::embedded;
 use crate::model::{Checkpoint, LoadOptions, OpenVla};
 use crate::policy::{CacheConfig, CacheOverrides, Engine, EngineConfig};
+use crate::preprocess::Preprocessing;
 
 /// Everything that decides which engine a front end gets.
 #[derive(Debug, Clone, Default)]
@@ -18,7 +19,7 @@ pub struct EngineSpec {
     pub checkpoint: Option<PathBuf>,
     pub load: LoadOptions,
     pub cache: CacheOverrides,
-    pub center_crop: bool,
+    pub preprocessing: Preprocessing,
     pub unnorm_key: Option<String>,
 }
 
@@ -70,7 +71,7 @@ impl EngineSpec {
             ckpt,
             EngineConfig {
                 cache,
-                center_crop: self.center_crop,
+                preprocessing: self.preprocessing,
                 unnorm_key: self.unnorm_key.clone(),
             },
         )

@@ -63,7 +63,7 @@ pub fn engine(variant: &str, cache: CacheConfig) -> Engine {
         &ckpt,
         EngineConfig {
             cache,
-            center_crop: false,
+            preprocessing: Default::default(),
             unnorm_key: Some(unnorm_key),
         },
     )

@@ -183,6 +183,11 @@ class Harness:
             px = np.concatenate([rgb[:, :, ::-1], np.full(rgb.shape[:2] + (1,), 255, np.uint8)], axis=2)
         elif encoding == "mono8":
             px = rgb[:, :, :1]
+        elif encoding == "yuv422_yuy2":
+            px = Harness.yuyv(rgb)
+        elif encoding == "bayer_rggb8":
+            px = np.stack([rgb[0::2, 0::2, 0], rgb[0::2, 1::2, 1], rgb[1::2, 0::2, 1], rgb[1::2, 1::2, 2]])
+            px = px.reshape(2, 2, *px.shape[1:]).transpose(2, 0, 3, 1).reshape(*rgb.shape[:2], 1)
         else:
             raise ValueError(encoding)
         h, w, c = px.shape
@@ -195,6 +200,17 @@ class Harness:
         msg.height, msg.width, msg.encoding, msg.step = h, w, encoding, w * c + pad
         msg.data = array.array("B", rows.tobytes())
         return msg
+
+    @staticmethod
+    def yuyv(rgb):
+        """Packed Y0 U Y1 V (BT.601 studio range), as a usb_cam in YUYV mode publishes."""
+        f = rgb.astype(np.float64)
+        y = 16 + (65.481 * f[..., 0] + 128.553 * f[..., 1] + 24.966 * f[..., 2]) / 255
+        u = 128 + (-37.797 * f[..., 0] - 74.203 * f[..., 1] + 112.0 * f[..., 2]) / 255
+        v = 128 + (112.0 * f[..., 0] - 93.786 * f[..., 1] - 18.214 * f[..., 2]) / 255
+        pairs = lambda c: (c[:, 0::2] + c[:, 1::2]) / 2
+        packed = np.stack([y[:, 0::2], pairs(u), y[:, 1::2], pairs(v)], axis=-1)
+        return np.clip(np.round(packed), 0, 255).astype(np.uint8).reshape(rgb.shape[0], rgb.shape[1], 2)
 
     @staticmethod
     def joint_state(position, stamp_ns):

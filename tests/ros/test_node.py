@@ -58,15 +58,16 @@ def test_tokens_equal_gvla_predict_and_stamps_carry_over(start_node, harness):
 
 
 def test_every_encoding_gives_the_same_tokens(start_node, harness):
-    """rgb8, bgr8, rgba8, bgra8 with row padding and png all decode to the same pixels; mono8
-    and jpeg decode to something else but still act. Each is a cold step after ~/reset."""
+    """rgb8, bgr8, rgba8, bgra8 with row padding and png all decode to the same pixels; mono8,
+    YUYV (usb_cam), a Bayer mosaic and jpeg decode to something else but still act. Each is a
+    cold step after ~/reset."""
     start_node()
     h = harness()
     h.wait_matched()
     h.instruct()
     rgb = demo_frames()[0]
     results = {}
-    variants = [("rgb8", 0), ("bgr8", 3), ("rgba8", 0), ("bgra8", 5), ("mono8", 1)]
+    variants = [("rgb8", 0), ("bgr8", 3), ("rgba8", 0), ("bgra8", 5), ("mono8", 1), ("yuv422_yuy2", 2), ("bayer_rggb8", 0)]
     for enc, pad in variants:
         assert h.reset().success
         _, a = h.send_and_wait(Harness.image(rgb, time.time_ns(), encoding=enc, pad=pad))
@@ -229,7 +230,9 @@ def test_faults_are_counted_reported_and_survived(start_node, harness):
     short = Harness.image(rgb, time.time_ns())
     short.data = short.data[: len(short.data) // 2]
     unknown = Harness.image(rgb, time.time_ns())
-    unknown.encoding = "yuv422"
+    unknown.encoding = "nv12"
+    depth = Harness.image(rgb, time.time_ns())
+    depth.encoding = "16UC1"
     zero = Harness.image(rgb, time.time_ns())
     zero.width = zero.height = zero.step = 0
     zero.data = []
@@ -241,6 +244,7 @@ def test_faults_are_counted_reported_and_survived(start_node, harness):
     cases = [
         (short, h.image_pub, "less than step"),
         (unknown, h.image_pub, "unsupported encoding"),
+        (depth, h.image_pub, "publish 8-bit colour"),
         (zero, h.image_pub, "zero-sized"),
         (big, h.compressed_pub, "exceeds max_image_pixels"),
         (corrupt, h.compressed_pub, "corrupt jpeg"),

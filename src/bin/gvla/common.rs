@@ -10,6 +10,7 @@ use gated_vla::action::ACTION_DIM;
 use gated_vla::model::{LlmQuant, LoadOptions};
 use gated_vla::policy::cache_config as knob;
 use gated_vla::policy::{CacheMode, CacheOverrides, Engine, GateMode, ThresholdMode};
+use gated_vla::preprocess::{ImagePipeline, Preprocessing};
 use gated_vla::runtime::{EngineSpec, GuardConfig, Violation};
 
 #[derive(clap::Args)]
@@ -22,9 +23,24 @@ pub struct ModelArgs {
     pub unnorm_key: Option<String>,
     #[command(flatten)]
     pub load: LoadArgs,
-    /// Center-crop 0.9 of the image area before resizing (the LIBERO convention).
+    /// How frames become the 224x224 input: hf_processor (PrismaticProcessor's PIL bicubic,
+    /// as predict_action) or tf_eval (the LIBERO evaluation scripts' JPEG round trip and
+    /// TensorFlow lanczos3 for frames of another size).
+    #[arg(long, default_value = "hf_processor")]
+    pub image_pipeline: ImagePipeline,
+    /// Crop the centred 0.9 of the image area with TensorFlow's crop_and_resize (LIBERO
+    /// checkpoints trained with random crops are evaluated so).
     #[arg(long)]
     pub center_crop: bool,
+}
+
+impl ModelArgs {
+    pub fn preprocessing(&self) -> Preprocessing {
+        Preprocessing {
+            pipeline: self.image_pipeline,
+            center_crop: self.center_crop,
+        }
+    }
 }
 
 /// How the weights are held.
@@ -130,7 +146,7 @@ pub fn engine_spec(model: &ModelArgs, knobs: &CacheKnobs, mode: Option<CacheMode
         checkpoint: model.checkpoint.clone(),
         load: model.load.options(),
         cache: knobs.overrides(mode),
-        center_crop: model.center_crop,
+        preprocessing: model.preprocessing(),
         unnorm_key: model.unnorm_key.clone(),
     }
 }

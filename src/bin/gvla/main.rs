@@ -16,8 +16,8 @@ use predict::{predict, PredictArgs};
 use replay::{replay, ReplayArgs};
 use sim::{sim_demos, sim_eval, sim_render, SimDemosArgs, SimEvalArgs, SimRenderArgs};
 use tools::{
-    bench, quantize, random_checkpoint_cmd, train, BenchArgs, QuantizeArgs, RandomCheckpointArgs,
-    TrainArgs,
+    bench, bench_frames, quantize, random_checkpoint_cmd, train, BenchArgs, BenchFramesArgs,
+    QuantizeArgs, RandomCheckpointArgs, TrainArgs,
 };
 
 #[derive(Parser)]
@@ -37,6 +37,9 @@ pub enum Command {
     Predict(PredictArgs),
     /// Benchmark full, vla_cache and gated on a synthetic episode; prints a table, writes JSON.
     Bench(Box<BenchArgs>),
+    /// Time each image pipeline (hf_processor, tf_eval; center crop off and on) per frame at
+    /// 224x224, 256x256 and 640x480; prints a table.
+    BenchFrames(BenchFramesArgs),
     /// Replay a recorded bag with full inference, VLA-Cache and the gate at each θ_m, and
     /// report agreement with full, compute and gating (report.json/md, plots, an output bag).
     Replay(Box<ReplayArgs>),
@@ -103,6 +106,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Predict(args) => predict(args),
         Command::Bench(args) => bench(*args),
+        Command::BenchFrames(args) => bench_frames(args),
         Command::Replay(args) => replay(*args),
         Command::Calibrate(args) => calibrate_cmd(*args),
         Command::Sim(SimCommand::Demos(args)) => sim_demos(args),

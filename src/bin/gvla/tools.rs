@@ -1,4 +1,4 @@
-//! `gvla bench`, `train`, `quantize` and `random-checkpoint`.
+//! `gvla bench`, `bench-frames`, `train`, `quantize` and `random-checkpoint`.
 
 use std::path::PathBuf;
 
@@ -10,6 +10,13 @@ use gated_vla::model::random_checkpoint;
 use gated_vla::model::{Checkpoint, LlmQuant};
 use gated_vla::policy::CacheMode;
 use gated_vla::runtime::embedded;
+
+#[derive(clap::Args)]
+pub struct BenchFramesArgs {
+    /// Frames timed per pipeline, crop and size.
+    #[arg(long, default_value_t = 200)]
+    runs: usize,
+}
 
 #[derive(clap::Args)]
 pub struct RandomCheckpointArgs {
@@ -163,6 +170,15 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         std::fs::write(out, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("cannot write {}", out.display()))?;
     }
+    Ok(())
+}
+
+pub fn bench_frames(args: BenchFramesArgs) -> Result<()> {
+    anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
+    let size = gated_vla::model::config::OPENVLA_IMAGE_SIZE as u32;
+    let costs = gated_vla::bench::frames::run(args.runs, size)?;
+    println!("CPU: {}", gated_vla::bench::rates::cpu_model());
+    print!("{}", gated_vla::bench::frames::markdown(&costs));
     Ok(())
 }
 

@@ -11,6 +11,7 @@ use crate::action::ACTION_DIM;
 use crate::model::LlmQuant;
 pub use crate::policy::cache_config::Range;
 use crate::policy::CacheConfig;
+use crate::preprocess::{ImagePipeline, Preprocessing};
 use crate::runtime::commands::{GripperConvention, GripperState, TwistScale};
 use crate::runtime::{GuardConfig, Violation, Workspace};
 
@@ -34,7 +35,7 @@ pub struct Settings {
     pub quantize: Option<LlmQuant>,
     /// 0: one per physical core.
     pub num_threads: usize,
-    pub center_crop: bool,
+    pub preprocessing: Preprocessing,
     pub stale_image_timeout: f64,
     /// Hz; 0: frame-driven.
     pub control_rate: f64,
@@ -218,7 +219,7 @@ impl Default for Settings {
             dtype: DType::F32,
             quantize: None,
             num_threads: 0,
-            center_crop: false,
+            preprocessing: Preprocessing::default(),
             stale_image_timeout: 0.0,
             control_rate: 0.0,
             replan_remaining: 0,
@@ -339,7 +340,12 @@ impl Settings {
                 }
             }
             "num_threads" => self.num_threads = int(name, v)? as usize,
-            "center_crop" => self.center_crop = boolean(name, v)?,
+            "image_pipeline" => {
+                self.preprocessing.pipeline = string(name, v)?
+                    .parse::<ImagePipeline>()
+                    .map_err(|e| format!("{name}: {e}"))?
+            }
+            "center_crop" => self.preprocessing.center_crop = boolean(name, v)?,
             "stale_image_timeout" => self.stale_image_timeout = float(name, v)?,
             "control_rate" => self.control_rate = float(name, v)?,
             "replan_remaining" => self.replan_remaining = int(name, v)? as usize,

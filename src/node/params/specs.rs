@@ -123,8 +123,20 @@ pub const SPECS: &[Spec] = &[
         default: || ParameterValue::Integer(0),
     },
     Spec {
+        name: "image_pipeline",
+        description: "how frames become the 224x224 input: hf_processor (PrismaticProcessor's PIL \
+             bicubic, as predict_action and deploy.py) or tf_eval (the LIBERO evaluation \
+             scripts: a frame of another size goes through a quality-95 JPEG round trip and \
+             TensorFlow's antialiased lanczos3, as the RLDS training data did)",
+        when: When::Configure,
+        range: Range::None,
+        default: || ParameterValue::String("hf_processor".into()),
+    },
+    Spec {
         name: "center_crop",
-        description: "center-crop 0.9 of the image area before resizing (the LIBERO convention)",
+        description:
+            "crop the centred 0.9 of the image area with TensorFlow's crop_and_resize, as the \
+             published scripts do for checkpoints trained with random crops (LIBERO)",
         when: When::Configure,
         range: Range::None,
         default: || ParameterValue::Boolean(false),

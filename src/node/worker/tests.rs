@@ -132,7 +132,7 @@ fn every_frame_received_ends_in_exactly_one_counter() {
         shared.offer_frame(frame(now_ns(), "rgb8", shade));
     }
     handle_pending(&mut w);
-    shared.offer_frame(frame(now_ns(), "yuv422", 5));
+    shared.offer_frame(frame(now_ns(), "nv12", 5));
     handle_pending(&mut w);
     shared.offer_frame(frame(now_ns() - 5 * SECOND, "rgb8", 6));
     handle_pending(&mut w);

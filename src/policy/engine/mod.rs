@@ -20,7 +20,7 @@ use crate::action::ActionDecoder;
 use crate::model::llama::{argmax, top2_margin, LlamaOutput};
 use crate::model::oft::{OftConfig, PLACEHOLDER_TOKEN_ID, STOP_TOKEN_ID};
 use crate::model::{Checkpoint, KvStore, LlamaPass, OpenVla};
-use crate::preprocess::prepare_frame;
+use crate::preprocess::{prepare_frame, Preprocessing};
 use plan::{layer_positions, Plan};
 
 /// What the policy sees at one control step.
@@ -34,7 +34,7 @@ pub struct Observation<'a> {
 #[derive(Debug, Clone, Default)]
 pub struct EngineConfig {
     pub cache: CacheConfig,
-    pub center_crop: bool,
+    pub preprocessing: Preprocessing,
     pub unnorm_key: Option<String>,
 }
 
@@ -113,7 +113,7 @@ pub struct Engine {
     cache: CacheConfig,
     attention_layer: usize,
     reuse_layers: Vec<usize>,
-    center_crop: bool,
+    preprocessing: Preprocessing,
     store: Option<KvStore>,
     episode: Option<Episode>,
     episodes_started: u64,
@@ -173,7 +173,7 @@ impl Engine {
             cache: CacheConfig::default(),
             attention_layer: 0,
             reuse_layers: Vec::new(),
-            center_crop: config.center_crop,
+            preprocessing: config.preprocessing,
             store: None,
             episode: None,
             episodes_started: 0,
@@ -277,7 +277,7 @@ impl Engine {
         let prepared = observation
             .images
             .iter()
-            .map(|img| prepare_frame(img, size, self.center_crop))
+            .map(|img| prepare_frame(img, size, self.preprocessing))
             .collect::<Result<Vec<_>>>()?;
         let t_pre = Instant::now();
         let ep = self.episode.as_mut().context("no episode")?;

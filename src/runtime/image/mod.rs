@@ -1,5 +1,9 @@
 //! sensor_msgs Image / CompressedImage -> `image::RgbImage`, with a clear error for every
-//! way a message can be malformed.
+//! way a message can be malformed. The encodings cameras publish (RGB/BGR with or without
+//! alpha, mono, packed 4:2:2 YUV, 8-bit Bayer) are converted as cv_bridge converts them.
+
+mod bayer;
+mod yuv;
 
 use std::io::Cursor;
 
@@ -14,8 +18,23 @@ pub enum DecodeError {
     ZeroSize { width: u32, height: u32 },
     #[error("image {width}x{height} exceeds max_image_pixels {max}")]
     TooLarge { width: u32, height: u32, max: u64 },
-    #[error("unsupported encoding {0:?} (expected rgb8, bgr8, rgba8, bgra8 or mono8)")]
+    #[error(
+        "unsupported encoding {0:?} (expected rgb8, bgr8, rgba8, bgra8, mono8, uyvy, yuyv, \
+         yuv422, yuv422_yuy2 or bayer_{{rggb,bggr,gbrg,grbg}}8)"
+    )]
     UnknownEncoding(String),
+    #[error(
+        "encoding {0:?} has 16 bits a channel, which the policy cannot use: publish 8-bit \
+         colour (rgb8 or bgr8; image_proc's debayer/rectify nodes and cv_bridge convert to it)"
+    )]
+    SixteenBit(String),
+    #[error("{encoding} frames need {rule}, got {width}x{height}")]
+    BadShape {
+        encoding: String,
+        rule: &'static str,
+        width: u32,
+        height: u32,
+    },
     #[error("step {step} is less than width {width} x {channels} bytes per pixel")]
     StepTooSmall {
         step: u32,
@@ -47,20 +66,88 @@ fn check_size(width: u32, height: u32, max_pixels: u64) -> Result<(), DecodeErro
     Ok(())
 }
 
+/// How a raw encoding lays out its bytes.
+enum Layout {
+    /// Whole pixels of `channels` bytes, R, G and B at `order`.
+    Pixels { channels: u32, order: [usize; 3] },
+    /// Two pixels in four bytes.
+    Yuv422(yuv::Packing),
+    /// One byte a pixel, one colour a site.
+    Bayer(bayer::Pattern),
+}
+
+impl Layout {
+    fn of(encoding: &str) -> Result<Self, DecodeError> {
+        use bayer::Pattern;
+        use yuv::Packing;
+        Ok(match encoding {
+            "rgb8" => Layout::Pixels {
+                channels: 3,
+                order: [0, 1, 2],
+            },
+            "bgr8" => Layout::Pixels {
+                channels: 3,
+                order: [2, 1, 0],
+            },
+            "rgba8" => Layout::Pixels {
+                channels: 4,
+                order: [0, 1, 2],
+            },
+            "bgra8" => Layout::Pixels {
+                channels: 4,
+                order: [2, 1, 0],
+            },
+            "mono8" | "8UC1" => Layout::Pixels {
+                channels: 1,
+                order: [0, 0, 0],
+            },
+            "uyvy" | "yuv422" => Layout::Yuv422(Packing::Uyvy),
+            "yuyv" | "yuv422_yuy2" => Layout::Yuv422(Packing::Yuyv),
+            "bayer_rggb8" => Layout::Bayer(Pattern::Rggb),
+            "bayer_bggr8" => Layout::Bayer(Pattern::Bggr),
+            "bayer_gbrg8" => Layout::Bayer(Pattern::Gbrg),
+            "bayer_grbg8" => Layout::Bayer(Pattern::Grbg),
+            "rgb16" | "bgr16" | "rgba16" | "bgra16" | "mono16" | "16UC1" | "16SC1"
+            | "bayer_rggb16" | "bayer_bggr16" | "bayer_gbrg16" | "bayer_grbg16" => {
+                return Err(DecodeError::SixteenBit(encoding.to_string()))
+            }
+            other => return Err(DecodeError::UnknownEncoding(other.to_string())),
+        })
+    }
+
+    /// Bytes in one row of `width` pixels, before any padding.
+    fn row_bytes(&self, width: u32) -> (u64, u32) {
+        let channels = match self {
+            Layout::Pixels { channels, .. } => *channels,
+            Layout::Yuv422(_) => 2,
+            Layout::Bayer(_) => 1,
+        };
+        (width as u64 * channels as u64, channels)
+    }
+
+    /// Refuses the sizes a layout cannot hold.
+    fn check_shape(&self, encoding: &str, width: u32, height: u32) -> Result<(), DecodeError> {
+        let rule = match self {
+            Layout::Yuv422(_) if !width.is_multiple_of(2) => "an even width",
+            Layout::Bayer(_) if width < 3 || height < 3 => "at least 3x3 pixels",
+            _ => return Ok(()),
+        };
+        Err(DecodeError::BadShape {
+            encoding: encoding.to_string(),
+            rule,
+            width,
+            height,
+        })
+    }
+}
+
 /// Decodes a raw image; rows may be padded (`step` > width x bytes per pixel).
 pub fn decode_image(msg: &Image, max_pixels: u64) -> Result<RgbImage, DecodeError> {
     let (width, height) = (msg.width, msg.height);
     check_size(width, height, max_pixels)?;
-    // Source channel index of R, G, B for each encoding.
-    let (channels, order): (u32, [usize; 3]) = match msg.encoding.as_str() {
-        "rgb8" => (3, [0, 1, 2]),
-        "bgr8" => (3, [2, 1, 0]),
-        "rgba8" => (4, [0, 1, 2]),
-        "bgra8" => (4, [2, 1, 0]),
-        "mono8" | "8UC1" => (1, [0, 0, 0]),
-        other => return Err(DecodeError::UnknownEncoding(other.to_string())),
-    };
-    let row_bytes = width as u64 * channels as u64;
+    let layout = Layout::of(&msg.encoding)?;
+    layout.check_shape(&msg.encoding, width, height)?;
+    let (row_bytes, channels) = layout.row_bytes(width);
     if (msg.step as u64) < row_bytes {
         return Err(DecodeError::StepTooSmall {
             step: msg.step,
@@ -75,18 +162,35 @@ pub fn decode_image(msg: &Image, max_pixels: u64) -> Result<RgbImage, DecodeErro
             height,
         });
     }
-    let (step, row_bytes, c) = (msg.step as usize, row_bytes as usize, channels as usize);
-    let mut out = Vec::with_capacity(width as usize * height as usize * 3);
-    for row in msg.data.chunks_exact(step).take(height as usize) {
-        let row = &row[..row_bytes];
-        if order == [0, 1, 2] && c == 3 {
-            out.extend_from_slice(row);
-        } else {
-            for px in row.chunks_exact(c) {
-                out.extend_from_slice(&[px[order[0]], px[order[1]], px[order[2]]]);
+    let (step, row_bytes) = (msg.step as usize, row_bytes as usize);
+    let rows = msg.data.chunks_exact(step).take(height as usize);
+    let out = match layout {
+        Layout::Pixels { channels, order } => {
+            let mut out = Vec::with_capacity(width as usize * height as usize * 3);
+            let c = channels as usize;
+            for row in rows {
+                let row = &row[..row_bytes];
+                if order == [0, 1, 2] && c == 3 {
+                    out.extend_from_slice(row);
+                } else {
+                    for px in row.chunks_exact(c) {
+                        out.extend_from_slice(&[px[order[0]], px[order[1]], px[order[2]]]);
+                    }
+                }
             }
+            out
         }
-    }
+        Layout::Yuv422(packing) => {
+            let mut out = Vec::with_capacity(width as usize * height as usize * 3);
+            for row in rows {
+                yuv::convert_row(&row[..row_bytes], packing, &mut out);
+            }
+            out
+        }
+        Layout::Bayer(pattern) => {
+            bayer::demosaic(&msg.data, width as usize, height as usize, step, pattern)
+        }
+    };
     // The buffer holds exactly width x height x 3 bytes by construction.
     RgbImage::from_raw(width, height, out).ok_or(DecodeError::DataTooShort {
         len: msg.data.len(),
@@ -205,11 +309,29 @@ mod tests {
             decode_image(&narrow, MAX),
             Err(DecodeError::StepTooSmall { .. })
         ));
-        let unknown = raw(3, 2, "yuv422", 6, vec![0; 12]);
-        assert_eq!(
-            decode_image(&unknown, MAX).unwrap_err().to_string(),
-            "unsupported encoding \"yuv422\" (expected rgb8, bgr8, rgba8, bgra8 or mono8)"
-        );
+        let unknown = raw(3, 2, "nv12", 6, vec![0; 12]);
+        assert!(decode_image(&unknown, MAX)
+            .unwrap_err()
+            .to_string()
+            .starts_with("unsupported encoding \"nv12\" (expected rgb8, bgr8"));
+        let depth = raw(3, 2, "16UC1", 6, vec![0; 12]);
+        assert!(decode_image(&depth, MAX)
+            .unwrap_err()
+            .to_string()
+            .contains("publish 8-bit colour (rgb8 or bgr8"));
+        let odd = raw(3, 2, "yuv422_yuy2", 6, vec![0; 12]);
+        assert!(matches!(
+            decode_image(&odd, MAX),
+            Err(DecodeError::BadShape {
+                rule: "an even width",
+                ..
+            })
+        ));
+        let thin = raw(2, 2, "bayer_rggb8", 2, vec![0; 4]);
+        assert!(matches!(
+            decode_image(&thin, MAX),
+            Err(DecodeError::BadShape { .. })
+        ));
         let empty = raw(0, 2, "rgb8", 0, vec![]);
         assert_eq!(
             decode_image(&empty, MAX),
