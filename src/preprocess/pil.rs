@@ -97,14 +97,19 @@ pub fn resize_bicubic(frame: &RgbImage, width: u32, height: u32) -> RgbImage {
     if in_h == out_h {
         return RgbImage::from_raw(width, height, across.to_vec()).expect("3 bytes a pixel");
     }
+    // The same sums as Pillow's, accumulated a whole row at a time (integer adds commute).
     let row_len = 3 * out_w;
     let mut out = vec![0u8; row_len * out_h];
+    let mut sums = vec![0i32; row_len];
     for (window, out_row) in rows.iter().zip(out.chunks_exact_mut(row_len)) {
-        for (v, value) in out_row.iter_mut().enumerate() {
-            let mut sum = 1i32 << (PRECISION_BITS - 1);
-            for (i, &k) in window.weights.iter().enumerate() {
-                sum += across[(window.start + i) * row_len + v] as i32 * k;
+        sums.fill(1 << (PRECISION_BITS - 1));
+        for (i, &k) in window.weights.iter().enumerate() {
+            let in_row = &across[(window.start + i) * row_len..][..row_len];
+            for (sum, &v) in sums.iter_mut().zip(in_row) {
+                *sum += v as i32 * k;
             }
+        }
+        for (value, &sum) in out_row.iter_mut().zip(&sums) {
             *value = clip8(sum);
         }
     }

@@ -159,13 +159,16 @@ pub fn center_crop(image: &RgbImage, crop_scale: f32, size: u32) -> RgbImage {
     let ys = bilinear_samples(lo, hi, h, size as usize);
     let xs = bilinear_samples(lo, hi, w, size as usize);
     let src = image.as_raw();
-    let value = |y: usize, x: usize, c: usize| src[3 * (y * w + x) + c] as f32 * U8_TO_UNIT;
+    let row = |y: usize| &src[3 * w * y..][..3 * w];
+    let unit = |v: u8| v as f32 * U8_TO_UNIT;
     let mut out = Vec::with_capacity(3 * xs.len() * ys.len());
     for &(top, bottom, y_lerp) in &ys {
+        let (top, bottom) = (row(top), row(bottom));
         for &(left, right, x_lerp) in &xs {
+            let (l, r) = (3 * left, 3 * right);
             for c in 0..3 {
-                let (tl, tr) = (value(top, left, c), value(top, right, c));
-                let (bl, br) = (value(bottom, left, c), value(bottom, right, c));
+                let (tl, tr) = (unit(top[l + c]), unit(top[r + c]));
+                let (bl, br) = (unit(bottom[l + c]), unit(bottom[r + c]));
                 let upper = tl + (tr - tl) * x_lerp;
                 let lower = bl + (br - bl) * x_lerp;
                 let v = (upper + (lower - upper) * y_lerp).clamp(0.0, 1.0);

@@ -15,6 +15,7 @@ use super::report::{MarginStats, RunSummary};
 use super::{replay, Outcome, ReplayOptions};
 use crate::plots::{draw_legend, register_font, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS};
 use crate::policy::{CacheMode, Engine, GatedRun};
+use crate::preprocess::ImagePipeline;
 
 /// What the chosen θ_m must achieve.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -58,6 +59,9 @@ pub struct SelectionSettings {
     pub attention_layer: usize,
     pub reuse_layers: Vec<usize>,
     pub growth_smoothing: f32,
+    /// The frames' preparation: the margins, and so θ_m, depend on the pixels.
+    pub image_pipeline: ImagePipeline,
+    pub center_crop: bool,
 }
 
 impl SelectionSettings {
@@ -70,6 +74,8 @@ impl SelectionSettings {
             attention_layer: engine.attention_layer(),
             reuse_layers: engine.reuse_layers().to_vec(),
             growth_smoothing: cache.growth_smoothing,
+            image_pipeline: engine.preprocessing().pipeline,
+            center_crop: engine.preprocessing().center_crop,
         }
     }
 }
@@ -184,7 +190,9 @@ fn params_yaml(c: &Calibration, theta: f32) -> String {
          # the patch selection θ_m was calibrated under\n    \
          similarity_threshold: {:?}\n    max_reused_patches: {}\n    \
          task_relevant_patches: {}\n    attention_layer: {}\n    reuse_layers: {:?}\n    \
-         growth_smoothing: {:?}\n",
+         growth_smoothing: {:?}\n    \
+         # the frames' preparation the margins were measured on\n    \
+         image_pipeline: {}\n    center_crop: {}\n",
         c.bag,
         c.steps,
         c.target,
@@ -193,7 +201,9 @@ fn params_yaml(c: &Calibration, theta: f32) -> String {
         s.task_relevant_patches,
         s.attention_layer,
         s.reuse_layers,
-        s.growth_smoothing
+        s.growth_smoothing,
+        s.image_pipeline.as_str(),
+        s.center_crop
     )
 }
 

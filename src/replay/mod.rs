@@ -44,6 +44,7 @@ use self::bag::{choose_topics, for_each_event, Bag, BagError, Event, OftTopics, 
 use self::report::{EpisodeInfo, FaultInfo, ReplayStep, Report, RunResult, RunSpec, Timing};
 use crate::policy::engine::Observation;
 use crate::policy::{CacheConfig, CacheMode, Engine, GatedRun};
+use crate::preprocess::Preprocessing;
 use crate::runtime::{
     self, ActionGuard, Clock, Companions, FrameStamp, GuardConfig, Stamped, StepRecord,
 };
@@ -344,6 +345,7 @@ fn clear_output_bag(dir: &Path) -> Result<()> {
 /// The report of a replay that stopped at `fault` (`None`: it did not) after `runs`.
 fn report_of(
     opts: &ReplayOptions,
+    preprocessing: Preprocessing,
     topics: Option<&Topics>,
     frames_in_bag: u64,
     log: RunLog,
@@ -376,16 +378,26 @@ fn report_of(
         wrist_topic: topics.and_then(|t| t.wrist.as_ref().map(|(w, _)| w.clone())),
         proprio_topic: topics.and_then(|t| t.proprio.clone()),
         empty_instructions_refused: log.empty_instructions_refused,
+        image_pipeline: preprocessing.pipeline,
+        center_crop: preprocessing.center_crop,
         episodes: log.episodes,
         runs: summaries,
     }
 }
 
 /// A replay that could not start: the report saying so.
-fn failed(opts: &ReplayOptions, fault: BagError) -> Result<Outcome> {
+fn failed(opts: &ReplayOptions, preprocessing: Preprocessing, fault: BagError) -> Result<Outcome> {
     tracing::error!("{fault}");
     let fault = ReplayFault::Bag(fault);
-    let report = report_of(opts, None, 0, RunLog::default(), &[], Some(&fault));
+    let report = report_of(
+        opts,
+        preprocessing,
+        None,
+        0,
+        RunLog::default(),
+        &[],
+        Some(&fault),
+    );
     report::write(&opts.out, &report, &[])?;
     Ok(Outcome {
         report,
@@ -449,7 +461,7 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
     clear_output_bag(&bag_dir)?;
     let bag = match Bag::open(&opts.bag) {
         Ok(bag) => bag,
-        Err(fault) => return failed(opts, fault),
+        Err(fault) => return failed(opts, engine.preprocessing(), fault),
     };
     let (topic_list, scan_fault) = bag.scan();
     let scan_s = started.elapsed().as_secs_f64();
@@ -468,7 +480,7 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
     ) {
         Ok(t) => t,
         // A bag cut before its first image reads as one without the topic: say both.
-        Err(fault) => return failed(opts, scan_fault.unwrap_or(fault)),
+        Err(fault) => return failed(opts, engine.preprocessing(), scan_fault.unwrap_or(fault)),
     };
     let frames_in_bag: u64 = topic_list
         .iter()
@@ -489,6 +501,7 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
     let write_start = Instant::now();
     let report = report_of(
         opts,
+        engine.preprocessing(),
         Some(&topics),
         frames_in_bag,
         log,

@@ -10,6 +10,7 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 use crate::policy::{CacheMode, CacheState, GatedRun, Latency};
+use crate::preprocess::ImagePipeline;
 use crate::runtime::StepRecord;
 
 /// One configuration replayed over the whole bag.
@@ -152,6 +153,9 @@ pub struct Report {
     /// Frames left out: no wrist image or proprio yet, or one stamped out of sync.
     pub frames_incomplete: u64,
     pub empty_instructions_refused: u64,
+    /// How the frames were prepared (the node's image_pipeline and center_crop).
+    pub image_pipeline: ImagePipeline,
+    pub center_crop: bool,
     pub episodes: Vec<EpisodeInfo>,
     pub runs: Vec<RunSummary>,
 }
@@ -291,9 +295,11 @@ pub fn markdown(report: &Report) -> String {
     }
     let _ = writeln!(
         w,
-        "- image topic: `{}` ({})\n- instruction topic: `{}`\n- frames in the bag: {}; replayed: {}; without an instruction: {}; empty instructions refused: {}\n",
+        "- image topic: `{}` ({}); frames prepared by `{}`, center crop {}\n- instruction topic: `{}`\n- frames in the bag: {}; replayed: {}; without an instruction: {}; empty instructions refused: {}\n",
         report.image_topic.as_deref().unwrap_or("-"),
         report.image_type.as_deref().unwrap_or("-"),
+        report.image_pipeline.as_str(),
+        if report.center_crop { "on" } else { "off" },
         report.instruction_topic.as_deref().unwrap_or("(none: fixed --instruction)"),
         report.frames_in_bag,
         report.frames_replayed,
@@ -589,9 +595,31 @@ mod tests {
             wrist_topic: None,
             proprio_topic: None,
             empty_instructions_refused: 0,
+            image_pipeline: ImagePipeline::TfEval,
+            center_crop: true,
             episodes: vec![],
             runs: vec![own, s],
         })
         .contains("**Status: PARTIAL.**"));
+        assert!(markdown(&Report {
+            bag: "b".into(),
+            status: "complete",
+            fault: None,
+            image_topic: None,
+            image_type: None,
+            instruction_topic: None,
+            frames_in_bag: 0,
+            frames_replayed: 0,
+            frames_without_instruction: 0,
+            frames_incomplete: 0,
+            wrist_topic: None,
+            proprio_topic: None,
+            empty_instructions_refused: 0,
+            image_pipeline: ImagePipeline::TfEval,
+            center_crop: true,
+            episodes: vec![],
+            runs: vec![],
+        })
+        .contains("frames prepared by `tf_eval`, center crop on"));
     }
 }

@@ -187,6 +187,10 @@ impl Engine {
         &self.model
     }
 
+    pub fn preprocessing(&self) -> Preprocessing {
+        self.preprocessing
+    }
+
     pub fn cache_config(&self) -> &CacheConfig {
         &self.cache
     }
