@@ -645,7 +645,16 @@ fn calibration_picks_the_theta_its_target_names_and_writes_a_params_file() {
         settings.cache.similarity_threshold,
         selection["similarity_threshold"].as_f64().unwrap() as f32
     );
-    assert_eq!(assignments.len(), 8, "{assignments:?}");
+    // ...and the frames' preparation the margins were measured on.
+    assert_eq!(
+        settings.preprocessing.pipeline.as_str(),
+        selection["image_pipeline"].as_str().unwrap()
+    );
+    assert_eq!(
+        settings.preprocessing.center_crop,
+        selection["center_crop"].as_bool().unwrap()
+    );
+    assert_eq!(assignments.len(), 10, "{assignments:?}");
     assert!(out.join("calibration.png").is_file() && out.join("calibration.md").is_file());
 
     // A gate-rate budget of 0 takes the highest θ_m whose gate never fires.
