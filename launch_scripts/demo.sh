@@ -13,8 +13,6 @@ set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 cd "$ROOT"
 EPISODES=${1:-6}
-# ros2-client speaks Jazzy's wire types; without a ROS install nothing sets the distro.
-export ROS_DISTRO=${ROS_DISTRO:-jazzy}
 . launch_scripts/build_deps.sh
 cargo build --release --quiet --bin gated_vla_node --bin gvla
 BIN=${CARGO_TARGET_DIR:-$ROOT/target}/release

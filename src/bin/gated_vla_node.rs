@@ -57,11 +57,12 @@ fn main() -> ExitCode {
     };
     let cli = Cli::parse_from(std::iter::once("gated_vla_node".to_string()).chain(own));
     node::logging::init(ros.log_level.as_deref());
+    node::logging::settle_ros_distro();
     match node::run(ros, cli.autostart) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
+            // Once, on stderr and /rosout (the subscriber writes both).
             tracing::error!("{e:#}");
-            eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
     }

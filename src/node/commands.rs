@@ -49,12 +49,14 @@ impl Commander {
     }
 
     /// Sends every configured command for `action`, stamped `now`; true when a gripper
-    /// goal went out.
+    /// goal went out. `covers`: the seconds the command stands for on the control clock;
+    /// frame-driven (`None`), the interval between the frames' stamps.
     pub fn send(
         &mut self,
         out: &impl Outputs,
         settings: &Settings,
         action: &msgs::Action,
+        covers: Option<f64>,
         ee_pose: Option<&msgs::PoseStamped>,
         now: Time,
     ) -> bool {
@@ -64,9 +66,7 @@ impl Commander {
             frame_id: c.frame_id.clone(),
         };
         let a = &action.action;
-        let period = self
-            .period
-            .next(settings.control_rate, action.header.stamp.as_nanos());
+        let period = self.period.next(covers, action.header.stamp.as_nanos());
         if c.twist_output {
             match period {
                 Some(period) => {

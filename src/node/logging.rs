@@ -99,6 +99,37 @@ impl<S> Filter<S> for OwnClockReaders {
     }
 }
 
+/// Drops ros2-client's echo of what it publishes on /rosout (`[rosout] (node) ...`): our
+/// events reach stderr themselves, so each line would show twice.
+struct RosoutEcho;
+
+impl<S> Filter<S> for RosoutEcho {
+    fn enabled(&self, _meta: &Metadata<'_>, _cx: &Context<'_, S>) -> bool {
+        true
+    }
+
+    fn event_enabled(&self, event: &Event<'_>, _cx: &Context<'_, S>) -> bool {
+        if !event.metadata().target().starts_with("ros2_client::rosout") {
+            return true;
+        }
+        let mut message = Message::default();
+        event.record(&mut message);
+        !message.0.starts_with("[rosout]")
+    }
+}
+
+/// ros2-client warns at every start when `ROS_DISTRO` is unset (a node started by hand, with
+/// no ROS environment sourced). The wire types are the build's, whatever the variable says:
+/// set it to them, and say so once.
+pub fn settle_ros_distro() {
+    let built = ros2_client::COMPILED_ROS_DISTRO.as_str();
+    if std::env::var_os("ROS_DISTRO").is_none() {
+        // Before any other thread exists: main calls this first.
+        std::env::set_var("ROS_DISTRO", built);
+        tracing::info!("ROS_DISTRO is not set: speaking {built}'s wire types, as this build does");
+    }
+}
+
 /// stderr with `RUST_LOG` (or `--log-level`) filtering, plus /rosout at info and above.
 pub fn init(log_level: Option<&str>) {
     // ros2-client's own service clients send no related_sample_identity, and its server warns
@@ -114,7 +145,7 @@ pub fn init(log_level: Option<&str>) {
         .unwrap_or_else(|| EnvFilter::new(default));
     let stderr = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
-        .with_filter(filter.and(OwnClockReaders));
+        .with_filter(filter.and(OwnClockReaders).and(RosoutEcho));
     let rosout = RosoutLayer.with_filter(LevelFilter::INFO);
     Registry::default().with(stderr).with(rosout).init();
 }
@@ -155,6 +186,18 @@ mod tests {
                 "sensor_msgs::msg::dds_::Image_"
             );
             tracing::info!("ours");
+        });
+        assert_eq!(seen.load(Ordering::SeqCst), 2);
+    }
+
+    #[test]
+    fn rosouts_echo_of_our_lines_is_dropped_its_own_warnings_are_not() {
+        let seen = Arc::new(AtomicUsize::new(0));
+        let subscriber = Registry::default().with(Count(Arc::clone(&seen)).with_filter(RosoutEcho));
+        tracing::subscriber::with_default(subscriber, || {
+            tracing::warn!(target: "ros2_client::rosout", "[rosout] (gated_vla_node) frame rejected");
+            tracing::warn!(target: "ros2_client::rosout", "Failed to publish message to `rosout`!");
+            tracing::warn!("frame rejected");
         });
         assert_eq!(seen.load(Ordering::SeqCst), 2);
     }

@@ -13,6 +13,7 @@
 
 pub mod args;
 pub mod commands;
+pub mod events;
 pub mod lifecycle;
 pub mod logging;
 pub mod managed;
@@ -276,6 +277,7 @@ pub fn run(ros: RosArgs, autostart: bool) -> Result<()> {
     };
     let inputs = Inputs::subscribe(&mut w, &settings)?;
     let (run_policy, step_events) = RunPolicyServer::new(&mut w)?;
+    shared.set_task_events(step_events.clone());
     let (outputs, gripper_client) = DdsOutputs::advertise(&mut w, &settings, step_events)?;
     let diagnostics = w.advertise(DIAGNOSTICS_TOPIC, ("diagnostic_msgs", "DiagnosticArray"))?;
     let resets = reset_server(&mut w)?;

@@ -9,9 +9,8 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use anyhow::{Context as _, Result};
-use image::RgbImage;
 
-use super::shared::{Fault, Shared};
+use super::shared::{Fault, Frame, Shared};
 use crate::policy::engine::Observation;
 use crate::policy::{CacheConfig, Engine, StepReport};
 use crate::runtime::{self, Needs};
@@ -19,10 +18,27 @@ use crate::runtime::{self, Needs};
 /// A step's report, or the fault it ended in.
 pub type StepOutcome = Result<StepReport, (Fault, String)>;
 
-/// What the checkpoint takes for one step, decoded.
+/// What the checkpoint takes for one step. The frames come still encoded: decoding a
+/// large or compressed frame takes milliseconds, which belong to the planner's thread,
+/// not the control clock's.
 pub struct Inputs {
-    pub images: Vec<RgbImage>,
+    /// The camera frame, then OpenVLA-OFT's wrist frame, each with the name errors use.
+    pub frames: Vec<(Arc<Frame>, &'static str)>,
+    pub max_pixels: u64,
     pub proprio: Option<Vec<f64>>,
+}
+
+impl Inputs {
+    fn decode(&self) -> Result<Vec<image::RgbImage>, (Fault, String)> {
+        self.frames
+            .iter()
+            .map(|(frame, what)| {
+                frame
+                    .decode(self.max_pixels)
+                    .map_err(|e| (Fault::Rejected, format!("{what} rejected: {e}")))
+            })
+            .collect()
+    }
 }
 
 enum Command {
@@ -143,8 +159,9 @@ fn serve(mut engine: Engine, shared: &Shared, commands: mpsc::Receiver<Command>)
 /// Runs the engine on one step. A panic inside it must not end the node: it becomes a
 /// fault, and the episode restarts cold rather than trust state left half-written.
 fn step(engine: &mut Engine, inputs: &Inputs, instruction: &str) -> StepOutcome {
+    let images = inputs.decode()?;
     let observation = Observation {
-        images: &inputs.images,
+        images: &images,
         proprio: inputs.proprio.as_deref(),
     };
     let step = std::panic::catch_unwind(AssertUnwindSafe(|| {

@@ -16,6 +16,7 @@ use ros2_client::action::{
 use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{ActionTypeName, Message, QosProfile, ServiceMapping, Subscription};
 
+use super::events::{StepEvent, StepEvents};
 use super::shared::Shared;
 use super::wiring::{publisher_qos, ros_name, Wiring};
 use crate::action::ACTION_DIM;
@@ -28,14 +29,9 @@ impl Message for RunPolicyFeedback {}
 type Server = AsyncActionServer<RunPolicyGoal, RunPolicyResult, RunPolicyFeedback>;
 type Handle = ExecutingGoalHandle<RunPolicyGoal>;
 
-/// What the worker published, forwarded by the DDS outputs.
-#[derive(Debug, Clone)]
-pub enum StepEvent {
-    Step(msgs::CacheDiagnostics),
-    Action(msgs::Action),
-}
-
-pub type StepEvents = smol::channel::Sender<StepEvent>;
+/// Faults in a row (frames rejected, steps failed or refused, with no step planned between)
+/// that end a goal with FAULT: the policy cannot make progress on what it is given.
+pub const MAX_FAULTS_IN_A_ROW: u32 = 5;
 
 /// The goal being run.
 struct Running {
@@ -45,6 +41,7 @@ struct Running {
     steps: u32,
     gate_fired: u32,
     last_action: [f64; ACTION_DIM],
+    faults_in_a_row: u32,
 }
 
 impl Running {
@@ -147,9 +144,8 @@ impl RunPolicyServer {
                 }
                 event = self.events.recv().fuse() => {
                     let (Ok(event), Some(r)) = (event, running.as_mut()) else { continue };
-                    if let Some(outcome) = self.on_event(r, event).await {
-                        let r = running.take().expect("the goal that ran out of steps");
-                        let message = format!("{} steps", r.steps);
+                    if let Some((outcome, message)) = self.on_event(r, event).await {
+                        let r = running.take().expect("the goal that ended");
                         results.push(self.finish(shared, r, outcome, message));
                     }
                 }
@@ -201,17 +197,35 @@ impl RunPolicyServer {
             steps: 0,
             gate_fired: 0,
             last_action: [0.0; ACTION_DIM],
+            faults_in_a_row: 0,
         })
     }
 
-    /// Counts a step and sends its feedback; the outcome when it was the goal's last.
-    async fn on_event(&self, r: &mut Running, event: StepEvent) -> Option<RunPolicyOutcome> {
+    /// Counts a step and sends its feedback; the outcome, and why, when it ends the goal.
+    async fn on_event(
+        &self,
+        r: &mut Running,
+        event: StepEvent,
+    ) -> Option<(RunPolicyOutcome, String)> {
         match event {
             StepEvent::Action(action) => {
                 r.last_action = action.action;
                 None
             }
+            StepEvent::Fault(reason) => {
+                r.faults_in_a_row += 1;
+                (r.faults_in_a_row >= MAX_FAULTS_IN_A_ROW).then(|| {
+                    let message =
+                        format!("{} faults in a row, the last: {reason}", r.faults_in_a_row);
+                    (RunPolicyOutcome::Fault, message)
+                })
+            }
+            StepEvent::Deactivated => Some((
+                RunPolicyOutcome::Fault,
+                "the node was deactivated".to_string(),
+            )),
             StepEvent::Step(d) => {
+                r.faults_in_a_row = 0;
                 r.steps += 1;
                 r.gate_fired += u32::from(d.gate_fired);
                 let feedback = RunPolicyFeedback {
@@ -229,7 +243,8 @@ impl RunPolicyServer {
                     tracing::warn!("cannot publish RunPolicy feedback: {e:?}");
                 }
                 let max = r.goal.max_steps;
-                (max > 0 && r.steps >= max).then_some(RunPolicyOutcome::MaxSteps)
+                (max > 0 && r.steps >= max)
+                    .then(|| (RunPolicyOutcome::MaxSteps, format!("{} steps", r.steps)))
             }
         }
     }

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 
 use image::RgbImage;
 
+use super::events::{StepEvent, StepEvents};
 use super::params::Settings;
 use super::planner::StepOutcome;
 use crate::msgs::{
@@ -70,6 +71,36 @@ pub struct Counters {
     pub gripper_goals: u64,
     /// Rows of new chunks skipped because their time passed while they were planned.
     pub actions_skipped: u64,
+    /// Control ticks with an instruction and commands on but nothing new to send (the
+    /// next plan was not back yet).
+    pub ticks_without_command: u64,
+    /// Control ticks that passed while the worker was busy (not sent late: skipped).
+    pub ticks_missed: u64,
+}
+
+/// The rate commands actually leave at, smoothed over the last few.
+#[derive(Default)]
+pub(super) struct CommandRate {
+    last: Option<Instant>,
+    interval_s: Option<f64>,
+}
+
+impl CommandRate {
+    pub fn sent(&mut self, at: Instant) {
+        if let Some(last) = self.last.replace(at) {
+            let gap = (at - last).as_secs_f64();
+            self.interval_s = Some(self.interval_s.map_or(gap, |s| 0.8 * s + 0.2 * gap));
+        }
+    }
+
+    /// A pause (reset, stop, watchdog): the next gap is not part of the rate.
+    pub fn restart(&mut self) {
+        self.last = None;
+    }
+
+    pub fn hz(&self) -> Option<f64> {
+        self.interval_s.filter(|s| *s > 0.0).map(|s| 1.0 / s)
+    }
 }
 
 #[derive(Default)]
@@ -82,6 +113,7 @@ pub(super) struct Status {
     /// The last published action: DDS delivery of its frame to publication, less inference.
     pub overhead_ms: Option<f64>,
     pub lifecycle_state: &'static str,
+    pub command_rate: CommandRate,
 }
 
 #[derive(Default)]
@@ -117,6 +149,8 @@ pub struct Shared {
     active: AtomicBool,
     /// ROS time from /clock, for `use_sim_time`.
     sim_now_ns: Arc<AtomicI64>,
+    /// The RunPolicy server, told of faults and of the end of the active state.
+    task_events: Mutex<Option<StepEvents>>,
 }
 
 pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -125,7 +159,7 @@ pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 }
 
 /// Counter slots, so that errors name the counter they bump.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Fault {
     Rejected,
     Stale,
@@ -149,6 +183,17 @@ impl Shared {
             task_generation: AtomicU64::new(0),
             active: AtomicBool::new(false),
             sim_now_ns: Arc::new(AtomicI64::new(0)),
+            task_events: Mutex::default(),
+        }
+    }
+
+    pub fn set_task_events(&self, events: StepEvents) {
+        *lock(&self.task_events) = Some(events);
+    }
+
+    fn tell_task(&self, event: StepEvent) {
+        if let Some(events) = lock(&self.task_events).as_ref() {
+            let _ = events.try_send(event);
         }
     }
 
@@ -291,7 +336,10 @@ impl Shared {
 
     pub fn set_lifecycle_state(&self, label: &'static str, active: bool) {
         lock(&self.status).lifecycle_state = label;
-        self.active.store(active, Ordering::SeqCst);
+        let was_active = self.active.swap(active, Ordering::SeqCst);
+        if was_active && !active {
+            self.tell_task(StepEvent::Deactivated);
+        }
     }
 
     /// Configure-time parameters may change only now.
@@ -307,6 +355,9 @@ impl Shared {
     /// Counts a fault, keeps it as `last_error` and logs it.
     pub fn fault(&self, fault: Fault, message: String) {
         tracing::warn!(?fault, "{message}");
+        if fault != Fault::PublisherLost {
+            self.tell_task(StepEvent::Fault(message.clone()));
+        }
         let mut status = lock(&self.status);
         let c = &mut status.counters;
         match fault {
@@ -354,6 +405,15 @@ impl Shared {
             ("watchdog_stops", c.watchdog_stops.to_string()),
             ("gripper_goals", c.gripper_goals.to_string()),
             ("actions_skipped", c.actions_skipped.to_string()),
+            ("ticks_without_command", c.ticks_without_command.to_string()),
+            ("ticks_missed", c.ticks_missed.to_string()),
+            (
+                "command_rate_hz",
+                status
+                    .command_rate
+                    .hz()
+                    .map_or_else(String::new, |hz| format!("{hz:.2}")),
+            ),
             (
                 "instruction",
                 status.instruction.clone().unwrap_or_default(),

@@ -163,7 +163,7 @@ pub fn node_options(
             }
             apply.apply_setting(name, value)?;
             if log.load(Ordering::SeqCst) {
-                tracing::info!("parameter {name} = {value:?}");
+                tracing::info!("parameter {name} = {}", params::shown(value));
             }
             Ok(())
         }))

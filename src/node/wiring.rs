@@ -13,8 +13,8 @@ use ros2_client::{
 };
 
 use super::args::Names;
+use super::events::{StepEvent, StepEvents};
 use super::params::{Reliability, Settings};
-use super::run_policy::{StepEvent, StepEvents};
 use super::shared::{Fault, Frame, Shared};
 use super::worker::Outputs;
 use super::{

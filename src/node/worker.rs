@@ -3,8 +3,11 @@
 //! record.
 //!
 //! With `control_rate` 0 every frame plans a chunk and its first action goes out. Above
-//! 0 a control tick streams the current chunk one action at a time and plans the next
-//! from the latest frame when it runs out, as OpenVLA-OFT executes open loop.
+//! 0 a control clock owns the beat: ticks on a fixed grid (`t0 + k / control_rate`, its
+//! phase kept whatever planning takes), at most one command a tick, the current chunk's
+//! next row; the next chunk is planned from the latest frame when it runs low, and a plan
+//! that arrives between ticks waits for the next one. A tick with nothing new sends
+//! nothing.
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -31,7 +34,7 @@ pub trait Outputs {
 
 /// One camera frame with OpenVLA-OFT's companions as the inbox held them.
 struct Observation {
-    frame: Frame,
+    frame: Arc<Frame>,
     received: Instant,
     companions: Companions<Arc<Frame>>,
 }
@@ -61,6 +64,59 @@ struct Pending {
     received: Instant,
     /// Actions sent when it was dispatched: those sent since are the time it took.
     ticks: u64,
+    dispatched: Instant,
+}
+
+/// The control clock: ticks at `anchor + k x period`.
+struct ControlClock {
+    period: Duration,
+    next: Instant,
+    /// How long a dispatched plan takes to come back (smoothed), to foresee when the
+    /// next command can go out.
+    plan_time: Option<Duration>,
+}
+
+impl ControlClock {
+    fn new(period: Duration, now: Instant) -> Self {
+        Self {
+            period,
+            next: now,
+            plan_time: None,
+        }
+    }
+
+    /// The tick after `due` that is still ahead of `now`; the ticks an overrun passed are
+    /// skipped, not sent late in a burst, and the grid keeps its phase. Returns how many
+    /// were skipped.
+    fn advance(&mut self, due: Instant, now: Instant) -> u64 {
+        let mut next = due + self.period;
+        let mut missed = 0;
+        if next <= now {
+            missed = ((now - next).as_nanos() / self.period.as_nanos()) as u64 + 1;
+            next += self.period * missed as u32;
+        }
+        self.next = next;
+        missed
+    }
+
+    fn plan_took(&mut self, took: Duration) {
+        self.plan_time = Some(match self.plan_time {
+            Some(t) => t.mul_f64(0.7) + took.mul_f64(0.3),
+            None => took,
+        });
+    }
+
+    /// Ticks from `due` until a plan dispatched at `dispatched` is expected back and out:
+    /// the period the command sent at `due` covers, in ticks (at least one).
+    fn ticks_until(&self, due: Instant, dispatched: Instant) -> u32 {
+        let Some(plan) = self.plan_time else {
+            return 1;
+        };
+        let back = (dispatched + plan).saturating_duration_since(due);
+        (back.as_secs_f64() / self.period.as_secs_f64())
+            .ceil()
+            .max(1.0) as u32
+    }
 }
 
 /// A planned step, ready to go through the guard.
@@ -78,8 +134,8 @@ pub struct Worker<O: Outputs> {
     instruction: Option<String>,
     generation: u64,
     chunk: Option<Chunk>,
-    /// The next control tick, while `control_rate` > 0.
-    next_tick: Option<Instant>,
+    /// The control clock, while `control_rate` > 0.
+    clock: Option<ControlClock>,
     commander: Commander,
     /// The RunPolicy goal (start or end) this worker last saw.
     task_generation: u64,
@@ -92,7 +148,7 @@ pub struct Worker<O: Outputs> {
 fn take_observation(inbox: &mut Inbox) -> Option<Observation> {
     let (frame, received) = inbox.frame.take()?;
     Some(Observation {
-        frame,
+        frame: Arc::new(frame),
         received,
         companions: inbox.companions.clone(),
     })
@@ -111,7 +167,9 @@ impl<O: Outputs> Worker<O> {
     pub fn new(engine: Engine, shared: Arc<Shared>, outputs: O) -> anyhow::Result<Self> {
         let generation = shared.settings_generation.load(Ordering::SeqCst);
         let settings = shared.settings();
-        let next_tick = (settings.control_rate > 0.0).then(Instant::now);
+        let clock = settings
+            .control_period()
+            .map(|period| ControlClock::new(period, Instant::now()));
         Ok(Self {
             planner: Planner::start(engine, Arc::clone(&shared))?,
             shared,
@@ -120,7 +178,7 @@ impl<O: Outputs> Worker<O> {
             instruction: None,
             generation,
             chunk: None,
-            next_tick,
+            clock,
             commander: Commander::default(),
             task_generation: 0,
             pending: None,
@@ -151,7 +209,8 @@ impl<O: Outputs> Worker<O> {
                 return None;
             }
             let now = Instant::now();
-            let tick_due = self.next_tick.map(|t| now >= t);
+            let next_tick = self.clock.as_ref().map(|c| c.next);
+            let tick_due = next_tick.map(|t| now >= t);
             let frame_due = tick_due.is_none() && inbox.frame.is_some();
             let watchdog = self.watchdog_deadline(&inbox);
             let watchdog_due = watchdog.is_some_and(|t| now >= t);
@@ -173,7 +232,7 @@ impl<O: Outputs> Worker<O> {
                     planned: inbox.planned.take(),
                 });
             }
-            let wake_at = match (self.next_tick, watchdog) {
+            let wake_at = match (next_tick, watchdog) {
                 (Some(a), Some(b)) => Some(a.min(b)),
                 (a, b) => a.or(b),
             };
@@ -216,6 +275,7 @@ impl<O: Outputs> Worker<O> {
             self.chunk = None;
             self.pending = None;
             self.commander.reset();
+            lock(&self.shared.status).command_rate.restart();
             tracing::info!("reset: the next frame starts a new episode");
         }
         if work.watchdog {
@@ -266,6 +326,7 @@ impl<O: Outputs> Worker<O> {
         self.commander.stop(&self.outputs, &settings, self.now());
         let stops = {
             let mut status = lock(&self.shared.status);
+            status.command_rate.restart();
             status.counters.watchdog_stops += 1;
             status.counters.watchdog_stops
         };
@@ -284,7 +345,11 @@ impl<O: Outputs> Worker<O> {
     fn stop_task(&mut self) {
         let settings = self.shared.settings();
         self.instruction = None;
-        lock(&self.shared.status).instruction = None;
+        {
+            let mut status = lock(&self.shared.status);
+            status.instruction = None;
+            status.command_rate.restart();
+        }
         self.chunk = None;
         self.pending = None;
         self.commander.stop(&self.outputs, &settings, self.now());
@@ -317,40 +382,66 @@ impl<O: Outputs> Worker<O> {
             );
         }
         self.guard = ActionGuard::new(settings.guard_config());
-        self.next_tick = match (settings.control_rate > 0.0, self.next_tick) {
-            (false, _) => None,
-            (true, Some(t)) => Some(t),
-            (true, None) => Some(Instant::now()),
+        // A new rate starts a new grid; the same rate keeps its phase.
+        self.clock = match (settings.control_period(), self.clock.take()) {
+            (None, _) => None,
+            (Some(period), Some(clock)) if clock.period == period => Some(clock),
+            (Some(period), _) => Some(ControlClock::new(period, Instant::now())),
         };
     }
 
-    /// A control tick, if one is due: the chunk's next action.
+    /// A control tick, if one is due: the chunk's next action, or nothing.
     fn tick(&mut self) {
-        let Some(due) = self.next_tick.filter(|&t| Instant::now() >= t) else {
+        let Some(due) = self
+            .clock
+            .as_ref()
+            .map(|c| c.next)
+            .filter(|&t| Instant::now() >= t)
+        else {
             return;
         };
-        if !self.shared.settings().commands.enable_output || !self.task_current() {
+        let enabled = self.shared.settings().commands.enable_output;
+        if !enabled || !self.task_current() {
             self.chunk = None;
         }
         let next_action = self.chunk.as_mut().and_then(|chunk| {
             let action = chunk.record.action_msg(chunk.next)?;
             chunk.next += 1;
-            Some(action)
+            Some((action, chunk.next >= chunk.record.published.len()))
         });
-        if let Some(action) = next_action {
-            self.ticks += 1;
-            self.publish_action(action);
+        match next_action {
+            Some((action, last)) => {
+                self.ticks += 1;
+                let covers = self.covers(due, last);
+                self.publish_action(action, Some(covers));
+            }
+            None if enabled && self.instruction.is_some() => {
+                lock(&self.shared.status).counters.ticks_without_command += 1;
+            }
+            None => {}
         }
         self.replan_when_low();
-        let settings = self.shared.settings();
-        // A tick that overran does not make the next actions come in a burst: they keep a
-        // period apart.
-        if settings.control_rate > 0.0 {
-            let period = Duration::from_secs_f64(1.0 / settings.control_rate);
-            let now = Instant::now();
-            let next = due + period;
-            self.next_tick = Some(if next > now { next } else { now + period });
+        if let Some(clock) = self.clock.as_mut() {
+            let missed = clock.advance(due, Instant::now());
+            lock(&self.shared.status).counters.ticks_missed += missed;
         }
+    }
+
+    /// The time the command sent at `due` stands for, until the next goes out: one period
+    /// inside a chunk; after a chunk's last row, the ticks until the next plan is expected
+    /// back (dispatched now unless it already is), so a twist spreads its delta over the
+    /// time it is actually applied.
+    fn covers(&self, due: Instant, last: bool) -> f64 {
+        let Some(clock) = self.clock.as_ref() else {
+            return 0.0;
+        };
+        let ticks = if last {
+            let dispatched = self.pending.as_ref().map_or(due, |p| p.dispatched);
+            clock.ticks_until(due, dispatched)
+        } else {
+            1
+        };
+        clock.period.as_secs_f64() * ticks as f64
     }
 
     /// Plans a chunk from one observation. Frame-driven, it waits for the step and sends
@@ -384,6 +475,7 @@ impl<O: Outputs> Worker<O> {
                 frame,
                 received,
                 ticks: self.ticks,
+                dispatched: Instant::now(),
             });
             return;
         }
@@ -405,6 +497,9 @@ impl<O: Outputs> Worker<O> {
         let Some(pending) = self.pending.take_if(|p| p.id == id) else {
             return; // Planned before a reset, a new instruction or goal: dropped.
         };
+        if let Some(clock) = self.clock.as_mut() {
+            clock.plan_took(pending.dispatched.elapsed());
+        }
         let elapsed = (self.ticks - pending.ticks) as usize;
         let planned = Planned {
             frame: pending.frame,
@@ -420,7 +515,8 @@ impl<O: Outputs> Worker<O> {
     }
 
     /// A planned step through the guard: its chunk (from row `skip`) and its diagnostics go
-    /// out. The first row is sent at once unless a chunk is still streaming.
+    /// out. Frame-driven, its first row is sent at once; on the control clock it waits for
+    /// the next tick.
     fn finish(&mut self, planned: Planned, skip: usize) {
         let report = match planned.outcome {
             Ok(report) => report,
@@ -444,15 +540,12 @@ impl<O: Outputs> Worker<O> {
         let record = StepRecord::new(frame, report, guarded);
         let enabled = settings.commands.enable_output;
         lock(&self.shared.status).counters.values_clipped += record.clipped as u64;
-        let streaming = self
-            .chunk
-            .as_ref()
-            .is_some_and(|c| c.next < c.record.published.len());
+        let send_now = self.clock.is_none();
         // The actions go out first; the diagnostics then carry any refusal.
         match refused {
             None => {
                 if enabled {
-                    self.publish_chunk(&record, (!streaming).then_some(skip));
+                    self.publish_chunk(&record, send_now.then_some(skip));
                 }
                 let node_ms =
                     planned.received.elapsed().as_secs_f64() * 1e3 - record.report.latency_ms.total;
@@ -472,13 +565,8 @@ impl<O: Outputs> Worker<O> {
         }
         self.publish_diagnostics(&record, enabled);
         if enabled && skip < record.published.len() {
-            let next = if streaming { skip } else { skip + 1 };
+            let next = if send_now { skip + 1 } else { skip };
             self.chunk = Some(Chunk { record, next });
-            if !streaming {
-                if let Some(period) = settings.control_period() {
-                    self.next_tick = Some(Instant::now() + period);
-                }
-            }
         }
     }
 
@@ -491,24 +579,31 @@ impl<O: Outputs> Worker<O> {
         }
         if let Some(action) = first.and_then(|row| record.action_msg(row)) {
             self.ticks += 1;
-            self.publish_action(action);
+            self.publish_action(action, None);
         }
     }
 
-    /// The Action, and beside it every command configured.
-    fn publish_action(&mut self, action: msgs::Action) {
+    /// The Action, and beside it every command configured; `covers`: the seconds until the
+    /// next command on the control clock (frame-driven: the frame interval, measured).
+    fn publish_action(&mut self, action: msgs::Action, covers: Option<f64>) {
         let settings = self.shared.settings();
         let ee_pose = lock(&self.shared.inbox).ee_pose.clone();
         let now = self.now();
-        let goal_sent =
-            self.commander
-                .send(&self.outputs, &settings, &action, ee_pose.as_ref(), now);
+        let goal_sent = self.commander.send(
+            &self.outputs,
+            &settings,
+            &action,
+            covers,
+            ee_pose.as_ref(),
+            now,
+        );
         if let Err(e) = self.outputs.action(action) {
             tracing::warn!("cannot publish the action: {e}");
         }
         let mut status = lock(&self.shared.status);
         status.counters.actions_published += 1;
         status.counters.gripper_goals += u64::from(goal_sent);
+        status.command_rate.sent(Instant::now());
     }
 
     fn publish_diagnostics(&self, record: &StepRecord, commands_enabled: bool) {
@@ -526,29 +621,25 @@ impl<O: Outputs> Worker<O> {
         }
     }
 
-    /// The decoded images and proprio the checkpoint takes: the camera's image, then
-    /// OpenVLA-OFT's wrist image, stamped close enough to it.
+    /// The frames and proprio the checkpoint takes: the camera's frame, then OpenVLA-OFT's
+    /// wrist frame, stamped close enough to it.
     fn inputs(
         &self,
         observation: &Observation,
         settings: &Settings,
     ) -> Result<Inputs, (Fault, String)> {
-        let decode = |frame: &Frame, what: &str| {
-            frame
-                .decode(settings.max_image_pixels)
-                .map_err(|e| (Fault::Rejected, format!("{what} rejected: {e}")))
-        };
         let stamp_ns = observation.frame.header().stamp.as_nanos();
         let paired = observation
             .companions
             .for_frame(self.planner.needs, stamp_ns, settings.max_sync_skew)
             .map_err(|e| (Fault::Incomplete, e.to_string()))?;
-        let mut images = vec![decode(&observation.frame, "frame")?];
+        let mut frames = vec![(Arc::clone(&observation.frame), "frame")];
         if let Some(wrist) = paired.wrist {
-            images.push(decode(wrist, "wrist image")?);
+            frames.push((Arc::clone(wrist), "wrist image"));
         }
         Ok(Inputs {
-            images,
+            frames,
+            max_pixels: settings.max_image_pixels,
             proprio: paired.proprio.map(<[f64]>::to_vec),
         })
     }

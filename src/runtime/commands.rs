@@ -58,8 +58,9 @@ pub fn target_pose(current: &Pose, action: &[f64]) -> Pose {
     }
 }
 
-/// The control period: `1 / control_rate`, or with `control_rate` 0 (each frame plans)
-/// the interval between the stamps of the last two frames acted on.
+/// The time a command stands for: on the control clock, what the clock says (a period, or
+/// the ticks until the next plan can go out); with `control_rate` 0 (each frame plans) the
+/// interval between the stamps of the last two frames acted on.
 #[derive(Debug, Clone, Default)]
 pub struct ControlPeriod {
     last_stamp_ns: Option<i64>,
@@ -68,10 +69,10 @@ pub struct ControlPeriod {
 impl ControlPeriod {
     /// Seconds, for the frame stamped `stamp_ns`; `None` for the first frame at rate 0, or
     /// a frame stamped no later than the one before.
-    pub fn next(&mut self, control_rate: f64, stamp_ns: i64) -> Option<f64> {
+    pub fn next(&mut self, clocked: Option<f64>, stamp_ns: i64) -> Option<f64> {
         let last = self.last_stamp_ns.replace(stamp_ns);
-        if control_rate > 0.0 {
-            return Some(1.0 / control_rate);
+        if let Some(seconds) = clocked.filter(|s| *s > 0.0) {
+            return Some(seconds);
         }
         let interval = (stamp_ns - last?) as f64 * 1e-9;
         (interval > 0.0).then_some(interval)
@@ -208,18 +209,18 @@ mod tests {
     }
 
     #[test]
-    fn the_period_is_the_rate_or_the_measured_frame_interval() {
+    fn the_period_is_the_clocks_or_the_measured_frame_interval() {
         let mut p = ControlPeriod::default();
         assert_eq!(
-            p.next(0.0, 1_000_000_000),
+            p.next(None, 1_000_000_000),
             None,
             "first frame: nothing measured"
         );
-        assert_eq!(p.next(0.0, 1_200_000_000), Some(0.2));
-        assert_eq!(p.next(0.0, 1_200_000_000), None, "same stamp");
-        assert_eq!(p.next(10.0, 5), Some(0.1));
+        assert_eq!(p.next(None, 1_200_000_000), Some(0.2));
+        assert_eq!(p.next(None, 1_200_000_000), None, "same stamp");
+        assert_eq!(p.next(Some(0.3), 5), Some(0.3));
         p.reset();
-        assert_eq!(p.next(0.0, 2_000_000_000), None);
+        assert_eq!(p.next(None, 2_000_000_000), None);
     }
 
     #[test]

@@ -118,3 +118,46 @@ def test_a_new_goal_preempts_the_running_one(start_node, harness):
     assert [f.step for f in feedback] == [1, 2], "the new goal counts its own steps"
     episodes = {m.episode for _, m in h.actions}
     assert len(episodes) == 2, "each goal is an episode of its own"
+
+
+def test_faults_in_a_row_end_the_goal_with_fault(start_node, harness):
+    """Frames the node cannot use (here an encoding it refuses) five times in a row: the
+    policy cannot make progress, and the goal ends with FAULT rather than run on forever."""
+    start_node()
+    h = harness()
+    r = Runner(h)
+    bad = Harness.image(r.rgb, time.time_ns())
+    bad.encoding = "nv12"
+    _, result, _ = r.send(max_duration=60.0)
+
+    def refused_frames():
+        if time.monotonic() - r.last_frame > 0.1:
+            r.last_frame = time.monotonic()
+            bad.header.stamp.sec, bad.header.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+            h.image_pub.publish(bad)
+        return result.done()
+
+    assert h.spin_until(refused_frames, 20), "no result"
+    res = result.result()
+    assert res.status == GoalStatus.STATUS_ABORTED and res.result.outcome == RESULT.FAULT, res.result
+    assert "5 faults in a row" in res.result.message and "unsupported encoding" in res.result.message
+    assert h.actions == []
+
+
+def test_deactivate_ends_the_running_goal(start_node, harness):
+    from test_lifecycle import Lifecycle
+    from lifecycle_msgs.msg import Transition
+
+    start_node()
+    h = harness()
+    r = Runner(h)
+    lifecycle = Lifecycle(h)
+    _, result, _ = r.send(max_duration=60.0)
+    assert r.pump(lambda: len(h.actions) >= 2)
+    assert lifecycle.set(Transition.TRANSITION_DEACTIVATE)
+    deactivated = time.time_ns()
+    res = r.result(result)
+    assert res.status == GoalStatus.STATUS_ABORTED and res.result.outcome == RESULT.FAULT, res.result
+    assert res.result.message == "the node was deactivated"
+    r.pump(lambda: False, 1.0)
+    assert actions_after(h, deactivated + 300_000_000) == []

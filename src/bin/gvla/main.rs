@@ -99,6 +99,8 @@ fn main() -> ExitCode {
         )
         .init();
     let cli = Cli::parse();
+    // `sim eval --ros` speaks DDS through ros2-client, which wants ROS_DISTRO.
+    gated_vla::node::logging::settle_ros_distro();
     if let Err(e) = gated_vla::threads::configure(cli.threads) {
         eprintln!("error: {}", one_line(&e));
         return ExitCode::FAILURE;

@@ -106,6 +106,40 @@ fn type_name(v: &ParameterValue) -> &'static str {
     }
 }
 
+/// A double as a person writes it: the shortest text that reads back the same, and an f32
+/// knob echoed as a double (0.8500000238418579) as the f32 it is (0.85).
+fn shown_double(v: f64) -> String {
+    let narrow = v as f32;
+    if narrow as f64 == v {
+        format!("{narrow:?}")
+    } else {
+        format!("{v:?}")
+    }
+}
+
+/// A parameter's value as YAML or `ros2 param set` would write it.
+pub fn shown(v: &ParameterValue) -> String {
+    fn list<T>(items: &[T], show: impl Fn(&T) -> String) -> String {
+        format!(
+            "[{}]",
+            items.iter().map(show).collect::<Vec<_>>().join(", ")
+        )
+    }
+    match v {
+        ParameterValue::NotSet => "(not set)".into(),
+        ParameterValue::Boolean(b) => b.to_string(),
+        ParameterValue::Integer(i) => i.to_string(),
+        ParameterValue::Double(d) => shown_double(*d),
+        ParameterValue::String(s) if s.is_empty() => "\"\"".into(),
+        ParameterValue::String(s) => s.clone(),
+        ParameterValue::ByteArray(b) => list(b, u8::to_string),
+        ParameterValue::BooleanArray(b) => list(b, bool::to_string),
+        ParameterValue::IntegerArray(i) => list(i, i64::to_string),
+        ParameterValue::DoubleArray(d) => list(d, |d| shown_double(*d)),
+        ParameterValue::StringArray(s) => list(s, String::clone),
+    }
+}
+
 fn wrong_type(name: &str, want: &str, got: &ParameterValue) -> String {
     format!("{name} must be a {want}, got a {}", type_name(got))
 }
@@ -470,6 +504,19 @@ pub fn coerce(declared: &ParameterValue, value: ParameterValue) -> ParameterValu
 mod tests {
     use super::*;
     use crate::policy::CacheMode;
+
+    #[test]
+    fn values_are_shown_as_they_were_written() {
+        assert_eq!(shown(&ParameterValue::Double(0.85)), "0.85");
+        assert_eq!(shown(&ParameterValue::Double(0.85f32 as f64)), "0.85");
+        assert_eq!(
+            shown(&ParameterValue::Double(0.1 + 0.2)),
+            "0.30000000000000004"
+        );
+        assert_eq!(shown(&ParameterValue::Double(30.0)), "30.0");
+        assert_eq!(shown(&ParameterValue::String("tf_eval".into())), "tf_eval");
+        assert_eq!(shown(&ParameterValue::IntegerArray(vec![1, 2])), "[1, 2]");
+    }
 
     #[test]
     fn defaults_match_the_issue() {

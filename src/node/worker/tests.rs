@@ -218,7 +218,7 @@ fn a_chunk_streams_one_row_per_control_tick() {
     // the inbox, nothing is planned.
     assert_eq!(streamed, [(1, 1.0, 7), (2, 2.0, 14)]);
     assert_eq!(shared.counters().actions_published, 2);
-    assert!(w.next_tick.is_some());
+    assert!(w.clock.is_some());
 }
 
 #[test]
@@ -355,6 +355,7 @@ fn a_chunk_planned_early_takes_over_without_a_gap_or_a_step_back() {
         frame: fresh,
         received: Instant::now(),
         ticks: w.ticks,
+        dispatched: Instant::now(),
     });
     for _ in 0..2 {
         std::thread::sleep(Duration::from_millis(2));
@@ -403,6 +404,7 @@ fn a_chunk_that_arrives_short_has_the_next_planned_at_once() {
         frame: FrameStamp::default(),
         received: Instant::now(),
         ticks: w.ticks,
+        dispatched: Instant::now(),
     });
     let (report, rows) = chunk_record(100.0, 3);
     let record = StepRecord::new(
@@ -425,4 +427,96 @@ fn a_chunk_that_arrives_short_has_the_next_planned_at_once() {
         lock(&shared.inbox).frame.is_none(),
         "planned from the frame"
     );
+}
+
+#[test]
+fn the_clock_keeps_its_phase_and_skips_what_an_overrun_passed() {
+    let t0 = Instant::now();
+    let period = Duration::from_millis(100);
+    let mut clock = ControlClock::new(period, t0);
+    // On time: the next tick is one period on, whenever the tick ran.
+    assert_eq!(clock.advance(t0, t0 + Duration::from_millis(30)), 0);
+    assert_eq!(clock.next, t0 + period);
+    // Busy for 2.5 periods: two ticks passed and are skipped; the grid stays on t0 + k x 100.
+    let due = clock.next;
+    assert_eq!(clock.advance(due, due + Duration::from_millis(250)), 2);
+    assert_eq!(clock.next, t0 + 4 * period);
+}
+
+#[test]
+fn a_command_covers_the_ticks_until_the_next_plan_is_back() {
+    let t0 = Instant::now();
+    let mut clock = ControlClock::new(Duration::from_millis(100), t0);
+    assert_eq!(
+        clock.ticks_until(t0, t0),
+        1,
+        "nothing measured yet: one period"
+    );
+    clock.plan_took(Duration::from_millis(40));
+    assert_eq!(
+        clock.ticks_until(t0, t0),
+        1,
+        "a step that fits in the period"
+    );
+    let mut slow = ControlClock::new(Duration::from_millis(100), t0);
+    slow.plan_took(Duration::from_millis(250));
+    assert_eq!(
+        slow.ticks_until(t0, t0),
+        3,
+        "back at 250 ms: out on the tick at 300 ms"
+    );
+    // Dispatched 60 ms before this tick: back 190 ms after it.
+    assert_eq!(slow.ticks_until(t0 + Duration::from_millis(60), t0), 2);
+}
+
+#[test]
+fn a_plan_arriving_between_ticks_waits_for_the_next_tick() {
+    let mut settings = wired();
+    settings.control_rate = 20.0;
+    let (mut w, shared, out) = worker(settings);
+    w.instruction = Some("pick up the block".into());
+    let start = Instant::now();
+    // The first tick well ahead, so a loaded machine cannot make it due too early.
+    let first_tick = start + Duration::from_millis(300);
+    w.clock = Some(ControlClock::new(Duration::from_millis(50), first_tick));
+    w.pending = Some(Pending {
+        id: 3,
+        frame: FrameStamp {
+            stamp_ns: now_ns(),
+            frame_id: "cam".into(),
+        },
+        received: start,
+        ticks: w.ticks,
+        dispatched: start,
+    });
+    w.arrived(3, Ok(chunk_record(100.0, 1).0));
+    assert!(
+        out.actions.lock().unwrap().is_empty(),
+        "sent on arrival, off the beat"
+    );
+    w.tick();
+    assert!(
+        out.actions.lock().unwrap().is_empty(),
+        "the tick is not due yet"
+    );
+    std::thread::sleep(first_tick.saturating_duration_since(Instant::now()));
+    w.tick();
+    let actions = out.actions.lock().unwrap();
+    assert_eq!(actions.len(), 1);
+    assert_eq!(actions[0].action[0], 100.0);
+    // The twist spreads the delta over the time it stands for: here, one period (the plan
+    // took ~0 ms), so x velocity = 100 / 0.05 s, scaled 1.0.
+    let twists = out.twists.lock().unwrap();
+    assert!(
+        (twists[0].twist.linear.x - 100.0 / 0.05).abs() < 1e-9,
+        "{:?}",
+        twists[0]
+    );
+    drop(actions);
+    // A second tick with nothing new sends nothing and is counted.
+    let next = w.clock.as_ref().unwrap().next;
+    std::thread::sleep(next.saturating_duration_since(Instant::now()));
+    w.tick();
+    assert_eq!(out.actions.lock().unwrap().len(), 1);
+    assert_eq!(shared.counters().ticks_without_command, 1);
 }
