@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Builds the ROS 2 message package gated_vla_msgs (msg/) for rclpy with pip-installed
 # tooling only: no colcon, no system ROS; and, into the same prefix, control_msgs'
-# GripperCommand (tests/ros/control_msgs), which has no PyPI wheel, for the rclpy tests. Needs a venv with the ROS 2 Jazzy wheels
+# GripperCommand (tests/ros/control_msgs) and tf2_msgs' TFMessage (tests/ros/tf2_msgs),
+# which have no PyPI wheel, for the rclpy tests. Needs a venv with the ROS 2 Jazzy wheels
 # (tests/ros/requirements.txt), cmake from pip, and a C/C++ compiler.
 #
 #   ROS_VENV=.venv-ros launch_scripts/build_msgs.sh [OUT_DIR]
@@ -35,4 +36,5 @@ build() { # SOURCE_DIR NAME
 }
 build "$ROOT/msg" gated_vla_msgs
 build "$ROOT/tests/ros/control_msgs" control_msgs
-echo "gated_vla_msgs and control_msgs installed in $OUT/install"
+build "$ROOT/tests/ros/tf2_msgs" tf2_msgs
+echo "gated_vla_msgs, control_msgs and tf2_msgs installed in $OUT/install"

@@ -104,7 +104,8 @@ impl Commander {
                 None if !self.said_no_pose => {
                     self.said_no_pose = true;
                     tracing::info!(
-                        "no pose target until an end-effector pose arrives on /vla/ee_pose"
+                        "no pose target until an end-effector pose arrives (on /vla/ee_pose, \
+                         or from TF when base_frame and ee_frame are set)"
                     );
                 }
                 None => {}

@@ -60,6 +60,8 @@ const CACHE_DIAGNOSTICS_TOPIC: &str = "/vla/cache_diagnostics";
 const DIAGNOSTICS_TOPIC: &str = "/diagnostics";
 const CLOCK_TOPIC: &str = "/clock";
 const EE_POSE_TOPIC: &str = "/vla/ee_pose";
+const TF_TOPIC: &str = "/tf";
+const TF_STATIC_TOPIC: &str = "/tf_static";
 const TWIST_TOPIC: &str = "/vla/twist_cmd";
 const POSE_TOPIC: &str = "/vla/pose_cmd";
 const GRIPPER_TOPIC: &str = "/vla/gripper_cmd";
@@ -67,7 +69,7 @@ const GRIPPER_TOPIC: &str = "/vla/gripper_cmd";
 const GRIPPER_ACTION: &str = "/gripper_controller/gripper_cmd";
 
 /// Every topic the node reads and writes: (name, type, role), for `--help`.
-pub const TOPICS: [(&str, &str, &str); 21] = [
+pub const TOPICS: [(&str, &str, &str); 23] = [
     (IMAGE_TOPIC, "sensor_msgs/Image", "in: the camera"),
     (
         COMPRESSED_TOPIC,
@@ -103,6 +105,16 @@ pub const TOPICS: [(&str, &str, &str); 21] = [
         EE_POSE_TOPIC,
         "geometry_msgs/PoseStamped",
         "in: the end-effector pose (workspace box, pose target)",
+    ),
+    (
+        TF_TOPIC,
+        "tf2_msgs/TFMessage",
+        "in: the pose instead, with base_frame and ee_frame",
+    ),
+    (
+        TF_STATIC_TOPIC,
+        "tf2_msgs/TFMessage",
+        "in: the tree's static links (transient local)",
     ),
     (
         TWIST_TOPIC,

@@ -21,7 +21,9 @@ use crate::msgs::{
     self, CacheDiagnostics, DiagnosticArray, DiagnosticStatus, Header, KeyValue, Time,
 };
 use crate::runtime::image::{decode_compressed, decode_image, DecodeError};
+use crate::runtime::tf::{Rigid, TfTree};
 use crate::runtime::{Clock, Companions, Stamped};
+use glam::{DQuat, DVec3};
 
 /// A frame as it came off the wire; decoded by the worker, never in a DDS callback.
 pub enum Frame {
@@ -126,6 +128,8 @@ pub(super) struct Inbox {
     /// The latest end-effector pose (/vla/ee_pose): the workspace box's and the pose
     /// target's origin.
     pub ee_pose: Option<msgs::PoseStamped>,
+    /// /tf and /tf_static, for the pose when `base_frame` and `ee_frame` are set.
+    pub tf: TfTree,
     /// When the latest camera frame arrived, for the watchdog.
     pub last_frame_at: Option<Instant>,
     pub reset: bool,
@@ -268,6 +272,53 @@ impl Shared {
 
     pub fn offer_ee_pose(&self, pose: msgs::PoseStamped) {
         lock(&self.inbox).ee_pose = Some(pose);
+    }
+
+    pub fn offer_tf(&self, msg: msgs::TfMessage, is_static: bool) {
+        let tree = &mut lock(&self.inbox).tf;
+        for t in msg.transforms {
+            let (v, q) = (t.transform.translation, t.transform.rotation);
+            let rigid = Rigid {
+                translation: DVec3::new(v.x, v.y, v.z),
+                rotation: DQuat::from_xyzw(q.x, q.y, q.z, q.w).normalize(),
+            };
+            let stamp = t.header.stamp.as_nanos();
+            tree.insert(
+                &t.header.frame_id,
+                &t.child_frame_id,
+                rigid,
+                stamp,
+                is_static,
+            );
+        }
+    }
+
+    /// The end-effector pose the workspace box and the pose target start from: `ee_frame` in
+    /// `base_frame` from TF when both are set, else the latest /vla/ee_pose. `Err`: why there
+    /// is none (a missing or stale transform is no pose).
+    pub fn ee_pose(&self) -> Result<Option<msgs::PoseStamped>, String> {
+        let settings = self.settings();
+        let inbox = lock(&self.inbox);
+        if settings.base_frame.is_empty() || settings.ee_frame.is_empty() {
+            return Ok(inbox.ee_pose.clone());
+        }
+        let now = self.clock().now_ns().unwrap_or(0);
+        let max_age = (settings.tf_timeout * 1e9) as i64;
+        let pose = inbox
+            .tf
+            .lookup(&settings.base_frame, &settings.ee_frame, now, max_age)
+            .map_err(|e| format!("no end-effector pose from TF: {e}"))?;
+        let [x, y, z, w] = pose.orientation;
+        Ok(Some(msgs::PoseStamped {
+            header: Header {
+                stamp: msgs::Time::from_nanos(now),
+                frame_id: settings.base_frame.clone(),
+            },
+            pose: msgs::Pose {
+                position: pose.position.into(),
+                orientation: msgs::Quaternion { x, y, z, w },
+            },
+        }))
     }
 
     pub fn offer_instruction(&self, text: String) {

@@ -20,7 +20,7 @@ use super::worker::Outputs;
 use super::{
     ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CHUNK_TOPIC, CLOCK_TOPIC, COMPRESSED_TOPIC,
     EE_POSE_TOPIC, GRIPPER_ACTION, GRIPPER_TOPIC, IMAGE_TOPIC, INSTRUCTION_TOPIC, POSE_TOPIC,
-    PROPRIO_TOPIC, TWIST_TOPIC, WRIST_COMPRESSED_TOPIC, WRIST_TOPIC,
+    PROPRIO_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, TWIST_TOPIC, WRIST_COMPRESSED_TOPIC, WRIST_TOPIC,
 };
 use crate::msgs;
 
@@ -108,6 +108,8 @@ pub struct Inputs {
     wrist_compressed: Subscription<msgs::CompressedImage>,
     proprio: Subscription<msgs::JointState>,
     ee_pose: Subscription<msgs::PoseStamped>,
+    tf: Subscription<msgs::TfMessage>,
+    tf_static: Subscription<msgs::TfMessage>,
     instruction: Subscription<msgs::StringMsg>,
     clock: Subscription<msgs::Clock>,
     /// The resolved camera topics, raw and compressed, for the publisher count.
@@ -117,6 +119,7 @@ pub struct Inputs {
 const IMAGE: (&str, &str) = ("sensor_msgs", "Image");
 const POSE_STAMPED: (&str, &str) = ("geometry_msgs", "PoseStamped");
 const COMPRESSED: (&str, &str) = ("sensor_msgs", "CompressedImage");
+const TF_MESSAGE: (&str, &str) = ("tf2_msgs", "TFMessage");
 
 impl Inputs {
     pub fn subscribe(w: &mut Wiring, settings: &Settings) -> Result<Self> {
@@ -140,6 +143,18 @@ impl Inputs {
             wrist_compressed: w.subscribe(&wrist_compressed, COMPRESSED, &image_qos)?,
             proprio: w.subscribe(PROPRIO_TOPIC, ("sensor_msgs", "JointState"), &proprio_qos)?,
             ee_pose: w.subscribe(EE_POSE_TOPIC, POSE_STAMPED, &proprio_qos)?,
+            // tf2's listener QoS: reliable; /tf_static transient local, so a static
+            // broadcaster that started first is heard.
+            tf: w.subscribe(
+                TF_TOPIC,
+                TF_MESSAGE,
+                &subscription_qos(Reliability::Reliable, 100, false),
+            )?,
+            tf_static: w.subscribe(
+                TF_STATIC_TOPIC,
+                TF_MESSAGE,
+                &subscription_qos(Reliability::Reliable, 100, true),
+            )?,
             instruction: w.subscribe(
                 INSTRUCTION_TOPIC,
                 ("std_msgs", "String"),
@@ -168,6 +183,9 @@ impl Inputs {
                 "end-effector pose",
                 Shared::offer_ee_pose
             ),
+            forward(&self.tf, shared, "transform", |s, m| s.offer_tf(m, false)),
+            forward(&self.tf_static, shared, "static transform", |s, m| s
+                .offer_tf(m, true)),
             forward(&self.instruction, shared, "instruction", |s, m| s
                 .offer_instruction(m.data)),
             forward(&self.clock, shared, "clock", Shared::offer_clock),

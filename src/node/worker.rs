@@ -529,10 +529,11 @@ impl<O: Outputs> Worker<O> {
         let settings = self.shared.settings();
         let clock = self.shared.clock();
         let frame = planned.frame;
-        let ee_position = lock(&self.shared.inbox)
-            .ee_pose
-            .as_ref()
-            .map(|p| p.pose.position.into());
+        let ee_pose = self.shared.ee_pose();
+        let ee_position = match &ee_pose {
+            Ok(Some(p)) => Some(p.pose.position.into()),
+            _ => None,
+        };
         let guarded = self
             .guard
             .check(&report, frame.stamp_ns, &clock, ee_position);
@@ -559,8 +560,13 @@ impl<O: Outputs> Worker<O> {
                     "episode {} step {}",
                     record.report.episode, record.report.step
                 );
+                // A transform that is missing or stale says why there is no pose.
+                let why = match (&refusal, &ee_pose) {
+                    (Refusal::NoPose, Err(reason)) => format!(" ({reason})"),
+                    _ => String::new(),
+                };
                 self.shared
-                    .fault(fault_of(&refusal), format!("{step}: {refusal}"));
+                    .fault(fault_of(&refusal), format!("{step}: {refusal}{why}"));
             }
         }
         self.publish_diagnostics(&record, enabled);
@@ -587,7 +593,7 @@ impl<O: Outputs> Worker<O> {
     /// next command on the control clock (frame-driven: the frame interval, measured).
     fn publish_action(&mut self, action: msgs::Action, covers: Option<f64>) {
         let settings = self.shared.settings();
-        let ee_pose = lock(&self.shared.inbox).ee_pose.clone();
+        let ee_pose = self.shared.ee_pose().ok().flatten();
         let now = self.now();
         let goal_sent = self.commander.send(
             &self.outputs,

@@ -3,7 +3,8 @@
 //! gets: one way to build the engine ([`build`]), OpenVLA-OFT's companions of a camera frame
 //! ([`companions`]), the action guard and its clock ([`guard`]), the commands a controller
 //! takes ([`commands`]), one step record
-//! ([`record`]), image decoding ([`image`]) and the embedded policy ([`embedded`]).
+//! ([`record`]), image decoding ([`image`]), the transform tree ([`tf`]) and the embedded
+//! policy ([`embedded`]).
 //! ROS-agnostic: it speaks the engine's API and plain message structs, never DDS.
 
 pub mod build;
@@ -13,6 +14,7 @@ pub mod embedded;
 pub mod guard;
 pub mod image;
 pub mod record;
+pub mod tf;
 
 pub use build::{family_defaults, EngineSpec};
 pub use companions::{CompanionError, Companions, Needs, Stamped};

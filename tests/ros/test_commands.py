@@ -240,3 +240,71 @@ def test_the_watchdog_sends_one_zero_twist_when_frames_stop(start_node, harness)
     assert kv["watchdog_stops"] == "1", kv
     assert "watchdog_timeout" in node.text()
     assert node.alive()
+
+
+def transform(parent, child, xyz, yaw, stamp_ns):
+    from geometry_msgs.msg import TransformStamped
+
+    t = TransformStamped()
+    t.header.frame_id, t.child_frame_id = parent, child
+    t.header.stamp.sec, t.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = xyz
+    t.transform.rotation.z, t.transform.rotation.w = np.sin(yaw / 2), np.cos(yaw / 2)
+    return t
+
+
+def test_the_end_effector_pose_comes_from_tf(start_node, harness):
+    """MoveIt stacks publish TF, not a pose topic: with base_frame and ee_frame the node
+    composes the chain between them from /tf_static and /tf (here world -> base static,
+    base -> link1 dynamic and turned 90 degrees, link1 -> tool static), and a stale
+    transform is no pose: the workspace box refuses, the pose target is not sent."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from tf2_msgs.msg import TFMessage
+
+    node, h, c = setup(
+        start_node, harness,
+        "-p", "pose_output:=true", "-p", "watchdog_timeout:=0.0",
+        "-p", "base_frame:=base", "-p", "ee_frame:=tool", "-p", "tf_timeout:=0.5",
+    )
+    static_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    static_pub = h.node.create_publisher(TFMessage, "/tf_static", static_qos)
+    tf_pub = h.node.create_publisher(TFMessage, "/tf", RELIABLE)
+    assert h.spin_until(lambda: static_pub.get_subscription_count() > 0 and tf_pub.get_subscription_count() > 0
+                        and h.node.count_publishers("/vla/pose_cmd") > 0)
+    static_pub.publish(TFMessage(transforms=[
+        transform("world", "base", (0.0, 0.0, 1.0), 0.0, 0),
+        transform("link1", "tool", (0.5, 0.0, 0.0), 0.0, 0),
+    ]))
+
+    def fresh_link():
+        tf_pub.publish(TFMessage(transforms=[transform("base", "link1", (0.2, 0.0, 0.0), np.pi / 2, time.time_ns())]))
+        h.spin_until(lambda: False, 0.05)
+
+    h.instruct()
+    rgb = demo_frames()[0]
+    fresh_link()
+    stamp = time.time_ns()
+    h.image_pub.publish(Harness.image(rgb, stamp))
+    _, action = h.wait_for(h.actions, stamp, 20)
+    assert h.spin_until(lambda: len(c.poses) == 1)
+    p, q = c.poses[0][1].pose.position, c.poses[0][1].pose.orientation
+    # The tool in base: link1 at (0.2, 0, 0) turned 90 degrees, the tool 0.5 m along its x.
+    assert np.allclose([p.x, p.y, p.z], np.add((0.2, 0.5, 0.0), action.action[:3]), atol=1e-9), p
+    assert abs(q.x**2 + q.y**2 + q.z**2 + q.w**2 - 1.0) < 1e-9
+
+    # The dynamic link goes stale: no pose, so a workspace box refuses and says why.
+    assert all(r.successful for r in h.set_params(workspace_min=[-5.0, -5.0, -5.0], workspace_max=[5.0, 5.0, 5.0]))
+    h.spin_until(lambda: False, 0.8)
+    assert h.reset().success
+    stamp = time.time_ns()
+    h.image_pub.publish(Harness.image(rgb, stamp))
+    _, diag = h.wait_for(h.cache, stamp, 20)
+    assert "no end-effector pose" in diag.last_error and "past tf_timeout" in diag.last_error, diag.last_error
+    assert h.wait_for(h.actions, stamp, timeout=0.5) is None
+    # Fresh again: acting resumes inside the box.
+    fresh_link()
+    stamp = time.time_ns()
+    h.image_pub.publish(Harness.image(rgb, stamp))
+    assert h.wait_for(h.actions, stamp, 20) is not None
+    assert node.alive()

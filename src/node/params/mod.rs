@@ -37,6 +37,12 @@ pub struct Settings {
     pub num_threads: usize,
     pub preprocessing: Preprocessing,
     pub stale_image_timeout: f64,
+    /// The end-effector pose from TF: `ee_frame` in `base_frame` (both set), else from
+    /// /vla/ee_pose.
+    pub base_frame: String,
+    pub ee_frame: String,
+    /// Seconds a dynamic transform stays usable; 0: no limit.
+    pub tf_timeout: f64,
     /// Hz; 0: frame-driven.
     pub control_rate: f64,
     /// Actions left of a chunk when the next is planned; 0: when it runs out.
@@ -255,6 +261,9 @@ impl Default for Settings {
             num_threads: 0,
             preprocessing: Preprocessing::default(),
             stale_image_timeout: 0.0,
+            base_frame: String::new(),
+            ee_frame: String::new(),
+            tf_timeout: 0.0,
             control_rate: 0.0,
             replan_remaining: 0,
             max_sync_skew: 0.0,
@@ -381,6 +390,9 @@ impl Settings {
             }
             "center_crop" => self.preprocessing.center_crop = boolean(name, v)?,
             "stale_image_timeout" => self.stale_image_timeout = float(name, v)?,
+            "base_frame" => self.base_frame = string(name, v)?.to_string(),
+            "ee_frame" => self.ee_frame = string(name, v)?.to_string(),
+            "tf_timeout" => self.tf_timeout = float(name, v)?,
             "control_rate" => self.control_rate = float(name, v)?,
             "replan_remaining" => self.replan_remaining = int(name, v)? as usize,
             "max_sync_skew" => self.max_sync_skew = float(name, v)?,

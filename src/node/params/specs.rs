@@ -149,6 +149,29 @@ pub const SPECS: &[Spec] = &[
         default: || ParameterValue::Double(1.0),
     },
     Spec {
+        name: "base_frame",
+        description: "with ee_frame: the end-effector pose comes from /tf and /tf_static, \
+                      ee_frame in this frame (the arm's base), instead of /vla/ee_pose",
+        when: When::Live,
+        range: Range::None,
+        default: || ParameterValue::String(String::new()),
+    },
+    Spec {
+        name: "ee_frame",
+        description: "with base_frame: the end-effector frame looked up in /tf and /tf_static",
+        when: When::Live,
+        range: Range::None,
+        default: || ParameterValue::String(String::new()),
+    },
+    Spec {
+        name: "tf_timeout",
+        description: "seconds in [0, 60]: a dynamic transform older than this is no pose (static \
+                      ones never age); 0: no limit",
+        when: When::Live,
+        range: Range::Float(0.0, 60.0),
+        default: || ParameterValue::Double(0.5),
+    },
+    Spec {
         name: "control_rate",
         description: "Hz in [0, 1000]: stream one action of the chunk per tick, plan the next \
                       chunk when it runs out (open loop); 0: every frame plans, its first \
@@ -215,7 +238,7 @@ pub const SPECS: &[Spec] = &[
     Spec {
         name: "workspace_min",
         description: "3 values, m: the box the end effector must stay in, in the frame of \
-                      /vla/ee_pose (needs that pose); []: no box",
+                      the end-effector pose (/vla/ee_pose or TF; needs it); []: no box",
         when: When::Live,
         range: Range::None,
         default: || ParameterValue::DoubleArray(vec![]),
@@ -266,8 +289,9 @@ pub const SPECS: &[Spec] = &[
     },
     Spec {
         name: "pose_output",
-        description: "publish geometry_msgs/PoseStamped on /vla/pose_cmd: /vla/ee_pose plus the \
-                      delta, for Cartesian controllers",
+        description: "publish geometry_msgs/PoseStamped on /vla/pose_cmd: the end-effector pose \
+                      (/vla/ee_pose, or TF with base_frame and ee_frame) plus the delta, for \
+                      Cartesian controllers",
         when: When::Startup,
         range: Range::None,
         default: || ParameterValue::Boolean(false),
