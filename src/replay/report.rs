@@ -578,12 +578,12 @@ mod tests {
         assert_eq!((s.margin.min, s.margin.max), (0.2f32 as f64, 0.8f32 as f64));
         let own = summarize(&full, &full);
         assert_eq!((own.token_agreement, own.gate_rate), (1.0, 0.0));
-        assert!(markdown(&Report {
+        let partial = Report {
             bag: "b".into(),
             status: "partial",
             fault: Some(FaultInfo {
                 kind: "corrupt_or_truncated".into(),
-                message: "cut".into()
+                message: "cut".into(),
             }),
             image_topic: None,
             image_type: None,
@@ -599,27 +599,17 @@ mod tests {
             center_crop: true,
             episodes: vec![],
             runs: vec![own, s],
-        })
-        .contains("**Status: PARTIAL.**"));
-        assert!(markdown(&Report {
-            bag: "b".into(),
+        };
+        let text = markdown(&partial);
+        assert!(text.contains("**Status: PARTIAL.**"));
+        assert!(text.contains("frames prepared by `tf_eval`, center crop on"));
+        let complete = Report {
             status: "complete",
             fault: None,
-            image_topic: None,
-            image_type: None,
-            instruction_topic: None,
-            frames_in_bag: 0,
-            frames_replayed: 0,
-            frames_without_instruction: 0,
-            frames_incomplete: 0,
-            wrist_topic: None,
-            proprio_topic: None,
-            empty_instructions_refused: 0,
-            image_pipeline: ImagePipeline::TfEval,
-            center_crop: true,
-            episodes: vec![],
-            runs: vec![],
-        })
-        .contains("frames prepared by `tf_eval`, center crop on"));
+            center_crop: false,
+            ..partial
+        };
+        assert!(markdown(&complete).contains("**Status: complete.**"));
+        assert!(markdown(&complete).contains("center crop off"));
     }
 }
