@@ -57,7 +57,7 @@ fn main() -> ExitCode {
     };
     let cli = Cli::parse_from(std::iter::once("gated_vla_node".to_string()).chain(own));
     node::logging::init(ros.log_level.as_deref());
-    node::logging::settle_ros_distro();
+    node::logging::settle_ros_distro(true);
     match node::run(ros, cli.autostart) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -120,13 +120,17 @@ impl<S> Filter<S> for RosoutEcho {
 
 /// ros2-client warns at every start when `ROS_DISTRO` is unset (a node started by hand, with
 /// no ROS environment sourced). The wire types are the build's, whatever the variable says:
-/// set it to them, and say so once.
-pub fn settle_ros_distro() {
+/// set it to them; the node says so once (`announce`), a client tool beside it need not.
+pub fn settle_ros_distro(announce: bool) {
     let built = ros2_client::COMPILED_ROS_DISTRO.as_str();
     if std::env::var_os("ROS_DISTRO").is_none() {
         // Before any other thread exists: main calls this first.
         std::env::set_var("ROS_DISTRO", built);
-        tracing::info!("ROS_DISTRO is not set: speaking {built}'s wire types, as this build does");
+        if announce {
+            tracing::info!(
+                "ROS_DISTRO is not set: speaking {built}'s wire types, as this build does"
+            );
+        }
     }
 }
 

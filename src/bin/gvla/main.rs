@@ -100,7 +100,7 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     // `sim eval --ros` speaks DDS through ros2-client, which wants ROS_DISTRO.
-    gated_vla::node::logging::settle_ros_distro();
+    gated_vla::node::logging::settle_ros_distro(false);
     if let Err(e) = gated_vla::threads::configure(cli.threads) {
         eprintln!("error: {}", one_line(&e));
         return ExitCode::FAILURE;
