@@ -131,7 +131,8 @@ def run_matrix(beat, model, min_fitted):
             runs.append((label, stamps, rate, steps_ms, kv))
     fitted = sum(check(*run) for run in runs)
     # The strict promises must have been checked somewhere: the tiny fixtures' steps fit the
-    # slower rates' periods on any machine the tests run on.
+    # slowest rates' periods on any machine the tests run on (OpenVLA's ~40 ms at 2 and 5 Hz,
+    # OFT's 70-120 ms at 2 Hz).
     assert fitted >= min_fitted, f"only {fitted} configurations had steps that fit"
 
 
@@ -142,7 +143,7 @@ def test_openvla_one_command_a_tick(start_node, harness):
     beat = Beat(h)
     beat.matched()
     h.instruct()
-    run_matrix(beat, "openvla (chunk 1)", min_fitted=6)
+    run_matrix(beat, "openvla (chunk 1)", min_fitted=4)
 
 
 def test_oft_chunk_streams_on_the_beat(start_node, harness):
@@ -152,7 +153,7 @@ def test_oft_chunk_streams_on_the_beat(start_node, harness):
     beat = Beat(h, oft=True)
     beat.matched()
     h.instruct("pick up the red block")
-    run_matrix(beat, "oft (chunk 8)", min_fitted=4)
+    run_matrix(beat, "oft (chunk 8)", min_fitted=2)
 
 
 def test_a_step_longer_than_the_period_still_lands_on_ticks(start_node, harness):
