@@ -298,13 +298,12 @@ impl Shared {
     /// is none (a missing or stale transform is no pose).
     pub fn ee_pose(&self) -> Result<Option<msgs::PoseStamped>, String> {
         let settings = self.settings();
-        let inbox = lock(&self.inbox);
         if settings.base_frame.is_empty() || settings.ee_frame.is_empty() {
-            return Ok(inbox.ee_pose.clone());
+            return Ok(lock(&self.inbox).ee_pose.clone());
         }
         let now = self.clock().now_ns().unwrap_or(0);
         let max_age = (settings.tf_timeout * 1e9) as i64;
-        let pose = inbox
+        let pose = lock(&self.inbox)
             .tf
             .lookup(&settings.base_frame, &settings.ee_frame, now, max_age)
             .map_err(|e| format!("no end-effector pose from TF: {e}"))?;
