@@ -151,9 +151,14 @@ impl RunPolicyServer {
                 }
                 done = success.next() => {
                     let is_true = matches!(done, Some(Ok((msgs::Bool { data: true }, _))));
-                    if let (true, Some(r)) = (is_true, running.take()) {
-                        let message = format!("true on {SUCCESS_TOPIC}");
-                        results.push(self.finish(shared, r, RunPolicyOutcome::Succeeded, message));
+                    if let (true, Some(mut r)) = (is_true, running.take()) {
+                        // Steps published before the success was heard are the goal's: count
+                        // them first (one that reached max_steps ended it before).
+                        let (outcome, message) = self.catch_up(&mut r).await.unwrap_or((
+                            RunPolicyOutcome::Succeeded,
+                            format!("true on {SUCCESS_TOPIC}"),
+                        ));
+                        results.push(self.finish(shared, r, outcome, message));
                     }
                 }
                 _ = timer.fuse() => {
@@ -199,6 +204,16 @@ impl RunPolicyServer {
             last_action: [0.0; ACTION_DIM],
             faults_in_a_row: 0,
         })
+    }
+
+    /// Takes the events already sent, in order; the outcome of the first that ends the goal.
+    async fn catch_up(&self, r: &mut Running) -> Option<(RunPolicyOutcome, String)> {
+        while let Ok(event) = self.events.try_recv() {
+            if let Some(end) = self.on_event(r, event).await {
+                return Some(end);
+            }
+        }
+        None
     }
 
     /// Counts a step and sends its feedback; the outcome, and why, when it ends the goal.

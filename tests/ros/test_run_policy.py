@@ -58,7 +58,8 @@ def test_a_goal_runs_until_the_success_topic_says_done(start_node, harness):
     h = harness()
     r = Runner(h)
     _, result, feedback = r.send()
-    assert r.pump(lambda: len(h.actions) >= 3), "the goal's instruction acts on the frames"
+    # A step counts once its diagnostics are out (they follow its action).
+    assert r.pump(lambda: len(h.actions) >= 3 and len(h.cache) >= 3), "the goal's instruction acts on the frames"
     r.success_pub.publish(Bool(data=True))
     res = r.result(result)
     assert res.status == GoalStatus.STATUS_SUCCEEDED
