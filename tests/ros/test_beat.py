@@ -79,13 +79,15 @@ class Beat:
 
 
 def on_grid(stamps, period):
-    """Each command's distance to the nearest tick of the grid that fits them best."""
-    offsets = np.mod(stamps - stamps[0], period)
-    # The grid's phase: the circular mean of the offsets.
-    angle = np.angle(np.mean(np.exp(2j * np.pi * offsets / period)))
-    phase = angle / (2 * np.pi) * period
-    off = np.mod(offsets - phase + period / 2, period) - period / 2
-    return np.abs(off)
+    """Each command's distance to the best-fitting grid: tick numbers from the gaps, then a
+    least-squares line through (tick, stamp). The line's slope is fitted too: the stamps are
+    wall-clock (ROS) time, the ticks monotonic time, and a wall clock being slewed runs a
+    little fast or slow against it (0.5% seen on these machines)."""
+    if len(stamps) < 2:
+        return np.zeros(len(stamps))
+    ticks = np.concatenate([[0], np.cumsum(np.maximum(1, np.round(np.diff(stamps) / period)))])
+    slope, intercept = np.polyfit(ticks, stamps, 1)
+    return np.abs(stamps - (intercept + slope * ticks))
 
 
 def figures_of(stamps, rate, steps_ms, kv):
