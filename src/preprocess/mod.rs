@@ -69,11 +69,12 @@ pub fn prepare_frame(
                 let decoded = jpeg::round_trip(frame)?;
                 Some(tf_image::resize_lanczos3(&decoded, size, size))
             };
-            let resized = resized.as_ref().unwrap_or(frame);
-            Ok(if preprocessing.center_crop {
-                tf_image::center_crop(resized, CENTER_CROP_AREA, size)
-            } else {
-                resized.clone()
+            Ok(match (resized, preprocessing.center_crop) {
+                (resized, true) => {
+                    tf_image::center_crop(resized.as_ref().unwrap_or(frame), CENTER_CROP_AREA, size)
+                }
+                (Some(resized), false) => resized,
+                (None, false) => frame.clone(),
             })
         }
     }
