@@ -3,24 +3,26 @@
 //! alternated with the same checkpoint in PyTorch eager.
 
 pub mod frames;
+pub mod goldens;
 pub mod peer;
 pub mod rates;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use candle_core::Device;
 use image::RgbImage;
 use serde::Serialize;
 
+use crate::model::checkpoint::WeightSource;
 use crate::model::{Checkpoint, LlmQuant, LoadOptions, PromptTokenizer};
 use crate::policy::engine::Observation;
 use crate::policy::static_patches::static_patches;
 use crate::policy::{CacheMode, CacheOverrides, Engine, StepReport};
 use crate::preprocess::prepare_frame;
-use crate::runtime::EngineSpec;
+use crate::runtime::{ComputeDevice, EngineSpec};
 use crate::synthetic::SyntheticEpisode;
-use peer::TorchPeer;
+use peer::{PeerModel, TorchPeer};
 use rates::MachineRates;
 
 /// The PyTorch peer to alternate with: its interpreter and script.
@@ -35,6 +37,7 @@ pub struct BenchOptions {
     /// The cache knobs set; the rest are the checkpoint family's defaults.
     pub cache: CacheOverrides,
     pub load: LoadOptions,
+    pub device: ComputeDevice,
     /// With quantized weights: also run full in float, alternated on the same frames, and
     /// report each mode's token agreement with it.
     pub float_baseline: bool,
@@ -109,11 +112,15 @@ pub struct Bounds {
 #[derive(Debug, Serialize)]
 pub struct BenchReport {
     pub checkpoint: String,
+    /// `files`, or `in-memory` (generated on the device).
+    pub weights: &'static str,
+    pub device: String,
     pub dtype: String,
     /// The LLM's block format, if quantized.
     pub quantization: Option<LlmQuant>,
     pub threads: usize,
-    pub rates: MachineRates,
+    /// The CPU's GEMM and memory rates (CPU runs only).
+    pub rates: Option<MachineRates>,
     pub bounds: Option<Bounds>,
     pub peer: Option<PeerResult>,
     pub frames: usize,
@@ -171,6 +178,7 @@ fn reset_peak_rss() {
 
 fn bench_engine(
     ckpt: &Checkpoint,
+    device: &Device,
     load: &LoadOptions,
     mode: CacheMode,
     options: &BenchOptions,
@@ -178,6 +186,7 @@ fn bench_engine(
     let spec = EngineSpec {
         checkpoint: None,
         load: *load,
+        device: options.device,
         cache: CacheOverrides {
             mode: Some(mode),
             ..options.cache.clone()
@@ -185,7 +194,7 @@ fn bench_engine(
         preprocessing: Default::default(),
         unnorm_key: options.unnorm_key.clone(),
     };
-    spec.build_from(ckpt, &Device::Cpu)
+    spec.build_from(ckpt, device)
 }
 
 /// The bench's observations: a synthetic scene, OpenVLA-OFT's wrist view of its own moving
@@ -218,12 +227,13 @@ impl BenchEpisode {
     }
 }
 
-pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
+pub fn run(ckpt: Checkpoint, options: &BenchOptions) -> Result<BenchReport> {
     let full_index = options.modes.iter().position(|&m| m == CacheMode::Full);
     if options.peer.is_some() && full_index.is_none() {
         anyhow::bail!("--peer compares with full: add full to --modes");
     }
-    let ckpt = Checkpoint::open(checkpoint)?;
+    let device = options.device.open()?;
+    let checkpoint = ckpt.dir.as_path();
     if options.float_baseline && ckpt.quantized_llm.is_some() {
         anyhow::bail!(
             "{} is quantized: the float baseline needs the float checkpoint (and --quantize)",
@@ -235,18 +245,23 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
     // OpenVLA's prompt: BOS, the patches, the rest of the text.
     let prefill_rows = ckpt.config.vision_towers()?[0].num_patches() + prompt_ids.len();
     let episode = BenchEpisode::new(options.frames);
-    // First, so that its buffers stay out of the model's peak RSS.
-    let rates = rates::measure(&ckpt.config.text_config, prefill_rows)?;
+    // The CPU's own GEMM and memory rates bound its steps; first, so that their buffers stay
+    // out of the model's peak RSS. A GPU's are not measured here.
+    let rates = options
+        .device
+        .is_cpu()
+        .then(|| rates::measure(&ckpt.config.text_config, prefill_rows))
+        .transpose()?;
     reset_peak_rss();
     let mut engines = options
         .modes
         .iter()
-        .map(|&mode| bench_engine(&ckpt, &options.load, mode, options))
+        .map(|&mode| bench_engine(&ckpt, &device, &options.load, mode, options))
         .collect::<Result<Vec<_>>>()?;
     let mut float_engine = (options.float_baseline && options.load.quantize.is_some())
         .then(|| {
             let load = LoadOptions::float(options.load.dtype);
-            bench_engine(&ckpt, &load, CacheMode::Full, options)
+            bench_engine(&ckpt, &device, &load, CacheMode::Full, options)
         })
         .transpose()?;
     let mut float_steps = float_engine.as_ref().map(|_| Vec::new());
@@ -257,7 +272,12 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         Some(p) => Some(TorchPeer::spawn(
             &p.python,
             &p.script,
-            checkpoint,
+            &PeerModel {
+                checkpoint,
+                random_weights: matches!(ckpt.weights, WeightSource::Random(_)),
+                device: options.device,
+                dtype: options.load.dtype,
+            },
             candle_core::utils::get_num_threads(),
             &prompt_ids,
             engines[0].action_dim(),
@@ -320,22 +340,25 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
         .map(|(info, i)| peer_result(info, &peer_steps, &reports[i]));
     let text = &engines[0].model().config.text_config;
     let is_oft = engines[0].model().oft.is_some();
-    let bounds = full_index.filter(|_| !is_oft).map(|i| {
-        bounds(
-            &summaries[i],
-            &rates,
-            text,
-            prefill_rows,
-            engines[i].action_dim(),
-            // The model's own format: a `gvla quantize` checkpoint is quantized unasked.
-            engines[i]
-                .model()
-                .quantization
-                .map_or(options.load.dtype.size_in_bytes() as f64, |q| {
-                    q.bytes_per_weight()
-                }),
-        )
-    });
+    let bounds = full_index
+        .filter(|_| !is_oft)
+        .zip(rates.as_ref())
+        .map(|(i, rates)| {
+            bounds(
+                &summaries[i],
+                rates,
+                text,
+                prefill_rows,
+                engines[i].action_dim(),
+                // The model's own format: a `gvla quantize` checkpoint is quantized unasked.
+                engines[i]
+                    .model()
+                    .quantization
+                    .map_or(options.load.dtype.size_in_bytes() as f64, |q| {
+                        q.bytes_per_weight()
+                    }),
+            )
+        });
     let memory = if options.memory_steps > 0 {
         let engine = engines.last_mut().context("no engine")?;
         Some(memory_check(engine, &episode.scene, options)?)
@@ -344,6 +367,11 @@ pub fn run(checkpoint: &Path, options: &BenchOptions) -> Result<BenchReport> {
     };
     Ok(BenchReport {
         checkpoint: checkpoint.display().to_string(),
+        weights: match ckpt.weights {
+            WeightSource::Files(_) => "files",
+            WeightSource::Random(_) => "in-memory",
+        },
+        device: options.device.to_string(),
         dtype: format!("{:?}", options.load.dtype).to_lowercase(),
         quantization: engines[0].model().quantization,
         threads: candle_core::utils::get_num_threads(),
@@ -525,9 +553,13 @@ pub fn markdown(report: &BenchReport) -> String {
         Some(q) => format!("{} (LLM linear layers {q})", report.dtype),
         None => report.dtype.clone(),
     };
+    let machine = match &report.rates {
+        Some(rates) => format!("{} threads on {}", report.threads, rates.cpu),
+        None => report.device.clone(),
+    };
     let mut s = format!(
-        "checkpoint `{}`, {} x {} threads on {}, {} frames, mean static share {:.2}, θ_m {}, peak RSS {:.0} MB for {} engine(s) of {:.0} MB of weights ({:.2}x)\n\n",
-        report.checkpoint, weights, report.threads, report.rates.cpu, report.frames,
+        "checkpoint `{}` (weights {}), {} x {}, {} frames, mean static share {:.2}, θ_m {}, peak RSS {:.0} MB for {} engine(s) of {:.0} MB of weights ({:.2}x)\n\n",
+        report.checkpoint, report.weights, weights, machine, report.frames,
         report.mean_static_share, report.margin_threshold, report.peak_rss_mb, report.engines,
         report.weights_mb, report.peak_rss_mb / (report.weights_mb * report.engines as f64)
     );
@@ -571,10 +603,12 @@ pub fn markdown(report: &BenchReport) -> String {
             float.join(", ")
         ));
     }
-    s.push_str(&format!(
-        "\nmachine (same run): GEMM {:.1} GFLOP/s at the prefill's shapes, memory read {:.1} GB/s\n",
-        report.rates.gemm_gflops, report.rates.memory_gbs
-    ));
+    if let Some(rates) = &report.rates {
+        s.push_str(&format!(
+            "\nmachine (same run): GEMM {:.1} GFLOP/s at the prefill's shapes, memory read {:.1} GB/s\n",
+            rates.gemm_gflops, rates.memory_gbs
+        ));
+    }
     if let Some(b) = &report.bounds {
         s.push_str(&format!(
             "full prefill: {:.1} GFLOP over {} rows at {:.1} GFLOP/s = {:.0}% of the GEMM rate; decode: {:.1} ms a token, bound {:.1} ms ({:.0} MB of weights at the measured bandwidth) = {:.2}x the bound\n",

@@ -6,7 +6,10 @@ use std::path::Path;
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 
 use anyhow::{bail, Context, Result};
+use candle_core::DType;
 use serde::{Deserialize, Serialize};
+
+use crate::runtime::ComputeDevice;
 
 /// What the peer says once its model is loaded and warmed up.
 #[derive(Debug, Clone, Deserialize, Serialize)]
@@ -36,11 +39,42 @@ pub fn default_script() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference/torch_peer.py")
 }
 
+/// The model the peer builds: the same checkpoint (or, for generated weights, its config
+/// with PyTorch's own random init: the timing is the same), device and dtype as ours.
+pub struct PeerModel<'a> {
+    pub checkpoint: &'a Path,
+    pub random_weights: bool,
+    pub device: ComputeDevice,
+    pub dtype: DType,
+}
+
+impl PeerModel<'_> {
+    fn args(&self) -> Vec<String> {
+        let dtype = match self.dtype {
+            DType::F16 => "float16",
+            DType::BF16 => "bfloat16",
+            _ => "float32",
+        };
+        let mut args = vec![
+            "--checkpoint".into(),
+            self.checkpoint.display().to_string(),
+            "--device".into(),
+            self.device.to_string(),
+            "--dtype".into(),
+            dtype.into(),
+        ];
+        if self.random_weights {
+            args.push("--random-init".into());
+        }
+        args
+    }
+}
+
 impl TorchPeer {
     pub fn spawn(
         python: &Path,
         script: &Path,
-        checkpoint: &Path,
+        model: &PeerModel,
         threads: usize,
         prompt_ids: &[u32],
         action_tokens: usize,
@@ -48,8 +82,7 @@ impl TorchPeer {
         let ids: Vec<String> = prompt_ids.iter().map(u32::to_string).collect();
         let mut child = Command::new(python)
             .arg(script)
-            .arg("--checkpoint")
-            .arg(checkpoint)
+            .args(model.args())
             .args(["--threads", &threads.to_string()])
             .args(["--prompt-ids", &ids.join(",")])
             .args(["--action-tokens", &action_tokens.to_string()])

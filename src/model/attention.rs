@@ -10,6 +10,7 @@ use candle_core::{DType, Device, Layout, Result, Storage, Tensor};
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
+use super::kernels::native_kernels;
 use super::vexp;
 
 /// Query rows per task: blocks of the prefill's ~280 rows keep every thread busy and the
@@ -54,7 +55,7 @@ impl Attention<'_> {
     pub fn fusable(&self) -> bool {
         [self.q, self.keys, self.values].iter().all(|t| {
             t.dtype() == DType::F32
-                && t.device().is_cpu()
+                && native_kernels(t)
                 && !t.track_op()
                 && t.dims().first() == Some(&1)
         })

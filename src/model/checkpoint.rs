@@ -7,18 +7,20 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
+use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 use serde::Deserialize;
 
 use super::config::{DatasetStatistics, OpenVlaConfig};
 use super::oft::OftConfig;
+use super::random_checkpoint::RandomWeights;
 use super::weights::ShardReader;
 
 /// What a snapshot directory holds, validated but not yet loaded.
 pub struct Checkpoint {
     pub dir: PathBuf,
     pub config: OpenVlaConfig,
-    pub weight_files: Vec<PathBuf>,
+    pub weights: WeightSource,
     pub tokenizer_file: PathBuf,
     /// `config.json`'s `norm_stats`, overridden key by key by `dataset_statistics.json`.
     pub norm_stats: BTreeMap<String, DatasetStatistics>,
@@ -28,6 +30,14 @@ pub struct Checkpoint {
     pub oft: Option<OftConfig>,
     /// The GGUF file of the LLM's quantized linear layers (a checkpoint `gvla quantize` wrote).
     pub quantized_llm: Option<PathBuf>,
+}
+
+/// Where the towers', projector's and LLM's tensors come from.
+pub enum WeightSource {
+    /// `model.safetensors` or the shards its index lists.
+    Files(Vec<PathBuf>),
+    /// Generated as they load (`gvla bench --weights in-memory`).
+    Random(RandomWeights),
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -43,11 +53,25 @@ struct ShardIndex {
 
 impl Checkpoint {
     pub fn open(dir: &Path) -> Result<Self> {
+        let files = if dir.is_dir() {
+            find_weight_files(dir)?
+        } else {
+            Vec::new()
+        };
+        Self::open_with(dir, WeightSource::Files(files))
+    }
+
+    /// A snapshot whose weights are generated, not read (its config, tokenizer and OFT's
+    /// heads are read as published).
+    pub fn open_with_random_weights(dir: &Path, weights: RandomWeights) -> Result<Self> {
+        Self::open_with(dir, WeightSource::Random(weights))
+    }
+
+    fn open_with(dir: &Path, weights: WeightSource) -> Result<Self> {
         if !dir.is_dir() {
             bail!("checkpoint directory {} does not exist", dir.display());
         }
         let config = OpenVlaConfig::from_file(&dir.join("config.json"))?;
-        let weight_files = find_weight_files(dir)?;
         let tokenizer_file = dir.join("tokenizer.json");
         if !tokenizer_file.is_file() {
             bail!("missing {}", tokenizer_file.display());
@@ -73,7 +97,7 @@ impl Checkpoint {
             quantized_llm: gguf.is_file().then_some(gguf),
             dir: dir.to_path_buf(),
             config,
-            weight_files,
+            weights,
             tokenizer_file,
             norm_stats,
             preprocessor,
@@ -88,13 +112,36 @@ impl Checkpoint {
         dtype: DType,
         device: &Device,
     ) -> Result<(VarBuilder<'static>, Arc<AtomicUsize>)> {
-        let reader = ShardReader::open(&self.weight_files)
-            .with_context(|| format!("cannot read the safetensors of {}", self.dir.display()))?;
-        let delivered = reader.delivered_bytes();
+        let (backend, delivered): (Box<dyn SimpleBackend>, _) = match &self.weights {
+            WeightSource::Files(files) => {
+                let reader = ShardReader::open(files).with_context(|| {
+                    format!("cannot read the safetensors of {}", self.dir.display())
+                })?;
+                let delivered = reader.delivered_bytes();
+                (Box::new(reader), delivered)
+            }
+            WeightSource::Random(random) => {
+                if !device.is_cpu() {
+                    device.set_seed(random.seed())?;
+                }
+                (Box::new(random.clone()), random.delivered_bytes())
+            }
+        };
         Ok((
-            VarBuilder::from_backend(Box::new(reader), dtype, device.clone()),
+            VarBuilder::from_backend(backend, dtype, device.clone()),
             delivered,
         ))
+    }
+
+    /// The safetensors files (a checkpoint of generated weights has none).
+    pub fn weight_files(&self) -> Result<&[PathBuf]> {
+        match &self.weights {
+            WeightSource::Files(files) => Ok(files),
+            WeightSource::Random(_) => bail!(
+                "{}: its weights are generated in memory, not stored",
+                self.dir.display()
+            ),
+        }
     }
 }
 

@@ -14,10 +14,35 @@
 //! - [`scaled_softmax`]: attention's `softmax(scores * scale + mask)` in one parallel pass
 //!   (candle's scale and mask broadcast are two single-threaded passes over every score).
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, DType, Device, Layout, Result, Shape, Tensor, D,
+};
 use rayon::prelude::*;
 
 use super::vexp;
+
+/// Set once for the process: candle's ops everywhere, as on a GPU.
+static PORTABLE_KERNELS: AtomicBool = AtomicBool::new(false);
+
+/// Runs every product, softmax and epilogue through candle's ops, as a GPU runs them, so that
+/// the device path is exercised (and checked against the goldens) on the CPU. For the whole
+/// process: set it before the first model runs.
+pub fn use_portable_kernels() {
+    PORTABLE_KERNELS.store(true, Ordering::Relaxed);
+}
+
+/// Whether our CPU kernels serve this tensor (its device is the CPU and the portable set was
+/// not chosen); anything else takes candle's ops, which every device has.
+pub fn native_kernels(t: &Tensor) -> bool {
+    native_device(t.device())
+}
+
+/// Whether our CPU kernels serve tensors on `device`.
+pub fn native_device(device: &Device) -> bool {
+    device.is_cpu() && !PORTABLE_KERNELS.load(Ordering::Relaxed)
+}
 
 pub(super) fn contiguous_f32<'a>(
     storage: &'a CpuStorage,
@@ -194,7 +219,7 @@ impl CustomOp1 for Transpose2d {
 /// `t^T` of a 2-D tensor, materialized contiguous.
 pub fn transpose(t: &Tensor) -> Result<Tensor> {
     let float = matches!(t.dtype(), DType::F32 | DType::F16 | DType::BF16);
-    if t.device().is_cpu() && float && t.rank() == 2 && !t.track_op() {
+    if native_kernels(t) && float && t.rank() == 2 && !t.track_op() {
         t.contiguous()?.apply_op1_no_bwd(&Transpose2d)
     } else {
         t.t()?.contiguous()
@@ -206,7 +231,7 @@ pub fn transpose(t: &Tensor) -> Result<Tensor> {
 pub fn silu_mul(gate_up: &Tensor) -> Result<Tensor> {
     let width = gate_up.dim(D::Minus1)?;
     let m = width / 2;
-    if gate_up.track_op() || gate_up.dtype() != DType::F32 || !gate_up.device().is_cpu() {
+    if gate_up.track_op() || gate_up.dtype() != DType::F32 || !native_kernels(gate_up) {
         return gate_up.narrow(D::Minus1, 0, m)?.silu()? * gate_up.narrow(D::Minus1, m, m)?;
     }
     let mut dims = gate_up.dims().to_vec();
@@ -294,7 +319,7 @@ impl CustomOp2 for Epilogue {
 pub fn bias_epilogue(xs: &Tensor, bias: &Tensor, epilogue: Epilogue) -> Result<Tensor> {
     let fused = xs.dtype() == DType::F32
         && bias.dtype() == DType::F32
-        && xs.device().is_cpu()
+        && native_kernels(xs)
         && !xs.track_op()
         && !bias.track_op();
     if !fused {
@@ -377,7 +402,7 @@ impl CustomOp2 for ScaledSoftmax {
 /// the CPU; otherwise the composed ops (the scale in the scores' dtype, then f32).
 pub fn scaled_softmax(scores: &Tensor, scale: f64, mask: Option<&Tensor>) -> Result<Tensor> {
     let fused = scores.dtype() == DType::F32
-        && scores.device().is_cpu()
+        && native_kernels(scores)
         && !scores.track_op()
         && mask.is_none_or(|m| m.dtype() == DType::F32 && !m.track_op());
     if !fused {

@@ -3,10 +3,13 @@
 
 use std::sync::Arc;
 
-use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_core::quantized::QMatMul;
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::kernels::{bias_epilogue, transpose, Epilogue, Gemv, RowDot};
+use super::kernels::{
+    bias_epilogue, native_device, native_kernels, transpose, Epilogue, Gemv, RowDot,
+};
 use super::quant::{BlockWeight, QuantSource};
 
 /// `y = x W^T (+ b)` for `W` published as `[out, in]`.
@@ -28,8 +31,10 @@ enum Weight {
     /// largest transient copy of a checkpoint (131 MB at vocab 32064 x 1024, the step from
     /// 1.1x to 1.24x the weights' bytes in peak RSS). Its decode row takes [`RowDot`].
     Rows(Tensor),
-    /// `W` in ggml blocks along its `in` rows, `[out, in]`.
+    /// `W` in ggml blocks along its `in` rows, `[out, in]`, for our CPU kernels.
     Quantized(Arc<BlockWeight>),
+    /// The same blocks on a GPU, through candle's quantized kernels.
+    DeviceQuantized(QMatMul),
 }
 
 /// From this many input rows on, a quantized weight is dequantized for the float GEMM: the
@@ -94,10 +99,13 @@ impl Linear {
         in_dim: usize,
         parts: &[(usize, VarBuilder)],
     ) -> Result<Self> {
-        Ok(Self {
-            weight: Weight::Quantized(Arc::new(source.blocks(in_dim, parts)?)),
-            bias: None,
-        })
+        let device = parts[0].1.device();
+        let weight = if native_device(device) {
+            Weight::Quantized(Arc::new(source.blocks(in_dim, parts)?))
+        } else {
+            Weight::DeviceQuantized(source.device_blocks(in_dim, parts, device)?)
+        };
+        Ok(Self { weight, bias: None })
     }
 
     /// `(in, out)`.
@@ -108,6 +116,12 @@ impl Linear {
             Weight::Quantized(blocks) => {
                 let (out, k) = blocks.dims();
                 Ok((k, out))
+            }
+            Weight::DeviceQuantized(QMatMul::QTensor(blocks)) => {
+                blocks.shape().dims2().map(|(out, k)| (k, out))
+            }
+            Weight::DeviceQuantized(QMatMul::Tensor(w) | QMatMul::TensorF16(w)) => {
+                w.dims2().map(|(out, k)| (k, out))
             }
         }
     }
@@ -123,7 +137,7 @@ impl Linear {
         xs.elem_count() == k
             && xs.dtype() == DType::F32
             && weight.dtype() == DType::F32
-            && matches!(xs.device(), Device::Cpu)
+            && native_kernels(xs)
             && weight.is_contiguous()
             && !weight.track_op()
             && !xs.track_op()
@@ -161,6 +175,7 @@ impl Linear {
                 xs.matmul(&blocks.dequantize()?.t()?)?
             }
             Weight::Quantized(blocks) => blocks.matmul(&xs)?,
+            Weight::DeviceQuantized(blocks) => blocks.forward(&xs)?,
         };
         out.reshape(out_dims)
     }
@@ -226,6 +241,7 @@ impl Module for FusedLinear {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Device;
 
     #[test]
     fn one_row_kernel_equals_matmul_path() -> Result<()> {

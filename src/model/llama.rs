@@ -9,7 +9,7 @@ use candle_nn::{embedding, rms_norm, Embedding, RmsNorm, VarBuilder};
 
 use super::attention::{causal_mask, Attention as FusedAttention};
 use super::config::TextConfig;
-use super::kernels::{scaled_softmax, silu_mul};
+use super::kernels::{native_device, native_kernels, scaled_softmax, silu_mul};
 use super::linear::{FusedLinear, Linear};
 use super::quant::QuantSource;
 
@@ -135,6 +135,9 @@ struct RowContext {
     sin: Tensor,
     /// Whether a row sees only the keys up to its own position.
     causal: bool,
+    /// The additive causal mask `[n, kv_len]` for candle's composed attention (made once
+    /// for the rows, not per layer: on a GPU it is a copy to the device).
+    mask: Option<Tensor>,
     write: KvWrite,
     /// Indices (into `positions`) of the requested attention rows, and their positions.
     attention_pick: Option<(Vec<u32>, Vec<u32>)>,
@@ -221,6 +224,7 @@ impl Attention {
             probs_of_rows: rows.attention_pick.as_ref().map_or(&[], |(rows, _)| rows),
         };
         let (out, head_mean) = if fused.fusable() {
+            // The kernel reads the positions itself; no mask is made for it.
             let fused = fused.forward()?;
             (
                 fused.out,
@@ -252,8 +256,7 @@ impl Attention {
         let scores = q
             .matmul(&all_keys.t()?)?
             .reshape((1, self.num_heads, n, kv_len))?;
-        let mask = causal_mask(&rows.positions, kv_len, rows.causal, q.device())?;
-        let probs = scaled_softmax(&scores, scale, mask.as_ref())?;
+        let probs = scaled_softmax(&scores, scale, rows.mask.as_ref())?;
         let head_mean = match &rows.attention_pick {
             Some((pick, _)) => {
                 let pick = Tensor::new(pick.as_slice(), q.device())?;
@@ -412,6 +415,11 @@ impl Llama {
         self.embed_tokens.forward(&ids)
     }
 
+    /// Input embeddings of ids already on the model's device (a token decoded there).
+    pub fn embed_ids(&self, ids: &Tensor) -> Result<Tensor> {
+        self.embed_tokens.forward(ids)
+    }
+
     pub fn forward(&self, pass: &LlamaPass, store: &KvStore) -> Result<LlamaOutput> {
         let device = pass.embeddings.device();
         let max_pos = pass.positions.last().copied().unwrap_or(0) as usize;
@@ -538,11 +546,17 @@ impl Llama {
             }
             None => None,
         };
+        let mask = if native_kernels(&self.rotary.cos) && self.rotary.cos.dtype() == DType::F32 {
+            None
+        } else {
+            causal_mask(&positions, pass.kv_len, pass.causal, device)?
+        };
         Ok(RowContext {
             positions,
             cos,
             sin,
             causal: pass.causal,
+            mask,
             write,
             attention_pick,
         })
@@ -568,6 +582,85 @@ fn subset_indices(all: &[u32], subset: &[u32]) -> Result<Vec<u32>> {
             })
         })
         .collect()
+}
+
+/// Greedy tokens and their top-1/top-2 margins, picked where the logits are: on the host for
+/// CPU logits (f64 softmax, as the goldens were checked), on the device otherwise, where a
+/// decoded token feeds the next pass without a copy to the host; one copy at the end.
+pub enum GreedyPicks {
+    Host {
+        tokens: Vec<u32>,
+        margins: Vec<f32>,
+    },
+    Device {
+        tokens: Vec<Tensor>,
+        margins: Vec<Tensor>,
+    },
+}
+
+impl GreedyPicks {
+    pub fn new(device: &Device) -> Self {
+        if native_device(device) {
+            Self::Host {
+                tokens: Vec::new(),
+                margins: Vec::new(),
+            }
+        } else {
+            Self::Device {
+                tokens: Vec::new(),
+                margins: Vec::new(),
+            }
+        }
+    }
+
+    /// Picks each row of `[rows, vocab]` f32 logits; the picked ids `[rows]` (u32), on the
+    /// logits' device.
+    pub fn push(&mut self, logits: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Host { tokens, margins } => {
+                let rows = logits.to_vec2::<f32>()?;
+                let picked: Vec<u32> = rows.iter().map(|r| argmax(r)).collect();
+                margins.extend(rows.iter().map(|r| top2_margin(r)));
+                tokens.extend(&picked);
+                Tensor::new(picked, logits.device())
+            }
+            Self::Device { tokens, margins } => {
+                let (ids, margin) = greedy_on_device(logits)?;
+                tokens.push(ids.clone());
+                margins.push(margin);
+                Ok(ids)
+            }
+        }
+    }
+
+    /// Every pick so far, in order: `(tokens, margins)`.
+    pub fn finish(self) -> Result<(Vec<u32>, Vec<f32>)> {
+        match self {
+            Self::Host { tokens, margins } => Ok((tokens, margins)),
+            Self::Device { tokens, .. } if tokens.is_empty() => Ok((Vec::new(), Vec::new())),
+            Self::Device { tokens, margins } => Ok((
+                Tensor::cat(&tokens, 0)?.to_vec1::<u32>()?,
+                Tensor::cat(&margins, 0)?.to_vec1::<f32>()?,
+            )),
+        }
+    }
+}
+
+/// Greedy ids `[rows]` (u32) and top-1 minus top-2 probabilities `[rows]` (f32) of `[rows,
+/// vocab]` f32 logits, in candle's ops (on any device).
+pub fn greedy_on_device(logits: &Tensor) -> Result<(Tensor, Tensor)> {
+    let probs = candle_nn::ops::softmax_last_dim(logits)?;
+    let ids = probs.argmax_keepdim(D::Minus1)?;
+    let top1 = probs.max_keepdim(D::Minus1)?;
+    let vocab = logits.dim(D::Minus1)? as u32;
+    let columns = Tensor::arange(0u32, vocab, logits.device())?.unsqueeze(0)?;
+    // The runner-up: the largest probability once the top one's column is zeroed (a tie
+    // leaves its twin, margin 0, as on the host).
+    let others = columns
+        .broadcast_eq(&ids)?
+        .where_cond(&probs.zeros_like()?, &probs)?;
+    let top2 = others.max_keepdim(D::Minus1)?;
+    Ok((ids.squeeze(1)?, (top1 - top2)?.squeeze(1)?))
 }
 
 /// Softmax over the whole vocabulary: top-1 minus top-2 probability of one logits row.

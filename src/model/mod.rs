@@ -212,17 +212,19 @@ impl OpenVla {
         self.towers[0].vit.config().num_patches()
     }
 
-    /// Per-tower patch features of a prepared frame, concatenated: `[patches, sum of D]`.
+    /// Per-tower patch features of a prepared frame: `[patches, D]` each.
     pub fn vision_features(&self, frame: &RgbImage) -> Result<Vec<Tensor>> {
         use rayon::prelude::*;
-        self.towers
-            .par_iter()
-            .map(|tower| {
-                let pixels =
-                    normalized_pixels(frame, tower.mean, tower.std, self.dtype, &self.device)?;
-                Ok(tower.vit.forward(&pixels)?.squeeze(0)?)
-            })
-            .collect()
+        let features = |tower: &Tower| -> Result<Tensor> {
+            let pixels = normalized_pixels(frame, tower.mean, tower.std, self.dtype, &self.device)?;
+            Ok(tower.vit.forward(&pixels)?.squeeze(0)?)
+        };
+        // On the CPU the towers share the thread pool; a GPU queues them on one stream.
+        if kernels::native_device(&self.device) {
+            self.towers.par_iter().map(features).collect()
+        } else {
+            self.towers.iter().map(features).collect()
+        }
     }
 
     /// Projected patch embeddings `[patches, hidden]` of a prepared frame.

@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::Context;
 use candle_core::quantized::k_quants::{BlockQ4K, BlockQ8_0, GgmlType};
-use candle_core::quantized::{gguf_file, GgmlDType, QStorage, QTensor, QuantizedType};
+use candle_core::quantized::{gguf_file, GgmlDType, QMatMul, QStorage, QTensor, QuantizedType};
 use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
@@ -144,9 +144,37 @@ impl QuantSource {
         self.block_bytes.load(Ordering::Relaxed)
     }
 
-    /// The `[sum(outs), in]` blocks of the `(out, vb)` parts stacked in order; each part's
-    /// weight is `vb`'s `weight`.
+    /// The `[sum(outs), in]` blocks of the `(out, vb)` parts stacked in order, for our CPU
+    /// kernels; each part's weight is `vb`'s `weight`.
     pub fn blocks(&self, in_dim: usize, parts: &[(usize, VarBuilder)]) -> Result<BlockWeight> {
+        let (bytes, rows) = self.stacked_bytes(in_dim, parts)?;
+        let weight = BlockWeight::from_bytes(&bytes, rows, in_dim, self.quant)?;
+        self.block_bytes
+            .fetch_add(weight.size_in_bytes(), Ordering::Relaxed);
+        Ok(weight)
+    }
+
+    /// The same blocks as candle's `QMatMul` on `device` (a GPU's quantized kernels).
+    pub fn device_blocks(
+        &self,
+        in_dim: usize,
+        parts: &[(usize, VarBuilder)],
+        device: &Device,
+    ) -> Result<QMatMul> {
+        let (bytes, rows) = self.stacked_bytes(in_dim, parts)?;
+        let storage = QStorage::from_data(Cow::Owned(bytes), device, self.quant.ggml())?;
+        let blocks = QTensor::new(storage, (rows, in_dim))?;
+        self.block_bytes
+            .fetch_add(blocks.storage_size_in_bytes(), Ordering::Relaxed);
+        QMatMul::from_qtensor(blocks)
+    }
+
+    /// The parts' blocks, row-stacked, as ggml lays them out, and their rows.
+    fn stacked_bytes(
+        &self,
+        in_dim: usize,
+        parts: &[(usize, VarBuilder)],
+    ) -> Result<(Vec<u8>, usize)> {
         check_width(self.quant, in_dim, &parts[0].1.prefix())?;
         let rows = parts.iter().map(|(out, _)| out).sum();
         let bytes = match &self.stored {
@@ -172,10 +200,7 @@ impl QuantSource {
                 quantized_bytes(&Tensor::cat(&weights, 0)?, self.quant)?
             }
         };
-        let weight = BlockWeight::from_bytes(&bytes, rows, in_dim, self.quant)?;
-        self.block_bytes
-            .fetch_add(weight.size_in_bytes(), Ordering::Relaxed);
-        Ok(weight)
+        Ok((bytes, rows))
     }
 }
 
@@ -250,7 +275,11 @@ pub fn quantize_rows(weight: &Tensor, quant: LlmQuant) -> Result<QTensor> {
 fn quantized_bytes(weight: &Tensor, quant: LlmQuant) -> Result<Vec<u8>> {
     let (_, cols) = weight.dims2()?;
     check_width(quant, cols, "weight")?;
-    let weight = weight.to_dtype(DType::F32)?.contiguous()?;
+    // Quantized on the host: a GPU's float weight is copied back once.
+    let weight = weight
+        .to_device(&Device::Cpu)?
+        .to_dtype(DType::F32)?
+        .contiguous()?;
     let (storage, layout) = weight.storage_and_layout();
     let candle_core::Storage::Cpu(cpu) = &*storage else {
         candle_core::bail!("quantizing needs a CPU weight");
@@ -350,8 +379,8 @@ fn copy_float_tensors(
     skip: &std::collections::HashSet<&str>,
     path: &Path,
 ) -> anyhow::Result<(usize, u64)> {
-    let maps = ckpt
-        .weight_files
+    let files = ckpt.weight_files()?;
+    let maps = files
         .iter()
         .map(|f| {
             let file = File::open(f).with_context(|| format!("cannot open {}", f.display()))?;
@@ -361,7 +390,7 @@ fn copy_float_tensors(
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     let mut views = Vec::new();
-    for (map, file) in maps.iter().zip(&ckpt.weight_files) {
+    for (map, file) in maps.iter().zip(files) {
         let st = safetensors::SafeTensors::deserialize(map)
             .with_context(|| format!("{}: bad safetensors", file.display()))?;
         views.extend(
@@ -380,15 +409,14 @@ fn copy_float_tensors(
 /// Everything in the snapshot but its weight shards and their index (config, tokenizer,
 /// statistics, OFT's heads).
 fn copy_other_files(ckpt: &super::Checkpoint, out: &Path) -> anyhow::Result<()> {
+    let weight_files = ckpt.weight_files()?;
     for entry in std::fs::read_dir(&ckpt.dir)? {
         let path = entry?.path();
         let name = path
             .file_name()
             .and_then(|n| n.to_str())
             .unwrap_or_default();
-        if !path.is_file()
-            || ckpt.weight_files.contains(&path)
-            || name == "model.safetensors.index.json"
+        if !path.is_file() || weight_files.contains(&path) || name == "model.safetensors.index.json"
         {
             continue;
         }

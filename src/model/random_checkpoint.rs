@@ -3,9 +3,12 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
 use rayon::prelude::*;
 use serde_json::json;
 
@@ -114,8 +117,9 @@ const OPENVLA_7B: ModelPreset = ModelPreset {
 };
 
 /// `tiny`: the fixtures' size; `mid`: LLM 8 layers x 1024 and two 4-layer towers; `oft-mid`:
-/// `mid` as an OpenVLA-OFT checkpoint; `openvla-7b-shape`: OpenVLA-7B's shapes in bf16.
-pub const PRESETS: [ModelPreset; 4] = [
+/// `mid` as an OpenVLA-OFT checkpoint; `openvla-7b-shape`: OpenVLA-7B's shapes in bf16;
+/// `openvla-oft-7b-shape`: OpenVLA-OFT-7B's (two images, proprio, chunks of 8).
+pub const PRESETS: [ModelPreset; 5] = [
     ModelPreset {
         name: "tiny",
         oft: false,
@@ -135,7 +139,23 @@ pub const PRESETS: [ModelPreset; 4] = [
         ..MID
     },
     OPENVLA_7B,
+    ModelPreset {
+        name: "openvla-oft-7b-shape",
+        oft: true,
+        ..OPENVLA_7B
+    },
 ];
+
+impl ModelPreset {
+    /// The dtype its weights are stored in.
+    pub fn dtype(&self) -> DType {
+        if self.bf16 {
+            DType::BF16
+        } else {
+            DType::F32
+        }
+    }
+}
 
 const OFT_CHUNK: usize = 8;
 const PROPRIO_DIM: usize = 8;
@@ -162,6 +182,7 @@ enum Fill {
 }
 
 /// The tensors of a checkpoint, described first and generated shard by shard.
+#[derive(Clone)]
 struct Weights {
     seed: u64,
     specs: Vec<(String, Vec<usize>, Fill)>,
@@ -312,14 +333,19 @@ impl Weights {
     }
 }
 
-/// Writes `config.json`, `model.safetensors` and `tokenizer.json` for `preset` into `dir`.
-pub fn write_random_checkpoint(
-    dir: &Path,
-    preset: &ModelPreset,
-    tokenizer_json: &[u8],
-    seed: u64,
-) -> Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+/// Where a random checkpoint's weights live.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightStorage {
+    /// Safetensors beside the config, as published.
+    Files,
+    /// Only the config, tokenizer and OFT's small head files are written; the towers',
+    /// projector's and LLM's weights are generated on the device as the model loads (a 7B
+    /// shape without a 15 GB file), by [`RandomWeights`].
+    InMemory,
+}
+
+/// The towers', projector's and LLM's tensors of a preset.
+fn describe(preset: &ModelPreset, seed: u64) -> Result<Weights> {
     let mut w = Weights::new(seed);
     let names = [
         "vision_backbone.featurizer",
@@ -356,7 +382,23 @@ pub fn write_random_checkpoint(
         &[preset.vocab, d],
         8.0 / (d as f32).sqrt(),
     )?;
-    w.save(dir, if preset.bf16 { DType::BF16 } else { DType::F32 })?;
+    Ok(w)
+}
+
+/// Writes `config.json`, `tokenizer.json` (and OFT's heads) for `preset` into `dir`, with
+/// `model.safetensors` (shards above 2 GB) when `storage` is [`WeightStorage::Files`].
+pub fn write_random_checkpoint(
+    dir: &Path,
+    preset: &ModelPreset,
+    tokenizer_json: &[u8],
+    seed: u64,
+    storage: WeightStorage,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let d = preset.hidden;
+    if storage == WeightStorage::Files {
+        describe(preset, seed)?.save(dir, preset.dtype())?;
+    }
     if preset.oft {
         write_oft_heads(dir, d, seed)?;
     }
@@ -402,6 +444,93 @@ pub fn write_random_checkpoint(
     )?;
     std::fs::write(dir.join("tokenizer.json"), tokenizer_json)?;
     Ok(())
+}
+
+/// A preset's towers, projector and LLM generated tensor by tensor as the model loads them,
+/// on the model's device: on the CPU the values the files of [`WeightStorage::Files`] hold
+/// (same seed, same streams), elsewhere the device's own generator (curand), seeded.
+#[derive(Clone)]
+pub struct RandomWeights {
+    weights: Weights,
+    stored: DType,
+    index: HashMap<String, usize>,
+    delivered: Arc<AtomicUsize>,
+}
+
+impl RandomWeights {
+    pub fn new(preset: &ModelPreset, seed: u64) -> Result<Self> {
+        let weights = describe(preset, seed)?;
+        let index = (weights.specs.iter().enumerate())
+            .map(|(i, (name, _, _))| (name.clone(), i))
+            .collect();
+        Ok(Self {
+            weights,
+            stored: preset.dtype(),
+            index,
+            delivered: Arc::default(),
+        })
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.weights.seed
+    }
+
+    /// A counter of the bytes handed out (the model's weights), as [`ShardReader`]'s.
+    ///
+    /// [`ShardReader`]: super::weights::ShardReader
+    pub fn delivered_bytes(&self) -> Arc<AtomicUsize> {
+        self.delivered.clone()
+    }
+}
+
+impl SimpleBackend for RandomWeights {
+    fn get(
+        &self,
+        shape: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let tensor = self.get_unchecked(name, dtype, dev)?;
+        if tensor.shape() != &shape {
+            Err(candle_core::Error::UnexpectedShape {
+                msg: format!("shape mismatch for {name}"),
+                expected: shape,
+                got: tensor.shape().clone(),
+            }
+            .bt())?
+        }
+        Ok(tensor)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let &i = self.index.get(name).ok_or_else(|| {
+            candle_core::Error::CannotFindTensor {
+                path: name.to_string(),
+            }
+            .bt()
+        })?;
+        let (_, shape, fill) = &self.weights.specs[i];
+        let tensor = match (fill, dev) {
+            (_, Device::Cpu) => self
+                .weights
+                .generate(i, self.stored)
+                .map_err(candle_core::Error::wrap)?,
+            (Fill::Constant(value), _) => Tensor::full(*value, shape.as_slice(), dev)?,
+            (Fill::Normal(std), _) => Tensor::randn(0f32, *std, shape.as_slice(), dev)?,
+        };
+        let tensor = tensor.to_dtype(dtype)?;
+        self.delivered.fetch_add(
+            tensor.elem_count() * dtype.size_in_bytes(),
+            Ordering::Relaxed,
+        );
+        Ok(tensor)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.index.contains_key(name)
+    }
 }
 
 /// `oft_config.json`, the proprio projector and the L1-regression head, named as OFT's.

@@ -100,9 +100,12 @@ pub fn build_engine(startup: &mut StartupParameters) -> Result<Engine> {
     let spec = EngineSpec {
         checkpoint: settings.checkpoint.clone(),
         load: LoadOptions {
-            dtype: settings.dtype,
+            dtype: settings
+                .dtype
+                .unwrap_or(settings.device.default_dtype(settings.quantize.is_some())),
             quantize: settings.quantize,
         },
+        device: settings.device,
         cache: cache_overrides(&settings.cache, &startup.explicit),
         preprocessing: settings.preprocessing,
         unnorm_key: settings.unnorm_key.clone(),

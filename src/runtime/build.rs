@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use candle_core::Device;
 
+use super::device::ComputeDevice;
 use super::embedded;
 use crate::model::{Checkpoint, LoadOptions, OpenVla};
 use crate::policy::{CacheConfig, CacheOverrides, Engine, EngineConfig};
@@ -18,6 +19,7 @@ pub struct EngineSpec {
     /// A checkpoint directory in the Hugging Face layout; `None`: the embedded policy.
     pub checkpoint: Option<PathBuf>,
     pub load: LoadOptions,
+    pub device: ComputeDevice,
     pub cache: CacheOverrides,
     pub preprocessing: Preprocessing,
     pub unnorm_key: Option<String>,
@@ -44,15 +46,18 @@ impl EngineSpec {
         }
     }
 
-    /// Opens the checkpoint and builds the engine on the CPU.
+    /// Opens the device (first: a CPU-only binary asked for a GPU reads no weights) and the
+    /// checkpoint, and builds the engine.
     pub fn build(&self) -> Result<Engine> {
+        let device = self.device.open()?;
         let dir = self.checkpoint_dir()?;
         let ckpt = Checkpoint::open(&dir)?;
         let engine = self
-            .build_from(&ckpt, &Device::Cpu)
+            .build_from(&ckpt, &device)
             .with_context(|| format!("cannot load the model from {}", dir.display()))?;
         tracing::info!(
             checkpoint = %dir.display(),
+            device = %self.device,
             dtype = ?self.load.dtype,
             quantization = engine.model().quantization.map_or("none", |q| q.as_str()),
             "model loaded"

@@ -2,7 +2,7 @@
 //! simulator, the bench), so that what replay and the simulator measure is what the robot
 //! gets: one way to build the engine ([`build`]), OpenVLA-OFT's companions of a camera frame
 //! ([`companions`]), the action guard and its clock ([`guard`]), the commands a controller
-//! takes ([`commands`]), one step record
+//! takes ([`commands`]), the compute device ([`device`]), one step record
 //! ([`record`]), image decoding ([`image`]), the transform tree ([`tf`]) and the embedded
 //! policy ([`embedded`]).
 //! ROS-agnostic: it speaks the engine's API and plain message structs, never DDS.
@@ -10,6 +10,7 @@
 pub mod build;
 pub mod commands;
 pub mod companions;
+pub mod device;
 pub mod embedded;
 pub mod guard;
 pub mod image;
@@ -18,6 +19,7 @@ pub mod tf;
 
 pub use build::{family_defaults, EngineSpec};
 pub use companions::{CompanionError, Companions, Needs, Stamped};
+pub use device::{ComputeDevice, DeviceError};
 pub use guard::{ActionGuard, Clock, GuardConfig, GuardedChunk, Refusal, Violation, Workspace};
 pub use record::{FrameStamp, StepRecord};
 

@@ -3,7 +3,9 @@
 
 Loads a checkpoint directory in the published OpenVLA layout (config.json, safetensors shards)
 into the real reference stack (timm ``VisionTransformer`` towers, OpenVLA's MLP projector,
-transformers ``LlamaForCausalLM`` with eager attention, float32), then serves a line protocol
+transformers ``LlamaForCausalLM`` with eager attention) on ``--device`` in ``--dtype``, or with
+``--random-init`` builds it from config.json alone with PyTorch's own random init (the peer of
+``gvla bench --weights in-memory``: a 7B shape without a 15 GB file), then serves a line protocol
 on stdin/stdout so that the Rust bench can alternate its steps with ours frame by frame:
 
 * stdin ``step``: run one full step (both towers from pixels, projector, prefill of the whole
@@ -91,21 +93,29 @@ def load_strict(module: nn.Module, sd: dict, prefix: str, rename=lambda k: k) ->
     return {prefix + k for k in missing}
 
 
-def load(d: Path):
-    cfg = json.loads((d / "config.json").read_text())
-    sd = read_weights(d)
-    towers, missing, never_run = [], set(), []
-    for i, vc in enumerate(cfg["vision_configs"]):
-        prefix = "vision_backbone.featurizer." if i == 0 else "vision_backbone.fused_featurizer."
-        m = make_tower(vc, any(k.startswith(prefix + "attn_pool.") for k in sd))
-        missing |= load_strict(m, sd, prefix, lambda k: k.replace(".scale_factor", ".gamma"))
-        # Prismatic never runs a tower's last block or final norm: only those may be absent.
-        never_run += [f"{prefix}blocks.{vc['depth'] - 1}.", f"{prefix}norm.", f"{prefix}attn_pool."]
-        towers.append(m)
+def tower_configs(cfg: dict) -> list[dict | str]:
+    """The towers' shapes, or (a config naming the published towers) their timm ids."""
+    return cfg.get("vision_configs") or cfg["timm_model_ids"]
+
+
+def make_published_tower(timm_id: str, size: int) -> VisionTransformer:
+    """A published tower by its timm id, as Prismatic creates it (no pretrained download)."""
+    import timm
+    return timm.create_model(timm_id, pretrained=False, num_classes=0, img_size=size).eval()
+
+
+def build_random(cfg: dict):
+    """The whole model from the config, PyTorch's random init, on the current default device."""
+    size = cfg["image_sizes"][0]
+    towers = [make_tower(vc, False) if isinstance(vc, dict) else make_published_tower(vc, size)
+              for vc in tower_configs(cfg)]
     tc = cfg["text_config"]
-    vision_dim = sum(vc["embed_dim"] for vc in cfg["vision_configs"])
+    vision_dim = sum(t.embed_dim for t in towers)
     proj = Projector(len(towers) == 2, vision_dim, tc["hidden_size"]).eval()
-    missing |= load_strict(proj, sd, "projector.")
+    return cfg, towers, proj, LlamaForCausalLM(llama_config(tc)).eval()
+
+
+def llama_config(tc: dict) -> LlamaConfig:
     lc = LlamaConfig(vocab_size=tc["vocab_size"], hidden_size=tc["hidden_size"],
                      intermediate_size=tc["intermediate_size"], num_hidden_layers=tc["num_hidden_layers"],
                      num_attention_heads=tc["num_attention_heads"],
@@ -113,7 +123,27 @@ def load(d: Path):
                      rms_norm_eps=tc.get("rms_norm_eps", 1e-6), rope_theta=tc.get("rope_theta", 10000.0),
                      max_position_embeddings=tc.get("max_position_embeddings", 2048), tie_word_embeddings=False)
     lc._attn_implementation = "eager"
-    llm = LlamaForCausalLM(lc).eval()
+    return lc
+
+
+def load(d: Path):
+    cfg = json.loads((d / "config.json").read_text())
+    sd = read_weights(d)
+    towers, missing, never_run = [], set(), []
+    for i, vc in enumerate(tower_configs(cfg)):
+        prefix = "vision_backbone.featurizer." if i == 0 else "vision_backbone.fused_featurizer."
+        m = make_tower(vc, any(k.startswith(prefix + "attn_pool.") for k in sd)) if isinstance(vc, dict) \
+            else make_published_tower(vc, cfg["image_sizes"][0])
+        missing |= load_strict(m, sd, prefix, lambda k: k.replace(".scale_factor", ".gamma"))
+        # Prismatic never runs a tower's last block or final norm: only those may be absent.
+        never_run += [f"{prefix}blocks.{len(m.blocks) - 1}.", f"{prefix}norm.", f"{prefix}attn_pool.",
+                      f"{prefix}fc_norm.", f"{prefix}head."]
+        towers.append(m)
+    tc = cfg["text_config"]
+    vision_dim = sum(t.embed_dim for t in towers)
+    proj = Projector(len(towers) == 2, vision_dim, tc["hidden_size"]).eval()
+    missing |= load_strict(proj, sd, "projector.")
+    llm = LlamaForCausalLM(llama_config(tc)).eval()
     missing |= load_strict(llm, sd, "language_model.")
     absent = sorted(k for k in missing if not k.startswith(tuple(never_run)))
     if absent:
@@ -131,27 +161,38 @@ def _cache_of(out):
     return c if c is not None else out.past_key_values
 
 
+def synchronize(device: torch.device) -> None:
+    """A GPU runs ahead of the host: a stage's time is taken once its work is done."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 @torch.no_grad()
 def step(cfg, towers, proj, llm, pixels, ids: list[int], action_tokens: int) -> dict:
+    dev = pixels.device
+    synchronize(dev)
     t0 = time.perf_counter()
     feats = []
     for i, m in enumerate(towers):
         # Prismatic's featurizer: the patch tokens of the second-to-last block, no final norm.
-        depth = cfg["vision_configs"][i]["depth"]
+        depth = len(m.blocks)
         feats.append(m.get_intermediate_layers(pixels[:, 3 * i:3 * i + 3], n={depth - 2})[0])
     vis = proj(torch.cat(feats, dim=-1))
     emb = llm.model.embed_tokens
-    te = emb(torch.tensor([ids]))
+    te = emb(torch.tensor([ids], device=dev))
     x = torch.cat([te[:, :1], vis, te[:, 1:]], dim=1)
+    synchronize(dev)
     t1 = time.perf_counter()
     length = x.shape[1]
     keep = {_KEEP_KW: 1} if _KEEP_KW else {}
-    out = llm(inputs_embeds=x, position_ids=torch.arange(length)[None], use_cache=True, **keep)
+    out = llm(inputs_embeds=x, position_ids=torch.arange(length, device=dev)[None], use_cache=True, **keep)
     logits, cache = out.logits[0, -1], _cache_of(out)
+    synchronize(dev)
     t2 = time.perf_counter()
     tokens = [int(torch.argmax(logits))]
     for t in range(action_tokens - 1):
-        out = llm(inputs_embeds=emb(torch.tensor([[tokens[-1]]])), position_ids=torch.tensor([[length + t]]),
+        out = llm(inputs_embeds=emb(torch.tensor([[tokens[-1]]], device=dev)),
+                  position_ids=torch.tensor([[length + t]], device=dev),
                   use_cache=True, **{_CACHE_KW: cache})
         cache = _cache_of(out)
         tokens.append(int(torch.argmax(out.logits[0, -1])))
@@ -167,12 +208,26 @@ def main() -> None:
     p.add_argument("--threads", type=int, required=True)
     p.add_argument("--prompt-ids", required=True, help="comma-separated text token ids, BOS first")
     p.add_argument("--action-tokens", type=int, default=7)
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"])
+    p.add_argument("--random-init", action="store_true",
+                   help="build from config.json with PyTorch's random init; read no weights")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    cfg, towers, proj, llm = load(args.checkpoint)
+    dev, dtype = torch.device(args.device), getattr(torch, args.dtype)
+    if args.random_init:
+        # Made where it runs, in its dtype: a 7B in f32 on the host would be 28 GB.
+        torch.set_default_dtype(dtype)
+        with dev:
+            cfg, towers, proj, llm = build_random(json.loads((args.checkpoint / "config.json").read_text()))
+    else:
+        cfg, towers, proj, llm = load(args.checkpoint)
+        for m in (*towers, proj, llm):
+            m.to(device=dev, dtype=dtype)
     ids = [int(i) for i in args.prompt_ids.split(",")]
-    size = cfg["vision_configs"][0]["image_size"]
+    size = cfg["image_sizes"][0]
     pixels = torch.randn(1, 3 * len(towers), size, size, generator=torch.Generator().manual_seed(0))
+    pixels = pixels.to(device=dev, dtype=dtype)
     step(cfg, towers, proj, llm, pixels, ids, args.action_tokens)  # warm-up
     print(json.dumps(dict(ready=True, torch=torch.__version__, threads=torch.get_num_threads())), flush=True)
     for line in sys.stdin:

@@ -11,7 +11,8 @@ use gated_vla::model::{LlmQuant, LoadOptions};
 use gated_vla::policy::cache_config as knob;
 use gated_vla::policy::{CacheMode, CacheOverrides, Engine, GateMode, ThresholdMode};
 use gated_vla::preprocess::{ImagePipeline, Preprocessing};
-use gated_vla::runtime::{EngineSpec, GuardConfig, Violation};
+use gated_vla::runtime::device::parse_dtype;
+use gated_vla::runtime::{ComputeDevice, EngineSpec, GuardConfig, Violation};
 
 #[derive(clap::Args)]
 pub struct ModelArgs {
@@ -43,12 +44,16 @@ impl ModelArgs {
     }
 }
 
-/// How the weights are held.
+/// Where and how the weights are held.
 #[derive(clap::Args)]
 pub struct LoadArgs {
-    /// Compute dtype; bf16 weights are converted at load.
-    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
-    pub dtype: DType,
+    /// cpu, cuda or cuda:N (a GPU needs a binary built by launch_scripts/build_cuda.sh).
+    #[arg(long, default_value = "cpu")]
+    pub device: ComputeDevice,
+    /// Compute dtype: f32, f16 or bf16; weights are converted at load. Default: f32 on the
+    /// CPU, bf16 on a GPU (f32 with --quantize).
+    #[arg(long, value_parser = dtype_arg)]
+    pub dtype: Option<DType>,
     /// Quantize the LLM's linear layers and lm_head as they load: q8_0 or q4k (f32 only;
     /// towers and projector stay in float). A `gvla quantize` checkpoint needs none.
     #[arg(long)]
@@ -58,7 +63,9 @@ pub struct LoadArgs {
 impl LoadArgs {
     pub fn options(&self) -> LoadOptions {
         LoadOptions {
-            dtype: self.dtype,
+            dtype: self
+                .dtype
+                .unwrap_or(self.device.default_dtype(self.quantize.is_some())),
             quantize: self.quantize,
         }
     }
@@ -133,11 +140,12 @@ pub struct GateRunArgs {
     pub target_gate_rates: Vec<f32>,
 }
 
-pub fn parse_dtype(s: &str) -> Result<DType, String> {
-    match s {
-        "f32" => Ok(DType::F32),
-        "f16" => Ok(DType::F16),
-        other => Err(format!("unsupported dtype {other:?} (expected f32 or f16)")),
+/// A named dtype (the CLI's default is the flag left out, not `auto`).
+pub fn dtype_arg(s: &str) -> Result<DType, String> {
+    match parse_dtype(s) {
+        Ok(Some(dtype)) => Ok(dtype),
+        Ok(None) => Err("leave --dtype out for the device's default".into()),
+        Err(e) => Err(e.to_string()),
     }
 }
 
@@ -145,6 +153,7 @@ pub fn engine_spec(model: &ModelArgs, knobs: &CacheKnobs, mode: Option<CacheMode
     EngineSpec {
         checkpoint: model.checkpoint.clone(),
         load: model.load.options(),
+        device: model.load.device,
         cache: knobs.overrides(mode),
         preprocessing: model.preprocessing(),
         unnorm_key: model.unnorm_key.clone(),

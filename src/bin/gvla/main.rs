@@ -10,14 +10,15 @@ mod tools;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use gated_vla::runtime::DeviceError;
 
 use calibrate::{calibrate_cmd, CalibrateArgs};
 use predict::{predict, PredictArgs};
 use replay::{replay, ReplayArgs};
 use sim::{sim_demos, sim_eval, sim_render, SimDemosArgs, SimEvalArgs, SimRenderArgs};
 use tools::{
-    bench, bench_frames, quantize, random_checkpoint_cmd, train, BenchArgs, BenchFramesArgs,
-    QuantizeArgs, RandomCheckpointArgs, TrainArgs,
+    bench, bench_frames, check, quantize, random_checkpoint_cmd, train, BenchArgs, BenchFramesArgs,
+    CheckArgs, QuantizeArgs, RandomCheckpointArgs, TrainArgs,
 };
 
 #[derive(Parser)]
@@ -27,8 +28,18 @@ pub struct Cli {
     /// rest of the machine (DDS, a simulator) by giving fewer.
     #[arg(long, global = true)]
     threads: Option<usize>,
+    /// native: our CPU kernels where they apply; portable: candle's ops everywhere, the code a
+    /// GPU runs, here on the CPU (to check the device path without a GPU).
+    #[arg(long, global = true, default_value = "native")]
+    kernels: KernelSet,
     #[command(subcommand)]
     command: Command,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum KernelSet {
+    Native,
+    Portable,
 }
 
 #[derive(Subcommand)]
@@ -37,6 +48,9 @@ pub enum Command {
     Predict(PredictArgs),
     /// Benchmark full, vla_cache and gated on a synthetic episode; prints a table, writes JSON.
     Bench(Box<BenchArgs>),
+    /// The golden fixtures on a device: full inference against the PyTorch reference per
+    /// dtype, and VLA-Cache against full on a repeated frame; prints tables, writes JSON.
+    Check(CheckArgs),
     /// Time each image pipeline (hf_processor, tf_eval; center crop off and on) per frame at
     /// 224x224, 256x256 and 640x480; prints a table.
     BenchFrames(BenchFramesArgs),
@@ -89,6 +103,22 @@ fn one_line(error: &anyhow::Error) -> String {
         .join(": ")
 }
 
+/// 2 for a request this binary cannot serve at all (a GPU from a CPU-only build), as for a
+/// usage error; 1 for everything else.
+fn exit_code(error: &anyhow::Error) -> ExitCode {
+    let not_built = error.chain().any(|cause| {
+        matches!(
+            cause.downcast_ref::<DeviceError>(),
+            Some(DeviceError::NotBuilt(_))
+        )
+    });
+    if not_built {
+        ExitCode::from(2)
+    } else {
+        ExitCode::FAILURE
+    }
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -99,6 +129,9 @@ fn main() -> ExitCode {
         )
         .init();
     let cli = Cli::parse();
+    if cli.kernels == KernelSet::Portable {
+        gated_vla::model::kernels::use_portable_kernels();
+    }
     // `sim eval --ros` speaks DDS through ros2-client, which wants ROS_DISTRO.
     gated_vla::node::logging::settle_ros_distro(false);
     if let Err(e) = gated_vla::threads::configure(cli.threads) {
@@ -109,6 +142,7 @@ fn main() -> ExitCode {
         Command::Predict(args) => predict(args),
         Command::Bench(args) => bench(*args),
         Command::BenchFrames(args) => bench_frames(args),
+        Command::Check(args) => check(args),
         Command::Replay(args) => replay(*args),
         Command::Calibrate(args) => calibrate_cmd(*args),
         Command::Sim(SimCommand::Demos(args)) => sim_demos(args),
@@ -122,7 +156,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {}", one_line(&e));
-            ExitCode::FAILURE
+            exit_code(&e)
         }
     }
 }

@@ -4,12 +4,52 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 
-use super::common::{CacheKnobs, LoadArgs};
-use gated_vla::bench::{BenchOptions, PeerOptions};
-use gated_vla::model::random_checkpoint;
+use super::common::{dtype_arg, CacheKnobs, LoadArgs};
+use candle_core::DType;
+use gated_vla::bench::{goldens, BenchOptions, PeerOptions};
+use gated_vla::model::random_checkpoint::{self, WeightStorage};
 use gated_vla::model::{Checkpoint, LlmQuant};
 use gated_vla::policy::CacheMode;
 use gated_vla::runtime::embedded;
+use gated_vla::runtime::ComputeDevice;
+
+#[derive(clap::Args)]
+pub struct CheckArgs {
+    /// The fixtures directory (its OpenVLA fixtures and their PyTorch references).
+    #[arg(long, default_value = "tests/fixtures")]
+    fixtures: PathBuf,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    device: ComputeDevice,
+    /// Comma-separated compute dtypes, each checked against its bounds.
+    #[arg(long, value_delimiter = ',', default_value = "f32", value_parser = dtype_arg)]
+    dtypes: Vec<DType>,
+    /// Write the reports as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub fn check(args: CheckArgs) -> Result<()> {
+    let reports = args
+        .dtypes
+        .iter()
+        .map(|&dtype| goldens::check(&args.fixtures, args.device, dtype))
+        .collect::<Result<Vec<_>>>()?;
+    for report in &reports {
+        println!("{}", goldens::markdown(report));
+    }
+    if let Some(out) = &args.out {
+        std::fs::write(out, serde_json::to_string_pretty(&reports)?)
+            .with_context(|| format!("cannot write {}", out.display()))?;
+    }
+    let failed: Vec<&str> = reports
+        .iter()
+        .filter(|r| !r.pass)
+        .map(|r| r.dtype.as_str())
+        .collect();
+    anyhow::ensure!(failed.is_empty(), "goldens failed in {}", failed.join(", "));
+    Ok(())
+}
 
 #[derive(clap::Args)]
 pub struct BenchFramesArgs {
@@ -20,7 +60,7 @@ pub struct BenchFramesArgs {
 
 #[derive(clap::Args)]
 pub struct RandomCheckpointArgs {
-    /// tiny, mid, oft-mid or openvla-7b-shape (~15 GB of bf16 shards).
+    /// tiny, mid, oft-mid, openvla-7b-shape or openvla-oft-7b-shape (~15 GB of bf16 shards).
     #[arg(long)]
     preset: String,
     #[arg(long)]
@@ -90,10 +130,15 @@ pub struct BenchArgs {
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Random-weight preset: tiny (the fixtures' shape), mid (LLM 8 x 1024, two 4-layer
-    /// towers), oft-mid (mid as OpenVLA-OFT: two cameras, proprio, L1 head) or
-    /// openvla-7b-shape (OpenVLA-7B's shapes, bf16: ~15 GB on disk; run it with --quantize q4k).
+    /// towers), oft-mid (mid as OpenVLA-OFT: two cameras, proprio, L1 head),
+    /// openvla-7b-shape (OpenVLA-7B's shapes, bf16: ~15 GB on disk; on a CPU run it with
+    /// --quantize q4k) or openvla-oft-7b-shape.
     #[arg(long, default_value = "mid")]
     preset: String,
+    /// Where the preset's weights live: files (written once to the temp dir, then read) or
+    /// in-memory (generated on the device as the model loads: no 15 GB file for a GPU run).
+    #[arg(long, default_value = "files")]
+    weights: BenchWeights,
     #[arg(long)]
     unnorm_key: Option<String>,
     #[command(flatten)]
@@ -127,31 +172,61 @@ pub struct BenchArgs {
 /// What the benchmark asks of its random-weight checkpoints.
 pub const BENCH_INSTRUCTION: &str = "Pick up the Red block and place it in the bowl";
 
-pub fn bench(args: BenchArgs) -> Result<()> {
-    let dir = match &args.checkpoint {
-        Some(dir) => dir.clone(),
-        None => {
-            let preset = random_checkpoint::preset(&args.preset)?;
-            // Named by preset and seed; bump the suffix when the generator changes.
-            let dir =
-                std::env::temp_dir().join(format!("gated-vla-bench-{}-seed42-v3", preset.name));
-            if !dir.join("config.json").is_file() {
-                tracing::info!(dir = %dir.display(), "writing a random-weight {} checkpoint", preset.name);
-                random_checkpoint::write_random_checkpoint(
-                    &dir,
-                    preset,
-                    embedded::TOKENIZER_JSON,
-                    42,
-                )?;
-            }
-            dir
-        }
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchWeights {
+    Files,
+    InMemory,
+}
+
+/// The seed of the bench's random weights.
+const BENCH_SEED: u64 = 42;
+
+/// The bench's checkpoint: the one given, or the preset's (its weights in files or generated).
+fn bench_checkpoint(args: &BenchArgs) -> Result<Checkpoint> {
+    if let Some(dir) = &args.checkpoint {
+        anyhow::ensure!(
+            args.weights == BenchWeights::Files,
+            "--weights in-memory makes a preset's weights; it takes no --checkpoint"
+        );
+        return Checkpoint::open(dir);
+    }
+    let preset = random_checkpoint::preset(&args.preset)?;
+    let (storage, tag) = match args.weights {
+        BenchWeights::Files => (WeightStorage::Files, ""),
+        BenchWeights::InMemory => (WeightStorage::InMemory, "-in-memory"),
     };
+    // Named by preset and seed; bump the suffix when the generator changes.
+    let dir = std::env::temp_dir().join(format!(
+        "gated-vla-bench-{}-seed{BENCH_SEED}-v3{tag}",
+        preset.name
+    ));
+    if !dir.join("config.json").is_file() {
+        tracing::info!(dir = %dir.display(), "writing a random-weight {} checkpoint", preset.name);
+        random_checkpoint::write_random_checkpoint(
+            &dir,
+            preset,
+            embedded::TOKENIZER_JSON,
+            BENCH_SEED,
+            storage,
+        )?;
+    }
+    match storage {
+        WeightStorage::Files => Checkpoint::open(&dir),
+        WeightStorage::InMemory => Checkpoint::open_with_random_weights(
+            &dir,
+            random_checkpoint::RandomWeights::new(preset, BENCH_SEED)?,
+        ),
+    }
+}
+
+pub fn bench(args: BenchArgs) -> Result<()> {
+    let ckpt = bench_checkpoint(&args)?;
     let options = BenchOptions {
         frames: args.frames,
         modes: args.modes.clone(),
         cache: args.cache.overrides(None),
         load: args.load.options(),
+        device: args.load.device,
         float_baseline: args.float_baseline,
         unnorm_key: args.unnorm_key.clone(),
         instruction: BENCH_INSTRUCTION.to_string(),
@@ -164,7 +239,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
                 .unwrap_or_else(gated_vla::bench::peer::default_script),
         }),
     };
-    let report = gated_vla::bench::run(&dir, &options)?;
+    let report = gated_vla::bench::run(ckpt, &options)?;
     print!("{}", gated_vla::bench::markdown(&report));
     if let Some(out) = &args.out {
         std::fs::write(out, serde_json::to_string_pretty(&report)?)
@@ -190,6 +265,7 @@ pub fn random_checkpoint_cmd(args: RandomCheckpointArgs) -> Result<()> {
         preset,
         embedded::TOKENIZER_JSON,
         args.seed,
+        WeightStorage::Files,
     )?;
     eprintln!(
         "{}: random {} checkpoint in {:.1} s",

@@ -13,6 +13,7 @@ pub use crate::policy::cache_config::Range;
 use crate::policy::CacheConfig;
 use crate::preprocess::{ImagePipeline, Preprocessing};
 use crate::runtime::commands::{GripperConvention, GripperState, TwistScale};
+use crate::runtime::device::{parse_dtype, ComputeDevice};
 use crate::runtime::{GuardConfig, Violation, Workspace};
 
 mod specs;
@@ -31,7 +32,9 @@ pub struct Settings {
     pub cache: CacheConfig,
     pub checkpoint: Option<PathBuf>,
     pub unnorm_key: Option<String>,
-    pub dtype: DType,
+    /// `None`: the device's default (f32 on the CPU, bf16 on a GPU).
+    pub dtype: Option<DType>,
+    pub device: ComputeDevice,
     pub quantize: Option<LlmQuant>,
     /// 0: one per physical core.
     pub num_threads: usize,
@@ -256,7 +259,8 @@ impl Default for Settings {
             cache: CacheConfig::default(),
             checkpoint: None,
             unnorm_key: None,
-            dtype: DType::F32,
+            dtype: None,
+            device: ComputeDevice::Cpu,
             quantize: None,
             num_threads: 0,
             preprocessing: Preprocessing::default(),
@@ -366,11 +370,12 @@ impl Settings {
                 self.unnorm_key = (!s.is_empty()).then(|| s.to_string());
             }
             "dtype" => {
-                self.dtype = match string(name, v)? {
-                    "f32" => DType::F32,
-                    "f16" => DType::F16,
-                    other => return Err(format!("dtype {other:?} is not f32 or f16")),
-                }
+                self.dtype = parse_dtype(string(name, v)?).map_err(|e| format!("{name}: {e}"))?
+            }
+            "device" => {
+                self.device = string(name, v)?
+                    .parse::<ComputeDevice>()
+                    .map_err(|e| format!("{name}: {e}"))?
             }
             "quantize" => {
                 self.quantize = match string(name, v)? {

@@ -100,10 +100,19 @@ pub const SPECS: &[Spec] = &[
     },
     Spec {
         name: "dtype",
-        description: "f32 | f16: compute dtype",
+        description: "auto | f32 | f16 | bf16: compute dtype; auto: f32 on the CPU, bf16 on a \
+                      GPU (f32 with quantize)",
         when: When::Configure,
         range: Range::None,
-        default: || ParameterValue::String("f32".into()),
+        default: || ParameterValue::String("auto".into()),
+    },
+    Spec {
+        name: "device",
+        description: "cpu | cuda | cuda:N: where inference runs (cuda needs a binary built \
+                      with launch_scripts/build_cuda.sh)",
+        when: When::Configure,
+        range: Range::None,
+        default: || ParameterValue::String("cpu".into()),
     },
     Spec {
         name: "quantize",

@@ -17,7 +17,7 @@ use super::step_report::{CacheState, Latency, StepReport};
 use super::task_relevance::relevance_scores;
 use super::threshold::MarginHistory;
 use crate::action::ActionDecoder;
-use crate::model::llama::{argmax, top2_margin, LlamaOutput};
+use crate::model::llama::{GreedyPicks, LlamaOutput};
 use crate::model::oft::{OftConfig, PLACEHOLDER_TOKEN_ID, STOP_TOKEN_ID};
 use crate::model::{Checkpoint, KvStore, LlamaPass, OpenVla};
 use crate::preprocess::{prepare_frame, Preprocessing};
@@ -291,6 +291,8 @@ impl Engine {
         let (prompt_ids, layout) = (ep.prompt_ids.clone(), ep.layout);
         let embeddings =
             self.sequence_embeddings(&prepared, observation.proprio, &prompt_ids, &layout)?;
+        // A GPU runs ahead of the host: each stage's time is taken once its work is done.
+        self.model.device().synchronize()?;
         let t_vision = Instant::now();
         let theta = self.margins.threshold(&self.cache);
         let plan = self.plan(&prepared, previous.as_ref(), &layout, theta);
@@ -335,6 +337,7 @@ impl Engine {
         let t0 = Instant::now();
         let layer_positions = layer_positions(&plan, layout.len);
         let prefill = self.prefill(embeddings, &layer_positions, layout)?;
+        self.model.device().synchronize()?;
         let t1 = Instant::now();
         let decoded = self.decode(&prefill, layout)?;
         let margin = decoded.token_margins.iter().sum::<f32>() / decoded.token_margins.len() as f32;
@@ -514,8 +517,9 @@ impl Engine {
     /// OpenVLA: greedy decoding with the K/V store (decode rows are overwritten by the next
     /// step: the crop back to the prompt). OFT: every action position from the one pass.
     fn decode(&self, prefill: &LlamaOutput, layout: &SequenceLayout) -> Result<Decoded> {
-        let rows = prefill.logits.to_vec2::<f32>()?;
+        let mut picks = GreedyPicks::new(self.model.device());
         if layout.action_rows > 0 {
+            picks.push(&prefill.logits)?;
             let regressed = match self.model.oft.as_ref().and_then(|o| o.l1_head.as_ref()) {
                 Some(head) => Some(
                     head.forward(&prefill.hidden)?
@@ -524,27 +528,24 @@ impl Engine {
                 ),
                 None => None,
             };
+            let (token_ids, token_margins) = picks.finish()?;
             return Ok(Decoded {
-                token_ids: rows.iter().map(|r| argmax(r)).collect(),
-                token_margins: rows.iter().map(|r| top2_margin(r)).collect(),
+                token_ids,
+                token_margins,
                 regressed,
             });
         }
         let store = self.store.as_ref().context("no K/V store")?;
         let prompt_len = layout.len;
-        let mut logits = rows.into_iter().next().context("no logits")?;
+        let mut logits = prefill.logits.narrow(0, 0, 1)?;
         let n = self.decoder.action_dim();
-        let mut tokens = Vec::with_capacity(n);
-        let mut margins = Vec::with_capacity(n);
         for i in 0..n {
-            let token = argmax(&logits);
-            tokens.push(token);
-            margins.push(top2_margin(&logits));
+            let token = picks.push(&logits)?;
             if i + 1 == n {
                 break;
             }
             let position = [(prompt_len + i) as u32];
-            let embedding = self.model.llm.embed(&[token])?;
+            let embedding = self.model.llm.embed_ids(&token)?;
             let out = self.model.llm.forward(
                 &LlamaPass {
                     embeddings: &embedding,
@@ -558,11 +559,12 @@ impl Engine {
                 },
                 store,
             )?;
-            logits = out.logits.squeeze(0)?.to_vec1::<f32>()?;
+            logits = out.logits;
         }
+        let (token_ids, token_margins) = picks.finish()?;
         Ok(Decoded {
-            token_ids: tokens,
-            token_margins: margins,
+            token_ids,
+            token_margins,
             regressed: None,
         })
     }
