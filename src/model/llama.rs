@@ -690,3 +690,35 @@ pub fn argmax(logits: &[f32]) -> u32 {
     }
     best as u32
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_picks_match_the_host_picks() {
+        let dev = Device::Cpu;
+        let logits = (Tensor::randn(0f32, 4., (5, 700), &dev).unwrap())
+            .contiguous()
+            .unwrap();
+        let (ids, margins) = greedy_on_device(&logits).unwrap();
+        let (ids, margins) = (
+            ids.to_vec1::<u32>().unwrap(),
+            margins.to_vec1::<f32>().unwrap(),
+        );
+        for (row, values) in logits.to_vec2::<f32>().unwrap().iter().enumerate() {
+            assert_eq!(ids[row], argmax(values));
+            assert!((margins[row] - top2_margin(values)).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn a_tie_has_a_zero_margin_on_the_device_as_on_the_host() {
+        let row = [0.5f32, 3.0, -1.0, 3.0];
+        let logits = Tensor::new(&[row], &Device::Cpu).unwrap();
+        let (ids, margins) = greedy_on_device(&logits).unwrap();
+        assert_eq!(top2_margin(&row), 0.0);
+        assert_eq!(margins.to_vec1::<f32>().unwrap(), [0.0]);
+        assert!([1, 3].contains(&ids.to_vec1::<u32>().unwrap()[0]));
+    }
+}

@@ -68,6 +68,19 @@ const fn towers(dim: usize, depth: usize, heads: usize, mlp: usize) -> [TowerSha
     ]
 }
 
+const TINY: ModelPreset = ModelPreset {
+    name: "tiny",
+    oft: false,
+    towers: towers(32, 3, 2, 64),
+    published_towers: false,
+    bf16: false,
+    hidden: 64,
+    ffn: 128,
+    layers: 4,
+    heads: 4,
+    vocab: 576,
+};
+
 const MID: ModelPreset = ModelPreset {
     name: "mid",
     oft: false,
@@ -116,21 +129,15 @@ const OPENVLA_7B: ModelPreset = ModelPreset {
     vocab: 32064,
 };
 
-/// `tiny`: the fixtures' size; `mid`: LLM 8 layers x 1024 and two 4-layer towers; `oft-mid`:
+/// `tiny`: the fixtures' size (`oft-tiny` as OpenVLA-OFT); `mid`: LLM 8 layers x 1024 and two 4-layer towers; `oft-mid`:
 /// `mid` as an OpenVLA-OFT checkpoint; `openvla-7b-shape`: OpenVLA-7B's shapes in bf16;
 /// `openvla-oft-7b-shape`: OpenVLA-OFT-7B's (two images, proprio, chunks of 8).
-pub const PRESETS: [ModelPreset; 5] = [
+pub const PRESETS: [ModelPreset; 6] = [
+    TINY,
     ModelPreset {
-        name: "tiny",
-        oft: false,
-        towers: towers(32, 3, 2, 64),
-        published_towers: false,
-        bf16: false,
-        hidden: 64,
-        ffn: 128,
-        layers: 4,
-        heads: 4,
-        vocab: 576,
+        name: "oft-tiny",
+        oft: true,
+        ..TINY
     },
     MID,
     ModelPreset {

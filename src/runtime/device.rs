@@ -23,7 +23,7 @@ pub enum DeviceError {
          this one runs on the CPU only"
     )]
     NotBuilt(ComputeDevice),
-    #[error("cannot open {device}: {source}")]
+    #[error("cannot open {device}")]
     Open {
         device: ComputeDevice,
         source: candle_core::Error,
