@@ -11,7 +11,10 @@
     watchdog_timeout: 0.5     # s without a frame: a zero twist, the chunk stopped
     checkpoint: /models/openvla-7b-finetuned-libero-spatial
     unnorm_key: libero_spatial
-    dtype: f16                # 7B in f32 needs ~30 GB of memory
+    # A GPU (a binary from launch_scripts/build_cuda.sh): device cuda, dtype auto (bf16, as
+    # published). On the CPU, f16 halves the memory f32 needs (~30 GB for the 7B).
+    device: cuda
+    dtype: auto
     # The pixels the checkpoint was trained and scored on: LIBERO renders 256x256 and the
     # evaluation script (run_libero_eval -> resize_image) JPEG-round-trips and lanczos3-resizes
     # it, as the RLDS builder stored the training frames; then crops 0.9 of the area (the

@@ -11,7 +11,10 @@
     watchdog_timeout: 0.5     # s without a frame: a zero twist, the chunk stopped
     checkpoint: /models/openvla-7b-oft-finetuned-libero-spatial
     unnorm_key: libero_spatial
-    dtype: f16
+    # A GPU (a binary from launch_scripts/build_cuda.sh): device cuda, dtype auto (bf16, as
+    # published). On the CPU, f16 halves the memory f32 needs (~30 GB for the 7B).
+    device: cuda
+    dtype: auto
     # As OFT's run_libero_eval (prepare_images_for_vla): frames not at 224x224 get the RLDS
     # builder's JPEG round trip and TF lanczos3, then the 0.9-area center crop.
     image_pipeline: tf_eval

@@ -595,6 +595,34 @@ mod tests {
     }
 
     #[test]
+    fn device_and_dtype_take_their_names_and_keep_the_old_value_on_a_bad_one() {
+        let mut s = Settings::default();
+        assert_eq!((s.device, s.dtype), (ComputeDevice::Cpu, None));
+        s.apply("device", &ParameterValue::String("cuda:1".into()))
+            .unwrap();
+        s.apply("dtype", &ParameterValue::String("bf16".into()))
+            .unwrap();
+        assert_eq!(
+            (s.device, s.dtype),
+            (ComputeDevice::Cuda(1), Some(DType::BF16))
+        );
+        let err = s
+            .apply("device", &ParameterValue::String("gpu".into()))
+            .unwrap_err();
+        assert!(err.contains("expected cpu, cuda or cuda:N"), "{err}");
+        assert!(s
+            .apply("dtype", &ParameterValue::String("f64".into()))
+            .is_err());
+        assert_eq!(
+            (s.device, s.dtype),
+            (ComputeDevice::Cuda(1), Some(DType::BF16))
+        );
+        s.apply("dtype", &ParameterValue::String("auto".into()))
+            .unwrap();
+        assert_eq!(s.dtype, None);
+    }
+
+    #[test]
     fn layers_are_checked_against_the_model_depth() {
         let mut s = Settings {
             depth: Some(4),
