@@ -122,8 +122,9 @@ run openvla 150 "$bin" "${kernels[@]}" bench --preset "$preset" --weights in-mem
     --frames "$frames" --modes full,vla_cache,gated --out "$out/openvla.json"
 run oft 150 "$bin" "${kernels[@]}" bench --preset "$oft_preset" --weights in-memory --device "$device" \
     --frames "$frames" --modes full,vla_cache,gated --out "$out/oft.json"
-run quantized 150 "$bin" "${kernels[@]}" bench --preset "$preset" --weights in-memory --device "$device" \
-    --frames "$frames" --modes full,gated --quantize "$quant" --out "$out/quantized.json"
+# Quantizing at load runs on the host (each weight copied back once): fewer frames.
+run quantized 200 "$bin" "${kernels[@]}" bench --preset "$preset" --weights in-memory --device "$device" \
+    --frames $((frames / 2)) --modes full,gated --quantize "$quant" --out "$out/quantized.json"
 if [[ -n $torch_python ]]; then
     run pytorch 150 "$bin" "${kernels[@]}" bench --preset "$peer_preset" --weights in-memory --device "$device" \
         --frames "$frames" --modes full --peer "$torch_python" --peer-script tests/reference/torch_peer.py \

@@ -10,14 +10,14 @@ fn parameter_help() -> String {
     let mut text = String::from(
         "ROS arguments (after --ros-args): -p NAME:=VALUE, --params-file FILE, -r FROM:=TO \
          (also __node:=NAME, __ns:=/NS), --log-level LEVEL. ROS_DOMAIN_ID selects the domain.\n\n\
-         Parameters (* : changes live, from the next step on; c : while unconfigured, read at\n\
-         configure):\n",
+         Parameters (* : changes live, from the next step on; c : set while unconfigured\n\
+         (cleanup first), read at configure: the model, the subscriptions' QoS and the command\n\
+         outputs are made again then):\n",
     );
     for spec in SPECS {
         let live = match spec.when {
             node::params::When::Live => "*",
             node::params::When::Configure => "c",
-            node::params::When::Startup => " ",
         };
         text.push_str(&format!(
             "  {live} {:<28} {}\n",

@@ -2,6 +2,7 @@
 //! worker ([`lifecycle`](super::lifecycle) has the graph), the lifecycle_msgs services that
 //! request them, and `~/transition_event`.
 
+use std::cell::RefCell;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
@@ -9,10 +10,16 @@ use anyhow::{anyhow, Context as _, Result};
 use futures::{pin_mut, StreamExt};
 use ros2_client::{Message, Node, Publisher, Server, ServiceMapping, ServiceTypeName};
 
+use super::args::Names;
+use super::events::StepEvents;
 use super::lifecycle::{self, State, Transition};
+use super::params::Settings;
 use super::shared::{lock, Shared};
 use super::startup::{build_engine, StartupParameters};
-use super::wiring::{publisher_qos, ros_name, DdsOutputs, Wiring};
+use super::wiring::{
+    publisher_qos, ros_name, DdsOutputs, GripperClient, KeptEntities, Resubscribe, WiredSettings,
+    Wiring,
+};
 use super::worker::Worker;
 use crate::msgs::{self, ChangeStateRequest, ChangeStateResponse, TriggerRequest};
 use crate::policy::cache_config as knob;
@@ -45,9 +52,24 @@ enum Phase {
 
 type LifecycleServer<Resp> = Server<TriggerRequest, Resp>;
 
+/// What a configure needs to make the DDS entities again when their parameters changed.
+pub struct Rewiring {
+    pub names: Names,
+    pub events: StepEvents,
+    /// To the task that serves the subscriptions.
+    pub resubscribe: smol::channel::Sender<Resubscribe>,
+    /// To the task that runs the gripper action client.
+    pub gripper: smol::channel::Sender<Option<GripperClient>>,
+    /// What the entities in use were made from.
+    pub wired: Mutex<WiredSettings>,
+    /// The entities they replaced.
+    pub kept: Arc<KeptEntities>,
+}
+
 pub struct Managed {
     shared: Arc<Shared>,
     startup: StartupParameters,
+    rewiring: Rewiring,
     /// What the "ready" line names: the node, its domain and topics.
     banner: String,
     /// `None` while a transition runs.
@@ -106,13 +128,14 @@ impl Managed {
         w: &mut Wiring,
         shared: Arc<Shared>,
         startup: StartupParameters,
-        outputs: DdsOutputs,
+        (outputs, rewiring): (DdsOutputs, Rewiring),
         banner: String,
     ) -> Result<Self> {
         shared.set_lifecycle_state(State::Unconfigured.label(), false);
         Ok(Self {
             shared,
             startup,
+            rewiring,
             banner,
             phase: Mutex::new(Some(Phase::Unconfigured(Box::new(outputs)))),
             state: Mutex::new(State::Unconfigured),
@@ -150,7 +173,7 @@ impl Managed {
 
     /// Runs a requested transition; false (and the state it started from) when it is not
     /// available or its work failed.
-    pub async fn change(&self, node: &Node, request: &msgs::LifecycleTransition) -> bool {
+    pub async fn change(&self, node: &RefCell<Node>, request: &msgs::LifecycleTransition) -> bool {
         let state = self.state();
         let Some((transition, through, to)) = Transition::requested(state, request) else {
             tracing::warn!(
@@ -184,9 +207,18 @@ impl Managed {
     }
 
     /// The work of one transition: the phase it leaves, or the phase it started from.
-    async fn run(&self, transition: Transition, phase: Phase, node: &Node) -> (Result<()>, Phase) {
+    async fn run(
+        &self,
+        transition: Transition,
+        phase: Phase,
+        node: &RefCell<Node>,
+    ) -> (Result<()>, Phase) {
         match (transition, phase) {
             (Transition::Configure, Phase::Unconfigured(outputs)) => {
+                let outputs = match self.rewire(node, outputs).await {
+                    Ok(outputs) => outputs,
+                    Err((e, outputs)) => return (Err(e), Phase::Unconfigured(outputs)),
+                };
                 match self.configure(node).await {
                     Ok(engine) => (Ok(()), Phase::Inactive(Box::new(engine), outputs)),
                     Err(e) => (Err(e), Phase::Unconfigured(outputs)),
@@ -227,9 +259,81 @@ impl Managed {
         }
     }
 
+    /// Makes the subscriptions and command outputs again where their parameters changed
+    /// since they were made; the outputs to configure with, or the error and the old ones.
+    async fn rewire(
+        &self,
+        node: &RefCell<Node>,
+        outputs: Box<DdsOutputs>,
+    ) -> Result<Box<DdsOutputs>, (anyhow::Error, Box<DdsOutputs>)> {
+        let settings = self.shared.settings();
+        let wanted = WiredSettings::of(&settings);
+        let wired = *lock(&self.rewiring.wired);
+        if wanted.inputs_differ(&wired) {
+            if let Err(e) = self.resubscribe(&settings).await {
+                return Err((e, outputs));
+            }
+            tracing::info!(
+                image_qos_reliability = ?settings.image_reliability,
+                image_qos_depth = settings.image_depth,
+                instruction_qos_reliability = ?settings.instruction_reliability,
+                instruction_transient_local = settings.instruction_transient_local,
+                "subscriptions made again"
+            );
+        }
+        let outputs = if wanted.outputs_differ(&wired) {
+            let made = DdsOutputs::advertise(
+                &mut Wiring {
+                    node: &mut node.borrow_mut(),
+                    names: &self.rewiring.names,
+                },
+                &settings,
+                self.rewiring.events.clone(),
+            );
+            let (new, gripper) = match made {
+                Ok(made) => made,
+                Err(e) => return Err((e.context("cannot make the command outputs"), outputs)),
+            };
+            self.rewiring.kept.keep(outputs);
+            let _ = self.rewiring.gripper.send(gripper).await;
+            let c = &settings.commands;
+            tracing::info!(
+                twist_output = c.twist_output,
+                pose_output = c.pose_output,
+                gripper_output = c.gripper_output,
+                gripper_action = c.gripper_action,
+                "command outputs made again"
+            );
+            Box::new(new)
+        } else {
+            outputs
+        };
+        *lock(&self.rewiring.wired) = wanted;
+        Ok(outputs)
+    }
+
+    /// Asks the subscriptions' task to make them again, and waits until it has.
+    async fn resubscribe(&self, settings: &Settings) -> Result<()> {
+        let (done, made) = smol::channel::bounded(1);
+        let request = Resubscribe {
+            settings: settings.clone(),
+            done,
+        };
+        self.rewiring
+            .resubscribe
+            .send(request)
+            .await
+            .map_err(|_| anyhow!("the subscriptions' task has ended"))?;
+        match made.recv().await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(anyhow!("cannot make the subscriptions again: {e}")),
+            Err(_) => Err(anyhow!("the subscriptions' task has ended")),
+        }
+    }
+
     /// Loads the checkpoint off the executor (a 7B takes minutes), then shows the settings
     /// it resolved (the family's θ_m and patch counts) in the parameters.
-    async fn configure(&self, node: &Node) -> Result<Engine> {
+    async fn configure(&self, node: &RefCell<Node>) -> Result<Engine> {
         // The parameters as they are now: configure-time ones may have changed since start.
         let mut startup = self.startup.clone();
         startup.settings = self.shared.settings();
@@ -241,8 +345,9 @@ impl Managed {
         self.shared.replace_settings(startup.settings.clone());
         for name in RESOLVED {
             let value = &startup.values[name];
-            if node.get_parameter(name).as_ref() != Some(value) {
-                node.set_parameter(name, value.clone())
+            if node.borrow().get_parameter(name).as_ref() != Some(value) {
+                node.borrow()
+                    .set_parameter(name, value.clone())
                     .map_err(|e| anyhow!("cannot show the resolved {name}: {e}"))?;
             }
         }
@@ -273,7 +378,7 @@ impl Managed {
     }
 
     /// Serves the lifecycle services until the node stops.
-    pub async fn serve(&self, node: &Node) {
+    pub async fn serve(&self, node: &RefCell<Node>) {
         futures::join!(
             serve(
                 &self.change_state,

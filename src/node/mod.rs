@@ -26,8 +26,9 @@ pub mod startup;
 pub mod wiring;
 pub mod worker;
 
+use std::cell::RefCell;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{bail, Context as _, Result};
@@ -40,12 +41,14 @@ use ros2_client::{
 use crate::msgs;
 use args::{Names, RosArgs};
 use lifecycle::Transition;
-use managed::Managed;
+use managed::{Managed, Rewiring};
 use run_policy::RunPolicyServer;
 use shared::{Fault, Shared};
 use startup::{node_options, startup_parameters};
 pub use wiring::publisher_qos;
-use wiring::{ros_name, DdsOutputs, Inputs, Wiring};
+use wiring::{
+    ros_name, serve_gripper, serve_inputs, DdsOutputs, Inputs, KeptEntities, WiredSettings, Wiring,
+};
 
 pub const DEFAULT_NODE_NAME: &str = "gated_vla_node";
 const IMAGE_TOPIC: &str = "/camera/image_raw";
@@ -239,7 +242,7 @@ async fn serve_resets(server: &ResetServer, shared: &Shared) {
 /// subscription that has never matched (node.rs:936-947), e.g. the compressed topic when
 /// only raw images are published.
 async fn watch(
-    node: &Node,
+    node: &RefCell<Node>,
     shared: &Shared,
     publisher: &Publisher<msgs::DiagnosticArray>,
     image_topics: &[String],
@@ -251,7 +254,10 @@ async fn watch(
         if let Err(e) = publisher.publish(shared.diagnostic_array(fqn)) {
             tracing::warn!("cannot publish /diagnostics: {e:?}");
         }
-        let publishers: usize = image_topics.iter().map(|t| node.publisher_count(t)).sum();
+        let publishers: usize = image_topics
+            .iter()
+            .map(|t| node.borrow().publisher_count(t))
+            .sum();
         if had_publishers && publishers == 0 {
             shared.fault(Fault::PublisherLost, "every image publisher is gone".into());
         } else if !had_publishers && publishers > 0 {
@@ -288,9 +294,10 @@ pub fn run(ros: RosArgs, autostart: bool) -> Result<()> {
         names: &names,
     };
     let inputs = Inputs::subscribe(&mut w, &settings)?;
+    let image_topics = inputs.image_topics.clone();
     let (run_policy, step_events) = RunPolicyServer::new(&mut w)?;
     shared.set_task_events(step_events.clone());
-    let (outputs, gripper_client) = DdsOutputs::advertise(&mut w, &settings, step_events)?;
+    let (outputs, gripper_client) = DdsOutputs::advertise(&mut w, &settings, step_events.clone())?;
     let diagnostics = w.advertise(DIAGNOSTICS_TOPIC, ("diagnostic_msgs", "DiagnosticArray"))?;
     let resets = reset_server(&mut w)?;
     let banner = format!(
@@ -298,12 +305,32 @@ pub fn run(ros: RosArgs, autostart: bool) -> Result<()> {
         names.resolve(IMAGE_TOPIC),
         names.resolve(INSTRUCTION_TOPIC)
     );
-    let managed = Managed::new(&mut w, Arc::clone(&shared), startup, outputs, banner)?;
+    let (resubscribe, resubscriptions) = smol::channel::bounded(1);
+    let kept = Arc::new(KeptEntities::default());
+    let (gripper, gripper_clients) = smol::channel::bounded(1);
+    let rewiring = Rewiring {
+        names: names.clone(),
+        events: step_events,
+        resubscribe,
+        gripper,
+        wired: Mutex::new(WiredSettings::of(&settings)),
+        kept: Arc::clone(&kept),
+    };
+    let managed = Managed::new(
+        &mut w,
+        Arc::clone(&shared),
+        startup,
+        (outputs, rewiring),
+        banner,
+    )?;
     let parameter_services = param_services::ParameterServices::new(&mut node, &fqn)?;
     let spinner = node
         .spinner()
         .map_err(|e| anyhow::anyhow!("cannot create the spinner: {e:?}"))?;
     started.store(true, Ordering::SeqCst);
+    // Shared by the tasks below, each borrowing it for a call at a time: a configure makes
+    // subscriptions and publishers again through `&mut Node` while the others run.
+    let node = RefCell::new(node);
 
     let (stop_tx, stop_rx) = smol::channel::bounded::<()>(1);
     ctrlc::set_handler(move || {
@@ -332,15 +359,11 @@ pub fn run(ros: RosArgs, autostart: bool) -> Result<()> {
     };
     let all = async {
         futures::join!(
-            inputs.forward_all(&shared),
+            serve_inputs(&node, &names, &shared, (inputs, &kept), resubscriptions),
             serve_resets(&resets, &shared),
-            watch(&node, &shared, &diagnostics, &inputs.image_topics, &fqn),
+            watch(&node, &shared, &diagnostics, &image_topics, &fqn),
             parameter_services.run(&node, &shared),
-            async {
-                if let Some(client) = &gripper_client {
-                    client.run().await;
-                }
-            },
+            serve_gripper((gripper_client, &kept), gripper_clients),
             run_policy.run(&shared),
             managed.serve(&node),
         )

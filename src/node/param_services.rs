@@ -4,6 +4,8 @@
 //! through `Node::set_parameter`, so the validator, the set action and /parameter_events
 //! work as before.
 
+use std::cell::RefCell;
+
 use anyhow::{anyhow, Result};
 use futures::{pin_mut, StreamExt};
 use ros2_client::parameters::{raw, NumericRange, ParameterDescriptor};
@@ -178,8 +180,12 @@ impl ParameterServices {
     }
 
     /// Serves until the node stops.
-    pub async fn run(&self, node: &Node, shared: &Shared) {
-        let value = |name: &String| node.get_parameter(name).unwrap_or(ParameterValue::NotSet);
+    pub async fn run(&self, node: &RefCell<Node>, shared: &Shared) {
+        let value = |name: &String| {
+            node.borrow()
+                .get_parameter(name)
+                .unwrap_or(ParameterValue::NotSet)
+        };
         futures::join!(
             serve(&self.get, "get_parameters", |r: GetParametersRequest| {
                 GetParametersResponse {
@@ -209,7 +215,7 @@ impl ParameterServices {
                         .parameter
                         .into_iter()
                         .map(Parameter::from)
-                        .map(|p| set_one(node, shared, p).into())
+                        .map(|p| set_one(&node.borrow(), shared, p).into())
                         .collect(),
                 }
             }),
@@ -219,13 +225,13 @@ impl ParameterServices {
                 |r: SetParametersRequest| {
                     let params = r.parameter.into_iter().map(Parameter::from).collect();
                     SetParametersAtomicallyResponse {
-                        result: set_atomically(node, shared, params).into(),
+                        result: set_atomically(&node.borrow(), shared, params).into(),
                     }
                 }
             ),
             serve(&self.list, "list_parameters", |r: ListParametersRequest| {
                 ListParametersResponse {
-                    result: list(node.list_parameters(), &r.prefixes, r.depth),
+                    result: list(node.borrow().list_parameters(), &r.prefixes, r.depth),
                 }
             }),
             serve(
@@ -233,7 +239,11 @@ impl ParameterServices {
                 "describe_parameters",
                 |r: DescribeParametersRequest| {
                     DescribeParametersResponse {
-                        values: r.names.iter().map(|n| describe(node, n).into()).collect(),
+                        values: r
+                            .names
+                            .iter()
+                            .map(|n| describe(&node.borrow(), n).into())
+                            .collect(),
                     }
                 }
             ),

@@ -1,8 +1,11 @@
 //! The node's DDS entities: its subscriptions (camera, wrist camera, proprio, instruction,
 //! /clock), its publishers, and the tasks that hand every message to [`Shared`].
 
-use anyhow::Result;
+use std::cell::RefCell;
+use std::sync::Mutex;
 use std::time::Duration;
+
+use anyhow::Result;
 
 use futures::{pin_mut, FutureExt, StreamExt};
 use ros2_client::action::{ActionClient, ActionClientQosPolicies};
@@ -97,6 +100,138 @@ impl Wiring<'_> {
         self.node
             .create_publisher::<M>(&topic, None)
             .map_err(|e| anyhow::anyhow!("cannot publish on {ros}: {e:?}"))
+    }
+}
+
+/// The parameters the DDS entities are made from: a configure that finds them changed makes
+/// the entities again (the rest of the parameters are read where they are used).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WiredSettings {
+    /// The image and instruction subscriptions' QoS.
+    inputs: (Reliability, usize, Reliability, bool),
+    /// Which command outputs exist: twist, pose, gripper value, gripper action.
+    outputs: [bool; 4],
+}
+
+impl WiredSettings {
+    pub fn of(settings: &Settings) -> Self {
+        let c = &settings.commands;
+        Self {
+            inputs: (
+                settings.image_reliability,
+                settings.image_depth,
+                settings.instruction_reliability,
+                settings.instruction_transient_local,
+            ),
+            outputs: [
+                c.twist_output,
+                c.pose_output,
+                c.gripper_output,
+                c.gripper_action,
+            ],
+        }
+    }
+
+    pub fn inputs_differ(&self, other: &Self) -> bool {
+        self.inputs != other.inputs
+    }
+
+    pub fn outputs_differ(&self, other: &Self) -> bool {
+        self.outputs != other.outputs
+    }
+}
+
+/// DDS entities made again by a configure, kept (unread, unwritten) until the node exits.
+/// Dropped, they would linger in every peer's graph: RustDDS announces a dropped endpoint's
+/// disposal, but rclpy's DDS keeps the endpoint matched (measured: a dropped reader stayed
+/// in `get_subscriptions_info_by_topic` and a reliable rclpy publisher waited for its acks
+/// until it timed out). Kept, a reader still acknowledges what it is sent; the participant's
+/// end at exit removes them all.
+#[derive(Default)]
+pub struct KeptEntities(Mutex<Vec<Box<dyn std::any::Any + Send>>>);
+
+impl KeptEntities {
+    pub fn keep<T: Send + 'static>(&self, entities: T) {
+        self.0
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .push(Box::new(entities));
+    }
+}
+
+/// New subscriptions for the settings of a configure, and where to say they are made.
+pub struct Resubscribe {
+    pub settings: Settings,
+    pub done: smol::channel::Sender<Result<(), String>>,
+}
+
+/// Hands the subscriptions' messages to `shared`; a configure that changed their QoS sends
+/// [`Resubscribe`] and they are made again (a failure keeps the old ones and says why).
+pub async fn serve_inputs(
+    node: &RefCell<Node>,
+    names: &Names,
+    shared: &Shared,
+    (mut inputs, kept): (Inputs, &KeptEntities),
+    requests: smol::channel::Receiver<Resubscribe>,
+) {
+    loop {
+        let request = {
+            let forward = inputs.forward_all(shared).fuse();
+            let request = requests.recv().fuse();
+            pin_mut!(forward, request);
+            futures::select! {
+                () = forward => return,
+                request = request => request,
+            }
+        };
+        let Ok(Resubscribe { settings, done }) = request else {
+            return;
+        };
+        let made = Inputs::subscribe(
+            &mut Wiring {
+                node: &mut node.borrow_mut(),
+                names,
+            },
+            &settings,
+        );
+        let answer = match made {
+            Ok(new) => {
+                kept.keep(std::mem::replace(&mut inputs, new));
+                Ok(())
+            }
+            Err(e) => Err(format!("{e:#}")),
+        };
+        let _ = done.try_send(answer);
+    }
+}
+
+/// Runs the gripper action client, replaced by each configure that changed the command
+/// outputs (`None`: no client).
+pub async fn serve_gripper(
+    (mut client, kept): (Option<GripperClient>, &KeptEntities),
+    replacements: smol::channel::Receiver<Option<GripperClient>>,
+) {
+    loop {
+        let replacement = {
+            let run = async {
+                match &client {
+                    Some(c) => c.run().await,
+                    None => futures::future::pending().await,
+                }
+            }
+            .fuse();
+            let replacement = replacements.recv().fuse();
+            pin_mut!(run, replacement);
+            futures::select! {
+                // Its goal channel closed: idle until the next client.
+                () = run => Ok(None),
+                replacement = replacement => replacement,
+            }
+        };
+        match replacement {
+            Ok(new) => kept.keep(std::mem::replace(&mut client, new)),
+            Err(_) => return,
+        }
     }
 }
 

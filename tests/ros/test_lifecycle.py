@@ -1,12 +1,15 @@
 """gated_vla_node as a managed node, driven with real rclpy through lifecycle_msgs:
-configure loads the checkpoint, activate starts the worker, deactivate stops commands and
-drops the cache, cleanup frees the model, shutdown finalizes; a checkpoint that does not
-load fails configure cleanly and the node stays up."""
+configure loads the checkpoint (and makes again the subscriptions and command outputs whose
+parameters changed), activate starts the worker, deactivate stops commands and drops the
+cache, cleanup frees the model, shutdown finalizes; a checkpoint that does not load fails
+configure cleanly and the node stays up."""
 
 import time
 
 from lifecycle_msgs.msg import State, Transition, TransitionEvent
 from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
+from rclpy.qos import ReliabilityPolicy
+from std_msgs.msg import Float64
 
 from conftest import INBOX, TINY, Harness, demo_frames
 
@@ -109,4 +112,52 @@ def test_a_bad_checkpoint_fails_configure_and_the_node_stays_up(start_node, harn
     assert not refused.successful and "deactivate and clean it up" in refused.reason
     h.instruct()
     assert acts(h) is not None
+    assert node.alive()
+
+
+def test_configure_makes_again_the_subscriptions_and_outputs_whose_parameters_changed(start_node, harness):
+    """The subscriptions' QoS and which command outputs exist are configure-time parameters:
+    set while unconfigured, made again at cleanup -> configure, no restart."""
+    node = start_node("-p", "enable_output:=true", "-p", "watchdog_timeout:=0.0", autostart=False)
+    h = harness()
+    lc = Lifecycle(h)
+    n, grippers = h.node, []
+    n.create_subscription(Float64, "/vla/gripper_cmd", h._on(grippers), INBOX)
+
+    def image_subscriptions():
+        return [s.qos_profile.reliability for s in n.get_subscriptions_info_by_topic("/camera/image_raw")]
+
+    def cycle(**values):
+        assert lc.set(Transition.TRANSITION_DEACTIVATE) and lc.set(Transition.TRANSITION_CLEANUP)
+        results = h.set_params(**values)
+        assert all(r.successful for r in results), [r.reason for r in results]
+        assert lc.set(Transition.TRANSITION_CONFIGURE) and lc.set(Transition.TRANSITION_ACTIVATE)
+
+    assert lc.set(Transition.TRANSITION_CONFIGURE) and lc.set(Transition.TRANSITION_ACTIVATE)
+    h.instruct()
+    assert acts(h) is not None
+    assert n.count_publishers("/vla/gripper_cmd") == 0 and not grippers
+    (refused,) = h.set_params(gripper_output=True)
+    assert not refused.successful and "deactivate and clean it up" in refused.reason, refused.reason
+
+    cycle(gripper_output=True)
+    assert h.spin_until(lambda: n.count_publishers("/vla/gripper_cmd") == 1, 10), "gripper_output made its publisher"
+    h.instruct()
+    assert acts(h) is not None and h.spin_until(lambda: grippers, 3), "the new publisher sends the gripper value"
+
+    cycle(gripper_output=False, image_qos_reliability="reliable")
+    assert h.spin_until(lambda: ReliabilityPolicy.RELIABLE in image_subscriptions(), 10), image_subscriptions()
+    h.instruct()
+    assert acts(h, 2.0) is None, "a reliable subscription does not hear a best-effort camera"
+
+    cycle(image_qos_reliability="best_effort")
+    assert h.spin_until(lambda: image_subscriptions().count(ReliabilityPolicy.BEST_EFFORT) >= 2, 10)
+    h.spin_until(lambda: False, 1.0)  # discovery of the new subscription
+    h.instruct()
+    sent = len(grippers)
+    assert acts(h) is not None, "the camera is heard again"
+    h.spin_until(lambda: False, 1.0)
+    assert len(grippers) == sent, "gripper_output is off: no gripper value"
+    text = node.text()
+    assert text.count("subscriptions made again") == 2 and text.count("command outputs made again") == 2, text
     assert node.alive()

@@ -106,11 +106,11 @@ def test_parameters_set_refuse_and_switch_live(start_node, harness):
     (ro,) = h.set_params(checkpoint="/elsewhere")
     assert not ro.successful and "read when the node configures" in ro.reason, ro.reason
     (qos,) = h.set_params(image_qos_depth=5)
-    assert not qos.successful and "start-up only" in qos.reason, qos.reason
+    assert not qos.successful and "read when the node configures" in qos.reason, qos.reason
     assert h.get_param("margin_threshold") == 0.5
     assert h.get_param("cache_mode") == "gated"
 
-    # Descriptions and ranges, for `ros2 param describe`; start-up-only ones are read-only.
+    # Descriptions and ranges, for `ros2 param describe`; configure-time ones are read-only.
     margin, ckpt = h.call(h.params.describe_parameters(["margin_threshold", "checkpoint"])).descriptors
     assert "θ_m" in margin.description and not margin.read_only
     assert (margin.floating_point_range[0].from_value, margin.floating_point_range[0].to_value) == (0.0, 1.0)

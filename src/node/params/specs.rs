@@ -13,10 +13,9 @@ use crate::policy::CacheConfig;
 pub enum When {
     /// From the next step on.
     Live,
-    /// Read when the node configures (loads the model): settable while it is unconfigured.
+    /// Read when the node configures (loads the model, and makes again the subscriptions and
+    /// command outputs whose parameters changed): settable while it is unconfigured.
     Configure,
-    /// Read at start-up only (DDS entities are made from it); a later set is refused.
-    Startup,
 }
 
 pub struct Spec {
@@ -271,7 +270,7 @@ pub const SPECS: &[Spec] = &[
         name: "twist_output",
         description: "publish geometry_msgs/TwistStamped on /vla/twist_cmd (MoveIt Servo's \
                       delta_twist_cmds): the delta over the control period",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
@@ -301,14 +300,14 @@ pub const SPECS: &[Spec] = &[
         description: "publish geometry_msgs/PoseStamped on /vla/pose_cmd: the end-effector pose \
                       (/vla/ee_pose, or TF with base_frame and ee_frame) plus the delta, for \
                       Cartesian controllers",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
     Spec {
         name: "gripper_output",
         description: "publish the gripper value as std_msgs/Float64 on /vla/gripper_cmd",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
@@ -316,7 +315,7 @@ pub const SPECS: &[Spec] = &[
         name: "gripper_action",
         description: "send control_msgs/GripperCommand goals to /gripper_controller/gripper_cmd \
                       when the gripper's state changes (with hysteresis)",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
@@ -380,45 +379,41 @@ pub const SPECS: &[Spec] = &[
     Spec {
         name: "image_qos_reliability",
         description: "best_effort | reliable: the image subscriptions (sensor data: best_effort)",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::String("best_effort".into()),
     },
     Spec {
         name: "image_qos_depth",
         description: "in [1, 100]: keep-last depth of the image subscriptions",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::Int(1, 100),
         default: || ParameterValue::Integer(1),
     },
     Spec {
         name: "instruction_qos_reliability",
         description: "best_effort | reliable: the instruction subscription",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::String("reliable".into()),
     },
     Spec {
         name: "instruction_qos_durability",
         description: "volatile | transient_local: the instruction subscription",
-        when: When::Startup,
+        when: When::Configure,
         range: Range::None,
         default: || ParameterValue::String("volatile".into()),
     },
 ];
 
 /// Whether a parameter may change now: live ones always, configure-time ones while the node
-/// is unconfigured, start-up ones never once the node runs.
+/// is unconfigured.
 pub fn changeable(spec: &Spec, unconfigured: bool) -> Result<(), String> {
     match spec.when {
         When::Live => Ok(()),
         When::Configure if unconfigured => Ok(()),
         When::Configure => Err(format!(
             "{} is read when the node configures; deactivate and clean it up, then set it",
-            spec.name
-        )),
-        When::Startup => Err(format!(
-            "{} is read at start-up only; restart the node to change it",
             spec.name
         )),
     }
