@@ -13,6 +13,7 @@ use rayon::prelude::*;
 use serde_json::json;
 
 use super::config::{ACTION_DIM, OPENVLA_IMAGE_SIZE};
+use super::weights::{not_found, of_shape};
 use crate::synthetic::SplitMix;
 
 /// A vision tower shape: (timm id, embed_dim, depth, heads, mlp, registers, class token, LayerScale).
@@ -499,25 +500,11 @@ impl SimpleBackend for RandomWeights {
         dtype: DType,
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
-        let tensor = self.get_unchecked(name, dtype, dev)?;
-        if tensor.shape() != &shape {
-            Err(candle_core::Error::UnexpectedShape {
-                msg: format!("shape mismatch for {name}"),
-                expected: shape,
-                got: tensor.shape().clone(),
-            }
-            .bt())?
-        }
-        Ok(tensor)
+        of_shape(self.get_unchecked(name, dtype, dev)?, shape, name)
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        let &i = self.index.get(name).ok_or_else(|| {
-            candle_core::Error::CannotFindTensor {
-                path: name.to_string(),
-            }
-            .bt()
-        })?;
+        let &i = self.index.get(name).ok_or_else(|| not_found(name))?;
         let (_, shape, fill) = &self.weights.specs[i];
         let tensor = match (fill, dev) {
             (_, Device::Cpu) => self

@@ -100,12 +100,7 @@ impl ShardReader {
     }
 
     fn read(&self, name: &str) -> Result<Tensor> {
-        let entry = self.entries.get(name).ok_or_else(|| {
-            candle_core::Error::CannotFindTensor {
-                path: name.to_string(),
-            }
-            .bt()
-        })?;
+        let entry = self.entries.get(name).ok_or_else(|| not_found(name))?;
         let (path, file) = &self.shards[entry.shard];
         let mut bytes = vec![0u8; entry.len];
         file.read_exact_at(&mut bytes, entry.start).map_err(|e| {
@@ -118,6 +113,27 @@ impl ShardReader {
     }
 }
 
+/// The tensor a backend found for `name`, if it has the shape the model asked for.
+pub(super) fn of_shape(tensor: Tensor, shape: Shape, name: &str) -> Result<Tensor> {
+    if tensor.shape() != &shape {
+        Err(candle_core::Error::UnexpectedShape {
+            msg: format!("shape mismatch for {name}"),
+            expected: shape,
+            got: tensor.shape().clone(),
+        }
+        .bt())?
+    }
+    Ok(tensor)
+}
+
+/// The error of a backend without `name`.
+pub(super) fn not_found(name: &str) -> candle_core::Error {
+    candle_core::Error::CannotFindTensor {
+        path: name.to_string(),
+    }
+    .bt()
+}
+
 impl SimpleBackend for ShardReader {
     fn get(
         &self,
@@ -127,16 +143,7 @@ impl SimpleBackend for ShardReader {
         dtype: DType,
         dev: &Device,
     ) -> Result<Tensor> {
-        let tensor = self.get_unchecked(name, dtype, dev)?;
-        if tensor.shape() != &shape {
-            Err(candle_core::Error::UnexpectedShape {
-                msg: format!("shape mismatch for {name}"),
-                expected: shape,
-                got: tensor.shape().clone(),
-            }
-            .bt())?
-        }
-        Ok(tensor)
+        of_shape(self.get_unchecked(name, dtype, dev)?, shape, name)
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> Result<Tensor> {
