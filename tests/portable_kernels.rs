@@ -10,7 +10,7 @@ use gated_vla::runtime::ComputeDevice;
 
 #[test]
 fn portable_kernels_reproduce_the_goldens_and_vla_cache_stays_exact() {
-    gated_vla::model::kernels::use_portable_kernels();
+    gated_vla::kernels::use_portable_kernels();
     let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
     for dtype in [DType::F32, DType::BF16] {
         let report = goldens::check(&fixtures, ComputeDevice::Cpu, dtype).unwrap();

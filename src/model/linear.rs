@@ -7,10 +7,11 @@ use candle_core::quantized::QMatMul;
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::kernels::{
+use super::quant::QuantSource;
+use crate::kernels::blocks::BlockWeight;
+use crate::kernels::{
     bias_epilogue, native_device, native_kernels, transpose, Epilogue, Gemv, RowDot,
 };
-use super::quant::{BlockWeight, QuantSource};
 
 /// `y = x W^T (+ b)` for `W` published as `[out, in]`.
 ///

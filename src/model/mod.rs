@@ -1,9 +1,8 @@
 //! OpenVLA (Prismatic) in candle: vision towers, projector, Llama, prompt, and loading.
 
-pub mod attention;
 pub mod checkpoint;
 pub mod config;
-pub mod kernels;
+pub mod decode;
 pub mod linear;
 pub mod llama;
 pub mod oft;
@@ -11,7 +10,6 @@ pub mod projector;
 pub mod prompt;
 pub mod quant;
 pub mod random_checkpoint;
-pub mod vexp;
 pub mod vit;
 pub mod weights;
 
@@ -220,7 +218,7 @@ impl OpenVla {
             Ok(tower.vit.forward(&pixels)?.squeeze(0)?)
         };
         // On the CPU the towers share the thread pool; a GPU queues them on one stream.
-        if kernels::native_device(&self.device) {
+        if crate::kernels::native_device(&self.device) {
             self.towers.par_iter().map(features).collect()
         } else {
             self.towers.iter().map(features).collect()

@@ -3,8 +3,8 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::kernels::Epilogue;
 use super::linear::Linear;
+use crate::kernels::Epilogue;
 
 /// `fused-gelu-mlp` (fc1-GELU-fc2-GELU-fc3) for fused towers, `gelu-mlp` (fc1-GELU-fc2) otherwise.
 pub struct Projector {

@@ -6,10 +6,10 @@
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{layer_norm, LayerNorm, LayerNormConfig, VarBuilder};
 
-use super::attention::Attention as FusedAttention;
 use super::config::{VisionTowerConfig, VitActivation};
-use super::kernels::{scaled_softmax, Epilogue};
 use super::linear::Linear;
+use crate::kernels::attention::Attention as FusedAttention;
+use crate::kernels::{scaled_softmax, Epilogue};
 
 const LAYER_NORM_EPS: f64 = 1e-6;
 

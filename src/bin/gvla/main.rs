@@ -130,7 +130,7 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     if cli.kernels == KernelSet::Portable {
-        gated_vla::model::kernels::use_portable_kernels();
+        gated_vla::kernels::use_portable_kernels();
     }
     // `sim eval --ros` speaks DDS through ros2-client, which wants ROS_DISTRO.
     gated_vla::node::logging::settle_ros_distro(false);

@@ -10,8 +10,7 @@ use candle_core::{DType, Device, Layout, Result, Storage, Tensor};
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
-use super::kernels::native_kernels;
-use super::vexp;
+use super::{native_kernels, vexp};
 
 /// Query rows per task: blocks of the prefill's ~280 rows keep every thread busy and the
 /// scores of one task (`QUERY_BLOCK x kv_len`) in the L2 cache.
@@ -241,7 +240,7 @@ fn product(
 
 /// `[n, kv_len]` additive mask: a row at position p sees keys at positions <= p (`None`
 /// where every row sees them all), for candle's composed attention.
-pub(super) fn causal_mask(
+pub fn causal_mask(
     positions: &[u32],
     kv_len: usize,
     causal: bool,
