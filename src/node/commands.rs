@@ -3,8 +3,8 @@
 //! as Float64 and as control_msgs/GripperCommand goals when its state changes. The
 //! arithmetic is the runtime's (`runtime::commands`); this is the ROS side.
 
+use super::outputs::Outputs;
 use super::params::Settings;
-use super::worker::Outputs;
 use crate::action::GRIPPER;
 use crate::msgs::{self, Header, Time};
 use crate::runtime::commands::{self, ControlPeriod, GripperHysteresis, Pose};

@@ -17,6 +17,7 @@ pub mod events;
 pub mod lifecycle;
 pub mod logging;
 pub mod managed;
+pub mod outputs;
 pub mod param_services;
 pub mod params;
 pub mod planner;

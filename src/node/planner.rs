@@ -10,13 +10,10 @@ use std::thread::JoinHandle;
 
 use anyhow::{Context as _, Result};
 
-use super::shared::{Fault, Frame, Shared};
+use super::shared::{Fault, Frame, Shared, StepOutcome};
 use crate::policy::engine::Observation;
-use crate::policy::{CacheConfig, Engine, StepReport};
+use crate::policy::{CacheConfig, Engine};
 use crate::runtime::{self, Needs};
-
-/// A step's report, or the fault it ended in.
-pub type StepOutcome = Result<StepReport, (Fault, String)>;
 
 /// What the checkpoint takes for one step. The frames come still encoded: decoding a
 /// large or compressed frame takes milliseconds, which belong to the planner's thread,

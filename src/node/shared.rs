@@ -16,14 +16,17 @@ use image::RgbImage;
 
 use super::events::{StepEvent, StepEvents};
 use super::params::Settings;
-use super::planner::StepOutcome;
 use crate::msgs::{
     self, CacheDiagnostics, DiagnosticArray, DiagnosticStatus, Header, KeyValue, Time,
 };
+use crate::policy::StepReport;
 use crate::runtime::image::{decode_compressed, decode_image, DecodeError};
 use crate::runtime::tf::{Rigid, TfTree};
 use crate::runtime::{Clock, Companions, Stamped};
 use glam::{DQuat, DVec3};
+
+/// A step's report, or the fault it ended in.
+pub type StepOutcome = Result<StepReport, (Fault, String)>;
 
 /// A frame as it came off the wire; decoded by the worker, never in a DDS callback.
 pub enum Frame {

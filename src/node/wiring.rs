@@ -17,9 +17,9 @@ use ros2_client::{
 
 use super::args::Names;
 use super::events::{StepEvent, StepEvents};
+use super::outputs::Outputs;
 use super::params::{Reliability, Settings};
 use super::shared::{Fault, Frame, Shared};
-use super::worker::Outputs;
 use super::{
     ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CHUNK_TOPIC, CLOCK_TOPIC, COMPRESSED_TOPIC,
     EE_POSE_TOPIC, GRIPPER_ACTION, GRIPPER_TOPIC, IMAGE_TOPIC, INSTRUCTION_TOPIC, POSE_TOPIC,

@@ -14,23 +14,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use super::commands::Commander;
+pub use super::outputs::Outputs;
 use super::params::Settings;
-use super::planner::{Inputs, Planner, StepOutcome};
-use super::shared::{lock, Fault, Frame, Inbox, Shared};
-use crate::msgs::{self, CacheDiagnostics};
+use super::planner::{Inputs, Planner};
+use super::shared::{lock, Fault, Frame, Inbox, Shared, StepOutcome};
+use crate::msgs;
 use crate::policy::Engine;
 use crate::runtime::{ActionGuard, Companions, FrameStamp, Refusal, StepRecord};
-
-/// Where the worker's messages go: DDS publishers in the node, a recorder in tests.
-pub trait Outputs {
-    fn action(&self, msg: msgs::Action) -> Result<(), String>;
-    fn chunk(&self, msg: msgs::ActionChunk) -> Result<(), String>;
-    fn diagnostics(&self, msg: CacheDiagnostics) -> Result<(), String>;
-    fn twist(&self, msg: msgs::TwistStamped) -> Result<(), String>;
-    fn pose(&self, msg: msgs::PoseStamped) -> Result<(), String>;
-    fn gripper(&self, msg: msgs::Float64) -> Result<(), String>;
-    fn gripper_goal(&self, goal: msgs::GripperCommandGoal) -> Result<(), String>;
-}
 
 /// One camera frame with OpenVLA-OFT's companions as the inbox held them.
 struct Observation {

@@ -15,6 +15,7 @@ pub mod eval;
 pub mod expert;
 pub mod plots;
 pub mod render;
+pub mod results;
 pub mod ros;
 pub mod scene;
 pub mod tasks;

@@ -7,7 +7,7 @@ use anyhow::{anyhow, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::eval::{EpisodeResult, RunSummary};
+use super::results::{EpisodeResult, RunSummary};
 use crate::plots::gating_trace::{
     draw as draw_trace, Band, GatingTrace, Panel, Series, TracePoint,
 };

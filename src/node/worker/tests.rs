@@ -4,7 +4,7 @@
 use std::sync::Mutex;
 
 use super::*;
-use crate::msgs::{Header, Image, Time};
+use crate::msgs::{CacheDiagnostics, Header, Image, Time};
 use crate::policy::StepReport;
 use crate::runtime::{EngineSpec, FrameStamp, GuardedChunk};
 

@@ -1,0 +1,70 @@
+//! What a closed-loop evaluation produces: per-step traces, episodes, per-run summaries (the
+//! table, the JSON and the plots read these).
+
+use serde::Serialize;
+
+use super::tasks::Suite;
+use crate::policy::{CacheMode, GatedRun};
+use crate::runtime::StepRecord;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSpec {
+    pub name: String,
+    pub mode: Option<CacheMode>,
+    /// The gate of a gated run.
+    pub gated: Option<GatedRun>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepTrace {
+    /// None for the expert, which has no confidence.
+    pub margin: Option<f32>,
+    pub gate_fired: bool,
+    pub tflops: f64,
+    pub tflops_full: f64,
+    /// Expert phase, or for a policy what the scene shows: holding, closed, near target, open.
+    pub phase: String,
+}
+
+impl StepTrace {
+    pub(super) fn of(record: &StepRecord, phase: String) -> Self {
+        Self {
+            margin: Some(record.report.margin),
+            gate_fired: record.report.gate_fired,
+            tflops: record.report.tflops,
+            tflops_full: record.report.tflops_full,
+            phase,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeResult {
+    pub run: String,
+    pub suite: Suite,
+    pub seed: u64,
+    pub instruction: String,
+    pub success: bool,
+    pub steps: Vec<StepTrace>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SuiteScore {
+    pub suite: Suite,
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub mean_steps: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    pub spec: RunSpec,
+    pub suites: Vec<SuiteScore>,
+    pub average_success: f64,
+    /// Mean TFLOPs per step (VLA-Cache convention: LLM prefill).
+    pub tflops: f64,
+    /// This run's TFLOPs over what full inference would have spent on the same steps.
+    pub ratio_to_full: f64,
+    /// Share of steps where the gate dropped the cache.
+    pub gate_rate: f64,
+}
