@@ -6,6 +6,9 @@ pub mod frames;
 pub mod goldens;
 pub mod peer;
 pub mod rates;
+mod table;
+
+pub use table::markdown;
 
 use std::path::PathBuf;
 
@@ -233,11 +236,10 @@ pub fn run(ckpt: Checkpoint, options: &BenchOptions) -> Result<BenchReport> {
         anyhow::bail!("--peer compares with full: add full to --modes");
     }
     let device = options.device.open()?;
-    let checkpoint = ckpt.dir.as_path();
     if options.float_baseline && ckpt.quantized_llm.is_some() {
         anyhow::bail!(
             "{} is quantized: the float baseline needs the float checkpoint (and --quantize)",
-            checkpoint.display()
+            ckpt.dir.display()
         );
     }
     let prompt_ids =
@@ -264,101 +266,33 @@ pub fn run(ckpt: Checkpoint, options: &BenchOptions) -> Result<BenchReport> {
             bench_engine(&ckpt, &device, &load, CacheMode::Full, options)
         })
         .transpose()?;
-    let mut float_steps = float_engine.as_ref().map(|_| Vec::new());
-    let mut peer = match &options.peer {
-        Some(_) if engines[0].model().oft.is_some() => {
-            anyhow::bail!("the PyTorch peer runs OpenVLA checkpoints, not OpenVLA-OFT")
-        }
-        Some(p) => Some(TorchPeer::spawn(
-            &p.python,
-            &p.script,
-            &PeerModel {
-                checkpoint,
-                random_weights: matches!(ckpt.weights, WeightSource::Random(_)),
-                device: options.device,
-                dtype: options.load.dtype,
-            },
-            candle_core::utils::get_num_threads(),
-            &prompt_ids,
-            engines[0].action_dim(),
-        )?),
-        None => None,
-    };
-    let mut peer_steps = Vec::new();
-    let progress = indicatif::ProgressBar::new((options.frames * engines.len()) as u64);
-    let mut reports: Vec<Vec<StepReport>> = vec![Vec::new(); engines.len()];
-    let mut static_shares = Vec::new();
-    let mut previous = None;
-    for t in 0..options.frames {
-        let observed = episode.images(t);
-        let frame = &observed[0];
-        let size = engines[0].model().image_size();
-        let prepared = prepare_frame(frame, size, Default::default())?;
-        if let Some(prev) = &previous {
-            let n = static_patches(
-                prev,
-                &prepared,
-                engines[0].model().patch_size(),
-                engines[0].cache_config().similarity_threshold,
-                usize::MAX,
-            )
-            .len();
-            static_shares.push(n as f64 / engines[0].model().num_patches() as f64);
-        }
-        previous = Some(prepared);
-        for (engine, out) in engines.iter_mut().zip(reports.iter_mut()) {
-            out.push(episode.step(engine, t, &options.instruction)?);
-            progress.inc(1);
-        }
-        if let (Some(engine), Some(steps)) = (&mut float_engine, &mut float_steps) {
-            steps.push(episode.step(engine, t, &options.instruction)?);
-        }
-        if let Some(peer) = &mut peer {
-            peer_steps.push(peer.step()?);
-        }
-    }
-    progress.finish_and_clear();
-    let peer_info = peer.take().map(|p| p.info.clone());
-    let float_tokens: Option<Vec<Vec<u32>>> = float_steps
+    let mut peer = spawn_peer(&ckpt, options, &engines[0], &prompt_ids)?;
+    let timed = run_frames(
+        &episode,
+        &mut engines,
+        float_engine.as_mut(),
+        peer.as_mut(),
+        options,
+    )?;
+    let float_tokens: Option<Vec<Vec<u32>>> = timed
+        .float
         .as_ref()
         .map(|steps| steps.iter().map(|r| r.token_ids.clone()).collect());
+    let full = full_index.map(|i| &timed.reports[i][..]);
     let summaries: Vec<ModeResult> = options
         .modes
         .iter()
-        .zip(&reports)
-        .map(|(&mode, steps)| {
-            summarize(
-                mode,
-                steps,
-                full_index.map(|i| &reports[i][..]),
-                float_tokens.as_deref(),
-            )
-        })
+        .zip(&timed.reports)
+        .map(|(&mode, steps)| summarize(mode, steps, full, float_tokens.as_deref()))
         .collect();
-    let peer = peer_info
-        .zip(full_index)
-        .map(|(info, i)| peer_result(info, &peer_steps, &reports[i]));
-    let text = &engines[0].model().config.text_config;
-    let is_oft = engines[0].model().oft.is_some();
+    let peer = peer
+        .take()
+        .zip(full)
+        .map(|(p, full)| peer_result(p.info.clone(), &timed.peer, full));
     let bounds = full_index
-        .filter(|_| !is_oft)
+        .filter(|_| engines[0].model().oft.is_none())
         .zip(rates.as_ref())
-        .map(|(i, rates)| {
-            bounds(
-                &summaries[i],
-                rates,
-                text,
-                prefill_rows,
-                engines[i].action_dim(),
-                // The model's own format: a `gvla quantize` checkpoint is quantized unasked.
-                engines[i]
-                    .model()
-                    .quantization
-                    .map_or(options.load.dtype.size_in_bytes() as f64, |q| {
-                        q.bytes_per_weight()
-                    }),
-            )
-        });
+        .map(|(i, rates)| model_bounds(&summaries[i], rates, &engines[i], prefill_rows, options));
     let memory = if options.memory_steps > 0 {
         let engine = engines.last_mut().context("no engine")?;
         Some(memory_check(engine, &episode.scene, options)?)
@@ -366,7 +300,7 @@ pub fn run(ckpt: Checkpoint, options: &BenchOptions) -> Result<BenchReport> {
         None
     };
     Ok(BenchReport {
-        checkpoint: checkpoint.display().to_string(),
+        checkpoint: ckpt.dir.display().to_string(),
         weights: match ckpt.weights {
             WeightSource::Files(_) => "files",
             WeightSource::Random(_) => "in-memory",
@@ -380,21 +314,133 @@ pub fn run(ckpt: Checkpoint, options: &BenchOptions) -> Result<BenchReport> {
         peer,
         frames: options.frames,
         margin_threshold: engines[0].cache_config().margin_threshold,
-        mean_static_share: mean(static_shares.into_iter()),
+        mean_static_share: mean(timed.static_shares.into_iter()),
         modes: summaries,
-        float_full: float_steps.as_ref().map(|steps| {
-            summarize(
-                CacheMode::Full,
-                steps,
-                full_index.map(|i| &reports[i][..]),
-                float_tokens.as_deref(),
-            )
-        }),
+        float_full: timed
+            .float
+            .as_ref()
+            .map(|steps| summarize(CacheMode::Full, steps, full, float_tokens.as_deref())),
         peak_rss_mb: rss_mb().1,
         weights_mb: engines[0].model().weight_bytes as f64 / 1e6,
-        engines: engines.len() + usize::from(float_steps.is_some()),
+        engines: engines.len() + usize::from(timed.float.is_some()),
         memory,
     })
+}
+
+/// The PyTorch peer on the same checkpoint, device and dtype, if asked for.
+fn spawn_peer(
+    ckpt: &Checkpoint,
+    options: &BenchOptions,
+    engine: &Engine,
+    prompt_ids: &[u32],
+) -> Result<Option<TorchPeer>> {
+    let Some(p) = &options.peer else {
+        return Ok(None);
+    };
+    if engine.model().oft.is_some() {
+        anyhow::bail!("the PyTorch peer runs OpenVLA checkpoints, not OpenVLA-OFT");
+    }
+    let model = PeerModel {
+        checkpoint: &ckpt.dir,
+        random_weights: matches!(ckpt.weights, WeightSource::Random(_)),
+        device: options.device,
+        dtype: options.load.dtype,
+    };
+    let threads = candle_core::utils::get_num_threads();
+    let peer = TorchPeer::spawn(
+        &p.python,
+        &p.script,
+        &model,
+        threads,
+        prompt_ids,
+        engine.action_dim(),
+    )?;
+    Ok(Some(peer))
+}
+
+/// Every engine's steps over the episode, frame by frame (so that they share the machine's
+/// load), with the float baseline's and the peer's.
+struct Timed {
+    reports: Vec<Vec<StepReport>>,
+    float: Option<Vec<StepReport>>,
+    peer: Vec<peer::PeerStep>,
+    /// Share of each frame's patches static against the frame before.
+    static_shares: Vec<f64>,
+}
+
+fn run_frames(
+    episode: &BenchEpisode,
+    engines: &mut [Engine],
+    mut float_engine: Option<&mut Engine>,
+    mut peer: Option<&mut TorchPeer>,
+    options: &BenchOptions,
+) -> Result<Timed> {
+    let progress = indicatif::ProgressBar::new((options.frames * engines.len()) as u64);
+    let mut timed = Timed {
+        reports: vec![Vec::new(); engines.len()],
+        float: float_engine.as_ref().map(|_| Vec::new()),
+        peer: Vec::new(),
+        static_shares: Vec::new(),
+    };
+    let mut previous = None;
+    for t in 0..options.frames {
+        let prepared = prepare_frame(
+            &episode.images(t)[0],
+            engines[0].model().image_size(),
+            Default::default(),
+        )?;
+        if let Some(prev) = &previous {
+            timed
+                .static_shares
+                .push(static_share(prev, &prepared, &engines[0]));
+        }
+        previous = Some(prepared);
+        for (engine, out) in engines.iter_mut().zip(timed.reports.iter_mut()) {
+            out.push(episode.step(engine, t, &options.instruction)?);
+            progress.inc(1);
+        }
+        if let (Some(engine), Some(steps)) = (float_engine.as_deref_mut(), &mut timed.float) {
+            steps.push(episode.step(engine, t, &options.instruction)?);
+        }
+        if let Some(peer) = peer.as_deref_mut() {
+            timed.peer.push(peer.step()?);
+        }
+    }
+    progress.finish_and_clear();
+    Ok(timed)
+}
+
+/// Share of a frame's patches whose similarity to the previous frame passes stage 1.
+fn static_share(previous: &RgbImage, frame: &RgbImage, engine: &Engine) -> f64 {
+    let model = engine.model();
+    let similarity = engine.cache_config().similarity_threshold;
+    let n = static_patches(previous, frame, model.patch_size(), similarity, usize::MAX).len();
+    n as f64 / model.num_patches() as f64
+}
+
+/// The full steps' prefill and decode against the machine's rates, in the model's own
+/// weight format (a `gvla quantize` checkpoint is quantized unasked).
+fn model_bounds(
+    full: &ModeResult,
+    rates: &MachineRates,
+    engine: &Engine,
+    prefill_rows: usize,
+    options: &BenchOptions,
+) -> Bounds {
+    let bytes_per_weight = engine
+        .model()
+        .quantization
+        .map_or(options.load.dtype.size_in_bytes() as f64, |q| {
+            q.bytes_per_weight()
+        });
+    bounds(
+        full,
+        rates,
+        &engine.model().config.text_config,
+        prefill_rows,
+        engine.action_dim(),
+        bytes_per_weight,
+    )
 }
 
 fn peer_result(info: peer::PeerInfo, peer: &[peer::PeerStep], full: &[StepReport]) -> PeerResult {
@@ -545,83 +591,4 @@ fn memory_check(
         rss_mb_at_end: rss_mb().0,
         kv_store_mb: engine.kv_store_bytes() as f64 / 1e6,
     })
-}
-
-/// The table as markdown.
-pub fn markdown(report: &BenchReport) -> String {
-    let weights = match report.quantization {
-        Some(q) => format!("{} (LLM linear layers {q})", report.dtype),
-        None => report.dtype.clone(),
-    };
-    let machine = match &report.rates {
-        Some(rates) => format!("{} threads on {}", report.threads, rates.cpu),
-        None => report.device.clone(),
-    };
-    let mut s = format!(
-        "checkpoint `{}` (weights {}), {} x {}, {} frames, mean static share {:.2}, θ_m {}, peak RSS {:.0} MB for {} engine(s) of {:.0} MB of weights ({:.2}x)\n\n",
-        report.checkpoint, report.weights, weights, machine, report.frames,
-        report.mean_static_share, report.margin_threshold, report.peak_rss_mb, report.engines,
-        report.weights_mb, report.peak_rss_mb / (report.weights_mb * report.engines as f64)
-    );
-    s.push_str("| mode | median step ms | vision ms | prefill ms | decode ms | selection ms (share) | TFLOPs (paper) | TFLOPs (complete) | gate rate | reused patches | agreement | step time / full | prefill time / full | TFLOPs / full | complete / full |\n");
-    s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
-    for m in &report.modes {
-        s.push_str(&format!(
-            "| {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} ({:.2}%) | {:.4} | {:.4} | {:.2} | {:.1} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
-            m.mode.as_str(), m.median_step_ms, m.median_vision_ms, m.median_prefill_ms, m.median_decode_ms,
-            m.median_selection_ms, 100.0 * m.selection_share,
-            m.tflops, m.tflops_complete, m.gate_rate, m.mean_reused_patches, m.token_agreement_with_full,
-            m.step_time_ratio, m.prefill_time_ratio, m.tflops_ratio, m.tflops_complete_ratio
-        ));
-    }
-    if let Some(m) = &report.float_full {
-        s.push_str(&format!(
-            "| full, float weights | {:.1} | {:.1} | {:.1} | {:.1} | | {:.4} | {:.4} | | | | **quantized / float: {:.3}** | {:.3} | | |\n",
-            m.median_step_ms, m.median_vision_ms, m.median_prefill_ms, m.median_decode_ms,
-            m.tflops, m.tflops_complete, 1.0 / m.step_time_ratio, 1.0 / m.prefill_time_ratio
-        ));
-    }
-    if let Some(p) = &report.peer {
-        s.push_str(&format!(
-            "| PyTorch {} eager ({} threads) | {:.1} | {:.1} | {:.1} | {:.1} | | | | | | | **full / PyTorch: {:.3}** | | | |\n",
-            p.torch, p.threads, p.median_step_ms, p.median_vision_ms, p.median_prefill_ms,
-            p.median_decode_ms, p.step_time_ratio
-        ));
-    }
-    let float: Vec<String> = report
-        .modes
-        .iter()
-        .filter_map(|m| {
-            m.token_agreement_with_float
-                .zip(m.tokens_equal_to_float)
-                .map(|(a, t)| format!("{} {a:.3} of frames ({t:.3} of tokens)", m.mode.as_str()))
-        })
-        .collect();
-    if !float.is_empty() {
-        s.push_str(&format!(
-            "\ntoken agreement with float full on the same frames: {}\n",
-            float.join(", ")
-        ));
-    }
-    if let Some(rates) = &report.rates {
-        s.push_str(&format!(
-            "\nmachine (same run): GEMM {:.1} GFLOP/s at the prefill's shapes, memory read {:.1} GB/s\n",
-            rates.gemm_gflops, rates.memory_gbs
-        ));
-    }
-    if let Some(b) = &report.bounds {
-        s.push_str(&format!(
-            "full prefill: {:.1} GFLOP over {} rows at {:.1} GFLOP/s = {:.0}% of the GEMM rate; decode: {:.1} ms a token, bound {:.1} ms ({:.0} MB of weights at the measured bandwidth) = {:.2}x the bound\n",
-            b.prefill_gflop, b.prefill_rows, b.prefill_gflops, 100.0 * b.prefill_share_of_gemm,
-            b.decode_ms_per_token, b.decode_bound_ms, b.decode_weight_mb,
-            b.decode_ms_per_token / b.decode_bound_ms
-        ));
-    }
-    if let Some(mem) = &report.memory {
-        s.push_str(&format!(
-            "\nmemory over {} steps: RSS {:.1} MB after 10%, {:.1} MB at the end; K/V store {:.2} MB\n",
-            mem.steps, mem.rss_mb_after_10_percent, mem.rss_mb_at_end, mem.kv_store_mb
-        ));
-    }
-    s
 }

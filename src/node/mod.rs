@@ -13,6 +13,7 @@
 
 pub mod args;
 pub mod commands;
+mod control_clock;
 pub mod events;
 pub mod lifecycle;
 pub mod logging;

@@ -14,6 +14,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use super::commands::Commander;
+use super::control_clock::ControlClock;
 pub use super::outputs::Outputs;
 use super::params::Settings;
 use super::planner::{Inputs, Planner};
@@ -55,58 +56,6 @@ struct Pending {
     /// Actions sent when it was dispatched: those sent since are the time it took.
     ticks: u64,
     dispatched: Instant,
-}
-
-/// The control clock: ticks at `anchor + k x period`.
-struct ControlClock {
-    period: Duration,
-    next: Instant,
-    /// How long a dispatched plan takes to come back (smoothed), to foresee when the
-    /// next command can go out.
-    plan_time: Option<Duration>,
-}
-
-impl ControlClock {
-    fn new(period: Duration, now: Instant) -> Self {
-        Self {
-            period,
-            next: now,
-            plan_time: None,
-        }
-    }
-
-    /// The tick after `due` that is still ahead of `now`; the ticks an overrun passed are
-    /// skipped, not sent late in a burst, and the grid keeps its phase. Returns how many
-    /// were skipped.
-    fn advance(&mut self, due: Instant, now: Instant) -> u64 {
-        let mut next = due + self.period;
-        let mut missed = 0;
-        if next <= now {
-            missed = ((now - next).as_nanos() / self.period.as_nanos()) as u64 + 1;
-            next += self.period * missed as u32;
-        }
-        self.next = next;
-        missed
-    }
-
-    fn plan_took(&mut self, took: Duration) {
-        self.plan_time = Some(match self.plan_time {
-            Some(t) => t.mul_f64(0.7) + took.mul_f64(0.3),
-            None => took,
-        });
-    }
-
-    /// Ticks from `due` until a plan dispatched at `dispatched` is expected back and out:
-    /// the period the command sent at `due` covers, in ticks (at least one).
-    fn ticks_until(&self, due: Instant, dispatched: Instant) -> u32 {
-        let Some(plan) = self.plan_time else {
-            return 1;
-        };
-        let back = (dispatched + plan).saturating_duration_since(due);
-        (back.as_secs_f64() / self.period.as_secs_f64())
-            .ceil()
-            .max(1.0) as u32
-    }
 }
 
 /// A planned step, ready to go through the guard.
