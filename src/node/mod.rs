@@ -269,6 +269,49 @@ async fn watch(
     }
 }
 
+/// What a configure needs to make the subscriptions and command outputs again, and the
+/// channels their tasks listen on.
+fn rewiring(
+    names: &Names,
+    events: events::StepEvents,
+    settings: &params::Settings,
+) -> (
+    Rewiring,
+    smol::channel::Receiver<wiring::Resubscribe>,
+    smol::channel::Receiver<Option<wiring::GripperClient>>,
+) {
+    let (resubscribe, resubscriptions) = smol::channel::bounded(1);
+    let (gripper, gripper_clients) = smol::channel::bounded(1);
+    let rewiring = Rewiring {
+        names: names.clone(),
+        events,
+        resubscribe,
+        gripper,
+        wired: Mutex::new(WiredSettings::of(settings)),
+        kept: Arc::new(KeptEntities::default()),
+    };
+    (rewiring, resubscriptions, gripper_clients)
+}
+
+/// Unconfigured, it waits for `~/change_state`; with `autostart` it configures and
+/// activates itself.
+async fn start(managed: &Managed, node: &RefCell<Node>, fqn: &str, autostart: bool) -> Result<()> {
+    if !autostart {
+        tracing::info!(
+            node = %fqn,
+            "unconfigured: configure and activate it on {fqn}/change_state \
+             (ros2 lifecycle set {fqn} configure), or start with --autostart"
+        );
+        return Ok(());
+    }
+    for t in [Transition::Configure, Transition::Activate] {
+        if !managed.change(node, &t.msg()).await {
+            bail!("{} failed (see above)", t.label());
+        }
+    }
+    Ok(())
+}
+
 /// Runs the node until Ctrl-C (SIGINT) or SIGTERM. It starts unconfigured and waits for
 /// `~/change_state`; with `autostart` it configures and activates itself, and a checkpoint
 /// that does not load ends it.
@@ -307,17 +350,8 @@ pub fn run(ros: RosArgs, autostart: bool) -> Result<()> {
         names.resolve(IMAGE_TOPIC),
         names.resolve(INSTRUCTION_TOPIC)
     );
-    let (resubscribe, resubscriptions) = smol::channel::bounded(1);
-    let kept = Arc::new(KeptEntities::default());
-    let (gripper, gripper_clients) = smol::channel::bounded(1);
-    let rewiring = Rewiring {
-        names: names.clone(),
-        events: step_events,
-        resubscribe,
-        gripper,
-        wired: Mutex::new(WiredSettings::of(&settings)),
-        kept: Arc::clone(&kept),
-    };
+    let (rewiring, resubscriptions, gripper_clients) = rewiring(&names, step_events, &settings);
+    let kept = Arc::clone(&rewiring.kept);
     let managed = Managed::new(
         &mut w,
         Arc::clone(&shared),
@@ -343,22 +377,7 @@ pub fn run(ros: RosArgs, autostart: bool) -> Result<()> {
     // The node signals its spinner to stop when dropped, over a channel the spinner owns
     // (ros2-client node.rs:641-648, 1467-1474): the spinner must outlive the node.
     let mut spin = Box::pin(spinner.spin().fuse());
-    let start = async {
-        if !autostart {
-            tracing::info!(
-                node = %fqn,
-                "unconfigured: configure and activate it on {fqn}/change_state \
-                 (ros2 lifecycle set {fqn} configure), or start with --autostart"
-            );
-            return Ok(());
-        }
-        for t in [Transition::Configure, Transition::Activate] {
-            if !managed.change(&node, &t.msg()).await {
-                bail!("{} failed (see above)", t.label());
-            }
-        }
-        Ok(())
-    };
+    let start = start(&managed, &node, &fqn, autostart);
     let all = async {
         futures::join!(
             serve_inputs(&node, &names, &shared, (inputs, &kept), resubscriptions),
