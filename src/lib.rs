@@ -18,6 +18,7 @@ mod plots;
 pub mod policy;
 pub mod preprocess;
 pub mod replay;
+pub mod ros;
 pub mod runtime;
 pub mod sim;
 pub mod synthetic;

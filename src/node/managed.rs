@@ -17,13 +17,13 @@ use super::params::Settings;
 use super::shared::{lock, Shared};
 use super::startup::{build_engine, StartupParameters};
 use super::wiring::{
-    publisher_qos, ros_name, DdsOutputs, GripperClient, KeptEntities, Resubscribe, WiredSettings,
-    Wiring,
+    ros_name, DdsOutputs, GripperClient, KeptEntities, Resubscribe, WiredSettings, Wiring,
 };
 use super::worker::Worker;
 use crate::msgs::{self, ChangeStateRequest, ChangeStateResponse, TriggerRequest};
 use crate::policy::cache_config as knob;
 use crate::policy::Engine;
+use crate::ros::publisher_qos;
 
 impl Message for ChangeStateRequest {}
 impl Message for ChangeStateResponse {}

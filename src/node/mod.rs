@@ -41,38 +41,18 @@ use ros2_client::{
 };
 
 use crate::msgs;
+use crate::ros::*;
 use args::{Names, RosArgs};
 use lifecycle::Transition;
 use managed::{Managed, Rewiring};
 use run_policy::RunPolicyServer;
 use shared::{Fault, Shared};
 use startup::{node_options, startup_parameters};
-pub use wiring::publisher_qos;
 use wiring::{
     ros_name, serve_gripper, serve_inputs, DdsOutputs, Inputs, KeptEntities, WiredSettings, Wiring,
 };
 
 pub const DEFAULT_NODE_NAME: &str = "gated_vla_node";
-const IMAGE_TOPIC: &str = "/camera/image_raw";
-const COMPRESSED_TOPIC: &str = "/camera/image_raw/compressed";
-const WRIST_TOPIC: &str = "/camera/wrist/image_raw";
-const WRIST_COMPRESSED_TOPIC: &str = "/camera/wrist/image_raw/compressed";
-const PROPRIO_TOPIC: &str = "/vla/proprio";
-const INSTRUCTION_TOPIC: &str = "/vla/instruction";
-const ACTION_TOPIC: &str = "/vla/action";
-const CHUNK_TOPIC: &str = "/vla/action_chunk";
-const CACHE_DIAGNOSTICS_TOPIC: &str = "/vla/cache_diagnostics";
-const DIAGNOSTICS_TOPIC: &str = "/diagnostics";
-const CLOCK_TOPIC: &str = "/clock";
-const EE_POSE_TOPIC: &str = "/vla/ee_pose";
-const TF_TOPIC: &str = "/tf";
-const TF_STATIC_TOPIC: &str = "/tf_static";
-const TWIST_TOPIC: &str = "/vla/twist_cmd";
-const POSE_TOPIC: &str = "/vla/pose_cmd";
-const GRIPPER_TOPIC: &str = "/vla/gripper_cmd";
-/// ros2_control's gripper_action_controller serves `<controller>/gripper_cmd`.
-const GRIPPER_ACTION: &str = "/gripper_controller/gripper_cmd";
-
 /// Every topic the node reads and writes: (name, type, role), for `--help`.
 pub const TOPICS: [(&str, &str, &str); 23] = [
     (IMAGE_TOPIC, "sensor_msgs/Image", "in: the camera"),
@@ -182,7 +162,7 @@ pub const TOPICS: [(&str, &str, &str); 23] = [
         "action: run an instruction until success, max steps or time",
     ),
     (
-        run_policy::SUCCESS_TOPIC,
+        SUCCESS_TOPIC,
         "std_msgs/Bool",
         "in: true ends the running RunPolicy goal as succeeded",
     ),
@@ -190,18 +170,6 @@ pub const TOPICS: [(&str, &str, &str); 23] = [
 
 impl Message for msgs::TriggerRequest {}
 impl Message for msgs::TriggerResponse {}
-
-/// `ROS_DOMAIN_ID`, which ros2-client does not read by itself.
-pub fn domain_id() -> Result<u16> {
-    match std::env::var("ROS_DOMAIN_ID") {
-        Err(_) => Ok(0),
-        Ok(v) if v.trim().is_empty() => Ok(0),
-        Ok(v) => match v.trim().parse::<u16>() {
-            Ok(d) if d <= 232 => Ok(d),
-            _ => bail!("ROS_DOMAIN_ID {v:?} is not a domain id in 0..=232"),
-        },
-    }
-}
 
 type ResetServer = Server<msgs::TriggerRequest, msgs::TriggerResponse>;
 

@@ -18,9 +18,10 @@ use ros2_client::{ActionTypeName, Message, QosProfile, ServiceMapping, Subscript
 
 use super::events::{StepEvent, StepEvents};
 use super::shared::Shared;
-use super::wiring::{publisher_qos, ros_name, Wiring};
+use super::wiring::{ros_name, Wiring};
 use crate::action::ACTION_DIM;
 use crate::msgs::{self, RunPolicyFeedback, RunPolicyGoal, RunPolicyOutcome, RunPolicyResult};
+use crate::ros::{publisher_qos, SUCCESS_TOPIC};
 
 impl Message for RunPolicyGoal {}
 impl Message for RunPolicyResult {}
@@ -58,7 +59,6 @@ pub struct RunPolicyServer {
 }
 
 const ACTION: &str = "~/run_policy";
-pub const SUCCESS_TOPIC: &str = "/vla/task_success";
 
 type Pending<'a> = Pin<Box<dyn std::future::Future<Output = ()> + 'a>>;
 

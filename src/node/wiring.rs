@@ -20,12 +20,13 @@ use super::events::{StepEvent, StepEvents};
 use super::outputs::Outputs;
 use super::params::{Reliability, Settings};
 use super::shared::{Fault, Frame, Shared};
-use super::{
-    ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CHUNK_TOPIC, CLOCK_TOPIC, COMPRESSED_TOPIC,
-    EE_POSE_TOPIC, GRIPPER_ACTION, GRIPPER_TOPIC, IMAGE_TOPIC, INSTRUCTION_TOPIC, POSE_TOPIC,
-    PROPRIO_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, TWIST_TOPIC, WRIST_COMPRESSED_TOPIC, WRIST_TOPIC,
-};
 use crate::msgs;
+use crate::ros::{
+    publisher_qos, ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CHUNK_TOPIC, CLOCK_TOPIC,
+    COMPRESSED_TOPIC, EE_POSE_TOPIC, GRIPPER_ACTION, GRIPPER_TOPIC, IMAGE_TOPIC, INSTRUCTION_TOPIC,
+    POSE_TOPIC, PROPRIO_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, TWIST_TOPIC, WRIST_COMPRESSED_TOPIC,
+    WRIST_TOPIC,
+};
 
 fn subscription_qos(reliability: Reliability, depth: usize, transient_local: bool) -> QosProfile {
     let qos = QosProfile::subscription_default().history(History::KeepLast { depth });
@@ -38,13 +39,6 @@ fn subscription_qos(reliability: Reliability, depth: usize, transient_local: boo
     } else {
         Durability::Volatile
     })
-}
-
-/// Reliable, keep-last 10: what the node publishes with, and the simulator's loop too.
-pub fn publisher_qos() -> QosProfile {
-    QosProfile::publisher_default()
-        .reliability_reliable(WhenFull::DEFAULT)
-        .history(History::KeepLast { depth: 10 })
 }
 
 pub fn ros_name(names: &Names, name: &str) -> Result<Name> {

@@ -17,12 +17,12 @@ use crate::action::ACTION_DIM;
 use crate::msgs::{
     Action, CacheDiagnostics, Header, Image, StringMsg, Time, TriggerRequest, TriggerResponse,
 };
-use crate::node::publisher_qos;
+use crate::ros::{
+    domain_id, publisher_qos, ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, IMAGE_TOPIC, INSTRUCTION_TOPIC,
+};
 
 /// A frame the node did not answer (dropped as best-effort, or seen before the instruction)
 /// is sent again, with a fresh stamp, after this long.
-const IMAGE_TOPIC: &str = "/camera/image_raw";
-const ACTION_TOPIC: &str = "/vla/action";
 const RESEND_AFTER: Duration = Duration::from_millis(1500);
 const POLL: Duration = Duration::from_millis(1);
 
@@ -50,7 +50,7 @@ impl RosPolicy {
     /// Joins the ROS domain (`ROS_DOMAIN_ID`) and waits for the node (`node`: its fully
     /// qualified name) to match the camera publisher and offer its reset service.
     pub fn connect(node: &str, timeout: Duration) -> Result<Self> {
-        let domain = crate::node::domain_id()?;
+        let domain = domain_id()?;
         let context = Context::with_options(ContextOptions::new().domain_id(domain))
             .map_err(|e| anyhow!("cannot create the DDS participant on domain {domain}: {e:?}"))?;
         let name = NodeName::new("/", "gvla_sim").map_err(|e| anyhow!("node name: {e:?}"))?;
@@ -70,7 +70,7 @@ impl RosPolicy {
         let image = me.create_publisher(&t, None).map_err(create("camera"))?;
         // Latched, as a task for late joiners should be.
         let latched = publisher_qos().durability(Durability::TransientLocal);
-        let t = topic(&me, "/vla/instruction", "std_msgs", "String", &latched)?;
+        let t = topic(&me, INSTRUCTION_TOPIC, "std_msgs", "String", &latched)?;
         let instruction = me
             .create_publisher(&t, Some(latched.clone()))
             .map_err(create("instruction"))?;
@@ -80,7 +80,7 @@ impl RosPolicy {
             .map_err(create("actions"))?;
         let t = topic(
             &me,
-            "/vla/cache_diagnostics",
+            CACHE_DIAGNOSTICS_TOPIC,
             "gated_vla_msgs",
             "CacheDiagnostics",
             &volatile,

@@ -1,5 +1,6 @@
 //! `gvla calibrate`: θ_m from data, on a bag or on the simulator's expert episodes.
 
+use gated_vla::ros::{IMAGE_TOPIC, INSTRUCTION_TOPIC, PROPRIO_TOPIC, WRIST_TOPIC};
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
@@ -11,9 +12,6 @@ use gated_vla::replay::calibrate::{calibrate, Target};
 use gated_vla::replay::ReplayOptions;
 use gated_vla::sim::tasks::Suite;
 use gated_vla::sim::{dataset, SELECTION_SEEDS};
-
-const IMAGE_TOPIC: &str = "/camera/image_raw";
-const INSTRUCTION_TOPIC: &str = "/vla/instruction";
 
 #[derive(clap::Args)]
 pub struct CalibrateArgs {
@@ -112,8 +110,8 @@ pub fn calibrate_cmd(args: CalibrateArgs) -> Result<()> {
         trace_threshold: 0.65,
         image_topic: None,
         instruction_topic: INSTRUCTION_TOPIC.into(),
-        wrist_topic: "/camera/wrist/image_raw".into(),
-        proprio_topic: "/vla/proprio".into(),
+        wrist_topic: WRIST_TOPIC.into(),
+        proprio_topic: PROPRIO_TOPIC.into(),
         max_sync_skew: 0.1,
         instruction: None,
         max_image_pixels: 4096 * 4096,

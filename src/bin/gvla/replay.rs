@@ -1,5 +1,6 @@
 //! `gvla replay`: a recorded bag through full inference, VLA-Cache and the gate at each θ_m.
 
+use gated_vla::ros::{INSTRUCTION_TOPIC, PROPRIO_TOPIC, WRIST_TOPIC};
 use std::path::PathBuf;
 
 use anyhow::Result;
@@ -31,13 +32,13 @@ pub struct ReplayArgs {
     #[arg(long)]
     image_topic: Option<String>,
     /// std_msgs/String topic; each change of its text starts a new episode.
-    #[arg(long, default_value = "/vla/instruction")]
+    #[arg(long, default_value = INSTRUCTION_TOPIC)]
     instruction_topic: String,
     /// OpenVLA-OFT: the wrist camera's Image or CompressedImage topic.
-    #[arg(long, default_value = "/camera/wrist/image_raw")]
+    #[arg(long, default_value = WRIST_TOPIC)]
     wrist_topic: String,
     /// OpenVLA-OFT: the sensor_msgs/JointState proprio topic (its `position`).
-    #[arg(long, default_value = "/vla/proprio")]
+    #[arg(long, default_value = PROPRIO_TOPIC)]
     proprio_topic: String,
     /// OpenVLA-OFT: seconds a wrist image or proprio may be stamped from its camera frame
     /// (0: no check); frames out of sync are left out and counted.
