@@ -2,7 +2,7 @@
 //! snake case, written once.
 
 macro_rules! snake_case_from_str {
-    ($ty:ty, $($name:literal => $variant:path),+) => {
+    ($ty:ty, $what:literal, $($name:literal => $variant:path),+) => {
         impl $ty {
             pub fn as_str(&self) -> &'static str {
                 match self {
@@ -18,7 +18,7 @@ macro_rules! snake_case_from_str {
                     $($name => Ok($variant),)+
                     other => anyhow::bail!(
                         "unknown {} {other:?} (expected {})",
-                        stringify!($ty),
+                        $what,
                         [$($name),+].join(" or ")
                     ),
                 }

@@ -11,7 +11,6 @@ use std::fmt;
 use std::fs::File;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::Context;
@@ -37,13 +36,6 @@ pub enum LlmQuant {
 impl LlmQuant {
     pub const ALL: [LlmQuant; 2] = [LlmQuant::Q8_0, LlmQuant::Q4k];
 
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Q8_0 => "q8_0",
-            Self::Q4k => "q4k",
-        }
-    }
-
     pub fn ggml(self) -> GgmlDType {
         match self {
             Self::Q8_0 => GgmlDType::Q8_0,
@@ -68,16 +60,7 @@ impl fmt::Display for LlmQuant {
     }
 }
 
-impl FromStr for LlmQuant {
-    type Err = String;
-
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        Self::ALL
-            .into_iter()
-            .find(|q| q.as_str() == s)
-            .ok_or_else(|| format!("unknown quantization {s:?} (expected q8_0 or q4k)"))
-    }
-}
+snake_case_from_str!(LlmQuant, "quantization", "q8_0" => LlmQuant::Q8_0, "q4k" => LlmQuant::Q4k);
 
 /// The GGUF file of a quantized checkpoint.
 pub const GGUF_FILE: &str = "llm.gguf";
@@ -456,7 +439,7 @@ mod tests {
     #[test]
     fn names_round_trip() {
         for q in LlmQuant::ALL {
-            assert_eq!(q.as_str().parse::<LlmQuant>(), Ok(q));
+            assert_eq!(q.as_str().parse::<LlmQuant>().unwrap(), q);
         }
         assert!("q5".parse::<LlmQuant>().is_err());
     }

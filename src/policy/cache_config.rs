@@ -19,27 +19,13 @@ pub enum CacheMode {
     Gated,
 }
 
-impl CacheMode {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Self::Full => "full",
-            Self::VlaCache => "vla_cache",
-            Self::Gated => "gated",
-        }
-    }
-}
-
-impl std::str::FromStr for CacheMode {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "full" => Ok(Self::Full),
-            "vla_cache" => Ok(Self::VlaCache),
-            "gated" => Ok(Self::Gated),
-            other => bail!("unknown cache mode {other:?} (expected full, vla_cache or gated)"),
-        }
-    }
-}
+snake_case_from_str!(
+    CacheMode,
+    "cache mode",
+    "full" => CacheMode::Full,
+    "vla_cache" => CacheMode::VlaCache,
+    "gated" => CacheMode::Gated
+);
 
 /// How θ_m is set.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -66,8 +52,18 @@ pub enum GateMode {
     Verify,
 }
 
-snake_case_from_str!(ThresholdMode, "fixed" => ThresholdMode::Fixed, "quantile" => ThresholdMode::Quantile);
-snake_case_from_str!(GateMode, "previous" => GateMode::Previous, "verify" => GateMode::Verify);
+snake_case_from_str!(
+    ThresholdMode,
+    "margin threshold mode",
+    "fixed" => ThresholdMode::Fixed,
+    "quantile" => ThresholdMode::Quantile
+);
+snake_case_from_str!(
+    GateMode,
+    "gate mode",
+    "previous" => GateMode::Previous,
+    "verify" => GateMode::Verify
+);
 
 /// The values a knob takes; `ros2 param describe` shows the numeric ones.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -32,7 +32,12 @@ pub enum ImagePipeline {
     TfEval,
 }
 
-snake_case_from_str!(ImagePipeline, "hf_processor" => ImagePipeline::HfProcessor, "tf_eval" => ImagePipeline::TfEval);
+snake_case_from_str!(
+    ImagePipeline,
+    "image pipeline",
+    "hf_processor" => ImagePipeline::HfProcessor,
+    "tf_eval" => ImagePipeline::TfEval
+);
 
 /// How frames become the model's input: the pipeline, and the center crop on top of it.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]

@@ -100,25 +100,12 @@ pub enum GripperConvention {
     ClosedHigh,
 }
 
-impl std::str::FromStr for GripperConvention {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> anyhow::Result<Self> {
-        match s {
-            "open_high" => Ok(Self::OpenHigh),
-            "closed_high" => Ok(Self::ClosedHigh),
-            _ => anyhow::bail!("{s:?} is not a gripper convention: open_high | closed_high"),
-        }
-    }
-}
-
-impl GripperConvention {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::OpenHigh => "open_high",
-            Self::ClosedHigh => "closed_high",
-        }
-    }
-}
+snake_case_from_str!(
+    GripperConvention,
+    "gripper convention",
+    "open_high" => GripperConvention::OpenHigh,
+    "closed_high" => GripperConvention::ClosedHigh
+);
 
 /// The gripper value as a state that changes only once the value has crossed the
 /// threshold by more than the band: a value hovering at the threshold does not make the

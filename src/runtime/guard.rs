@@ -97,25 +97,12 @@ pub enum Violation {
     Refuse,
 }
 
-impl std::str::FromStr for Violation {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> anyhow::Result<Self> {
-        match s {
-            "clip" => Ok(Self::Clip),
-            "refuse" => Ok(Self::Refuse),
-            _ => anyhow::bail!("{s:?} is not a limit policy: clip | refuse"),
-        }
-    }
-}
-
-impl Violation {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Clip => "clip",
-            Self::Refuse => "refuse",
-        }
-    }
-}
+snake_case_from_str!(
+    Violation,
+    "limit violation",
+    "clip" => Violation::Clip,
+    "refuse" => Violation::Refuse
+);
 
 /// Why a chunk, or a frame before inference, was not let out.
 #[derive(Debug, Clone, Error, PartialEq)]

@@ -162,7 +162,7 @@ impl DemoWriter {
     pub fn push(&mut self, demo: &Demo) -> Result<()> {
         let index = self.episodes.len() as u32;
         self.episodes.push(EpisodeRecord {
-            suite: demo.task.suite.name().to_string(),
+            suite: demo.task.suite.as_str().to_string(),
             seed: demo.task.seed,
             instruction: demo.task.instruction.clone(),
             start: self.actions.len(),

@@ -255,7 +255,7 @@ pub fn markdown(summaries: &[RunSummary]) -> String {
     let mut head = "| Method |".to_string();
     let mut rule = "|---|".to_string();
     for s in &first.suites {
-        head += &format!(" {} |", s.suite.name());
+        head += &format!(" {} |", s.suite.as_str());
         rule += "---:|";
     }
     head += " Average | TFLOPs/step | ratio to full | gate rate |\n";

@@ -128,7 +128,7 @@ fn episode_trace(
         title: format!(
             "Gating trace: {} on {} seed {} ({})",
             shown.run,
-            shown.suite.name(),
+            shown.suite.as_str(),
             shown.seed,
             if shown.success { "success" } else { "failure" }
         ),

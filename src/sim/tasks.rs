@@ -1,7 +1,6 @@
 //! Task suites in the spirit of LIBERO: each maps a seed to a layout, an instruction and a
 //! success predicate.
 
-use anyhow::bail;
 use serde::Serialize;
 
 use super::scene::{
@@ -34,16 +33,6 @@ impl Suite {
         Self::Signal,
     ];
 
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Spatial => "spatial",
-            Self::Object => "object",
-            Self::Goal => "goal",
-            Self::Long => "long",
-            Self::Signal => "signal",
-        }
-    }
-
     /// Episode length limit: about twice what the expert needs.
     pub fn max_steps(self) -> usize {
         match self {
@@ -65,15 +54,15 @@ impl Suite {
     }
 }
 
-impl std::str::FromStr for Suite {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> anyhow::Result<Self> {
-        match Self::ALL.into_iter().find(|suite| suite.name() == s) {
-            Some(suite) => Ok(suite),
-            None => bail!("unknown suite {s:?} (expected spatial, object, goal, long or signal)"),
-        }
-    }
-}
+snake_case_from_str!(
+    Suite,
+    "suite",
+    "spatial" => Suite::Spatial,
+    "object" => Suite::Object,
+    "goal" => Suite::Goal,
+    "long" => Suite::Long,
+    "signal" => Suite::Signal
+);
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
