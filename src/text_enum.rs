@@ -1,5 +1,5 @@
 //! `as_str` and `FromStr` for enums that the parameters, the CLI and the reports name in
-//! snake case, written once.
+//! snake case, and the lookup of presets by name, written once.
 
 macro_rules! snake_case_from_str {
     ($ty:ty, $what:literal, $($name:literal => $variant:path),+) => {
@@ -25,4 +25,20 @@ macro_rules! snake_case_from_str {
             }
         }
     };
+}
+
+/// The item of a table named `name`, or an error listing the names there are.
+pub(crate) fn by_name<T>(
+    items: &'static [T],
+    name: &str,
+    name_of: impl Fn(&T) -> &str,
+    what: &str,
+) -> anyhow::Result<&'static T> {
+    match items.iter().find(|item| name_of(item) == name) {
+        Some(item) => Ok(item),
+        None => anyhow::bail!(
+            "unknown {what} {name:?} (known: {})",
+            items.iter().map(&name_of).collect::<Vec<_>>().join(", ")
+        ),
+    }
 }

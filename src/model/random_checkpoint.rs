@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use rayon::prelude::*;
@@ -169,17 +169,7 @@ const OFT_CHUNK: usize = 8;
 const PROPRIO_DIM: usize = 8;
 
 pub fn preset(name: &str) -> Result<&'static ModelPreset> {
-    match PRESETS.iter().find(|p| p.name == name) {
-        Some(p) => Ok(p),
-        None => bail!(
-            "unknown preset {name:?} (known: {})",
-            PRESETS
-                .iter()
-                .map(|p| p.name)
-                .collect::<Vec<_>>()
-                .join(", ")
-        ),
-    }
+    crate::text_enum::by_name(&PRESETS, name, |p| p.name, "preset")
 }
 
 /// How a random tensor is filled.

@@ -2,7 +2,7 @@
 //! built from a `VarMap`, so the inference constructors create trainable variables under the
 //! published tensor names.
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde_json::{json, Value};
@@ -54,17 +54,7 @@ pub const PRESETS: [Preset; 2] = [
 ];
 
 pub fn preset(name: &str) -> Result<&'static Preset> {
-    match PRESETS.iter().find(|p| p.name == name) {
-        Some(p) => Ok(p),
-        None => bail!(
-            "unknown preset {name:?} (known: {})",
-            PRESETS
-                .iter()
-                .map(|p| p.name)
-                .collect::<Vec<_>>()
-                .join(", ")
-        ),
-    }
+    crate::text_enum::by_name(&PRESETS, name, |p| p.name, "preset")
 }
 
 const TOWER_IDS: [&str; 2] = ["sim_vit_dinov2_reg4", "sim_vit_siglip"];

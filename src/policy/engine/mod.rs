@@ -13,6 +13,7 @@ use image::RgbImage;
 
 use super::cache_config::{CacheConfig, CacheMode, GateMode};
 use super::flops::CostModel;
+use super::gate::MarginGate;
 use super::layer_schedule::{layer_entropies, reuse_proportions};
 use super::step_report::{CacheState, Latency, StepReport};
 use super::task_relevance::relevance_scores;
@@ -358,7 +359,7 @@ impl Engine {
         self.cache.mode == CacheMode::Gated
             && self.cache.gate_mode == GateMode::Verify
             && pass.plan.cache_state == CacheState::Reused
-            && pass.margin < theta
+            && MarginGate { threshold: theta }.fires(pass.margin)
     }
 
     fn check_observation(&self, observation: &Observation) -> Result<()> {
