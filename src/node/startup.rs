@@ -171,3 +171,44 @@ pub fn node_options(
             Ok(())
         }))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::node::args::ParamSource;
+    use crate::runtime::ComputeDevice;
+
+    /// Every file in `params/` names only parameters the node declares, with values it takes.
+    #[test]
+    fn the_shipped_parameter_files_load() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("params");
+        let mut files: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == "yaml"))
+            .collect();
+        files.sort();
+        assert!(files.len() >= 3, "{files:?}");
+        for file in files {
+            let assignments = read_params_file(&file, "/gated_vla_node").unwrap();
+            for a in &assignments {
+                assert!(
+                    params::spec(&a.name).is_some(),
+                    "{}: unknown {}",
+                    file.display(),
+                    a.name
+                );
+            }
+            let ros = RosArgs {
+                params: vec![ParamSource::File(file.clone())],
+                ..Default::default()
+            };
+            let startup = startup_parameters(&ros, "/gated_vla_node")
+                .unwrap_or_else(|e| panic!("{}: {e:#}", file.display()));
+            if file.ends_with("openvla_7b_libero.yaml") {
+                assert_eq!(startup.settings.device, ComputeDevice::Cuda(0));
+                assert_eq!(startup.settings.dtype, None, "auto: bf16 on the GPU");
+            }
+        }
+    }
+}
