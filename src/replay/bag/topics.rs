@@ -36,62 +36,12 @@ pub fn choose_topics(
         (t.msgtype == IMAGE_TYPE || t.msgtype == COMPRESSED_TYPE)
             && Some(t.topic.as_str()) != oft.wrist
     };
-    let listing = || {
-        let all: Vec<String> = topics
-            .iter()
-            .map(|t| format!("{} [{}]", t.topic, t.msgtype))
-            .collect();
-        if all.is_empty() {
-            "none".to_string()
-        } else {
-            all.join(", ")
-        }
-    };
     let image = match image_topic {
-        Some(name) => {
-            let mut on_topic = topics.iter().filter(|t| t.topic == name);
-            let first = on_topic.next().ok_or_else(|| BagError::NoImageTopic {
-                wanted: name.to_string(),
-                topics: listing(),
-            })?;
-            // The first type recorded on the topic decides; a later connection of another
-            // type is reported where its first message comes.
-            if !is_image(first) {
-                return Err(BagError::WrongType {
-                    topic: name.to_string(),
-                    index: 0,
-                    found: first.msgtype.clone(),
-                    expected: format!("{IMAGE_TYPE} or {COMPRESSED_TYPE}"),
-                });
-            }
-            first.clone()
-        }
-        None => {
-            let images: Vec<&TopicInfo> = topics.iter().filter(|t| is_image(t)).collect();
-            match images.as_slice() {
-                [one] => (*one).clone(),
-                [] => {
-                    return Err(BagError::NoImageTopic {
-                        wanted: format!("any {IMAGE_TYPE} or {COMPRESSED_TYPE} topic"),
-                        topics: listing(),
-                    })
-                }
-                many => {
-                    let names: Vec<&str> = many.iter().map(|t| t.topic.as_str()).collect();
-                    return Err(BagError::AmbiguousImageTopic(names.join(", ")));
-                }
-            }
-        }
+        Some(name) => named_image(topics, name, is_image)?,
+        None => only_image(topics, is_image)?,
     };
     let instruction = match topics.iter().find(|t| t.topic == instruction_topic) {
-        Some(t) if t.msgtype != STRING_TYPE => {
-            return Err(BagError::WrongType {
-                topic: t.topic.clone(),
-                index: 0,
-                found: t.msgtype.clone(),
-                expected: STRING_TYPE.into(),
-            })
-        }
+        Some(t) if t.msgtype != STRING_TYPE => return Err(wrong_type(t, STRING_TYPE.into())),
         Some(t) => Some(t.topic.clone()),
         None if have_fixed_instruction => None,
         None => {
@@ -100,32 +50,20 @@ pub fn choose_topics(
             })
         }
     };
-    let oft_input = |what, name: &str, types: &[&str]| {
-        let t = topics
-            .iter()
-            .find(|t| t.topic == name)
-            .ok_or_else(|| BagError::NoOftInput {
-                what,
-                topic: name.to_string(),
-                topics: listing(),
-            })?;
-        if !types.contains(&t.msgtype.as_str()) {
-            return Err(BagError::WrongType {
-                topic: t.topic.clone(),
-                index: 0,
-                found: t.msgtype.clone(),
-                expected: types.join(" or "),
-            });
-        }
-        Ok((t.topic.clone(), t.msgtype.clone()))
-    };
     let wrist = oft
         .wrist
-        .map(|name| oft_input("a wrist image", name, &[IMAGE_TYPE, COMPRESSED_TYPE]))
+        .map(|name| {
+            oft_input(
+                topics,
+                "a wrist image",
+                name,
+                &[IMAGE_TYPE, COMPRESSED_TYPE],
+            )
+        })
         .transpose()?;
     let proprio = oft
         .proprio
-        .map(|name| oft_input("proprio", name, &[JOINT_STATE_TYPE]))
+        .map(|name| oft_input(topics, "proprio", name, &[JOINT_STATE_TYPE]))
         .transpose()?
         .map(|(topic, _)| topic);
     Ok(Topics {
@@ -135,6 +73,91 @@ pub fn choose_topics(
         wrist,
         proprio,
     })
+}
+
+/// Every topic of the bag with its type, for the errors that list them.
+fn listing(topics: &[TopicInfo]) -> String {
+    let all: Vec<String> = topics
+        .iter()
+        .map(|t| format!("{} [{}]", t.topic, t.msgtype))
+        .collect();
+    if all.is_empty() {
+        "none".to_string()
+    } else {
+        all.join(", ")
+    }
+}
+
+fn wrong_type(t: &TopicInfo, expected: String) -> BagError {
+    BagError::WrongType {
+        topic: t.topic.clone(),
+        index: 0,
+        found: t.msgtype.clone(),
+        expected,
+    }
+}
+
+/// The image topic the user named. The first type recorded on it decides; a later
+/// connection of another type is reported where its first message comes.
+fn named_image(
+    topics: &[TopicInfo],
+    name: &str,
+    is_image: impl Fn(&TopicInfo) -> bool,
+) -> Result<TopicInfo, BagError> {
+    let first = topics
+        .iter()
+        .find(|t| t.topic == name)
+        .ok_or_else(|| BagError::NoImageTopic {
+            wanted: name.to_string(),
+            topics: listing(topics),
+        })?;
+    if !is_image(first) {
+        return Err(wrong_type(
+            first,
+            format!("{IMAGE_TYPE} or {COMPRESSED_TYPE}"),
+        ));
+    }
+    Ok(first.clone())
+}
+
+/// The bag's one image topic, when the user named none.
+fn only_image(
+    topics: &[TopicInfo],
+    is_image: impl Fn(&TopicInfo) -> bool,
+) -> Result<TopicInfo, BagError> {
+    let images: Vec<&TopicInfo> = topics.iter().filter(|t| is_image(t)).collect();
+    match images.as_slice() {
+        [one] => Ok((*one).clone()),
+        [] => Err(BagError::NoImageTopic {
+            wanted: format!("any {IMAGE_TYPE} or {COMPRESSED_TYPE} topic"),
+            topics: listing(topics),
+        }),
+        many => {
+            let names: Vec<&str> = many.iter().map(|t| t.topic.as_str()).collect();
+            Err(BagError::AmbiguousImageTopic(names.join(", ")))
+        }
+    }
+}
+
+/// An OpenVLA-OFT input topic the user named, of one of `types`: `(topic, type)`.
+fn oft_input(
+    topics: &[TopicInfo],
+    what: &'static str,
+    name: &str,
+    types: &[&str],
+) -> Result<(String, String), BagError> {
+    let t = topics
+        .iter()
+        .find(|t| t.topic == name)
+        .ok_or_else(|| BagError::NoOftInput {
+            what,
+            topic: name.to_string(),
+            topics: listing(topics),
+        })?;
+    if !types.contains(&t.msgtype.as_str()) {
+        return Err(wrong_type(t, types.join(" or ")));
+    }
+    Ok((t.topic.clone(), t.msgtype.clone()))
 }
 
 #[cfg(test)]
