@@ -6,13 +6,14 @@
 pub mod adamw;
 pub mod data;
 pub mod net;
+mod samples;
 pub mod vocab;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Tensor, D};
+use candle_core::{Device, Tensor, D};
 use candle_nn::{ParamsAdamW, VarMap};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
@@ -20,8 +21,9 @@ use serde::{Deserialize, Serialize};
 use crate::model::{OpenVlaConfig, PromptTokenizer};
 use crate::synthetic::SplitMix;
 use adamw::AdamW;
-use data::{action_tokens, Dataset, ACTION_DIM, IMAGE_SIZE, STATS_KEY};
-use net::{Batch, TrainModel};
+use data::{Dataset, ACTION_DIM, STATS_KEY};
+use net::TrainModel;
+use samples::{EpochOrder, Samples, Split};
 
 const BINS: usize = 256;
 /// Held-out frames evaluated at most (evenly spread), to bound the cost of an evaluation.
@@ -120,54 +122,6 @@ struct TrainingLog<'a> {
     eval_episodes: &'a [usize],
     #[serde(flatten)]
     state: &'a TrainState,
-}
-
-/// The frames a run trains and evaluates on, with their token sequences.
-struct Samples<'a> {
-    dataset: &'a Dataset,
-    /// Per episode: the prompt ids, starting with BOS and ending with "▁".
-    prompts: Vec<Vec<u32>>,
-    /// Per frame: the 7 target action tokens.
-    targets: Vec<Vec<u32>>,
-    patches: usize,
-}
-
-impl Samples<'_> {
-    fn batch(&self, frames: &[usize], device: &Device) -> Result<Batch> {
-        let text: Vec<Vec<u32>> = frames
-            .iter()
-            .map(|&i| {
-                let prompt = &self.prompts[self.dataset.episode_of[i] as usize];
-                // The last action token is only predicted, never an input.
-                let inputs = &self.targets[i][..ACTION_DIM - 1];
-                prompt.iter().chain(inputs).copied().collect()
-            })
-            .collect();
-        let text_len = text.iter().map(Vec::len).max().unwrap_or(0);
-        let seq = self.patches + text_len;
-        let mut ids = Vec::with_capacity(frames.len() * text_len);
-        let mut rows = Vec::new();
-        let mut targets = Vec::new();
-        let mut pixels = Vec::with_capacity(frames.len() * IMAGE_SIZE * IMAGE_SIZE * 3);
-        for (b, (&i, t)) in frames.iter().zip(&text).enumerate() {
-            ids.extend(t.iter().copied().chain(std::iter::repeat(0)).take(text_len));
-            // Text id k >= 1 sits at position patches + k: the last prompt row predicts token 0.
-            let prompt_len = t.len() - (ACTION_DIM - 1);
-            let first = b * seq + self.patches + prompt_len - 1;
-            rows.extend((0..ACTION_DIM).map(|j| (first + j) as u32));
-            targets.extend_from_slice(&self.targets[i]);
-            pixels.extend_from_slice(self.dataset.frame(i)?);
-        }
-        let n = frames.len();
-        Ok(Batch {
-            frames: Tensor::from_vec(pixels, (n, IMAGE_SIZE, IMAGE_SIZE, 3), device)?
-                .to_dtype(DType::F32)?,
-            ids,
-            text_len,
-            rows: Tensor::new(rows, device)?,
-            targets: Tensor::new(targets, device)?,
-        })
-    }
 }
 
 /// Mean cross-entropy and the number of right argmax tokens of one batch's logits.
@@ -272,56 +226,6 @@ fn write_vocabulary_and_config(
     let config_text = serde_json::to_string_pretty(&config)?;
     std::fs::write(opts.out.join("config.json"), &config_text)?;
     Ok((OpenVlaConfig::from_json(&config_text)?, base_vocab))
-}
-
-/// Which frames train and which evaluate: whole episodes held out, drawn from the seed.
-struct Split {
-    train_frames: Vec<usize>,
-    eval_episodes: Vec<usize>,
-    /// At most [`MAX_EVAL_FRAMES`] of the held-out frames, evenly spread.
-    eval_frames: Vec<usize>,
-}
-
-impl Split {
-    fn new(dataset: &Dataset, holdout: f64, seed: u64) -> Self {
-        let episodes = dataset.episodes.len();
-        let held = ((episodes as f64 * holdout).round() as usize).min(episodes.saturating_sub(1));
-        let mut eval_episodes = permutation(episodes, seed)[..held].to_vec();
-        eval_episodes.sort();
-        let is_eval = |i: &usize| {
-            eval_episodes
-                .binary_search(&(dataset.episode_of[*i] as usize))
-                .is_ok()
-        };
-        let train_frames: Vec<usize> = (0..dataset.len()).filter(|i| !is_eval(i)).collect();
-        let all_eval: Vec<usize> = (0..dataset.len()).filter(is_eval).collect();
-        let stride = all_eval.len().div_ceil(MAX_EVAL_FRAMES).max(1);
-        let eval_frames = all_eval.iter().copied().step_by(stride).collect();
-        Self {
-            train_frames,
-            eval_episodes,
-            eval_frames,
-        }
-    }
-}
-
-/// One order of the training frames per epoch, from the seed: resuming replays it.
-struct EpochOrder {
-    seed: u64,
-    current: Option<(usize, Vec<usize>)>,
-}
-
-impl EpochOrder {
-    /// The training frame at sample position `pos` (step x batch + j).
-    fn frame(&mut self, frames: &[usize], pos: usize) -> usize {
-        let epoch = pos / frames.len();
-        if self.current.as_ref().is_none_or(|(e, _)| *e != epoch) {
-            let salt = (epoch as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-            self.current = Some((epoch, permutation(frames.len(), self.seed ^ salt)));
-        }
-        let perm = self.current.as_ref().map_or(&[][..], |(_, p)| p.as_slice());
-        frames[perm[pos % frames.len()]]
-    }
 }
 
 /// Loss and token hits since the last log entry.
@@ -477,6 +381,20 @@ fn progress_bar(opts: &TrainOptions, at: usize) -> Result<ProgressBar> {
 }
 
 /// Trains (or resumes) and writes the checkpoint; returns the final state.
+/// A held-out evaluation's line, above the progress bar (or in the log without a terminal).
+fn say_eval(bar: &indicatif::ProgressBar, entry: &EvalEntry) {
+    let line = format!(
+        "step {}: held-out loss {:.3}, token accuracy {:.3}, action accuracy {:.3}",
+        entry.step, entry.loss, entry.token_accuracy, entry.action_accuracy
+    );
+    // A hidden bar (no terminal) prints nothing: the log still gets the line.
+    if bar.is_hidden() {
+        tracing::info!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
 pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let device = Device::Cpu;
     let dataset = Dataset::open(&opts.dataset)?;
@@ -494,20 +412,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let (config, base_vocab) =
         write_vocabulary_and_config(opts, &dataset, preset, keep_vocabulary)?;
     let tokenizer = PromptTokenizer::from_file(&opts.out.join("tokenizer.json"))?;
-    let samples = Samples {
-        dataset: &dataset,
-        prompts: dataset
-            .episodes
-            .iter()
-            .map(|e| tokenizer.encode(&e.instruction))
-            .collect::<Result<Vec<_>>>()?,
-        targets: dataset
-            .actions
-            .iter()
-            .map(|a| action_tokens(a, &dataset.stats, base_vocab, BINS))
-            .collect(),
-        patches: config.vision_towers()?[0].num_patches(),
-    };
+    let samples = Samples::new(&dataset, &tokenizer, base_vocab, &config)?;
     let split = Split::new(&dataset, opts.holdout, opts.seed);
 
     let varmap = VarMap::new();
@@ -530,10 +435,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let wall_before = state.wall_s;
     let (mut train_time, mut run_samples) = (0f64, 0usize);
     let mut window = Window::default();
-    let mut order = EpochOrder {
-        seed: opts.seed,
-        current: None,
-    };
+    let mut order = EpochOrder::new(opts.seed);
     let end = opts.stop_at.unwrap_or(opts.steps).min(opts.steps);
     while state.step < end {
         let step_start = Instant::now();
@@ -568,16 +470,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
             if let Some(entry) =
                 evaluate(&model, &samples, &split.eval_frames, opts.batch, state.step)?
             {
-                let line = format!(
-                    "step {}: held-out loss {:.3}, token accuracy {:.3}, action accuracy {:.3}",
-                    entry.step, entry.loss, entry.token_accuracy, entry.action_accuracy
-                );
-                // A hidden bar (no terminal) prints nothing: the log still gets the line.
-                if bar.is_hidden() {
-                    tracing::info!("{line}");
-                } else {
-                    bar.println(line);
-                }
+                say_eval(&bar, &entry);
                 state.eval.push(entry);
             }
         }
