@@ -52,6 +52,28 @@ impl Phase {
     }
 }
 
+/// Where the expert's moves go for the current goal.
+struct Waypoints {
+    /// The gripper's position now, and whether it is closed.
+    pos: [f32; 3],
+    closed: bool,
+    /// The height to travel at.
+    hover: f32,
+    /// Where the block is taken, and where it is put down.
+    grasp: [f32; 3],
+    dest: [f32; 3],
+    /// The goal is to hold the block up: done once lifted.
+    lift_only: bool,
+}
+
+/// What the phases decided.
+enum Move {
+    /// A target (none: stay) and whether the gripper closes.
+    To(Option<[f32; 3]>, bool),
+    /// This goal is done; the next one starts now.
+    NextGoal,
+}
+
 pub struct Expert {
     hover: f32,
     aim: [f32; 2],
@@ -98,101 +120,34 @@ impl Expert {
         let block = &scene.blocks[goal.block];
         let holding = g.holding == Some(goal.block);
         let h = block.shape.height();
-        let hover = self.hover.max(h + 0.06);
-        let at = |target: [f32; 3]| {
-            (0..3)
-                .map(|i| (target[i] - g.pos[i]).powi(2))
-                .sum::<f32>()
-                .sqrt()
-                < REACHED
-        };
-        let grasp_xy = [block.pos[0] + self.aim[0], block.pos[1] + self.aim[1]];
         let (dest_xy, dest_z) = match goal.place {
             Place::Bowl => ([scene.bowl.x, scene.bowl.y], BOWL_FLOOR),
             Place::Plate => ([scene.plate.x, scene.plate.y], PLATE_TOP),
             Place::Lifted => ([g.pos[0], g.pos[1]], 0.0),
         };
-        let dest_xy = [dest_xy[0] + self.drop_aim[0], dest_xy[1] + self.drop_aim[1]];
+        let way = Waypoints {
+            pos: g.pos,
+            closed: g.closed,
+            hover: self.hover.max(h + 0.06),
+            grasp: [
+                block.pos[0] + self.aim[0],
+                block.pos[1] + self.aim[1],
+                block.pos[2] + 0.4 * h,
+            ],
+            dest: [
+                dest_xy[0] + self.drop_aim[0],
+                dest_xy[1] + self.drop_aim[1],
+                dest_z + 0.5 * h + 0.025,
+            ],
+            lift_only: goal.place == Place::Lifted,
+        };
         // A failed grasp (or a dropped block) restarts the pick.
         if !holding && matches!(self.phase, Phase::Lift | Phase::Transport | Phase::Lower) {
             self.phase = Phase::Approach;
         }
-        let (target, close) = loop {
-            match self.phase {
-                Phase::Wait => self.phase = Phase::Approach,
-                Phase::Approach => {
-                    let t = [grasp_xy[0], grasp_xy[1], hover];
-                    if !at(t) {
-                        break (Some(t), false);
-                    }
-                    self.phase = Phase::Descend;
-                }
-                Phase::Descend => {
-                    let t = [grasp_xy[0], grasp_xy[1], block.pos[2] + 0.4 * h];
-                    if !at(t) {
-                        break (Some(t), false);
-                    }
-                    self.phase = Phase::Grasp;
-                    self.wait = GRIPPER_STEPS;
-                }
-                Phase::Grasp => {
-                    if self.wait > 0 {
-                        self.wait -= 1;
-                        break (None, true);
-                    }
-                    self.phase = if holding {
-                        Phase::Lift
-                    } else {
-                        Phase::Approach
-                    };
-                }
-                Phase::Lift => {
-                    let t = [g.pos[0], g.pos[1], hover + 0.02];
-                    if !at(t) {
-                        break (Some(t), true);
-                    }
-                    if goal.place == Place::Lifted {
-                        self.phase = Phase::Done;
-                    } else {
-                        self.phase = Phase::Transport;
-                    }
-                }
-                Phase::Transport => {
-                    let t = [dest_xy[0], dest_xy[1], hover + 0.02];
-                    if !at(t) {
-                        break (Some(t), true);
-                    }
-                    self.phase = Phase::Lower;
-                }
-                Phase::Lower => {
-                    let t = [dest_xy[0], dest_xy[1], dest_z + 0.5 * h + 0.025];
-                    if !at(t) {
-                        break (Some(t), true);
-                    }
-                    self.phase = Phase::Release;
-                    self.wait = GRIPPER_STEPS;
-                }
-                Phase::Release => {
-                    if self.wait > 0 {
-                        self.wait -= 1;
-                        break (None, false);
-                    }
-                    self.phase = Phase::Retreat;
-                }
-                Phase::Retreat => {
-                    let t = [g.pos[0], g.pos[1], hover];
-                    if !at(t) {
-                        break (Some(t), false);
-                    }
-                    self.goal += 1;
-                    if self.goal < task.goals.len() {
-                        self.phase = Phase::Approach;
-                        return self.act(task, scene);
-                    }
-                    self.phase = Phase::Done;
-                }
-                Phase::Done => break (None, g.closed),
-            }
+        let (target, close) = match self.next_move(&way, holding, task.goals.len()) {
+            Move::To(target, close) => (target, close),
+            Move::NextGoal => return self.act(task, scene),
         };
         let mut action = [0.0f64; ACTION_DIM];
         if let Some(t) = target {
@@ -203,5 +158,97 @@ impl Expert {
         }
         action[GRIPPER] = if close { 1.0 } else { 0.0 };
         (action, self.phase)
+    }
+
+    /// Steps the phases until one has somewhere to go (or the gripper to work): its target
+    /// and whether the gripper closes; or the next goal, once this one's retreat is done.
+    fn next_move(&mut self, way: &Waypoints, holding: bool, goals: usize) -> Move {
+        let at = |target: [f32; 3]| {
+            (0..3)
+                .map(|i| (target[i] - way.pos[i]).powi(2))
+                .sum::<f32>()
+                .sqrt()
+                < REACHED
+        };
+        let [gx, gy, gz] = way.grasp;
+        let [dx, dy, dz] = way.dest;
+        let here = |z: f32| [way.pos[0], way.pos[1], z];
+        loop {
+            match self.phase {
+                Phase::Wait => self.phase = Phase::Approach,
+                Phase::Approach => {
+                    let t = [gx, gy, way.hover];
+                    if !at(t) {
+                        return Move::To(Some(t), false);
+                    }
+                    self.phase = Phase::Descend;
+                }
+                Phase::Descend => {
+                    let t = [gx, gy, gz];
+                    if !at(t) {
+                        return Move::To(Some(t), false);
+                    }
+                    self.phase = Phase::Grasp;
+                    self.wait = GRIPPER_STEPS;
+                }
+                Phase::Grasp => {
+                    if self.wait > 0 {
+                        self.wait -= 1;
+                        return Move::To(None, true);
+                    }
+                    self.phase = if holding {
+                        Phase::Lift
+                    } else {
+                        Phase::Approach
+                    };
+                }
+                Phase::Lift => {
+                    let t = here(way.hover + 0.02);
+                    if !at(t) {
+                        return Move::To(Some(t), true);
+                    }
+                    if way.lift_only {
+                        self.phase = Phase::Done;
+                    } else {
+                        self.phase = Phase::Transport;
+                    }
+                }
+                Phase::Transport => {
+                    let t = [dx, dy, way.hover + 0.02];
+                    if !at(t) {
+                        return Move::To(Some(t), true);
+                    }
+                    self.phase = Phase::Lower;
+                }
+                Phase::Lower => {
+                    let t = [dx, dy, dz];
+                    if !at(t) {
+                        return Move::To(Some(t), true);
+                    }
+                    self.phase = Phase::Release;
+                    self.wait = GRIPPER_STEPS;
+                }
+                Phase::Release => {
+                    if self.wait > 0 {
+                        self.wait -= 1;
+                        return Move::To(None, false);
+                    }
+                    self.phase = Phase::Retreat;
+                }
+                Phase::Retreat => {
+                    let t = here(way.hover);
+                    if !at(t) {
+                        return Move::To(Some(t), false);
+                    }
+                    self.goal += 1;
+                    if self.goal < goals {
+                        self.phase = Phase::Approach;
+                        return Move::NextGoal;
+                    }
+                    self.phase = Phase::Done;
+                }
+                Phase::Done => return Move::To(None, way.closed),
+            }
+        }
     }
 }
