@@ -69,6 +69,9 @@ find_torch_python() {
 }
 
 torch_python=$(find_torch_python) || torch_python=
+# The tables are written with Python: the torch venv's where there is no python3.
+py=$(command -v python3 || echo "$torch_python")
+[[ -n $py ]] || { log "no Python to write the tables with"; exit 1; }
 if ((dry_run)); then
     device=cpu kernels=(--kernels portable) dtypes=f32,bf16 frames=4
     preset=tiny oft_preset=oft-tiny peer_preset=tiny quant=q8_0
@@ -105,7 +108,7 @@ run() {
         esac
     fi
     log "$name: $status ($((SECONDS - start)) s)"
-    python3 -c 'import json,sys; print(json.dumps(dict(step=sys.argv[1], status=sys.argv[2], seconds=int(sys.argv[3]))))' \
+    "$py" -c 'import json,sys; print(json.dumps(dict(step=sys.argv[1], status=sys.argv[2], seconds=int(sys.argv[3]))))' \
         "$name" "$status" "$((SECONDS - start))" >>"$steps_file"
 }
 
@@ -134,7 +137,7 @@ else
     echo '{"step": "pytorch", "status": "skipped: no Python with torch, timm and transformers", "seconds": 0}' >>"$steps_file"
 fi
 
-python3 - "$out" "$bin" "$device" "${gpu:-cpu}" "$dry_run" <<'EOF'
+"$py" - "$out" "$bin" "$device" "${gpu:-cpu}" "$dry_run" <<'EOF'
 import json, sys
 from pathlib import Path
 
