@@ -5,7 +5,7 @@ use std::path::Path;
 use candle_core::{DType, Device};
 use gated_vla::model::{Checkpoint, OpenVla};
 use gated_vla::policy::static_patches::patch_similarities;
-use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig};
+use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig, Sweep};
 use gated_vla::sim::dataset::{record, record_perturbed, DemoWriter, EpisodeRecord};
 use gated_vla::sim::eval::{self, EvalOptions, Policy};
 use gated_vla::sim::expert::Expert;
@@ -439,10 +439,11 @@ fn options(out: &Path, suites: Vec<Suite>, max_steps: Option<usize>) -> EvalOpti
     EvalOptions {
         suites,
         episodes: 1,
-        modes: vec![CacheMode::Full, CacheMode::VlaCache, CacheMode::Gated],
-        thresholds: vec![0.3, 0.4],
-        verify_thresholds: vec![],
-        target_gate_rates: vec![],
+        sweep: Sweep {
+            modes: vec![CacheMode::Full, CacheMode::VlaCache, CacheMode::Gated],
+            thresholds: vec![0.3, 0.4],
+            ..Sweep::default()
+        },
         seed: EVAL_SEEDS,
         max_steps,
         cache: CacheConfig::default(),
@@ -553,7 +554,10 @@ fn the_shipped_policy_solves_unseen_goal_episodes_closed_loop() {
     let mut engine = shipped_engine(EngineConfig::default());
     let opts = EvalOptions {
         episodes: 20,
-        modes: vec![CacheMode::Full],
+        sweep: Sweep {
+            modes: vec![CacheMode::Full],
+            ..Sweep::default()
+        },
         ..options(dir.path(), vec![Suite::Goal], None)
     };
     let outcome = eval::run(

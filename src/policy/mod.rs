@@ -8,9 +8,11 @@ pub mod gate;
 pub mod layer_schedule;
 pub mod static_patches;
 pub mod step_report;
+pub mod sweep;
 pub mod task_relevance;
 pub mod threshold;
 
 pub use cache_config::{CacheConfig, CacheMode, CacheOverrides, GateMode, GatedRun, ThresholdMode};
 pub use engine::{Engine, EngineConfig};
 pub use step_report::{CacheState, Latency, StepReport};
+pub use sweep::{RunSpec, Sweep};

@@ -14,7 +14,7 @@ use serde::Serialize;
 use super::report::{MarginStats, RunSummary};
 use super::{replay, Outcome, ReplayOptions};
 use crate::plots::{draw_legend, register_font, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS};
-use crate::policy::{CacheMode, Engine, GatedRun};
+use crate::policy::{CacheMode, Engine, GatedRun, Sweep};
 use crate::preprocess::ImagePipeline;
 
 /// What the chosen θ_m must achieve.
@@ -148,11 +148,14 @@ pub fn calibrate(
     target: Target,
     out: &Path,
 ) -> Result<(Calibration, Vec<PathBuf>)> {
+    // The paper's gate at each θ_m of the grid, beside full.
     let replay_opts = ReplayOptions {
         out: out.join("replay"),
-        modes: vec![CacheMode::Gated],
-        verify_thresholds: Vec::new(),
-        target_gate_rates: Vec::new(),
+        sweep: Sweep {
+            modes: vec![CacheMode::Gated],
+            thresholds: opts.sweep.thresholds.clone(),
+            ..Sweep::default()
+        },
         ..opts.clone()
     };
     let outcome = replay(engine, &replay_opts)?;

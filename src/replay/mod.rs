@@ -43,7 +43,7 @@ use thiserror::Error;
 use self::bag::{choose_topics, for_each_event, Bag, BagError, Event, OftTopics, Topics};
 use self::report::{EpisodeInfo, FaultInfo, ReplayStep, Report, RunResult, RunSpec, Timing};
 use crate::policy::engine::Observation;
-use crate::policy::{CacheConfig, CacheMode, Engine, GatedRun};
+use crate::policy::{CacheConfig, Engine, Sweep};
 use crate::preprocess::Preprocessing;
 use crate::runtime::{
     self, ActionGuard, Clock, Companions, FrameStamp, GuardConfig, Stamped, StepRecord,
@@ -54,14 +54,8 @@ use crate::runtime::{
 pub struct ReplayOptions {
     pub bag: PathBuf,
     pub out: PathBuf,
-    /// Modes besides full, which always runs: it is the reference.
-    pub modes: Vec<CacheMode>,
-    /// θ_m values; each gives one run of the paper's gate.
-    pub thresholds: Vec<f32>,
-    /// θ_m values; each gives one run of the same-step verification.
-    pub verify_thresholds: Vec<f32>,
-    /// Target gate rates; each gives one run of the quantile θ_m.
-    pub target_gate_rates: Vec<f32>,
+    /// The runs; full always runs first: it is the reference.
+    pub sweep: Sweep,
     /// The gating trace shows the gated run with the θ_m nearest to this.
     pub trace_threshold: f32,
     pub image_topic: Option<String>,
@@ -82,36 +76,14 @@ pub struct ReplayOptions {
 }
 
 impl ReplayOptions {
-    /// full first (the reference), then vla_cache, then gated: the paper's gate at each θ_m,
-    /// verify at each of its θ_m, the quantile at each target rate, in the order given.
+    /// full first (the reference), then the other modes in the order given, gated as its
+    /// grid.
     pub fn runs(&self) -> Vec<RunSpec> {
-        let ungated = |mode| RunSpec { mode, gated: None };
-        let mut runs = vec![ungated(CacheMode::Full)];
-        if self.modes.contains(&CacheMode::VlaCache) {
-            runs.push(ungated(CacheMode::VlaCache));
-        }
-        if self.modes.contains(&CacheMode::Gated) {
-            let grid = GatedRun::grid(
-                &self.thresholds,
-                &self.verify_thresholds,
-                &self.target_gate_rates,
-            );
-            runs.extend(grid.into_iter().map(|g| RunSpec {
-                mode: CacheMode::Gated,
-                gated: Some(g),
-            }));
-        }
-        runs
+        self.sweep.runs_after_full()
     }
 
     fn cache_config(&self, spec: &RunSpec) -> CacheConfig {
-        match spec.gated {
-            Some(g) => g.apply(&self.cache),
-            None => CacheConfig {
-                mode: spec.mode,
-                ..self.cache.clone()
-            },
-        }
+        spec.cache_config(&self.cache)
     }
 }
 

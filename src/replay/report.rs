@@ -9,42 +9,11 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 mod markdown;
+pub use crate::policy::RunSpec;
 use crate::policy::{CacheMode, CacheState, GatedRun, Latency};
 use crate::preprocess::ImagePipeline;
 use crate::runtime::StepRecord;
 pub use markdown::markdown;
-
-/// One configuration replayed over the whole bag.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RunSpec {
-    pub mode: CacheMode,
-    /// The gate of a gated run.
-    pub gated: Option<GatedRun>,
-}
-
-impl RunSpec {
-    /// A name usable in ROS topic names: `full`, `vla_cache`, `gated_0_65`, `verify_0_65`,
-    /// `quantile_0_2`.
-    pub fn name(&self) -> String {
-        match self.gated {
-            Some(g) => g.name(),
-            None => self.mode.as_str().to_string(),
-        }
-    }
-
-    /// The fixed θ_m of a gated run (none for full, vla_cache and the quantile).
-    pub fn margin_threshold(&self) -> Option<f32> {
-        self.gated.and_then(|g| g.fixed_threshold())
-    }
-
-    /// θ_m of a run of the paper's gate: what the threshold plots sweep.
-    pub fn paper_threshold(&self) -> Option<f32> {
-        match self.gated {
-            Some(GatedRun::Previous { margin_threshold }) => Some(margin_threshold),
-            _ => None,
-        }
-    }
-}
 
 /// One step of a run: the runtime's step record (without its latency, which goes to
 /// timing.json) and where its frame sits in the bag.

@@ -11,12 +11,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::expert::Expert;
 use super::plots;
 use super::render::Renderer;
-pub use super::results::{EpisodeResult, RunSpec, RunSummary, StepTrace, SuiteScore};
+pub use super::results::{EpisodeResult, EvalRun, RunSummary, StepTrace, SuiteScore};
 use super::ros::RosPolicy;
 use super::scene::Scene;
 use super::tasks::{Suite, Task};
 use crate::action::{ACTION_DIM, GRIPPER};
-use crate::policy::{CacheConfig, CacheMode, Engine, GatedRun};
+use crate::policy::{CacheConfig, CacheMode, Engine, RunSpec, Sweep};
 use crate::runtime::{ActionGuard, Clock, FrameStamp, GuardConfig, StepRecord};
 
 /// What chooses the actions.
@@ -32,12 +32,8 @@ pub enum Policy<'a> {
 pub struct EvalOptions {
     pub suites: Vec<Suite>,
     pub episodes: usize,
-    pub modes: Vec<CacheMode>,
-    pub thresholds: Vec<f32>,
-    /// θ_m values for runs with same-step verification.
-    pub verify_thresholds: Vec<f32>,
-    /// Target gate rates for runs with the quantile θ_m.
-    pub target_gate_rates: Vec<f32>,
+    /// The runs, each over every suite's episodes.
+    pub sweep: Sweep,
     /// Episode `i` of every suite and run uses seed `seed + i`.
     pub seed: u64,
     /// Overrides each suite's step limit.
@@ -64,41 +60,12 @@ pub struct EvalOutcome {
     pub files: Vec<PathBuf>,
 }
 
-fn specs(opts: &EvalOptions, policy: &Policy) -> Vec<RunSpec> {
-    let single = match policy {
-        Policy::Expert => Some("expert"),
-        Policy::Ros(_) => Some("node over DDS"),
-        Policy::Engine(_) => None,
-    };
-    if let Some(name) = single {
-        return vec![RunSpec {
-            name: name.into(),
-            mode: None,
-            gated: None,
-        }];
+fn specs(opts: &EvalOptions, policy: &Policy) -> Vec<EvalRun> {
+    match policy {
+        Policy::Expert => vec![EvalRun::single("expert")],
+        Policy::Ros(_) => vec![EvalRun::single("node over DDS")],
+        Policy::Engine(_) => opts.sweep.runs().into_iter().map(EvalRun::of).collect(),
     }
-    let mut out = Vec::new();
-    for &mode in &opts.modes {
-        if mode == CacheMode::Gated {
-            let grid = GatedRun::grid(
-                &opts.thresholds,
-                &opts.verify_thresholds,
-                &opts.target_gate_rates,
-            );
-            out.extend(grid.into_iter().map(|g| RunSpec {
-                name: g.label(),
-                mode: Some(mode),
-                gated: Some(g),
-            }));
-        } else {
-            out.push(RunSpec {
-                name: mode.as_str().into(),
-                mode: Some(mode),
-                gated: None,
-            });
-        }
-    }
-    out
 }
 
 /// What a rollout's state shows, for the gating trace.
@@ -137,7 +104,7 @@ fn hold(scene: &Scene) -> Vec<f64> {
 
 fn episode(
     policy: &mut Worker,
-    spec: &RunSpec,
+    spec: &EvalRun,
     suite: Suite,
     seed: u64,
     opts: &EvalOptions,
@@ -208,7 +175,7 @@ fn episode(
     })
 }
 
-fn summarize(spec: &RunSpec, suites: &[Suite], episodes: &[EpisodeResult]) -> RunSummary {
+fn summarize(spec: &EvalRun, suites: &[Suite], episodes: &[EpisodeResult]) -> RunSummary {
     let mine: Vec<&EpisodeResult> = episodes.iter().filter(|e| e.run == spec.name).collect();
     let scores: Vec<SuiteScore> = suites
         .iter()
@@ -353,13 +320,8 @@ pub fn run(policy: &mut Policy, opts: &EvalOptions) -> Result<EvalOutcome> {
         match policy {
             Policy::Engine(engines) => {
                 for engine in engines.iter_mut() {
-                    engine.set_cache_config(match spec.gated {
-                        Some(g) => g.apply(&opts.cache),
-                        None => CacheConfig {
-                            mode: spec.mode.unwrap_or(CacheMode::Full),
-                            ..opts.cache.clone()
-                        },
-                    })?;
+                    let run = spec.spec().unwrap_or(RunSpec::ungated(CacheMode::Full));
+                    engine.set_cache_config(run.cache_config(&opts.cache))?;
                 }
                 episodes.extend(in_parallel(engines, &jobs, run)?);
             }

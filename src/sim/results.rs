@@ -4,15 +4,43 @@
 use serde::Serialize;
 
 use super::tasks::Suite;
-use crate::policy::{CacheMode, GatedRun};
+use crate::policy::{CacheMode, GatedRun, RunSpec};
 use crate::runtime::StepRecord;
 
+/// One run of an evaluation: a run of the sweep, or the expert or a node over DDS, which
+/// run as they are.
 #[derive(Debug, Clone, Serialize)]
-pub struct RunSpec {
+pub struct EvalRun {
     pub name: String,
     pub mode: Option<CacheMode>,
     /// The gate of a gated run.
     pub gated: Option<GatedRun>,
+}
+
+impl EvalRun {
+    pub fn of(run: RunSpec) -> Self {
+        Self {
+            name: run.label(),
+            mode: Some(run.mode),
+            gated: run.gated,
+        }
+    }
+
+    pub fn single(name: &str) -> Self {
+        Self {
+            name: name.into(),
+            mode: None,
+            gated: None,
+        }
+    }
+
+    /// The sweep's run it is (none for the expert or a node).
+    pub fn spec(&self) -> Option<RunSpec> {
+        self.mode.map(|mode| RunSpec {
+            mode,
+            gated: self.gated,
+        })
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -58,7 +86,7 @@ pub struct SuiteScore {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct RunSummary {
-    pub spec: RunSpec,
+    pub spec: EvalRun,
     pub suites: Vec<SuiteScore>,
     pub average_success: f64,
     /// Mean TFLOPs per step (VLA-Cache convention: LLM prefill).

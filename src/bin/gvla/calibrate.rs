@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 
 use super::common::{load_engine, CacheKnobs, ModelArgs};
-use gated_vla::policy::CacheMode;
+use gated_vla::policy::{CacheMode, Sweep};
 use gated_vla::replay::bag::write::{write_episodes, Episode};
 use gated_vla::replay::calibrate::{calibrate, Target};
 use gated_vla::replay::ReplayOptions;
@@ -103,10 +103,11 @@ pub fn calibrate_cmd(args: CalibrateArgs) -> Result<()> {
     let opts = ReplayOptions {
         bag,
         out: args.out.join("replay"),
-        modes: vec![CacheMode::Gated],
-        thresholds: args.thresholds.clone(),
-        verify_thresholds: Vec::new(),
-        target_gate_rates: Vec::new(),
+        sweep: Sweep {
+            modes: vec![CacheMode::Gated],
+            thresholds: args.thresholds.clone(),
+            ..Sweep::default()
+        },
         trace_threshold: 0.65,
         image_topic: None,
         instruction_topic: INSTRUCTION_TOPIC.into(),

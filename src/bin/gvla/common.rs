@@ -9,7 +9,7 @@ use image::RgbImage;
 use gated_vla::action::ACTION_DIM;
 use gated_vla::model::{LlmQuant, LoadOptions};
 use gated_vla::policy::cache_config as knob;
-use gated_vla::policy::{CacheMode, CacheOverrides, Engine, GateMode, ThresholdMode};
+use gated_vla::policy::{CacheMode, CacheOverrides, Engine, GateMode, Sweep, ThresholdMode};
 use gated_vla::preprocess::{ImagePipeline, Preprocessing};
 use gated_vla::runtime::device::parse_dtype;
 use gated_vla::runtime::{ComputeDevice, EngineSpec, GuardConfig, Violation};
@@ -146,6 +146,19 @@ pub fn dtype_arg(s: &str) -> Result<DType, String> {
         Ok(Some(dtype)) => Ok(dtype),
         Ok(None) => Err("leave --dtype out for the device's default".into()),
         Err(e) => Err(e.to_string()),
+    }
+}
+
+impl GateRunArgs {
+    /// The runs of a comparison: `modes`, the paper's gate at each of `thresholds`, and
+    /// these gates.
+    pub fn sweep(&self, modes: Vec<CacheMode>, thresholds: Vec<f32>) -> Sweep {
+        Sweep {
+            modes,
+            thresholds,
+            verify_thresholds: self.verify_thresholds.clone(),
+            target_gate_rates: self.target_gate_rates.clone(),
+        }
     }
 }
 

@@ -63,10 +63,7 @@ pub fn replay(args: ReplayArgs) -> Result<()> {
     let opts = gated_vla::replay::ReplayOptions {
         bag: args.bag,
         out: args.out,
-        modes: args.modes,
-        thresholds: args.thresholds,
-        verify_thresholds: args.gates.verify_thresholds,
-        target_gate_rates: args.gates.target_gate_rates,
+        sweep: args.gates.sweep(args.modes, args.thresholds),
         trace_threshold: args.trace_threshold,
         image_topic: args.image_topic,
         instruction_topic: args.instruction_topic,

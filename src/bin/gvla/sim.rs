@@ -176,10 +176,7 @@ pub fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
     let opts = EvalOptions {
         suites: args.suites,
         episodes: args.episodes,
-        modes: args.modes,
-        thresholds: args.thresholds,
-        verify_thresholds: args.gates.verify_thresholds,
-        target_gate_rates: args.gates.target_gate_rates,
+        sweep: args.gates.sweep(args.modes, args.thresholds),
         seed: args.seed,
         max_steps: args.max_steps,
         cache,
