@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check, in one short call on a GPU machine with a binary built here
-# (launch_scripts/build_cuda.sh; the working tree carries it), nothing fetched:
+# (launch_scripts/build_cuda.sh; the working tree carries it), nothing fetched; its steps'
+# time limits add up to 470 s (under 8 min):
 #
 #   OUT=/some/dir launch_scripts/gpu_check.sh build/cuda/gvla.xz   # (or the binary itself)
 #   OUT=/some/dir launch_scripts/gpu_check.sh --dry-run target/release/gvla   # on the CPU
@@ -119,17 +120,17 @@ if [[ -n $gpu ]]; then
     trap 'kill $sampler 2>/dev/null' EXIT
 fi
 
-run goldens 120 "$bin" "${kernels[@]}" check --device "$device" --dtypes "$dtypes" \
+run goldens 60 "$bin" "${kernels[@]}" check --device "$device" --dtypes "$dtypes" \
     --fixtures tests/fixtures --out "$out/goldens.json"
-run openvla 150 "$bin" "${kernels[@]}" bench --preset "$preset" --weights in-memory --device "$device" \
+run openvla 100 "$bin" "${kernels[@]}" bench --preset "$preset" --weights in-memory --device "$device" \
     --frames "$frames" --modes full,vla_cache,gated --out "$out/openvla.json"
-run oft 150 "$bin" "${kernels[@]}" bench --preset "$oft_preset" --weights in-memory --device "$device" \
+run oft 100 "$bin" "${kernels[@]}" bench --preset "$oft_preset" --weights in-memory --device "$device" \
     --frames "$frames" --modes full,vla_cache,gated --out "$out/oft.json"
 # Quantizing at load runs on the host (each weight copied back once): fewer frames.
-run quantized 200 "$bin" "${kernels[@]}" bench --preset "$preset" --weights in-memory --device "$device" \
+run quantized 110 "$bin" "${kernels[@]}" bench --preset "$preset" --weights in-memory --device "$device" \
     --frames $((frames / 2)) --modes full,gated --quantize "$quant" --out "$out/quantized.json"
 if [[ -n $torch_python ]]; then
-    run pytorch 150 "$bin" "${kernels[@]}" bench --preset "$peer_preset" --weights in-memory --device "$device" \
+    run pytorch 100 "$bin" "${kernels[@]}" bench --preset "$peer_preset" --weights in-memory --device "$device" \
         --frames "$frames" --modes full --peer "$torch_python" --peer-script tests/reference/torch_peer.py \
         --out "$out/pytorch.json"
 else
