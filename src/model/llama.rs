@@ -4,6 +4,8 @@
 //! absolute position, chooses which positions are computed at each layer (the rest keep the
 //! K/V already in the store), and gets RoPE at the true positions of non-contiguous rows.
 
+use std::cell::OnceCell;
+
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{embedding, rms_norm, Embedding, RmsNorm, VarBuilder};
 
@@ -11,7 +13,7 @@ use super::config::TextConfig;
 use super::linear::{FusedLinear, Linear};
 use super::quant::QuantSource;
 use crate::kernels::attention::{causal_mask, Attention as FusedAttention};
-use crate::kernels::{native_kernels, scaled_softmax, silu_mul};
+use crate::kernels::{scaled_softmax, silu_mul};
 
 /// Preallocated per-layer keys and values, `[1, kv_heads, capacity, head_dim]`, row = position.
 pub struct KvStore {
@@ -135,12 +137,23 @@ struct RowContext {
     sin: Tensor,
     /// Whether a row sees only the keys up to its own position.
     causal: bool,
-    /// The additive causal mask `[n, kv_len]` for candle's composed attention (made once
-    /// for the rows, not per layer: on a GPU it is a copy to the device).
-    mask: Option<Tensor>,
+    /// The additive causal mask `[n, kv_len]` for candle's composed attention, made by the
+    /// first layer that needs it and shared by the rest (on a GPU it is a copy to the device).
+    mask: OnceCell<Option<Tensor>>,
     write: KvWrite,
     /// Indices (into `positions`) of the requested attention rows, and their positions.
     attention_pick: Option<(Vec<u32>, Vec<u32>)>,
+}
+
+impl RowContext {
+    /// The rows' causal mask over `kv_len` keys (`None` where every row sees them all).
+    fn mask(&self, kv_len: usize, device: &Device) -> Result<Option<&Tensor>> {
+        if self.mask.get().is_none() {
+            let mask = causal_mask(&self.positions, kv_len, self.causal, device)?;
+            let _ = self.mask.set(mask);
+        }
+        Ok(self.mask.get().and_then(Option::as_ref))
+    }
 }
 
 struct Attention {
@@ -256,7 +269,7 @@ impl Attention {
         let scores = q
             .matmul(&all_keys.t()?)?
             .reshape((1, self.num_heads, n, kv_len))?;
-        let probs = scaled_softmax(&scores, scale, rows.mask.as_ref())?;
+        let probs = scaled_softmax(&scores, scale, rows.mask(kv_len, q.device())?)?;
         let head_mean = match &rows.attention_pick {
             Some((pick, _)) => {
                 let pick = Tensor::new(pick.as_slice(), q.device())?;
@@ -546,17 +559,12 @@ impl Llama {
             }
             None => None,
         };
-        let mask = if native_kernels(&self.rotary.cos) && self.rotary.cos.dtype() == DType::F32 {
-            None
-        } else {
-            causal_mask(&positions, pass.kv_len, pass.causal, device)?
-        };
         Ok(RowContext {
             positions,
             cos,
             sin,
             causal: pass.causal,
-            mask,
+            mask: OnceCell::new(),
             write,
             attention_pick,
         })

@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::AtomicUsize;
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use serde_json::json;
 
 use super::config::{ACTION_DIM, OPENVLA_IMAGE_SIZE};
-use super::weights::{not_found, of_shape};
+use super::weights::{counted, not_found, of_shape};
 use crate::synthetic::SplitMix;
 
 /// A vision tower shape: (timm id, embed_dim, depth, heads, mlp, registers, class token, LayerScale).
@@ -504,12 +504,7 @@ impl SimpleBackend for RandomWeights {
             (Fill::Constant(value), _) => Tensor::full(*value, shape.as_slice(), dev)?,
             (Fill::Normal(std), _) => Tensor::randn(0f32, *std, shape.as_slice(), dev)?,
         };
-        let tensor = tensor.to_dtype(dtype)?;
-        self.delivered.fetch_add(
-            tensor.elem_count() * dtype.size_in_bytes(),
-            Ordering::Relaxed,
-        );
-        Ok(tensor)
+        Ok(counted(&self.delivered, tensor.to_dtype(dtype)?))
     }
 
     fn contains_tensor(&self, name: &str) -> bool {

@@ -126,6 +126,13 @@ pub(super) fn of_shape(tensor: Tensor, shape: Shape, name: &str) -> Result<Tenso
     Ok(tensor)
 }
 
+/// A tensor a backend hands out, its bytes added to the backend's count.
+pub(super) fn counted(delivered: &AtomicUsize, tensor: Tensor) -> Tensor {
+    let bytes = tensor.elem_count() * tensor.dtype().size_in_bytes();
+    delivered.fetch_add(bytes, Ordering::Relaxed);
+    tensor
+}
+
 /// The error of a backend without `name`.
 pub(super) fn not_found(name: &str) -> candle_core::Error {
     candle_core::Error::CannotFindTensor {
@@ -148,11 +155,7 @@ impl SimpleBackend for ShardReader {
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> Result<Tensor> {
         let tensor = self.read(name)?.to_dtype(dtype)?.to_device(dev)?;
-        self.delivered.fetch_add(
-            tensor.elem_count() * dtype.size_in_bytes(),
-            Ordering::Relaxed,
-        );
-        Ok(tensor)
+        Ok(counted(&self.delivered, tensor))
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
