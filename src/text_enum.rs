@@ -4,6 +4,9 @@
 macro_rules! snake_case_from_str {
     ($ty:ty, $what:literal, $($name:literal => $variant:path),+) => {
         impl $ty {
+            /// Every name, in declaration order.
+            pub const NAMES: &'static [&'static str] = &[$($name),+];
+
             pub fn as_str(&self) -> &'static str {
                 match self {
                     $($variant => $name,)+

@@ -4,7 +4,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
-use gated_vla::node::{self, args::split_args, params::SPECS};
+use gated_vla::node::{self, args::split_args, params::specs};
 
 fn parameter_help() -> String {
     let mut text = String::from(
@@ -14,7 +14,7 @@ fn parameter_help() -> String {
          (cleanup first), read at configure: the model, the subscriptions' QoS and the command\n\
          outputs are made again then):\n",
     );
-    for spec in SPECS {
+    for spec in specs() {
         let live = match spec.when {
             node::params::When::Live => "*",
             node::params::When::Configure => "c",

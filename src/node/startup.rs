@@ -28,9 +28,9 @@ pub struct StartupParameters {
 /// The parameter values the node starts with: defaults, then parameters files, then `-p`.
 pub fn startup_parameters(ros: &RosArgs, fqn: &str) -> Result<StartupParameters> {
     let mut settings = Settings::default();
-    let mut values: BTreeMap<String, ParameterValue> = params::SPECS
+    let mut values: BTreeMap<String, ParameterValue> = params::specs()
         .iter()
-        .map(|s| (s.name.to_string(), (s.default)()))
+        .map(|s| (s.name.to_string(), s.default.clone()))
         .collect();
     // As in rcl: parameters files in order, then `-p` in order, so `-p` wins.
     let mut assignments = Vec::new();
@@ -66,30 +66,14 @@ pub fn startup_parameters(ros: &RosArgs, fqn: &str) -> Result<StartupParameters>
 
 /// The cache knobs the user set; the rest take the model family's defaults.
 fn cache_overrides(cache: &CacheConfig, explicit: &BTreeSet<String>) -> CacheOverrides {
-    let set = |k: &knob::Knob| explicit.contains(k.name);
-    CacheOverrides {
-        mode: set(&knob::MODE).then_some(cache.mode),
-        margin_threshold: set(&knob::MARGIN_THRESHOLD).then_some(cache.margin_threshold),
-        similarity_threshold: set(&knob::SIMILARITY_THRESHOLD)
-            .then_some(cache.similarity_threshold),
-        max_reused_patches: set(&knob::MAX_REUSED_PATCHES).then_some(cache.max_reused_patches),
-        task_relevant_patches: set(&knob::TASK_RELEVANT_PATCHES)
-            .then_some(cache.task_relevant_patches),
-        attention_layer: cache.attention_layer,
-        reuse_layers: cache.reuse_layers.clone(),
-        growth_smoothing: set(&knob::GROWTH_SMOOTHING).then_some(cache.growth_smoothing),
-        margin_threshold_mode: set(&knob::MARGIN_THRESHOLD_MODE)
-            .then_some(cache.margin_threshold_mode),
-        gate_mode: set(&knob::GATE_MODE).then_some(cache.gate_mode),
-        target_gate_rate: set(&knob::TARGET_GATE_RATE).then_some(cache.target_gate_rate),
-        margin_window: set(&knob::MARGIN_WINDOW).then_some(cache.margin_window),
-        margin_threshold_floor: set(&knob::MARGIN_THRESHOLD_FLOOR)
-            .then_some(cache.margin_threshold_floor),
-        margin_threshold_ceiling: set(&knob::MARGIN_THRESHOLD_CEILING)
-            .then_some(cache.margin_threshold_ceiling),
-        margin_window_per_episode: set(&knob::MARGIN_WINDOW_PER_EPISODE)
-            .then_some(cache.margin_window_per_episode),
+    let mut overrides = CacheOverrides::default();
+    for knob in knob::KNOBS.iter().filter(|k| explicit.contains(k.name)) {
+        let value = cache.get(knob.name).expect("a knob of the table");
+        overrides
+            .set(knob.name, &value)
+            .expect("a value read from the same table");
     }
+    overrides
 }
 
 /// Builds the engine and makes the parameters show the cache settings it resolved (an
@@ -112,22 +96,15 @@ pub fn build_engine(startup: &mut StartupParameters) -> Result<Engine> {
     };
     let engine = spec.build()?;
     let resolved = engine.cache_config();
-    let shown = [
-        (
-            knob::MARGIN_THRESHOLD.name,
-            ParameterValue::Double(resolved.margin_threshold.into()),
-        ),
-        (
-            knob::MAX_REUSED_PATCHES.name,
-            ParameterValue::Integer(resolved.max_reused_patches as i64),
-        ),
-        (
-            knob::TASK_RELEVANT_PATCHES.name,
-            ParameterValue::Integer(resolved.task_relevant_patches as i64),
-        ),
-    ];
-    for (name, value) in shown {
-        startup.values.insert(name.to_string(), value);
+    // The family defaults the engine resolved (OFT's θ_m, patch counts for the grid).
+    for knob in knob::KNOBS
+        .iter()
+        .filter(|k| !startup.explicit.contains(k.name))
+    {
+        let value = resolved.get(knob.name).expect("a knob of the table");
+        startup
+            .values
+            .insert(knob.name.to_string(), params::parameter(value));
     }
     settings.cache = resolved.clone();
     settings.depth = Some(engine.model().config.text_config.num_hidden_layers);

@@ -1,10 +1,13 @@
-//! The knobs of VLA-Cache and the gate, in one place: each knob's name, description and
-//! range ([`KNOBS`]), the model families' defaults, the user's overrides over them, and the
-//! one validation that the engine, the node's parameters, the CLI and replay all go through.
+//! The knobs of VLA-Cache and the gate, declared once (`cache_knobs!`): the configuration,
+//! its defaults and the model families', the user's overrides over them, each knob's name,
+//! range and help ([`KNOBS`]), and the one validation that the engine, the node's
+//! parameters, the CLI and replay all go through.
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
+use super::knobs::{choice_knob_type, KnobType};
+pub use super::knobs::{Knob, KnobKind, KnobValue, Range};
 use super::layer_schedule::{default_attention_layer, default_reuse_layers};
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -65,185 +68,154 @@ snake_case_from_str!(
     "verify" => GateMode::Verify
 );
 
-/// The values a knob takes; `ros2 param describe` shows the numeric ones.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Range {
-    None,
-    Float(f64, f64),
-    Int(i64, i64),
-}
-
-impl Range {
-    /// Refuses a value outside the range, naming the knob.
-    pub fn check(&self, name: &str, value: f64) -> Result<()> {
-        let (lo, hi) = match *self {
-            Range::None => return Ok(()),
-            Range::Float(lo, hi) => (lo, hi),
-            Range::Int(lo, hi) => (lo as f64, hi as f64),
-        };
-        if !value.is_finite() || !(lo..=hi).contains(&value) {
-            bail!("{name} {value} is outside [{lo}, {hi}]");
-        }
-        Ok(())
-    }
-}
-
-pub struct Knob {
-    pub name: &'static str,
-    pub description: &'static str,
-    pub range: Range,
-}
+choice_knob_type!(CacheMode, ThresholdMode, GateMode);
 
 /// Patch counts are per image; a 4096-patch grid is far past any published tower.
 const MAX_PATCHES: i64 = 4096;
 
-pub const MODE: Knob = Knob {
-    name: "cache_mode",
-    description: "full | vla_cache | gated",
-    range: Range::None,
-};
-pub const MARGIN_THRESHOLD: Knob = Knob {
-    name: "margin_threshold",
-    description: "θ_m in [0, 1]: the gate drops the cache when the previous step's margin is \
-                  below it (default 0.65; 0.50 for OpenVLA-OFT checkpoints)",
-    range: Range::Float(0.0, 1.0),
-};
-pub const SIMILARITY_THRESHOLD: Knob = Knob {
-    name: "similarity_threshold",
-    description: "in [0, 1]: patch cosine similarity above which a patch counts as static \
-                  (default 0.996)",
-    range: Range::Float(0.0, 1.0),
-};
-pub const MAX_REUSED_PATCHES: Knob = Knob {
-    name: "max_reused_patches",
-    description: "in [0, 4096]: static patches reused at most, per image (default 120; 150 \
-                  for OpenVLA-OFT; both of 256 patches, scaled to the model's patch grid)",
-    range: Range::Int(0, MAX_PATCHES),
-};
-pub const TASK_RELEVANT_PATCHES: Knob = Knob {
-    name: "task_relevant_patches",
-    description: "in [0, 4096]: the most attended patches, never reused, per image (default \
-                  120; 100 for OpenVLA-OFT; scaled likewise)",
-    range: Range::Int(0, MAX_PATCHES),
-};
-pub const ATTENTION_LAYER: Knob = Knob {
-    name: "attention_layer",
-    description: "LLM layer whose attention ranks task relevance; -1 (or unset): 15/32 of the \
-                  depth",
-    range: Range::Int(-1, 1 << 16),
-};
-pub const REUSE_LAYERS: Knob = Knob {
-    name: "reuse_layers",
-    description: "LLM layers (1..depth) where reuse applies; empty (or unset): [2,6,9,11]/32 \
-                  of the depth",
-    range: Range::None,
-};
-pub const GROWTH_SMOOTHING: Knob = Knob {
-    name: "growth_smoothing",
-    description: "in [0, 1]: damping of upward steps of the per-layer reuse proportions \
-                  (default 0.55)",
-    range: Range::Float(0.0, 1.0),
-};
+/// Declares every knob once: the field of [`CacheConfig`] and its default, the optional
+/// field of [`CacheOverrides`], and the [`Knob`] (name, range, what it does) from which the
+/// node's parameters and the `gvla` flags are made.
+macro_rules! cache_knobs {
+    ($(
+        $(#[$doc:meta])*
+        $field:ident: $ty:ty = $default:expr,
+        $knob:ident = $name:literal, $range:expr, $description:literal;
+    )+) => {
+        /// The knobs of VLA-Cache and the gate; `None` layers take the depth-scaled defaults.
+        #[derive(Debug, Clone, PartialEq)]
+        pub struct CacheConfig {
+            $($(#[$doc])* pub $field: $ty,)+
+        }
 
-pub const MARGIN_THRESHOLD_MODE: Knob = Knob {
-    name: "margin_threshold_mode",
-    description: "fixed | quantile: θ_m as set, or a running quantile of the recent margins \
-                  so that target_gate_rate of the steps recompute (default fixed)",
-    range: Range::None,
-};
-pub const GATE_MODE: Knob = Knob {
-    name: "gate_mode",
-    description: "previous | verify: the previous step's margin gates this one (the paper), \
-                  or also recompute in full a cached step whose own margin is below θ_m \
-                  before publishing it (default previous)",
-    range: Range::None,
-};
-pub const TARGET_GATE_RATE: Knob = Knob {
-    name: "target_gate_rate",
-    description: "in [0, 1]: quantile mode's share of steps that recompute (default 0.2)",
-    range: Range::Float(0.0, 1.0),
-};
-pub const MARGIN_WINDOW: Knob = Knob {
-    name: "margin_window",
-    description: "in [1, 100000]: quantile mode's window, in steps (default 100)",
-    range: Range::Int(1, 100_000),
-};
-pub const MARGIN_THRESHOLD_FLOOR: Knob = Knob {
-    name: "margin_threshold_floor",
-    description: "in [0, 1]: quantile mode's lowest θ_m (default 0.05)",
-    range: Range::Float(0.0, 1.0),
-};
-pub const MARGIN_THRESHOLD_CEILING: Knob = Knob {
-    name: "margin_threshold_ceiling",
-    description: "in [0, 1]: quantile mode's highest θ_m (default 0.95)",
-    range: Range::Float(0.0, 1.0),
-};
-pub const MARGIN_WINDOW_PER_EPISODE: Knob = Knob {
-    name: "margin_window_per_episode",
-    description: "quantile mode: start each episode with an empty window (default true), \
-                  or carry the margins over",
-    range: Range::None,
-};
+        impl Default for CacheConfig {
+            /// OpenVLA's settings in the papers, for a 16 x 16 patch grid.
+            fn default() -> Self {
+                Self { $($field: $default,)+ }
+            }
+        }
 
-pub const KNOBS: [&Knob; 15] = [
-    &MODE,
-    &MARGIN_THRESHOLD,
-    &SIMILARITY_THRESHOLD,
-    &MAX_REUSED_PATCHES,
-    &TASK_RELEVANT_PATCHES,
-    &ATTENTION_LAYER,
-    &REUSE_LAYERS,
-    &GROWTH_SMOOTHING,
-    &MARGIN_THRESHOLD_MODE,
-    &GATE_MODE,
-    &TARGET_GATE_RATE,
-    &MARGIN_WINDOW,
-    &MARGIN_THRESHOLD_FLOOR,
-    &MARGIN_THRESHOLD_CEILING,
-    &MARGIN_WINDOW_PER_EPISODE,
-];
+        /// What a user set; everything left `None` takes the model family's default.
+        #[derive(Debug, Clone, Default, PartialEq)]
+        pub struct CacheOverrides {
+            $(pub $field: Option<$ty>,)+
+        }
 
-/// The knobs of VLA-Cache and the gate; `None` layers take the depth-scaled defaults.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CacheConfig {
-    pub mode: CacheMode,
-    pub margin_threshold: f32,
-    pub similarity_threshold: f32,
-    pub max_reused_patches: usize,
-    pub task_relevant_patches: usize,
-    pub attention_layer: Option<usize>,
-    pub reuse_layers: Option<Vec<usize>>,
-    pub growth_smoothing: f32,
-    pub margin_threshold_mode: ThresholdMode,
-    pub gate_mode: GateMode,
-    pub target_gate_rate: f32,
-    pub margin_window: usize,
-    pub margin_threshold_floor: f32,
-    pub margin_threshold_ceiling: f32,
-    pub margin_window_per_episode: bool,
+        impl CacheOverrides {
+            /// The overrides over `defaults`.
+            pub fn over(&self, defaults: CacheConfig) -> CacheConfig {
+                CacheConfig {
+                    $($field: self.$field.clone().unwrap_or(defaults.$field),)+
+                }
+            }
+
+            /// Overrides the knob `name`.
+            pub fn set(&mut self, name: &str, value: &KnobValue) -> Result<()> {
+                match name {
+                    $($name => self.$field = Some(from_value(name, value)?),)+
+                    other => bail!("unknown cache knob {other:?}"),
+                }
+                Ok(())
+            }
+        }
+
+        impl CacheConfig {
+            /// The value of the knob `name`.
+            pub fn get(&self, name: &str) -> Option<KnobValue> {
+                match name {
+                    $($name => Some(self.$field.to_value()),)+
+                    _ => None,
+                }
+            }
+
+            /// Sets the knob `name`, unchecked against the others (see [`Self::check_ranges`]).
+            pub fn set(&mut self, name: &str, value: &KnobValue) -> Result<()> {
+                match name {
+                    $($name => self.$field = from_value(name, value)?,)+
+                    other => bail!("unknown cache knob {other:?}"),
+                }
+                Ok(())
+            }
+        }
+
+        $(pub const $knob: Knob = Knob {
+            name: $name,
+            description: $description,
+            range: $range,
+            kind: <$ty as KnobType>::KIND,
+        };)+
+
+        pub const KNOBS: &[&Knob] = &[$(&$knob),+];
+    };
 }
 
-impl Default for CacheConfig {
-    /// OpenVLA's settings in the papers, for a 16 x 16 patch grid.
-    fn default() -> Self {
-        Self {
-            mode: CacheMode::Gated,
-            margin_threshold: 0.65,
-            similarity_threshold: 0.996,
-            max_reused_patches: 120,
-            task_relevant_patches: 120,
-            attention_layer: None,
-            reuse_layers: None,
-            growth_smoothing: 0.55,
-            margin_threshold_mode: ThresholdMode::Fixed,
-            gate_mode: GateMode::Previous,
-            target_gate_rate: 0.2,
-            margin_window: 100,
-            margin_threshold_floor: 0.05,
-            margin_threshold_ceiling: 0.95,
-            margin_window_per_episode: true,
-        }
-    }
+fn from_value<T: KnobType>(name: &str, value: &KnobValue) -> Result<T> {
+    T::from_value(value).with_context(|| name.to_string())
+}
+
+cache_knobs! {
+    mode: CacheMode = CacheMode::Gated,
+        MODE = "cache_mode", Range::None,
+        "every token every step, VLA-Cache's reuse, or reuse behind the margin gate";
+    margin_threshold: f32 = 0.65,
+        MARGIN_THRESHOLD = "margin_threshold", Range::Float(0.0, 1.0),
+        "θ_m: the gate drops the cache when the previous step's margin is below it";
+    similarity_threshold: f32 = 0.996,
+        SIMILARITY_THRESHOLD = "similarity_threshold", Range::Float(0.0, 1.0),
+        "patch cosine similarity above which a patch counts as static";
+    max_reused_patches: usize = 120,
+        MAX_REUSED_PATCHES = "max_reused_patches", Range::Int(0, MAX_PATCHES),
+        "static patches reused at most, per image; given for 256 patches, scaled to the \
+         model's patch grid";
+    task_relevant_patches: usize = 120,
+        TASK_RELEVANT_PATCHES = "task_relevant_patches", Range::Int(0, MAX_PATCHES),
+        "the most attended patches, never reused, per image; scaled likewise";
+    attention_layer: Option<usize> = None,
+        ATTENTION_LAYER = "attention_layer", Range::Int(-1, 1 << 16),
+        "LLM layer whose attention ranks task relevance; -1: 15/32 of the depth";
+    reuse_layers: Option<Vec<usize>> = None,
+        REUSE_LAYERS = "reuse_layers", Range::None,
+        "LLM layers (1..depth) where reuse applies; empty: [2,6,9,11]/32 of the depth";
+    growth_smoothing: f32 = 0.55,
+        GROWTH_SMOOTHING = "growth_smoothing", Range::Float(0.0, 1.0),
+        "damping of upward steps of the per-layer reuse proportions";
+    margin_threshold_mode: ThresholdMode = ThresholdMode::Fixed,
+        MARGIN_THRESHOLD_MODE = "margin_threshold_mode", Range::None,
+        "θ_m as set, or a running quantile of the recent margins so that target_gate_rate \
+         of the steps recompute";
+    gate_mode: GateMode = GateMode::Previous,
+        GATE_MODE = "gate_mode", Range::None,
+        "the previous step's margin gates this one (the paper), or also recompute in full a \
+         cached step whose own margin is below θ_m before publishing it";
+    target_gate_rate: f32 = 0.2,
+        TARGET_GATE_RATE = "target_gate_rate", Range::Float(0.0, 1.0),
+        "quantile mode's share of steps that recompute";
+    margin_window: usize = 100,
+        MARGIN_WINDOW = "margin_window", Range::Int(1, 100_000),
+        "quantile mode's window, in steps";
+    margin_threshold_floor: f32 = 0.05,
+        MARGIN_THRESHOLD_FLOOR = "margin_threshold_floor", Range::Float(0.0, 1.0),
+        "quantile mode's lowest θ_m";
+    margin_threshold_ceiling: f32 = 0.95,
+        MARGIN_THRESHOLD_CEILING = "margin_threshold_ceiling", Range::Float(0.0, 1.0),
+        "quantile mode's highest θ_m";
+    margin_window_per_episode: bool = true,
+        MARGIN_WINDOW_PER_EPISODE = "margin_window_per_episode", Range::None,
+        "quantile mode: start each episode with an empty window (true), or carry the margins \
+         over";
+}
+
+/// A knob's help: what it does and its defaults (OpenVLA's, and OpenVLA-OFT's where they
+/// differ).
+pub fn help(knob: &Knob) -> String {
+    let of = |config: CacheConfig| config.get(knob.name).expect("a knob of the table");
+    let (openvla, oft) = (of(CacheConfig::default()), of(CacheConfig::oft_default()));
+    let defaults = if openvla == oft {
+        openvla.to_string()
+    } else {
+        format!("{openvla}; {oft} for OpenVLA-OFT")
+    };
+    knob.help_with(&defaults)
 }
 
 /// Patches per image that the papers' patch counts are given for (a 16 x 16 grid).
@@ -287,25 +259,10 @@ impl CacheConfig {
 
     /// Every value within its knob's range.
     pub fn check_ranges(&self) -> Result<()> {
-        let values = [
-            (&MARGIN_THRESHOLD, f64::from(self.margin_threshold)),
-            (&SIMILARITY_THRESHOLD, f64::from(self.similarity_threshold)),
-            (&MAX_REUSED_PATCHES, self.max_reused_patches as f64),
-            (&TASK_RELEVANT_PATCHES, self.task_relevant_patches as f64),
-            (&GROWTH_SMOOTHING, f64::from(self.growth_smoothing)),
-            (&TARGET_GATE_RATE, f64::from(self.target_gate_rate)),
-            (&MARGIN_WINDOW, self.margin_window as f64),
-            (
-                &MARGIN_THRESHOLD_FLOOR,
-                f64::from(self.margin_threshold_floor),
-            ),
-            (
-                &MARGIN_THRESHOLD_CEILING,
-                f64::from(self.margin_threshold_ceiling),
-            ),
-        ];
-        for (knob, value) in values {
-            knob.range.check(knob.name, value)?;
+        for knob in KNOBS {
+            if let Some(value) = self.get(knob.name).and_then(|v| v.number()) {
+                knob.range.check(knob.name, value)?;
+            }
         }
         if self.margin_threshold_floor > self.margin_threshold_ceiling {
             bail!(
@@ -338,63 +295,6 @@ impl CacheConfig {
             attention_layer,
             reuse_layers,
         })
-    }
-}
-
-/// What a user set; everything left `None` takes the model family's default.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct CacheOverrides {
-    pub mode: Option<CacheMode>,
-    pub margin_threshold: Option<f32>,
-    pub similarity_threshold: Option<f32>,
-    pub max_reused_patches: Option<usize>,
-    pub task_relevant_patches: Option<usize>,
-    pub attention_layer: Option<usize>,
-    pub reuse_layers: Option<Vec<usize>>,
-    pub growth_smoothing: Option<f32>,
-    pub margin_threshold_mode: Option<ThresholdMode>,
-    pub gate_mode: Option<GateMode>,
-    pub target_gate_rate: Option<f32>,
-    pub margin_window: Option<usize>,
-    pub margin_threshold_floor: Option<f32>,
-    pub margin_threshold_ceiling: Option<f32>,
-    pub margin_window_per_episode: Option<bool>,
-}
-
-impl CacheOverrides {
-    /// The overrides over `defaults`.
-    pub fn over(&self, defaults: CacheConfig) -> CacheConfig {
-        CacheConfig {
-            mode: self.mode.unwrap_or(defaults.mode),
-            margin_threshold: self.margin_threshold.unwrap_or(defaults.margin_threshold),
-            similarity_threshold: self
-                .similarity_threshold
-                .unwrap_or(defaults.similarity_threshold),
-            max_reused_patches: self
-                .max_reused_patches
-                .unwrap_or(defaults.max_reused_patches),
-            task_relevant_patches: self
-                .task_relevant_patches
-                .unwrap_or(defaults.task_relevant_patches),
-            attention_layer: self.attention_layer.or(defaults.attention_layer),
-            reuse_layers: self.reuse_layers.clone().or(defaults.reuse_layers),
-            growth_smoothing: self.growth_smoothing.unwrap_or(defaults.growth_smoothing),
-            margin_threshold_mode: self
-                .margin_threshold_mode
-                .unwrap_or(defaults.margin_threshold_mode),
-            gate_mode: self.gate_mode.unwrap_or(defaults.gate_mode),
-            target_gate_rate: self.target_gate_rate.unwrap_or(defaults.target_gate_rate),
-            margin_window: self.margin_window.unwrap_or(defaults.margin_window),
-            margin_threshold_floor: self
-                .margin_threshold_floor
-                .unwrap_or(defaults.margin_threshold_floor),
-            margin_threshold_ceiling: self
-                .margin_threshold_ceiling
-                .unwrap_or(defaults.margin_threshold_ceiling),
-            margin_window_per_episode: self
-                .margin_window_per_episode
-                .unwrap_or(defaults.margin_window_per_episode),
-        }
     }
 }
 
@@ -504,10 +404,53 @@ mod tests {
     }
 
     #[test]
+    fn every_knob_of_the_table_reads_and_writes_its_field() {
+        let oft = CacheConfig::oft_default();
+        let mut config = CacheConfig::default();
+        let mut overrides = CacheOverrides::default();
+        for knob in KNOBS {
+            let value = oft.get(knob.name).unwrap();
+            config.set(knob.name, &value).unwrap();
+            overrides.set(knob.name, &value).unwrap();
+            let discriminant = std::mem::discriminant::<KnobKind>;
+            assert_eq!(
+                discriminant(&knob.kind),
+                discriminant(&kind_of(&value)),
+                "{}",
+                knob.name
+            );
+        }
+        assert_eq!(config, oft);
+        assert_eq!(overrides.over(CacheConfig::default()), oft);
+        assert!(config.set("no_such_knob", &KnobValue::Bool(true)).is_err());
+    }
+
+    fn kind_of(value: &KnobValue) -> KnobKind {
+        match value {
+            KnobValue::Bool(_) => KnobKind::Bool,
+            KnobValue::Float(_) => KnobKind::Float,
+            KnobValue::Int(_) => KnobKind::Int,
+            KnobValue::Choice(_) => KnobKind::Choice(&[]),
+            KnobValue::IntList(_) => KnobKind::IntList,
+        }
+    }
+
+    #[test]
+    fn the_help_carries_range_choices_and_both_families_defaults() {
+        assert_eq!(
+            help(&MARGIN_THRESHOLD),
+            "in [0, 1]: θ_m: the gate drops the cache when the previous step's margin is \
+             below it (default 0.65; 0.5 for OpenVLA-OFT)"
+        );
+        assert!(help(&MODE).starts_with("full | vla_cache | gated: "));
+        assert!(help(&MODE).ends_with("(default gated)"));
+    }
+
+    #[test]
     fn overrides_win_and_the_rest_is_the_family_default() {
         let overrides = CacheOverrides {
             margin_threshold: Some(0.3),
-            reuse_layers: Some(vec![1, 2]),
+            reuse_layers: Some(Some(vec![1, 2])),
             ..CacheOverrides::default()
         };
         let config = overrides.over(CacheConfig::for_model(true, 256));

@@ -5,6 +5,7 @@ pub mod cache_config;
 pub mod engine;
 pub mod flops;
 pub mod gate;
+pub mod knobs;
 pub mod layer_schedule;
 pub mod static_patches;
 pub mod step_report;

@@ -9,7 +9,8 @@ use image::RgbImage;
 use gated_vla::action::ACTION_DIM;
 use gated_vla::model::{LlmQuant, LoadOptions};
 use gated_vla::policy::cache_config as knob;
-use gated_vla::policy::{CacheMode, CacheOverrides, Engine, GateMode, Sweep, ThresholdMode};
+use gated_vla::policy::cache_config::KnobValue;
+use gated_vla::policy::{CacheMode, CacheOverrides, Engine, Sweep};
 use gated_vla::preprocess::{ImagePipeline, Preprocessing};
 use gated_vla::runtime::device::parse_dtype;
 use gated_vla::runtime::{ComputeDevice, EngineSpec, GuardConfig, Violation};
@@ -71,39 +72,69 @@ impl LoadArgs {
     }
 }
 
-/// The cache knobs; their descriptions, ranges and defaults are the policy's
-/// (`policy::cache_config`), the same the node's parameters show.
-#[derive(clap::Args)]
+/// The cache knobs as flags (`--margin-threshold`, ...), made from the policy's table
+/// (`policy::cache_config`): the names, help and ranges the node's parameters have. The
+/// cache mode is each command's own (`--mode`, `--modes`).
+#[derive(Clone, Default)]
 pub struct CacheKnobs {
-    #[arg(long, help = knob::MARGIN_THRESHOLD.description)]
-    pub margin_threshold: Option<f32>,
-    #[arg(long, help = knob::SIMILARITY_THRESHOLD.description)]
-    pub similarity_threshold: Option<f32>,
-    #[arg(long, help = knob::MAX_REUSED_PATCHES.description)]
-    pub max_reused_patches: Option<usize>,
-    #[arg(long, help = knob::TASK_RELEVANT_PATCHES.description)]
-    pub task_relevant_patches: Option<usize>,
-    #[arg(long, help = knob::ATTENTION_LAYER.description)]
-    pub attention_layer: Option<usize>,
-    /// Comma-separated.
-    #[arg(long, value_delimiter = ',', help = knob::REUSE_LAYERS.description)]
-    pub reuse_layers: Option<Vec<usize>>,
-    #[arg(long, help = knob::GROWTH_SMOOTHING.description)]
-    pub growth_smoothing: Option<f32>,
-    #[arg(long, help = knob::MARGIN_THRESHOLD_MODE.description)]
-    pub margin_threshold_mode: Option<ThresholdMode>,
-    #[arg(long, help = knob::GATE_MODE.description)]
-    pub gate_mode: Option<GateMode>,
-    #[arg(long, help = knob::TARGET_GATE_RATE.description)]
-    pub target_gate_rate: Option<f32>,
-    #[arg(long, help = knob::MARGIN_WINDOW.description)]
-    pub margin_window: Option<usize>,
-    #[arg(long, help = knob::MARGIN_THRESHOLD_FLOOR.description)]
-    pub margin_threshold_floor: Option<f32>,
-    #[arg(long, help = knob::MARGIN_THRESHOLD_CEILING.description)]
-    pub margin_threshold_ceiling: Option<f32>,
-    #[arg(long, help = knob::MARGIN_WINDOW_PER_EPISODE.description)]
-    pub margin_window_per_episode: Option<bool>,
+    given: CacheOverrides,
+}
+
+fn knob_flags() -> impl Iterator<Item = &'static knob::Knob> {
+    knob::KNOBS
+        .iter()
+        .copied()
+        .filter(|k| k.name != knob::MODE.name)
+}
+
+/// A flag's value, refused with the reason if it is not one the knob takes.
+fn knob_value(knob: &'static knob::Knob, text: &str) -> Result<KnobValue> {
+    let value = knob.checked(knob.kind.parse(text)?)?;
+    CacheOverrides::default().set(knob.name, &value)?;
+    Ok(value)
+}
+
+impl clap::Args for CacheKnobs {
+    fn augment_args(cmd: clap::Command) -> clap::Command {
+        knob_flags().fold(cmd, |cmd, k| {
+            cmd.arg(
+                clap::Arg::new(k.name)
+                    .long(k.flag())
+                    .value_name(k.name.to_uppercase())
+                    .help(knob::help(k))
+                    .value_parser(move |text: &str| {
+                        knob_value(k, text).map_err(|e| format!("{e:#}"))
+                    }),
+            )
+        })
+    }
+
+    fn augment_args_for_update(cmd: clap::Command) -> clap::Command {
+        Self::augment_args(cmd)
+    }
+}
+
+impl clap::FromArgMatches for CacheKnobs {
+    fn from_arg_matches(matches: &clap::ArgMatches) -> Result<Self, clap::Error> {
+        let mut knobs = Self::default();
+        knobs.update_from_arg_matches(matches)?;
+        Ok(knobs)
+    }
+
+    fn update_from_arg_matches(&mut self, matches: &clap::ArgMatches) -> Result<(), clap::Error> {
+        for k in knob_flags() {
+            if let Some(value) = matches.get_one::<KnobValue>(k.name) {
+                // The parser checked it already.
+                self.given.set(k.name, value).map_err(|e| {
+                    clap::Error::raw(
+                        clap::error::ErrorKind::ValueValidation,
+                        format!("--{}: {e:#}\n", k.flag()),
+                    )
+                })?;
+            }
+        }
+        Ok(())
+    }
 }
 
 impl CacheKnobs {
@@ -111,20 +142,7 @@ impl CacheKnobs {
     pub fn overrides(&self, mode: Option<CacheMode>) -> CacheOverrides {
         CacheOverrides {
             mode,
-            margin_threshold: self.margin_threshold,
-            similarity_threshold: self.similarity_threshold,
-            max_reused_patches: self.max_reused_patches,
-            task_relevant_patches: self.task_relevant_patches,
-            attention_layer: self.attention_layer,
-            reuse_layers: self.reuse_layers.clone(),
-            growth_smoothing: self.growth_smoothing,
-            margin_threshold_mode: self.margin_threshold_mode,
-            gate_mode: self.gate_mode,
-            target_gate_rate: self.target_gate_rate,
-            margin_window: self.margin_window,
-            margin_threshold_floor: self.margin_threshold_floor,
-            margin_threshold_ceiling: self.margin_threshold_ceiling,
-            margin_window_per_episode: self.margin_window_per_episode,
+            ..self.given.clone()
         }
     }
 }

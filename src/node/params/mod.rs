@@ -10,6 +10,7 @@ use ros2_client::ParameterValue;
 use crate::action::ACTION_DIM;
 use crate::model::LlmQuant;
 pub use crate::policy::cache_config::Range;
+use crate::policy::cache_config::{self as knob, Knob, KnobKind, KnobValue};
 use crate::policy::CacheConfig;
 use crate::preprocess::{ImagePipeline, Preprocessing};
 use crate::runtime::commands::{GripperConvention, GripperState, TwistScale};
@@ -18,7 +19,7 @@ use crate::runtime::{GuardConfig, Violation, Workspace};
 
 mod specs;
 
-pub use specs::{changeable, spec, Spec, When, DEFAULT_MAX_IMAGE_PIXELS, SPECS};
+pub use specs::{changeable, parameter, spec, specs, Spec, When, DEFAULT_MAX_IMAGE_PIXELS};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Reliability {
@@ -192,6 +193,26 @@ fn boolean(name: &str, v: &ParameterValue) -> Result<bool, String> {
     }
 }
 
+/// A parameter as the value of a cache knob, in the knob's kind and range.
+fn knob_value(knob: &Knob, v: &ParameterValue) -> Result<KnobValue, String> {
+    let name = knob.name;
+    let value = match (knob.kind, v) {
+        (KnobKind::Bool, _) => KnobValue::Bool(boolean(name, v)?),
+        (KnobKind::Float, ParameterValue::Double(x)) => KnobValue::Float(*x),
+        (KnobKind::Float, other) => return Err(wrong_type(name, "double", other)),
+        (KnobKind::Int, ParameterValue::Integer(i)) => KnobValue::Int(*i),
+        (KnobKind::Int, other) => return Err(wrong_type(name, "integer", other)),
+        (KnobKind::Choice(_), _) => KnobValue::Choice(string(name, v)?.to_string()),
+        (KnobKind::IntList, ParameterValue::IntegerArray(l)) => KnobValue::IntList(l.clone()),
+        // An empty YAML list carries no type.
+        (KnobKind::IntList, ParameterValue::StringArray(s)) if s.is_empty() => {
+            KnobValue::IntList(vec![])
+        }
+        (KnobKind::IntList, other) => return Err(wrong_type(name, "integer array", other)),
+    };
+    knob.checked(value).map_err(|e| e.to_string())
+}
+
 /// A string naming one of a knob's modes.
 fn parsed<T: std::str::FromStr<Err = anyhow::Error>>(
     name: &str,
@@ -282,8 +303,8 @@ impl Default for Settings {
             instruction_transient_local: false,
             depth: None,
         };
-        for spec in SPECS {
-            s.apply(spec.name, &(spec.default)())
+        for spec in specs() {
+            s.apply(spec.name, &spec.default)
                 .unwrap_or_else(|e| panic!("default of {}: {e}", spec.name));
         }
         s
@@ -331,36 +352,11 @@ impl Settings {
     }
 
     fn apply_unchecked(&mut self, name: &str, v: &ParameterValue) -> Result<(), String> {
-        let c = &mut self.cache;
+        if let Some(knob) = knob::KNOBS.iter().find(|k| k.name == name) {
+            let value = knob_value(knob, v)?;
+            return self.cache.set(name, &value).map_err(|e| format!("{e:#}"));
+        }
         match name {
-            "margin_threshold" => c.margin_threshold = float(name, v)? as f32,
-            "cache_mode" => c.mode = parsed(name, v)?,
-            "similarity_threshold" => c.similarity_threshold = float(name, v)? as f32,
-            "max_reused_patches" => c.max_reused_patches = int(name, v)? as usize,
-            "task_relevant_patches" => c.task_relevant_patches = int(name, v)? as usize,
-            "attention_layer" => {
-                c.attention_layer = usize::try_from(int(name, v)?).ok();
-            }
-            "reuse_layers" => {
-                let layers = match v {
-                    ParameterValue::IntegerArray(l) => l.clone(),
-                    ParameterValue::StringArray(s) if s.is_empty() => vec![],
-                    other => return Err(wrong_type(name, "integer array", other)),
-                };
-                if let Some(bad) = layers.iter().find(|&&l| l < 1) {
-                    return Err(format!("reuse layer {bad} must be >= 1"));
-                }
-                c.reuse_layers =
-                    (!layers.is_empty()).then(|| layers.iter().map(|&l| l as usize).collect());
-            }
-            "growth_smoothing" => c.growth_smoothing = float(name, v)? as f32,
-            "margin_threshold_mode" => c.margin_threshold_mode = parsed(name, v)?,
-            "gate_mode" => c.gate_mode = parsed(name, v)?,
-            "target_gate_rate" => c.target_gate_rate = float(name, v)? as f32,
-            "margin_window" => c.margin_window = int(name, v)? as usize,
-            "margin_threshold_floor" => c.margin_threshold_floor = float(name, v)? as f32,
-            "margin_threshold_ceiling" => c.margin_threshold_ceiling = float(name, v)? as f32,
-            "margin_window_per_episode" => c.margin_window_per_episode = boolean(name, v)?,
             "checkpoint" => {
                 let s = string(name, v)?;
                 self.checkpoint = (!s.is_empty()).then(|| PathBuf::from(s));

@@ -2,10 +2,13 @@
 //! knobs' come from the policy's table (`policy::cache_config`), so the node, the CLI and
 //! replay describe and bound them alike.
 
+use std::borrow::Cow;
+use std::sync::LazyLock;
+
 use ros2_client::ParameterValue;
 
 use super::Range;
-use crate::policy::cache_config::{self as knob, Knob};
+use crate::policy::cache_config::{self as knob, Knob, KnobValue};
 use crate::policy::CacheConfig;
 
 /// What may change while the node runs.
@@ -20,69 +23,70 @@ pub enum When {
 
 pub struct Spec {
     pub name: &'static str,
-    pub description: &'static str,
+    pub description: Cow<'static, str>,
     pub when: When,
     pub range: Range,
-    pub default: fn() -> ParameterValue,
+    pub default: ParameterValue,
 }
 
-/// A cache knob as a live parameter: its name, description and range are the policy's.
-const fn cache_knob(knob: &'static Knob, default: fn() -> ParameterValue) -> Spec {
+/// A parameter of the node's own (not a cache knob).
+struct Own {
+    name: &'static str,
+    description: &'static str,
+    when: When,
+    range: Range,
+    default: fn() -> ParameterValue,
+}
+
+/// A cache knob's value as a parameter.
+pub fn parameter(value: KnobValue) -> ParameterValue {
+    match value {
+        KnobValue::Bool(b) => ParameterValue::Boolean(b),
+        KnobValue::Float(x) => ParameterValue::Double(x),
+        KnobValue::Int(i) => ParameterValue::Integer(i),
+        KnobValue::Choice(s) => ParameterValue::String(s),
+        KnobValue::IntList(l) => ParameterValue::IntegerArray(l),
+    }
+}
+
+/// A cache knob as a live parameter: its name, help, range and default are the policy's.
+fn cache_knob(knob: &Knob) -> Spec {
+    let default = CacheConfig::default()
+        .get(knob.name)
+        .expect("a knob of the table");
     Spec {
         name: knob.name,
-        description: knob.description,
+        description: knob::help(knob).into(),
         when: When::Live,
         range: knob.range,
-        default,
+        default: parameter(default),
     }
+}
+
+/// Every parameter: the cache knobs, then the node's own.
+pub fn specs() -> &'static [Spec] {
+    static SPECS: LazyLock<Vec<Spec>> = LazyLock::new(|| {
+        let own = OWN.iter().map(|o| Spec {
+            name: o.name,
+            description: o.description.into(),
+            when: o.when,
+            range: o.range,
+            default: (o.default)(),
+        });
+        knob::KNOBS
+            .iter()
+            .map(|k| cache_knob(k))
+            .chain(own)
+            .collect()
+    });
+    &SPECS
 }
 
 /// Frames above this are refused before decoding: 1920x1080.
 pub const DEFAULT_MAX_IMAGE_PIXELS: i64 = 1920 * 1080;
 
-pub const SPECS: &[Spec] = &[
-    cache_knob(&knob::MODE, || {
-        ParameterValue::String(CacheConfig::default().mode.as_str().into())
-    }),
-    cache_knob(&knob::MARGIN_THRESHOLD, || {
-        ParameterValue::Double(CacheConfig::default().margin_threshold.into())
-    }),
-    cache_knob(&knob::SIMILARITY_THRESHOLD, || {
-        ParameterValue::Double(CacheConfig::default().similarity_threshold.into())
-    }),
-    cache_knob(&knob::MAX_REUSED_PATCHES, || {
-        ParameterValue::Integer(CacheConfig::default().max_reused_patches as i64)
-    }),
-    cache_knob(&knob::TASK_RELEVANT_PATCHES, || {
-        ParameterValue::Integer(CacheConfig::default().task_relevant_patches as i64)
-    }),
-    cache_knob(&knob::ATTENTION_LAYER, || ParameterValue::Integer(-1)),
-    cache_knob(&knob::REUSE_LAYERS, || ParameterValue::IntegerArray(vec![])),
-    cache_knob(&knob::GROWTH_SMOOTHING, || {
-        ParameterValue::Double(CacheConfig::default().growth_smoothing.into())
-    }),
-    cache_knob(&knob::MARGIN_THRESHOLD_MODE, || {
-        ParameterValue::String(CacheConfig::default().margin_threshold_mode.as_str().into())
-    }),
-    cache_knob(&knob::GATE_MODE, || {
-        ParameterValue::String(CacheConfig::default().gate_mode.as_str().into())
-    }),
-    cache_knob(&knob::TARGET_GATE_RATE, || {
-        ParameterValue::Double(CacheConfig::default().target_gate_rate.into())
-    }),
-    cache_knob(&knob::MARGIN_WINDOW, || {
-        ParameterValue::Integer(CacheConfig::default().margin_window as i64)
-    }),
-    cache_knob(&knob::MARGIN_THRESHOLD_FLOOR, || {
-        ParameterValue::Double(CacheConfig::default().margin_threshold_floor.into())
-    }),
-    cache_knob(&knob::MARGIN_THRESHOLD_CEILING, || {
-        ParameterValue::Double(CacheConfig::default().margin_threshold_ceiling.into())
-    }),
-    cache_knob(&knob::MARGIN_WINDOW_PER_EPISODE, || {
-        ParameterValue::Boolean(CacheConfig::default().margin_window_per_episode)
-    }),
-    Spec {
+const OWN: &[Own] = &[
+    Own {
         name: "checkpoint",
         description:
             "OpenVLA checkpoint directory (Hugging Face layout); empty: the embedded demo model",
@@ -90,14 +94,14 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::String(String::new()),
     },
-    Spec {
+    Own {
         name: "unnorm_key",
         description: "norm_stats key that un-normalizes actions; empty: the checkpoint's only key",
         when: When::Configure,
         range: Range::None,
         default: || ParameterValue::String(String::new()),
     },
-    Spec {
+    Own {
         name: "dtype",
         description: "auto | f32 | f16 | bf16: compute dtype; auto: f32 on the CPU, bf16 on a \
                       GPU (f32 with quantize)",
@@ -105,7 +109,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::String("auto".into()),
     },
-    Spec {
+    Own {
         name: "device",
         description: "cpu | cuda | cuda:N: where inference runs (cuda needs a binary built \
                       with launch_scripts/build_cuda.sh)",
@@ -113,7 +117,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::String("cpu".into()),
     },
-    Spec {
+    Own {
         name: "quantize",
         description: "none | q8_0 | q4k: the LLM's linear layers in ggml blocks (f32 only); \
                       a gvla quantize checkpoint is quantized already",
@@ -121,7 +125,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::String("none".into()),
     },
-    Spec {
+    Own {
         name: "num_threads",
         description:
             "inference threads in [0, 1024]; 0: one per physical core (leave some to DDS by \
@@ -130,7 +134,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::Int(0, 1024),
         default: || ParameterValue::Integer(0),
     },
-    Spec {
+    Own {
         name: "image_pipeline",
         description: "how frames become the 224x224 input: hf_processor (PrismaticProcessor's PIL \
              bicubic, as predict_action and deploy.py) or tf_eval (the LIBERO evaluation \
@@ -140,7 +144,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::String("hf_processor".into()),
     },
-    Spec {
+    Own {
         name: "center_crop",
         description:
             "crop the centred 0.9 of the image area with TensorFlow's crop_and_resize, as the \
@@ -149,14 +153,14 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
-    Spec {
+    Own {
         name: "stale_image_timeout",
         description: "seconds in [0, 3600]: no action from a frame older than this; 0: no limit",
         when: When::Live,
         range: Range::Float(0.0, 3600.0),
         default: || ParameterValue::Double(1.0),
     },
-    Spec {
+    Own {
         name: "base_frame",
         description: "with ee_frame: the end-effector pose comes from /tf and /tf_static, \
                       ee_frame in this frame (the arm's base), instead of /vla/ee_pose",
@@ -164,14 +168,14 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::String(String::new()),
     },
-    Spec {
+    Own {
         name: "ee_frame",
         description: "with base_frame: the end-effector frame looked up in /tf and /tf_static",
         when: When::Live,
         range: Range::None,
         default: || ParameterValue::String(String::new()),
     },
-    Spec {
+    Own {
         name: "tf_timeout",
         description: "seconds in [0, 60]: a dynamic transform older than this is no pose (static \
                       ones never age); 0: no limit",
@@ -179,7 +183,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::Float(0.0, 60.0),
         default: || ParameterValue::Double(0.5),
     },
-    Spec {
+    Own {
         name: "control_rate",
         description: "Hz in [0, 1000]: stream one action of the chunk per tick, plan the next \
                       chunk when it runs out (open loop); 0: every frame plans, its first \
@@ -188,7 +192,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::Float(0.0, 1000.0),
         default: || ParameterValue::Double(0.0),
     },
-    Spec {
+    Own {
         name: "replan_remaining",
         description: "in [0, 1000]: with control_rate > 0, plan the next chunk once this many \
                       actions are left of the current one (while it streams); its actions \
@@ -197,7 +201,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::Int(0, 1000),
         default: || ParameterValue::Integer(0),
     },
-    Spec {
+    Own {
         name: "max_sync_skew",
         description: "seconds in [0, 10]: OpenVLA-OFT's wrist image and proprio must be stamped \
                       this close to the camera image; 0: no check",
@@ -205,21 +209,21 @@ pub const SPECS: &[Spec] = &[
         range: Range::Float(0.0, 10.0),
         default: || ParameterValue::Double(0.1),
     },
-    Spec {
+    Own {
         name: "action_low",
         description: "7 per-axis step limits (lower bounds) after action_scale; []: none",
         when: When::Live,
         range: Range::None,
         default: || ParameterValue::DoubleArray(vec![]),
     },
-    Spec {
+    Own {
         name: "action_high",
         description: "7 per-axis step limits (upper bounds) after action_scale; []: none",
         when: When::Live,
         range: Range::None,
         default: || ParameterValue::DoubleArray(vec![]),
     },
-    Spec {
+    Own {
         name: "enable_output",
         description: "send commands (Action, ActionChunk, twist, pose, gripper); false: compute \
                       and publish diagnostics only (the shipped params for real robots)",
@@ -227,7 +231,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
-    Spec {
+    Own {
         name: "action_scale",
         description: "in [0, 1]: factor on the end-effector deltas (not the gripper) before the \
                       limits; OpenVLA's advice for a new robot: start low",
@@ -235,7 +239,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::Float(0.0, 1.0),
         default: || ParameterValue::Double(1.0),
     },
-    Spec {
+    Own {
         name: "limit_violation",
         description: "clip | refuse: an action past action_low/action_high or the workspace box \
                       is clipped to it, or not sent (both counted)",
@@ -243,7 +247,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::String("clip".into()),
     },
-    Spec {
+    Own {
         name: "workspace_min",
         description: "3 values, m: the box the end effector must stay in, in the frame of \
                       the end-effector pose (/vla/ee_pose or TF; needs it); []: no box",
@@ -251,14 +255,14 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::DoubleArray(vec![]),
     },
-    Spec {
+    Own {
         name: "workspace_max",
         description: "3 values, m: the box's upper corner; []: no box (it needs both corners)",
         when: When::Live,
         range: Range::None,
         default: || ParameterValue::DoubleArray(vec![]),
     },
-    Spec {
+    Own {
         name: "watchdog_timeout",
         description: "seconds in [0, 60]: once frames stop arriving for this long after a \
                       command, send a zero twist once and stop the chunk; 0: no watchdog",
@@ -266,7 +270,7 @@ pub const SPECS: &[Spec] = &[
         range: Range::Float(0.0, 60.0),
         default: || ParameterValue::Double(0.5),
     },
-    Spec {
+    Own {
         name: "twist_output",
         description: "publish geometry_msgs/TwistStamped on /vla/twist_cmd (MoveIt Servo's \
                       delta_twist_cmds): the delta over the control period",
@@ -274,28 +278,28 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
-    Spec {
+    Own {
         name: "twist_frame_id",
         description: "frame_id of the twist and pose commands: the frame the actions are in",
         when: When::Live,
         range: Range::None,
         default: || ParameterValue::String("base_link".into()),
     },
-    Spec {
+    Own {
         name: "linear_scale",
         description: "3 factors on the twist's linear x, y, z",
         when: When::Live,
         range: Range::None,
         default: || ParameterValue::DoubleArray(vec![1.0; 3]),
     },
-    Spec {
+    Own {
         name: "angular_scale",
         description: "3 factors on the twist's angular x, y, z (from roll, pitch, yaw deltas)",
         when: When::Live,
         range: Range::None,
         default: || ParameterValue::DoubleArray(vec![1.0; 3]),
     },
-    Spec {
+    Own {
         name: "pose_output",
         description: "publish geometry_msgs/PoseStamped on /vla/pose_cmd: the end-effector pose \
                       (/vla/ee_pose, or TF with base_frame and ee_frame) plus the delta, for \
@@ -304,14 +308,14 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
-    Spec {
+    Own {
         name: "gripper_output",
         description: "publish the gripper value as std_msgs/Float64 on /vla/gripper_cmd",
         when: When::Configure,
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
-    Spec {
+    Own {
         name: "gripper_action",
         description: "send control_msgs/GripperCommand goals to /gripper_controller/gripper_cmd \
                       when the gripper's state changes (with hysteresis)",
@@ -319,49 +323,49 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
-    Spec {
+    Own {
         name: "gripper_convention",
         description: "open_high (OpenVLA: 1 open, 0 closed) | closed_high (1 closed)",
         when: When::Live,
         range: Range::None,
         default: || ParameterValue::String("open_high".into()),
     },
-    Spec {
+    Own {
         name: "gripper_threshold",
         description: "in [0, 1]: the gripper value between open and closed",
         when: When::Live,
         range: Range::Float(0.0, 1.0),
         default: || ParameterValue::Double(0.5),
     },
-    Spec {
+    Own {
         name: "gripper_hysteresis",
         description: "in [0, 0.5]: the value must pass the threshold by this much to change state",
         when: When::Live,
         range: Range::Float(0.0, 0.5),
         default: || ParameterValue::Double(0.1),
     },
-    Spec {
+    Own {
         name: "gripper_open_position",
         description: "in [-10, 10]: GripperCommand position when open (m, the finger gap)",
         when: When::Live,
         range: Range::Float(-10.0, 10.0),
         default: || ParameterValue::Double(0.08),
     },
-    Spec {
+    Own {
         name: "gripper_closed_position",
         description: "in [-10, 10]: GripperCommand position when closed",
         when: When::Live,
         range: Range::Float(-10.0, 10.0),
         default: || ParameterValue::Double(0.0),
     },
-    Spec {
+    Own {
         name: "gripper_max_effort",
         description: "in [0, 10000]: GripperCommand max_effort (N); 0: the controller's limit",
         when: When::Live,
         range: Range::Float(0.0, 10000.0),
         default: || ParameterValue::Double(20.0),
     },
-    Spec {
+    Own {
         name: "use_sim_time",
         description: "judge frame staleness by ROS time from /clock (rosgraph_msgs/Clock) \
                       instead of the system clock",
@@ -369,35 +373,35 @@ pub const SPECS: &[Spec] = &[
         range: Range::None,
         default: || ParameterValue::Boolean(false),
     },
-    Spec {
+    Own {
         name: "max_image_pixels",
         description: "in [1, 100000000]: frames with more pixels are refused before decoding",
         when: When::Live,
         range: Range::Int(1, 100_000_000),
         default: || ParameterValue::Integer(DEFAULT_MAX_IMAGE_PIXELS),
     },
-    Spec {
+    Own {
         name: "image_qos_reliability",
         description: "best_effort | reliable: the image subscriptions (sensor data: best_effort)",
         when: When::Configure,
         range: Range::None,
         default: || ParameterValue::String("best_effort".into()),
     },
-    Spec {
+    Own {
         name: "image_qos_depth",
         description: "in [1, 100]: keep-last depth of the image subscriptions",
         when: When::Configure,
         range: Range::Int(1, 100),
         default: || ParameterValue::Integer(1),
     },
-    Spec {
+    Own {
         name: "instruction_qos_reliability",
         description: "best_effort | reliable: the instruction subscription",
         when: When::Configure,
         range: Range::None,
         default: || ParameterValue::String("reliable".into()),
     },
-    Spec {
+    Own {
         name: "instruction_qos_durability",
         description: "volatile | transient_local: the instruction subscription",
         when: When::Configure,
@@ -420,5 +424,5 @@ pub fn changeable(spec: &Spec, unconfigured: bool) -> Result<(), String> {
 }
 
 pub fn spec(name: &str) -> Option<&'static Spec> {
-    SPECS.iter().find(|s| s.name == name)
+    specs().iter().find(|s| s.name == name)
 }

@@ -128,7 +128,7 @@ fn layers_are_checked_against_the_model_depth() {
 
 #[test]
 fn declared_ranges_are_the_ones_enforced() {
-    for spec in SPECS {
+    for spec in specs() {
         let mut s = Settings::default();
         // The quantile's floor and ceiling bound each other: widest apart, each takes
         // its whole range.
