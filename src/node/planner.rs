@@ -11,30 +11,32 @@ use std::thread::JoinHandle;
 use anyhow::{Context as _, Result};
 
 use super::shared::{Fault, Frame, Shared, StepOutcome};
-use crate::policy::engine::Observation;
 use crate::policy::{CacheConfig, Engine};
-use crate::runtime::{self, Needs};
+use crate::runtime::{self, Admitted, Needs};
 
-/// What the checkpoint takes for one step. The frames come still encoded: decoding a
-/// large or compressed frame takes milliseconds, which belong to the planner's thread,
-/// not the control clock's.
+/// A frame admitted to a step. The frames come still encoded: decoding a large or
+/// compressed frame takes milliseconds, which belong to the planner's thread, not the
+/// control clock's.
 pub struct Inputs {
-    /// The camera frame, then OpenVLA-OFT's wrist frame, each with the name errors use.
-    pub frames: Vec<(Arc<Frame>, &'static str)>,
+    pub camera: Arc<Frame>,
+    /// With OpenVLA-OFT's wrist frame and proprio, paired.
+    pub admitted: Admitted<Arc<Frame>>,
     pub max_pixels: u64,
-    pub proprio: Option<Vec<f64>>,
 }
 
 impl Inputs {
-    fn decode(&self) -> Result<Vec<image::RgbImage>, (Fault, String)> {
-        self.frames
-            .iter()
-            .map(|(frame, what)| {
-                frame
-                    .decode(self.max_pixels)
-                    .map_err(|e| (Fault::Rejected, format!("{what} rejected: {e}")))
-            })
-            .collect()
+    fn decode(&self) -> Result<(image::RgbImage, Admitted<image::RgbImage>), (Fault, String)> {
+        let decode = |frame: &Frame, what: &str| {
+            frame
+                .decode(self.max_pixels)
+                .map_err(|e| (Fault::Rejected, format!("{what} rejected: {e}")))
+        };
+        let camera = decode(&self.camera, "frame")?;
+        let admitted = self
+            .admitted
+            .clone()
+            .try_map_wrist(|wrist| decode(&wrist, "wrist image"))?;
+        Ok((camera, admitted))
     }
 }
 
@@ -156,16 +158,12 @@ fn serve(mut engine: Engine, shared: &Shared, commands: mpsc::Receiver<Command>)
 /// Runs the engine on one step. A panic inside it must not end the node: it becomes a
 /// fault, and the episode restarts cold rather than trust state left half-written.
 fn step(engine: &mut Engine, inputs: &Inputs, instruction: &str) -> StepOutcome {
-    let images = inputs.decode()?;
-    let observation = Observation {
-        images: &images,
-        proprio: inputs.proprio.as_deref(),
-    };
+    let (camera, admitted) = inputs.decode()?;
     let step = std::panic::catch_unwind(AssertUnwindSafe(|| {
-        engine.step_observation(&observation, instruction)
+        admitted.run(engine, camera, instruction)
     }));
     match step {
-        Ok(Ok(report)) => Ok(report),
+        Ok(Ok(stepped)) => Ok(stepped.report),
         Ok(Err(e)) => Err((Fault::Failed, format!("inference failed: {e:#}"))),
         Err(panic) => {
             engine.reset();

@@ -21,7 +21,9 @@ use super::planner::{Inputs, Planner};
 use super::shared::{lock, Fault, Frame, Inbox, Shared, StepOutcome};
 use crate::msgs;
 use crate::policy::Engine;
-use crate::runtime::{ActionGuard, Companions, FrameStamp, Refusal, StepRecord};
+use crate::runtime::{
+    Companions, FrameStamp, Refusal, Skipped, StepClock, StepController, StepRecord, Stepped,
+};
 
 /// One camera frame with OpenVLA-OFT's companions as the inbox held them.
 struct Observation {
@@ -69,7 +71,8 @@ pub struct Worker<O: Outputs> {
     planner: Planner,
     shared: Arc<Shared>,
     outputs: O,
-    guard: ActionGuard,
+    /// The runtime's step rules: freshness, companions, the guard.
+    controller: StepController,
     instruction: Option<String>,
     generation: u64,
     chunk: Option<Chunk>,
@@ -93,6 +96,14 @@ fn take_observation(inbox: &mut Inbox) -> Option<Observation> {
     })
 }
 
+fn controller(planner: &Planner, settings: &Settings) -> StepController {
+    StepController::new(
+        planner.needs,
+        settings.guard_config(),
+        settings.max_sync_skew,
+    )
+}
+
 fn fault_of(refusal: &Refusal) -> Fault {
     match refusal {
         Refusal::Shape(_) => Fault::Failed,
@@ -109,11 +120,12 @@ impl<O: Outputs> Worker<O> {
         let clock = settings
             .control_period()
             .map(|period| ControlClock::new(period, Instant::now()));
+        let planner = Planner::start(engine, Arc::clone(&shared))?;
         Ok(Self {
-            planner: Planner::start(engine, Arc::clone(&shared))?,
+            controller: controller(&planner, &settings),
+            planner,
             shared,
             outputs,
-            guard: ActionGuard::new(settings.guard_config()),
             instruction: None,
             generation,
             chunk: None,
@@ -320,7 +332,7 @@ impl<O: Outputs> Worker<O> {
                 format!("cannot apply the cache settings: {e:#}"),
             );
         }
-        self.guard = ActionGuard::new(settings.guard_config());
+        self.controller = controller(&self.planner, &settings);
         // A new rate starts a new grid; the same rate keeps its phase.
         self.clock = match (settings.control_period(), self.clock.take()) {
             (None, _) => None,
@@ -389,12 +401,23 @@ impl<O: Outputs> Worker<O> {
     fn plan(&mut self, observation: Observation) {
         let settings = self.shared.settings();
         let frame = FrameStamp::of(observation.frame.header());
-        if let Err(refusal) = self.guard.check_fresh(frame.stamp_ns, &self.shared.clock()) {
-            return self.shared.fault(Fault::Stale, refusal.to_string());
-        }
-        let inputs = match self.inputs(&observation, &settings) {
-            Ok(inputs) => inputs,
-            Err((fault, msg)) => return self.shared.fault(fault, msg),
+        let clock = StepClock::Live(self.shared.clock());
+        let admitted = match self
+            .controller
+            .admit(frame.clone(), &observation.companions, &clock)
+        {
+            Ok(admitted) => admitted,
+            Err(Skipped::Stale(refusal)) => {
+                return self.shared.fault(Fault::Stale, refusal.to_string())
+            }
+            Err(Skipped::Incomplete(why)) => {
+                return self.shared.fault(Fault::Incomplete, why.to_string())
+            }
+        };
+        let inputs = Inputs {
+            camera: Arc::clone(&observation.frame),
+            admitted,
+            max_pixels: settings.max_image_pixels,
         };
         let Some(instruction) = self.instruction.clone() else {
             let mut status = lock(&self.shared.status);
@@ -473,11 +496,14 @@ impl<O: Outputs> Worker<O> {
             Ok(Some(p)) => Some(p.pose.position.into()),
             _ => None,
         };
-        let guarded = self
-            .guard
-            .check(&report, frame.stamp_ns, &clock, ee_position);
-        let refused = guarded.as_ref().err().cloned();
-        let record = StepRecord::new(frame, report, guarded);
+        let stepped = Stepped {
+            source: frame,
+            report,
+        };
+        let record = self
+            .controller
+            .finish(stepped, &StepClock::Live(clock), ee_position);
+        let refused = record.refusal.clone();
         let enabled = settings.commands.enable_output;
         lock(&self.shared.status).counters.values_clipped += record.clipped as u64;
         let send_now = self.clock.is_none();
@@ -564,29 +590,6 @@ impl<O: Outputs> Worker<O> {
         if let Err(e) = self.outputs.diagnostics(diagnostics) {
             tracing::warn!("cannot publish cache diagnostics: {e}");
         }
-    }
-
-    /// The frames and proprio the checkpoint takes: the camera's frame, then OpenVLA-OFT's
-    /// wrist frame, stamped close enough to it.
-    fn inputs(
-        &self,
-        observation: &Observation,
-        settings: &Settings,
-    ) -> Result<Inputs, (Fault, String)> {
-        let stamp_ns = observation.frame.header().stamp.as_nanos();
-        let paired = observation
-            .companions
-            .for_frame(self.planner.needs, stamp_ns, settings.max_sync_skew)
-            .map_err(|e| (Fault::Incomplete, e.to_string()))?;
-        let mut frames = vec![(Arc::clone(&observation.frame), "frame")];
-        if let Some(wrist) = paired.wrist {
-            frames.push((Arc::clone(wrist), "wrist image"));
-        }
-        Ok(Inputs {
-            frames,
-            max_pixels: settings.max_image_pixels,
-            proprio: paired.proprio.map(<[f64]>::to_vec),
-        })
     }
 }
 

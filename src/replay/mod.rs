@@ -42,11 +42,11 @@ use thiserror::Error;
 
 use self::bag::{choose_topics, for_each_event, Bag, BagError, Event, OftTopics, Topics};
 use self::report::{EpisodeInfo, FaultInfo, ReplayStep, Report, RunResult, RunSpec, Timing};
-use crate::policy::engine::Observation;
 use crate::policy::{CacheConfig, Engine, Sweep};
 use crate::preprocess::Preprocessing;
 use crate::runtime::{
-    self, ActionGuard, Clock, Companions, FrameStamp, GuardConfig, Stamped, StepRecord,
+    Companions, FrameStamp, GuardConfig, Skipped, Stamped, StepClock, StepController, StepError,
+    StepInput,
 };
 
 /// What to replay and how.
@@ -132,14 +132,14 @@ struct RunLog {
     episodes: Vec<EpisodeInfo>,
     frames_without_instruction: u64,
     frames_incomplete: u64,
+    frames_stale: u64,
     empty_instructions_refused: u64,
 }
 
 /// One run's state while it streams the bag.
 struct Run<'a> {
     engine: &'a mut Engine,
-    opts: &'a ReplayOptions,
-    guard: ActionGuard,
+    controller: StepController,
     result: RunResult,
     log: RunLog,
     instruction: Option<String>,
@@ -177,50 +177,44 @@ impl Run<'_> {
             self.log.frames_without_instruction += 1;
             return Ok(());
         };
-        let source = FrameStamp::of(&frame.header);
-        let needs = runtime::needs(self.engine);
-        let paired =
-            match self
-                .companions
-                .for_frame(needs, source.stamp_ns, self.opts.max_sync_skew)
-            {
-                Ok(paired) => paired,
-                Err(why) => {
-                    tracing::debug!(run = %name, frame = frame.index, "left out: {why}");
-                    self.log.frames_incomplete += 1;
-                    return Ok(());
-                }
-            };
-        let mut images = vec![frame.image];
-        images.extend(paired.wrist.cloned());
-        let observation = Observation {
-            images: &images,
-            proprio: paired.proprio,
+        let input = StepInput {
+            source: FrameStamp::of(&frame.header),
+            camera: frame.image,
+            companions: &self.companions,
+            instruction: &text,
+            ee_position: None,
+        };
+        // The node judges a frame's age when it arrives and when its step ends.
+        let clock = StepClock::Replayed {
+            received_ns: frame.log_time as i64,
         };
         let t = Instant::now();
-        let report = self
-            .engine
-            .step_observation(&observation, &text)
-            .map_err(|e| ReplayFault::Step {
-                run: name.clone(),
-                frame: frame.index,
-                message: format!("{e:#}"),
-            })?;
+        let record = match self.controller.step(self.engine, input, &clock) {
+            Ok(record) => record,
+            Err(StepError::Skipped(why)) => {
+                tracing::debug!(run = %name, frame = frame.index, "left out: {why}");
+                match why {
+                    Skipped::Stale(_) => self.log.frames_stale += 1,
+                    Skipped::Incomplete(_) => self.log.frames_incomplete += 1,
+                }
+                return Ok(());
+            }
+            Err(StepError::Failed(e)) => {
+                return Err(ReplayFault::Step {
+                    run: name,
+                    frame: frame.index,
+                    message: format!("{e:#}"),
+                })
+            }
+        };
         self.result.inference_s += t.elapsed().as_secs_f64();
-        // The node would judge the frame's age when the step ends: received, plus inference.
-        let done = frame.log_time as i64 + (report.latency_ms.total * 1e6) as i64;
-        let guarded = self
-            .guard
-            .check(&report, source.stamp_ns, &Clock::At(done), None);
-        let record = StepRecord::new(source, report, guarded);
         self.count_episode(&text, frame.index, record.report.step);
         tracing::debug!(run = %name, frame = frame.index, step = record.report.step, margin = record.report.margin, gate_fired = record.report.gate_fired, "step");
-        self.result.latencies.push(record.report.latency_ms.clone());
         self.result.steps.push(ReplayStep {
             run: name,
             frame: frame.index,
             log_time: frame.log_time,
-            record: record.without_latency(),
+            record,
         });
         Ok(())
     }
@@ -253,13 +247,11 @@ fn run_one(
     engine.restart();
     progress.set_message(spec.name());
     let mut run = Run {
+        controller: StepController::for_engine(engine, opts.guard.clone(), opts.max_sync_skew),
         engine,
-        opts,
-        guard: ActionGuard::new(opts.guard.clone()),
         result: RunResult {
             spec,
             steps: Vec::new(),
-            latencies: Vec::new(),
             wall_s: 0.0,
             inference_s: 0.0,
         },
@@ -347,6 +339,7 @@ fn report_of(
         frames_replayed,
         frames_without_instruction: log.frames_without_instruction,
         frames_incomplete: log.frames_incomplete,
+        frames_stale: log.frames_stale,
         wrist_topic: topics.and_then(|t| t.wrist.as_ref().map(|(w, _)| w.clone())),
         proprio_topic: topics.and_then(|t| t.proprio.clone()),
         empty_instructions_refused: log.empty_instructions_refused,

@@ -14,7 +14,6 @@ use anyhow::{Context, Result};
 
 use super::bag::to_cdr;
 use super::report::RunResult;
-use crate::msgs::CacheDiagnostics;
 
 pub const ACTION_TYPE: &str = "gated_vla_msgs/msg/Action";
 pub const DIAGNOSTICS_TYPE: &str = "gated_vla_msgs/msg/CacheDiagnostics";
@@ -96,7 +95,7 @@ pub fn write(dir: &Path, runs: &[RunResult]) -> Result<PathBuf> {
         let action_channel = writer.add_channel(action_schema, &action_topic, "cdr", &metadata)?;
         let diag_channel = writer.add_channel(diag_schema, &diag_topic, "cdr", &metadata)?;
         let mut actions = 0u64;
-        for (sequence, (step, latency)) in run.steps.iter().zip(&run.latencies).enumerate() {
+        for (sequence, step) in run.steps.iter().enumerate() {
             let header = |channel_id| mcap::records::MessageHeader {
                 channel_id,
                 sequence: sequence as u32,
@@ -107,10 +106,7 @@ pub fn write(dir: &Path, runs: &[RunResult]) -> Result<PathBuf> {
                 writer.write_to_known_channel(&header(action_channel), &to_cdr(&action)?)?;
                 actions += 1;
             }
-            let diag = CacheDiagnostics {
-                latency_ms: latency.total as f32,
-                ..step.record.diagnostics_msg()
-            };
+            let diag = step.record.diagnostics_msg();
             writer.write_to_known_channel(&header(diag_channel), &to_cdr(&diag)?)?;
             start = start.min(step.log_time);
             end = end.max(step.log_time);

@@ -27,12 +27,12 @@ pub struct ReplayStep {
     pub record: StepRecord,
 }
 
-/// A run's steps and measured latencies.
+/// A run's steps (their reports carry the measured latencies, which no file of
+/// reproducible content shows).
 #[derive(Debug, Clone)]
 pub struct RunResult {
     pub spec: RunSpec,
     pub steps: Vec<ReplayStep>,
-    pub latencies: Vec<Latency>,
     pub wall_s: f64,
     pub inference_s: f64,
 }
@@ -122,12 +122,19 @@ pub struct Report {
     pub frames_without_instruction: u64,
     /// Frames left out: no wrist image or proprio yet, or one stamped out of sync.
     pub frames_incomplete: u64,
+    /// Frames older than `stale_image_timeout` when they came (the node steps none of them).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub frames_stale: u64,
     pub empty_instructions_refused: u64,
     /// How the frames were prepared (the node's image_pipeline and center_crop).
     pub image_pipeline: ImagePipeline,
     pub center_crop: bool,
     pub episodes: Vec<EpisodeInfo>,
     pub runs: Vec<RunSummary>,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 fn mean(xs: impl Iterator<Item = f64>) -> f64 {
@@ -303,10 +310,14 @@ pub fn timing(runs: &[RunResult], scan_s: f64, writing_s: f64, total_s: f64) -> 
 }
 
 fn run_timing(run: &RunResult) -> RunTiming {
-    let l = &run.latencies;
+    let l: Vec<&Latency> = run
+        .steps
+        .iter()
+        .map(|s| &s.record.report.latency_ms)
+        .collect();
     let mut totals: Vec<f64> = l.iter().map(|x| x.total).collect();
     totals.sort_by(f64::total_cmp);
-    let stage = |f: fn(&Latency) -> f64| mean(l.iter().map(f));
+    let stage = |f: fn(&Latency) -> f64| mean(l.iter().map(|x| f(x)));
     RunTiming {
         name: run.spec.name(),
         frames: run.steps.len(),
@@ -385,7 +396,6 @@ mod tests {
                 }),
             },
             steps,
-            latencies: Vec::new(),
             wall_s: 0.0,
             inference_s: 0.0,
         }
@@ -437,6 +447,7 @@ mod tests {
             frames_replayed: 4,
             frames_without_instruction: 0,
             frames_incomplete: 0,
+            frames_stale: 0,
             wrist_topic: None,
             proprio_topic: None,
             empty_instructions_refused: 0,

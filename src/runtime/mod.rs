@@ -1,6 +1,7 @@
 //! The layer between the policy and its front ends (the node, `gvla predict`, replay, the
 //! simulator, the bench), so that what replay and the simulator measure is what the robot
-//! gets: one way to build the engine ([`build`]), OpenVLA-OFT's companions of a camera frame
+//! gets: one control step ([`step`]: freshness, companions, engine step, guard, record), one
+//! way to build the engine ([`build`]), OpenVLA-OFT's companions of a camera frame
 //! ([`companions`]), the action guard and its clock ([`guard`]), the commands a controller
 //! takes ([`commands`]), the compute device ([`device`]), one step record
 //! ([`record`]), image decoding ([`image`]), the transform tree ([`tf`]) and the embedded
@@ -15,6 +16,7 @@ pub mod embedded;
 pub mod guard;
 pub mod image;
 pub mod record;
+pub mod step;
 pub mod tf;
 
 pub use build::{family_defaults, EngineSpec};
@@ -22,6 +24,7 @@ pub use companions::{CompanionError, Companions, Needs, Stamped};
 pub use device::{ComputeDevice, DeviceError};
 pub use guard::{ActionGuard, Clock, GuardConfig, GuardedChunk, Refusal, Violation, Workspace};
 pub use record::{FrameStamp, StepRecord};
+pub use step::{Admitted, Skipped, StepClock, StepController, StepError, StepInput, Stepped};
 
 use crate::policy::Engine;
 

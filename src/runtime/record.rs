@@ -45,10 +45,24 @@ pub struct StepRecord {
     /// Values the guard's limits changed.
     pub clipped: usize,
     /// Why nothing was let out.
-    pub refusal: Option<String>,
-    /// Milliseconds; kept out of files that must be the same on every run (replay).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub latency_ms: Option<Latency>,
+    #[serde(serialize_with = "as_text")]
+    pub refusal: Option<Refusal>,
+}
+
+fn as_text<S: serde::Serializer>(refusal: &Option<Refusal>, s: S) -> Result<S::Ok, S::Error> {
+    match refusal {
+        Some(r) => s.serialize_some(&r.to_string()),
+        None => s.serialize_none(),
+    }
+}
+
+/// A record with its latency, which files that must be the same on every run (replay's)
+/// leave out.
+#[derive(Serialize)]
+pub struct Timed<'a> {
+    #[serde(flatten)]
+    pub record: &'a StepRecord,
+    pub latency_ms: &'a Latency,
 }
 
 impl StepRecord {
@@ -59,16 +73,22 @@ impl StepRecord {
     ) -> Self {
         let (published, clipped, refusal) = match guarded {
             Ok(chunk) => (chunk.rows, chunk.clipped, None),
-            Err(refusal) => (Vec::new(), 0, Some(refusal.to_string())),
+            Err(refusal) => (Vec::new(), 0, Some(refusal)),
         };
-        let latency_ms = Some(report.latency_ms.clone());
         Self {
             source,
             report,
             published,
             clipped,
             refusal,
-            latency_ms,
+        }
+    }
+
+    /// The record with its latency, for output a person reads.
+    pub fn timed(&self) -> Timed<'_> {
+        Timed {
+            record: self,
+            latency_ms: &self.report.latency_ms,
         }
     }
 
@@ -81,14 +101,6 @@ impl StepRecord {
     pub fn row_tokens(&self, row: usize) -> Option<&[u32]> {
         let dim = self.report.action_chunk.first().map_or(0, Vec::len);
         self.report.token_ids.get(dim * row..dim * (row + 1))
-    }
-
-    /// The same record without its latency, for reproducible files.
-    pub fn without_latency(self) -> Self {
-        Self {
-            latency_ms: None,
-            ..self
-        }
     }
 
     /// Row `row` of what the guard let out, as Action.msg; `None` past the rows (or when
@@ -145,10 +157,14 @@ impl StepRecord {
             layer_reuse: s.layer_reuse.clone(),
             tflops: s.tflops,
             tflops_full: s.tflops_full,
-            latency_ms: self.latency_ms.as_ref().map_or(0.0, |l| l.total as f32),
+            latency_ms: s.latency_ms.total as f32,
             dropped_frames: 0,
             rejected_frames: 0,
-            last_error: self.refusal.clone().unwrap_or_default(),
+            last_error: self
+                .refusal
+                .as_ref()
+                .map(ToString::to_string)
+                .unwrap_or_default(),
             commands_enabled: true,
             limited_values: sat(self.clipped),
         }

@@ -17,7 +17,9 @@ use super::scene::Scene;
 use super::tasks::{Suite, Task};
 use crate::action::{ACTION_DIM, GRIPPER};
 use crate::policy::{CacheConfig, CacheMode, Engine, RunSpec, Sweep};
-use crate::runtime::{ActionGuard, Clock, FrameStamp, GuardConfig, StepRecord};
+use crate::runtime::{
+    Clock, Companions, FrameStamp, GuardConfig, Needs, StepClock, StepController, StepInput,
+};
 
 /// What chooses the actions.
 pub enum Policy<'a> {
@@ -110,7 +112,9 @@ fn episode(
     opts: &EvalOptions,
 ) -> Result<EpisodeResult> {
     let max_steps = opts.max_steps;
-    let guard = ActionGuard::new(opts.guard.clone());
+    // The simulator renders one camera and no proprio.
+    let controller = StepController::new(Needs::default(), opts.guard.clone(), 0.0);
+    let no_companions = Companions::default();
     let task = suite.task(seed);
     let mut scene = task.scene.clone();
     let mut renderer = Renderer::new(&scene, seed);
@@ -128,27 +132,27 @@ fn episode(
         let trace = match policy {
             Worker::Engine(engine) => {
                 // Stamped as rendered: its age at the guard is the step's latency.
-                let stamp_ns = Clock::System.now_ns().unwrap_or(0);
-                let report = engine.step(&frame, &task.instruction)?;
-                let ee = scene.gripper.pos.map(f64::from);
-                let guarded = guard.check(&report, stamp_ns, &Clock::System, Some(ee));
-                let record = StepRecord::new(FrameStamp::default(), report, guarded);
+                let input = StepInput {
+                    source: FrameStamp {
+                        stamp_ns: Clock::System.now_ns().unwrap_or(0),
+                        frame_id: String::new(),
+                    },
+                    camera: frame,
+                    companions: &no_companions,
+                    instruction: &task.instruction,
+                    ee_position: Some(scene.gripper.pos.map(f64::from)),
+                };
+                let record = controller.step(engine, input, &StepClock::Live(Clock::System))?;
                 match record.action() {
                     Some(action) => scene.step(action),
                     None => scene.step(&hold(&scene)),
                 }
-                StepTrace::of(&record, phase)
+                StepTrace::of(&record.diagnostics_msg(), phase)
             }
             Worker::Ros(node) => {
-                let answer = node.step(&frame)?;
-                scene.step(&answer.action);
-                StepTrace {
-                    margin: Some(answer.margin),
-                    gate_fired: answer.gate_fired,
-                    tflops: answer.tflops,
-                    tflops_full: answer.tflops_full,
-                    phase,
-                }
+                let (action, diagnostics) = node.step(&frame)?;
+                scene.step(&action.action);
+                StepTrace::of(&diagnostics, phase)
             }
             Worker::Expert => {
                 let (action, phase) = expert.act(&task, &scene);

@@ -4,8 +4,8 @@
 use serde::Serialize;
 
 use super::tasks::Suite;
+use crate::msgs::CacheDiagnostics;
 use crate::policy::{CacheMode, GatedRun, RunSpec};
-use crate::runtime::StepRecord;
 
 /// One run of an evaluation: a run of the sweep, or the expert or a node over DDS, which
 /// run as they are.
@@ -55,12 +55,14 @@ pub struct StepTrace {
 }
 
 impl StepTrace {
-    pub(super) fn of(record: &StepRecord, phase: String) -> Self {
+    /// A policy's step, from what the node publishes of it (or would: the engine's step
+    /// record makes the same message).
+    pub(super) fn of(step: &CacheDiagnostics, phase: String) -> Self {
         Self {
-            margin: Some(record.report.margin),
-            gate_fired: record.report.gate_fired,
-            tflops: record.report.tflops,
-            tflops_full: record.report.tflops_full,
+            margin: Some(step.margin),
+            gate_fired: step.gate_fired,
+            tflops: step.tflops,
+            tflops_full: step.tflops_full,
             phase,
         }
     }

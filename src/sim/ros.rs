@@ -13,7 +13,6 @@ use ros2_client::{
     QosProfile, ServiceMapping, ServiceTypeName, Subscription,
 };
 
-use crate::action::ACTION_DIM;
 use crate::msgs::{
     Action, CacheDiagnostics, Header, Image, StringMsg, Time, TriggerRequest, TriggerResponse,
 };
@@ -25,15 +24,6 @@ use crate::ros::{
 /// is sent again, with a fresh stamp, after this long.
 const RESEND_AFTER: Duration = Duration::from_millis(1500);
 const POLL: Duration = Duration::from_millis(1);
-
-/// What the node answered to one frame.
-pub struct NodeStep {
-    pub action: [f64; ACTION_DIM],
-    pub margin: f32,
-    pub gate_fired: bool,
-    pub tflops: f64,
-    pub tflops_full: f64,
-}
 
 pub struct RosPolicy {
     node: Node,
@@ -163,7 +153,7 @@ impl RosPolicy {
     }
 
     /// Publishes the frame and waits for the node's action and diagnostics of it.
-    pub fn step(&mut self, frame: &RgbImage) -> Result<NodeStep> {
+    pub fn step(&mut self, frame: &RgbImage) -> Result<(Action, CacheDiagnostics)> {
         let start = Instant::now();
         loop {
             let stamp = self.publish(frame)?;
@@ -181,13 +171,7 @@ impl RosPolicy {
                     }
                 }
                 if let (Some(a), Some(d)) = (&action, &diagnostics) {
-                    return Ok(NodeStep {
-                        action: a.action,
-                        margin: a.margin,
-                        gate_fired: d.gate_fired,
-                        tflops: d.tflops,
-                        tflops_full: d.tflops_full,
-                    });
+                    return Ok((a.clone(), d.clone()));
                 }
                 std::thread::sleep(POLL);
             }

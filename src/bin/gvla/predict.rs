@@ -2,14 +2,16 @@
 //! per frame.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 
 use super::common::{load_engine, read_image, CacheKnobs, ModelArgs};
 use gated_vla::action::ACTION_DIM;
-use gated_vla::policy::engine::Observation;
 use gated_vla::policy::CacheMode;
-use gated_vla::runtime::{ActionGuard, Clock, FrameStamp, GuardConfig, StepRecord};
+use gated_vla::runtime::{
+    self, Clock, Companions, FrameStamp, GuardConfig, Stamped, StepClock, StepController, StepInput,
+};
 use gated_vla::sim::demo_episode;
 
 #[derive(clap::Args)]
@@ -53,10 +55,12 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         (true, None) => bail!("no IMAGE given"),
     };
     let mut engine = load_engine(&args.model, &args.cache, args.mode)?;
-    let guard = ActionGuard::new(GuardConfig {
+    // What the node would publish from these frames, with no limits configured.
+    let guard = GuardConfig {
         action_dim: ACTION_DIM,
         ..GuardConfig::default()
-    });
+    };
+    let controller = StepController::for_engine(&engine, guard, 0.0);
     let wrists = args
         .wrist
         .iter()
@@ -81,20 +85,37 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             frames.len()
         );
     }
-    for (i, frame) in frames.iter().enumerate() {
-        let mut images = vec![frame.clone()];
-        images.extend(wrists.get(i).cloned());
-        let observation = Observation {
-            images: &images,
-            proprio: proprio.get(i).or(proprio.first()).map(Vec::as_slice),
+    let needs = runtime::needs(&engine);
+    if !wrists.is_empty() && !needs.wrist {
+        bail!("--wrist given, but this checkpoint takes one camera image per step");
+    }
+    if !proprio.is_empty() && !needs.proprio {
+        bail!("--proprio given, but this checkpoint takes no proprio");
+    }
+    for (i, frame) in frames.into_iter().enumerate() {
+        let companions = Companions {
+            wrist: wrists.get(i).map(|w| stamped(w.clone())),
+            proprio: proprio
+                .get(i)
+                .or(proprio.first())
+                .map(|p| stamped(Arc::from(p.as_slice()))),
         };
-        let report = engine.step_observation(&observation, &instruction)?;
-        // What the node would publish from this frame, with no limits configured.
-        let guarded = guard.check(&report, 0, &Clock::System, None);
-        let record = StepRecord::new(FrameStamp::default(), report, guarded);
-        println!("{}", serde_json::to_string(&record)?);
+        let input = StepInput {
+            source: FrameStamp::default(),
+            camera: frame,
+            companions: &companions,
+            instruction: &instruction,
+            ee_position: None,
+        };
+        let record = controller.step(&mut engine, input, &StepClock::Live(Clock::System))?;
+        println!("{}", serde_json::to_string(&record.timed())?);
     }
     Ok(())
+}
+
+/// Given with the frame: stamped as it is.
+fn stamped<T>(value: T) -> Stamped<T> {
+    Stamped { stamp_ns: 0, value }
 }
 
 pub fn parse_numbers(csv: &str) -> Result<Vec<f64>> {

@@ -73,6 +73,13 @@ fn status_and_inputs(w: &mut String, report: &Report) {
             report.frames_incomplete,
         );
     }
+    if report.frames_stale > 0 {
+        let _ = writeln!(
+            w,
+            "- Frames past stale_image_timeout on arrival, left out as the node leaves them: {}\n",
+            report.frames_stale
+        );
+    }
 }
 
 /// The episodes the instructions made.
