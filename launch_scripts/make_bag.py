@@ -111,6 +111,8 @@ def main():
     ap.add_argument("--frames-dir", type=Path, help="also write the frames and manifest.json here")
     ap.add_argument("--fault", choices=["truncated", "no-image", "wrong-type", "unknown-compression"])
     ap.add_argument("--fault-after", type=int, default=5, help="good frames before the fault")
+    ap.add_argument("--late-every", type=int, default=0,
+                    help="stamp every Nth camera frame 1 s before it is logged (a camera that lags)")
     ap.add_argument("--oft", action="store_true", help="also write a wrist camera and JointState proprio")
     args = ap.parse_args()
 
@@ -159,7 +161,8 @@ def main():
                 # the start of its first slot, well ahead of its first frame.
                 t = T0_NS + index * period + period // 2
                 rgb = frame(bg, ep, step, args.frames)
-                header = Header(stamp=stamp(ts, t), frame_id="camera")
+                late = args.late_every > 0 and (step + 1) % args.late_every == 0
+                header = Header(stamp=stamp(ts, t - (1_000_000_000 if late else 0)), frame_id="camera")
                 if args.fault == "no-image":
                     writer.write(info_conn, t, ts.serialize_cdr(String(data="ok"), String.__msgtype__))
                 if args.oft:

@@ -370,6 +370,35 @@ fn sqlite3_bag_gives_the_same_replay_as_mcap() {
     assert_eq!(rb["frames_replayed"], 6);
 }
 
+/// A frame already older than stale_image_timeout when it came gets no step, as in the
+/// node: the engine's episode goes on from the frame before.
+#[test]
+fn frames_stale_on_arrival_are_left_out_as_the_node_leaves_them() {
+    let Some(py) = python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let bag = tmp.path().join("late");
+    let args = ["--episodes", "2", "--frames", "4", "--topics", "raw"];
+    make_bag(&py, &bag, &[&args[..], &["--late-every", "2"]].concat());
+    let (strict, lenient) = (tmp.path().join("strict"), tmp.path().join("lenient"));
+    for (out, timeout) in [(&strict, "0.5"), (&lenient, "0")] {
+        let r = replay(
+            &bag,
+            out,
+            &["--thresholds", "0.5", "--stale-image-timeout", timeout],
+        );
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    }
+    let report = json(&strict.join("report.json"));
+    assert_eq!(report["frames_stale"], 4);
+    assert_eq!(run_summary(&report, "full")["steps"], 4);
+    assert_eq!(run_summary(&report, "full")["refused"], 0);
+    let md = std::fs::read_to_string(strict.join("report.md")).unwrap();
+    assert!(md.contains("past stale_image_timeout on arrival"), "{md}");
+    let report = json(&lenient.join("report.json"));
+    assert!(report.get("frames_stale").is_none());
+    assert_eq!(run_summary(&report, "full")["steps"], 8);
+}
+
 /// Each bad bag: its own error, and a report of what came before the fault.
 #[test]
 fn bad_bags_give_their_error_and_keep_the_partial_report() {
