@@ -10,6 +10,7 @@ mod text_enum;
 
 pub mod action;
 pub mod bench;
+pub mod fixtures;
 pub mod kernels;
 pub mod model;
 pub mod msgs;

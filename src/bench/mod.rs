@@ -303,7 +303,7 @@ pub fn run(ckpt: Checkpoint, options: &BenchOptions) -> Result<BenchReport> {
         checkpoint: ckpt.dir.display().to_string(),
         weights: match ckpt.weights {
             WeightSource::Files(_) => "files",
-            WeightSource::Random(_) => "in-memory",
+            WeightSource::Generated(_) => "in-memory",
         },
         device: options.device.to_string(),
         dtype: format!("{:?}", options.load.dtype).to_lowercase(),
@@ -342,7 +342,7 @@ fn spawn_peer(
     }
     let model = PeerModel {
         checkpoint: &ckpt.dir,
-        random_weights: matches!(ckpt.weights, WeightSource::Random(_)),
+        random_weights: matches!(ckpt.weights, WeightSource::Generated(_)),
         device: options.device,
         dtype: options.load.dtype,
     };

@@ -13,7 +13,6 @@ use serde::Deserialize;
 
 use super::config::{DatasetStatistics, OpenVlaConfig};
 use super::oft::OftConfig;
-use super::random_checkpoint::RandomWeights;
 use super::weights::ShardReader;
 
 /// What a snapshot directory holds, validated but not yet loaded.
@@ -37,7 +36,14 @@ pub enum WeightSource {
     /// `model.safetensors` or the shards its index lists.
     Files(Vec<PathBuf>),
     /// Generated as they load (`gvla bench --weights in-memory`).
-    Random(RandomWeights),
+    Generated(Box<dyn GeneratedWeights>),
+}
+
+/// Weights generated as the model loads them rather than read from files (the fixtures'
+/// seeded random weights, at shapes no file is kept of).
+pub trait GeneratedWeights: Send + Sync {
+    /// A backend that hands out the tensors on `device`, and its count of bytes handed out.
+    fn backend(&self, device: &Device) -> Result<(Box<dyn SimpleBackend>, Arc<AtomicUsize>)>;
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -63,8 +69,11 @@ impl Checkpoint {
 
     /// A snapshot whose weights are generated, not read (its config, tokenizer and OFT's
     /// heads are read as published).
-    pub fn open_with_random_weights(dir: &Path, weights: RandomWeights) -> Result<Self> {
-        Self::open_with(dir, WeightSource::Random(weights))
+    pub fn open_with_generated_weights(
+        dir: &Path,
+        weights: Box<dyn GeneratedWeights>,
+    ) -> Result<Self> {
+        Self::open_with(dir, WeightSource::Generated(weights))
     }
 
     fn open_with(dir: &Path, weights: WeightSource) -> Result<Self> {
@@ -120,12 +129,7 @@ impl Checkpoint {
                 let delivered = reader.delivered_bytes();
                 (Box::new(reader), delivered)
             }
-            WeightSource::Random(random) => {
-                if !device.is_cpu() {
-                    device.set_seed(random.seed())?;
-                }
-                (Box::new(random.clone()), random.delivered_bytes())
-            }
+            WeightSource::Generated(weights) => weights.backend(device)?,
         };
         Ok((
             VarBuilder::from_backend(backend, dtype, device.clone()),
@@ -137,7 +141,7 @@ impl Checkpoint {
     pub fn weight_files(&self) -> Result<&[PathBuf]> {
         match &self.weights {
             WeightSource::Files(files) => Ok(files),
-            WeightSource::Random(_) => bail!(
+            WeightSource::Generated(_) => bail!(
                 "{}: its weights are generated in memory, not stored",
                 self.dir.display()
             ),

@@ -9,7 +9,6 @@ pub mod oft;
 pub mod projector;
 pub mod prompt;
 pub mod quant;
-pub mod random_checkpoint;
 pub mod vit;
 pub mod weights;
 

@@ -114,7 +114,7 @@ impl ShardReader {
 }
 
 /// The tensor a backend found for `name`, if it has the shape the model asked for.
-pub(super) fn of_shape(tensor: Tensor, shape: Shape, name: &str) -> Result<Tensor> {
+pub(crate) fn of_shape(tensor: Tensor, shape: Shape, name: &str) -> Result<Tensor> {
     if tensor.shape() != &shape {
         Err(candle_core::Error::UnexpectedShape {
             msg: format!("shape mismatch for {name}"),
@@ -127,14 +127,14 @@ pub(super) fn of_shape(tensor: Tensor, shape: Shape, name: &str) -> Result<Tenso
 }
 
 /// A tensor a backend hands out, its bytes added to the backend's count.
-pub(super) fn counted(delivered: &AtomicUsize, tensor: Tensor) -> Tensor {
+pub(crate) fn counted(delivered: &AtomicUsize, tensor: Tensor) -> Tensor {
     let bytes = tensor.elem_count() * tensor.dtype().size_in_bytes();
     delivered.fetch_add(bytes, Ordering::Relaxed);
     tensor
 }
 
 /// The error of a backend without `name`.
-pub(super) fn not_found(name: &str) -> candle_core::Error {
+pub(crate) fn not_found(name: &str) -> candle_core::Error {
     candle_core::Error::CannotFindTensor {
         path: name.to_string(),
     }

@@ -200,6 +200,14 @@ impl Layout {
         out
     }
 
+    /// The bowl, the plate, and blocks of the first three looks, placed in that order.
+    fn three_blocks(&mut self, looks: &[(Color, Shape)]) -> (Receptacle, Receptacle, Vec<Block>) {
+        let bowl = self.receptacle(0.065);
+        let plate = self.receptacle(0.07);
+        let blocks = looks[..3].iter().map(|&(c, s)| self.block(c, s)).collect();
+        (bowl, plate, blocks)
+    }
+
     fn scene(&mut self, blocks: Vec<Block>, bowl: Receptacle, plate: Receptacle) -> Scene {
         let distractors = self.distractors();
         let gripper = Gripper {
@@ -304,12 +312,7 @@ fn object(seed: u64) -> Task {
     let mut rng = seeded(Suite::Object, seed);
     let looks = shuffled_looks(&mut rng);
     let mut layout = Layout::new(SplitMix::new(rng.next_u64()));
-    let bowl = layout.receptacle(0.065);
-    let plate = layout.receptacle(0.07);
-    let blocks: Vec<Block> = looks[..3]
-        .iter()
-        .map(|&(c, s)| layout.block(c, s))
-        .collect();
+    let (bowl, plate, blocks) = layout.three_blocks(&looks);
     let block = (rng.next_u64() % 3) as usize;
     Task {
         suite: Suite::Object,
@@ -354,12 +357,7 @@ fn goal_layout(suite: Suite, seed: u64) -> Task {
     let mut base = SplitMix::new(GOAL_LAYOUT_SEED);
     let looks = shuffled_looks(&mut base);
     let mut layout = Layout::new(base);
-    let bowl = layout.receptacle(0.065);
-    let plate = layout.receptacle(0.07);
-    let mut blocks: Vec<Block> = looks[..3]
-        .iter()
-        .map(|&(c, s)| layout.block(c, s))
-        .collect();
+    let (bowl, plate, mut blocks) = layout.three_blocks(&looks);
     for b in &mut blocks {
         b.pos[0] += 0.02 * (rng.uniform() - 0.5);
         b.pos[1] += 0.02 * (rng.uniform() - 0.5);
@@ -383,12 +381,7 @@ fn long(seed: u64) -> Task {
     let mut rng = seeded(Suite::Long, seed);
     let looks = shuffled_looks(&mut rng);
     let mut layout = Layout::new(SplitMix::new(rng.next_u64()));
-    let bowl = layout.receptacle(0.065);
-    let plate = layout.receptacle(0.07);
-    let blocks: Vec<Block> = looks[..3]
-        .iter()
-        .map(|&(c, s)| layout.block(c, s))
-        .collect();
+    let (bowl, plate, blocks) = layout.three_blocks(&looks);
     let first = (rng.next_u64() % 3) as usize;
     let second = (first + 1 + (rng.next_u64() % 2) as usize) % 3;
     let (p1, p2) = if rng.uniform() < 0.5 {

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use super::common::{dtype_arg, CacheKnobs, LoadArgs};
 use candle_core::DType;
 use gated_vla::bench::{goldens, BenchOptions, PeerOptions};
-use gated_vla::model::random_checkpoint::{self, WeightStorage};
+use gated_vla::fixtures::random_checkpoint::{self, WeightStorage};
 use gated_vla::model::{Checkpoint, LlmQuant};
 use gated_vla::policy::CacheMode;
 use gated_vla::runtime::embedded;
@@ -212,9 +212,9 @@ fn bench_checkpoint(args: &BenchArgs) -> Result<Checkpoint> {
     }
     match storage {
         WeightStorage::Files => Checkpoint::open(&dir),
-        WeightStorage::InMemory => Checkpoint::open_with_random_weights(
+        WeightStorage::InMemory => Checkpoint::open_with_generated_weights(
             &dir,
-            random_checkpoint::RandomWeights::new(preset, BENCH_SEED)?,
+            Box::new(random_checkpoint::RandomWeights::new(preset, BENCH_SEED)?),
         ),
     }
 }
