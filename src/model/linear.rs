@@ -66,7 +66,7 @@ impl Linear {
     }
 
     /// The LM head: in ggml blocks when `quant` is given, in float kept as published.
-    pub fn load_head(
+    fn load_head(
         in_dim: usize,
         out_dim: usize,
         vb: VarBuilder,
@@ -83,7 +83,7 @@ impl Linear {
 
     /// A bias-free projection of the LLM: in ggml blocks when `quant` is given, in float
     /// otherwise.
-    pub fn load_llm(
+    fn load_llm(
         in_dim: usize,
         out_dim: usize,
         vb: VarBuilder,
@@ -200,7 +200,7 @@ pub enum FusedLinear {
 
 impl FusedLinear {
     /// In ggml blocks when `quant` is given.
-    pub fn load(
+    fn load(
         in_dim: usize,
         parts: &[(usize, VarBuilder)],
         quant: Option<&QuantSource>,
@@ -236,6 +236,58 @@ impl Module for FusedLinear {
                 Tensor::cat(&outs, candle_core::D::Minus1)
             }
         }
+    }
+}
+
+/// The LLM's weights as its constructors take them: float tensors, and for its linear
+/// layers and LM head, ggml blocks where the model is quantized. Norms and embeddings always
+/// read float ([`Self::vb`]). The quantization stays out of the modules' signatures.
+#[derive(Clone)]
+pub struct LlmWeights<'a> {
+    vb: VarBuilder<'a>,
+    quant: Option<&'a QuantSource>,
+}
+
+impl<'a> LlmWeights<'a> {
+    /// Float everywhere (training, and checkpoints loaded unquantized).
+    pub fn float(vb: VarBuilder<'a>) -> Self {
+        Self { vb, quant: None }
+    }
+
+    /// The linear layers and LM head from `quant` when given.
+    pub fn new(vb: VarBuilder<'a>, quant: Option<&'a QuantSource>) -> Self {
+        Self { vb, quant }
+    }
+
+    pub fn pp(&self, name: impl ToString) -> Self {
+        Self {
+            vb: self.vb.pp(name),
+            quant: self.quant,
+        }
+    }
+
+    /// The float tensors.
+    pub fn vb(&self) -> &VarBuilder<'a> {
+        &self.vb
+    }
+
+    /// A bias-free projection `name`.
+    pub fn linear(&self, in_dim: usize, out_dim: usize, name: &str) -> Result<Linear> {
+        Linear::load_llm(in_dim, out_dim, self.vb.pp(name), self.quant)
+    }
+
+    /// Projections of one input as one product: `(out_dim, name)` each.
+    pub fn fused(&self, in_dim: usize, parts: &[(usize, &str)]) -> Result<FusedLinear> {
+        let parts: Vec<_> = parts
+            .iter()
+            .map(|&(out, name)| (out, self.vb.pp(name)))
+            .collect();
+        FusedLinear::load(in_dim, &parts, self.quant)
+    }
+
+    /// The LM head `name` (kept as published when in float).
+    pub fn head(&self, in_dim: usize, out_dim: usize, name: &str) -> Result<Linear> {
+        Linear::load_head(in_dim, out_dim, self.vb.pp(name), self.quant)
     }
 }
 

@@ -7,11 +7,10 @@
 use std::cell::OnceCell;
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{embedding, rms_norm, Embedding, RmsNorm, VarBuilder};
+use candle_nn::{embedding, rms_norm, Embedding, RmsNorm};
 
 use super::config::TextConfig;
-use super::linear::{FusedLinear, Linear};
-use super::quant::QuantSource;
+use super::linear::{FusedLinear, Linear, LlmWeights};
 use crate::kernels::attention::{causal_mask, Attention as FusedAttention};
 use crate::kernels::{scaled_softmax, silu_mul};
 
@@ -166,21 +165,16 @@ struct Attention {
 }
 
 impl Attention {
-    fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<&QuantSource>) -> Result<Self> {
+    fn new(cfg: &TextConfig, w: &LlmWeights) -> Result<Self> {
         let (d, hd) = (cfg.hidden_size, cfg.head_dim());
         let kv_dim = cfg.num_kv_heads() * hd;
         let q_dim = cfg.num_attention_heads * hd;
         Ok(Self {
-            qkv_proj: FusedLinear::load(
+            qkv_proj: w.fused(
                 d,
-                &[
-                    (q_dim, vb.pp("q_proj")),
-                    (kv_dim, vb.pp("k_proj")),
-                    (kv_dim, vb.pp("v_proj")),
-                ],
-                quant,
+                &[(q_dim, "q_proj"), (kv_dim, "k_proj"), (kv_dim, "v_proj")],
             )?,
-            o_proj: Linear::load_llm(q_dim, d, vb.pp("o_proj"), quant)?,
+            o_proj: w.linear(q_dim, d, "o_proj")?,
             num_heads: cfg.num_attention_heads,
             num_kv_heads: cfg.num_kv_heads(),
             head_dim: hd,
@@ -330,12 +324,11 @@ struct Mlp {
 }
 
 impl Mlp {
-    fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<&QuantSource>) -> Result<Self> {
+    fn new(cfg: &TextConfig, w: &LlmWeights) -> Result<Self> {
         let (d, m) = (cfg.hidden_size, cfg.intermediate_size);
-        let gate_up = [(m, vb.pp("gate_proj")), (m, vb.pp("up_proj"))];
         Ok(Self {
-            gate_up_proj: FusedLinear::load(d, &gate_up, quant)?,
-            down_proj: Linear::load_llm(m, d, vb.pp("down_proj"), quant)?,
+            gate_up_proj: w.fused(d, &[(m, "gate_proj"), (m, "up_proj")])?,
+            down_proj: w.linear(m, d, "down_proj")?,
         })
     }
 }
@@ -355,13 +348,13 @@ struct DecoderLayer {
 }
 
 impl DecoderLayer {
-    fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<&QuantSource>) -> Result<Self> {
-        let (d, eps) = (cfg.hidden_size, cfg.rms_norm_eps);
+    fn new(cfg: &TextConfig, w: &LlmWeights) -> Result<Self> {
+        let (d, eps, vb) = (cfg.hidden_size, cfg.rms_norm_eps, w.vb());
         Ok(Self {
             input_layernorm: rms_norm(d, eps, vb.pp("input_layernorm"))?,
-            self_attn: Attention::new(cfg, vb.pp("self_attn"), quant)?,
+            self_attn: Attention::new(cfg, &w.pp("self_attn"))?,
             post_attention_layernorm: rms_norm(d, eps, vb.pp("post_attention_layernorm"))?,
-            mlp: Mlp::new(cfg, vb.pp("mlp"), quant)?,
+            mlp: Mlp::new(cfg, &w.pp("mlp"))?,
         })
     }
 }
@@ -376,18 +369,19 @@ pub struct Llama {
 }
 
 impl Llama {
-    /// `vb` points at `language_model`; with `quant`, the linear layers and lm_head are in
-    /// ggml blocks (embeddings and norms stay in float).
-    pub fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<&QuantSource>) -> Result<Self> {
-        let model = vb.pp("model");
+    /// `w` points at `language_model`; quantized, its linear layers and lm_head are in ggml
+    /// blocks (embeddings and norms stay in float).
+    pub fn new(cfg: &TextConfig, w: &LlmWeights) -> Result<Self> {
+        let model = w.pp("model");
         let layers = (0..cfg.num_hidden_layers)
-            .map(|i| DecoderLayer::new(cfg, model.pp(format!("layers.{i}")), quant))
+            .map(|i| DecoderLayer::new(cfg, &model.pp(format!("layers.{i}"))))
             .collect::<Result<Vec<_>>>()?;
+        let (d, vb) = (cfg.hidden_size, model.vb());
         Ok(Self {
-            embed_tokens: embedding(cfg.vocab_size, cfg.hidden_size, model.pp("embed_tokens"))?,
+            embed_tokens: embedding(cfg.vocab_size, d, vb.pp("embed_tokens"))?,
             layers,
-            norm: rms_norm(cfg.hidden_size, cfg.rms_norm_eps, model.pp("norm"))?,
-            lm_head: Linear::load_head(cfg.hidden_size, cfg.vocab_size, vb.pp("lm_head"), quant)?,
+            norm: rms_norm(d, cfg.rms_norm_eps, vb.pp("norm"))?,
+            lm_head: w.head(d, cfg.vocab_size, "lm_head")?,
             rotary: RotaryTable::new(cfg, vb.dtype(), vb.device())?,
             cfg: cfg.clone(),
         })

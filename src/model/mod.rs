@@ -152,7 +152,8 @@ impl OpenVla {
             vb.pp("projector"),
         )
         .with_context(|| format!("{}: projector", ckpt.dir.display()))?;
-        let llm = Llama::new(&config.text_config, vb.pp("language_model"), quant.as_ref())
+        let llm_weights = linear::LlmWeights::new(vb.pp("language_model"), quant.as_ref());
+        let llm = Llama::new(&config.text_config, &llm_weights)
             .with_context(|| format!("{}: language model", ckpt.dir.display()))?;
         let tokenizer = PromptTokenizer::from_file(&ckpt.tokenizer_file)?;
         let oft = ckpt
@@ -178,7 +179,7 @@ impl OpenVla {
             weight_bytes: loaded_bytes.load(std::sync::atomic::Ordering::Relaxed)
                 - quant.as_ref().map_or(0, |q| q.float_bytes_read())
                 + quant.as_ref().map_or(0, |q| q.block_bytes()),
-            quantization: quant.map(|q| q.quant),
+            quantization: quant.as_ref().map(|q| q.quant),
             dtype,
             device: device.clone(),
         })

@@ -8,6 +8,7 @@ use candle_nn::{VarBuilder, VarMap};
 use serde_json::{json, Value};
 
 use crate::model::config::OpenVlaConfig;
+use crate::model::linear::LlmWeights;
 use crate::model::llama::Llama;
 use crate::model::projector::Projector;
 use crate::model::vit::VisionTransformer;
@@ -152,7 +153,8 @@ impl TrainModel {
             true,
             vb.pp("projector"),
         )?;
-        let llm = Llama::new(&config.text_config, vb.pp("language_model"), None)?;
+        let weights = LlmWeights::float(vb.pp("language_model"));
+        let llm = Llama::new(&config.text_config, &weights)?;
         Ok(Self {
             towers,
             projector,
