@@ -8,14 +8,21 @@ use super::common::{load_engine, CacheKnobs, GateRunArgs, GuardArgs, ModelArgs};
 use gated_vla::policy::{CacheConfig, CacheMode};
 use gated_vla::sim::tasks::Suite;
 
+/// The suites a command runs.
 #[derive(clap::Args)]
-pub struct SimDemosArgs {
+struct SuiteArgs {
     #[arg(
         long,
         value_delimiter = ',',
         default_value = "spatial,object,goal,long"
     )]
     suites: Vec<Suite>,
+}
+
+#[derive(clap::Args)]
+pub struct SimDemosArgs {
+    #[command(flatten)]
+    suites: SuiteArgs,
     /// Episodes per suite.
     #[arg(long, default_value_t = 50)]
     episodes: usize,
@@ -63,12 +70,8 @@ pub struct SimEvalArgs {
     /// Seconds to wait for the node to appear, and for each action.
     #[arg(long, default_value_t = 60.0)]
     ros_timeout: f64,
-    #[arg(
-        long,
-        value_delimiter = ',',
-        default_value = "spatial,object,goal,long"
-    )]
-    suites: Vec<Suite>,
+    #[command(flatten)]
+    suites: SuiteArgs,
     /// Episodes per suite and run.
     #[arg(long, default_value_t = 20)]
     episodes: usize,
@@ -104,9 +107,9 @@ pub fn sim_demos(args: SimDemosArgs) -> Result<()> {
     }
     let started = std::time::Instant::now();
     let mut writer = DemoWriter::create(&args.out)?;
-    let bar = indicatif::ProgressBar::new((args.suites.len() * args.episodes) as u64);
+    let bar = indicatif::ProgressBar::new((args.suites.suites.len() * args.episodes) as u64);
     let mut failed = 0;
-    for &suite in &args.suites {
+    for &suite in &args.suites.suites {
         for i in 0..args.episodes {
             let demo = record_perturbed(suite, args.seed + i as u64, args.perturb);
             failed += usize::from(!demo.success);
@@ -174,7 +177,7 @@ pub fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
         .first()
         .map_or_else(CacheConfig::default, |e| e.cache_config().clone());
     let opts = EvalOptions {
-        suites: args.suites,
+        suites: args.suites.suites,
         episodes: args.episodes,
         sweep: args.gates.sweep(args.modes, args.thresholds),
         seed: args.seed,
