@@ -320,3 +320,112 @@ fn the_quantile_threshold_gates_its_target_share_of_a_long_episode() {
         );
     }
 }
+
+/// Longest run of consecutive steps each patch was reused in.
+fn longest_reuse_run(reports: &[StepReport]) -> usize {
+    let mut runs = std::collections::HashMap::<usize, usize>::new();
+    let mut longest = 0;
+    for report in reports {
+        runs = report
+            .reused_patch_ids
+            .iter()
+            .map(|&p| (p, runs.get(&p).copied().unwrap_or(0) + 1))
+            .collect();
+        longest = longest.max(runs.values().copied().max().unwrap_or(0));
+    }
+    longest
+}
+
+#[test]
+fn max_reuse_age_bounds_every_patchs_run_of_reuse() {
+    let reference = reference(VARIANT);
+    // One frame held still: every patch static at every step.
+    let episode = vec![frames(&reference)[2].clone(); 8];
+    let cache = |max_reuse_age| CacheConfig {
+        max_reuse_age,
+        task_relevant_patches: 0,
+        ..mode(CacheMode::VlaCache)
+    };
+    let unbounded = run(cache(0), &episode, &reference.instruction);
+    assert_eq!(longest_reuse_run(&unbounded), episode.len() - 1);
+    for max_age in [1, 3] {
+        let bounded = run(cache(max_age), &episode, &reference.instruction);
+        assert_eq!(
+            longest_reuse_run(&bounded),
+            max_age,
+            "max_reuse_age {max_age}"
+        );
+        assert!(bounded[1..]
+            .iter()
+            .all(|r| r.cache_state == CacheState::Reused));
+    }
+}
+
+/// A patch that fades a little each step: each step's change passes the static test, the
+/// sum does not. Against the previous frame the patch is reused throughout; against the
+/// frame its K/V came from it is computed again once the sum crosses the threshold, and again
+/// each time the fade adds up anew.
+#[test]
+fn the_anchor_reference_recomputes_a_slow_fade_once_it_adds_up() {
+    use gated_vla::policy::static_patches::patch_similarities;
+    use gated_vla::policy::StaticReference;
+    let reference = reference(VARIANT);
+    let base = frames(&reference)[2].clone();
+    let (w, h) = base.dimensions();
+    // The top-left eighth of the frame (whole patches after the resize) fades to white.
+    let fade = |t: u32| {
+        let mut frame = base.clone();
+        for (x, y, px) in frame.enumerate_pixels_mut() {
+            if x < w / 4 && y < h / 4 {
+                for c in px.0.iter_mut() {
+                    *c = c.saturating_add((4 * t) as u8);
+                }
+            }
+        }
+        frame
+    };
+    let episode: Vec<RgbImage> = (0..12).map(fade).collect();
+    let threshold = 0.999;
+    let step_sims = patch_similarities(&episode[5], &episode[6], 8);
+    let sum_sims = patch_similarities(&episode[0], &episode[11], 8);
+    assert!(
+        step_sims[0] >= threshold,
+        "one step passes: {}",
+        step_sims[0]
+    );
+    assert!(sum_sims[0] < threshold, "the sum does not: {}", sum_sims[0]);
+    let cache = |static_reference| CacheConfig {
+        static_reference,
+        similarity_threshold: threshold,
+        // Every patch that passes counts, the fading ones included.
+        max_reused_patches: 4096,
+        task_relevant_patches: 0,
+        ..mode(CacheMode::VlaCache)
+    };
+    let previous = run(
+        cache(StaticReference::Previous),
+        &episode,
+        &reference.instruction,
+    );
+    let anchor = run(
+        cache(StaticReference::Anchor),
+        &episode,
+        &reference.instruction,
+    );
+    let statics = |reports: &[StepReport]| -> Vec<usize> {
+        reports[1..].iter().map(|r| r.static_patches).collect()
+    };
+    let (p, a) = (statics(&previous), statics(&anchor));
+    let all = p[0];
+    assert!(
+        p.iter().all(|&n| n == all),
+        "previous: every patch static at every step {p:?}"
+    );
+    assert!(a.iter().all(|&n| n <= all));
+    assert!(
+        a.iter().any(|&n| n < all),
+        "anchor: the fade is caught {a:?}"
+    );
+    // Every frame but the fade's region is the same: only fading patches are recomputed.
+    assert!(a.iter().all(|&n| n + 16 >= all), "{a:?}");
+}

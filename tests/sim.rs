@@ -5,7 +5,7 @@ use std::path::Path;
 use candle_core::{DType, Device};
 use gated_vla::model::{Checkpoint, OpenVla};
 use gated_vla::policy::static_patches::patch_similarities;
-use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig, Sweep};
+use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig, StaticReference, Sweep};
 use gated_vla::sim::dataset::{record, record_perturbed, DemoWriter, EpisodeRecord};
 use gated_vla::sim::eval::{self, EvalOptions, Policy};
 use gated_vla::sim::expert::Expert;
@@ -104,21 +104,24 @@ fn perturbed_demos_recover_and_keep_the_experts_clean_labels() {
     );
 }
 
-/// The shipped policy's engine at the aggressive settings reuses the lamp's patch (keeps its
-/// unlit K/V) on most steps of the fade's first half, where the expert decides to go: the
-/// reusable set is taken in ascending patch order, and the lamp sits in the grid's second row.
-fn assert_reused_through_the_fade(
+/// On how many steps of the fade's first half, where the expert decides to go, the shipped
+/// policy's engine at the aggressive settings reuses the lamp's patch (keeps its unlit K/V);
+/// the reusable set is taken in ascending patch order, and the lamp sits in the grid's second
+/// row. Returns (reused, steps).
+fn lamp_reuse_through_the_fade(
     instruction: &str,
     frames: &[image::RgbImage],
     lamp: usize,
     light: &gated_vla::sim::scene::ReadyLight,
-) {
+    static_reference: StaticReference,
+) -> (usize, usize) {
     let cache = CacheConfig {
         mode: CacheMode::VlaCache,
         similarity_threshold: 0.98,
         max_reused_patches: 56,
         task_relevant_patches: 8,
         reuse_layers: Some(vec![1, 2]),
+        static_reference,
         ..CacheConfig::default()
     };
     let mut engine = shipped_engine(EngineConfig {
@@ -134,11 +137,7 @@ fn assert_reused_through_the_fade(
             reused += 1;
         }
     }
-    let steps = deciding.count();
-    assert!(
-        4 * reused >= 3 * steps,
-        "the lamp's patch {lamp} reused on {reused} of {steps} steps"
-    );
+    (reused, deciding.count())
 }
 
 /// The signal suite's point: its ready light fades in so slowly that the static-patch test
@@ -187,7 +186,22 @@ fn the_ready_light_fades_in_under_the_static_patch_test_and_the_arm_must_wait_fo
             );
         }
         if patch == 28 {
-            assert_reused_through_the_fade(&task.instruction, &frames, lamp, &light);
+            let reuse = |reference| {
+                lamp_reuse_through_the_fade(&task.instruction, &frames, lamp, &light, reference)
+            };
+            let (reused, steps) = reuse(StaticReference::Previous);
+            assert!(
+                4 * reused >= 3 * steps,
+                "the lamp's patch {lamp} reused on {reused} of {steps} steps"
+            );
+            // Against the frame its K/V came from, the fade adds up and the lamp is computed
+            // again each time it crosses the threshold (measured: on 6 of 18 steps, so its
+            // K/V are at most a few steps behind the light).
+            let (anchored, _) = reuse(StaticReference::Anchor);
+            assert!(
+                4 * (steps - anchored) >= steps,
+                "anchored, the lamp's patch {lamp} reused on {anchored} of {steps} steps"
+            );
         }
     }
 

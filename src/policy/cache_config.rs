@@ -68,7 +68,26 @@ snake_case_from_str!(
     "verify" => GateMode::Verify
 );
 
-choice_knob_type!(CacheMode, ThresholdMode, GateMode);
+/// What stage 1 compares a patch of the new frame with.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StaticReference {
+    /// The previous frame (the paper): a slow change passes every pairwise test.
+    #[default]
+    Previous,
+    /// The frame the patch's K/V were computed from ([`super::patch_anchors`]): the change
+    /// adds up until it crosses the threshold.
+    Anchor,
+}
+
+snake_case_from_str!(
+    StaticReference,
+    "static reference",
+    "previous" => StaticReference::Previous,
+    "anchor" => StaticReference::Anchor
+);
+
+choice_knob_type!(CacheMode, ThresholdMode, GateMode, StaticReference);
 
 /// Patch counts are per image; a 4096-patch grid is far past any published tower.
 const MAX_PATCHES: i64 = 4096;
@@ -203,6 +222,14 @@ cache_knobs! {
         MARGIN_WINDOW_PER_EPISODE = "margin_window_per_episode", Range::None,
         "quantile mode: start each episode with an empty window (true), or carry the margins \
          over";
+    static_reference: StaticReference = StaticReference::Previous,
+        STATIC_REFERENCE = "static_reference", Range::None,
+        "what stage 1 compares each patch with: the previous frame (the paper), or the frame \
+         its K/V were computed from, so that a slow change adds up against \
+         similarity_threshold";
+    max_reuse_age: usize = 0,
+        MAX_REUSE_AGE = "max_reuse_age", Range::Int(0, 100_000),
+        "steps in a row a patch may be reused before it is computed again; 0: no limit";
 }
 
 /// A knob's help: what it does and its defaults (OpenVLA's, and OpenVLA-OFT's where they

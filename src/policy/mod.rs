@@ -7,13 +7,16 @@ pub mod flops;
 pub mod gate;
 pub mod knobs;
 pub mod layer_schedule;
+pub mod patch_anchors;
 pub mod static_patches;
 pub mod step_report;
 pub mod sweep;
 pub mod task_relevance;
 pub mod threshold;
 
-pub use cache_config::{CacheConfig, CacheMode, CacheOverrides, GateMode, GatedRun, ThresholdMode};
+pub use cache_config::{
+    CacheConfig, CacheMode, CacheOverrides, GateMode, GatedRun, StaticReference, ThresholdMode,
+};
 pub use engine::{Engine, EngineConfig};
 pub use step_report::{CacheState, Latency, StepReport};
 pub use sweep::{RunSpec, Sweep};

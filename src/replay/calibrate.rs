@@ -14,7 +14,7 @@ use serde::Serialize;
 use super::report::{MarginStats, RunSummary};
 use super::{replay, Outcome, ReplayOptions};
 use crate::plots::{draw_legend, register_font, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS};
-use crate::policy::{CacheMode, Engine, GatedRun, Sweep};
+use crate::policy::{CacheMode, Engine, GatedRun, StaticReference, Sweep};
 use crate::preprocess::ImagePipeline;
 
 /// What the chosen θ_m must achieve.
@@ -59,6 +59,8 @@ pub struct SelectionSettings {
     pub attention_layer: usize,
     pub reuse_layers: Vec<usize>,
     pub growth_smoothing: f32,
+    pub static_reference: StaticReference,
+    pub max_reuse_age: usize,
     /// The frames' preparation: the margins, and so θ_m, depend on the pixels.
     pub image_pipeline: ImagePipeline,
     pub center_crop: bool,
@@ -74,6 +76,8 @@ impl SelectionSettings {
             attention_layer: engine.attention_layer(),
             reuse_layers: engine.reuse_layers().to_vec(),
             growth_smoothing: cache.growth_smoothing,
+            static_reference: cache.static_reference,
+            max_reuse_age: cache.max_reuse_age,
             image_pipeline: engine.preprocessing().pipeline,
             center_crop: engine.preprocessing().center_crop,
         }
@@ -193,7 +197,7 @@ fn params_yaml(c: &Calibration, theta: f32) -> String {
          # the patch selection θ_m was calibrated under\n    \
          similarity_threshold: {:?}\n    max_reused_patches: {}\n    \
          task_relevant_patches: {}\n    attention_layer: {}\n    reuse_layers: {:?}\n    \
-         growth_smoothing: {:?}\n    \
+         growth_smoothing: {:?}\n    static_reference: {}\n    max_reuse_age: {}\n    \
          # the frames' preparation the margins were measured on\n    \
          image_pipeline: {}\n    center_crop: {}\n",
         c.bag,
@@ -205,6 +209,8 @@ fn params_yaml(c: &Calibration, theta: f32) -> String {
         s.attention_layer,
         s.reuse_layers,
         s.growth_smoothing,
+        s.static_reference.as_str(),
+        s.max_reuse_age,
         s.image_pipeline.as_str(),
         s.center_crop
     )

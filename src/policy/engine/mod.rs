@@ -15,6 +15,7 @@ use super::cache_config::{CacheConfig, CacheMode, GateMode};
 use super::flops::CostModel;
 use super::gate::MarginGate;
 use super::layer_schedule::{layer_entropies, reuse_proportions};
+use super::patch_anchors::PatchAnchors;
 use super::step_report::{CacheState, Latency, StepReport};
 use super::task_relevance::relevance_scores;
 use super::threshold::MarginHistory;
@@ -43,6 +44,8 @@ pub struct EngineConfig {
 /// What the next step needs from this one.
 struct PreviousStep {
     frames: Vec<RgbImage>,
+    /// What each patch's K/V were computed from, and how long ago.
+    anchors: PatchAnchors,
     margin: f32,
     /// Stage 2 input, per image: text-to-patch attention at the attention layer.
     relevance: Vec<Vec<f32>>,
@@ -313,7 +316,8 @@ impl Engine {
         let t_decode = Instant::now();
         self.margins.observe(pass.margin, self.cache.margin_window);
         if self.cache.mode != CacheMode::Full {
-            let next = self.summarize(prepared, pass.margin, &pass.prefill, &layout)?;
+            let anchors = self.anchors_after(previous, &prepared, &pass.plan, &layout);
+            let next = self.summarize(prepared, anchors, pass.margin, &pass.prefill, &layout)?;
             self.episode.as_mut().context("no episode")?.previous = Some(next);
         }
         let t_summary = Instant::now();
@@ -442,10 +446,37 @@ impl Engine {
         Ok(())
     }
 
-    /// Keeps what stages 2 and 3 of the next step need.
+    /// Each patch's anchor and age once this step's plan ran: the patches it reused at some
+    /// layer keep theirs.
+    fn anchors_after(
+        &self,
+        previous: Option<PreviousStep>,
+        frames: &[RgbImage],
+        plan: &Plan,
+        layout: &SequenceLayout,
+    ) -> PatchAnchors {
+        let Some(previous) = previous else {
+            return PatchAnchors::fresh(frames, self.model.patch_size());
+        };
+        // Every layer's dropped set is a prefix of the same ascending set: the longest is
+        // the union.
+        let dropped = plan.dropped.iter().max_by_key(|d| d.len());
+        let mut reused = vec![Vec::new(); frames.len()];
+        for (image, patch) in dropped
+            .into_iter()
+            .flatten()
+            .filter_map(|&p| layout.patch_of(p))
+        {
+            reused[image].push(patch);
+        }
+        previous.anchors.advance(frames, &reused)
+    }
+
+    /// Keeps what stages 1-3 of the next step need.
     fn summarize(
         &self,
         frames: Vec<RgbImage>,
+        anchors: PatchAnchors,
         margin: f32,
         prefill: &LlamaOutput,
         layout: &SequenceLayout,
@@ -467,6 +498,7 @@ impl Engine {
         let entropies = layer_entropies(&prefill.attention)?;
         Ok(PreviousStep {
             frames,
+            anchors,
             margin,
             relevance,
             reuse: reuse_proportions(&entropies, self.cache.growth_smoothing),

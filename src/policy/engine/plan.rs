@@ -6,9 +6,9 @@ use image::RgbImage;
 use super::{Engine, PreviousStep, SequenceLayout};
 use crate::policy::gate::MarginGate;
 use crate::policy::layer_schedule::dropped_per_layer;
-use crate::policy::static_patches::static_patches;
+use crate::policy::static_patches::{static_patches, StaticPatch};
 use crate::policy::task_relevance::task_relevant_patches;
-use crate::policy::{CacheMode, CacheState};
+use crate::policy::{CacheMode, CacheState, StaticReference};
 
 /// The reuse decision for one step.
 pub(super) struct Plan {
@@ -53,14 +53,8 @@ impl Engine {
         };
         let (mut statics, mut relevant) = (0, 0);
         let mut reusable = Vec::new();
-        for (image, (frame, before)) in frames.iter().zip(&previous.frames).enumerate() {
-            let static_ids = static_patches(
-                before,
-                frame,
-                self.model.patch_size(),
-                self.cache.similarity_threshold,
-                self.cache.max_reused_patches,
-            );
+        for (image, frame) in frames.iter().enumerate() {
+            let static_ids = self.static_patches_of(previous, image, frame);
             let relevant_ids =
                 task_relevant_patches(&previous.relevance[image], self.cache.task_relevant_patches);
             statics += static_ids.len();
@@ -84,6 +78,37 @@ impl Engine {
             task_relevant_patches: relevant,
             dropped,
         }
+    }
+}
+
+impl Engine {
+    /// Stage 1 on image `image`: its patches like enough to the reference, less those
+    /// reused `max_reuse_age` steps in a row already, most similar first, at most
+    /// `max_reused_patches`.
+    fn static_patches_of(
+        &self,
+        previous: &PreviousStep,
+        image: usize,
+        frame: &RgbImage,
+    ) -> Vec<StaticPatch> {
+        let reference = match self.cache.static_reference {
+            StaticReference::Previous => &previous.frames[image],
+            StaticReference::Anchor => previous.anchors.frame(image),
+        };
+        let ages = previous.anchors.ages(image);
+        let max_age = self.cache.max_reuse_age;
+        let young = |p: &StaticPatch| max_age == 0 || (ages[p.index] as usize) < max_age;
+        static_patches(
+            reference,
+            frame,
+            self.model.patch_size(),
+            self.cache.similarity_threshold,
+            usize::MAX,
+        )
+        .into_iter()
+        .filter(young)
+        .take(self.cache.max_reused_patches)
+        .collect()
     }
 }
 
