@@ -361,18 +361,11 @@ fn max_reuse_age_bounds_every_patchs_run_of_reuse() {
     }
 }
 
-/// A patch that fades a little each step: each step's change passes the static test, the
-/// sum does not. Against the previous frame the patch is reused throughout; against the
-/// frame its K/V came from it is computed again once the sum crosses the threshold, and again
-/// each time the fade adds up anew.
-#[test]
-fn the_anchor_reference_recomputes_a_slow_fade_once_it_adds_up() {
-    use gated_vla::policy::static_patches::patch_similarities;
-    use gated_vla::policy::StaticReference;
-    let reference = reference(VARIANT);
-    let base = frames(&reference)[2].clone();
+/// Twelve frames of the fixture's third, the top-left eighth of the frame (whole patches
+/// after the resize) fading to white a little each step.
+fn fading_episode(reference: &Reference) -> Vec<RgbImage> {
+    let base = frames(reference)[2].clone();
     let (w, h) = base.dimensions();
-    // The top-left eighth of the frame (whole patches after the resize) fades to white.
     let fade = |t: u32| {
         let mut frame = base.clone();
         for (x, y, px) in frame.enumerate_pixels_mut() {
@@ -384,7 +377,19 @@ fn the_anchor_reference_recomputes_a_slow_fade_once_it_adds_up() {
         }
         frame
     };
-    let episode: Vec<RgbImage> = (0..12).map(fade).collect();
+    (0..12).map(fade).collect()
+}
+
+/// A patch that fades a little each step: each step's change passes the static test, the
+/// sum does not. Against the previous frame the patch is reused throughout; against the
+/// frame its K/V came from it is computed again once the sum crosses the threshold, and again
+/// each time the fade adds up anew.
+#[test]
+fn the_anchor_reference_recomputes_a_slow_fade_once_it_adds_up() {
+    use gated_vla::policy::static_patches::patch_similarities;
+    use gated_vla::policy::StaticReference;
+    let reference = reference(VARIANT);
+    let episode = fading_episode(&reference);
     let threshold = 0.999;
     let step_sims = patch_similarities(&episode[5], &episode[6], 8);
     let sum_sims = patch_similarities(&episode[0], &episode[11], 8);
@@ -428,4 +433,40 @@ fn the_anchor_reference_recomputes_a_slow_fade_once_it_adds_up() {
     );
     // Every frame but the fade's region is the same: only fading patches are recomputed.
     assert!(a.iter().all(|&n| n + 16 >= all), "{a:?}");
+}
+
+/// The scene gate sees the fade the margin cannot: with θ_m at 0 (the margin gate never
+/// fires), the drift of the patches to reuse from their anchors drops the cache.
+#[test]
+fn the_scene_gate_drops_the_cache_when_the_reused_patches_drift() {
+    use gated_vla::policy::cache_config::SceneGate;
+    let reference = reference(VARIANT);
+    let episode = fading_episode(&reference);
+    let cache = |scene_gate, scene_gate_threshold| CacheConfig {
+        margin_threshold: 0.0,
+        similarity_threshold: 0.999,
+        max_reused_patches: 4096,
+        task_relevant_patches: 0,
+        scene_gate,
+        scene_gate_threshold,
+        ..mode(CacheMode::Gated)
+    };
+    let fired = |reports: &[StepReport]| reports.iter().filter(|r| r.gate_fired).count();
+    let off = run(cache(SceneGate::Off, 0.0), &episode, &reference.instruction);
+    assert_eq!(fired(&off), 0);
+    assert!(off.iter().all(|r| r.scene_signal.is_none()));
+    for gate in [SceneGate::MaxDrift, SceneGate::AttentionDrift] {
+        let watched = run(cache(gate, 0.0), &episode, &reference.instruction);
+        let signals: Vec<f32> = watched[1..]
+            .iter()
+            .map(|r| r.scene_signal.unwrap())
+            .collect();
+        assert!(signals.iter().any(|&s| s > 0.0), "{gate:?}: {signals:?}");
+        let fired_steps = fired(&watched);
+        assert!(fired_steps > 0, "{gate:?}");
+        // At its top the gate never fires, and the run is the one without it.
+        let calm = run(cache(gate, 1.0), &episode, &reference.instruction);
+        assert_eq!(fired(&calm), 0, "{gate:?}");
+        assert_eq!(tokens(&calm), tokens(&off));
+    }
 }

@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::knobs::{choice_knob_type, KnobType};
 pub use super::knobs::{Knob, KnobKind, KnobValue, Range};
 use super::layer_schedule::{default_attention_layer, default_reuse_layers};
+pub use super::scene_gate::SceneGate;
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -87,7 +88,13 @@ snake_case_from_str!(
     "anchor" => StaticReference::Anchor
 );
 
-choice_knob_type!(CacheMode, ThresholdMode, GateMode, StaticReference);
+choice_knob_type!(
+    CacheMode,
+    ThresholdMode,
+    GateMode,
+    StaticReference,
+    SceneGate
+);
 
 /// Patch counts are per image; a 4096-patch grid is far past any published tower.
 const MAX_PATCHES: i64 = 4096;
@@ -230,6 +237,14 @@ cache_knobs! {
     max_reuse_age: usize = 0,
         MAX_REUSE_AGE = "max_reuse_age", Range::Int(0, 100_000),
         "steps in a row a patch may be reused before it is computed again; 0: no limit";
+    scene_gate: SceneGate = SceneGate::Off,
+        SCENE_GATE = "scene_gate", Range::None,
+        "gated mode: also drop the cache before a step whose patches to reuse drifted from \
+         the frame their K/V came from: by the largest drift, or the drifts weighted by the \
+         task attention";
+    scene_gate_threshold: f32 = 0.02,
+        SCENE_GATE_THRESHOLD = "scene_gate_threshold", Range::Float(0.0, 1.0),
+        "the scene gate drops the cache when its signal (1 - cosine similarity) is above this";
 }
 
 /// A knob's help: what it does and its defaults (OpenVLA's, and OpenVLA-OFT's where they

@@ -8,6 +8,7 @@ pub mod gate;
 pub mod knobs;
 pub mod layer_schedule;
 pub mod patch_anchors;
+pub mod scene_gate;
 pub mod static_patches;
 pub mod step_report;
 pub mod sweep;

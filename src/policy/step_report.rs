@@ -56,6 +56,9 @@ pub struct StepReport {
     pub margin_threshold: f32,
     pub mode: CacheMode,
     pub gate_fired: bool,
+    /// The scene gate's signal over the patches this step would reuse, when it is on.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scene_signal: Option<f32>,
     /// Verify mode: the cached pass's own margin fell below θ_m, so the step ran again in
     /// full and this report is the full pass's (its FLOPs and latency include both).
     pub recomputed: bool,

@@ -6,7 +6,8 @@ use image::RgbImage;
 use super::{Engine, PreviousStep, SequenceLayout};
 use crate::policy::gate::MarginGate;
 use crate::policy::layer_schedule::dropped_per_layer;
-use crate::policy::static_patches::{static_patches, StaticPatch};
+use crate::policy::scene_gate::{ReusedPatches, SceneGate};
+use crate::policy::static_patches::{patch_similarities, static_patches, StaticPatch};
 use crate::policy::task_relevance::task_relevant_patches;
 use crate::policy::{CacheMode, CacheState, StaticReference};
 
@@ -14,6 +15,8 @@ use crate::policy::{CacheMode, CacheState, StaticReference};
 pub(super) struct Plan {
     pub cache_state: CacheState,
     pub gate_fired: bool,
+    /// The scene gate's signal, when it is on and was asked.
+    pub scene_signal: Option<f32>,
     pub static_patches: usize,
     pub task_relevant_patches: usize,
     /// Positions (ascending) not computed at each layer.
@@ -26,6 +29,7 @@ impl Engine {
         Plan {
             cache_state,
             gate_fired,
+            scene_signal: None,
             static_patches: 0,
             task_relevant_patches: 0,
             dropped: vec![Vec::new(); depth],
@@ -70,10 +74,19 @@ impl Engine {
         let depth = self.model.config.text_config.num_hidden_layers;
         let counts = dropped_per_layer(&previous.reuse, &self.reuse_layers, reusable.len(), depth);
         // Prefixes of the ascending reusable set: every layer's dropped set is ascending.
-        let dropped = counts.iter().map(|&k| reusable[..k].to_vec()).collect();
+        let dropped: Vec<Vec<usize>> = counts.iter().map(|&k| reusable[..k].to_vec()).collect();
+        let reused = &reusable[..counts.iter().copied().max().unwrap_or(0)];
+        let scene_signal = self.scene_signal(frames, previous, layout, reused);
+        if scene_signal.is_some_and(|s| s > self.cache.scene_gate_threshold) {
+            return Plan {
+                scene_signal,
+                ..self.full_plan(CacheState::Invalidated, true)
+            };
+        }
         Plan {
             cache_state: CacheState::Reused,
             gate_fired: false,
+            scene_signal,
             static_patches: statics,
             task_relevant_patches: relevant,
             dropped,
@@ -82,6 +95,43 @@ impl Engine {
 }
 
 impl Engine {
+    /// The scene gate's signal over the patches the step would reuse (sequence positions),
+    /// in gated mode.
+    fn scene_signal(
+        &self,
+        frames: &[RgbImage],
+        previous: &PreviousStep,
+        layout: &SequenceLayout,
+        reused: &[usize],
+    ) -> Option<f32> {
+        if self.cache.mode != CacheMode::Gated || self.cache.scene_gate == SceneGate::Off {
+            return None;
+        }
+        let mut patches = vec![Vec::new(); frames.len()];
+        for (image, patch) in reused.iter().filter_map(|&p| layout.patch_of(p)) {
+            patches[image].push(patch);
+        }
+        let similarities: Vec<Vec<f32>> = frames
+            .iter()
+            .enumerate()
+            .map(|(image, frame)| {
+                patch_similarities(
+                    previous.anchors.frame(image),
+                    frame,
+                    self.model.patch_size(),
+                )
+            })
+            .collect();
+        let images: Vec<ReusedPatches> = (0..frames.len())
+            .map(|image| ReusedPatches {
+                patches: &patches[image],
+                anchor_similarity: &similarities[image],
+                relevance: &previous.relevance[image],
+            })
+            .collect();
+        self.cache.scene_gate.signal(&images)
+    }
+
     /// Stage 1 on image `image`: its patches like enough to the reference, less those
     /// reused `max_reuse_age` steps in a row already, most similar first, at most
     /// `max_reused_patches`.

@@ -66,6 +66,7 @@ impl Engine {
             margin_threshold: theta,
             mode: self.cache.mode,
             gate_fired: plan.gate_fired,
+            scene_signal: plan.scene_signal,
             recomputed: false,
             cache_state: plan.cache_state,
             static_patches: plan.static_patches,
