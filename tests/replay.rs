@@ -683,7 +683,15 @@ fn calibration_picks_the_theta_its_target_names_and_writes_a_params_file() {
         settings.preprocessing.center_crop,
         selection["center_crop"].as_bool().unwrap()
     );
-    assert_eq!(assignments.len(), 10, "{assignments:?}");
+    assert_eq!(
+        settings.cache.static_reference.as_str(),
+        selection["static_reference"].as_str().unwrap()
+    );
+    assert_eq!(
+        settings.cache.max_reuse_age as u64,
+        selection["max_reuse_age"].as_u64().unwrap()
+    );
+    assert_eq!(assignments.len(), 14, "{assignments:?}");
     assert!(out.join("calibration.png").is_file() && out.join("calibration.md").is_file());
 
     // A gate-rate budget of 0 takes the highest θ_m whose gate never fires.

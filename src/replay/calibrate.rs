@@ -14,6 +14,7 @@ use serde::Serialize;
 use super::report::{MarginStats, RunSummary};
 use super::{replay, Outcome, ReplayOptions};
 use crate::plots::{draw_legend, register_font, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS};
+use crate::policy::cache_config::SceneGate;
 use crate::policy::{CacheMode, Engine, GatedRun, StaticReference, Sweep};
 use crate::preprocess::ImagePipeline;
 
@@ -61,6 +62,9 @@ pub struct SelectionSettings {
     pub growth_smoothing: f32,
     pub static_reference: StaticReference,
     pub max_reuse_age: usize,
+    /// The scene gate beside θ_m: it fires on steps of its own.
+    pub scene_gate: SceneGate,
+    pub scene_gate_threshold: f32,
     /// The frames' preparation: the margins, and so θ_m, depend on the pixels.
     pub image_pipeline: ImagePipeline,
     pub center_crop: bool,
@@ -78,6 +82,8 @@ impl SelectionSettings {
             growth_smoothing: cache.growth_smoothing,
             static_reference: cache.static_reference,
             max_reuse_age: cache.max_reuse_age,
+            scene_gate: cache.scene_gate,
+            scene_gate_threshold: cache.scene_gate_threshold,
             image_pipeline: engine.preprocessing().pipeline,
             center_crop: engine.preprocessing().center_crop,
         }
@@ -198,6 +204,7 @@ fn params_yaml(c: &Calibration, theta: f32) -> String {
          similarity_threshold: {:?}\n    max_reused_patches: {}\n    \
          task_relevant_patches: {}\n    attention_layer: {}\n    reuse_layers: {:?}\n    \
          growth_smoothing: {:?}\n    static_reference: {}\n    max_reuse_age: {}\n    \
+         scene_gate: {}\n    scene_gate_threshold: {:?}\n    \
          # the frames' preparation the margins were measured on\n    \
          image_pipeline: {}\n    center_crop: {}\n",
         c.bag,
@@ -211,6 +218,8 @@ fn params_yaml(c: &Calibration, theta: f32) -> String {
         s.growth_smoothing,
         s.static_reference.as_str(),
         s.max_reuse_age,
+        s.scene_gate.as_str(),
+        s.scene_gate_threshold,
         s.image_pipeline.as_str(),
         s.center_crop
     )
