@@ -25,3 +25,6 @@ string last_error
 bool commands_enabled
 # action values the guard's step limits or workspace box changed on this step
 uint32 limited_values
+# runs of reuse of the patches reused on this step (this step included): element i counts
+# those reused i + 1 steps in a row, the last element 8 steps or more; empty when none
+uint32[] reused_age_histogram

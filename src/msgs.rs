@@ -197,6 +197,7 @@ pub struct CacheDiagnostics {
     pub last_error: String,
     pub commands_enabled: bool,
     pub limited_values: u32,
+    pub reused_age_histogram: Vec<u32>,
 }
 
 /// std_msgs/msg/Float64: the gripper command topic.

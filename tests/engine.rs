@@ -355,6 +355,20 @@ fn max_reuse_age_bounds_every_patchs_run_of_reuse() {
             max_age,
             "max_reuse_age {max_age}"
         );
+        // The diagnostics' histogram says the same: nothing reused past the bound, and it
+        // counts every reused patch.
+        let mut ages = vec![0u32; 8];
+        for r in &bounded {
+            let total: u32 = r.reused_age_histogram.iter().sum();
+            assert_eq!(total as usize, r.reused_patches);
+            for (a, &n) in ages.iter_mut().zip(&r.reused_age_histogram) {
+                *a += n;
+            }
+        }
+        assert!(
+            ages[max_age - 1] > 0 && ages[max_age..].iter().all(|&n| n == 0),
+            "{ages:?}"
+        );
         assert!(bounded[1..]
             .iter()
             .all(|r| r.cache_state == CacheState::Reused));

@@ -210,6 +210,12 @@ fn raw_bag_matches_predict_gate_at_one_is_full_and_reports_are_deterministic() {
     );
     let vla = run_summary(&report, "vla_cache");
     assert!(vla["reuse_rate"].as_f64().unwrap() > 0.5, "{vla}");
+    let ages = vla["reused_age_histogram"].as_array().unwrap();
+    let reused: u64 = ages.iter().map(|n| n.as_u64().unwrap()).sum();
+    let vla_steps = vla["steps"].as_f64().unwrap();
+    let mean = vla["mean_reused_patches"].as_f64().unwrap();
+    assert_eq!(reused as f64, (mean * vla_steps).round(), "{vla}");
+    assert_eq!(full["reused_age_histogram"], serde_json::json!([]));
     assert!(
         vla["tflops"]["ratio_to_full"].as_f64().unwrap() < 1.0,
         "{vla}"

@@ -30,6 +30,19 @@ impl CacheState {
     }
 }
 
+/// Bins of [`StepReport::reused_age_histogram`].
+pub const REUSE_AGE_BINS: usize = 8;
+
+/// The histogram of reuse ages (each >= 1); empty for none.
+pub fn reuse_age_histogram(ages: impl IntoIterator<Item = u32>) -> Vec<u32> {
+    let mut bins = Vec::new();
+    for age in ages {
+        bins.resize(REUSE_AGE_BINS, 0);
+        bins[(age.max(1) as usize - 1).min(REUSE_AGE_BINS - 1)] += 1;
+    }
+    bins
+}
+
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Latency {
     pub preprocess: f64,
@@ -68,6 +81,10 @@ pub struct StepReport {
     pub reused_patches: usize,
     /// Row-major indices of the reused patches (those dropped at the last reuse layer).
     pub reused_patch_ids: Vec<usize>,
+    /// How long the reused patches have been reused in a row, this step included: bin i
+    /// counts those reused i + 1 steps, the last bin [`REUSE_AGE_BINS`] steps or more; empty
+    /// when the step reused nothing.
+    pub reused_age_histogram: Vec<u32>,
     /// Share of the image patches not computed at each LLM layer.
     pub layer_reuse: Vec<f32>,
     /// VLA-Cache convention (LLM prefill), this step and a full step.
@@ -79,4 +96,18 @@ pub struct StepReport {
     /// Milliseconds; serialized by the step record, which keeps it out of replay's files.
     #[serde(skip)]
     pub latency_ms: Latency,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reuse_ages_fall_in_their_bins_and_the_old_ones_in_the_last() {
+        assert!(reuse_age_histogram([]).is_empty());
+        assert_eq!(
+            reuse_age_histogram([1, 1, 2, 8, 30]),
+            vec![2, 1, 0, 0, 0, 0, 0, 2]
+        );
+    }
 }

@@ -92,6 +92,9 @@ pub struct RunSummary {
     /// Action values the guard's limits clipped.
     pub clipped: usize,
     pub mean_reused_patches: f64,
+    /// Over the run's steps: patches reused i + 1 steps in a row at bin i (the last bin:
+    /// 8 or more), as CacheDiagnostics carries it per step; empty when nothing was reused.
+    pub reused_age_histogram: Vec<u64>,
     /// VLA-Cache convention (LLM prefill).
     pub tflops: Compute,
     /// Everything a step runs (vision, projector, prefill, decode).
@@ -224,6 +227,9 @@ pub fn summarize(run: &RunResult, reference: &RunResult) -> RunSummary {
         refused: count(|s| s.refusal.is_some()),
         clipped: steps.iter().map(|s| s.clipped).sum(),
         mean_reused_patches: mean(stat(|s| s.report.reused_patches as f64)),
+        reused_age_histogram: summed_histogram(
+            steps.iter().map(|s| &s.report.reused_age_histogram),
+        ),
         tflops: compute(stat(|s| s.report.tflops), stat(|s| s.report.tflops_full)),
         tflops_complete: compute(
             stat(|s| s.report.tflops_complete),
@@ -234,6 +240,18 @@ pub fn summarize(run: &RunResult, reference: &RunResult) -> RunSummary {
         action_mad,
         margin: margin_stats(&run.steps),
     }
+}
+
+/// Per-step histograms added bin by bin.
+fn summed_histogram<'a>(steps: impl Iterator<Item = &'a Vec<u32>>) -> Vec<u64> {
+    let mut sum: Vec<u64> = Vec::new();
+    for h in steps {
+        sum.resize(sum.len().max(h.len()), 0);
+        for (s, &n) in sum.iter_mut().zip(h) {
+            *s += u64::from(n);
+        }
+    }
+    sum
 }
 
 /// Writes report.json, report.md and steps.jsonl.

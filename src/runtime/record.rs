@@ -167,6 +167,7 @@ impl StepRecord {
                 .unwrap_or_default(),
             commands_enabled: true,
             limited_values: sat(self.clipped),
+            reused_age_histogram: s.reused_age_histogram.clone(),
         }
     }
 }

@@ -50,6 +50,9 @@ def test_tokens_equal_gvla_predict_and_stamps_carry_over(start_node, harness):
         assert diag.mode == "gated" and diag.cache_state == want["cache_state"]
         assert diag.step == i and abs(diag.margin - want["margin"]) < 1e-6
         assert diag.reused_patches == want["reused_patches"]
+        # Every reused patch is in the histogram of its run of reuse.
+        assert sum(diag.reused_age_histogram) == diag.reused_patches
+        assert len(diag.reused_age_histogram) in (0, 8)
         assert diag.latency_ms > 0
     kv = h.last_diagnostics(after_ns=time.time_ns())
     assert kv["actions_published"] == str(len(frames))

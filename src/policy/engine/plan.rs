@@ -17,6 +17,8 @@ pub(super) struct Plan {
     pub gate_fired: bool,
     /// The scene gate's signal, when it is on and was asked.
     pub scene_signal: Option<f32>,
+    /// The reused patches' runs of reuse, this step included.
+    pub reused_ages: Vec<u32>,
     pub static_patches: usize,
     pub task_relevant_patches: usize,
     /// Positions (ascending) not computed at each layer.
@@ -30,6 +32,7 @@ impl Engine {
             cache_state,
             gate_fired,
             scene_signal: None,
+            reused_ages: Vec::new(),
             static_patches: 0,
             task_relevant_patches: 0,
             dropped: vec![Vec::new(); depth],
@@ -83,10 +86,16 @@ impl Engine {
                 ..self.full_plan(CacheState::Invalidated, true)
             };
         }
+        let reused_ages = reused
+            .iter()
+            .filter_map(|&p| layout.patch_of(p))
+            .map(|(image, patch)| previous.anchors.ages(image)[patch] + 1)
+            .collect();
         Plan {
             cache_state: CacheState::Reused,
             gate_fired: false,
             scene_signal,
+            reused_ages,
             static_patches: statics,
             task_relevant_patches: relevant,
             dropped,

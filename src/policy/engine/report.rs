@@ -1,7 +1,7 @@
 //! The step report: what a pass decided, decoded and cost, as [`StepReport`].
 
 use super::{Decoded, Engine, Pass, SequenceLayout};
-use crate::policy::step_report::{Latency, StepReport};
+use crate::policy::step_report::{reuse_age_histogram, Latency, StepReport};
 
 impl Engine {
     /// Verify mode's report: the full pass's, costing the cached pass too (all of it but the
@@ -67,6 +67,7 @@ impl Engine {
             mode: self.cache.mode,
             gate_fired: plan.gate_fired,
             scene_signal: plan.scene_signal,
+            reused_age_histogram: reuse_age_histogram(plan.reused_ages.iter().copied()),
             recomputed: false,
             cache_state: plan.cache_state,
             static_patches: plan.static_patches,
