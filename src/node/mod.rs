@@ -1,14 +1,14 @@
 //! `gated_vla_node`: the policy as a ROS 2 node on ros2-client / RustDDS.
 //!
-//! ROS wiring only: the engine, its guard and its step record come from the
-//! [`runtime`](crate::runtime). DDS callbacks put the latest frame in a one-slot inbox
-//! ([`shared`]) and return; a worker thread ([`worker`]) decodes it, runs the engine and
-//! publishes `/vla/action`, `/vla/action_chunk` and `/vla/cache_diagnostics`; a 1 Hz task
-//! publishes `/diagnostics`.
+//! ROS wiring only: the control step (freshness, companions, engine step, guard, step record)
+//! is the [`runtime`](crate::runtime)'s `StepController`. DDS callbacks put the latest frame
+//! in a one-slot inbox ([`shared`]) and return; a worker thread ([`worker`]) takes it through
+//! the step, the engine running on the [`planner`]'s thread, and publishes `/vla/action`,
+//! `/vla/action_chunk` and `/vla/cache_diagnostics`; a 1 Hz task publishes `/diagnostics`.
 //!
 //! A camera frame's path: [`wiring`] (DDS callback) -> [`shared::Shared::offer_frame`] ->
-//! [`worker`] (decode with `runtime::image`, pair with `runtime::companions`) ->
-//! `policy::Engine::step_observation` -> `runtime::guard` -> `runtime::StepRecord` ->
+//! [`worker`] (`StepController::admit`) -> [`planner`] (decoded with `runtime::image`,
+//! `Admitted::run`) -> [`worker`] (`StepController::finish`: the guard, the `StepRecord`) ->
 //! `StepRecord::action_msg` (a `msgs::Action`) -> the publisher.
 
 pub mod args;
