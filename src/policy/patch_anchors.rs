@@ -63,8 +63,12 @@ impl PatchAnchors {
         }
         for (image, frame) in frames.iter().enumerate() {
             let (ages, anchor) = (&mut self.ages[image], &mut self.frames[image]);
+            let mut was_reused = vec![false; ages.len()];
+            for &index in &reused[image] {
+                was_reused[index] = true;
+            }
             for (index, age) in ages.iter_mut().enumerate() {
-                if reused[image].contains(&index) {
+                if was_reused[index] {
                     *age += 1;
                 } else {
                     *age = 0;

@@ -34,10 +34,12 @@ impl CacheState {
 pub const REUSE_AGE_BINS: usize = 8;
 
 /// The histogram of reuse ages (each >= 1); empty for none.
-pub fn reuse_age_histogram(ages: impl IntoIterator<Item = u32>) -> Vec<u32> {
-    let mut bins = Vec::new();
-    for age in ages {
-        bins.resize(REUSE_AGE_BINS, 0);
+pub fn reuse_age_histogram(ages: &[u32]) -> Vec<u32> {
+    if ages.is_empty() {
+        return Vec::new();
+    }
+    let mut bins = vec![0; REUSE_AGE_BINS];
+    for &age in ages {
         bins[(age.max(1) as usize - 1).min(REUSE_AGE_BINS - 1)] += 1;
     }
     bins
@@ -104,9 +106,9 @@ mod tests {
 
     #[test]
     fn reuse_ages_fall_in_their_bins_and_the_old_ones_in_the_last() {
-        assert!(reuse_age_histogram([]).is_empty());
+        assert!(reuse_age_histogram(&[]).is_empty());
         assert_eq!(
-            reuse_age_histogram([1, 1, 2, 8, 30]),
+            reuse_age_histogram(&[1, 1, 2, 8, 30]),
             vec![2, 1, 0, 0, 0, 0, 0, 2]
         );
     }

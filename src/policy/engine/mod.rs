@@ -458,15 +458,8 @@ impl Engine {
         let Some(previous) = previous else {
             return PatchAnchors::fresh(frames, self.model.patch_size());
         };
-        // Every layer's dropped set is a prefix of the same ascending set: the longest is
-        // the union.
-        let dropped = plan.dropped.iter().max_by_key(|d| d.len());
         let mut reused = vec![Vec::new(); frames.len()];
-        for (image, patch) in dropped
-            .into_iter()
-            .flatten()
-            .filter_map(|&p| layout.patch_of(p))
-        {
+        for (image, patch) in plan.reused.iter().filter_map(|&p| layout.patch_of(p)) {
             reused[image].push(patch);
         }
         previous.anchors.advance(frames, &reused)

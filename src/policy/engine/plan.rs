@@ -17,7 +17,10 @@ pub(super) struct Plan {
     pub gate_fired: bool,
     /// The scene gate's signal, when it is on and was asked.
     pub scene_signal: Option<f32>,
-    /// The reused patches' runs of reuse, this step included.
+    /// Positions (ascending) reused at one layer or more: the longest dropped set, which
+    /// holds every other (they are prefixes of one set).
+    pub reused: Vec<usize>,
+    /// Their runs of reuse, this step included.
     pub reused_ages: Vec<u32>,
     pub static_patches: usize,
     pub task_relevant_patches: usize,
@@ -32,6 +35,7 @@ impl Engine {
             cache_state,
             gate_fired,
             scene_signal: None,
+            reused: Vec::new(),
             reused_ages: Vec::new(),
             static_patches: 0,
             task_relevant_patches: 0,
@@ -78,8 +82,8 @@ impl Engine {
         let counts = dropped_per_layer(&previous.reuse, &self.reuse_layers, reusable.len(), depth);
         // Prefixes of the ascending reusable set: every layer's dropped set is ascending.
         let dropped: Vec<Vec<usize>> = counts.iter().map(|&k| reusable[..k].to_vec()).collect();
-        let reused = &reusable[..counts.iter().copied().max().unwrap_or(0)];
-        let scene_signal = self.scene_signal(frames, previous, layout, reused);
+        let reused = reusable[..counts.iter().copied().max().unwrap_or(0)].to_vec();
+        let scene_signal = self.scene_signal(frames, previous, layout, &reused);
         if scene_signal.is_some_and(|s| s > self.cache.scene_gate_threshold) {
             return Plan {
                 scene_signal,
@@ -95,6 +99,7 @@ impl Engine {
             cache_state: CacheState::Reused,
             gate_fired: false,
             scene_signal,
+            reused,
             reused_ages,
             static_patches: statics,
             task_relevant_patches: relevant,

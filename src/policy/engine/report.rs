@@ -54,7 +54,6 @@ impl Engine {
         };
         let total_patches = (layout.images * layout.patches_per_image) as f32;
         let ep = self.episode.as_ref();
-        let reused: Vec<usize> = plan.dropped.last().cloned().unwrap_or_default();
         StepReport {
             episode: ep.map_or(0, |e| e.index),
             step: ep.map_or(0, |e| e.step),
@@ -67,13 +66,14 @@ impl Engine {
             mode: self.cache.mode,
             gate_fired: plan.gate_fired,
             scene_signal: plan.scene_signal,
-            reused_age_histogram: reuse_age_histogram(plan.reused_ages.iter().copied()),
+            reused_age_histogram: reuse_age_histogram(&plan.reused_ages),
             recomputed: false,
             cache_state: plan.cache_state,
             static_patches: plan.static_patches,
             task_relevant_patches: plan.task_relevant_patches,
-            reused_patches: reused.len(),
-            reused_patch_ids: reused
+            reused_patches: plan.reused.len(),
+            reused_patch_ids: plan
+                .reused
                 .iter()
                 .filter_map(|&p| layout.patch_of(p))
                 .map(|(image, patch)| image * layout.patches_per_image + patch)
