@@ -728,6 +728,72 @@ fn calibration_picks_the_theta_its_target_names_and_writes_a_params_file() {
         }
     }
 
+    // The stale-cache knobs beside θ_m: every variant replayed, the cheapest one that meets
+    // the target chosen, and its settings in the params file.
+    let out = tmp.path().join("grid");
+    let r = calibrate(
+        &out,
+        &[
+            "--bag",
+            bag_arg,
+            "--thresholds",
+            grid,
+            "--target-agreement",
+            "0.9",
+            "--static-references",
+            "previous,anchor",
+            "--max-reuse-ages",
+            "0,2",
+        ],
+    );
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let c = json(&out.join("calibration.json"));
+    let variants = c["variants"].as_array().unwrap();
+    assert_eq!(variants.len(), 4);
+    let chosen_point = |v: &serde_json::Value| {
+        let t = v["margin_threshold"].as_f64()?;
+        v["curve"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| (p["margin_threshold"].as_f64().unwrap() - t).abs() < 1e-6)
+            .cloned()
+    };
+    let tflops = |p: &serde_json::Value| p["tflops_ratio"].as_f64().unwrap();
+    let cheapest = variants
+        .iter()
+        .filter_map(chosen_point)
+        .map(|p| tflops(&p))
+        .min_by(f64::total_cmp)
+        .expect("a variant meets 0.9");
+    let chosen = chosen_point(&c).expect("a θ_m is chosen");
+    assert_eq!(tflops(&chosen), cheapest);
+    let selection = &c["selection"];
+    assert!(variants.iter().any(|v| {
+        v["variant"]["static_reference"] == selection["static_reference"]
+            && v["variant"]["max_reuse_age"] == selection["max_reuse_age"]
+            && v["margin_threshold"] == c["margin_threshold"]
+    }));
+    let assignments = read_params_file(&out.join("calibrated.yaml"), "/gated_vla_node").unwrap();
+    let mut settings = Settings::default();
+    for a in &assignments {
+        settings.apply(&a.name, &a.value).unwrap();
+    }
+    assert_eq!(
+        settings.cache.static_reference.as_str(),
+        selection["static_reference"].as_str().unwrap()
+    );
+    assert_eq!(
+        settings.cache.max_reuse_age as u64,
+        selection["max_reuse_age"].as_u64().unwrap()
+    );
+    for dir in ["previous", "previous_age2", "anchor", "anchor_age2"] {
+        assert!(
+            out.join("replay").join(dir).join("report.json").is_file(),
+            "{dir}"
+        );
+    }
+
     // Two targets at once is refused.
     let r = calibrate(
         &tmp.path().join("two"),

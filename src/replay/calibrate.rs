@@ -15,7 +15,7 @@ use super::report::{MarginStats, RunSummary};
 use super::{replay, Outcome, ReplayOptions};
 use crate::plots::{draw_legend, register_font, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS};
 use crate::policy::cache_config::SceneGate;
-use crate::policy::{CacheMode, Engine, GatedRun, StaticReference, Sweep};
+use crate::policy::{CacheConfig, CacheMode, Engine, GatedRun, StaticReference, Sweep};
 use crate::preprocess::ImagePipeline;
 
 /// What the chosen θ_m must achieve.
@@ -98,8 +98,11 @@ pub struct Calibration {
     /// `None`: no θ_m of the grid meets the target.
     pub margin_threshold: Option<f32>,
     pub steps: usize,
+    /// The chosen variant's curve.
     pub curve: Vec<CurvePoint>,
     pub full_margins: MarginDistribution,
+    /// Every variant of the stale-cache grid, the chosen one among them.
+    pub variants: Vec<VariantCurve>,
 }
 
 const HISTOGRAM_BINS: usize = 20;
@@ -150,22 +153,204 @@ fn distribution(outcome: &Outcome, full: &RunSummary) -> MarginDistribution {
     }
 }
 
-/// Runs the grid over the bag in `opts` and writes calibration.json, calibration.md,
-/// calibration.png and calibrated.yaml into `out` (replay's own outputs go to `out/replay`).
+/// The stale-cache knobs of one point of the grid beside θ_m (`policy::cache_config`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StaleCacheVariant {
+    pub static_reference: StaticReference,
+    pub max_reuse_age: usize,
+    pub scene_gate: SceneGate,
+    pub scene_gate_threshold: f32,
+}
+
+impl StaleCacheVariant {
+    pub fn of(cache: &CacheConfig) -> Self {
+        Self {
+            static_reference: cache.static_reference,
+            max_reuse_age: cache.max_reuse_age,
+            scene_gate: cache.scene_gate,
+            scene_gate_threshold: cache.scene_gate_threshold,
+        }
+    }
+
+    fn of_selection(s: &SelectionSettings) -> Self {
+        Self {
+            static_reference: s.static_reference,
+            max_reuse_age: s.max_reuse_age,
+            scene_gate: s.scene_gate,
+            scene_gate_threshold: s.scene_gate_threshold,
+        }
+    }
+
+    fn apply(&self, cache: &CacheConfig) -> CacheConfig {
+        CacheConfig {
+            static_reference: self.static_reference,
+            max_reuse_age: self.max_reuse_age,
+            scene_gate: self.scene_gate,
+            scene_gate_threshold: self.scene_gate_threshold,
+            ..cache.clone()
+        }
+    }
+
+    /// `anchor, age 5, max_drift 0.005`; the parts at their defaults are left out.
+    pub fn label(&self) -> String {
+        let mut parts = vec![self.static_reference.as_str().to_string()];
+        if self.max_reuse_age > 0 {
+            parts.push(format!("age {}", self.max_reuse_age));
+        }
+        if self.scene_gate != SceneGate::Off {
+            parts.push(format!(
+                "{} {}",
+                self.scene_gate.as_str(),
+                self.scene_gate_threshold
+            ));
+        }
+        parts.join(", ")
+    }
+
+    /// A directory name: `anchor_age5_max_drift0.005`.
+    fn dir_name(&self) -> String {
+        self.label().replace(", ", "_").replace(' ', "")
+    }
+}
+
+/// The grid over the stale-cache knobs: every combination, the scene gate's threshold only
+/// where a scene gate is on. An empty list keeps the shared setting's value.
+#[derive(Debug, Clone, Default)]
+pub struct VariantGrid {
+    pub static_references: Vec<StaticReference>,
+    pub max_reuse_ages: Vec<usize>,
+    pub scene_gates: Vec<SceneGate>,
+    pub scene_gate_thresholds: Vec<f32>,
+}
+
+impl VariantGrid {
+    pub fn variants(&self, shared: &CacheConfig) -> Vec<StaleCacheVariant> {
+        fn or<T: Copy>(list: &[T], shared: T) -> Vec<T> {
+            if list.is_empty() {
+                vec![shared]
+            } else {
+                list.to_vec()
+            }
+        }
+        let thresholds = or(&self.scene_gate_thresholds, shared.scene_gate_threshold);
+        let mut variants = Vec::new();
+        for &static_reference in &or(&self.static_references, shared.static_reference) {
+            for &max_reuse_age in &or(&self.max_reuse_ages, shared.max_reuse_age) {
+                for &scene_gate in &or(&self.scene_gates, shared.scene_gate) {
+                    let thresholds = match scene_gate {
+                        SceneGate::Off => &[shared.scene_gate_threshold][..],
+                        _ => &thresholds,
+                    };
+                    variants.extend(thresholds.iter().map(|&scene_gate_threshold| {
+                        StaleCacheVariant {
+                            static_reference,
+                            max_reuse_age,
+                            scene_gate,
+                            scene_gate_threshold,
+                        }
+                    }));
+                }
+            }
+        }
+        variants
+    }
+}
+
+/// One variant's θ_m curve and the θ_m its target picks there.
+#[derive(Debug, Clone, Serialize)]
+pub struct VariantCurve {
+    pub variant: StaleCacheVariant,
+    pub margin_threshold: Option<f32>,
+    pub curve: Vec<CurvePoint>,
+}
+
+impl VariantCurve {
+    fn chosen(&self) -> Option<&CurvePoint> {
+        let t = self.margin_threshold?;
+        self.curve.iter().find(|p| p.margin_threshold == t)
+    }
+}
+
+/// The variant whose chosen point serves the target best: for an agreement target the
+/// cheapest, for a budget (gate rate, TFLOPs) the most faithful to full. Ties keep the
+/// earlier variant of the grid.
+pub fn best_variant(variants: &[VariantCurve], target: Target) -> Option<usize> {
+    let score = |p: &CurvePoint| match target {
+        Target::Agreement(_) => (-p.tflops_ratio, p.token_agreement),
+        Target::GateRate(_) | Target::MaxTflopsRatio(_) => (p.token_agreement, -p.tflops_ratio),
+    };
+    let mut best: Option<(usize, (f64, f64))> = None;
+    for (i, v) in variants.iter().enumerate() {
+        let Some(p) = v.chosen() else { continue };
+        let s = score(p);
+        if best.is_none_or(|(_, b)| s > b) {
+            best = Some((i, s));
+        }
+    }
+    best.map(|(i, _)| i)
+}
+
+/// Runs the grid over the bag in `opts`, at each stale-cache variant of `grid`, and writes
+/// calibration.json, calibration.md, calibration.png and calibrated.yaml into `out`
+/// (replay's own outputs go to `out/replay`, one directory per variant when there are several).
 pub fn calibrate(
     engine: &mut Engine,
     opts: &ReplayOptions,
+    grid: &VariantGrid,
     target: Target,
     out: &Path,
 ) -> Result<(Calibration, Vec<PathBuf>)> {
-    // The paper's gate at each θ_m of the grid, beside full.
+    let variants = grid.variants(&opts.cache);
+    let mut curves = Vec::new();
+    let mut full_margins = None;
+    for variant in &variants {
+        let replay_out = match variants.len() {
+            1 => out.join("replay"),
+            _ => out.join("replay").join(variant.dir_name()),
+        };
+        tracing::info!(variant = %variant.label(), "calibrating");
+        let (curve, full) = replay_curve(engine, opts, &variant.apply(&opts.cache), &replay_out)?;
+        full_margins.get_or_insert(full);
+        curves.push(VariantCurve {
+            variant: *variant,
+            margin_threshold: choose(&curve, target),
+            curve,
+        });
+    }
+    let (full_margins, steps) = full_margins.context("no variant to calibrate")?;
+    let chosen = best_variant(&curves, target).unwrap_or(0);
+    let winner = curves[chosen].clone();
+    engine.set_cache_config(winner.variant.apply(&opts.cache))?;
+    let calibration = Calibration {
+        bag: opts.bag.display().to_string(),
+        target,
+        selection: SelectionSettings::of(engine),
+        margin_threshold: winner.margin_threshold,
+        steps,
+        full_margins,
+        curve: winner.curve,
+        variants: curves,
+    };
+    let files = write(out, &calibration)?;
+    Ok((calibration, files))
+}
+
+/// The paper's gate at each θ_m of the grid, beside full, under `cache`: the curve, full
+/// inference's margins and the steps they cover.
+fn replay_curve(
+    engine: &mut Engine,
+    opts: &ReplayOptions,
+    cache: &CacheConfig,
+    out: &Path,
+) -> Result<(Vec<CurvePoint>, (MarginDistribution, usize))> {
     let replay_opts = ReplayOptions {
-        out: out.join("replay"),
+        out: out.to_path_buf(),
         sweep: Sweep {
             modes: vec![CacheMode::Gated],
             thresholds: opts.sweep.thresholds.clone(),
             ..Sweep::default()
         },
+        cache: cache.clone(),
         ..opts.clone()
     };
     let outcome = replay(engine, &replay_opts)?;
@@ -178,18 +363,7 @@ pub fn calibrate(
     }
     let runs = &outcome.report.runs;
     let full = runs.first().context("no full run")?;
-    let curve = curve(runs);
-    let calibration = Calibration {
-        bag: opts.bag.display().to_string(),
-        target,
-        selection: SelectionSettings::of(engine),
-        margin_threshold: choose(&curve, target),
-        steps: full.steps,
-        full_margins: distribution(&outcome, full),
-        curve,
-    };
-    let files = write(out, &calibration)?;
-    Ok((calibration, files))
+    Ok((curve(runs), (distribution(&outcome, full), full.steps)))
 }
 
 /// The node's parameters for the chosen θ_m, with the patch selection it was chosen under.
@@ -235,6 +409,9 @@ fn markdown(c: &Calibration) -> String {
             .map_or("none of the grid meets it".into(), |t| t.to_string()),
         c.steps
     );
+    if c.variants.len() > 1 {
+        variant_table(&mut md, c);
+    }
     let _ = writeln!(
         md,
         "| θ_m | token agreement | gate rate | TFLOPs / full (prefill) | TFLOPs / full (complete) |\n|---:|---:|---:|---:|---:|"
@@ -257,6 +434,29 @@ fn markdown(c: &Calibration) -> String {
         s.mean, s.min, s.p10, s.median, s.max
     );
     md
+}
+
+/// Each stale-cache variant at the θ_m its target picks there, and the one chosen.
+fn variant_table(md: &mut String, c: &Calibration) {
+    let _ = writeln!(
+        md,
+        "Chosen variant: **{}**.\n\n| stale-cache variant | θ_m | token agreement | gate rate | TFLOPs / full (prefill) |\n|---|---:|---:|---:|---:|",
+        StaleCacheVariant::of_selection(&c.selection).label()
+    );
+    for v in &c.variants {
+        let row = match v.chosen() {
+            Some(p) => format!(
+                "{} | {:.1}% | {:.1}% | {:.3}",
+                p.margin_threshold,
+                100.0 * p.token_agreement,
+                100.0 * p.gate_rate,
+                p.tflops_ratio
+            ),
+            None => "none meets it | | |".into(),
+        };
+        let _ = writeln!(md, "| {} | {row} |", v.variant.label());
+    }
+    let _ = writeln!(md, "\nThe chosen variant's curve:\n");
 }
 
 fn write(out: &Path, c: &Calibration) -> Result<Vec<PathBuf>> {
@@ -397,5 +597,62 @@ mod tests {
         assert_eq!(choose(&curve, Target::GateRate(0.25)), Some(0.3));
         assert_eq!(choose(&curve, Target::GateRate(0.01)), None);
         assert_eq!(choose(&curve, Target::MaxTflopsRatio(0.9)), Some(0.5));
+    }
+
+    fn variant(
+        static_reference: StaticReference,
+        curve: Vec<CurvePoint>,
+        target: Target,
+    ) -> VariantCurve {
+        VariantCurve {
+            variant: StaleCacheVariant {
+                static_reference,
+                ..StaleCacheVariant::of(&CacheConfig::default())
+            },
+            margin_threshold: choose(&curve, target),
+            curve,
+        }
+    }
+
+    #[test]
+    fn the_best_variant_is_the_cheapest_that_agrees_or_the_most_faithful_within_budget() {
+        let agreement = Target::Agreement(0.9);
+        let budget = Target::MaxTflopsRatio(0.8);
+        let previous = vec![point(0.5, 0.92, 0.4, 0.85), point(0.9, 0.99, 0.7, 0.95)];
+        let anchor = vec![point(0.0, 0.93, 0.0, 0.76), point(0.5, 0.97, 0.3, 0.82)];
+        let variants = |target| {
+            vec![
+                variant(StaticReference::Previous, previous.clone(), target),
+                variant(StaticReference::Anchor, anchor.clone(), target),
+            ]
+        };
+        // Both agree at 0.9; the anchor does so at θ_m 0 and 0.76 of full's TFLOPs.
+        assert_eq!(best_variant(&variants(agreement), agreement), Some(1));
+        // Under 0.8 of full's TFLOPs only the anchor has a point.
+        assert_eq!(best_variant(&variants(budget), budget), Some(1));
+        let strict = Target::Agreement(0.995);
+        assert_eq!(best_variant(&variants(strict), strict), None);
+    }
+
+    #[test]
+    fn the_grid_crosses_the_knobs_and_keeps_the_shared_values_it_is_not_given() {
+        let shared = CacheConfig::default();
+        let only_shared = VariantGrid::default().variants(&shared);
+        assert_eq!(only_shared, [StaleCacheVariant::of(&shared)]);
+        let grid = VariantGrid {
+            static_references: vec![StaticReference::Previous, StaticReference::Anchor],
+            max_reuse_ages: vec![0, 5],
+            scene_gates: vec![SceneGate::Off, SceneGate::MaxDrift],
+            scene_gate_thresholds: vec![0.005, 0.01],
+        };
+        let variants = grid.variants(&shared);
+        // The threshold doubles only the runs whose scene gate is on.
+        assert_eq!(variants.len(), 2 * 2 * (1 + 2));
+        assert!(variants
+            .iter()
+            .filter(|v| v.scene_gate == SceneGate::Off)
+            .all(|v| v.scene_gate_threshold == shared.scene_gate_threshold));
+        assert_eq!(variants[4].label(), "previous, age 5, max_drift 0.005");
+        assert_eq!(variants[4].dir_name(), "previous_age5_max_drift0.005");
     }
 }

@@ -6,9 +6,10 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 
 use super::common::{load_engine, CacheKnobs, ModelArgs};
-use gated_vla::policy::{CacheMode, Sweep};
+use gated_vla::policy::cache_config::SceneGate;
+use gated_vla::policy::{CacheMode, StaticReference, Sweep};
 use gated_vla::replay::bag::write::{write_episodes, Episode};
-use gated_vla::replay::calibrate::{calibrate, Target};
+use gated_vla::replay::calibrate::{calibrate, StaleCacheVariant, Target, VariantGrid};
 use gated_vla::replay::ReplayOptions;
 use gated_vla::sim::tasks::Suite;
 use gated_vla::sim::{dataset, SELECTION_SEEDS};
@@ -48,11 +49,33 @@ pub struct CalibrateArgs {
         default_value = "0.05,0.1,0.15,0.2,0.25,0.3,0.35,0.4,0.45,0.5,0.55,0.6,0.65,0.7,0.75,0.8,0.85,0.9,0.95"
     )]
     thresholds: Vec<f32>,
+    /// Grid beside θ_m: the static references to try (default: --static-reference's only).
+    #[arg(long, value_delimiter = ',')]
+    static_references: Vec<StaticReference>,
+    /// Grid beside θ_m: the reuse-age limits to try (default: --max-reuse-age's only).
+    #[arg(long, value_delimiter = ',')]
+    max_reuse_ages: Vec<usize>,
+    /// Grid beside θ_m: the scene gates to try (default: --scene-gate's only).
+    #[arg(long, value_delimiter = ',')]
+    scene_gates: Vec<SceneGate>,
+    /// Grid beside θ_m: the scene gate's thresholds, for the gates that are on
+    /// (default: --scene-gate-threshold's only).
+    #[arg(long, value_delimiter = ',')]
+    scene_gate_thresholds: Vec<f32>,
     #[arg(long, default_value = "calibration")]
     out: PathBuf,
 }
 
 impl CalibrateArgs {
+    fn grid(&self) -> VariantGrid {
+        VariantGrid {
+            static_references: self.static_references.clone(),
+            max_reuse_ages: self.max_reuse_ages.clone(),
+            scene_gates: self.scene_gates.clone(),
+            scene_gate_thresholds: self.scene_gate_thresholds.clone(),
+        }
+    }
+
     fn target(&self) -> Result<Target> {
         match (
             self.target_agreement,
@@ -119,10 +142,11 @@ pub fn calibrate_cmd(args: CalibrateArgs) -> Result<()> {
         cache: engine.cache_config().clone(),
         guard: gated_vla::sim::eval::default_guard(),
     };
-    let (calibration, files) = calibrate(&mut engine, &opts, target, &args.out)?;
+    let (calibration, files) = calibrate(&mut engine, &opts, &args.grid(), target, &args.out)?;
     match calibration.margin_threshold {
         Some(t) => eprintln!(
-            "θ_m = {t} meets {target:?} over {} steps",
+            "θ_m = {t} ({}) meets {target:?} over {} steps",
+            StaleCacheVariant::of(engine.cache_config()).label(),
             calibration.steps
         ),
         None => eprintln!("no θ_m of the grid meets {target:?}"),
