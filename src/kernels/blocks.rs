@@ -1,16 +1,27 @@
-//! Products with weights in ggml blocks (q8_0, q4k): candle's block types and dot kernels
-//! on rayon's pool, and the dequantization the prefill's GEMM takes.
+//! Products with weights in ggml blocks (q8_0, q4k), on rayon's pool. Decoding's few rows
+//! take integer block dot products (ours for q8_0, [`q8_0`]; candle's for q4k): reading
+//! fewer bytes is the whole gain there. A prefill's many rows are compute-bound: bands of
+//! weight rows are dequantized into a buffer that stays in cache and multiplied by the f32
+//! GEMM. That keeps the arithmetic of the reference (weights rounded to the blocks,
+//! activations in float), which an int8 GEMM on quantized activations does not: ours flipped
+//! a golden token of margin 0.12, and on AVX-512 it was slower than the f32 GEMM (525-564
+//! against 385 ms for mid's q8_0 prefill).
 
 use std::borrow::Cow;
 
 use candle_core::quantized::k_quants::{BlockQ4K, BlockQ8_0, GgmlType};
 use candle_core::quantized::{GgmlDType, QuantizedType};
-use candle_core::{CpuStorage, CustomOp1, Device, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::contiguous_f32;
-/// Rows of weights per dequantization task.
-const DEQUANTIZE_BAND_ROWS: usize = 32;
+use super::{contiguous_f32, q8_0};
+/// From this many input rows on, a product is a prefill's: compute-bound, not bound by the
+/// weights' bytes.
+const PREFILL_ROWS: usize = 16;
+
+/// Dequantized weights per band of the prefill's GEMM (1 MB of f32: within L2 beside the
+/// GEMM's packed panels).
+const GEMM_BAND_WEIGHTS: usize = 1 << 18;
 
 /// Output columns (weight rows) per task of the quantized product: a multiple of 4 for the
 /// four-column dot kernels, small enough that a 1024-wide layer still splits 8 ways.
@@ -69,29 +80,6 @@ impl BlockWeight {
         xs.contiguous()?.apply_op1_no_bwd(self)
     }
 
-    /// The weight in f32, bands of rows in parallel, each block decoded straight into place.
-    pub fn dequantize(&self) -> Result<Tensor> {
-        let mut out = vec![0f32; self.rows * self.cols];
-        match self.blocks.dtype() {
-            GgmlDType::Q8_0 => self.dequantize_into::<BlockQ8_0>(&mut out)?,
-            GgmlDType::Q4K => self.dequantize_into::<BlockQ4K>(&mut out)?,
-            other => candle_core::bail!("no dequantization for {other:?}"),
-        }
-        Tensor::from_vec(out, (self.rows, self.cols), &Device::Cpu)
-    }
-
-    fn dequantize_into<T: GgmlType>(&self, out: &mut [f32]) -> Result<()> {
-        let blocks = self.typed::<T>()?;
-        if blocks.len() * T::BLCK_SIZE != out.len() {
-            candle_core::bail!("blocks of {:?} do not hold {} weights", T::DTYPE, out.len());
-        }
-        let band = DEQUANTIZE_BAND_ROWS * self.cols;
-        out.par_chunks_mut(band)
-            .zip(blocks.par_chunks(band / T::BLCK_SIZE))
-            .for_each(|(dst, src)| T::to_float(src, dst));
-        Ok(())
-    }
-
     /// The blocks as the ggml type `T` they are stored in.
     fn typed<T: GgmlType>(&self) -> Result<&[T]> {
         let bytes = self.bytes();
@@ -111,6 +99,58 @@ impl BlockWeight {
         // SAFETY: the bytes are candle's own `Vec<T>` of this dtype (checked above: dtype,
         // length and alignment), borrowed for as long as `self`.
         Ok(unsafe { std::slice::from_raw_parts(bytes.as_ptr().cast::<T>(), count) })
+    }
+
+    /// `out = xs W^T` for a prefill's `m` rows: bands of weight rows, in parallel, each
+    /// dequantized into its thread's buffer and multiplied by the f32 GEMM into its columns of
+    /// `out`. Nothing the size of the weight is ever written (a whole dequantized copy was
+    /// ~411 MB a prefill at mid, fresh pages every time).
+    fn banded_gemm<T: GgmlType + Sync>(&self, m: usize, xs: &[f32], out: &mut [f32]) -> Result<()> {
+        let weights = self.typed::<T>()?;
+        let (n, k) = (self.rows, self.cols);
+        let band_rows = (GEMM_BAND_WEIGHTS / k)
+            .clamp(16, n.max(16))
+            .next_multiple_of(16);
+        let row_blocks = k / T::BLCK_SIZE;
+        let dst = SharedOut(out.as_mut_ptr());
+        weights
+            .par_chunks(band_rows * row_blocks)
+            .enumerate()
+            .for_each(|(band, blocks)| {
+                BAND.with_borrow_mut(|buffer| {
+                    let rows = blocks.len() / row_blocks;
+                    buffer.resize(rows * k, 0.0);
+                    T::to_float(blocks, buffer);
+                    // SAFETY: gemm reads `xs` ([m, k] row-major) and the band ([rows, k]
+                    // row-major, read as its transpose) within their lengths, and writes the
+                    // band's own `rows` columns of `out` ([m, n] row-major): no other task
+                    // writes them.
+                    unsafe {
+                        gemm::gemm(
+                            m,
+                            rows,
+                            k,
+                            dst.at(band * band_rows),
+                            1,
+                            n as isize,
+                            false,
+                            xs.as_ptr(),
+                            1,
+                            k as isize,
+                            buffer.as_ptr(),
+                            k as isize,
+                            1,
+                            0.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
+                        )
+                    }
+                })
+            });
+        Ok(())
     }
 
     /// `out = xs W^T` for `m` rows of `xs`: each row quantized once to the blocks' dot type,
@@ -168,6 +208,25 @@ impl BlockWeight {
     }
 }
 
+thread_local! {
+    /// A band of dequantized weights, reused by each of the pool's threads.
+    static BAND: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The output the bands write into, each its own columns.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+
+// SAFETY: the tasks that share it write disjoint columns (see `banded_gemm`).
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    fn at(self, column: usize) -> *mut f32 {
+        self.0.wrapping_add(column)
+    }
+}
+
 impl CustomOp1 for BlockWeight {
     fn name(&self) -> &'static str {
         "quantized-matmul"
@@ -184,9 +243,15 @@ impl CustomOp1 for BlockWeight {
         }
         let xs = contiguous_f32(storage, layout, "quantized-matmul")?;
         let mut out = vec![0f32; m * self.rows];
-        match self.blocks.dtype() {
-            GgmlDType::Q8_0 => self.product::<BlockQ8_0>(m, xs, &mut out)?,
-            GgmlDType::Q4K => self.product::<BlockQ4K>(m, xs, &mut out)?,
+        match (self.blocks.dtype(), m >= PREFILL_ROWS) {
+            (GgmlDType::Q8_0, true) => self.banded_gemm::<BlockQ8_0>(m, xs, &mut out)?,
+            (GgmlDType::Q4K, true) => self.banded_gemm::<BlockQ4K>(m, xs, &mut out)?,
+            (GgmlDType::Q8_0, false) => {
+                let activations = q8_0::Activations::quantize(xs, k);
+                let isa = q8_0::Isa::best();
+                q8_0::matmul(isa, self.bytes(), self.rows, &activations, &mut out)
+            }
+            (GgmlDType::Q4K, false) => self.product::<BlockQ4K>(m, xs, &mut out)?,
             other => candle_core::bail!("no quantized product for {other:?}"),
         }
         Ok((CpuStorage::F32(out), Shape::from((m, self.rows))))
@@ -197,40 +262,38 @@ impl CustomOp1 for BlockWeight {
 mod tests {
     use super::*;
     use crate::model::quant::{quantize_rows, LlmQuant};
+    use candle_core::Device;
 
     #[test]
-    fn banded_dequantization_equals_candles() -> Result<()> {
-        let w = Tensor::randn(0f32, 1., (100, 512), &Device::Cpu)?;
-        for quant in LlmQuant::ALL {
-            let q = quantize_rows(&w, quant)?;
-            let ours = BlockWeight::from_bytes(&q.data()?, 100, 512, quant.ggml())?.dequantize()?;
-            let candle = q.dequantize(&Device::Cpu)?;
-            let diff = (ours - candle)?.abs()?.max_all()?.to_scalar::<f32>()?;
-            assert_eq!(diff, 0.0, "{quant}");
-        }
-        Ok(())
-    }
-
-    #[test]
-    fn product_on_rayon_equals_candles_quantized_matmul() -> Result<()> {
-        // Columns that fill neither a band nor a quad of the four-column kernel.
-        let (n, k) = (301, 512);
-        let w = Tensor::randn(0f32, 1., (n, k), &Device::Cpu)?;
-        for quant in LlmQuant::ALL {
-            let weight =
-                BlockWeight::from_bytes(&quantize_rows(&w, quant)?.data()?, n, k, quant.ggml())?;
-            for m in [1, 3] {
-                let xs = Tensor::randn(0f32, 1., (m, k), &Device::Cpu)?;
+    fn products_equal_candles_for_decoding_rows_and_the_rounded_weights_for_prefill_rows(
+    ) -> Result<()> {
+        // Columns that fill neither a band nor a quad of the four-column kernel; at 4096 wide
+        // a prefill's bands are 64 rows, so 301 rows end in a partial one.
+        let n = 301;
+        for (m, k) in [(1, 512), (3, 512), (PREFILL_ROWS + 5, 4096)] {
+            let w = Tensor::randn(0f32, 1., (n, k), &Device::Cpu)?;
+            let xs = Tensor::randn(0f32, 1., (m, k), &Device::Cpu)?;
+            for quant in LlmQuant::ALL {
+                let q = quantize_rows(&w, quant)?;
+                let weight = BlockWeight::from_bytes(&q.data()?, n, k, quant.ggml())?;
                 let ours = weight.matmul(&xs)?.flatten_all()?.to_vec1::<f32>()?;
-                let mut candle = vec![0f32; m * n];
-                weight.blocks.matmul_t(
-                    (m, k, n),
-                    &xs.flatten_all()?.to_vec1::<f32>()?,
-                    &mut candle,
-                )?;
-                for (i, (a, b)) in ours.iter().zip(&candle).enumerate() {
+                // A prefill's float activations against the rounded weights in f32;
+                // decoding's, quantized to the blocks' dot type, against candle's kernels.
+                let (reference, tolerance) = if m >= PREFILL_ROWS {
+                    let rounded = q.dequantize(&Device::Cpu)?;
+                    (
+                        xs.matmul(&rounded.t()?)?.flatten_all()?.to_vec1::<f32>()?,
+                        1e-4,
+                    )
+                } else {
+                    let mut candle = vec![0f32; m * n];
+                    let x = xs.flatten_all()?.to_vec1::<f32>()?;
+                    weight.blocks.matmul_t((m, k, n), &x, &mut candle)?;
+                    (candle, 1e-5)
+                };
+                for (i, (a, b)) in ours.iter().zip(&reference).enumerate() {
                     assert!(
-                        (a - b).abs() <= 1e-5 * b.abs().max(1.0),
+                        (a - b).abs() <= tolerance * b.abs().max(1.0),
                         "{quant}, {m} rows, value {i}: {a} vs {b}"
                     );
                 }

@@ -20,8 +20,10 @@
 
 pub mod attention;
 pub mod blocks;
+pub mod cpu;
 mod elementwise;
 mod products;
+pub mod q8_0;
 pub mod vexp;
 
 use std::sync::atomic::{AtomicBool, Ordering};

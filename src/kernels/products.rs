@@ -3,7 +3,7 @@
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape};
 use rayon::prelude::*;
 
-use super::{contiguous_f32, vexp};
+use super::{contiguous_f32, cpu};
 
 /// One row `x` of `k` values and a weight, both contiguous f32.
 fn one_row_inputs<'a>(
@@ -103,7 +103,7 @@ type Axpy = fn(f32, &[f32], &mut [f32]);
 fn axpy_kernel() -> Axpy {
     #[cfg(target_arch = "x86_64")]
     {
-        if vexp::has_avx2_fma() {
+        if cpu::has_avx2_fma() {
             // SAFETY: the features the function is compiled for were detected at run time.
             return |a, x, out| unsafe { axpy_avx2(a, x, out) };
         }
@@ -117,7 +117,7 @@ type Dot = fn(&[f32], &[f32]) -> f32;
 fn dot_kernel() -> Dot {
     #[cfg(target_arch = "x86_64")]
     {
-        if vexp::has_avx2_fma() {
+        if cpu::has_avx2_fma() {
             // SAFETY: as above.
             return |x, y| unsafe { dot_avx2(x, y) };
         }

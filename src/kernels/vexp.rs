@@ -4,6 +4,9 @@
 //! towers' and projector's time; branch-free polynomials let the loops vectorize (8 lanes
 //! under AVX2 + FMA, chosen at run time like the GEMV's axpy).
 
+#[cfg(target_arch = "x86_64")]
+use super::cpu::has_avx2_fma;
+
 /// Inputs below this underflow to 0 (e^x < the smallest normal f32); above the upper bound
 /// 2^n would leave the exponent's range.
 const EXP_LOW: f32 = -87.336_55;
@@ -190,13 +193,6 @@ pub fn gelu_tanh_row() -> ActivationRow {
         }
     }
     gelu_tanh_row_body
-}
-
-/// Whether this CPU runs the kernels compiled for AVX2 + FMA (the default target stops at
-/// SSE2); every run-time choice of a row loop asks here.
-#[cfg(target_arch = "x86_64")]
-pub(super) fn has_avx2_fma() -> bool {
-    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -38,13 +38,6 @@ enum Weight {
     DeviceQuantized(QMatMul),
 }
 
-/// From this many input rows on, a quantized weight is dequantized for the float GEMM: the
-/// prefill is compute-bound, and without AVX512-VNNI candle's quantized kernels took 1.5x
-/// (q4k) and 4-5x (q8_0) the f32 GEMM's time at the prefill's shapes here, dequantizing and
-/// the GEMM 1.3-1.5x. Decoding's single rows stay quantized, where reading fewer bytes is the
-/// whole gain.
-const DEQUANTIZED_GEMM_ROWS: usize = 16;
-
 impl Linear {
     /// From a published `[out, in]` weight.
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
@@ -172,9 +165,6 @@ impl Linear {
                 xs.contiguous()?.apply_op2_no_bwd(weight, &RowDot)?
             }
             Weight::Rows(weight) => xs.matmul(&weight.t()?)?,
-            Weight::Quantized(blocks) if rows >= DEQUANTIZED_GEMM_ROWS => {
-                xs.matmul(&blocks.dequantize()?.t()?)?
-            }
             Weight::Quantized(blocks) => blocks.matmul(&xs)?,
             Weight::DeviceQuantized(blocks) => blocks.forward(&xs)?,
         };
