@@ -168,12 +168,6 @@ fn bf16_tensors_stay_bf16_in_a_quantized_checkpoint() {
 #[test]
 fn shapes_and_settings_that_cannot_quantize_are_refused_clearly() {
     let dir = fixtures().join("tiny-sharded");
-    // The fixtures' LLM is 64 wide: q4k's 256-weight super-blocks do not fit.
-    let err = format!("{:#}", load(&dir, Some(LlmQuant::Q4k)).err().unwrap());
-    assert!(
-        err.contains("not a multiple of q4k's block of 256"),
-        "{err}"
-    );
     let ckpt = Checkpoint::open(&dir).unwrap();
     let options = LoadOptions {
         dtype: DType::F16,
@@ -184,4 +178,25 @@ fn shapes_and_settings_that_cannot_quantize_are_refused_clearly() {
         OpenVla::load(&ckpt, &options, &Device::Cpu).err().unwrap()
     );
     assert!(err.contains("f32 activations"), "{err}");
+}
+
+/// The fixtures' LLM is 64 wide: q4k's 256-weight super-blocks do not fit, so every weight
+/// takes q8_0, at load and in a written checkpoint, and the model runs as under q8_0.
+#[test]
+fn q4k_runs_where_its_blocks_do_not_fit_each_such_weight_in_q8_0() {
+    let variant = "tiny-sharded";
+    let dir = fixtures().join(variant);
+    let q4k = run_full(variant, &dir, Some(LlmQuant::Q4k));
+    let q8_0 = run_full(variant, &dir, Some(LlmQuant::Q8_0));
+    for (a, b) in q4k.iter().zip(&q8_0) {
+        assert_eq!(a.token_ids, b.token_ids);
+        assert_eq!(a.margin, b.margin);
+    }
+    let out = tempfile::tempdir().unwrap();
+    write_quantized_checkpoint(&Checkpoint::open(&dir).unwrap(), out.path(), LlmQuant::Q4k)
+        .unwrap();
+    let (_, model) = load(out.path(), None).unwrap();
+    assert_eq!(model.quantization, Some(LlmQuant::Q4k));
+    let stored = run_full(variant, out.path(), None);
+    assert_eq!(stored[0].token_ids, q8_0[0].token_ids);
 }

@@ -12,6 +12,7 @@ use std::fs::File;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Once;
 
 use anyhow::Context;
 use candle_core::quantized::{gguf_file, GgmlDType, QMatMul, QStorage, QTensor};
@@ -52,6 +53,30 @@ impl LlmQuant {
     pub fn block_size(self) -> usize {
         self.ggml().block_size()
     }
+
+    /// The blocks a weight `in_dim` wide takes: q4k's super-blocks of 256 do not fit every
+    /// width (the shipped policy's 96, the fixtures' 64), and such a weight takes q8_0, so that
+    /// `--quantize q4k` runs on every checkpoint.
+    pub fn for_width(self, in_dim: usize) -> Self {
+        match self {
+            Self::Q4k if !in_dim.is_multiple_of(self.block_size()) => Self::Q8_0,
+            other => other,
+        }
+    }
+}
+
+/// Says once, for a model, that some of its weights fall back from q4k to q8_0.
+fn say_fallback(said: &Once, quant: LlmQuant, in_dim: usize) {
+    if quant.for_width(in_dim) != quant {
+        said.call_once(|| {
+            tracing::info!(
+                "{quant} needs input widths that are multiples of {}: weights {in_dim} wide \
+                 (and any other such width) take {} blocks",
+                quant.block_size(),
+                quant.for_width(in_dim)
+            )
+        });
+    }
 }
 
 impl fmt::Display for LlmQuant {
@@ -81,6 +106,8 @@ pub struct QuantSource {
     float_bytes_read: AtomicUsize,
     /// Bytes of the blocks kept.
     block_bytes: AtomicUsize,
+    /// Whether the q4k -> q8_0 fallback has been said.
+    fallback_said: Once,
 }
 
 impl QuantSource {
@@ -91,6 +118,7 @@ impl QuantSource {
             stored: None,
             float_bytes_read: AtomicUsize::new(0),
             block_bytes: AtomicUsize::new(0),
+            fallback_said: Once::new(),
         }
     }
 
@@ -116,6 +144,7 @@ impl QuantSource {
             }),
             float_bytes_read: AtomicUsize::new(0),
             block_bytes: AtomicUsize::new(0),
+            fallback_said: Once::new(),
         })
     }
 
@@ -130,8 +159,8 @@ impl QuantSource {
     /// The `[sum(outs), in]` blocks of the `(out, vb)` parts stacked in order, for our CPU
     /// kernels; each part's weight is `vb`'s `weight`.
     pub fn blocks(&self, in_dim: usize, parts: &[(usize, VarBuilder)]) -> Result<BlockWeight> {
-        let (bytes, rows) = self.stacked_bytes(in_dim, parts)?;
-        let weight = BlockWeight::from_bytes(&bytes, rows, in_dim, self.quant.ggml())?;
+        let (bytes, rows, quant) = self.stacked_bytes(in_dim, parts)?;
+        let weight = BlockWeight::from_bytes(&bytes, rows, in_dim, quant.ggml())?;
         self.block_bytes
             .fetch_add(weight.size_in_bytes(), Ordering::Relaxed);
         Ok(weight)
@@ -144,28 +173,30 @@ impl QuantSource {
         parts: &[(usize, VarBuilder)],
         device: &Device,
     ) -> Result<QMatMul> {
-        let (bytes, rows) = self.stacked_bytes(in_dim, parts)?;
-        let storage = QStorage::from_data(Cow::Owned(bytes), device, self.quant.ggml())?;
+        let (bytes, rows, quant) = self.stacked_bytes(in_dim, parts)?;
+        let storage = QStorage::from_data(Cow::Owned(bytes), device, quant.ggml())?;
         let blocks = QTensor::new(storage, (rows, in_dim))?;
         self.block_bytes
             .fetch_add(blocks.storage_size_in_bytes(), Ordering::Relaxed);
         QMatMul::from_qtensor(blocks)
     }
 
-    /// The parts' blocks, row-stacked, as ggml lays them out, and their rows.
+    /// The parts' blocks, row-stacked, as ggml lays them out, their rows and their type.
     fn stacked_bytes(
         &self,
         in_dim: usize,
         parts: &[(usize, VarBuilder)],
-    ) -> Result<(Vec<u8>, usize)> {
-        check_width(self.quant, in_dim, &parts[0].1.prefix())?;
+    ) -> Result<(Vec<u8>, usize, LlmQuant)> {
+        say_fallback(&self.fallback_said, self.quant, in_dim);
+        let quant = self.quant.for_width(in_dim);
+        check_width(quant, in_dim, &parts[0].1.prefix())?;
         let rows = parts.iter().map(|(out, _)| out).sum();
         let bytes = match &self.stored {
             // Blocks run along rows: row-stacking quantized tensors concatenates their bytes.
             Some(stored) => parts
                 .iter()
                 .map(|(out, vb)| {
-                    let t = stored.blocks(&weight_name(vb), (*out, in_dim), self.quant)?;
+                    let t = stored.blocks(&weight_name(vb), (*out, in_dim), quant)?;
                     Ok(t.data()?.into_owned())
                 })
                 .collect::<Result<Vec<_>>>()?
@@ -180,10 +211,10 @@ impl QuantSource {
                     .map(|w| w.elem_count() * w.dtype().size_in_bytes())
                     .sum();
                 self.float_bytes_read.fetch_add(bytes, Ordering::Relaxed);
-                quantized_bytes(&Tensor::cat(&weights, 0)?, self.quant)?
+                quantized_bytes(&Tensor::cat(&weights, 0)?, quant)?
             }
         };
-        Ok((bytes, rows))
+        Ok((bytes, rows, quant))
     }
 }
 
@@ -344,12 +375,14 @@ fn quantize_tensors(
 ) -> anyhow::Result<Vec<QTensor>> {
     let (vb, _) = ckpt.var_builder(DType::F32, &Device::Cpu)?;
     let progress = indicatif::ProgressBar::new(names.len() as u64);
+    let fallback_said = Once::new();
     let blocks = names
         .iter()
         .map(|(name, [rows, cols])| {
             let weight = vb.get((*rows, *cols), name)?;
             progress.inc(1);
-            quantize_rows(&weight, quant).with_context(|| format!("tensor {name}"))
+            say_fallback(&fallback_said, quant, *cols);
+            quantize_rows(&weight, quant.for_width(*cols)).with_context(|| format!("tensor {name}"))
         })
         .collect();
     progress.finish_and_clear();
@@ -426,14 +459,23 @@ mod tests {
     }
 
     #[test]
-    fn width_not_a_block_multiple_is_refused() {
+    fn q4k_falls_back_to_q8_0_where_its_super_blocks_do_not_fit() {
+        assert_eq!(LlmQuant::Q4k.for_width(96), LlmQuant::Q8_0);
+        assert_eq!(LlmQuant::Q4k.for_width(512), LlmQuant::Q4k);
+        assert_eq!(LlmQuant::Q8_0.for_width(96), LlmQuant::Q8_0);
+        // The blocks themselves still refuse a width they do not divide.
         let w = Tensor::zeros((4, 96), DType::F32, &Device::Cpu).unwrap();
         let err = quantize_rows(&w, LlmQuant::Q4k).unwrap_err().to_string();
         assert!(
             err.contains("not a multiple of q4k's block of 256"),
             "{err}"
         );
-        assert!(quantize_rows(&w, LlmQuant::Q8_0).is_ok());
+        let w = Tensor::zeros((4, 100), DType::F32, &Device::Cpu).unwrap();
+        let err = quantize_rows(&w, LlmQuant::Q8_0).unwrap_err().to_string();
+        assert!(
+            err.contains("not a multiple of q8_0's block of 32"),
+            "{err}"
+        );
     }
 
     #[test]
