@@ -33,11 +33,12 @@ import numpy as np
 LLAMA_TYPES = {"f32": None, "q8_0": "Q8_0", "q4k": "Q4_K_S"}
 
 
-def llm_shape(gvla, preset, work):
-    """The LLM's config of `preset`, from the checkpoint `gvla random-checkpoint` writes."""
-    ckpt = work / f"ckpt-{preset}"
+def llm_shape(args):
+    """The LLM's config: of --checkpoint, or of the checkpoint `gvla random-checkpoint` writes
+    for --preset."""
+    ckpt = args.checkpoint or args.work / f"ckpt-{args.preset}"
     if not (ckpt / "config.json").exists():
-        run([gvla, "random-checkpoint", "--preset", preset, "--out", ckpt])
+        run([args.gvla, "random-checkpoint", "--preset", args.preset, "--out", ckpt])
     text = json.loads((ckpt / "config.json").read_text())["text_config"]
     return {
         "hidden": text["hidden_size"],
@@ -51,8 +52,14 @@ def llm_shape(gvla, preset, work):
     }
 
 
-def write_f32_gguf(path, shape, seed=0):
-    """A llama-arch GGUF of random f32 weights, with a dummy vocabulary of the right size."""
+# Bytes of a Q4_K block of 256 weights: f16 d and dmin, 12 bytes of 6-bit scales, 128 of nibbles.
+Q4_K_BLOCK_BYTES = 144
+
+
+def write_gguf(path, shape, q4k_blocks=False, seed=0):
+    """A llama-arch GGUF of random weights, with a dummy vocabulary of the right size: f32,
+    or (`q4k_blocks`) random Q4_K blocks written directly, for shapes whose f32 file would not
+    fit (the 7B's is 28 GB): random nibbles and scales, d and dmin a fixed small f16."""
     import gguf
 
     rng = np.random.default_rng(seed)
@@ -68,7 +75,7 @@ def write_f32_gguf(path, shape, seed=0):
     w.add_layer_norm_rms_eps(shape["eps"])
     w.add_rope_freq_base(shape["rope_theta"])
     w.add_rope_dimension_count(h // shape["heads"])
-    w.add_file_type(gguf.LlamaFileType.ALL_F32)
+    w.add_file_type(gguf.LlamaFileType.MOSTLY_Q4_K_S if q4k_blocks else gguf.LlamaFileType.ALL_F32)
     w.add_tokenizer_model("llama")
     w.add_token_list([f"<t{i}>".encode() for i in range(v)])
     w.add_token_scores([0.0] * v)
@@ -76,8 +83,13 @@ def write_f32_gguf(path, shape, seed=0):
     w.add_bos_token_id(1)
     w.add_eos_token_id(2)
 
-    def tensor(name, *dims):
-        w.add_tensor(name, (rng.standard_normal(dims, dtype=np.float32) * 0.02))
+    def tensor(name, rows, cols):
+        if not q4k_blocks:
+            w.add_tensor(name, rng.standard_normal((rows, cols), dtype=np.float32) * 0.02)
+            return
+        blocks = rng.integers(0, 256, (rows, cols // 256, Q4_K_BLOCK_BYTES), dtype=np.uint8)
+        blocks[..., 0:4] = np.frombuffer(np.array([0.001, 0.001], dtype=np.float16).tobytes(), np.uint8)
+        w.add_tensor(name, blocks.reshape(rows, -1), raw_dtype=gguf.GGMLQuantizationType.Q4_K)
 
     tensor("token_embd.weight", v, h)
     w.add_tensor("output_norm.weight", np.ones(h, dtype=np.float32))
@@ -109,9 +121,10 @@ def run(cmd, **kw):
 
 def ours(args, quant, out):
     """Our full step's LLM prefill (ms) and decoding (ms a token), median over the frames."""
-    cmd = [args.gvla, "--threads", args.threads, "bench", "--preset", args.preset,
+    model = ["--checkpoint", args.checkpoint] if args.checkpoint else ["--preset", args.preset]
+    cmd = [args.gvla, "--threads", args.threads, "bench", *model,
            "--modes", "full", "--frames", args.frames, "--out", out]
-    if quant != "f32":
+    if quant != "f32" and not args.checkpoint:
         cmd += ["--quantize", quant]
     run(cmd)
     report = json.loads(Path(out).read_text())
@@ -157,6 +170,10 @@ def main():
     p.add_argument("--llama-cpp", type=Path, required=True, help="directory of llama-bench and llama-quantize")
     p.add_argument("--gvla", type=Path, default=Path("target/release/gvla"))
     p.add_argument("--preset", default="mid")
+    p.add_argument("--checkpoint", type=Path,
+                   help="ours runs this checkpoint (a `gvla quantize` one holds its type) instead of --preset")
+    p.add_argument("--q4k-blocks", action="store_true",
+                   help="write llama.cpp's model as random Q4_K blocks directly (no f32 file: the 7B shape)")
     p.add_argument("--types", default="q8_0,q4k,f32")
     p.add_argument("--pairs", type=int, default=8)
     p.add_argument("--threads", default="2")
@@ -171,16 +188,25 @@ def main():
     if unknown:
         sys.exit(f"unknown weight types {unknown} (known: {', '.join(LLAMA_TYPES)})")
 
-    shape = llm_shape(args.gvla, args.preset, args.work)
-    f32 = args.work / f"{args.preset}-f32.gguf"
-    if not f32.exists():
-        write_f32_gguf(f32, shape)
+    shape = llm_shape(args)
+    name = args.checkpoint.name if args.checkpoint else args.preset
     models = {}
+    if args.q4k_blocks:
+        if types != ["q4k"]:
+            sys.exit("--q4k-blocks writes q4k only: give --types q4k")
+        models["q4k"] = args.work / f"{name}-q4k-blocks.gguf"
+        if not models["q4k"].exists():
+            write_gguf(models["q4k"], shape, q4k_blocks=True)
+    f32 = args.work / f"{name}-f32.gguf"
+    if not args.q4k_blocks and not f32.exists():
+        write_gguf(f32, shape)
     for t in types:
+        if t in models:
+            continue
         if LLAMA_TYPES[t] is None:
             models[t] = f32
             continue
-        models[t] = args.work / f"{args.preset}-{t}.gguf"
+        models[t] = args.work / f"{name}-{t}.gguf"
         if not models[t].exists():
             run([args.llama_cpp / "llama-quantize", "--pure", f32, models[t], LLAMA_TYPES[t]])
 
@@ -198,7 +224,7 @@ def main():
             print(f"pair {i + 1}/{args.pairs} {t}: prefill {mine[0]:.1f} vs {theirs[0]:.1f} ms, "
                   f"decode {mine[1]:.2f} vs {theirs[1]:.2f} ms a token", file=sys.stderr)
 
-    print(f"\n{args.preset}: {shape['layers']} x {shape['hidden']}, FFN {shape['ffn']}, "
+    print(f"\n{name}: {shape['layers']} x {shape['hidden']}, FFN {shape['ffn']}, "
           f"{shape['heads']} heads, vocab {shape['vocab']}; {args.prompt}-token prefill, then 7 tokens; "
           f"{args.threads} threads, {args.pairs} pairs (median of per-pair ratios, quartiles)\n")
     print("| weights | prefill, ours / llama.cpp | decode per token, ours / llama.cpp | ours prefill ms | llama.cpp prefill ms | ours decode ms | llama.cpp decode ms |")
