@@ -9,11 +9,12 @@
 
 use std::borrow::Cow;
 
-use candle_core::quantized::k_quants::{BlockQ4K, BlockQ8_0, GgmlType};
+use candle_core::quantized::k_quants::{BlockQ4K, GgmlType};
 use candle_core::quantized::{GgmlDType, QuantizedType};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::dequantize::dequantize;
 use super::{contiguous_f32, q8_0};
 /// From this many input rows on, a product is a prefill's: compute-bound, not bound by the
 /// weights' bytes.
@@ -105,22 +106,22 @@ impl BlockWeight {
     /// dequantized into its thread's buffer and multiplied by the f32 GEMM into its columns of
     /// `out`. Nothing the size of the weight is ever written (a whole dequantized copy was
     /// ~411 MB a prefill at mid, fresh pages every time).
-    fn banded_gemm<T: GgmlType + Sync>(&self, m: usize, xs: &[f32], out: &mut [f32]) -> Result<()> {
-        let weights = self.typed::<T>()?;
+    fn banded_gemm(&self, m: usize, xs: &[f32], out: &mut [f32]) -> Result<()> {
         let (n, k) = (self.rows, self.cols);
+        let dtype = self.blocks.dtype();
+        let row_bytes = k / dtype.block_size() * dtype.type_size();
         let band_rows = (GEMM_BAND_WEIGHTS / k)
             .clamp(16, n.max(16))
             .next_multiple_of(16);
-        let row_blocks = k / T::BLCK_SIZE;
         let dst = SharedOut(out.as_mut_ptr());
-        weights
-            .par_chunks(band_rows * row_blocks)
+        self.bytes()
+            .par_chunks(band_rows * row_bytes)
             .enumerate()
-            .for_each(|(band, blocks)| {
+            .try_for_each(|(band, blocks)| {
                 BAND.with_borrow_mut(|buffer| {
-                    let rows = blocks.len() / row_blocks;
+                    let rows = blocks.len() / row_bytes;
                     buffer.resize(rows * k, 0.0);
-                    T::to_float(blocks, buffer);
+                    dequantize(dtype, blocks, buffer)?;
                     // SAFETY: gemm reads `xs` ([m, k] row-major) and the band ([rows, k]
                     // row-major, read as its transpose) within their lengths, and writes the
                     // band's own `rows` columns of `out` ([m, n] row-major): no other task
@@ -148,9 +149,9 @@ impl BlockWeight {
                             gemm::Parallelism::None,
                         )
                     }
+                    Ok(())
                 })
-            });
-        Ok(())
+            })
     }
 
     /// `out = xs W^T` for `m` rows of `xs`: each row quantized once to the blocks' dot type,
@@ -244,8 +245,7 @@ impl CustomOp1 for BlockWeight {
         let xs = contiguous_f32(storage, layout, "quantized-matmul")?;
         let mut out = vec![0f32; m * self.rows];
         match (self.blocks.dtype(), m >= PREFILL_ROWS) {
-            (GgmlDType::Q8_0, true) => self.banded_gemm::<BlockQ8_0>(m, xs, &mut out)?,
-            (GgmlDType::Q4K, true) => self.banded_gemm::<BlockQ4K>(m, xs, &mut out)?,
+            (GgmlDType::Q8_0 | GgmlDType::Q4K, true) => self.banded_gemm(m, xs, &mut out)?,
             (GgmlDType::Q8_0, false) => {
                 let activations = q8_0::Activations::quantize(xs, k);
                 let isa = q8_0::Isa::best();

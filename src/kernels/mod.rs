@@ -21,6 +21,7 @@
 pub mod attention;
 pub mod blocks;
 pub mod cpu;
+mod dequantize;
 mod elementwise;
 mod products;
 pub mod q8_0;
