@@ -22,7 +22,7 @@ pub fn dequantize(dtype: GgmlDType, blocks: &[u8], out: &mut [f32]) -> candle_co
         GgmlDType::Q4K => (Q4K_BYTES, 256),
         other => candle_core::bail!("no dequantization for {other:?}"),
     };
-    if blocks.len() % bytes != 0 || blocks.len() / bytes * weights != out.len() {
+    if !blocks.len().is_multiple_of(bytes) || blocks.len() / bytes * weights != out.len() {
         candle_core::bail!(
             "{} bytes of {dtype:?} blocks do not hold {} weights",
             blocks.len(),
