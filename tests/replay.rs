@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use gated_vla::node::args::read_params_file;
+use gated_vla::node::args::{read_params_file, Assignment};
 use gated_vla::node::params::Settings;
 use serde_json::Value;
 
@@ -602,6 +602,33 @@ fn calibrate(out: &Path, args: &[&str]) -> Output {
         .env("RUST_LOG", "warn"))
 }
 
+/// The node's settings from the params file calibration wrote into `out`, every value
+/// applied, and the values it held.
+fn calibrated_settings(out: &Path) -> (Settings, Vec<Assignment>) {
+    let assignments = read_params_file(&out.join("calibrated.yaml"), "/gated_vla_node").unwrap();
+    let mut settings = Settings::default();
+    for a in &assignments {
+        settings.apply(&a.name, &a.value).unwrap();
+    }
+    (settings, assignments)
+}
+
+/// The stale-cache knobs of calibration's `selection` reached the node's settings.
+fn assert_stale_knobs_carried(settings: &Settings, selection: &serde_json::Value) {
+    assert_eq!(
+        settings.cache.static_reference.as_str(),
+        selection["static_reference"].as_str().unwrap()
+    );
+    assert_eq!(
+        settings.cache.max_reuse_age as u64,
+        selection["max_reuse_age"].as_u64().unwrap()
+    );
+    assert_eq!(
+        settings.cache.scene_gate.as_str(),
+        selection["scene_gate"].as_str().unwrap()
+    );
+}
+
 #[test]
 fn calibration_picks_the_theta_its_target_names_and_writes_a_params_file() {
     let Some(py) = python() else { return };
@@ -658,11 +685,7 @@ fn calibration_picks_the_theta_its_target_names_and_writes_a_params_file() {
     assert_eq!((histogram, c["steps"].as_u64().unwrap()), (18, 18));
     // The node reads the params file, every value applies, and it carries the patch
     // selection the θ_m was chosen under, not only θ_m.
-    let assignments = read_params_file(&out.join("calibrated.yaml"), "/gated_vla_node").unwrap();
-    let mut settings = Settings::default();
-    for a in &assignments {
-        settings.apply(&a.name, &a.value).unwrap();
-    }
+    let (settings, assignments) = calibrated_settings(&out);
     assert_eq!(settings.cache.margin_threshold, chosen as f32);
     let selection = &c["selection"];
     assert_eq!(
@@ -689,14 +712,7 @@ fn calibration_picks_the_theta_its_target_names_and_writes_a_params_file() {
         settings.preprocessing.center_crop,
         selection["center_crop"].as_bool().unwrap()
     );
-    assert_eq!(
-        settings.cache.static_reference.as_str(),
-        selection["static_reference"].as_str().unwrap()
-    );
-    assert_eq!(
-        settings.cache.max_reuse_age as u64,
-        selection["max_reuse_age"].as_u64().unwrap()
-    );
+    assert_stale_knobs_carried(&settings, selection);
     assert_eq!(assignments.len(), 14, "{assignments:?}");
     assert!(out.join("calibration.png").is_file() && out.join("calibration.md").is_file());
 
@@ -774,19 +790,8 @@ fn calibration_picks_the_theta_its_target_names_and_writes_a_params_file() {
             && v["variant"]["max_reuse_age"] == selection["max_reuse_age"]
             && v["margin_threshold"] == c["margin_threshold"]
     }));
-    let assignments = read_params_file(&out.join("calibrated.yaml"), "/gated_vla_node").unwrap();
-    let mut settings = Settings::default();
-    for a in &assignments {
-        settings.apply(&a.name, &a.value).unwrap();
-    }
-    assert_eq!(
-        settings.cache.static_reference.as_str(),
-        selection["static_reference"].as_str().unwrap()
-    );
-    assert_eq!(
-        settings.cache.max_reuse_age as u64,
-        selection["max_reuse_age"].as_u64().unwrap()
-    );
+    let (settings, _) = calibrated_settings(&out);
+    assert_stale_knobs_carried(&settings, selection);
     for dir in ["previous", "previous_age2", "anchor", "anchor_age2"] {
         assert!(
             out.join("replay").join(dir).join("report.json").is_file(),

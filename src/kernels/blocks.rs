@@ -16,9 +16,10 @@ use rayon::prelude::*;
 
 use super::dequantize::dequantize;
 use super::{contiguous_f32, q8_0};
+
 /// From this many input rows on, a product is a prefill's: compute-bound, not bound by the
 /// weights' bytes.
-const PREFILL_ROWS: usize = 16;
+pub(super) const PREFILL_ROWS: usize = 16;
 
 /// Dequantized weights per band of the prefill's GEMM (1 MB of f32: within L2 beside the
 /// GEMM's packed panels).
@@ -28,7 +29,7 @@ const GEMM_BAND_WEIGHTS: usize = 1 << 18;
 /// four-column dot kernels, small enough that a 1024-wide layer still splits 8 ways.
 const DOT_BAND_COLUMNS: usize = 128;
 
-/// A `[rows, cols]` weight in ggml blocks, multiplied with candle's block dot kernels.
+/// A `[rows, cols]` weight in ggml blocks, multiplied on the kernels the module names.
 ///
 /// Not a `QTensor`: on x86 a `QTensor` keeps a repacked copy of q4k blocks beside the blocks
 /// from its first product on (+1.3x the blocks' bytes: 12.8 GB peak for the 7B instead of

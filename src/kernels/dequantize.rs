@@ -8,20 +8,18 @@ use half::f16;
 
 #[cfg(target_arch = "x86_64")]
 use super::cpu::has_avx2_fma;
+use super::q8_0::{BLOCK as Q8_0_WEIGHTS, BLOCK_BYTES as Q8_0_BYTES};
 
-/// Bytes of a q8_0 block: f16 scale, 32 int8.
-const Q8_0_BYTES: usize = 34;
-/// Bytes of a q4k super-block: f16 d and dmin, 12 bytes of 6-bit scales and mins, 128 of
-/// nibbles.
+/// Bytes of a q4k super-block of 256 weights: f16 d and dmin, 12 bytes of 6-bit scales and
+/// mins, 128 of nibbles.
 const Q4K_BYTES: usize = 144;
 
 /// `blocks` of `dtype` decoded into `out`, which holds exactly their weights.
 pub fn dequantize(dtype: GgmlDType, blocks: &[u8], out: &mut [f32]) -> candle_core::Result<()> {
-    let (bytes, weights) = match dtype {
-        GgmlDType::Q8_0 => (Q8_0_BYTES, 32),
-        GgmlDType::Q4K => (Q4K_BYTES, 256),
-        other => candle_core::bail!("no dequantization for {other:?}"),
-    };
+    if !matches!(dtype, GgmlDType::Q8_0 | GgmlDType::Q4K) {
+        candle_core::bail!("no dequantization for {dtype:?}");
+    }
+    let (bytes, weights) = (dtype.type_size(), dtype.block_size());
     if !blocks.len().is_multiple_of(bytes) || blocks.len() / bytes * weights != out.len() {
         candle_core::bail!(
             "{} bytes of {dtype:?} blocks do not hold {} weights",
@@ -72,7 +70,7 @@ fn scale(block: &[u8], at: usize) -> f32 {
 fn q8_0_body(blocks: &[u8], out: &mut [f32]) {
     for (block, y) in blocks
         .chunks_exact(Q8_0_BYTES)
-        .zip(out.chunks_exact_mut(32))
+        .zip(out.chunks_exact_mut(Q8_0_WEIGHTS))
     {
         let d = scale(block, 0);
         for (y, &q) in y.iter_mut().zip(&block[2..]) {

@@ -20,11 +20,8 @@ const TILE_ROWS: usize = 4;
 /// Activation rows per tile: the weight block loaded once serves up to four of them (two in
 /// 256-bit registers, of which there are only 16).
 const TILE_COLS: usize = 4;
-/// Weight rows per task: a 1024-wide layer still splits 16 ways, and a band of a 4096-wide
-/// layer's blocks (139 KB) stays in L2 while the activations stream past it.
+/// Weight rows per task: a 1024-wide layer still splits 16 ways.
 const BAND_ROWS: usize = 64;
-/// Activation rows per pass over a band (64 KB of quants at 1024 wide, within L2).
-const ACTIVATION_CHUNK: usize = 64;
 
 /// Blocks of activations per quantizing task.
 const QUANTIZE_TASK_BLOCKS: usize = 512;
@@ -130,49 +127,55 @@ impl Isa {
 }
 
 /// `out = x W^T`: `weights` holds `n` rows of `k` weights in Q8_0 blocks, `x` `m` rows,
-/// `out` is `[m, n]`. Bands of weight rows run in parallel on rayon's pool.
+/// `out` is `[m, n]`. Bands of weight rows run in parallel on rayon's pool, each writing its
+/// own slice of the product laid out `[n, m]`: decoding's single row is `out` itself, more
+/// rows are transposed into it after.
 pub fn matmul(isa: Isa, weights: &[u8], n: usize, x: &Activations, out: &mut [f32]) {
     let (m, row_bytes) = (x.rows(), x.blocks * BLOCK_BYTES);
     assert_eq!(weights.len(), n * row_bytes, "Q8_0 weights of {n} rows");
     assert_eq!(out.len(), m * n, "[{m}, {n}] output");
-    let bands: Vec<Vec<f32>> = weights
-        .par_chunks(BAND_ROWS * row_bytes)
-        .map(|band| band_product(isa, band, row_bytes, x))
-        .collect();
-    for (b, band) in bands.iter().enumerate() {
-        let (first, width) = (b * BAND_ROWS, band.len() / m);
-        for (i, values) in band.chunks_exact(width).enumerate() {
-            out[i * n + first..i * n + first + width].copy_from_slice(values);
+    let by_weight_row = |dst: &mut [f32]| {
+        dst.par_chunks_mut(BAND_ROWS * m)
+            .zip(weights.par_chunks(BAND_ROWS * row_bytes))
+            .for_each(|(dst, band)| band_product(isa, band, row_bytes, x, dst));
+    };
+    if m == 1 {
+        return by_weight_row(out);
+    }
+    let mut transposed = vec![0f32; m * n];
+    by_weight_row(&mut transposed);
+    for (j, column) in transposed.chunks_exact(m).enumerate() {
+        for (i, &v) in column.iter().enumerate() {
+            out[i * n + j] = v;
         }
     }
 }
 
-/// A band of weight rows against every activation row: `[m, rows]`.
-fn band_product(isa: Isa, band: &[u8], row_bytes: usize, x: &Activations) -> Vec<f32> {
-    let rows: Vec<&[u8]> = band.chunks_exact(row_bytes).collect();
-    let (m, width) = (x.rows(), rows.len());
-    let mut out = vec![0f32; m * width];
-    for chunk in (0..m).step_by(ACTIVATION_CHUNK) {
-        let chunk_end = (chunk + ACTIVATION_CHUNK).min(m);
-        for (quad, w) in rows.chunks(TILE_ROWS).enumerate() {
-            let mut i = chunk;
-            while i < chunk_end {
-                let cols = (chunk_end - i).min(TILE_COLS);
-                let group: [Row; TILE_COLS] = std::array::from_fn(|c| x.row(i + c.min(cols - 1)));
-                let dots = tile(isa, w, &group[..cols]);
-                for (r, row_dots) in dots.iter().enumerate().take(w.len()) {
-                    for (c, &d) in row_dots.iter().enumerate().take(cols) {
-                        out[(i + c) * width + quad * TILE_ROWS + r] = d;
-                    }
-                }
-                i += cols;
+/// A band of weight rows against every activation row (decoding's few: all of them stay in
+/// L1 beside the band), into `dst` laid out `[rows, m]`.
+fn band_product(isa: Isa, band: &[u8], row_bytes: usize, x: &Activations, dst: &mut [f32]) {
+    let m = x.rows();
+    for (quad, bytes) in band.chunks(TILE_ROWS * row_bytes).enumerate() {
+        let mut rows: [&[u8]; TILE_ROWS] = [&[]; TILE_ROWS];
+        let mut count = 0;
+        for (slot, row) in rows.iter_mut().zip(bytes.chunks_exact(row_bytes)) {
+            *slot = row;
+            count += 1;
+        }
+        let w = &rows[..count];
+        for i in (0..m).step_by(TILE_COLS) {
+            let cols = (m - i).min(TILE_COLS);
+            let group: [Row; TILE_COLS] = std::array::from_fn(|c| x.row(i + c.min(cols - 1)));
+            let dots = tile(isa, w, &group[..cols]);
+            for (r, row_dots) in dots.iter().enumerate().take(w.len()) {
+                let first = (quad * TILE_ROWS + r) * m + i;
+                dst[first..first + cols].copy_from_slice(&row_dots[..cols]);
             }
         }
     }
-    out
 }
 
-/// The dot products of up to four weight rows with up to two activation rows.
+/// The dot products of up to four weight rows with up to four activation rows.
 fn tile(isa: Isa, w: &[&[u8]], x: &[Row]) -> [[f32; TILE_COLS]; TILE_ROWS] {
     if w.len() < TILE_ROWS {
         // The band's last rows, one at a time.
@@ -440,6 +443,7 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::blocks::PREFILL_ROWS;
     use candle_core::quantized::k_quants::{BlockQ8_0, GgmlType};
 
     fn random(len: usize, seed: u32) -> Vec<f32> {
@@ -454,29 +458,23 @@ mod tests {
             .collect()
     }
 
-    fn blocks_as_bytes(w: &[f32]) -> Vec<u8> {
+    /// candle's Q8_0 blocks of `w`.
+    fn blocks(w: &[f32]) -> Vec<BlockQ8_0> {
         let mut blocks = vec![BlockQ8_0::zeros(); w.len() / BLOCK];
         BlockQ8_0::from_float(w, &mut blocks);
         blocks
-            .iter()
-            .flat_map(|b| {
-                // SAFETY: `BlockQ8_0` is ggml's `repr(C)` block of 34 bytes.
-                unsafe {
-                    std::slice::from_raw_parts((b as *const BlockQ8_0).cast::<u8>(), BLOCK_BYTES)
-                }
-                .to_vec()
-            })
-            .collect()
+    }
+
+    fn as_bytes(blocks: &[BlockQ8_0]) -> &[u8] {
+        // SAFETY: `BlockQ8_0` is ggml's `repr(C)` block of 34 bytes.
+        unsafe { std::slice::from_raw_parts(blocks.as_ptr().cast(), blocks.len() * BLOCK_BYTES) }
     }
 
     #[test]
     fn activations_quantize_as_candles_q8_0_blocks() {
         let x = random(4 * 64, 3);
         let ours = Activations::quantize(&x, 64);
-        let mut blocks = vec![BlockQ8_0::zeros(); x.len() / BLOCK];
-        BlockQ8_0::from_float(&x, &mut blocks);
-        let bytes = blocks_as_bytes(&x);
-        for (b, block) in bytes.chunks_exact(BLOCK_BYTES).enumerate() {
+        for (b, block) in as_bytes(&blocks(&x)).chunks_exact(BLOCK_BYTES).enumerate() {
             let scale = f16::from_le_bytes([block[0], block[1]]).to_f32();
             assert_eq!(ours.scales[b], scale);
             let quants: Vec<i8> = block[2..].iter().map(|&q| q as i8).collect();
@@ -486,24 +484,18 @@ mod tests {
 
     #[test]
     fn every_instruction_set_equals_candles_block_dot() {
-        // Weight rows that fill neither a band nor a tile; activation rows that fill neither
-        // a chunk nor a tile pair.
+        // Weight rows that fill neither a band nor a tile; activation rows that fill no
+        // tile of four nor pair, up to the most a product takes here (a prefill's rows take
+        // the banded GEMM).
         let (n, k) = (BAND_ROWS + 7, 256);
-        let w = random(n * k, 1);
-        let bytes = blocks_as_bytes(&w);
-        let wblocks: Vec<BlockQ8_0> = {
-            let mut b = vec![BlockQ8_0::zeros(); n * k / BLOCK];
-            BlockQ8_0::from_float(&w, &mut b);
-            b
-        };
-        for m in [1, 2, ACTIVATION_CHUNK + 3] {
+        let wblocks = blocks(&random(n * k, 1));
+        for m in [1, 2, 7, PREFILL_ROWS - 1] {
             let x = random(m * k, 2 + m as u32);
-            let mut xblocks = vec![BlockQ8_0::zeros(); m * k / BLOCK];
-            BlockQ8_0::from_float(&x, &mut xblocks);
+            let xblocks = blocks(&x);
             let acts = Activations::quantize(&x, k);
             for isa in Isa::available() {
                 let mut out = vec![0f32; m * n];
-                matmul(isa, &bytes, n, &acts, &mut out);
+                matmul(isa, as_bytes(&wblocks), n, &acts, &mut out);
                 for i in 0..m {
                     for j in 0..n {
                         let xb = &xblocks[i * k / BLOCK..(i + 1) * k / BLOCK];

@@ -60,11 +60,9 @@ pub struct SelectionSettings {
     pub attention_layer: usize,
     pub reuse_layers: Vec<usize>,
     pub growth_smoothing: f32,
-    pub static_reference: StaticReference,
-    pub max_reuse_age: usize,
-    /// The scene gate beside θ_m: it fires on steps of its own.
-    pub scene_gate: SceneGate,
-    pub scene_gate_threshold: f32,
+    /// The stale-cache knobs (the scene gate beside θ_m fires on steps of its own).
+    #[serde(flatten)]
+    pub stale: StaleCacheVariant,
     /// The frames' preparation: the margins, and so θ_m, depend on the pixels.
     pub image_pipeline: ImagePipeline,
     pub center_crop: bool,
@@ -80,10 +78,7 @@ impl SelectionSettings {
             attention_layer: engine.attention_layer(),
             reuse_layers: engine.reuse_layers().to_vec(),
             growth_smoothing: cache.growth_smoothing,
-            static_reference: cache.static_reference,
-            max_reuse_age: cache.max_reuse_age,
-            scene_gate: cache.scene_gate,
-            scene_gate_threshold: cache.scene_gate_threshold,
+            stale: StaleCacheVariant::of(cache),
             image_pipeline: engine.preprocessing().pipeline,
             center_crop: engine.preprocessing().center_crop,
         }
@@ -169,15 +164,6 @@ impl StaleCacheVariant {
             max_reuse_age: cache.max_reuse_age,
             scene_gate: cache.scene_gate,
             scene_gate_threshold: cache.scene_gate_threshold,
-        }
-    }
-
-    fn of_selection(s: &SelectionSettings) -> Self {
-        Self {
-            static_reference: s.static_reference,
-            max_reuse_age: s.max_reuse_age,
-            scene_gate: s.scene_gate,
-            scene_gate_threshold: s.scene_gate_threshold,
         }
     }
 
@@ -320,11 +306,13 @@ pub fn calibrate(
     let (full_margins, steps) = full_margins.context("no variant to calibrate")?;
     let chosen = best_variant(&curves, target).unwrap_or(0);
     let winner = curves[chosen].clone();
-    engine.set_cache_config(winner.variant.apply(&opts.cache))?;
     let calibration = Calibration {
         bag: opts.bag.display().to_string(),
         target,
-        selection: SelectionSettings::of(engine),
+        selection: SelectionSettings {
+            stale: winner.variant,
+            ..SelectionSettings::of(engine)
+        },
         margin_threshold: winner.margin_threshold,
         steps,
         full_margins,
@@ -390,10 +378,10 @@ fn params_yaml(c: &Calibration, theta: f32) -> String {
         s.attention_layer,
         s.reuse_layers,
         s.growth_smoothing,
-        s.static_reference.as_str(),
-        s.max_reuse_age,
-        s.scene_gate.as_str(),
-        s.scene_gate_threshold,
+        s.stale.static_reference.as_str(),
+        s.stale.max_reuse_age,
+        s.stale.scene_gate.as_str(),
+        s.stale.scene_gate_threshold,
         s.image_pipeline.as_str(),
         s.center_crop
     )
@@ -441,7 +429,7 @@ fn variant_table(md: &mut String, c: &Calibration) {
     let _ = writeln!(
         md,
         "Chosen variant: **{}**.\n\n| stale-cache variant | θ_m | token agreement | gate rate | TFLOPs / full (prefill) |\n|---|---:|---:|---:|---:|",
-        StaleCacheVariant::of_selection(&c.selection).label()
+        c.selection.stale.label()
     );
     for v in &c.variants {
         let row = match v.chosen() {

@@ -9,7 +9,7 @@ use super::common::{load_engine, CacheKnobs, ModelArgs};
 use gated_vla::policy::cache_config::SceneGate;
 use gated_vla::policy::{CacheMode, StaticReference, Sweep};
 use gated_vla::replay::bag::write::{write_episodes, Episode};
-use gated_vla::replay::calibrate::{calibrate, StaleCacheVariant, Target, VariantGrid};
+use gated_vla::replay::calibrate::{calibrate, Target, VariantGrid};
 use gated_vla::replay::ReplayOptions;
 use gated_vla::sim::tasks::Suite;
 use gated_vla::sim::{dataset, SELECTION_SEEDS};
@@ -146,7 +146,7 @@ pub fn calibrate_cmd(args: CalibrateArgs) -> Result<()> {
     match calibration.margin_threshold {
         Some(t) => eprintln!(
             "θ_m = {t} ({}) meets {target:?} over {} steps",
-            StaleCacheVariant::of(engine.cache_config()).label(),
+            calibration.selection.stale.label(),
             calibration.steps
         ),
         None => eprintln!("no θ_m of the grid meets {target:?}"),
