@@ -2,6 +2,7 @@
 //! the ratios to full are measured under the same machine load, and, with a PyTorch peer,
 //! alternated with the same checkpoint in PyTorch eager.
 
+pub mod fleet;
 pub mod frames;
 pub mod goldens;
 pub mod peer;
@@ -209,9 +210,13 @@ struct BenchEpisode {
 
 impl BenchEpisode {
     fn new(frames: usize) -> Self {
+        Self::with_seeds(frames, 7, 11)
+    }
+
+    fn with_seeds(frames: usize, scene: u64, wrist: u64) -> Self {
         Self {
-            scene: SyntheticEpisode::new(320, 240, frames, 7),
-            wrist: SyntheticEpisode::new(320, 240, frames, 11),
+            scene: SyntheticEpisode::new(320, 240, frames, scene),
+            wrist: SyntheticEpisode::new(320, 240, frames, wrist),
         }
     }
 

@@ -144,6 +144,15 @@ struct RowContext {
     attention_pick: Option<(Vec<u32>, Vec<u32>)>,
 }
 
+/// One sequence's part of a layer's attention: its rows and its store's K/V at that layer.
+#[derive(Clone, Copy)]
+struct AttentionInput<'a> {
+    rows: &'a RowContext,
+    kv_len: usize,
+    keys: &'a Tensor,
+    values: &'a Tensor,
+}
+
 impl RowContext {
     /// The rows' causal mask over `kv_len` keys (`None` where every row sees them all).
     fn mask(&self, kv_len: usize, device: &Device) -> Result<Option<&Tensor>> {
@@ -198,16 +207,42 @@ impl Attention {
         ))
     }
 
-    /// Returns the attention output `[n, hidden]` and, if asked, head-mean probabilities.
+    /// The attention output `[rows, hidden]` of packed rows, one run of them per sequence in
+    /// `sequences`' order, and each sequence's head-mean probabilities if asked. The
+    /// projections run on every sequence's rows at once; attention, on each one's own store.
     fn forward(
         &self,
         xs: &Tensor,
-        rows: &RowContext,
-        kv_len: usize,
-        keys: &Tensor,
-        values: &Tensor,
+        sequences: &[AttentionInput],
+    ) -> Result<(Tensor, Vec<Option<Tensor>>)> {
+        let qkv = self.qkv_proj.forward(&xs.unsqueeze(0)?)?;
+        let mut outs = Vec::with_capacity(sequences.len());
+        let mut head_means = Vec::with_capacity(sequences.len());
+        let mut offset = 0;
+        for seq in sequences {
+            let n = seq.rows.positions.len();
+            let (out, head_mean) = self.sequence_attention(&qkv.narrow(1, offset, n)?, seq)?;
+            outs.push(out);
+            head_means.push(head_mean);
+            offset += n;
+        }
+        Ok((self.o_proj.forward(&Tensor::cat(&outs, 0)?)?, head_means))
+    }
+
+    /// One sequence's attention from its rows' q/k/v `[1, n, (heads + 2 kv_heads) * head_dim]`:
+    /// its computed K/V written into its store, `[n, heads * head_dim]` out.
+    fn sequence_attention(
+        &self,
+        qkv: &Tensor,
+        seq: &AttentionInput,
     ) -> Result<(Tensor, Option<Tensor>)> {
-        let (q, k, v) = self.split_heads(&self.qkv_proj.forward(&xs.unsqueeze(0)?)?)?;
+        let AttentionInput {
+            rows,
+            kv_len,
+            keys,
+            values,
+        } = *seq;
+        let (q, k, v) = self.split_heads(qkv)?;
         let q = candle_nn::rotary_emb::rope(&q, &rows.cos, &rows.sin)?;
         let k = candle_nn::rotary_emb::rope(&k, &rows.cos, &rows.sin)?;
         match &rows.write {
@@ -230,17 +265,16 @@ impl Attention {
             causal_positions: rows.causal.then_some(rows.positions.as_slice()),
             probs_of_rows: rows.attention_pick.as_ref().map_or(&[], |(rows, _)| rows),
         };
-        let (out, head_mean) = if fused.fusable() {
+        if fused.fusable() {
             // The kernel reads the positions itself; no mask is made for it.
             let fused = fused.forward()?;
-            (
+            Ok((
                 fused.out,
                 rows.attention_pick.is_some().then_some(fused.head_mean),
-            )
+            ))
         } else {
-            self.composed_attention(&q, rows, kv_len, scale, keys, values)?
-        };
-        Ok((self.o_proj.forward(&out)?, head_mean))
+            self.composed_attention(&q, rows, kv_len, scale, keys, values)
+        }
     }
 
     /// `forward`'s attention through candle's ops (f16/bf16 compute): `[n, hidden]` and the
@@ -428,7 +462,81 @@ impl Llama {
     }
 
     pub fn forward(&self, pass: &LlamaPass, store: &KvStore) -> Result<LlamaOutput> {
-        let device = pass.embeddings.device();
+        let mut outputs = self.forward_batch(&[(pass, store)])?;
+        Ok(outputs.pop().expect("one output per pass"))
+    }
+
+    /// Several sequences, each with its own pass and K/V store, through one forward: every
+    /// layer's projections and MLP run on the rows of all of them packed together (one GEMM
+    /// where there would be one per sequence), attention per sequence on its own store. One
+    /// output per sequence, in order.
+    pub fn forward_batch(&self, batch: &[(&LlamaPass, &KvStore)]) -> Result<Vec<LlamaOutput>> {
+        let Some((first, _)) = batch.first() else {
+            return Ok(Vec::new());
+        };
+        for (pass, store) in batch {
+            self.check_pass(pass, store)?;
+        }
+        let device = first.embeddings.device();
+        let embeddings: Vec<Tensor> = batch.iter().map(|(p, _)| p.embeddings.clone()).collect();
+        let mut hidden = Tensor::cat(&embeddings, 0)?;
+        let mut rows = batch
+            .iter()
+            .map(|(pass, _)| self.row_context(pass.positions.to_vec(), pass, device))
+            .collect::<Result<Vec<_>>>()?;
+        let mut attention: Vec<Vec<LayerAttention>> = batch.iter().map(|_| Vec::new()).collect();
+        for (l, layer) in self.layers.iter().enumerate() {
+            if let Some(keep) = self.narrow_to_layer(l, batch, &mut rows, device)? {
+                hidden = hidden.index_select(&Tensor::new(keep, device)?, 0)?;
+            }
+            let sequences: Vec<AttentionInput> = batch
+                .iter()
+                .zip(&rows)
+                .map(|((pass, store), rows)| AttentionInput {
+                    rows,
+                    kv_len: pass.kv_len,
+                    keys: &store.keys[l],
+                    values: &store.values[l],
+                })
+                .collect();
+            let residual = hidden.clone();
+            let normed = layer.input_layernorm.forward(&hidden)?;
+            let (attn_out, probs) = layer.self_attn.forward(&normed, &sequences)?;
+            for ((probs, rows), kept) in probs.into_iter().zip(&rows).zip(&mut attention) {
+                if let (Some(probs), Some((_, positions))) = (probs, &rows.attention_pick) {
+                    kept.push(LayerAttention {
+                        positions: positions.clone(),
+                        probs,
+                    });
+                }
+            }
+            hidden = (residual + attn_out)?;
+            let mlp_out = layer
+                .mlp
+                .forward(&layer.post_attention_layernorm.forward(&hidden)?)?;
+            hidden = (hidden + mlp_out)?;
+        }
+        let logits = self
+            .lm_head
+            .forward(&self.pick_rows(&hidden, &rows, batch.iter().map(|(p, _)| p.logits_at))?)?
+            .to_dtype(DType::F32)?;
+        let states = self.pick_rows(&hidden, &rows, batch.iter().map(|(p, _)| p.hidden_at))?;
+        let (mut logits_offset, mut hidden_offset) = (0, 0);
+        let mut outputs = Vec::with_capacity(batch.len());
+        for ((pass, _), attention) in batch.iter().zip(attention) {
+            let (n_logits, n_hidden) = (pass.logits_at.len(), pass.hidden_at.len());
+            outputs.push(LlamaOutput {
+                logits: logits.narrow(0, logits_offset, n_logits)?,
+                attention,
+                hidden: states.narrow(0, hidden_offset, n_hidden)?,
+            });
+            logits_offset += n_logits;
+            hidden_offset += n_hidden;
+        }
+        Ok(outputs)
+    }
+
+    fn check_pass(&self, pass: &LlamaPass, store: &KvStore) -> Result<()> {
         let max_pos = pass.positions.last().copied().unwrap_or(0) as usize;
         if pass.kv_len > store.capacity
             || max_pos >= pass.kv_len
@@ -441,56 +549,54 @@ impl Llama {
                 store.capacity
             );
         }
-        let mut hidden = pass.embeddings.clone();
-        let mut rows = self.row_context(pass.positions.to_vec(), pass, device)?;
-        let mut attention = Vec::new();
-        for (l, layer) in self.layers.iter().enumerate() {
-            if let Some(planned) = pass.layer_positions.map(|p| &p[l]) {
-                if planned.len() != rows.positions.len() {
-                    let keep = subset_indices(&rows.positions, planned)?;
-                    hidden = hidden.index_select(&Tensor::new(keep, device)?, 0)?;
-                    rows = self.row_context(planned.clone(), pass, device)?;
+        Ok(())
+    }
+
+    /// Moves each sequence to the rows its pass computes at layer `l`; the packed rows to
+    /// keep, or `None` when every sequence computes the rows it had.
+    fn narrow_to_layer(
+        &self,
+        l: usize,
+        batch: &[(&LlamaPass, &KvStore)],
+        rows: &mut [RowContext],
+        device: &Device,
+    ) -> Result<Option<Vec<u32>>> {
+        let (mut keep, mut narrowed, mut offset) = (Vec::new(), false, 0u32);
+        for ((pass, _), rows) in batch.iter().zip(rows.iter_mut()) {
+            let n = rows.positions.len() as u32;
+            match pass.layer_positions.map(|p| &p[l]) {
+                Some(planned) if planned.len() != rows.positions.len() => {
+                    let kept = subset_indices(&rows.positions, planned)?;
+                    keep.extend(kept.iter().map(|i| i + offset));
+                    *rows = self.row_context(planned.clone(), pass, device)?;
+                    narrowed = true;
                 }
+                _ => keep.extend(offset..offset + n),
             }
-            let residual = hidden.clone();
-            let normed = layer.input_layernorm.forward(&hidden)?;
-            let (attn_out, probs) = layer.self_attn.forward(
-                &normed,
-                &rows,
-                pass.kv_len,
-                &store.keys[l],
-                &store.values[l],
-            )?;
-            if let (Some(probs), Some((_, positions))) = (probs, &rows.attention_pick) {
-                attention.push(LayerAttention {
-                    positions: positions.clone(),
-                    probs,
-                });
-            }
-            hidden = (residual + attn_out)?;
-            let mlp_out = layer
-                .mlp
-                .forward(&layer.post_attention_layernorm.forward(&hidden)?)?;
-            hidden = (hidden + mlp_out)?;
+            offset += n;
         }
-        let pick = |at: &[u32]| -> Result<Tensor> {
-            if at.is_empty() {
-                return Tensor::zeros((0, self.cfg.hidden_size), hidden.dtype(), device);
-            }
-            let rows = subset_indices(&rows.positions, at)?;
-            self.norm
-                .forward(&hidden.index_select(&Tensor::new(rows, device)?, 0)?)
-        };
-        let logits = self
-            .lm_head
-            .forward(&pick(pass.logits_at)?)?
-            .to_dtype(DType::F32)?;
-        let hidden = pick(pass.hidden_at)?;
-        Ok(LlamaOutput {
-            logits,
-            attention,
-            hidden,
-        })
+        Ok(narrowed.then_some(keep))
+    }
+
+    /// The final-normed hidden states at each sequence's positions `at`, packed in the
+    /// batch's order.
+    fn pick_rows<'p>(
+        &self,
+        hidden: &Tensor,
+        rows: &[RowContext],
+        at: impl Iterator<Item = &'p [u32]>,
+    ) -> Result<Tensor> {
+        let (mut picked, mut offset) = (Vec::new(), 0u32);
+        for (at, rows) in at.zip(rows) {
+            let indices = subset_indices(&rows.positions, at)?;
+            picked.extend(indices.iter().map(|i| i + offset));
+            offset += rows.positions.len() as u32;
+        }
+        if picked.is_empty() {
+            return Tensor::zeros((0, self.cfg.hidden_size), hidden.dtype(), hidden.device());
+        }
+        self.norm
+            .forward(&hidden.index_select(&Tensor::new(picked, hidden.device())?, 0)?)
     }
 
     /// Teacher-forced training forward: `embeddings` `[b, t, hidden]` (positions 0..t, causal),

@@ -212,10 +212,22 @@ impl OpenVla {
 
     /// Per-tower patch features of a prepared frame: `[patches, D]` each.
     pub fn vision_features(&self, frame: &RgbImage) -> Result<Vec<Tensor>> {
+        self.vision_features_batch(&[frame])?
+            .into_iter()
+            .map(|t| Ok(t.squeeze(0)?))
+            .collect()
+    }
+
+    /// Each tower's patch features `[frames, patches, dim]` of prepared frames, every frame
+    /// in one batch.
+    fn vision_features_batch(&self, frames: &[&RgbImage]) -> Result<Vec<Tensor>> {
         use rayon::prelude::*;
         let features = |tower: &Tower| -> Result<Tensor> {
-            let pixels = normalized_pixels(frame, tower.mean, tower.std, self.dtype, &self.device)?;
-            Ok(tower.vit.forward(&pixels)?.squeeze(0)?)
+            let pixels = frames
+                .iter()
+                .map(|f| normalized_pixels(f, tower.mean, tower.std, self.dtype, &self.device))
+                .collect::<Result<Vec<_>>>()?;
+            Ok(tower.vit.forward(&Tensor::cat(&pixels, 0)?)?)
         };
         // On the CPU the towers share the thread pool; a GPU queues them on one stream.
         if crate::kernels::native_device(&self.device) {
@@ -227,8 +239,21 @@ impl OpenVla {
 
     /// Projected patch embeddings `[patches, hidden]` of a prepared frame.
     pub fn patch_embeddings(&self, frame: &RgbImage) -> Result<Tensor> {
-        let features = Tensor::cat(&self.vision_features(frame)?, 1)?;
-        Ok(self.projector.forward(&features)?)
+        let mut one = self.patch_embeddings_batch(&[frame])?;
+        one.pop().context("no patch embeddings")
+    }
+
+    /// Projected patch embeddings `[patches, hidden]` of each prepared frame, the towers and
+    /// the projector run once on all of them.
+    pub fn patch_embeddings_batch(&self, frames: &[&RgbImage]) -> Result<Vec<Tensor>> {
+        if frames.is_empty() {
+            return Ok(Vec::new());
+        }
+        let features = Tensor::cat(&self.vision_features_batch(frames)?, 2)?;
+        let projected = self.projector.forward(&features)?;
+        (0..frames.len())
+            .map(|i| Ok(projected.get(i)?))
+            .collect()
     }
 
     /// `[BOS] + patch embeddings + embeddings of prompt_ids[1..]`, one row per position.

@@ -47,6 +47,9 @@ pub fn reuse_age_histogram(ages: &[u32]) -> Vec<u32> {
 
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Latency {
+    /// Waiting for the engine behind other robots' batch (the node's scheduler); not in
+    /// `total`, which is the step's own.
+    pub queue: f64,
     pub preprocess: f64,
     pub vision: f64,
     pub selection: f64,
@@ -98,6 +101,9 @@ pub struct StepReport {
     /// Milliseconds; serialized by the step record, which keeps it out of replay's files.
     #[serde(skip)]
     pub latency_ms: Latency,
+    /// The robots whose steps ran in this step's forward (1: alone).
+    #[serde(skip)]
+    pub batch_size: usize,
 }
 
 #[cfg(test)]

@@ -353,6 +353,7 @@ fn run_timing(run: &RunResult) -> RunTiming {
             p95: quantile(&totals, 0.95),
         },
         latency_ms_mean: Latency {
+            queue: stage(|x| x.queue),
             preprocess: stage(|x| x.preprocess),
             vision: stage(|x| x.vision),
             selection: stage(|x| x.selection),

@@ -167,6 +167,11 @@ pub struct BenchArgs {
     /// token agreement with it.
     #[arg(long)]
     float_baseline: bool,
+    /// Serve fleets of these sizes instead (e.g. 1,2,4): each robot its own engine and
+    /// synthetic episode on one model, every step one batched forward, in the first of
+    /// --modes; prints throughput and latency against the first size.
+    #[arg(long, value_delimiter = ',')]
+    robots: Vec<usize>,
 }
 
 /// What the benchmark asks of its random-weight checkpoints.
@@ -239,11 +244,18 @@ pub fn bench(args: BenchArgs) -> Result<()> {
                 .unwrap_or_else(gated_vla::bench::peer::default_script),
         }),
     };
-    let report = gated_vla::bench::run(ckpt, &options)?;
-    print!("{}", gated_vla::bench::markdown(&report));
+    let json = if args.robots.is_empty() {
+        let report = gated_vla::bench::run(ckpt, &options)?;
+        print!("{}", gated_vla::bench::markdown(&report));
+        serde_json::to_string_pretty(&report)?
+    } else {
+        let report = gated_vla::bench::fleet::run(&ckpt, &args.robots, &options)?;
+        println!("CPU: {}", gated_vla::bench::rates::cpu_model());
+        print!("{}", gated_vla::bench::fleet::markdown(&report));
+        serde_json::to_string_pretty(&report)?
+    };
     if let Some(out) = &args.out {
-        std::fs::write(out, serde_json::to_string_pretty(&report)?)
-            .with_context(|| format!("cannot write {}", out.display()))?;
+        std::fs::write(out, json).with_context(|| format!("cannot write {}", out.display()))?;
     }
     Ok(())
 }

@@ -12,6 +12,7 @@ use crate::policy::task_relevance::task_relevant_patches;
 use crate::policy::{CacheMode, CacheState, StaticReference};
 
 /// The reuse decision for one step.
+#[derive(Clone)]
 pub(super) struct Plan {
     pub cache_state: CacheState,
     pub gate_fired: bool,

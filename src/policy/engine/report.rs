@@ -98,6 +98,7 @@ impl Engine {
                 decode_steps,
             ),
             latency_ms: Latency::default(),
+            batch_size: 1,
         }
     }
 }
