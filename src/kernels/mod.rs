@@ -2,9 +2,10 @@
 //! and where they serve: f32 work on the CPU ([`native_kernels`]); anything else (a GPU, or
 //! the portable set chosen for the process) takes candle's ops, which every device has.
 //!
-//! - [`Gemv`]: one row times a `[k, n]` weight. candle's GEMM packs the weight for every
-//!   product and reads it at a fraction of the memory bandwidth; a decode token is exactly such
-//!   products, so this one streams the weight once, split over the thread pool.
+//! - [`Gemv`]: up to [`STREAMED_ROWS`] rows times a `[k, n]` weight. candle's GEMM packs the
+//!   weight for every product and reads it at a fraction of the memory bandwidth; a decode
+//!   token (one robot's row, or a batch of robots' rows) is exactly such products, so this one
+//!   streams the weight once for all its rows, split over the thread pool.
 //! - [`RowDot`]: the same for a weight kept as published, `[n, k]` (the LM head).
 //! - [`silu_mul`]: Llama's `silu(gate) * up` over a fused `[rows, 2m]` gate/up output, in one
 //!   pass and on every thread (candle's unary and binary maps run on one thread).
@@ -32,7 +33,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use candle_core::{CpuStorage, Device, Layout, Result, Tensor};
 
 pub use elementwise::{bias_epilogue, scaled_softmax, silu_mul, transpose, Epilogue};
-pub use products::{Gemv, RowDot};
+pub use products::{Gemv, RowDot, STREAMED_ROWS};
 
 /// Set once for the process: candle's ops everywhere, as on a GPU.
 static PORTABLE_KERNELS: AtomicBool = AtomicBool::new(false);

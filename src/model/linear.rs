@@ -10,7 +10,7 @@ use candle_nn::VarBuilder;
 use super::quant::QuantSource;
 use crate::kernels::blocks::BlockWeight;
 use crate::kernels::{
-    bias_epilogue, native_device, native_kernels, transpose, Epilogue, Gemv, RowDot,
+    bias_epilogue, native_device, native_kernels, transpose, Epilogue, Gemv, RowDot, STREAMED_ROWS,
 };
 
 /// `y = x W^T (+ b)` for `W` published as `[out, in]`.
@@ -125,10 +125,11 @@ impl Linear {
         self.dims().map_or(0, |(k, n)| k * n)
     }
 
-    /// A single f32 CPU row against an inference weight takes the streaming kernel; anything
-    /// that wants a gradient keeps candle's differentiable matmul.
+    /// A few f32 CPU rows (a decoding pass, one robot's or a batch's) against an inference
+    /// weight take the streaming kernels; anything that wants a gradient keeps candle's
+    /// differentiable matmul.
     fn is_gemv(weight: &Tensor, k: usize, xs: &Tensor) -> bool {
-        xs.elem_count() == k
+        xs.elem_count() <= k * STREAMED_ROWS
             && xs.dtype() == DType::F32
             && weight.dtype() == DType::F32
             && native_kernels(xs)
