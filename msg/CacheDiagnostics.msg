@@ -28,3 +28,8 @@ uint32 limited_values
 # runs of reuse of the patches reused on this step (this step included): element i counts
 # those reused i + 1 steps in a row, the last element 8 steps or more; empty when none
 uint32[] reused_age_histogram
+# robots served by one process: the robots whose steps ran in this step's batched forward
+# (1: alone), and how long this step waited for the engine behind the batch before it; the
+# robot's latency is queue_ms + latency_ms
+uint32 batch_size
+float32 queue_ms

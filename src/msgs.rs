@@ -198,6 +198,8 @@ pub struct CacheDiagnostics {
     pub commands_enabled: bool,
     pub limited_values: u32,
     pub reused_age_histogram: Vec<u32>,
+    pub batch_size: u32,
+    pub queue_ms: f32,
 }
 
 /// std_msgs/msg/Float64: the gripper command topic.

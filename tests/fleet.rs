@@ -147,7 +147,10 @@ fn assert_batched_equals_alone(dtype: DType, margin_tolerance: f32) {
             );
             assert_eq!(a.token_ids, b.token_ids, "robot {r} step {step}: tokens");
             assert_eq!(a.cache_state, b.cache_state, "robot {r} step {step}");
-            assert_eq!(a.reused_patch_ids, b.reused_patch_ids, "robot {r} step {step}");
+            assert_eq!(
+                a.reused_patch_ids, b.reused_patch_ids,
+                "robot {r} step {step}"
+            );
             for (x, y) in a.token_margins.iter().zip(&b.token_margins) {
                 largest = largest.max((x - y).abs());
                 assert!(
@@ -202,7 +205,11 @@ fn a_robot_whose_step_fails_fails_alone() {
         .zip(&robots)
         .enumerate()
         .map(|(r, ((engine, frame), robot))| {
-            let images = if r == 1 { &two[..] } else { std::slice::from_ref(frame) };
+            let images = if r == 1 {
+                &two[..]
+            } else {
+                std::slice::from_ref(frame)
+            };
             let observation = Observation {
                 images,
                 proprio: None,
@@ -222,7 +229,10 @@ fn a_robot_whose_step_fails_fails_alone() {
         let lone = alone[r].step(&frames[r], robots[r].instruction).unwrap();
         let report = reports[r].as_ref().unwrap();
         assert_eq!(report.token_ids, lone.token_ids, "robot {r}");
-        assert_eq!(report.batch_size, 2, "robot {r} ran with the other healthy robot");
+        assert_eq!(
+            report.batch_size, 2,
+            "robot {r} ran with the other healthy robot"
+        );
     }
     // The failed robot goes on at its next frame.
     let next = batched_step(&mut batched, &frames, &robots);

@@ -211,7 +211,12 @@ fn fleet_row(
 pub fn markdown(report: &FleetReport) -> String {
     let mut out = format!(
         "{} robots' steps batched, mode {}, {} frames, {} threads, {} {}\n\n",
-        report.rows.iter().map(|r| r.robots.to_string()).collect::<Vec<_>>().join("/"),
+        report
+            .rows
+            .iter()
+            .map(|r| r.robots.to_string())
+            .collect::<Vec<_>>()
+            .join("/"),
         report.mode.as_str(),
         report.frames,
         report.threads,

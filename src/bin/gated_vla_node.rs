@@ -12,12 +12,13 @@ fn parameter_help() -> String {
          (also __node:=NAME, __ns:=/NS), --log-level LEVEL. ROS_DOMAIN_ID selects the domain.\n\n\
          Parameters (* : changes live, from the next step on; c : set while unconfigured\n\
          (cleanup first), read at configure: the model, the subscriptions' QoS and the command\n\
-         outputs are made again then):\n",
+         outputs are made again then; s : read when the process starts):\n",
     );
     for spec in specs() {
         let live = match spec.when {
             node::params::When::Live => "*",
             node::params::When::Configure => "c",
+            node::params::When::Startup => "s",
         };
         text.push_str(&format!(
             "  {live} {:<28} {}\n",

@@ -251,9 +251,7 @@ impl OpenVla {
         }
         let features = Tensor::cat(&self.vision_features_batch(frames)?, 2)?;
         let projected = self.projector.forward(&features)?;
-        (0..frames.len())
-            .map(|i| Ok(projected.get(i)?))
-            .collect()
+        (0..frames.len()).map(|i| Ok(projected.get(i)?)).collect()
     }
 
     /// `[BOS] + patch embeddings + embeddings of prompt_ids[1..]`, one row per position.

@@ -246,7 +246,13 @@ pub struct Names {
     pub node: String,
     pub namespace: String,
     remaps: Vec<(String, String)>,
+    /// A robot of several: its namespace, which prefixes the node's absolute topics.
+    robot: Option<String>,
 }
+
+/// Topics every robot of a process shares: time, the TF tree (frames carry the robot's
+/// prefix), the diagnostics aggregator's input.
+const SHARED_TOPICS: [&str; 4] = ["/clock", "/tf", "/tf_static", "/diagnostics"];
 
 impl Names {
     pub fn new(default_node: &str, ros: &RosArgs) -> Self {
@@ -265,6 +271,7 @@ impl Names {
             node,
             namespace,
             remaps: Vec::new(),
+            robot: None,
         };
         names.remaps = ros
             .remaps
@@ -272,6 +279,22 @@ impl Names {
             .map(|(from, to)| (names.expand(from), names.expand(to)))
             .collect();
         names
+    }
+
+    /// The names of robot `robot` (an absolute namespace) of several: its node in that
+    /// namespace (under the process's own), its topics under it too; remaps as given.
+    pub fn for_robot(&self, robot: &str) -> Names {
+        let namespace = if self.namespace == "/" {
+            robot.to_string()
+        } else {
+            format!("{}{robot}", self.namespace)
+        };
+        Names {
+            node: self.node.clone(),
+            robot: Some(namespace.clone()),
+            namespace,
+            remaps: self.remaps.clone(),
+        }
     }
 
     pub fn fully_qualified_node(&self) -> String {
@@ -285,7 +308,16 @@ impl Names {
     /// Absolute form of a name: `/abs`, `~/private`, or `relative` (to the namespace).
     fn expand(&self, name: &str) -> String {
         if name.starts_with('/') {
-            name.to_string()
+            // A name already under the robot's namespace is its own: resolving is idempotent.
+            match &self.robot {
+                Some(robot)
+                    if !SHARED_TOPICS.contains(&name)
+                        && !name.starts_with(&format!("{robot}/")) =>
+                {
+                    format!("{robot}{name}")
+                }
+                _ => name.to_string(),
+            }
         } else if let Some(rest) = name.strip_prefix('~') {
             format!("{}{}", self.fully_qualified_node(), rest)
         } else if self.namespace == "/" {
@@ -317,6 +349,24 @@ mod tests {
 
     fn argv(s: &str) -> Vec<String> {
         s.split_whitespace().map(String::from).collect()
+    }
+
+    #[test]
+    fn a_robot_of_several_has_its_node_and_topics_under_its_namespace() {
+        let (_, ros) = split_args(&argv("--ros-args -r /arm_b/camera/image_raw:=/cams/b")).unwrap();
+        let base = Names::new("gated_vla_node", &ros);
+        let (a, b) = (base.for_robot("/arm_a"), base.for_robot("/arm_b"));
+        assert_eq!(a.fully_qualified_node(), "/arm_a/gated_vla_node");
+        assert_eq!(a.resolve("/camera/image_raw"), "/arm_a/camera/image_raw");
+        assert_eq!(
+            a.resolve("/arm_a/camera/image_raw"),
+            "/arm_a/camera/image_raw"
+        );
+        assert_eq!(b.resolve("/camera/image_raw"), "/cams/b", "remapped");
+        assert_eq!(a.resolve("~/reset"), "/arm_a/gated_vla_node/reset");
+        for shared in ["/clock", "/tf", "/tf_static", "/diagnostics"] {
+            assert_eq!(a.resolve(shared), shared);
+        }
     }
 
     #[test]

@@ -20,6 +20,7 @@ use super::wiring::{
     ros_name, DdsOutputs, GripperClient, KeptEntities, Resubscribe, WiredSettings, Wiring,
 };
 use super::worker::Worker;
+use super::Host;
 use crate::msgs::{self, ChangeStateRequest, ChangeStateResponse, TriggerRequest};
 use crate::policy::cache_config as knob;
 use crate::policy::Engine;
@@ -69,6 +70,8 @@ pub struct Rewiring {
 pub struct Managed {
     shared: Arc<Shared>,
     startup: StartupParameters,
+    /// The engine thread and models this robot shares with the process's others.
+    host: Host,
     rewiring: Rewiring,
     /// What the "ready" line names: the node, its domain and topics.
     banner: String,
@@ -127,7 +130,7 @@ impl Managed {
     pub fn new(
         w: &mut Wiring,
         shared: Arc<Shared>,
-        startup: StartupParameters,
+        (startup, host): (StartupParameters, Host),
         (outputs, rewiring): (DdsOutputs, Rewiring),
         banner: String,
     ) -> Result<Self> {
@@ -135,6 +138,7 @@ impl Managed {
         Ok(Self {
             shared,
             startup,
+            host,
             rewiring,
             banner,
             phase: Mutex::new(Some(Phase::Unconfigured(Box::new(outputs)))),
@@ -337,8 +341,11 @@ impl Managed {
         // The parameters as they are now: configure-time ones may have changed since start.
         let mut startup = self.startup.clone();
         startup.settings = self.shared.settings();
+        let models = self.host.models.clone();
+        let span = tracing::Span::current();
         let (engine, startup) = smol::unblock(move || {
-            let engine = build_engine(&mut startup)?;
+            let _robot = span.enter();
+            let engine = build_engine(&mut startup, &models)?;
             anyhow::Ok((engine, startup))
         })
         .await?;
@@ -362,10 +369,17 @@ impl Managed {
         outputs: DdsOutputs,
     ) -> Result<JoinHandle<(Engine, DdsOutputs)>> {
         self.shared.prepare_worker();
-        let worker = Worker::new(engine, Arc::clone(&self.shared), outputs)?;
+        let worker = Worker::new(
+            engine,
+            Arc::clone(&self.shared),
+            outputs,
+            &self.host.scheduler,
+        )?;
+        // The robot's span (a process serving several) goes with its worker.
+        let span = tracing::Span::current();
         std::thread::Builder::new()
             .name("inference".into())
-            .spawn(move || worker.run())
+            .spawn(move || span.in_scope(|| worker.run()))
             .context("cannot start the inference thread")
     }
 

@@ -39,12 +39,15 @@ use ros2_client::{
     Context, ContextOptions, Message, Node, NodeName, Publisher, Server, ServiceMapping,
     ServiceTypeName,
 };
+use tracing::Instrument;
 
 use crate::msgs;
 use crate::ros::*;
+use crate::runtime::ModelCache;
 use args::{Names, RosArgs};
 use lifecycle::Transition;
 use managed::{Managed, Rewiring};
+use planner::Scheduler;
 use run_policy::RunPolicyServer;
 use shared::{Fault, Shared};
 use startup::{node_options, startup_parameters};
@@ -280,95 +283,155 @@ async fn start(managed: &Managed, node: &RefCell<Node>, fqn: &str, autostart: bo
     Ok(())
 }
 
-/// Runs the node until Ctrl-C (SIGINT) or SIGTERM. It starts unconfigured and waits for
-/// `~/change_state`; with `autostart` it configures and activates itself, and a checkpoint
-/// that does not load ends it.
-pub fn run(ros: RosArgs, autostart: bool) -> Result<()> {
-    let names = Names::new(DEFAULT_NODE_NAME, &ros);
-    let fqn = names.fully_qualified_node();
-    let startup = startup_parameters(&ros, &fqn)?;
-    let domain = domain_id()?;
-    let settings = startup.settings.clone();
-    let shared = Arc::new(Shared::new(settings.clone()));
-    let started = Arc::new(AtomicBool::new(false));
+/// What the robots of one process share: the engine thread that batches their steps, and
+/// the models they load (one per checkpoint, load options and device).
+#[derive(Clone)]
+pub struct Host {
+    pub scheduler: Scheduler,
+    pub models: ModelCache,
+}
 
+/// Runs the node until Ctrl-C (SIGINT) or SIGTERM: one robot on the global topics, or with
+/// the `robots` parameter one node per robot, all on one DDS participant, one model and one
+/// batching engine thread. Each starts unconfigured and waits for `~/change_state`; with
+/// `autostart` each configures and activates itself, and a checkpoint that does not load
+/// ends the process.
+pub fn run(ros: RosArgs, autostart: bool) -> Result<()> {
+    let base = Names::new(DEFAULT_NODE_NAME, &ros);
+    let robots = startup_parameters(&ros, &base.fully_qualified_node())?
+        .settings
+        .robots;
+    let names: Vec<Names> = if robots.is_empty() {
+        vec![base]
+    } else {
+        robots.iter().map(|r| base.for_robot(r)).collect()
+    };
+    let domain = domain_id()?;
     let context = Context::with_options(ContextOptions::new().domain_id(domain)).map_err(|e| {
         anyhow::anyhow!("cannot create the DDS participant on domain {domain}: {e:?}")
     })?;
-    let node_name = NodeName::new(&names.namespace, &names.node)
-        .map_err(|e| anyhow::anyhow!("bad node name {fqn:?}: {e:?}"))?;
-    let mut node = context
-        .new_node(node_name, node_options(&startup.values, &shared, &started))
-        .map_err(|e| anyhow::anyhow!("cannot create node {fqn}: {e:?}"))?;
-    logging::attach_rosout(node.logging_handle());
-
-    let mut w = Wiring {
-        node: &mut node,
-        names: &names,
+    let host = Host {
+        scheduler: Scheduler::start()?,
+        models: ModelCache::default(),
     };
-    let inputs = Inputs::subscribe(&mut w, &settings)?;
-    let image_topics = inputs.image_topics.clone();
-    let (run_policy, step_events) = RunPolicyServer::new(&mut w)?;
-    shared.set_task_events(step_events.clone());
-    let (outputs, gripper_client) = DdsOutputs::advertise(&mut w, &settings, step_events.clone())?;
-    let diagnostics = w.advertise(DIAGNOSTICS_TOPIC, ("diagnostic_msgs", "DiagnosticArray"))?;
-    let resets = reset_server(&mut w)?;
-    let banner = format!(
-        "node {fqn}, domain {domain}, image {}, instruction {}",
-        names.resolve(IMAGE_TOPIC),
-        names.resolve(INSTRUCTION_TOPIC)
-    );
-    let (rewiring, resubscriptions, gripper_clients) = rewiring(&names, step_events, &settings);
-    let kept = Arc::clone(&rewiring.kept);
-    let managed = Managed::new(
-        &mut w,
-        Arc::clone(&shared),
-        startup,
-        (outputs, rewiring),
-        banner,
-    )?;
-    let parameter_services = param_services::ParameterServices::new(&mut node, &fqn)?;
-    let spinner = node
-        .spinner()
-        .map_err(|e| anyhow::anyhow!("cannot create the spinner: {e:?}"))?;
-    started.store(true, Ordering::SeqCst);
-    // Shared by the tasks below, each borrowing it for a call at a time: a configure makes
-    // subscriptions and publishers again through `&mut Node` while the others run.
-    let node = RefCell::new(node);
-
     let (stop_tx, stop_rx) = smol::channel::bounded::<()>(1);
     ctrlc::set_handler(move || {
-        let _ = stop_tx.try_send(());
+        // Closed, the channel wakes every robot's task.
+        stop_tx.close();
     })
     .context("cannot install the Ctrl-C handler")?;
+    let several = names.len() > 1;
+    let robots = names.into_iter().enumerate().map(|(i, names)| {
+        // Several robots' lines say whose they are.
+        let span = if several {
+            tracing::info_span!("robot", node = %names.fully_qualified_node())
+        } else {
+            tracing::Span::none()
+        };
+        let robot = Robot {
+            context: &context,
+            ros: &ros,
+            names,
+            host: host.clone(),
+            domain,
+            rosout: i == 0,
+        };
+        robot.serve(autostart, stop_rx.clone()).instrument(span)
+    });
+    smol::block_on(futures::future::try_join_all(robots)).map(|_| ())
+}
 
-    // The node signals its spinner to stop when dropped, over a channel the spinner owns
-    // (ros2-client node.rs:641-648, 1467-1474): the spinner must outlive the node.
-    let mut spin = Box::pin(spinner.spin().fuse());
-    let start = start(&managed, &node, &fqn, autostart);
-    let all = async {
-        futures::join!(
-            serve_inputs(&node, &names, &shared, (inputs, &kept), resubscriptions),
-            serve_resets(&resets, &shared),
-            watch(&node, &shared, &diagnostics, &image_topics, &fqn),
-            parameter_services.run(&node, &shared),
-            serve_gripper((gripper_client, &kept), gripper_clients),
-            run_policy.run(&shared),
-            managed.serve(&node),
-        )
-    };
-    let result = smol::block_on(async {
-        futures::select! {
+/// One robot's node: its parameters, lifecycle, topics and services.
+struct Robot<'a> {
+    context: &'a Context,
+    ros: &'a RosArgs,
+    names: Names,
+    host: Host,
+    domain: u16,
+    /// Whether this node carries the process's log to /rosout (one node does).
+    rosout: bool,
+}
+
+impl Robot<'_> {
+    async fn serve(self, autostart: bool, stop: smol::channel::Receiver<()>) -> Result<()> {
+        let names = &self.names;
+        let fqn = names.fully_qualified_node();
+        let startup = startup_parameters(self.ros, &fqn)?;
+        let settings = startup.settings.clone();
+        let shared = Arc::new(Shared::new(settings.clone()));
+        let started = Arc::new(AtomicBool::new(false));
+        let node_name = NodeName::new(&names.namespace, &names.node)
+            .map_err(|e| anyhow::anyhow!("bad node name {fqn:?}: {e:?}"))?;
+        let mut node = self
+            .context
+            .new_node(node_name, node_options(&startup.values, &shared, &started))
+            .map_err(|e| anyhow::anyhow!("cannot create node {fqn}: {e:?}"))?;
+        if self.rosout {
+            logging::attach_rosout(node.logging_handle());
+        }
+
+        let mut w = Wiring {
+            node: &mut node,
+            names,
+        };
+        let inputs = Inputs::subscribe(&mut w, &settings)?;
+        let image_topics = inputs.image_topics.clone();
+        let (run_policy, step_events) = RunPolicyServer::new(&mut w)?;
+        shared.set_task_events(step_events.clone());
+        let (outputs, gripper_client) =
+            DdsOutputs::advertise(&mut w, &settings, step_events.clone())?;
+        let diagnostics = w.advertise(DIAGNOSTICS_TOPIC, ("diagnostic_msgs", "DiagnosticArray"))?;
+        let resets = reset_server(&mut w)?;
+        let banner = format!(
+            "node {fqn}, domain {}, image {}, instruction {}",
+            self.domain,
+            names.resolve(IMAGE_TOPIC),
+            names.resolve(INSTRUCTION_TOPIC)
+        );
+        let (rewiring, resubscriptions, gripper_clients) = rewiring(names, step_events, &settings);
+        let kept = Arc::clone(&rewiring.kept);
+        let managed = Managed::new(
+            &mut w,
+            Arc::clone(&shared),
+            (startup, self.host.clone()),
+            (outputs, rewiring),
+            banner,
+        )?;
+        let parameter_services = param_services::ParameterServices::new(&mut node, &fqn)?;
+        let spinner = node
+            .spinner()
+            .map_err(|e| anyhow::anyhow!("cannot create the spinner: {e:?}"))?;
+        started.store(true, Ordering::SeqCst);
+        // Shared by the tasks below, each borrowing it for a call at a time: a configure
+        // makes subscriptions and publishers again through `&mut Node` while the others run.
+        let node = RefCell::new(node);
+
+        // The node signals its spinner to stop when dropped, over a channel the spinner owns
+        // (ros2-client node.rs:641-648, 1467-1474): the spinner must outlive the node.
+        let mut spin = Box::pin(spinner.spin().fuse());
+        let start = start(&managed, &node, &fqn, autostart);
+        let all = async {
+            futures::join!(
+                serve_inputs(&node, names, &shared, (inputs, &kept), resubscriptions),
+                serve_resets(&resets, &shared),
+                watch(&node, &shared, &diagnostics, &image_topics, &fqn),
+                parameter_services.run(&node, &shared),
+                serve_gripper((gripper_client, &kept), gripper_clients),
+                run_policy.run(&shared),
+                managed.serve(&node),
+            )
+        };
+        let result = futures::select! {
             r = spin => r.map_err(|e| anyhow::anyhow!("the spinner stopped: {e:?}")),
             r = async { start.await?; all.await; Ok(()) }.fuse() => r,
-            _ = stop_rx.recv().fuse() => {
-                tracing::info!("shutting down");
+            _ = stop.recv().fuse() => {
+                tracing::info!(node = %fqn, "shutting down");
                 Ok(())
             }
-        }
-    });
-    smol::block_on(managed.finish());
-    drop(node);
-    drop(spin);
-    result
+        };
+        managed.finish().await;
+        drop(node);
+        drop(spin);
+        result
+    }
 }

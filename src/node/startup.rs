@@ -4,7 +4,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
 use ros2_client::{NodeOptions, ParameterValue};
@@ -15,7 +15,7 @@ use super::shared::Shared;
 use crate::model::LoadOptions;
 use crate::policy::cache_config as knob;
 use crate::policy::{CacheConfig, CacheOverrides, Engine};
-use crate::runtime::EngineSpec;
+use crate::runtime::{EngineSpec, ModelCache};
 
 /// The parameter values the node starts with, and the names the user set.
 #[derive(Clone)]
@@ -47,7 +47,12 @@ pub fn startup_parameters(ros: &RosArgs, fqn: &str) -> Result<StartupParameters>
     let mut explicit = BTreeSet::new();
     for a in assignments {
         let Some(declared) = values.get(&a.name) else {
-            tracing::warn!(origin = %a.origin, "ignoring unknown parameter {:?}", a.name);
+            // Every robot's node reads the same `-p`: said once a process.
+            static SAID: Mutex<BTreeSet<String>> = Mutex::new(BTreeSet::new());
+            let mut said = SAID.lock().unwrap_or_else(|p| p.into_inner());
+            if said.insert(format!("{} {}", a.origin, a.name)) {
+                tracing::warn!(origin = %a.origin, "ignoring unknown parameter {:?}", a.name);
+            }
             continue;
         };
         let value = params::coerce(declared, a.value);
@@ -78,7 +83,7 @@ fn cache_overrides(cache: &CacheConfig, explicit: &BTreeSet<String>) -> CacheOve
 
 /// Builds the engine and makes the parameters show the cache settings it resolved (an
 /// OpenVLA-OFT checkpoint's θ_m 0.50, patch counts scaled to the model's grid).
-pub fn build_engine(startup: &mut StartupParameters) -> Result<Engine> {
+pub fn build_engine(startup: &mut StartupParameters, models: &ModelCache) -> Result<Engine> {
     let settings = &mut startup.settings;
     crate::threads::configure((settings.num_threads > 0).then_some(settings.num_threads))?;
     let spec = EngineSpec {
@@ -94,7 +99,7 @@ pub fn build_engine(startup: &mut StartupParameters) -> Result<Engine> {
         preprocessing: settings.preprocessing,
         unnorm_key: settings.unnorm_key.clone(),
     };
-    let engine = spec.build()?;
+    let engine = spec.build_sharing(models)?;
     let resolved = engine.cache_config();
     // The family defaults the engine resolved (OFT's θ_m, patch counts for the grid).
     for knob in knob::KNOBS

@@ -17,7 +17,7 @@ use super::commands::Commander;
 use super::control_clock::ControlClock;
 pub use super::outputs::Outputs;
 use super::params::Settings;
-use super::planner::{Inputs, Planner};
+use super::planner::{Inputs, Planner, Scheduler};
 use super::shared::{lock, Fault, Frame, Inbox, Shared, StepOutcome};
 use crate::msgs;
 use crate::policy::Engine;
@@ -114,13 +114,19 @@ fn fault_of(refusal: &Refusal) -> Fault {
 }
 
 impl<O: Outputs> Worker<O> {
-    pub fn new(engine: Engine, shared: Arc<Shared>, outputs: O) -> anyhow::Result<Self> {
+    /// A robot's worker, its engine on `scheduler`'s thread.
+    pub fn new(
+        engine: Engine,
+        shared: Arc<Shared>,
+        outputs: O,
+        scheduler: &Scheduler,
+    ) -> anyhow::Result<Self> {
         let generation = shared.settings_generation.load(Ordering::SeqCst);
         let settings = shared.settings();
         let clock = settings
             .control_period()
             .map(|period| ControlClock::new(period, Instant::now()));
-        let planner = Planner::start(engine, Arc::clone(&shared))?;
+        let planner = scheduler.planner(engine, Arc::clone(&shared));
         Ok(Self {
             controller: controller(&planner, &settings),
             planner,

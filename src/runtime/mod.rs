@@ -19,7 +19,7 @@ pub mod record;
 pub mod step;
 pub mod tf;
 
-pub use build::{family_defaults, EngineSpec};
+pub use build::{family_defaults, EngineSpec, ModelCache};
 pub use companions::{CompanionError, Companions, Needs, Stamped};
 pub use device::{ComputeDevice, DeviceError};
 pub use guard::{ActionGuard, Clock, GuardConfig, GuardedChunk, Refusal, Violation, Workspace};

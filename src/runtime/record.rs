@@ -168,6 +168,8 @@ impl StepRecord {
             commands_enabled: true,
             limited_values: sat(self.clipped),
             reused_age_histogram: s.reused_age_histogram.clone(),
+            batch_size: sat(s.batch_size),
+            queue_ms: s.latency_ms.queue as f32,
         }
     }
 }

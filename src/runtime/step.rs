@@ -87,17 +87,21 @@ impl<W> Admitted<W> {
 impl Admitted<RgbImage> {
     /// The engine step on the camera frame and its companions.
     pub fn run(self, engine: &mut Engine, camera: RgbImage, instruction: &str) -> Result<Stepped> {
-        let mut images = vec![camera];
-        images.extend(self.wrist);
+        let source = self.source.clone();
+        let (images, proprio) = self.into_observation(camera);
         let observation = Observation {
             images: &images,
-            proprio: self.proprio.as_deref(),
+            proprio: proprio.as_deref(),
         };
         let report = engine.step_observation(&observation, instruction)?;
-        Ok(Stepped {
-            source: self.source,
-            report,
-        })
+        Ok(Stepped { source, report })
+    }
+
+    /// The engine's images (the camera, then the wrist frame) and proprio.
+    pub fn into_observation(self, camera: RgbImage) -> (Vec<RgbImage>, Option<Vec<f64>>) {
+        let mut images = vec![camera];
+        images.extend(self.wrist);
+        (images, self.proprio)
     }
 }
 

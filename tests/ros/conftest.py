@@ -114,10 +114,15 @@ class NodeProcess:
 class Harness:
     """An rclpy node that feeds gated_vla_node and records what it publishes."""
 
-    def __init__(self, domain, node_fqn="/gated_vla_node", image_topic="/camera/image_raw", image_qos=None):
+    def __init__(self, domain, node_fqn=None, image_topic=None, image_qos=None, robot=""):
+        """`robot`: a robot's namespace (`/arm_a`) of a node serving several: its node and
+        topics are under it (/diagnostics is shared)."""
+        node_fqn = node_fqn or f"{robot}/gated_vla_node"
+        image_topic = image_topic or f"{robot}/camera/image_raw"
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=domain)
-        self.node = rclpy.create_node("gated_vla_tester", context=self.ctx)
+        self.node = rclpy.create_node("gated_vla_tester" + robot.replace("/", "_"), context=self.ctx)
+        self.robot = robot
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self.node_fqn = node_fqn
@@ -126,12 +131,12 @@ class Harness:
         self.image_qos = image_qos or qos_profile_sensor_data
         self.image_pub = self.node.create_publisher(Image, image_topic, self.image_qos)
         self.compressed_pub = self.node.create_publisher(CompressedImage, image_topic + "/compressed", self.image_qos)
-        self.wrist_pub = self.node.create_publisher(Image, "/camera/wrist/image_raw", self.image_qos)
-        self.proprio_pub = self.node.create_publisher(JointState, "/vla/proprio", self.image_qos)
-        self.instruction_pub = self.node.create_publisher(String, "/vla/instruction", RELIABLE)
-        self.node.create_subscription(Action, "/vla/action", self._on(self.actions), INBOX)
-        self.node.create_subscription(ActionChunk, "/vla/action_chunk", self._on(self.chunks), INBOX)
-        self.node.create_subscription(CacheDiagnostics, "/vla/cache_diagnostics", self._on(self.cache), INBOX)
+        self.wrist_pub = self.node.create_publisher(Image, robot + "/camera/wrist/image_raw", self.image_qos)
+        self.proprio_pub = self.node.create_publisher(JointState, robot + "/vla/proprio", self.image_qos)
+        self.instruction_pub = self.node.create_publisher(String, robot + "/vla/instruction", RELIABLE)
+        self.node.create_subscription(Action, robot + "/vla/action", self._on(self.actions), INBOX)
+        self.node.create_subscription(ActionChunk, robot + "/vla/action_chunk", self._on(self.chunks), INBOX)
+        self.node.create_subscription(CacheDiagnostics, robot + "/vla/cache_diagnostics", self._on(self.cache), INBOX)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on(self.diagnostics), INBOX)
         self.params = AsyncParameterClient(self.node, node_fqn)
         self.reset_client = self.node.create_client(Trigger, node_fqn + "/reset")
@@ -155,8 +160,8 @@ class Harness:
             lambda: self.image_pub.get_subscription_count() > 0
             and self.compressed_pub.get_subscription_count() > 0
             and self.instruction_pub.get_subscription_count() > 0
-            and self.node.count_publishers("/vla/action") > 0
-            and self.node.count_publishers("/vla/cache_diagnostics") > 0
+            and self.node.count_publishers(self.robot + "/vla/action") > 0
+            and self.node.count_publishers(self.robot + "/vla/cache_diagnostics") > 0
             and self.params.wait_for_services(timeout_sec=0.0)
             and self.reset_client.service_is_ready(),
             timeout,
@@ -266,10 +271,11 @@ class Harness:
 
     def last_diagnostics(self, after_ns=0, timeout=5.0):
         """Key/values of the first /diagnostics message received after `after_ns`."""
-        ok = self.spin_until(lambda: any(t > after_ns for t, _ in self.diagnostics), timeout)
-        assert ok, "no /diagnostics"
-        msg = next(m for t, m in self.diagnostics if t > after_ns)
-        return {kv.key: kv.value for kv in msg.status[0].values}
+        # Several nodes may publish /diagnostics: this harness's node's.
+        ours = lambda: [m for t, m in self.diagnostics if t > after_ns and m.status[0].hardware_id == self.node_fqn]
+        ok = self.spin_until(lambda: bool(ours()), timeout)
+        assert ok, f"no /diagnostics from {self.node_fqn}"
+        return {kv.key: kv.value for kv in ours()[0].status[0].values}
 
     # --- parameters and services ----------------------------------------------------
 

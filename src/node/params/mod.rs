@@ -64,6 +64,9 @@ pub struct Settings {
     pub instruction_transient_local: bool,
     /// LLM depth, once a model is loaded: layer parameters are checked against it.
     pub depth: Option<usize>,
+    /// The robots one process serves, as absolute namespaces (`/arm_a`); empty: one robot
+    /// on the global topics.
+    pub robots: Vec<String>,
 }
 
 /// What the node sends a controller, and the interlocks in front of it.
@@ -230,6 +233,36 @@ fn string<'a>(name: &str, v: &'a ParameterValue) -> Result<&'a str, String> {
     }
 }
 
+/// Robot namespaces: ROS name tokens (a letter or `_` first, then letters, digits, `_`),
+/// nested with `/`, each once; as absolute namespaces.
+fn robot_namespaces(name: &str, v: &ParameterValue) -> Result<Vec<String>, String> {
+    let list = match v {
+        ParameterValue::StringArray(list) => list,
+        other => return Err(wrong_type(name, "string array", other)),
+    };
+    let mut robots = Vec::with_capacity(list.len());
+    for robot in list {
+        let trimmed = robot.trim_matches('/');
+        let valid_token = |t: &str| {
+            t.chars()
+                .next()
+                .is_some_and(|c| c.is_ascii_alphabetic() || c == '_')
+                && t.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+        };
+        if trimmed.is_empty() || !trimmed.split('/').all(valid_token) {
+            return Err(format!(
+                "{name}: {robot:?} is not a namespace (letters, digits and _, nested with /)"
+            ));
+        }
+        let namespace = format!("/{trimmed}");
+        if robots.contains(&namespace) {
+            return Err(format!("{name}: {namespace} is listed twice"));
+        }
+        robots.push(namespace);
+    }
+    Ok(robots)
+}
+
 fn reliability(name: &str, v: &ParameterValue) -> Result<Reliability, String> {
     match string(name, v)? {
         "best_effort" => Ok(Reliability::BestEffort),
@@ -302,6 +335,7 @@ impl Default for Settings {
             instruction_reliability: Reliability::Reliable,
             instruction_transient_local: false,
             depth: None,
+            robots: Vec::new(),
         };
         for spec in specs() {
             s.apply(spec.name, &spec.default)
@@ -384,6 +418,7 @@ impl Settings {
                 }
             }
             "num_threads" => self.num_threads = int(name, v)? as usize,
+            "robots" => self.robots = robot_namespaces(name, v)?,
             "image_pipeline" => {
                 self.preprocessing.pipeline = string(name, v)?
                     .parse::<ImagePipeline>()

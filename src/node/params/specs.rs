@@ -19,6 +19,8 @@ pub enum When {
     /// Read when the node configures (loads the model, and makes again the subscriptions and
     /// command outputs whose parameters changed): settable while it is unconfigured.
     Configure,
+    /// Read once, when the process starts.
+    Startup,
 }
 
 pub struct Spec {
@@ -86,6 +88,16 @@ pub fn specs() -> &'static [Spec] {
 pub const DEFAULT_MAX_IMAGE_PIXELS: i64 = 1920 * 1080;
 
 const OWN: &[Own] = &[
+    Own {
+        name: "robots",
+        description: "robot namespaces served by this process (e.g. [arm_a, arm_b]): one node \
+                      /NS/gated_vla_node per robot with its topics under /NS, its own \
+                      parameters, episode, cache and lifecycle, one model, steps batched; \
+                      empty: one robot on the global topics",
+        when: When::Startup,
+        range: Range::None,
+        default: || ParameterValue::StringArray(Vec::new()),
+    },
     Own {
         name: "checkpoint",
         description:
@@ -418,6 +430,10 @@ pub fn changeable(spec: &Spec, unconfigured: bool) -> Result<(), String> {
         When::Configure if unconfigured => Ok(()),
         When::Configure => Err(format!(
             "{} is read when the node configures; deactivate and clean it up, then set it",
+            spec.name
+        )),
+        When::Startup => Err(format!(
+            "{} is read when the process starts; start it again to change it",
             spec.name
         )),
     }

@@ -82,7 +82,14 @@ fn worker(settings: Settings) -> (Worker<Arc<Recorder>>, Arc<Shared>, Arc<Record
     let engine = EngineSpec::default().build().unwrap();
     let shared = Arc::new(Shared::new(settings));
     let recorder = Arc::new(Recorder::default());
-    let worker = Worker::new(engine, Arc::clone(&shared), Arc::clone(&recorder)).unwrap();
+    let scheduler = super::super::planner::Scheduler::start().unwrap();
+    let worker = Worker::new(
+        engine,
+        Arc::clone(&shared),
+        Arc::clone(&recorder),
+        &scheduler,
+    )
+    .unwrap();
     (worker, shared, recorder)
 }
 

@@ -134,10 +134,14 @@ fn embed_patches(batch: &[(&Engine, &[RgbImage])]) -> Vec<Result<Vec<Tensor>>> {
         return batch.iter().map(one).collect();
     }
     let frames: Vec<&RgbImage> = batch.iter().flat_map(|(_, f)| f.iter()).collect();
-    let all = batch[0].0.model.patch_embeddings_batch(&frames).and_then(|p| {
-        batch[0].0.model.device().synchronize()?;
-        Ok(p)
-    });
+    let all = batch[0]
+        .0
+        .model
+        .patch_embeddings_batch(&frames)
+        .and_then(|p| {
+            batch[0].0.model.device().synchronize()?;
+            Ok(p)
+        });
     match all {
         Ok(all) => {
             let mut all = all.into_iter();
@@ -200,15 +204,17 @@ pub fn step_batch(batch: &mut [(&mut Engine, StepRequest)]) -> Vec<Result<StepRe
     let mut begun: Vec<Option<Result<Begun>>> = batch
         .iter()
         .zip(prepared.into_iter().zip(failed))
-        .map(|((engine, _), (prepared, failed))| match (prepared, failed) {
-            (Some(prepared), _) => Some(
-                patches
-                    .next()
-                    .expect("patches for each prepared robot")
-                    .and_then(|patches| engine.begin(prepared, patches, t_vision)),
-            ),
-            (None, failed) => Some(Err(failed.expect("a robot not prepared failed"))),
-        })
+        .map(
+            |((engine, _), (prepared, failed))| match (prepared, failed) {
+                (Some(prepared), _) => Some(
+                    patches
+                        .next()
+                        .expect("patches for each prepared robot")
+                        .and_then(|patches| engine.begin(prepared, patches, t_vision)),
+                ),
+                (None, failed) => Some(Err(failed.expect("a robot not prepared failed"))),
+            },
+        )
         .collect();
     let ready: Vec<usize> = (0..batch.len())
         .filter(|&r| matches!(begun[r], Some(Ok(_))))
@@ -218,7 +224,10 @@ pub fn step_batch(batch: &mut [(&mut Engine, StepRequest)]) -> Vec<Result<StepRe
         let inputs: Vec<(&Engine, &Tensor, &Plan, SequenceLayout)> = ready
             .iter()
             .map(|&r| {
-                let b = begun[r].as_ref().and_then(|b| b.as_ref().ok()).expect("ready");
+                let b = begun[r]
+                    .as_ref()
+                    .and_then(|b| b.as_ref().ok())
+                    .expect("ready");
                 (&*batch[r].0, &b.embeddings, &b.plan, b.layout)
             })
             .collect();
@@ -254,7 +263,10 @@ fn passes(batch: &[(&Engine, &Tensor, &Plan, SequenceLayout)]) -> Result<Vec<Pas
     let Some((first, ..)) = batch.first() else {
         return Ok(Vec::new());
     };
-    if let Some((other, ..)) = batch.iter().find(|(e, ..)| !Arc::ptr_eq(&e.model, &first.model)) {
+    if let Some((other, ..)) = batch
+        .iter()
+        .find(|(e, ..)| !Arc::ptr_eq(&e.model, &first.model))
+    {
         bail!(
             "robots batched together must share one model ({} and {} differ)",
             first.model.config.text_config.hidden_size,
@@ -269,12 +281,14 @@ fn passes(batch: &[(&Engine, &Tensor, &Plan, SequenceLayout)]) -> Result<Vec<Pas
     let inputs: Vec<forward::SequenceInput> = batch
         .iter()
         .zip(&layer_positions)
-        .map(|((engine, embeddings, _, layout), positions)| forward::SequenceInput {
-            engine,
-            embeddings,
-            layout: *layout,
-            layer_positions: positions,
-        })
+        .map(
+            |((engine, embeddings, _, layout), positions)| forward::SequenceInput {
+                engine,
+                embeddings,
+                layout: *layout,
+                layer_positions: positions,
+            },
+        )
         .collect();
     let prefills = forward::prefill(&inputs)?;
     first.model.device().synchronize()?;
