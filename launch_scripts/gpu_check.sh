@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check, in one short call on a GPU machine with a binary built here
 # (launch_scripts/build_cuda.sh; the working tree carries it), nothing fetched; its steps'
-# time limits add up to 470 s (under 8 min):
+# time limits add up to 590 s (under 10 min):
 #
 #   OUT=/some/dir launch_scripts/gpu_check.sh build/cuda/gvla.xz   # (or the binary itself)
 #   OUT=/some/dir launch_scripts/gpu_check.sh --dry-run target/release/gvla   # on the CPU
@@ -13,7 +13,9 @@
 # 3. OpenVLA-OFT-7B's shapes (two images, proprio, chunks of 8): the same;
 # 4. OpenVLA-7B's shapes with the LLM in q4k blocks (candle's quantized kernels: a 16 GB board's 7B);
 # 5. PyTorch eager (this machine's torch + timm + transformers) on the same shapes, same GPU,
-#    alternated step by step with our full: the ratio.
+#    alternated step by step with our full: the ratio;
+# 6. the fleet: 1, 2, 4, 8 and 16 robots on OpenVLA-7B's shapes, each its own episode and
+#    K/V store, every step one batched forward (gvla bench --robots): throughput against one.
 # Writes $OUT/gpu_check.json and $OUT/gpu_check.md (and each step's own JSON / log).
 #
 # --dry-run runs the same steps on the CPU at the tiny preset with --kernels portable (candle's
@@ -75,10 +77,11 @@ py=$(command -v python3 || echo "$torch_python")
 [[ -n $py ]] || { log "no Python to write the tables with"; exit 1; }
 if ((dry_run)); then
     device=cpu kernels=(--kernels portable) dtypes=f32,bf16 frames=4
-    preset=tiny oft_preset=oft-tiny peer_preset=tiny quant=q8_0
+    preset=tiny oft_preset=oft-tiny peer_preset=tiny quant=q8_0 fleet=1,2,4
 else
     device=cuda kernels=() dtypes=f32,bf16 frames=24
     preset=openvla-7b-shape oft_preset=openvla-oft-7b-shape peer_preset=openvla-7b-shape quant=q4k
+    fleet=1,2,4,8,16
     find_cuda_libraries
 fi
 
@@ -138,6 +141,9 @@ else
     echo '{"step": "pytorch", "status": "skipped: no Python with torch, timm and transformers", "seconds": 0}' >>"$steps_file"
 fi
 
+run fleet 120 "$bin" "${kernels[@]}" bench --preset "$preset" --weights in-memory --device "$device" \
+    --frames $((frames > 6 ? frames / 3 : frames)) --modes full --robots "$fleet" --out "$out/fleet.json"
+
 "$py" - "$out" "$bin" "$device" "${gpu:-cpu}" "$dry_run" <<'EOF'
 import json, sys
 from pathlib import Path
@@ -155,6 +161,7 @@ def mode(report, name):
 memory = out / "gpu_memory.log"
 mib = [int(x) for x in memory.read_text().split() if x.isdigit()] if memory.is_file() else []
 openvla, oft, peer, quantized = read("openvla"), read("oft"), read("pytorch"), read("quantized")
+fleet = (read("fleet") or {}).get("rows", [])
 rows, checks = [], []
 
 def target(what, value, limit, kind):
@@ -178,11 +185,14 @@ if not dry_run:
     target("gated step / full", gated and gated["step_time_ratio"], 0.85, "must")
     target("OFT-7B chunk (ms)", oft_full and oft_full["median_step_ms"], 90, "must")
     target("ours / PyTorch eager", peer and peer.get("peer") and peer["peer"]["step_time_ratio"], 0.8, "must")
+    eight = next((r for r in fleet if r["robots"] == 8), None)
+    # At least 5x one robot's throughput: the inverse under the limit.
+    target("one robot's throughput / 8 robots'", eight and 1 / eight["throughput_vs_one"], 0.2, "must")
 goldens = read("goldens") or []
 summary = dict(device=device, gpu=gpu, binary=binary, dry_run=dry_run, steps=steps,
                goldens=[dict(dtype=g["dtype"], passed=g["pass"]) for g in goldens],
                peak_gpu_memory_mib=max(mib) if mib else None, targets=checks,
-               pytorch=peer and peer.get("peer"))
+               pytorch=peer and peer.get("peer"), fleet=fleet)
 (out / "gpu_check.json").write_text(json.dumps(summary, indent=2))
 
 md = [f"# GPU check on {gpu}" + (" (dry run: CPU, portable kernels, small shapes)" if dry_run else ""), "",
@@ -195,6 +205,11 @@ if peer and peer.get("peer"):
     md += ["", f"PyTorch {p['torch']} eager, same shapes and device, alternated: {p['median_step_ms']:.1f} ms a step "
            f"(vision {p['median_vision_ms']:.1f}, prefill {p['median_prefill_ms']:.1f}, decode {p['median_decode_ms']:.1f}); "
            f"ours / PyTorch **{p['step_time_ratio']:.3f}**"]
+if fleet:
+    md += ["", "| robots | batch step ms | robot steps/s | vs 1 robot | decode tok/s | vs 1 robot | robot 0 tokens equal |",
+           "|---|---|---|---|---|---|---|"]
+    md += [f"| {r['robots']} robots | {r['median_batch_ms']:.1f} | {r['steps_per_s']:.2f} | {r['throughput_vs_one']:.2f}x | "
+           f"{r['decode_tokens_per_s']:.1f} | {r['decode_throughput_vs_one']:.2f}x | {r['robot0_tokens_equal']:.0%} |" for r in fleet]
 if mib:
     md += ["", f"peak GPU memory in use while the steps ran: {max(mib)} MiB"]
 if checks:

@@ -28,7 +28,7 @@ fn the_gpu_check_dry_run_passes_every_step_and_writes_its_table() {
             .unwrap_or("absent")
             .to_string()
     };
-    for step in ["goldens", "openvla", "oft", "quantized"] {
+    for step in ["goldens", "openvla", "oft", "quantized", "fleet"] {
         assert_eq!(status_of(step), "ok", "{step}");
     }
     let peer = status_of("pytorch");
@@ -40,6 +40,12 @@ fn the_gpu_check_dry_run_passes_every_step_and_writes_its_table() {
         assert_eq!(peer, "ok", "pytorch");
         assert!(summary["pytorch"]["step_time_ratio"].as_f64().unwrap() > 0.0);
     }
+    let fleet = summary["fleet"].as_array().unwrap();
+    assert_eq!(fleet.len(), 3, "1, 2 and 4 robots");
+    assert!(
+        fleet.iter().all(|r| r["robot0_tokens_equal"] == 1.0),
+        "batching changed robot 0's tokens: {fleet:?}"
+    );
     let goldens = summary["goldens"].as_array().unwrap();
     assert_eq!(goldens.len(), 2, "f32 and bf16");
     assert!(goldens.iter().all(|g| g["passed"] == true), "{goldens:?}");
@@ -48,6 +54,7 @@ fn the_gpu_check_dry_run_passes_every_step_and_writes_its_table() {
         "| tiny | gated |",
         "| oft-tiny | full |",
         "| tiny, LLM q8_0 | full |",
+        "| 4 robots |",
     ] {
         assert!(table.contains(row), "no row {row:?} in\n{table}");
     }

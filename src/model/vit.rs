@@ -69,28 +69,17 @@ impl Attention {
         let q = qkv.get(0)?.contiguous()?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
-        // The fused kernel takes one image at a time: a batch of frames runs it per image.
-        let images = (0..b)
-            .map(|i| Ok([q.narrow(0, i, 1)?, k.narrow(0, i, 1)?, v.narrow(0, i, 1)?]))
-            .collect::<Result<Vec<_>>>()?;
-        let per_image: Vec<FusedAttention> = images
-            .iter()
-            .map(|[q, k, v]| FusedAttention {
-                q,
-                keys: k,
-                values: v,
-                kv_len: n,
-                scale: self.scale as f32,
-                causal_positions: None,
-                probs_of_rows: &[],
-            })
-            .collect();
-        let out = if kernels == Kernels::Fused && per_image.iter().all(FusedAttention::fusable) {
-            let outs = per_image
-                .iter()
-                .map(|attention| Ok(attention.forward()?.out))
-                .collect::<Result<Vec<_>>>()?;
-            Tensor::cat(&outs, 0)?.reshape((b, n, dim))?
+        let fused = FusedAttention {
+            q: &q,
+            keys: &k,
+            values: &v,
+            kv_len: n,
+            scale: self.scale as f32,
+            causal_positions: None,
+            probs_of_rows: &[],
+        };
+        let out = if kernels == Kernels::Fused && fused.fusable() {
+            fused.forward()?.out.reshape((b, n, dim))?
         } else {
             let scores = q.matmul(&k.t()?)?;
             let probs = match kernels {

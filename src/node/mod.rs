@@ -7,9 +7,13 @@
 //! `/vla/action_chunk` and `/vla/cache_diagnostics`; a 1 Hz task publishes `/diagnostics`.
 //!
 //! A camera frame's path: [`wiring`] (DDS callback) -> [`shared::Shared::offer_frame`] ->
-//! [`worker`] (`StepController::admit`) -> [`planner`] (decoded with `runtime::image`,
-//! `Admitted::run`) -> [`worker`] (`StepController::finish`: the guard, the `StepRecord`) ->
+//! [`worker`] (`StepController::admit`) -> [`planner`] (decoded with `runtime::image`, the
+//! engine step by `step_batch`) -> [`worker`] (`StepController::finish`: the guard, the `StepRecord`) ->
 //! `StepRecord::action_msg` (a `msgs::Action`) -> the publisher.
+//!
+//! With the `robots` parameter one process serves several robots: a node per robot namespace,
+//! each with all of the above, on one DDS participant, the model loaded once and every
+//! robot's engine on the [`planner`]'s one `Scheduler` thread, which batches their steps.
 
 pub mod args;
 pub mod commands;

@@ -3,7 +3,8 @@
 //! record, in that order. Replay, the simulator and `gvla predict` take it at once
 //! ([`StepController::step`]); the node runs the engine on its planner thread while its
 //! control clock streams the current chunk, so it takes the same phases one by one
-//! ([`StepController::admit`], [`Admitted::run`], [`StepController::finish`]).
+//! ([`StepController::admit`], the engine step on [`Admitted::into_observation`], batched
+//! with other robots', [`StepController::finish`]).
 
 use anyhow::Result;
 use image::RgbImage;

@@ -5,6 +5,7 @@ use anyhow::{Context, Result};
 use candle_core::Tensor;
 
 use super::{Decoded, Engine, SequenceLayout};
+use crate::kernels::native_device;
 use crate::model::decode::GreedyPicks;
 use crate::model::llama::LlamaOutput;
 use crate::model::oft::{PLACEHOLDER_TOKEN_ID, STOP_TOKEN_ID};
@@ -140,8 +141,44 @@ pub(super) fn prefill(batch: &[SequenceInput]) -> Result<Vec<LlamaOutput>> {
         .iter()
         .map(|s| s.engine.store.as_ref().context("no K/V store"))
         .collect::<Result<Vec<_>>>()?;
-    let batch: Vec<(&LlamaPass, &KvStore)> = passes.iter().zip(stores).collect();
-    Ok(first.engine.model.llm.forward_batch(&batch)?)
+    let pairs: Vec<(&LlamaPass, &KvStore)> = passes.iter().zip(stores).collect();
+    let model = &first.engine.model;
+    let most = if native_device(model.device()) {
+        CPU_PACKED_ROWS
+    } else {
+        usize::MAX
+    };
+    let mut outputs = Vec::with_capacity(pairs.len());
+    for group in packed_groups(&pairs, most) {
+        outputs.extend(model.llm.forward_batch(group)?);
+    }
+    Ok(outputs)
+}
+
+/// On the CPU, the rows one packed prefill takes: beyond, its activations outgrow the cache
+/// and the elementwise passes between the GEMMs lose more than the packing saves (measured
+/// at 8 mid robots). A GPU takes every robot at once.
+const CPU_PACKED_ROWS: usize = 1024;
+
+/// Consecutive sequences whose rows add up to at most `most` (a longer one alone).
+fn packed_groups<'a, 'b>(
+    pairs: &'b [(&'a LlamaPass<'a>, &'a KvStore)],
+    most: usize,
+) -> Vec<&'b [(&'a LlamaPass<'a>, &'a KvStore)]> {
+    let mut groups = Vec::new();
+    let (mut start, mut rows) = (0, 0);
+    for (i, (pass, _)) in pairs.iter().enumerate() {
+        let n = pass.positions.len();
+        if i > start && rows + n > most {
+            groups.push(&pairs[start..i]);
+            (start, rows) = (i, 0);
+        }
+        rows += n;
+    }
+    if start < pairs.len() {
+        groups.push(&pairs[start..]);
+    }
+    groups
 }
 
 /// Every robot's actions from its prefill. OpenVLA: greedy decoding, one token a pass for

@@ -1,6 +1,7 @@
 //! One control step: preprocess -> plan (stages 1-3 and the gate) -> partial prefill ->
 //! greedy decode -> action, with the previous step's frame, margin and attention kept.
 
+use std::ops::Range;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -21,6 +22,7 @@ use super::step_report::{CacheState, Latency, StepReport};
 use super::task_relevance::relevance_scores;
 use super::threshold::MarginHistory;
 use crate::action::ActionDecoder;
+use crate::kernels::native_device;
 use crate::model::llama::LlamaOutput;
 use crate::model::oft::OftConfig;
 use crate::model::{Checkpoint, KvStore, OpenVla};
@@ -116,32 +118,35 @@ struct Prepared {
     layout: SequenceLayout,
 }
 
-/// Each robot's images through the towers and projector of the model they share, all in
-/// one batch (each robot's alone if the batch fails): per robot, one `[patches, hidden]`
-/// a image.
+/// Each robot's images through the towers and projector of the model they share: on a GPU
+/// all in one batch (each robot's alone if the batch fails), per robot `[patches, hidden]` a
+/// image. On the CPU the towers are compute-bound and a batch of frames only grows their
+/// activations past the cache (measured slower), so each frame goes through alone, as a
+/// lone robot's does.
 fn embed_patches(batch: &[(&Engine, &[RgbImage])]) -> Vec<Result<Vec<Tensor>>> {
-    let one = |(engine, frames): &(&Engine, &[RgbImage])| -> Result<Vec<Tensor>> {
-        let frames: Vec<&RgbImage> = frames.iter().collect();
-        let patches = engine.model.patch_embeddings_batch(&frames)?;
+    let alone = |(engine, frames): &(&Engine, &[RgbImage])| -> Result<Vec<Tensor>> {
+        let patches = frames
+            .iter()
+            .map(|f| engine.model.patch_embeddings(f))
+            .collect::<Result<Vec<_>>>()?;
         // A GPU runs ahead of the host: each stage's time is taken once its work is done.
         engine.model.device().synchronize()?;
         Ok(patches)
     };
+    let Some((first, _)) = batch.first() else {
+        return Vec::new();
+    };
     let shared = batch
         .iter()
-        .all(|(e, _)| Arc::ptr_eq(&e.model, &batch[0].0.model));
-    if batch.len() < 2 || !shared {
-        return batch.iter().map(one).collect();
+        .all(|(e, _)| Arc::ptr_eq(&e.model, &first.model));
+    if batch.len() < 2 || !shared || native_device(first.model.device()) {
+        return batch.iter().map(alone).collect();
     }
     let frames: Vec<&RgbImage> = batch.iter().flat_map(|(_, f)| f.iter()).collect();
-    let all = batch[0]
-        .0
-        .model
-        .patch_embeddings_batch(&frames)
-        .and_then(|p| {
-            batch[0].0.model.device().synchronize()?;
-            Ok(p)
-        });
+    let all = first.model.patch_embeddings_batch(&frames).and_then(|p| {
+        first.model.device().synchronize()?;
+        Ok(p)
+    });
     match all {
         Ok(all) => {
             let mut all = all.into_iter();
@@ -150,7 +155,7 @@ fn embed_patches(batch: &[(&Engine, &[RgbImage])]) -> Vec<Result<Vec<Tensor>>> {
                 .map(|(_, f)| Ok(all.by_ref().take(f.len()).collect()))
                 .collect()
         }
-        Err(_) => batch.iter().map(one).collect(),
+        Err(_) => batch.iter().map(alone).collect(),
     }
 }
 
@@ -158,7 +163,8 @@ fn embed_patches(batch: &[(&Engine, &[RgbImage])]) -> Vec<Result<Vec<Tensor>>> {
 struct Begun {
     start: Instant,
     t_pre: Instant,
-    t_vision: Instant,
+    /// The batch's towers and projector.
+    towers: Range<Instant>,
     t_plan: Instant,
     prepared: Vec<RgbImage>,
     previous: Option<PreviousStep>,
@@ -199,8 +205,9 @@ pub fn step_batch(batch: &mut [(&mut Engine, StepRequest)]) -> Vec<Result<StepRe
         .zip(&prepared)
         .filter_map(|((engine, _), p)| p.as_ref().map(|p| (&**engine, p.frames.as_slice())))
         .collect();
+    let t_towers = Instant::now();
     let mut patches = embed_patches(&towers).into_iter();
-    let t_vision = Instant::now();
+    let towers = t_towers..Instant::now();
     let mut begun: Vec<Option<Result<Begun>>> = batch
         .iter()
         .zip(prepared.into_iter().zip(failed))
@@ -210,7 +217,7 @@ pub fn step_batch(batch: &mut [(&mut Engine, StepRequest)]) -> Vec<Result<StepRe
                     patches
                         .next()
                         .expect("patches for each prepared robot")
-                        .and_then(|patches| engine.begin(prepared, patches, t_vision)),
+                        .and_then(|patches| engine.begin(prepared, patches, towers.clone())),
                 ),
                 (None, failed) => Some(Err(failed.expect("a robot not prepared failed"))),
             },
@@ -544,8 +551,14 @@ impl Engine {
         })
     }
 
-    /// A step from its images' patch embeddings to its plan.
-    fn begin(&self, prepared: Prepared, patches: Vec<Tensor>, t_vision: Instant) -> Result<Begun> {
+    /// A step from its images' patch embeddings (made over `towers`, with the batch's other
+    /// robots') to its plan.
+    fn begin(
+        &self,
+        prepared: Prepared,
+        patches: Vec<Tensor>,
+        towers: Range<Instant>,
+    ) -> Result<Begun> {
         let Prepared {
             start,
             t_pre,
@@ -562,7 +575,7 @@ impl Engine {
         Ok(Begun {
             start,
             t_pre,
-            t_vision,
+            towers,
             t_plan: Instant::now(),
             prepared: frames,
             previous,
@@ -579,7 +592,7 @@ impl Engine {
         let Begun {
             start,
             t_pre,
-            t_vision,
+            towers,
             t_plan,
             prepared,
             previous,
@@ -614,8 +627,8 @@ impl Engine {
         report.latency_ms = Latency {
             queue: 0.0,
             preprocess: ms(start, t_pre),
-            vision: ms(t_pre, t_vision),
-            selection: ms(t_vision, t_plan) + ms(t_decode, t_summary),
+            vision: ms(towers.start, towers.end),
+            selection: ms(towers.end, t_plan) + ms(t_decode, t_summary),
             prefill: pass.prefill_ms + first_pass.as_ref().map_or(0.0, |p| p.prefill_ms),
             decode: pass.decode_ms + first_pass.as_ref().map_or(0.0, |p| p.decode_ms),
             // The batch's other robots ran their towers between this one's and the forward.
