@@ -51,15 +51,7 @@ enum Command {
         engine: Box<Engine>,
         shared: Arc<Shared>,
     },
-    Step {
-        robot: u64,
-        id: u64,
-        inputs: Inputs,
-        instruction: String,
-        /// `None`: deliver to the robot worker's inbox.
-        reply: Option<mpsc::Sender<StepOutcome>>,
-        sent: Instant,
-    },
+    Step(Job),
     Reset(u64),
     SetCache(u64, CacheConfig, mpsc::Sender<Result<()>>),
     /// The robot leaves; its engine comes back.
@@ -69,7 +61,7 @@ enum Command {
 impl Command {
     fn robot(&self) -> u64 {
         match self {
-            Self::Join { robot, .. } | Self::Step { robot, .. } => *robot,
+            Self::Join { robot, .. } | Self::Step(Job { robot, .. }) => *robot,
             Self::Reset(robot) | Self::SetCache(robot, ..) | Self::Leave(robot, _) => *robot,
         }
     }
@@ -140,14 +132,14 @@ impl Planner {
     pub fn step(&mut self, inputs: Inputs, instruction: String) -> StepOutcome {
         let (reply, outcome) = mpsc::channel();
         self.next_id += 1;
-        self.send(Command::Step {
+        self.send(Command::Step(Job {
             robot: self.robot,
             id: self.next_id,
             inputs,
             instruction,
             reply: Some(reply),
             sent: Instant::now(),
-        });
+        }));
         outcome
             .recv()
             .unwrap_or_else(|_| Err((Fault::Failed, "the planner thread is gone".into())))
@@ -157,14 +149,14 @@ impl Planner {
     /// returned.
     pub fn dispatch(&mut self, inputs: Inputs, instruction: String) -> u64 {
         self.next_id += 1;
-        self.send(Command::Step {
+        self.send(Command::Step(Job {
             robot: self.robot,
             id: self.next_id,
             inputs,
             instruction,
             reply: None,
             sent: Instant::now(),
-        });
+        }));
         self.next_id
     }
 
@@ -194,12 +186,13 @@ struct Robot {
     shared: Arc<Shared>,
 }
 
-/// A step waiting for the next batch.
+/// A robot's step, sent and waiting for the next batch.
 struct Job {
     robot: u64,
     id: u64,
     inputs: Inputs,
     instruction: String,
+    /// `None`: deliver to the robot worker's inbox.
     reply: Option<mpsc::Sender<StepOutcome>>,
     sent: Instant,
 }
@@ -222,21 +215,7 @@ fn serve(inbox: mpsc::Receiver<Command>) {
                 } => {
                     robots.insert(robot, Robot { engine, shared });
                 }
-                Command::Step {
-                    robot,
-                    id,
-                    inputs,
-                    instruction,
-                    reply,
-                    sent,
-                } => pending.push(Job {
-                    robot,
-                    id,
-                    inputs,
-                    instruction,
-                    reply,
-                    sent,
-                }),
+                Command::Step(job) => pending.push(job),
                 Command::Reset(robot) => {
                     if let Some(r) = robots.get_mut(&robot) {
                         r.engine.reset();
