@@ -267,8 +267,9 @@ fn run_batch(robots: &mut BTreeMap<u64, Robot>, jobs: Vec<Job>) {
         }
     }
     for group in by_model {
-        let outcomes = step_group(robots, &group);
-        for ((job, _), mut outcome) in group.into_iter().zip(outcomes) {
+        let (jobs, frames): (Vec<Job>, Vec<Frames>) = group.into_iter().unzip();
+        let outcomes = step_group(robots, &jobs, frames);
+        for (job, mut outcome) in jobs.into_iter().zip(outcomes) {
             if let Ok(report) = &mut outcome {
                 report.latency_ms.queue = (started - job.sent).as_secs_f64() * 1e3;
             }
@@ -282,22 +283,26 @@ type Frames = (image::RgbImage, Admitted<image::RgbImage>);
 /// The engine on one batch of robots sharing a model. A panic inside it must not end the
 /// node: it becomes each robot's fault, and their episodes restart cold rather than trust
 /// state left half-written.
-fn step_group(robots: &mut BTreeMap<u64, Robot>, group: &[(Job, Frames)]) -> Vec<StepOutcome> {
-    let observations: Vec<(Vec<image::RgbImage>, Option<Vec<f64>>)> = group
-        .iter()
-        .map(|(_, (camera, admitted))| admitted.clone().into_observation(camera.clone()))
+fn step_group(
+    robots: &mut BTreeMap<u64, Robot>,
+    jobs: &[Job],
+    frames: Vec<Frames>,
+) -> Vec<StepOutcome> {
+    let observations: Vec<(Vec<image::RgbImage>, Option<Vec<f64>>)> = frames
+        .into_iter()
+        .map(|(camera, admitted)| admitted.into_observation(camera))
         .collect();
-    let ids: Vec<u64> = group.iter().map(|(job, _)| job.robot).collect();
+    let ids: Vec<u64> = jobs.iter().map(|job| job.robot).collect();
     let step = std::panic::catch_unwind(AssertUnwindSafe(|| {
         let mut engines: BTreeMap<u64, &mut Engine> = robots
             .iter_mut()
             .filter(|(id, _)| ids.contains(id))
             .map(|(id, r)| (*id, &mut *r.engine))
             .collect();
-        let mut batch: Vec<(&mut Engine, StepRequest)> = group
+        let mut batch: Vec<(&mut Engine, StepRequest)> = jobs
             .iter()
             .zip(&observations)
-            .map(|((job, _), (images, proprio))| {
+            .map(|(job, (images, proprio))| {
                 let engine = engines.remove(&job.robot).expect("one job per robot");
                 let observation = Observation {
                     images,
