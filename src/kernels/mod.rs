@@ -17,7 +17,7 @@
 //! - [`scaled_softmax`]: attention's `softmax(scores * scale + mask)` in one parallel pass
 //!   (candle's scale and mask broadcast are two single-threaded passes over every score).
 //! - [`attention`]: scaled dot-product attention in one parallel pass.
-//! - [`blocks`]: products with weights in ggml blocks (q8_0, q4k).
+//! - [`blocks`]: products with weights in ggml blocks (q8_0, q4k; [`q8_0`], [`q4k`]).
 
 pub mod attention;
 pub mod blocks;
@@ -25,6 +25,7 @@ pub mod cpu;
 mod dequantize;
 mod elementwise;
 mod products;
+pub mod q4k;
 pub mod q8_0;
 pub mod vexp;
 
