@@ -15,7 +15,6 @@ use candle_core::quantized::GgmlDType;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::dequantize::dequantize_q8_0;
 use super::{contiguous_f32, q4k, q8_0};
 
 /// From this many input rows on, a product is a prefill's: compute-bound, not bound by the
@@ -39,8 +38,7 @@ pub struct BlockWeight {
 }
 
 enum Blocks {
-    /// ggml's bytes.
-    Q8_0(Vec<u8>),
+    Q8_0(q8_0::Interleaved),
     Q4k(q4k::Interleaved),
 }
 
@@ -61,7 +59,7 @@ impl BlockWeight {
             );
         }
         let blocks = match dtype {
-            GgmlDType::Q8_0 => Blocks::Q8_0(bytes.to_vec()),
+            GgmlDType::Q8_0 => Blocks::Q8_0(q8_0::Interleaved::from_blocks(bytes, rows, cols)),
             GgmlDType::Q4K => Blocks::Q4k(q4k::Interleaved::from_blocks(bytes, rows, cols)),
             other => candle_core::bail!("no quantized product for {other:?}"),
         };
@@ -75,7 +73,7 @@ impl BlockWeight {
 
     pub fn size_in_bytes(&self) -> usize {
         match &self.blocks {
-            Blocks::Q8_0(bytes) => bytes.len(),
+            Blocks::Q8_0(weights) => weights.size_in_bytes(),
             Blocks::Q4k(weights) => weights.size_in_bytes(),
         }
     }
@@ -89,21 +87,33 @@ impl BlockWeight {
     /// parallel, each dequantized into its thread's buffer and multiplied by the f32 GEMM into
     /// its columns of `out`. Nothing the size of the weight is ever written (a whole
     /// dequantized copy was ~411 MB a prefill at mid, fresh pages every time).
-    fn banded_gemm(&self, blocks: &[u8], m: usize, xs: &[f32], out: &mut [f32]) -> Result<()> {
+    fn banded_gemm(
+        &self,
+        weights: &q8_0::Interleaved,
+        m: usize,
+        xs: &[f32],
+        out: &mut [f32],
+    ) -> Result<()> {
         let (n, k) = (self.rows, self.cols);
-        let row_bytes = k / q8_0::BLOCK * q8_0::BLOCK_BYTES;
         let band_rows = (GEMM_BAND_WEIGHTS / k)
             .clamp(16, n.max(16))
             .next_multiple_of(16);
         let dst = SharedOut(out.as_mut_ptr());
-        blocks
-            .par_chunks(band_rows * row_bytes)
+        let band_bytes = band_rows / q8_0::GROUP_ROWS * weights.group_bytes();
+        weights
+            .groups()
+            .par_chunks(band_bytes)
             .enumerate()
-            .try_for_each(|(band, blocks)| {
+            .try_for_each(|(band, groups)| {
                 BAND.with_borrow_mut(|buffer| {
-                    let rows = blocks.len() / row_bytes;
-                    buffer.resize(rows * k, 0.0);
-                    dequantize_q8_0(blocks, buffer)?;
+                    let first = band * band_rows;
+                    buffer.resize(
+                        groups.len() / weights.group_bytes() * q8_0::GROUP_ROWS * k,
+                        0.0,
+                    );
+                    q8_0::dequantize_groups(groups, k, buffer);
+                    // The last group's padding rows are dequantized, never multiplied.
+                    let rows = band_rows.min(n - first);
                     // SAFETY: gemm reads `xs` ([m, k] row-major) and the band ([rows, k]
                     // row-major, read as its transpose) within their lengths, and writes the
                     // band's own `rows` columns of `out` ([m, n] row-major): no other task
@@ -113,7 +123,7 @@ impl BlockWeight {
                             m,
                             rows,
                             k,
-                            dst.at(band * band_rows),
+                            dst.at(first),
                             1,
                             n as isize,
                             false,
@@ -173,12 +183,12 @@ impl CustomOp1 for BlockWeight {
         let xs = contiguous_f32(storage, layout, "quantized-matmul")?;
         let mut out = vec![0f32; m * self.rows];
         match &self.blocks {
-            Blocks::Q8_0(blocks) if m >= PREFILL_ROWS => {
-                self.banded_gemm(blocks, m, xs, &mut out)?
+            Blocks::Q8_0(weights) if m >= PREFILL_ROWS => {
+                self.banded_gemm(weights, m, xs, &mut out)?
             }
-            Blocks::Q8_0(blocks) => {
+            Blocks::Q8_0(weights) => {
                 let activations = q8_0::Activations::quantize(xs, k);
-                q8_0::matmul(q8_0::Isa::best(), blocks, self.rows, &activations, &mut out)
+                q8_0::matmul(q8_0::Isa::best(), weights, &activations, &mut out)
             }
             Blocks::Q4k(weights) => {
                 let activations = q4k::Activations::quantize(xs, k);

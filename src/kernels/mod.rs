@@ -22,7 +22,6 @@
 pub mod attention;
 pub mod blocks;
 pub mod cpu;
-mod dequantize;
 mod elementwise;
 mod products;
 pub mod q4k;

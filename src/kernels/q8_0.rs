@@ -1,10 +1,13 @@
 //! Q8_0 products of our own, the way llama.cpp runs them: the activations quantized to Q8_0
 //! once per product, integer dot products on the 32-weight blocks, the blocks' scales applied
-//! in f32. A tile of four weight rows shares each activation load, and up to four activation
-//! rows share each weight load; the weights' f16 scales are converted in registers. With
-//! AVX512-VNNI a 512-bit `vpdpbusd` takes two blocks at once. Decoding's rows take it (candle's
-//! block dot paid a call, a run-time feature check and a `half` call per block: 3x the
-//! bandwidth bound); a prefill's take the banded f32 GEMM ([`super::blocks`]).
+//! in f32. At load the blocks of every eight weight rows are interleaved (the same bytes
+//! rearranged, still the only copy: eight f16 scales, then four weights of each row at a
+//! time), so that one register holds four weights of each of the eight rows against four
+//! activations broadcast to them: the eight rows' sums sit in its lanes, the scales convert
+//! eight at once, and a group's weights are one sequential read. Decoding's rows take these
+//! tiles (candle's block dot paid a call, a run-time feature check and a `half` call per
+//! block: 3x the bandwidth bound; our first tiles, on ggml's row-major 34-byte blocks, 2x); a
+//! prefill's take the banded f32 GEMM ([`super::blocks`]).
 
 use half::f16;
 use rayon::prelude::*;
@@ -15,13 +18,15 @@ use super::cpu::{features, Vnni};
 pub const BLOCK: usize = 32;
 /// Bytes per block: the f16 scale, then 32 int8 weights (ggml's `block_q8_0`).
 pub const BLOCK_BYTES: usize = 34;
-/// Weight rows per tile: the activation block loaded once serves four of them.
+/// Weight rows interleaved together: one lane of a 256-bit register each.
+pub const GROUP_ROWS: usize = 8;
+/// Bytes of one group's block: the eight rows' f16 scales, then `[chunk of 4][row][4]` int8
+/// weights (8 x 34 in ggml's layout).
+pub const GROUP_BLOCK_BYTES: usize = 2 * GROUP_ROWS + GROUP_ROWS * BLOCK;
+/// Activation rows per tile.
 const TILE_ROWS: usize = 4;
-/// Activation rows per tile: the weight block loaded once serves up to four of them (two in
-/// 256-bit registers, of which there are only 16).
-const TILE_COLS: usize = 4;
-/// Weight rows per task: a 1024-wide layer still splits 16 ways.
-const BAND_ROWS: usize = 64;
+/// Groups per task: a 1024-wide layer still splits 16 ways.
+const BAND_GROUPS: usize = 8;
 
 /// Blocks of activations per quantizing task.
 const QUANTIZE_TASK_BLOCKS: usize = 512;
@@ -91,8 +96,7 @@ pub enum Isa {
     Portable,
     /// `vpmaddubsw` + `vpmaddwd`.
     Avx2,
-    /// `vpdpbusd` on 512-bit registers, two blocks at once (its 256-bit form for an odd
-    /// number of blocks).
+    /// `vpdpbusd` in AVX512-VNNI's encoding, on 256-bit registers (AVX512-VL).
     Avx512Vnni,
     /// `vpdpbusd`, AVX-VNNI's encoding.
     AvxVnni,
@@ -126,276 +130,266 @@ impl Isa {
     }
 }
 
-/// `out = x W^T`: `weights` holds `n` rows of `k` weights in Q8_0 blocks, `x` `m` rows,
-/// `out` is `[m, n]`. Bands of weight rows run in parallel on rayon's pool, each writing its
-/// own slice of the product laid out `[n, m]`: decoding's single row is `out` itself, more
-/// rows are transposed into it after.
-pub fn matmul(isa: Isa, weights: &[u8], n: usize, x: &Activations, out: &mut [f32]) {
-    let (m, row_bytes) = (x.rows(), x.blocks * BLOCK_BYTES);
-    assert_eq!(weights.len(), n * row_bytes, "Q8_0 weights of {n} rows");
-    assert_eq!(out.len(), m * n, "[{m}, {n}] output");
-    let by_weight_row = |dst: &mut [f32]| {
-        dst.par_chunks_mut(BAND_ROWS * m)
-            .zip(weights.par_chunks(BAND_ROWS * row_bytes))
-            .for_each(|(dst, band)| band_product(isa, band, row_bytes, x, dst));
-    };
-    if m == 1 {
-        return by_weight_row(out);
+/// `[rows, cols]` weights in Q8_0 blocks, every eight rows interleaved.
+pub struct Interleaved {
+    bytes: Vec<u8>,
+    rows: usize,
+    cols: usize,
+}
+
+impl Interleaved {
+    /// From `rows` rows of `cols / 32` Q8_0 blocks as ggml lays them out. A last group short
+    /// of eight rows is padded with zero blocks (never written out).
+    pub fn from_blocks(blocks: &[u8], rows: usize, cols: usize) -> Self {
+        let row_blocks = cols / BLOCK;
+        assert_eq!(blocks.len(), rows * row_blocks * BLOCK_BYTES, "Q8_0 blocks");
+        let groups = rows.div_ceil(GROUP_ROWS);
+        let mut bytes = vec![0u8; groups * row_blocks * GROUP_BLOCK_BYTES];
+        bytes
+            .par_chunks_mut(row_blocks * GROUP_BLOCK_BYTES)
+            .enumerate()
+            .for_each(|(g, group)| {
+                for (b, out) in group.chunks_exact_mut(GROUP_BLOCK_BYTES).enumerate() {
+                    for r in 0..GROUP_ROWS.min(rows - g * GROUP_ROWS) {
+                        let at = ((g * GROUP_ROWS + r) * row_blocks + b) * BLOCK_BYTES;
+                        let block = &blocks[at..at + BLOCK_BYTES];
+                        out[2 * r..2 * r + 2].copy_from_slice(&block[..2]);
+                        for (c, four) in block[2..].chunks_exact(4).enumerate() {
+                            let at = 2 * GROUP_ROWS + (c * GROUP_ROWS + r) * 4;
+                            out[at..at + 4].copy_from_slice(four);
+                        }
+                    }
+                }
+            });
+        Self { bytes, rows, cols }
     }
-    let mut transposed = vec![0f32; m * n];
-    by_weight_row(&mut transposed);
-    for (j, column) in transposed.chunks_exact(m).enumerate() {
-        for (i, &v) in column.iter().enumerate() {
-            out[i * n + j] = v;
-        }
+
+    pub fn size_in_bytes(&self) -> usize {
+        self.bytes.len()
+    }
+
+    /// Bytes of one group of eight rows.
+    pub fn group_bytes(&self) -> usize {
+        self.cols / BLOCK * GROUP_BLOCK_BYTES
+    }
+
+    /// Every group's bytes, in order.
+    pub fn groups(&self) -> &[u8] {
+        &self.bytes
     }
 }
 
-/// A band of weight rows against every activation row (decoding's few: all of them stay in
-/// L1 beside the band), into `dst` laid out `[rows, m]`.
-fn band_product(isa: Isa, band: &[u8], row_bytes: usize, x: &Activations, dst: &mut [f32]) {
-    let m = x.rows();
-    for (quad, bytes) in band.chunks(TILE_ROWS * row_bytes).enumerate() {
-        let mut rows: [&[u8]; TILE_ROWS] = [&[]; TILE_ROWS];
-        let mut count = 0;
-        for (slot, row) in rows.iter_mut().zip(bytes.chunks_exact(row_bytes)) {
-            *slot = row;
-            count += 1;
-        }
-        let w = &rows[..count];
-        for i in (0..m).step_by(TILE_COLS) {
-            let cols = (m - i).min(TILE_COLS);
-            let group: [Row; TILE_COLS] = std::array::from_fn(|c| x.row(i + c.min(cols - 1)));
-            let dots = tile(isa, w, &group[..cols]);
-            for (r, row_dots) in dots.iter().enumerate().take(w.len()) {
-                let first = (quad * TILE_ROWS + r) * m + i;
-                dst[first..first + cols].copy_from_slice(&row_dots[..cols]);
+/// Whole groups of eight rows of `k` weights dequantized into `out` (`[8 x groups, k]`):
+/// candle's arithmetic (each weight times its block's scale in f32), so every value is the
+/// same bit for bit, in loops compiled for AVX2 where the CPU has it (candle's, on the default
+/// target's SSE2, took ~1 ns a weight).
+pub fn dequantize_groups(groups: &[u8], k: usize, out: &mut [f32]) {
+    let group_bytes = k / BLOCK * GROUP_BLOCK_BYTES;
+    assert_eq!(
+        groups.len() / group_bytes * GROUP_ROWS * k,
+        out.len(),
+        "[8 x groups, {k}]"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if super::cpu::has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA (checked just above).
+        unsafe { dequantize_avx2(groups, k, out) };
+        return;
+    }
+    dequantize_body(groups, k, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dequantize_avx2(groups: &[u8], k: usize, out: &mut [f32]) {
+    dequantize_body(groups, k, out)
+}
+
+#[inline(always)]
+fn dequantize_body(groups: &[u8], k: usize, out: &mut [f32]) {
+    let group_bytes = k / BLOCK * GROUP_BLOCK_BYTES;
+    for (group, out) in groups
+        .chunks_exact(group_bytes)
+        .zip(out.chunks_exact_mut(GROUP_ROWS * k))
+    {
+        for (b, block) in group.chunks_exact(GROUP_BLOCK_BYTES).enumerate() {
+            let scales: [f32; GROUP_ROWS] = std::array::from_fn(|r| {
+                f16::from_le_bytes([block[2 * r], block[2 * r + 1]]).to_f32()
+            });
+            for (c, chunk) in block[2 * GROUP_ROWS..]
+                .chunks_exact(4 * GROUP_ROWS)
+                .enumerate()
+            {
+                for (r, (four, d)) in chunk.chunks_exact(4).zip(scales).enumerate() {
+                    let at = r * k + b * BLOCK + 4 * c;
+                    for (y, &q) in out[at..at + 4].iter_mut().zip(four) {
+                        *y = f32::from(q as i8) * d;
+                    }
+                }
             }
         }
     }
 }
 
-/// The dot products of up to four weight rows with up to four activation rows.
-fn tile(isa: Isa, w: &[&[u8]], x: &[Row]) -> [[f32; TILE_COLS]; TILE_ROWS] {
-    if w.len() < TILE_ROWS {
-        // The band's last rows, one at a time.
-        let mut out = [[0f32; TILE_COLS]; TILE_ROWS];
-        for (r, row) in w.iter().enumerate() {
-            out[r] = dots(isa, std::slice::from_ref(row), x)[0];
-        }
-        return out;
-    }
-    dots(isa, w, x)
+/// `out = x W^T`, `out` `[m, n]` for `m` rows of `x` and `n` rows of `w`. Bands of groups run
+/// in parallel on rayon's pool, each writing its own columns of every output row.
+pub fn matmul(isa: Isa, w: &Interleaved, x: &Activations, out: &mut [f32]) {
+    let (m, n) = (x.rows(), w.rows);
+    assert_eq!(
+        x.blocks * BLOCK,
+        w.cols,
+        "activations as wide as the weights"
+    );
+    assert_eq!(out.len(), m * n, "[{m}, {n}] output");
+    let dst = SharedOut(out.as_mut_ptr());
+    w.bytes
+        .par_chunks(BAND_GROUPS * w.group_bytes())
+        .enumerate()
+        .for_each(|(band, groups)| {
+            for (i, group) in groups.chunks_exact(w.group_bytes()).enumerate() {
+                let g = band * BAND_GROUPS + i;
+                let columns = (n - g * GROUP_ROWS).min(GROUP_ROWS);
+                for first in (0..m).step_by(TILE_ROWS) {
+                    let rows = (m - first).min(TILE_ROWS);
+                    let tile: [Row; TILE_ROWS] =
+                        std::array::from_fn(|t| x.row(first + t.min(rows - 1)));
+                    let dots = group_tile(isa, group, &tile[..rows]);
+                    for (t, dots) in dots.iter().enumerate().take(rows) {
+                        // SAFETY: row `first + t` of `out` ([m, n]) at this group's columns,
+                        // which only this band writes.
+                        let at = unsafe { dst.slice((first + t) * n + g * GROUP_ROWS, columns) };
+                        at.copy_from_slice(&dots[..columns]);
+                    }
+                }
+            }
+        });
 }
 
-/// Four weight rows' dots, or one's, on the chosen instruction set.
-fn dots(isa: Isa, w: &[&[u8]], x: &[Row]) -> [[f32; TILE_COLS]; TILE_ROWS] {
+/// The output that the bands write into, each its own columns.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+
+// SAFETY: the tasks that share it write disjoint columns (see `matmul`).
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    /// # Safety
+    /// `at..at + len` lies within the output, and no other task touches it.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn slice(&self, at: usize, len: usize) -> &mut [f32] {
+        std::slice::from_raw_parts_mut(self.0.add(at), len)
+    }
+}
+
+type Dots = [[f32; GROUP_ROWS]; TILE_ROWS];
+
+/// A group's eight weight rows against up to four activation rows: `[row][weight row]`.
+fn group_tile(isa: Isa, group: &[u8], x: &[Row]) -> Dots {
     #[cfg(target_arch = "x86_64")]
     {
-        let even_blocks = x[0].scales.len().is_multiple_of(2);
-        // SAFETY: `Isa::best` chose the instruction set from the CPU's features.
-        unsafe {
-            match isa {
-                Isa::Portable => {}
-                Isa::Avx512Vnni if even_blocks => return x86::tile_zmm(w, x),
-                Isa::Avx2 => return x86::tile_ymm(x86::Ymm::Avx2, w, x),
-                Isa::Avx512Vnni => return x86::tile_ymm(x86::Ymm::Vnni512, w, x),
-                Isa::AvxVnni => return x86::tile_ymm(x86::Ymm::AvxVnni, w, x),
+        use x86::{tile_avx2, tile_avxvnni, tile_vnni512};
+        macro_rules! by_rows {
+            ($tile:ident) => {
+                // SAFETY: `Isa::best` chose the instruction set from the CPU's features;
+                // `group` holds as many blocks as every row of `x` (checked in `matmul`).
+                unsafe {
+                    match x.len() {
+                        4 => widen($tile::<4>(group, x)),
+                        3 => widen($tile::<3>(group, x)),
+                        2 => widen($tile::<2>(group, x)),
+                        _ => widen($tile::<1>(group, x)),
+                    }
+                }
+            };
+        }
+        match isa {
+            Isa::Portable => {}
+            Isa::Avx2 => return by_rows!(tile_avx2),
+            Isa::Avx512Vnni => return by_rows!(tile_vnni512),
+            Isa::AvxVnni => return by_rows!(tile_avxvnni),
+        }
+    }
+    let mut out = [[0f32; GROUP_ROWS]; TILE_ROWS];
+    for (o, x) in out.iter_mut().zip(x) {
+        *o = dots_portable(group, *x);
+    }
+    out
+}
+
+fn widen<const A: usize>(d: [[f32; GROUP_ROWS]; A]) -> Dots {
+    let mut out = [[0f32; GROUP_ROWS]; TILE_ROWS];
+    out[..A].copy_from_slice(&d);
+    out
+}
+
+fn dots_portable(group: &[u8], x: Row) -> [f32; GROUP_ROWS] {
+    let mut out = [0f32; GROUP_ROWS];
+    for (b, block) in group.chunks_exact(GROUP_BLOCK_BYTES).enumerate() {
+        let quants = &x.quants[b * BLOCK..(b + 1) * BLOCK];
+        for (r, out) in out.iter_mut().enumerate() {
+            let d = f16::from_le_bytes([block[2 * r], block[2 * r + 1]]).to_f32();
+            let mut dot = 0i32;
+            for (c, xs) in quants.chunks_exact(4).enumerate() {
+                let at = 2 * GROUP_ROWS + (c * GROUP_ROWS + r) * 4;
+                for (&w, &x) in block[at..at + 4].iter().zip(xs) {
+                    dot += i32::from(w as i8) * i32::from(x);
+                }
             }
-        }
-    }
-    let mut out = [[0f32; TILE_COLS]; TILE_ROWS];
-    for (r, w) in w.iter().enumerate() {
-        for (c, x) in x.iter().enumerate() {
-            out[r][c] = dot_portable(w, *x);
+            *out += dot as f32 * (d * x.scales[b]);
         }
     }
     out
-}
-
-/// A smaller tile's dots in the full tile's shape; the rows and columns past them unread.
-fn widen<const R: usize, const C: usize>(d: [[f32; C]; R]) -> [[f32; TILE_COLS]; TILE_ROWS] {
-    let mut out = [[0f32; TILE_COLS]; TILE_ROWS];
-    for (o, d) in out.iter_mut().zip(d) {
-        o[..C].copy_from_slice(&d);
-    }
-    out
-}
-
-fn dot_portable(w: &[u8], x: Row) -> f32 {
-    let mut sum = 0f32;
-    for (b, block) in w.chunks_exact(BLOCK_BYTES).enumerate() {
-        let scale = f16::from_le_bytes([block[0], block[1]]).to_f32();
-        let q = &x.quants[b * BLOCK..(b + 1) * BLOCK];
-        let dot: i32 = block[2..]
-            .iter()
-            .zip(q)
-            .map(|(&w, &x)| i32::from(w as i8) * i32::from(x))
-            .sum();
-        sum += dot as f32 * (scale * x.scales[b]);
-    }
-    sum
 }
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use std::arch::x86_64::*;
 
-    use super::{widen, Row, BLOCK, BLOCK_BYTES, TILE_COLS, TILE_ROWS};
+    use super::{Row, BLOCK, GROUP_BLOCK_BYTES, GROUP_ROWS};
 
-    type Tile = [[f32; TILE_COLS]; TILE_ROWS];
-
-    /// One tile's body for one encoding of the block dot product (`$dot`: 32 unsigned by
-    /// 32 signed bytes into 8 i32 sums of four).
+    /// One tile's body for one encoding of the block dot product (`$dot`: 32 unsigned by 32
+    /// signed bytes, four by four, added into 8 i32 sums).
     macro_rules! tile_kernel {
         ($name:ident, $features:literal, $dot:ident) => {
+            /// Eight weight rows by `A` activation rows.
+            ///
+            /// # Safety
+            /// The CPU has these features; `group` holds `x[a].scales.len()` blocks.
             #[target_feature(enable = $features)]
-            pub unsafe fn $name<const R: usize, const C: usize>(
-                w: &[&[u8]],
-                x: &[Row],
-            ) -> [[f32; C]; R] {
+            pub unsafe fn $name<const A: usize>(group: &[u8], x: &[Row]) -> [[f32; GROUP_ROWS]; A] {
                 let blocks = x[0].scales.len();
-                let mut acc = [[_mm256_setzero_ps(); C]; R];
+                debug_assert!(group.len() >= blocks * GROUP_BLOCK_BYTES);
+                let mut acc = [_mm256_setzero_ps(); A];
                 for b in 0..blocks {
-                    let mut xq = [_mm256_setzero_si256(); C];
-                    let mut xd = [0f32; C];
-                    for c in 0..C {
-                        xq[c] = _mm256_loadu_si256(x[c].quants.as_ptr().add(b * BLOCK).cast());
-                        xd[c] = x[c].scales[b];
-                    }
-                    for r in 0..R {
-                        let block = w[r].as_ptr().add(b * BLOCK_BYTES);
-                        let scale = f16_to_f32(block.cast::<u16>().read_unaligned());
-                        let wq = _mm256_loadu_si256(block.add(2).cast());
+                    let block = group.as_ptr().add(b * GROUP_BLOCK_BYTES);
+                    let d = _mm256_cvtph_ps(_mm_loadu_si128(block.cast()));
+                    let quants = block.add(2 * GROUP_ROWS);
+                    let mut sums = [_mm256_setzero_si256(); A];
+                    for c in 0..BLOCK / 4 {
+                        let w = _mm256_loadu_si256(quants.add(c * 4 * GROUP_ROWS).cast());
                         // |w| unsigned and x with w's sign: the signed product as the
                         // unsigned-by-signed instructions take it.
-                        let magnitude = _mm256_sign_epi8(wq, wq);
-                        for c in 0..C {
-                            let signed = _mm256_sign_epi8(xq[c], wq);
-                            let sums = _mm256_cvtepi32_ps($dot(magnitude, signed));
-                            let d = _mm256_set1_ps(scale * xd[c]);
-                            acc[r][c] = _mm256_fmadd_ps(sums, d, acc[r][c]);
+                        let magnitude = _mm256_sign_epi8(w, w);
+                        for a in 0..A {
+                            let four = x[a].quants.as_ptr().add(b * BLOCK + 4 * c).cast::<i32>();
+                            let xq = _mm256_set1_epi32(four.read_unaligned());
+                            sums[a] = $dot(sums[a], magnitude, _mm256_sign_epi8(xq, w));
                         }
                     }
-                }
-                let mut out = [[0f32; C]; R];
-                for r in 0..R {
-                    for c in 0..C {
-                        out[r][c] = horizontal_sum(acc[r][c]);
+                    for a in 0..A {
+                        let dx = _mm256_set1_ps(*x[a].scales.get_unchecked(b));
+                        let sums = _mm256_cvtepi32_ps(sums[a]);
+                        acc[a] = _mm256_fmadd_ps(sums, _mm256_mul_ps(d, dx), acc[a]);
                     }
+                }
+                let mut out = [[0f32; GROUP_ROWS]; A];
+                for a in 0..A {
+                    _mm256_storeu_ps(out[a].as_mut_ptr(), acc[a]);
                 }
                 out
             }
         };
-    }
-
-    /// The 256-bit encodings of the block dot product.
-    #[derive(Clone, Copy)]
-    pub enum Ymm {
-        Avx2,
-        Vnni512,
-        AvxVnni,
-    }
-
-    /// Up to four weight rows by up to four activation rows, two activation rows at a time.
-    ///
-    /// # Safety
-    /// The CPU has the features of `ymm`.
-    pub unsafe fn tile_ymm(ymm: Ymm, w: &[&[u8]], x: &[Row]) -> Tile {
-        let mut out = [[0f32; TILE_COLS]; TILE_ROWS];
-        for (p, pair) in x.chunks(2).enumerate() {
-            let dots = match (ymm, w.len() == TILE_ROWS, pair.len() == 2) {
-                (Ymm::Avx2, true, true) => widen(tile_avx2::<4, 2>(w, pair)),
-                (Ymm::Avx2, true, false) => widen(tile_avx2::<4, 1>(w, pair)),
-                (Ymm::Avx2, false, true) => widen(tile_avx2::<1, 2>(w, pair)),
-                (Ymm::Avx2, false, false) => widen(tile_avx2::<1, 1>(w, pair)),
-                (Ymm::Vnni512, true, true) => widen(tile_vnni512::<4, 2>(w, pair)),
-                (Ymm::Vnni512, true, false) => widen(tile_vnni512::<4, 1>(w, pair)),
-                (Ymm::Vnni512, false, true) => widen(tile_vnni512::<1, 2>(w, pair)),
-                (Ymm::Vnni512, false, false) => widen(tile_vnni512::<1, 1>(w, pair)),
-                (Ymm::AvxVnni, true, true) => widen(tile_avxvnni::<4, 2>(w, pair)),
-                (Ymm::AvxVnni, true, false) => widen(tile_avxvnni::<4, 1>(w, pair)),
-                (Ymm::AvxVnni, false, true) => widen(tile_avxvnni::<1, 2>(w, pair)),
-                (Ymm::AvxVnni, false, false) => widen(tile_avxvnni::<1, 1>(w, pair)),
-            };
-            for (o, d) in out.iter_mut().zip(dots) {
-                o[2 * p..2 * p + pair.len()].copy_from_slice(&d[..pair.len()]);
-            }
-        }
-        out
-    }
-
-    /// Up to four weight rows by up to four activation rows on 512-bit registers.
-    ///
-    /// # Safety
-    /// The CPU has AVX512-VNNI (with BW and VL); the rows hold an even number of blocks.
-    pub unsafe fn tile_zmm(w: &[&[u8]], x: &[Row]) -> Tile {
-        match (w.len() == TILE_ROWS, x.len()) {
-            (true, 4) => widen(tile_vnni_zmm::<4, 4>(w, x)),
-            (true, 3) => widen(tile_vnni_zmm::<4, 3>(w, x)),
-            (true, 2) => widen(tile_vnni_zmm::<4, 2>(w, x)),
-            (true, _) => widen(tile_vnni_zmm::<4, 1>(w, x)),
-            (false, 4) => widen(tile_vnni_zmm::<1, 4>(w, x)),
-            (false, 3) => widen(tile_vnni_zmm::<1, 3>(w, x)),
-            (false, 2) => widen(tile_vnni_zmm::<1, 2>(w, x)),
-            (false, _) => widen(tile_vnni_zmm::<1, 1>(w, x)),
-        }
-    }
-
-    /// Two blocks per instruction: the weights' two blocks joined in one register (they are
-    /// 34 bytes apart in memory, the activations' 32), each half scaled by its own blocks.
-    /// AVX-512 has no `vpsignb`: the activations take the weights' signs by a masked negation.
-    #[target_feature(enable = "avx2,fma,f16c,avx512f,avx512bw,avx512dq,avx512vl,avx512vnni")]
-    unsafe fn tile_vnni_zmm<const R: usize, const C: usize>(
-        w: &[&[u8]],
-        x: &[Row],
-    ) -> [[f32; C]; R] {
-        let pairs = x[0].scales.len() / 2;
-        let zero = _mm512_setzero_si512();
-        let mut acc = [[_mm512_setzero_ps(); C]; R];
-        for p in 0..pairs {
-            let b = 2 * p;
-            let mut xq = [zero; C];
-            let mut xd = [_mm512_setzero_ps(); C];
-            for c in 0..C {
-                xq[c] = _mm512_loadu_si512(x[c].quants.as_ptr().add(b * BLOCK).cast());
-                xd[c] = halves(x[c].scales[b], x[c].scales[b + 1]);
-            }
-            for r in 0..R {
-                let first = w[r].as_ptr().add(b * BLOCK_BYTES);
-                let second = first.add(BLOCK_BYTES);
-                let wq = _mm512_inserti64x4(
-                    _mm512_castsi256_si512(_mm256_loadu_si256(first.add(2).cast())),
-                    _mm256_loadu_si256(second.add(2).cast()),
-                    1,
-                );
-                let negative = _mm512_movepi8_mask(wq);
-                let magnitude = _mm512_abs_epi8(wq);
-                let wd = halves(
-                    f16_to_f32(first.cast::<u16>().read_unaligned()),
-                    f16_to_f32(second.cast::<u16>().read_unaligned()),
-                );
-                for c in 0..C {
-                    let signed = _mm512_mask_sub_epi8(xq[c], negative, zero, xq[c]);
-                    let sums = _mm512_cvtepi32_ps(_mm512_dpbusd_epi32(zero, magnitude, signed));
-                    acc[r][c] = _mm512_fmadd_ps(sums, _mm512_mul_ps(wd, xd[c]), acc[r][c]);
-                }
-            }
-        }
-        let mut out = [[0f32; C]; R];
-        for r in 0..R {
-            for c in 0..C {
-                out[r][c] = _mm512_reduce_add_ps(acc[r][c]);
-            }
-        }
-        out
-    }
-
-    /// `a` in the low eight lanes, `b` in the high eight.
-    #[inline]
-    #[target_feature(enable = "avx512f,avx512dq")]
-    fn halves(a: f32, b: f32) -> __m512 {
-        _mm512_insertf32x8(_mm512_set1_ps(a), _mm256_set1_ps(b), 1)
     }
 
     tile_kernel!(tile_avx2, "avx2,fma,f16c", dot_maddubs);
@@ -408,35 +402,22 @@ mod x86 {
 
     #[inline]
     #[target_feature(enable = "avx2")]
-    fn dot_maddubs(u: __m256i, s: __m256i) -> __m256i {
-        // No saturation: |w| <= 127, so a pair's sum is at most 2 * 127 * 127 < 2^15.
-        _mm256_madd_epi16(_mm256_maddubs_epi16(u, s), _mm256_set1_epi16(1))
+    fn dot_maddubs(acc: __m256i, u: __m256i, s: __m256i) -> __m256i {
+        // No saturation: |w| <= 128 and |x| <= 127, so a pair's sum is below 2^15.
+        let pairs = _mm256_maddubs_epi16(u, s);
+        _mm256_add_epi32(acc, _mm256_madd_epi16(pairs, _mm256_set1_epi16(1)))
     }
 
     #[inline]
     #[target_feature(enable = "avx512vnni,avx512vl")]
-    fn dot_vnni512(u: __m256i, s: __m256i) -> __m256i {
-        _mm256_dpbusd_epi32(_mm256_setzero_si256(), u, s)
+    fn dot_vnni512(acc: __m256i, u: __m256i, s: __m256i) -> __m256i {
+        _mm256_dpbusd_epi32(acc, u, s)
     }
 
     #[inline]
     #[target_feature(enable = "avxvnni")]
-    fn dot_avxvnni(u: __m256i, s: __m256i) -> __m256i {
-        _mm256_dpbusd_avx_epi32(_mm256_setzero_si256(), u, s)
-    }
-
-    #[inline]
-    #[target_feature(enable = "f16c")]
-    fn f16_to_f32(bits: u16) -> f32 {
-        _mm_cvtss_f32(_mm_cvtph_ps(_mm_cvtsi32_si128(i32::from(bits))))
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    fn horizontal_sum(v: __m256) -> f32 {
-        let pairs = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-        let pairs = _mm_add_ps(pairs, _mm_movehl_ps(pairs, pairs));
-        _mm_cvtss_f32(_mm_add_ss(pairs, _mm_movehdup_ps(pairs)))
+    fn dot_avxvnni(acc: __m256i, u: __m256i, s: __m256i) -> __m256i {
+        _mm256_dpbusd_avx_epi32(acc, u, s)
     }
 }
 
@@ -484,18 +465,18 @@ mod tests {
 
     #[test]
     fn every_instruction_set_equals_candles_block_dot() {
-        // Weight rows that fill neither a band nor a tile; activation rows that fill no
-        // tile of four nor pair, up to the most a product takes here (a prefill's rows take
-        // the banded GEMM).
-        let (n, k) = (BAND_ROWS + 7, 256);
+        // Weight rows that fill neither a band nor a group; activation rows that fill no
+        // tile, up to the most a product takes here (a prefill's rows take the banded GEMM).
+        let (n, k) = (GROUP_ROWS * BAND_GROUPS + 13, 256);
         let wblocks = blocks(&random(n * k, 1));
+        let weights = Interleaved::from_blocks(as_bytes(&wblocks), n, k);
         for m in [1, 2, 7, PREFILL_ROWS - 1] {
             let x = random(m * k, 2 + m as u32);
             let xblocks = blocks(&x);
             let acts = Activations::quantize(&x, k);
             for isa in Isa::available() {
-                let mut out = vec![0f32; m * n];
-                matmul(isa, as_bytes(&wblocks), n, &acts, &mut out);
+                let mut out = vec![f32::NAN; m * n];
+                matmul(isa, &weights, &acts, &mut out);
                 for i in 0..m {
                     for j in 0..n {
                         let xb = &xblocks[i * k / BLOCK..(i + 1) * k / BLOCK];
@@ -510,5 +491,18 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn interleaved_groups_dequantize_as_candles_rows_bit_for_bit() {
+        let (n, k) = (2 * GROUP_ROWS, 96);
+        let w = random(n * k, 9);
+        let wblocks = blocks(&w);
+        let weights = Interleaved::from_blocks(as_bytes(&wblocks), n, k);
+        let mut candle = vec![0f32; n * k];
+        BlockQ8_0::to_float(&wblocks, &mut candle);
+        let mut ours = vec![f32::NAN; n * k];
+        dequantize_groups(weights.groups(), k, &mut ours);
+        assert_eq!(ours, candle);
     }
 }
