@@ -191,21 +191,20 @@ pub fn dequantize_groups(groups: &[u8], k: usize, out: &mut [f32]) {
         "[8 x groups, {k}]"
     );
     #[cfg(target_arch = "x86_64")]
-    if super::cpu::has_avx2_fma() {
-        // SAFETY: the CPU has AVX2 and FMA (checked just above).
-        unsafe { dequantize_avx2(groups, k, out) };
+    if Isa::best() != Isa::Portable {
+        for (group, out) in groups
+            .chunks_exact(group_bytes)
+            .zip(out.chunks_exact_mut(GROUP_ROWS * k))
+        {
+            // SAFETY: the CPU has AVX2 and F16C (`Isa::best`); the group holds `k / 32`
+            // blocks and `out` its eight rows of `k`.
+            unsafe { x86::dequantize_group(group, k, out) };
+        }
         return;
     }
     dequantize_body(groups, k, out)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn dequantize_avx2(groups: &[u8], k: usize, out: &mut [f32]) {
-    dequantize_body(groups, k, out)
-}
-
-#[inline(always)]
 fn dequantize_body(groups: &[u8], k: usize, out: &mut [f32]) {
     let group_bytes = k / BLOCK * GROUP_BLOCK_BYTES;
     for (group, out) in groups
@@ -390,6 +389,46 @@ mod x86 {
                 out
             }
         };
+    }
+
+    /// A group's eight rows dequantized into `out` (`[8, k]`): two chunks' worth of a row
+    /// (eight weights) at a time, taken out of the interleaving by two unpacks.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and F16C; `group` holds `k / 32` blocks, `out` `8 x k` values.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn dequantize_group(group: &[u8], k: usize, out: &mut [f32]) {
+        debug_assert!(group.len() >= k / BLOCK * GROUP_BLOCK_BYTES && out.len() >= GROUP_ROWS * k);
+        let out = out.as_mut_ptr();
+        for b in 0..k / BLOCK {
+            let block = group.as_ptr().add(b * GROUP_BLOCK_BYTES);
+            let d = _mm256_cvtph_ps(_mm_loadu_si128(block.cast()));
+            let scales: [__m256; GROUP_ROWS] =
+                std::array::from_fn(|r| _mm256_permutevar8x32_ps(d, _mm256_set1_epi32(r as i32)));
+            let quants = block.add(2 * GROUP_ROWS);
+            for c in (0..BLOCK / 4).step_by(2) {
+                let first = _mm256_loadu_si256(quants.add(c * 4 * GROUP_ROWS).cast());
+                let second = _mm256_loadu_si256(quants.add((c + 1) * 4 * GROUP_ROWS).cast());
+                // Per 128-bit lane, each row's four weights of both chunks side by side:
+                // rows 0, 1 | 4, 5 and rows 2, 3 | 6, 7.
+                let even = _mm256_unpacklo_epi32(first, second);
+                let odd = _mm256_unpackhi_epi32(first, second);
+                let halves = [
+                    _mm256_castsi256_si128(even),
+                    _mm256_castsi256_si128(odd),
+                    _mm256_extracti128_si256(even, 1),
+                    _mm256_extracti128_si256(odd, 1),
+                ];
+                for (h, half) in halves.into_iter().enumerate() {
+                    for (i, eight) in [half, _mm_srli_si128(half, 8)].into_iter().enumerate() {
+                        let r = 2 * h + i;
+                        let values = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(eight));
+                        let at = out.add(r * k + b * BLOCK + 4 * c);
+                        _mm256_storeu_ps(at, _mm256_mul_ps(values, scales[r]));
+                    }
+                }
+            }
+        }
     }
 
     tile_kernel!(tile_avx2, "avx2,fma,f16c", dot_maddubs);
