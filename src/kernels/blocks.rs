@@ -15,7 +15,8 @@ use candle_core::quantized::GgmlDType;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{contiguous_f32, q4k, q8_0};
+use super::interleaved::GROUP_ROWS;
+use super::{contiguous_f32, q4k, q8_0, SharedOut};
 
 /// From this many input rows on, a product is a prefill's: compute-bound, not bound by the
 /// weights' bytes.
@@ -99,7 +100,7 @@ impl BlockWeight {
             .clamp(16, n.max(16))
             .next_multiple_of(16);
         let dst = SharedOut(out.as_mut_ptr());
-        let band_bytes = band_rows / q8_0::GROUP_ROWS * weights.group_bytes();
+        let band_bytes = band_rows / GROUP_ROWS * weights.group_bytes();
         weights
             .groups()
             .par_chunks(band_bytes)
@@ -107,10 +108,7 @@ impl BlockWeight {
             .try_for_each(|(band, groups)| {
                 BAND.with_borrow_mut(|buffer| {
                     let first = band * band_rows;
-                    buffer.resize(
-                        groups.len() / weights.group_bytes() * q8_0::GROUP_ROWS * k,
-                        0.0,
-                    );
+                    buffer.resize(groups.len() / weights.group_bytes() * GROUP_ROWS * k, 0.0);
                     q8_0::dequantize_groups(groups, k, buffer);
                     // The last group's padding rows are dequantized, never multiplied.
                     let rows = band_rows.min(n - first);
@@ -150,20 +148,6 @@ impl BlockWeight {
 thread_local! {
     /// A band of dequantized weights, reused by each of the pool's threads.
     static BAND: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
-}
-
-/// The output the bands write into, each its own columns.
-#[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
-
-// SAFETY: the tasks that share it write disjoint columns (see `banded_gemm`).
-unsafe impl Send for SharedOut {}
-unsafe impl Sync for SharedOut {}
-
-impl SharedOut {
-    fn at(self, column: usize) -> *mut f32 {
-        self.0.wrapping_add(column)
-    }
 }
 
 impl CustomOp1 for BlockWeight {

@@ -23,6 +23,7 @@ pub mod attention;
 pub mod blocks;
 pub mod cpu;
 mod elementwise;
+mod interleaved;
 mod products;
 pub mod q4k;
 pub mod q8_0;
@@ -64,5 +65,26 @@ pub(crate) fn contiguous_f32<'a>(
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&storage.as_slice::<f32>()?[start..end]),
         None => candle_core::bail!("{op}: input must be contiguous"),
+    }
+}
+
+/// An output that parallel tasks write into, each its own disjoint part.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+
+// SAFETY: the tasks that share it write disjoint parts (each user says which).
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    fn at(self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
+    }
+
+    /// # Safety
+    /// `at..at + len` lies within the output, and no other task touches it.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn slice(&self, at: usize, len: usize) -> &mut [f32] {
+        std::slice::from_raw_parts_mut(self.0.add(at), len)
     }
 }

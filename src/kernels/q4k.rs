@@ -12,6 +12,7 @@ use half::f16;
 use rayon::prelude::*;
 
 use super::cpu::features;
+use super::interleaved::{self, by_rows, tile_by_row, Dots, GROUP_ROWS};
 
 /// Weights per super-block.
 pub const SUPER_BLOCK: usize = 256;
@@ -20,12 +21,6 @@ pub const SUPER_BLOCK: usize = 256;
 pub const BLOCK_BYTES: usize = 144;
 /// Weights per sub-block: each has its own scale and minimum.
 const SUB_BLOCK: usize = 32;
-/// Weight rows interleaved together: one lane of a 256-bit register each.
-const GROUP_ROWS: usize = 8;
-/// Activation rows per tile: four accumulators of each kind, in 16 registers.
-const TILE_ROWS: usize = 4;
-/// Groups per task: a 1024-wide layer still splits 16 ways.
-const BAND_GROUPS: usize = 8;
 /// Super-blocks of activations per quantizing task.
 const QUANTIZE_TASK_BLOCKS: usize = 64;
 
@@ -84,11 +79,6 @@ impl Interleaved {
 
     fn super_blocks(&self) -> usize {
         self.cols / SUPER_BLOCK
-    }
-
-    fn group(&self, g: usize) -> &[u8] {
-        let len = self.super_blocks() * GROUP_BLOCK_BYTES;
-        &self.bytes[g * len..(g + 1) * len]
     }
 }
 
@@ -230,81 +220,31 @@ impl Isa {
     }
 }
 
-/// `out = x W^T`, `out` `[m, n]` for `m` rows of `x` and `n` rows of `w`. Bands of groups run
-/// in parallel on rayon's pool, each writing its own columns of every output row; within a
-/// band a group's weights stay in cache while every tile of activation rows passes them.
+/// `out = x W^T`, `out` `[m, n]` for `m` rows of `x` and the rows of `w`.
 pub fn matmul(isa: Isa, w: &Interleaved, x: &Activations, out: &mut [f32]) {
-    let (m, n) = (x.rows(), w.rows);
     assert_eq!(x.cols, w.cols, "activations as wide as the weights");
-    assert_eq!(out.len(), m * n, "[{m}, {n}] output");
-    let groups = n.div_ceil(GROUP_ROWS);
-    let dst = SharedOut(out.as_mut_ptr());
-    (0..groups.div_ceil(BAND_GROUPS))
-        .into_par_iter()
-        .for_each(|band| {
-            let first = band * BAND_GROUPS;
-            for g in first..(first + BAND_GROUPS).min(groups) {
-                let group = w.group(g);
-                let columns = (n - g * GROUP_ROWS).min(GROUP_ROWS);
-                for i in (0..m).step_by(TILE_ROWS) {
-                    let rows = (m - i).min(TILE_ROWS);
-                    let tile: [Row; TILE_ROWS] =
-                        std::array::from_fn(|t| x.row(i + t.min(rows - 1)));
-                    let dots = group_tile(isa, group, &tile[..rows]);
-                    for (t, dots) in dots.iter().enumerate().take(rows) {
-                        // SAFETY: row `i + t` of `out` ([m, n]) at this group's columns,
-                        // which only this band writes.
-                        let at = unsafe { dst.slice((i + t) * n + g * GROUP_ROWS, columns) };
-                        at.copy_from_slice(&dots[..columns]);
-                    }
-                }
-            }
-        });
-}
-
-/// The output that the bands write into, each its own columns.
-#[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
-
-// SAFETY: the tasks that share it write disjoint columns (see `matmul`).
-unsafe impl Send for SharedOut {}
-unsafe impl Sync for SharedOut {}
-
-impl SharedOut {
-    /// # Safety
-    /// `at..at + len` lies within the output, and no other task touches it.
-    #[allow(clippy::mut_from_ref)]
-    unsafe fn slice(&self, at: usize, len: usize) -> &mut [f32] {
-        std::slice::from_raw_parts_mut(self.0.add(at), len)
-    }
+    let group_bytes = w.super_blocks() * GROUP_BLOCK_BYTES;
+    let tile = |group: &[u8], rows: &[Row]| group_tile(isa, group, rows);
+    interleaved::matmul(
+        &w.bytes,
+        group_bytes,
+        w.rows,
+        x.rows(),
+        |i| x.row(i),
+        tile,
+        out,
+    );
 }
 
 /// A group's eight weight rows against up to four activation rows: `[row][weight row]`.
-fn group_tile(isa: Isa, group: &[u8], x: &[Row]) -> [[f32; GROUP_ROWS]; TILE_ROWS] {
+fn group_tile(isa: Isa, group: &[u8], x: &[Row]) -> Dots {
+    // `Isa::best` chose AVX2 from the CPU's features; `group` holds as many super-blocks as
+    // every row of `x` (their widths are checked in `matmul`).
     #[cfg(target_arch = "x86_64")]
     if isa == Isa::Avx2 {
-        // SAFETY: `Isa::best` chose AVX2 from the CPU's features; `group` holds as many
-        // super-blocks as every row of `x` (their widths are checked in `matmul`).
-        unsafe {
-            return match x.len() {
-                4 => widen(x86::tile::<4>(group, x)),
-                3 => widen(x86::tile::<3>(group, x)),
-                2 => widen(x86::tile::<2>(group, x)),
-                _ => widen(x86::tile::<1>(group, x)),
-            };
-        }
+        return by_rows!(x86::tile, group, x);
     }
-    let mut out = [[0f32; GROUP_ROWS]; TILE_ROWS];
-    for (o, x) in out.iter_mut().zip(x) {
-        *o = dots_portable(group, *x);
-    }
-    out
-}
-
-fn widen<const A: usize>(d: [[f32; GROUP_ROWS]; A]) -> [[f32; GROUP_ROWS]; TILE_ROWS] {
-    let mut out = [[0f32; GROUP_ROWS]; TILE_ROWS];
-    out[..A].copy_from_slice(&d);
-    out
+    tile_by_row(x, |x| dots_portable(group, x))
 }
 
 /// A group's eight dots with one activation row, in the order of the integer kernels: a
@@ -423,24 +363,9 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::interleaved::test_data::{as_bytes, random};
+    use crate::kernels::interleaved::BAND_GROUPS;
     use candle_core::quantized::k_quants::{BlockQ4K, BlockQ8K, GgmlType};
-
-    fn random(len: usize, seed: u32) -> Vec<f32> {
-        let mut state = seed.wrapping_mul(2_654_435_761).max(1);
-        (0..len)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 17;
-                state ^= state << 5;
-                (state as f32 / u32::MAX as f32) * 2.0 - 1.0
-            })
-            .collect()
-    }
-
-    fn as_bytes<T>(blocks: &[T]) -> &[u8] {
-        // SAFETY: ggml's blocks are plain `repr(C)` bytes.
-        unsafe { std::slice::from_raw_parts(blocks.as_ptr().cast(), std::mem::size_of_val(blocks)) }
-    }
 
     #[test]
     fn activations_quantize_as_candles_q8k_blocks() {

@@ -13,20 +13,15 @@ use half::f16;
 use rayon::prelude::*;
 
 use super::cpu::{features, Vnni};
+use super::interleaved::{self, by_rows, tile_by_row, Dots, GROUP_ROWS};
 
 /// Weights per block.
 pub const BLOCK: usize = 32;
 /// Bytes per block: the f16 scale, then 32 int8 weights (ggml's `block_q8_0`).
 pub const BLOCK_BYTES: usize = 34;
-/// Weight rows interleaved together: one lane of a 256-bit register each.
-pub const GROUP_ROWS: usize = 8;
 /// Bytes of one group's block: the eight rows' f16 scales, then `[chunk of 4][row][4]` int8
 /// weights (8 x 34 in ggml's layout).
 pub const GROUP_BLOCK_BYTES: usize = 2 * GROUP_ROWS + GROUP_ROWS * BLOCK;
-/// Activation rows per tile.
-const TILE_ROWS: usize = 4;
-/// Groups per task: a 1024-wide layer still splits 16 ways.
-const BAND_GROUPS: usize = 8;
 
 /// Blocks of activations per quantizing task.
 const QUANTIZE_TASK_BLOCKS: usize = 512;
@@ -230,96 +225,37 @@ fn dequantize_body(groups: &[u8], k: usize, out: &mut [f32]) {
     }
 }
 
-/// `out = x W^T`, `out` `[m, n]` for `m` rows of `x` and `n` rows of `w`. Bands of groups run
-/// in parallel on rayon's pool, each writing its own columns of every output row.
+/// `out = x W^T`, `out` `[m, n]` for `m` rows of `x` and the rows of `w`.
 pub fn matmul(isa: Isa, w: &Interleaved, x: &Activations, out: &mut [f32]) {
-    let (m, n) = (x.rows(), w.rows);
     assert_eq!(
         x.blocks * BLOCK,
         w.cols,
         "activations as wide as the weights"
     );
-    assert_eq!(out.len(), m * n, "[{m}, {n}] output");
-    let dst = SharedOut(out.as_mut_ptr());
-    w.bytes
-        .par_chunks(BAND_GROUPS * w.group_bytes())
-        .enumerate()
-        .for_each(|(band, groups)| {
-            for (i, group) in groups.chunks_exact(w.group_bytes()).enumerate() {
-                let g = band * BAND_GROUPS + i;
-                let columns = (n - g * GROUP_ROWS).min(GROUP_ROWS);
-                for first in (0..m).step_by(TILE_ROWS) {
-                    let rows = (m - first).min(TILE_ROWS);
-                    let tile: [Row; TILE_ROWS] =
-                        std::array::from_fn(|t| x.row(first + t.min(rows - 1)));
-                    let dots = group_tile(isa, group, &tile[..rows]);
-                    for (t, dots) in dots.iter().enumerate().take(rows) {
-                        // SAFETY: row `first + t` of `out` ([m, n]) at this group's columns,
-                        // which only this band writes.
-                        let at = unsafe { dst.slice((first + t) * n + g * GROUP_ROWS, columns) };
-                        at.copy_from_slice(&dots[..columns]);
-                    }
-                }
-            }
-        });
+    let tile = |group: &[u8], rows: &[Row]| group_tile(isa, group, rows);
+    interleaved::matmul(
+        &w.bytes,
+        w.group_bytes(),
+        w.rows,
+        x.rows(),
+        |i| x.row(i),
+        tile,
+        out,
+    );
 }
-
-/// The output that the bands write into, each its own columns.
-#[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
-
-// SAFETY: the tasks that share it write disjoint columns (see `matmul`).
-unsafe impl Send for SharedOut {}
-unsafe impl Sync for SharedOut {}
-
-impl SharedOut {
-    /// # Safety
-    /// `at..at + len` lies within the output, and no other task touches it.
-    #[allow(clippy::mut_from_ref)]
-    unsafe fn slice(&self, at: usize, len: usize) -> &mut [f32] {
-        std::slice::from_raw_parts_mut(self.0.add(at), len)
-    }
-}
-
-type Dots = [[f32; GROUP_ROWS]; TILE_ROWS];
 
 /// A group's eight weight rows against up to four activation rows: `[row][weight row]`.
 fn group_tile(isa: Isa, group: &[u8], x: &[Row]) -> Dots {
+    // `Isa::best` chose the instruction set from the CPU's features; `group` holds as many
+    // blocks as every row of `x` (checked in `matmul`).
     #[cfg(target_arch = "x86_64")]
-    {
-        use x86::{tile_avx2, tile_avxvnni, tile_vnni512};
-        macro_rules! by_rows {
-            ($tile:ident) => {
-                // SAFETY: `Isa::best` chose the instruction set from the CPU's features;
-                // `group` holds as many blocks as every row of `x` (checked in `matmul`).
-                unsafe {
-                    match x.len() {
-                        4 => widen($tile::<4>(group, x)),
-                        3 => widen($tile::<3>(group, x)),
-                        2 => widen($tile::<2>(group, x)),
-                        _ => widen($tile::<1>(group, x)),
-                    }
-                }
-            };
-        }
-        match isa {
-            Isa::Portable => {}
-            Isa::Avx2 => return by_rows!(tile_avx2),
-            Isa::Avx512Vnni => return by_rows!(tile_vnni512),
-            Isa::AvxVnni => return by_rows!(tile_avxvnni),
-        }
+    match isa {
+        Isa::Portable => {}
+        Isa::Avx2 => return by_rows!(x86::tile_avx2, group, x),
+        Isa::Avx512Vnni => return by_rows!(x86::tile_vnni512, group, x),
+        Isa::AvxVnni => return by_rows!(x86::tile_avxvnni, group, x),
     }
-    let mut out = [[0f32; GROUP_ROWS]; TILE_ROWS];
-    for (o, x) in out.iter_mut().zip(x) {
-        *o = dots_portable(group, *x);
-    }
-    out
-}
-
-fn widen<const A: usize>(d: [[f32; GROUP_ROWS]; A]) -> Dots {
-    let mut out = [[0f32; GROUP_ROWS]; TILE_ROWS];
-    out[..A].copy_from_slice(&d);
-    out
+    tile_by_row(x, |x| dots_portable(group, x))
 }
 
 fn dots_portable(group: &[u8], x: Row) -> [f32; GROUP_ROWS] {
@@ -464,30 +400,15 @@ mod x86 {
 mod tests {
     use super::*;
     use crate::kernels::blocks::PREFILL_ROWS;
+    use crate::kernels::interleaved::test_data::{as_bytes, random};
+    use crate::kernels::interleaved::BAND_GROUPS;
     use candle_core::quantized::k_quants::{BlockQ8_0, GgmlType};
-
-    fn random(len: usize, seed: u32) -> Vec<f32> {
-        let mut state = seed.wrapping_mul(2_654_435_761).max(1);
-        (0..len)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 17;
-                state ^= state << 5;
-                (state as f32 / u32::MAX as f32) * 2.0 - 1.0
-            })
-            .collect()
-    }
 
     /// candle's Q8_0 blocks of `w`.
     fn blocks(w: &[f32]) -> Vec<BlockQ8_0> {
         let mut blocks = vec![BlockQ8_0::zeros(); w.len() / BLOCK];
         BlockQ8_0::from_float(w, &mut blocks);
         blocks
-    }
-
-    fn as_bytes(blocks: &[BlockQ8_0]) -> &[u8] {
-        // SAFETY: `BlockQ8_0` is ggml's `repr(C)` block of 34 bytes.
-        unsafe { std::slice::from_raw_parts(blocks.as_ptr().cast(), blocks.len() * BLOCK_BYTES) }
     }
 
     #[test]
