@@ -15,7 +15,7 @@ use candle_core::quantized::GgmlDType;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::interleaved::GROUP_ROWS;
+use super::interleaved::{Groups, GROUP_ROWS};
 use super::{contiguous_f32, q4k, q8_0, SharedOut};
 
 /// From this many input rows on, a product is a prefill's: compute-bound, not bound by the
@@ -30,17 +30,23 @@ const GEMM_BAND_WEIGHTS: usize = 1 << 18;
 ///
 /// Not a `QTensor`: on x86 a `QTensor` keeps a repacked copy of q4k blocks beside the blocks
 /// from its first product on (+1.3x the blocks' bytes: 12.8 GB peak for the 7B instead of
-/// 7.4), which a model that is quantized to fit cannot afford. Here the blocks (q4k's
-/// interleaved at load) are the only copy.
+/// 7.4), which a model that is quantized to fit cannot afford. Here the blocks (interleaved
+/// at load) are the only copy.
 pub struct BlockWeight {
     blocks: Blocks,
-    rows: usize,
-    cols: usize,
 }
 
 enum Blocks {
-    Q8_0(q8_0::Interleaved),
-    Q4k(q4k::Interleaved),
+    Q8_0(Groups),
+    Q4k(Groups),
+}
+
+impl Blocks {
+    fn groups(&self) -> &Groups {
+        match self {
+            Self::Q8_0(groups) | Self::Q4k(groups) => groups,
+        }
+    }
 }
 
 impl BlockWeight {
@@ -60,89 +66,79 @@ impl BlockWeight {
             );
         }
         let blocks = match dtype {
-            GgmlDType::Q8_0 => Blocks::Q8_0(q8_0::Interleaved::from_blocks(bytes, rows, cols)),
-            GgmlDType::Q4K => Blocks::Q4k(q4k::Interleaved::from_blocks(bytes, rows, cols)),
+            GgmlDType::Q8_0 => Blocks::Q8_0(q8_0::interleave(bytes, rows, cols)),
+            GgmlDType::Q4K => Blocks::Q4k(q4k::interleave(bytes, rows, cols)),
             other => candle_core::bail!("no quantized product for {other:?}"),
         };
-        Ok(Self { blocks, rows, cols })
+        Ok(Self { blocks })
     }
 
     /// `(rows, cols)`: `(out, in)`.
     pub fn dims(&self) -> (usize, usize) {
-        (self.rows, self.cols)
+        self.blocks.groups().dims()
     }
 
     pub fn size_in_bytes(&self) -> usize {
-        match &self.blocks {
-            Blocks::Q8_0(weights) => weights.size_in_bytes(),
-            Blocks::Q4k(weights) => weights.size_in_bytes(),
-        }
+        self.blocks.groups().size_in_bytes()
     }
 
     /// `xs W^T` for `xs` `[m, cols]` f32: the activations quantized to the blocks' dot type.
     pub fn matmul(&self, xs: &Tensor) -> Result<Tensor> {
         xs.contiguous()?.apply_op1_no_bwd(self)
     }
+}
 
-    /// `out = xs W^T` for a prefill's `m` rows of q8_0 `blocks`: bands of weight rows, in
-    /// parallel, each dequantized into its thread's buffer and multiplied by the f32 GEMM into
-    /// its columns of `out`. Nothing the size of the weight is ever written (a whole
-    /// dequantized copy was ~411 MB a prefill at mid, fresh pages every time).
-    fn banded_gemm(
-        &self,
-        weights: &q8_0::Interleaved,
-        m: usize,
-        xs: &[f32],
-        out: &mut [f32],
-    ) -> Result<()> {
-        let (n, k) = (self.rows, self.cols);
-        let band_rows = (GEMM_BAND_WEIGHTS / k)
-            .clamp(16, n.max(16))
-            .next_multiple_of(16);
-        let dst = SharedOut(out.as_mut_ptr());
-        let band_bytes = band_rows / GROUP_ROWS * weights.group_bytes();
-        weights
-            .groups()
-            .par_chunks(band_bytes)
-            .enumerate()
-            .try_for_each(|(band, groups)| {
-                BAND.with_borrow_mut(|buffer| {
-                    let first = band * band_rows;
-                    buffer.resize(groups.len() / weights.group_bytes() * GROUP_ROWS * k, 0.0);
-                    q8_0::dequantize_groups(groups, k, buffer);
-                    // The last group's padding rows are dequantized, never multiplied.
-                    let rows = band_rows.min(n - first);
-                    // SAFETY: gemm reads `xs` ([m, k] row-major) and the band ([rows, k]
-                    // row-major, read as its transpose) within their lengths, and writes the
-                    // band's own `rows` columns of `out` ([m, n] row-major): no other task
-                    // writes them.
-                    unsafe {
-                        gemm::gemm(
-                            m,
-                            rows,
-                            k,
-                            dst.at(first),
-                            1,
-                            n as isize,
-                            false,
-                            xs.as_ptr(),
-                            1,
-                            k as isize,
-                            buffer.as_ptr(),
-                            k as isize,
-                            1,
-                            0.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
-                        )
-                    }
-                    Ok(())
-                })
+/// `out = xs W^T` for a prefill's `m` rows of q8_0 `weights`: bands of weight rows, in
+/// parallel, each dequantized into its thread's buffer and multiplied by the f32 GEMM into
+/// its columns of `out`. Nothing the size of the weight is ever written (a whole
+/// dequantized copy was ~411 MB a prefill at mid, fresh pages every time).
+fn banded_gemm(weights: &Groups, m: usize, xs: &[f32], out: &mut [f32]) {
+    let (n, k) = weights.dims();
+    let band_rows = (GEMM_BAND_WEIGHTS / k)
+        .clamp(16, n.max(16))
+        .next_multiple_of(16);
+    let dst = SharedOut(out.as_mut_ptr());
+    let band_bytes = band_rows / GROUP_ROWS * weights.group_bytes();
+    weights
+        .bytes()
+        .par_chunks(band_bytes)
+        .enumerate()
+        .for_each(|(band, groups)| {
+            BAND.with_borrow_mut(|buffer| {
+                let first = band * band_rows;
+                buffer.resize(groups.len() / weights.group_bytes() * GROUP_ROWS * k, 0.0);
+                q8_0::dequantize_groups(groups, k, buffer);
+                // The last group's padding rows are dequantized, never multiplied.
+                let rows = band_rows.min(n - first);
+                // SAFETY: gemm reads `xs` ([m, k] row-major) and the band ([rows, k]
+                // row-major, read as its transpose) within their lengths, and writes the
+                // band's own `rows` columns of `out` ([m, n] row-major): no other task
+                // writes them.
+                unsafe {
+                    gemm::gemm(
+                        m,
+                        rows,
+                        k,
+                        dst.at(first),
+                        1,
+                        n as isize,
+                        false,
+                        xs.as_ptr(),
+                        1,
+                        k as isize,
+                        buffer.as_ptr(),
+                        k as isize,
+                        1,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    )
+                }
             })
-    }
+        })
 }
 
 thread_local! {
@@ -157,19 +153,14 @@ impl CustomOp1 for BlockWeight {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let (m, k) = layout.shape().dims2()?;
-        if k != self.cols {
-            candle_core::bail!(
-                "quantized-matmul: [{m}, {k}] input for [{}, {}] weights",
-                self.rows,
-                self.cols
-            );
+        let (n, cols) = self.dims();
+        if k != cols {
+            candle_core::bail!("quantized-matmul: [{m}, {k}] input for [{n}, {cols}] weights");
         }
         let xs = contiguous_f32(storage, layout, "quantized-matmul")?;
-        let mut out = vec![0f32; m * self.rows];
+        let mut out = vec![0f32; m * n];
         match &self.blocks {
-            Blocks::Q8_0(weights) if m >= PREFILL_ROWS => {
-                self.banded_gemm(weights, m, xs, &mut out)?
-            }
+            Blocks::Q8_0(weights) if m >= PREFILL_ROWS => banded_gemm(weights, m, xs, &mut out),
             Blocks::Q8_0(weights) => {
                 let activations = q8_0::Activations::quantize(xs, k);
                 q8_0::matmul(q8_0::Isa::best(), weights, &activations, &mut out)
@@ -179,7 +170,7 @@ impl CustomOp1 for BlockWeight {
                 q4k::matmul(q4k::Isa::best(), weights, &activations, &mut out)
             }
         }
-        Ok((CpuStorage::F32(out), Shape::from((m, self.rows))))
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
     }
 }
 

@@ -12,7 +12,7 @@ use half::f16;
 use rayon::prelude::*;
 
 use super::cpu::features;
-use super::interleaved::{self, by_rows, tile_by_row, Dots, GROUP_ROWS};
+use super::interleaved::{by_rows, tile_by_row, Dots, Groups, Layout, GROUP_ROWS};
 
 /// Weights per super-block.
 pub const SUPER_BLOCK: usize = 256;
@@ -40,46 +40,15 @@ const QUANTS_AT: usize = 160;
 /// minimums take a byte each here instead of 6 bits).
 const GROUP_BLOCK_BYTES: usize = QUANTS_AT + GROUP_ROWS * SUPER_BLOCK / 2;
 
-/// `[rows, cols]` weights in Q4_K blocks, every eight rows interleaved.
-pub struct Interleaved {
-    bytes: Vec<u8>,
-    rows: usize,
-    cols: usize,
-}
-
-impl Interleaved {
-    /// From `rows` rows of `cols / 256` Q4_K blocks as ggml lays them out. A last group short
-    /// of eight rows is padded with zero blocks (their sums are zero, never written out).
-    pub fn from_blocks(blocks: &[u8], rows: usize, cols: usize) -> Self {
-        let super_blocks = cols / SUPER_BLOCK;
-        assert_eq!(
-            blocks.len(),
-            rows * super_blocks * BLOCK_BYTES,
-            "Q4_K blocks"
-        );
-        let groups = rows.div_ceil(GROUP_ROWS);
-        let mut bytes = vec![0u8; groups * super_blocks * GROUP_BLOCK_BYTES];
-        bytes
-            .par_chunks_mut(super_blocks * GROUP_BLOCK_BYTES)
-            .enumerate()
-            .for_each(|(g, group)| {
-                for (s, out) in group.chunks_exact_mut(GROUP_BLOCK_BYTES).enumerate() {
-                    for r in 0..GROUP_ROWS.min(rows - g * GROUP_ROWS) {
-                        let at = ((g * GROUP_ROWS + r) * super_blocks + s) * BLOCK_BYTES;
-                        interleave_row(&blocks[at..at + BLOCK_BYTES], r, out);
-                    }
-                }
-            });
-        Self { bytes, rows, cols }
-    }
-
-    pub fn size_in_bytes(&self) -> usize {
-        self.bytes.len()
-    }
-
-    fn super_blocks(&self) -> usize {
-        self.cols / SUPER_BLOCK
-    }
+/// `rows` rows of `cols / 256` Q4_K blocks as ggml lays them out, every eight rows
+/// interleaved.
+pub fn interleave(blocks: &[u8], rows: usize, cols: usize) -> Groups {
+    let layout = Layout {
+        block_weights: SUPER_BLOCK,
+        block_bytes: BLOCK_BYTES,
+        group_block_bytes: GROUP_BLOCK_BYTES,
+    };
+    Groups::interleave(blocks, rows, cols, &layout, interleave_row)
 }
 
 /// Row `r` of a group's super-block from its ggml block.
@@ -102,7 +71,7 @@ fn interleave_row(block: &[u8], r: usize, out: &mut [u8]) {
 }
 
 /// ggml's `get_scale_min_k4`: the 6-bit scale and minimum of sub-block `j` of 8.
-pub(super) fn scale_min(j: usize, q: &[u8]) -> (u8, u8) {
+fn scale_min(j: usize, q: &[u8]) -> (u8, u8) {
     if j < 4 {
         (q[j] & 63, q[j + 4] & 63)
     } else {
@@ -220,20 +189,11 @@ impl Isa {
     }
 }
 
-/// `out = x W^T`, `out` `[m, n]` for `m` rows of `x` and the rows of `w`.
-pub fn matmul(isa: Isa, w: &Interleaved, x: &Activations, out: &mut [f32]) {
-    assert_eq!(x.cols, w.cols, "activations as wide as the weights");
-    let group_bytes = w.super_blocks() * GROUP_BLOCK_BYTES;
+/// `out = x W^T`, `out` `[m, n]` for `m` rows of `x` and the `n` rows of `w`.
+pub fn matmul(isa: Isa, w: &Groups, x: &Activations, out: &mut [f32]) {
+    assert_eq!(x.cols, w.dims().1, "activations as wide as the weights");
     let tile = |group: &[u8], rows: &[Row]| group_tile(isa, group, rows);
-    interleaved::matmul(
-        &w.bytes,
-        group_bytes,
-        w.rows,
-        x.rows(),
-        |i| x.row(i),
-        tile,
-        out,
-    );
+    w.matmul(x.rows(), |i| x.row(i), tile, out);
 }
 
 /// A group's eight weight rows against up to four activation rows: `[row][weight row]`.
@@ -363,7 +323,7 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::interleaved::test_data::{as_bytes, random};
+    use crate::kernels::interleaved::test_data::{as_bytes, assert_each_near, random};
     use crate::kernels::interleaved::BAND_GROUPS;
     use candle_core::quantized::k_quants::{BlockQ4K, BlockQ8K, GgmlType};
 
@@ -399,7 +359,7 @@ mod tests {
         let (n, k) = (GROUP_ROWS * BAND_GROUPS + 13, 768);
         let mut wblocks = vec![BlockQ4K::zeros(); n * k / SUPER_BLOCK];
         BlockQ4K::from_float(&random(n * k, 1), &mut wblocks);
-        let weights = Interleaved::from_blocks(as_bytes(&wblocks), n, k);
+        let weights = interleave(as_bytes(&wblocks), n, k);
         for m in [1, 2, 7, 21] {
             let x = random(m * k, 2 + m as u32);
             let mut xblocks = vec![BlockQ8K::zeros(); m * k / SUPER_BLOCK];
@@ -408,18 +368,11 @@ mod tests {
             for isa in Isa::available() {
                 let mut out = vec![f32::NAN; m * n];
                 matmul(isa, &weights, &acts, &mut out);
-                for i in 0..m {
-                    for j in 0..n {
-                        let xb = &xblocks[i * k / SUPER_BLOCK..(i + 1) * k / SUPER_BLOCK];
-                        let wb = &wblocks[j * k / SUPER_BLOCK..(j + 1) * k / SUPER_BLOCK];
-                        let candle = BlockQ4K::vec_dot(k, wb, xb);
-                        let ours = out[i * n + j];
-                        assert!(
-                            (ours - candle).abs() <= 1e-5 * candle.abs().max(1.0),
-                            "{isa:?}, m {m}, [{i}, {j}]: {ours} vs {candle}"
-                        );
-                    }
-                }
+                assert_each_near(&out, n, &format!("{isa:?}, m {m}"), |i, j| {
+                    let xb = &xblocks[i * k / SUPER_BLOCK..(i + 1) * k / SUPER_BLOCK];
+                    let wb = &wblocks[j * k / SUPER_BLOCK..(j + 1) * k / SUPER_BLOCK];
+                    BlockQ4K::vec_dot(k, wb, xb)
+                });
             }
         }
     }

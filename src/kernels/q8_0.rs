@@ -13,7 +13,7 @@ use half::f16;
 use rayon::prelude::*;
 
 use super::cpu::{features, Vnni};
-use super::interleaved::{self, by_rows, tile_by_row, Dots, GROUP_ROWS};
+use super::interleaved::{by_rows, tile_by_row, Dots, Groups, Layout, GROUP_ROWS};
 
 /// Weights per block.
 pub const BLOCK: usize = 32;
@@ -125,52 +125,23 @@ impl Isa {
     }
 }
 
-/// `[rows, cols]` weights in Q8_0 blocks, every eight rows interleaved.
-pub struct Interleaved {
-    bytes: Vec<u8>,
-    rows: usize,
-    cols: usize,
+/// `rows` rows of `cols / 32` Q8_0 blocks as ggml lays them out, every eight rows
+/// interleaved.
+pub fn interleave(blocks: &[u8], rows: usize, cols: usize) -> Groups {
+    let layout = Layout {
+        block_weights: BLOCK,
+        block_bytes: BLOCK_BYTES,
+        group_block_bytes: GROUP_BLOCK_BYTES,
+    };
+    Groups::interleave(blocks, rows, cols, &layout, interleave_row)
 }
 
-impl Interleaved {
-    /// From `rows` rows of `cols / 32` Q8_0 blocks as ggml lays them out. A last group short
-    /// of eight rows is padded with zero blocks (never written out).
-    pub fn from_blocks(blocks: &[u8], rows: usize, cols: usize) -> Self {
-        let row_blocks = cols / BLOCK;
-        assert_eq!(blocks.len(), rows * row_blocks * BLOCK_BYTES, "Q8_0 blocks");
-        let groups = rows.div_ceil(GROUP_ROWS);
-        let mut bytes = vec![0u8; groups * row_blocks * GROUP_BLOCK_BYTES];
-        bytes
-            .par_chunks_mut(row_blocks * GROUP_BLOCK_BYTES)
-            .enumerate()
-            .for_each(|(g, group)| {
-                for (b, out) in group.chunks_exact_mut(GROUP_BLOCK_BYTES).enumerate() {
-                    for r in 0..GROUP_ROWS.min(rows - g * GROUP_ROWS) {
-                        let at = ((g * GROUP_ROWS + r) * row_blocks + b) * BLOCK_BYTES;
-                        let block = &blocks[at..at + BLOCK_BYTES];
-                        out[2 * r..2 * r + 2].copy_from_slice(&block[..2]);
-                        for (c, four) in block[2..].chunks_exact(4).enumerate() {
-                            let at = 2 * GROUP_ROWS + (c * GROUP_ROWS + r) * 4;
-                            out[at..at + 4].copy_from_slice(four);
-                        }
-                    }
-                }
-            });
-        Self { bytes, rows, cols }
-    }
-
-    pub fn size_in_bytes(&self) -> usize {
-        self.bytes.len()
-    }
-
-    /// Bytes of one group of eight rows.
-    pub fn group_bytes(&self) -> usize {
-        self.cols / BLOCK * GROUP_BLOCK_BYTES
-    }
-
-    /// Every group's bytes, in order.
-    pub fn groups(&self) -> &[u8] {
-        &self.bytes
+/// Row `r` of a group's block from its ggml block.
+fn interleave_row(block: &[u8], r: usize, out: &mut [u8]) {
+    out[2 * r..2 * r + 2].copy_from_slice(&block[..2]);
+    for (c, four) in block[2..].chunks_exact(4).enumerate() {
+        let at = 2 * GROUP_ROWS + (c * GROUP_ROWS + r) * 4;
+        out[at..at + 4].copy_from_slice(four);
     }
 }
 
@@ -225,23 +196,15 @@ fn dequantize_body(groups: &[u8], k: usize, out: &mut [f32]) {
     }
 }
 
-/// `out = x W^T`, `out` `[m, n]` for `m` rows of `x` and the rows of `w`.
-pub fn matmul(isa: Isa, w: &Interleaved, x: &Activations, out: &mut [f32]) {
+/// `out = x W^T`, `out` `[m, n]` for `m` rows of `x` and the `n` rows of `w`.
+pub fn matmul(isa: Isa, w: &Groups, x: &Activations, out: &mut [f32]) {
     assert_eq!(
         x.blocks * BLOCK,
-        w.cols,
+        w.dims().1,
         "activations as wide as the weights"
     );
     let tile = |group: &[u8], rows: &[Row]| group_tile(isa, group, rows);
-    interleaved::matmul(
-        &w.bytes,
-        w.group_bytes(),
-        w.rows,
-        x.rows(),
-        |i| x.row(i),
-        tile,
-        out,
-    );
+    w.matmul(x.rows(), |i| x.row(i), tile, out);
 }
 
 /// A group's eight weight rows against up to four activation rows: `[row][weight row]`.
@@ -400,7 +363,7 @@ mod x86 {
 mod tests {
     use super::*;
     use crate::kernels::blocks::PREFILL_ROWS;
-    use crate::kernels::interleaved::test_data::{as_bytes, random};
+    use crate::kernels::interleaved::test_data::{as_bytes, assert_each_near, random};
     use crate::kernels::interleaved::BAND_GROUPS;
     use candle_core::quantized::k_quants::{BlockQ8_0, GgmlType};
 
@@ -429,7 +392,7 @@ mod tests {
         // tile, up to the most a product takes here (a prefill's rows take the banded GEMM).
         let (n, k) = (GROUP_ROWS * BAND_GROUPS + 13, 256);
         let wblocks = blocks(&random(n * k, 1));
-        let weights = Interleaved::from_blocks(as_bytes(&wblocks), n, k);
+        let weights = interleave(as_bytes(&wblocks), n, k);
         for m in [1, 2, 7, PREFILL_ROWS - 1] {
             let x = random(m * k, 2 + m as u32);
             let xblocks = blocks(&x);
@@ -437,18 +400,11 @@ mod tests {
             for isa in Isa::available() {
                 let mut out = vec![f32::NAN; m * n];
                 matmul(isa, &weights, &acts, &mut out);
-                for i in 0..m {
-                    for j in 0..n {
-                        let xb = &xblocks[i * k / BLOCK..(i + 1) * k / BLOCK];
-                        let wb = &wblocks[j * k / BLOCK..(j + 1) * k / BLOCK];
-                        let candle = BlockQ8_0::vec_dot(k, wb, xb);
-                        let ours = out[i * n + j];
-                        assert!(
-                            (ours - candle).abs() <= 1e-5 * candle.abs().max(1.0),
-                            "{isa:?}, m {m}, [{i}, {j}]: {ours} vs {candle}"
-                        );
-                    }
-                }
+                assert_each_near(&out, n, &format!("{isa:?}, m {m}"), |i, j| {
+                    let xb = &xblocks[i * k / BLOCK..(i + 1) * k / BLOCK];
+                    let wb = &wblocks[j * k / BLOCK..(j + 1) * k / BLOCK];
+                    BlockQ8_0::vec_dot(k, wb, xb)
+                });
             }
         }
     }
@@ -458,11 +414,11 @@ mod tests {
         let (n, k) = (2 * GROUP_ROWS, 96);
         let w = random(n * k, 9);
         let wblocks = blocks(&w);
-        let weights = Interleaved::from_blocks(as_bytes(&wblocks), n, k);
+        let weights = interleave(as_bytes(&wblocks), n, k);
         let mut candle = vec![0f32; n * k];
         BlockQ8_0::to_float(&wblocks, &mut candle);
         let mut ours = vec![f32::NAN; n * k];
-        dequantize_groups(weights.groups(), k, &mut ours);
+        dequantize_groups(weights.bytes(), k, &mut ours);
         assert_eq!(ours, candle);
     }
 }
