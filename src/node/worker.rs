@@ -127,12 +127,15 @@ impl<O: Outputs> Worker<O> {
             .control_period()
             .map(|period| ControlClock::new(period, Instant::now()));
         let planner = scheduler.planner(engine, Arc::clone(&shared));
+        // The task outlives the worker: an activation after a deactivate (or a configure
+        // after a cleanup) goes on with the instruction the robot was given.
+        let instruction = lock(&shared.status).instruction.clone();
         Ok(Self {
             controller: controller(&planner, &settings),
             planner,
             shared,
             outputs,
-            instruction: None,
+            instruction,
             generation,
             chunk: None,
             clock,

@@ -527,3 +527,32 @@ fn a_plan_arriving_between_ticks_waits_for_the_next_tick() {
     assert_eq!(out.actions.lock().unwrap().len(), 1);
     assert_eq!(shared.counters().ticks_without_command, 1);
 }
+
+#[test]
+fn the_instruction_survives_a_deactivate_and_activate() {
+    let (mut w, shared, out) = worker(enabled());
+    shared.offer_instruction("pick up the red block".into());
+    shared.offer_frame(frame(now_ns(), "rgb8", 0));
+    handle_pending(&mut w);
+    assert_eq!(shared.counters().frames_planned, 1);
+
+    // Deactivate as the lifecycle does: the worker stops, the engine drops its cache.
+    shared.stop_worker();
+    let (mut engine, outputs) = w.run();
+    engine.reset();
+    shared.prepare_worker();
+    let scheduler = super::super::planner::Scheduler::start().unwrap();
+    let mut w = Worker::new(engine, Arc::clone(&shared), outputs, &scheduler).unwrap();
+
+    shared.offer_frame(frame(now_ns(), "rgb8", 1));
+    handle_pending(&mut w);
+    let c = shared.counters();
+    assert_eq!((c.frames_planned, c.frames_without_instruction), (2, 0));
+    let actions = out.actions.lock().unwrap();
+    assert_eq!(actions.len(), 2, "the second activation answers its first frame");
+    assert_eq!(
+        (actions[1].episode, actions[1].step),
+        (actions[0].episode + 1, 0),
+        "a new episode (the cache was dropped), its count kept"
+    );
+}
