@@ -124,3 +124,31 @@ def test_per_robot_parameters_and_two_processes_with_disjoint_robots(start_node,
     names = {(n, ns) for n, ns in a.node.get_node_names_and_namespaces()}
     assert {("gated_vla_node", "/arm_a"), ("gated_vla_node", "/arm_b"), ("gated_vla_node", "/arm_c")} <= names
     assert first.alive() and second.alive()
+
+
+def test_a_robot_keeps_its_instruction_through_its_lifecycle(start_node, harness):
+    """Each robot is told its task once; one is deactivated and activated again (and the
+    other never is): both go on acting on the instruction each was given."""
+    from test_lifecycle import Lifecycle, acts
+    from lifecycle_msgs.msg import Transition
+
+    node = start_node("-p", robots_param(["/arm_a", "/arm_b"]), wait=False)
+    wait_all_ready(node, 2)
+    a, b = harness(robot="/arm_a"), harness(robot="/arm_b")
+    lifecycle = Lifecycle(a, fqn="/arm_a/gated_vla_node")
+    b.wait_matched()
+    a.instruct(INSTRUCTIONS[0])
+    b.instruct(INSTRUCTIONS[1])
+    first = acts(a)
+    assert first is not None and acts(b) is not None
+    assert lifecycle.set(Transition.TRANSITION_DEACTIVATE)
+    assert acts(a, 1.0) is None, "deactivated: no command"
+    assert acts(b) is not None, "the other robot goes on"
+    assert lifecycle.set(Transition.TRANSITION_ACTIVATE)
+    again = acts(a)
+    assert again is not None, "reactivated: the instruction sent once still acts"
+    assert again[1].episode == first[1].episode + 1 and again[1].step == 0
+    kv = a.last_diagnostics(time.time_ns())
+    assert kv["instruction"] == INSTRUCTIONS[0], kv
+    assert b.last_diagnostics(time.time_ns())["instruction"] == INSTRUCTIONS[1]
+    assert node.alive()

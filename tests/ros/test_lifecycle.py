@@ -11,7 +11,7 @@ from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
 from rclpy.qos import ReliabilityPolicy
 from std_msgs.msg import Float64
 
-from conftest import INBOX, TINY, Harness, demo_frames
+from conftest import DEMO_INSTRUCTION, INBOX, TINY, Harness, demo_frames
 
 
 class Lifecycle:
@@ -73,16 +73,24 @@ def test_transitions_load_run_stop_and_free_the_policy(start_node, harness):
     assert lc.set(Transition.TRANSITION_DEACTIVATE)
     assert acts(h, 1.0) is None, "deactivated: no command"
     assert lc.set(Transition.TRANSITION_ACTIVATE)
-    h.instruct()
+    # The instruction was sent once: the task outlives the lifecycle, the cache does not.
     got = acts(h)
-    assert got is not None and got[1].step == 0 and got[1].episode > first_episode, "the cache was dropped"
+    assert got is not None, "reactivated: the instruction sent before still acts"
+    assert got[1].step == 0 and got[1].episode == first_episode + 1, "the cache was dropped, the episode count kept"
+
+    # A cleanup frees the model, not the task.
+    for t in (Transition.TRANSITION_DEACTIVATE, Transition.TRANSITION_CLEANUP, Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE):
+        assert lc.set(t), t
+    assert acts(h) is not None, "after cleanup and configure the instruction still acts"
+    kv = h.last_diagnostics(time.time_ns())
+    assert kv["instruction"] == DEMO_INSTRUCTION and kv["frames_without_instruction"] == "0", kv
 
     assert lc.set(Transition.TRANSITION_DEACTIVATE) and lc.set(Transition.TRANSITION_CLEANUP)
     assert lc.state() == State.PRIMARY_STATE_UNCONFIGURED
     assert lc.set(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
     assert lc.state() == State.PRIMARY_STATE_FINALIZED and lc.available() == []
 
-    assert h.spin_until(lambda: len(lc.events) >= 14, 5)
+    assert h.spin_until(lambda: len(lc.events) >= 22, 5)
     steps = [(m.transition.id, m.start_state.id, m.goal_state.id) for _, m in lc.events]
     assert steps[:2] == [
         (Transition.TRANSITION_CONFIGURE, State.PRIMARY_STATE_UNCONFIGURED, State.TRANSITION_STATE_CONFIGURING),

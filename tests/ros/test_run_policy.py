@@ -23,10 +23,8 @@ class Runner:
         self.rgb = demo_frames()[0]
         self.last_frame = 0.0
         h.wait_matched()
+        # No pause after readiness: the server waits for our reply readers itself.
         assert h.spin_until(self.client.server_is_ready, 10), "no RunPolicy server"
-        # server_is_ready sees our request writers matched; the server's match of our response
-        # readers can lag it, and a response sent before that is lost (seen once in 34 x 3 runs).
-        h.spin_until(lambda: False, 0.5)
         assert h.spin_until(lambda: self.success_pub.get_subscription_count() > 0, 10)
 
     def pump(self, cond, timeout=20.0):
