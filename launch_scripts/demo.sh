@@ -8,7 +8,8 @@
 # spatial,object,goal,long for all four (the others stay at 0%: see the README).
 #   launch_scripts/demo.sh [EPISODES_PER_SUITE]     # on your ROS network (ROS_DOMAIN_ID honored)
 #   tests/ros/netns.sh launch_scripts/demo.sh       # isolated in a private network namespace
-# Writes table.md, table.json and the plots to $DEMO_OUT (default: sim-demo/).
+# Writes table.md, table.json and the plots to $DEMO_OUT (default: out/demo/, untracked;
+# the README's copy in sim-demo/ was made with DEMO_OUT=sim-demo).
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 cd "$ROOT"
@@ -19,4 +20,4 @@ BIN=${CARGO_TARGET_DIR:-$ROOT/target}/release
 "$BIN/gated_vla_node" --autostart --ros-args --params-file params/demo.yaml &
 NODE_PID=$!
 trap 'kill -INT $NODE_PID 2>/dev/null; wait $NODE_PID' EXIT
-"$BIN/gvla" sim eval --ros --suites "${SUITES:-goal}" --episodes "$EPISODES" --out "${DEMO_OUT:-sim-demo}"
+"$BIN/gvla" sim eval --ros --suites "${SUITES:-goal}" --episodes "$EPISODES" --out "${DEMO_OUT:-out/demo}"

@@ -149,9 +149,17 @@ pub fn init(log_level: Option<&str>) {
         .unwrap_or_else(|| EnvFilter::new(default));
     let stderr = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
+        .with_ansi(colour_stderr())
         .with_filter(filter.and(OwnClockReaders).and(RosoutEcho));
     let rosout = RosoutLayer.with_filter(LevelFilter::INFO);
     Registry::default().with(stderr).with(rosout).init();
+}
+
+/// ANSI colours only for a person at a terminal: none in a log file or a pipe, none under
+/// NO_COLOR (no-color.org: set and not empty).
+pub fn colour_stderr() -> bool {
+    let no_color = std::env::var_os("NO_COLOR").is_some_and(|v| !v.is_empty());
+    std::io::IsTerminal::is_terminal(&std::io::stderr()) && !no_color
 }
 
 #[cfg(test)]

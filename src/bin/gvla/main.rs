@@ -119,9 +119,20 @@ fn exit_code(error: &anyhow::Error) -> ExitCode {
     }
 }
 
+/// A closed pipe (`gvla ... | head`) ends the process quietly, as it does a C tool, instead
+/// of making the next print panic.
+fn end_quietly_on_a_closed_pipe() {
+    // SAFETY: restores the default disposition of one signal before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> ExitCode {
+    end_quietly_on_a_closed_pipe();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
+        .with_ansi(gated_vla::node::logging::colour_stderr())
         .with_env_filter(
             // rustdds reports its own teardown (sim --ros) as errors.
             tracing_subscriber::EnvFilter::try_from_default_env()
