@@ -549,7 +549,11 @@ fn the_instruction_survives_a_deactivate_and_activate() {
     let c = shared.counters();
     assert_eq!((c.frames_planned, c.frames_without_instruction), (2, 0));
     let actions = out.actions.lock().unwrap();
-    assert_eq!(actions.len(), 2, "the second activation answers its first frame");
+    assert_eq!(
+        actions.len(),
+        2,
+        "the second activation answers its first frame"
+    );
     assert_eq!(
         (actions[1].episode, actions[1].step),
         (actions[0].episode + 1, 0),
