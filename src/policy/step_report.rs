@@ -1,11 +1,11 @@
 //! What one control step did and cost: the engine's report, which the runtime's step record
 //! carries to every front end.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::cache_config::CacheMode;
 
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CacheState {
     /// First step of an episode: nothing to reuse.
@@ -45,7 +45,7 @@ pub fn reuse_age_histogram(ages: &[u32]) -> Vec<u32> {
     bins
 }
 
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Latency {
     /// Waiting for the engine behind other robots' batch (the node's scheduler); not in
     /// `total`, which is the step's own.
@@ -59,7 +59,7 @@ pub struct Latency {
 }
 
 /// What one step did and cost; the runtime's step record carries it to every front end.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct StepReport {
     pub episode: u64,
     pub step: u64,

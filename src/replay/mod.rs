@@ -12,8 +12,10 @@
 //! Outputs in the output directory: report.json, report.md and steps.jsonl (byte-identical
 //! for the same bag and settings: no wall-clock times), timing.json (latency and
 //! throughput, which vary), the plots gating_trace, threshold_sensitivity and
-//! accuracy_compute (PNG and SVG), and the output bag `bag/` (rosbag2, MCAP; its
-//! CacheDiagnostics carry the measured latency, so it is not byte-identical).
+//! accuracy_compute (PNG and SVG), the output bag `bag/` (rosbag2, MCAP; its
+//! CacheDiagnostics carry the measured latency, so it is not byte-identical; a resumed
+//! replay's shows 0 for the steps it read back, whose latency is not kept), and
+//! replay-state.json (what a resume needs).
 //!
 //! A bad bag (truncated or damaged file, no image topic, a wrong message type on a topic,
 //! an image that does not decode, e.g. an unknown compression) or a step the engine refuses
@@ -24,30 +26,38 @@
 //! pairs them, and every action through the same guard (limits, finite values, staleness by
 //! the frame's log time plus the step's latency), so the figures describe what the node
 //! would publish.
+//!
+//! A replay keeps what it computed when it is stopped: each step's line goes to steps.jsonl
+//! as the step ends, a report marked partial ("interrupted") is on disk before the first
+//! step, SIGINT stops after the step under way with the partial report of what was done,
+//! and `replay-state.json` lets [`replay_with`] resume it to the same files as a replay
+//! never stopped (see [`resume`]).
 
 pub mod bag;
 pub mod calibrate;
 pub mod out_bag;
 pub mod plots;
 pub mod report;
+pub mod resume;
+mod run;
+mod steps_log;
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use image::RgbImage;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use thiserror::Error;
 
-use self::bag::{choose_topics, for_each_event, Bag, BagError, Event, OftTopics, Topics};
-use self::report::{EpisodeInfo, FaultInfo, ReplayStep, Report, RunResult, RunSpec, Timing};
+use self::bag::{choose_topics, Bag, BagError, OftTopics, Topics};
+use self::report::{FaultInfo, Report, RunResult, RunSpec, Timing};
+use self::resume::{EndedRun, Session, Start, State};
+pub use self::run::RunLog;
+use self::run::{run_one, Inputs};
+use self::steps_log::StepsLog;
 use crate::policy::{CacheConfig, Engine, Sweep};
 use crate::preprocess::Preprocessing;
-use crate::runtime::{
-    Companions, FrameStamp, GuardConfig, Skipped, Stamped, StepClock, StepController, StepError,
-    StepInput,
-};
+use crate::runtime::GuardConfig;
 
 /// What to replay and how.
 #[derive(Debug, Clone)]
@@ -99,6 +109,21 @@ pub enum ReplayFault {
         frame: u64,
         message: String,
     },
+    /// Stopped on request (SIGINT) after `steps` steps of run `run`.
+    #[error(
+        "interrupted after {steps} steps of run {run}: the replay did not finish; \
+         `gvla replay --resume OUT` continues it"
+    )]
+    Interrupted { run: String, steps: usize },
+    /// What the report says until the replay ends: one still saying it was killed.
+    #[error(
+        "interrupted: the replay did not finish (killed, or still running); \
+         `gvla replay --resume OUT` continues it"
+    )]
+    Unfinished,
+    /// The fault of a run a resumed replay read back.
+    #[error("{}", .0.message)]
+    Recorded(FaultInfo),
 }
 
 impl ReplayFault {
@@ -106,11 +131,17 @@ impl ReplayFault {
         let kind = match self {
             Self::Bag(b) => b.kind(),
             Self::Step { .. } => "inference",
+            Self::Interrupted { .. } | Self::Unfinished => "interrupted",
+            Self::Recorded(info) => return info.clone(),
         };
         FaultInfo {
             kind: kind.to_string(),
             message: self.to_string(),
         }
+    }
+
+    fn interrupted(&self) -> bool {
+        matches!(self, Self::Interrupted { .. } | Self::Unfinished)
     }
 }
 
@@ -124,162 +155,6 @@ pub struct Outcome {
     pub files: Vec<PathBuf>,
     /// Every run's steps, full first.
     pub runs: Vec<RunResult>,
-}
-
-/// Counts and episodes of a run, the same for every run over the same frames.
-#[derive(Default)]
-struct RunLog {
-    episodes: Vec<EpisodeInfo>,
-    frames_without_instruction: u64,
-    frames_incomplete: u64,
-    frames_stale: u64,
-    empty_instructions_refused: u64,
-}
-
-/// One run's state while it streams the bag.
-struct Run<'a> {
-    engine: &'a mut Engine,
-    controller: StepController,
-    result: RunResult,
-    log: RunLog,
-    instruction: Option<String>,
-    companions: Companions<RgbImage>,
-}
-
-impl Run<'_> {
-    /// Takes one event; `Err` stops the run at a step the engine refused.
-    fn event(&mut self, event: Event) -> Result<(), ReplayFault> {
-        match event {
-            Event::Instruction(text) if text.trim().is_empty() => {
-                self.log.empty_instructions_refused += 1;
-            }
-            Event::Instruction(text) => self.instruction = Some(text),
-            Event::Wrist(wrist) => {
-                self.companions.wrist = Some(Stamped {
-                    stamp_ns: wrist.header.stamp.as_nanos(),
-                    value: wrist.image,
-                });
-            }
-            Event::Proprio(state) => {
-                self.companions.proprio = Some(Stamped {
-                    stamp_ns: state.header.stamp.as_nanos(),
-                    value: Arc::from(state.position),
-                });
-            }
-            Event::Frame(frame) => self.frame(frame)?,
-        }
-        Ok(())
-    }
-
-    fn frame(&mut self, frame: bag::Frame) -> Result<(), ReplayFault> {
-        let name = self.result.spec.name();
-        let Some(text) = self.instruction.clone() else {
-            self.log.frames_without_instruction += 1;
-            return Ok(());
-        };
-        let input = StepInput {
-            source: FrameStamp::of(&frame.header),
-            camera: frame.image,
-            companions: &self.companions,
-            instruction: &text,
-            ee_position: None,
-        };
-        // The node judges a frame's age when it arrives and when its step ends.
-        let clock = StepClock::Replayed {
-            received_ns: frame.log_time as i64,
-        };
-        let t = Instant::now();
-        let record = match self.controller.step(self.engine, input, &clock) {
-            Ok(record) => record,
-            Err(StepError::Skipped(why)) => {
-                tracing::debug!(run = %name, frame = frame.index, "left out: {why}");
-                match why {
-                    Skipped::Stale(_) => self.log.frames_stale += 1,
-                    Skipped::Incomplete(_) => self.log.frames_incomplete += 1,
-                }
-                return Ok(());
-            }
-            Err(StepError::Failed(e)) => {
-                return Err(ReplayFault::Step {
-                    run: name,
-                    frame: frame.index,
-                    message: format!("{e:#}"),
-                })
-            }
-        };
-        self.result.inference_s += t.elapsed().as_secs_f64();
-        self.count_episode(&text, frame.index, record.report.step);
-        tracing::debug!(run = %name, frame = frame.index, step = record.report.step, margin = record.report.margin, gate_fired = record.report.gate_fired, "step");
-        self.result.steps.push(ReplayStep {
-            run: name,
-            frame: frame.index,
-            log_time: frame.log_time,
-            record,
-        });
-        Ok(())
-    }
-
-    fn count_episode(&mut self, instruction: &str, frame: u64, step: u64) {
-        if step == 0 || self.log.episodes.is_empty() {
-            self.log.episodes.push(EpisodeInfo {
-                index: self.log.episodes.len() as u64,
-                instruction: instruction.to_string(),
-                first_frame: frame,
-                steps: 0,
-            });
-        }
-        if let Some(episode) = self.log.episodes.last_mut() {
-            episode.steps += 1;
-        }
-    }
-}
-
-/// One configuration over the whole bag (or up to its first fault).
-fn run_one(
-    engine: &mut Engine,
-    bag: &Bag,
-    topics: &Topics,
-    opts: &ReplayOptions,
-    spec: RunSpec,
-    progress: &ProgressBar,
-) -> Result<(RunResult, RunLog, Option<ReplayFault>)> {
-    engine.set_cache_config(opts.cache_config(&spec))?;
-    engine.restart();
-    progress.set_message(spec.name());
-    let mut run = Run {
-        controller: StepController::for_engine(engine, opts.guard.clone(), opts.max_sync_skew),
-        engine,
-        result: RunResult {
-            spec,
-            steps: Vec::new(),
-            wall_s: 0.0,
-            inference_s: 0.0,
-        },
-        log: RunLog::default(),
-        instruction: opts.instruction.clone(),
-        companions: Companions::default(),
-    };
-    let mut step_fault = None;
-    let start = Instant::now();
-    let streamed = for_each_event(bag, topics, opts.max_image_pixels, |event| {
-        if matches!(event, Event::Frame(_)) {
-            progress.inc(1);
-        }
-        match run.event(event) {
-            Ok(()) => Ok(true),
-            Err(fault) => {
-                step_fault = Some(fault);
-                Ok(false)
-            }
-        }
-    });
-    run.result.wall_s = start.elapsed().as_secs_f64();
-    let fault = step_fault.or(streamed.err().map(ReplayFault::from));
-    if let Some(f) = &fault {
-        let (name, steps) = (run.result.spec.name(), run.result.steps.len());
-        tracing::warn!(run = %name, steps, "stopped at a fault: {f}");
-    }
-    Ok((run.result, run.log, fault))
 }
 
 /// Removes a previous output bag (only the files a replay writes) so the new one can be made.
@@ -328,6 +203,7 @@ fn report_of(
         bag: opts.bag.display().to_string(),
         status: match (fault, frames_replayed) {
             (None, _) => "complete",
+            (Some(f), _) if f.interrupted() => "partial",
             (Some(_), 0) => "failed",
             (Some(_), _) => "partial",
         },
@@ -350,8 +226,13 @@ fn report_of(
     }
 }
 
-/// A replay that could not start: the report saying so.
-fn failed(opts: &ReplayOptions, preprocessing: Preprocessing, fault: BagError) -> Result<Outcome> {
+/// A replay that could not start: the report saying so, and the state saying it ended.
+fn failed(
+    opts: &ReplayOptions,
+    preprocessing: Preprocessing,
+    fault: BagError,
+    state: &mut State,
+) -> Result<Outcome> {
     tracing::error!("{fault}");
     let fault = ReplayFault::Bag(fault);
     let report = report_of(
@@ -363,14 +244,53 @@ fn failed(opts: &ReplayOptions, preprocessing: Preprocessing, fault: BagError) -
         &[],
         Some(&fault),
     );
-    report::write(&opts.out, &report, &[])?;
+    report::write(&opts.out, &report)?;
+    state.ended = Some(report.status.to_string());
+    state.write(&opts.out)?;
     Ok(Outcome {
         report,
         timing: None,
         fault: Some(fault),
-        files: vec![opts.out.join("report.json"), opts.out.join("report.md")],
+        files: ["report.json", "report.md", "steps.jsonl"]
+            .iter()
+            .map(|f| opts.out.join(f))
+            .collect(),
         runs: Vec::new(),
     })
+}
+
+/// Before the first step: the state (a fresh one, or the one resumed), steps.jsonl (new,
+/// or what is on disk) and a report that says the replay did not finish, which stays if it
+/// is killed.
+fn begin(
+    opts: &ReplayOptions,
+    preprocessing: Preprocessing,
+    session: &Session,
+) -> Result<(State, StepsLog)> {
+    let state = match &session.start {
+        Start::Fresh { command } => State::new(command.clone(), &opts.bag),
+        Start::Resume(state) => {
+            state.check_bag(&opts.bag)?;
+            State::clone(state)
+        }
+    };
+    // The new state first: a kill before steps.jsonl is emptied leaves nothing to mistake.
+    state.write(&opts.out)?;
+    let steps = match session.start {
+        Start::Fresh { .. } => StepsLog::create(&opts.out)?,
+        Start::Resume(_) => StepsLog::reopen(&opts.out)?,
+    };
+    let unfinished = report_of(
+        opts,
+        preprocessing,
+        None,
+        0,
+        RunLog::default(),
+        &[],
+        Some(&ReplayFault::Unfinished),
+    );
+    report::write(&opts.out, &unfinished)?;
+    Ok((state, steps))
 }
 
 fn progress_bar(len: u64) -> Result<ProgressBar> {
@@ -385,48 +305,147 @@ fn progress_bar(len: u64) -> Result<ProgressBar> {
     Ok(progress)
 }
 
+/// Every run's steps, the first run's counts, the fault that stopped the figures, and which
+/// runs this process computed (the others were read back: no timings).
+#[derive(Default)]
+struct Replayed {
+    runs: Vec<RunResult>,
+    log: RunLog,
+    fault: Option<ReplayFault>,
+    computed: Vec<bool>,
+}
+
+/// Run `index` as it ended before a resume, read back from steps.jsonl; `None` when it
+/// did not end or steps.jsonl does not hold it whole.
+fn read_back(
+    state: &State,
+    steps: &mut StepsLog,
+    index: usize,
+    spec: &RunSpec,
+) -> Result<Option<(RunResult, RunLog, Option<ReplayFault>)>> {
+    let name = spec.name();
+    let Some(ended) = state.ended_run(index, &name) else {
+        return Ok(None);
+    };
+    let Some(read) = steps.read_back(&name, ended.steps)? else {
+        return Ok(None);
+    };
+    tracing::info!(run = %name, steps = read.len(), "read back from steps.jsonl");
+    let run = RunResult {
+        spec: *spec,
+        steps: read,
+        wall_s: 0.0,
+        inference_s: 0.0,
+    };
+    let fault = ended.fault.clone().map(ReplayFault::Recorded);
+    Ok(Some((run, ended.log.clone(), fault)))
+}
+
+/// Notes in the state that run `index` ended, for a resume to read it back.
+fn record_ended(
+    state: &mut State,
+    out: &Path,
+    index: usize,
+    (run, log, fault): (&RunResult, &RunLog, Option<&ReplayFault>),
+) -> Result<()> {
+    let ended = EndedRun {
+        name: run.spec.name(),
+        steps: run.steps.len(),
+        log: log.clone(),
+        fault: fault.map(ReplayFault::info),
+    };
+    // In place when the run had ended before but could not be read back.
+    match state.runs.get_mut(index) {
+        Some(slot) => *slot = ended,
+        None => state.runs.push(ended),
+    }
+    state.write(out)
+}
+
 /// Every run over the bag. The first run's fault stops the replay's figures there; the
-/// runs after it stop at the same frame, so all cover the same frames.
+/// runs after it stop at the same frame, so all cover the same frames. A stop asked for
+/// ends the replay after the step under way.
 fn run_all(
     engine: &mut Engine,
-    bag: &Bag,
-    topics: &Topics,
-    opts: &ReplayOptions,
+    inputs: &Inputs,
     frames_in_bag: u64,
-) -> Result<(Vec<RunResult>, RunLog, Option<ReplayFault>)> {
-    let specs = opts.runs();
+    state: &mut State,
+    steps: &mut StepsLog,
+) -> Result<Replayed> {
+    let specs = inputs.opts.runs();
     let depth = engine.model().config.text_config.num_hidden_layers;
     // Every run's settings are checked before the first one spends time on the bag.
     for spec in &specs {
-        opts.cache_config(spec)
+        inputs
+            .opts
+            .cache_config(spec)
             .validate(depth)
             .with_context(|| format!("run {}", spec.name()))?;
     }
-    let progress = progress_bar(frames_in_bag * specs.len() as u64)?;
-    let mut runs = Vec::new();
-    let mut first = None;
-    for spec in specs {
-        let (run, log, fault) = run_one(engine, bag, topics, opts, spec, &progress)?;
+    let mut done = Replayed::default();
+    let (mut first, mut stopped) = (None, None);
+    for (index, spec) in specs.into_iter().enumerate() {
+        if inputs.session.stopping() {
+            let run = spec.name();
+            stopped = Some(ReplayFault::Interrupted { run, steps: 0 });
+            break;
+        }
+        let (run, log, fault, computed) = match read_back(state, steps, index, &spec)? {
+            Some((run, log, fault)) => {
+                inputs.progress.inc(frames_in_bag);
+                (run, log, fault, false)
+            }
+            None => {
+                let (run, log, fault) = run_one(engine, inputs, spec, steps)?;
+                (run, log, fault, true)
+            }
+        };
+        let interrupted = fault.as_ref().is_some_and(ReplayFault::interrupted);
+        if computed && !interrupted {
+            record_ended(state, &inputs.opts.out, index, (&run, &log, fault.as_ref()))?;
+        }
+        let (fault, stop) = if interrupted {
+            (None, fault)
+        } else {
+            (fault, None)
+        };
         first.get_or_insert((log, fault));
-        runs.push(run);
+        done.runs.push(run);
+        done.computed.push(computed);
+        if stop.is_some() {
+            stopped = stop;
+            break;
+        }
     }
-    progress.finish_and_clear();
     let (log, fault) = first.unwrap_or_default();
-    Ok((runs, log, fault))
+    (done.log, done.fault) = (log, stopped.or(fault));
+    Ok(done)
 }
 
 /// Replays the bag with every configuration and writes the outputs into `opts.out`.
 /// Faults do not make this fail: they come back in `Outcome::fault`, with the report
 /// covering what came before them. Errors are for what replay itself could not do.
 pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
+    replay_with(engine, opts, &Session::default())
+}
+
+/// [`replay`], started fresh with the command to record for a resume, or resumed from the
+/// state a replay left; the session's stop flag ends it after the step under way
+/// (`Outcome::fault`: [`ReplayFault::Interrupted`]).
+pub fn replay_with(
+    engine: &mut Engine,
+    opts: &ReplayOptions,
+    session: &Session,
+) -> Result<Outcome> {
     let started = Instant::now();
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create {}", opts.out.display()))?;
     let bag_dir = opts.out.join("bag");
     clear_output_bag(&bag_dir)?;
+    let (mut state, mut steps) = begin(opts, engine.preprocessing(), session)?;
     let bag = match Bag::open(&opts.bag) {
         Ok(bag) => bag,
-        Err(fault) => return failed(opts, engine.preprocessing(), fault),
+        Err(fault) => return failed(opts, engine.preprocessing(), fault, &mut state),
     };
     let (topic_list, scan_fault) = bag.scan();
     let scan_s = started.elapsed().as_secs_f64();
@@ -445,7 +464,10 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
     ) {
         Ok(t) => t,
         // A bag cut before its first image reads as one without the topic: say both.
-        Err(fault) => return failed(opts, engine.preprocessing(), scan_fault.unwrap_or(fault)),
+        Err(fault) => {
+            let fault = scan_fault.unwrap_or(fault);
+            return failed(opts, engine.preprocessing(), fault, &mut state);
+        }
     };
     let frames_in_bag: u64 = topic_list
         .iter()
@@ -462,46 +484,69 @@ pub fn replay(engine: &mut Engine, opts: &ReplayOptions) -> Result<Outcome> {
         frames = frames_in_bag,
         "replaying"
     );
-    let (runs, log, fault) = run_all(engine, &bag, &topics, opts, frames_in_bag)?;
+    let progress = progress_bar(frames_in_bag * opts.runs().len() as u64)?;
+    let inputs = Inputs {
+        bag: &bag,
+        topics: &topics,
+        opts,
+        progress: &progress,
+        session,
+    };
+    let done = run_all(engine, &inputs, frames_in_bag, &mut state, &mut steps)?;
+    progress.finish_and_clear();
     let write_start = Instant::now();
     let report = report_of(
         opts,
         engine.preprocessing(),
         Some(&topics),
         frames_in_bag,
-        log,
-        &runs,
-        fault.as_ref(),
+        done.log,
+        &done.runs,
+        done.fault.as_ref(),
     );
-    let files = write_outputs(opts, &bag_dir, &report, &runs)?;
+    let mut files = write_outputs(opts, &bag_dir, &report, &done.runs)?;
+    let computed: Vec<&RunResult> = done
+        .runs
+        .iter()
+        .zip(&done.computed)
+        .filter_map(|(run, &computed)| computed.then_some(run))
+        .collect();
     let timing = report::timing(
-        &runs,
+        &computed,
         scan_s,
         write_start.elapsed().as_secs_f64(),
         started.elapsed().as_secs_f64(),
     );
-    let path = opts.out.join("timing.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&timing)? + "\n")
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    let mut files = files;
-    files.push(path);
+    files.push(write_timing(&opts.out, &timing)?);
+    if !done.fault.as_ref().is_some_and(ReplayFault::interrupted) {
+        state.ended = Some(report.status.to_string());
+        state.write(&opts.out)?;
+    }
     Ok(Outcome {
         report,
         timing: Some(timing),
-        fault,
+        fault: done.fault,
         files,
-        runs,
+        runs: done.runs,
     })
 }
 
-/// report.json/md, steps.jsonl, the plots (when anything was replayed) and the output bag.
+fn write_timing(out: &Path, timing: &Timing) -> Result<PathBuf> {
+    let path = out.join("timing.json");
+    std::fs::write(&path, serde_json::to_string_pretty(timing)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(path)
+}
+
+/// report.json/md, the plots (when anything was replayed) and the output bag; steps.jsonl
+/// is on disk already.
 fn write_outputs(
     opts: &ReplayOptions,
     bag_dir: &Path,
     report: &Report,
     runs: &[RunResult],
 ) -> Result<Vec<PathBuf>> {
-    report::write(&opts.out, report, runs)?;
+    report::write(&opts.out, report)?;
     let mut files: Vec<PathBuf> = ["report.json", "report.md", "steps.jsonl"]
         .iter()
         .map(|f| opts.out.join(f))

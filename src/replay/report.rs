@@ -1,12 +1,12 @@
 //! The figures of a replay: per run (mode and θ_m) agreement with full inference, compute,
-//! gating and margins; written as report.json, report.md and steps.jsonl, all free of
-//! wall-clock times so that the same bag gives byte-identical files. Latencies go to
-//! timing.json.
+//! gating and margins; written as report.json, report.md and steps.jsonl (each step's line
+//! as it ends: `steps_log`), all free of wall-clock times so that the same bag gives
+//! byte-identical files. Latencies go to timing.json.
 
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 mod markdown;
 pub use crate::policy::RunSpec;
@@ -16,8 +16,9 @@ use crate::runtime::StepRecord;
 pub use markdown::markdown;
 
 /// One step of a run: the runtime's step record (without its latency, which goes to
-/// timing.json) and where its frame sits in the bag.
-#[derive(Debug, Clone, Serialize)]
+/// timing.json) and where its frame sits in the bag. A resumed replay reads it back from
+/// steps.jsonl.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ReplayStep {
     pub run: String,
     /// Index of the frame among the image topic's messages.
@@ -37,7 +38,7 @@ pub struct RunResult {
     pub inference_s: f64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EpisodeInfo {
     pub index: u64,
     pub instruction: String,
@@ -45,7 +46,7 @@ pub struct EpisodeInfo {
     pub steps: u64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FaultInfo {
     pub kind: String,
     pub message: String,
@@ -254,21 +255,14 @@ fn summed_histogram<'a>(steps: impl Iterator<Item = &'a Vec<u32>>) -> Vec<u64> {
     sum
 }
 
-/// Writes report.json, report.md and steps.jsonl.
-pub fn write(out: &Path, report: &Report, runs: &[RunResult]) -> Result<()> {
+/// Writes report.json and report.md (steps.jsonl is written as the steps end).
+pub fn write(out: &Path, report: &Report) -> Result<()> {
     let json = serde_json::to_string_pretty(report)? + "\n";
     let path = out.join("report.json");
     std::fs::write(&path, json).with_context(|| format!("cannot write {}", path.display()))?;
     let path = out.join("report.md");
     std::fs::write(&path, markdown(report))
         .with_context(|| format!("cannot write {}", path.display()))?;
-    let mut lines = String::new();
-    for step in runs.iter().flat_map(|r| &r.steps) {
-        lines += &serde_json::to_string(step)?;
-        lines.push('\n');
-    }
-    let path = out.join("steps.jsonl");
-    std::fs::write(&path, lines).with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())
 }
 
@@ -306,8 +300,9 @@ pub struct Timing {
     pub runs: Vec<RunTiming>,
 }
 
-/// timing.json's figures for the runs of one replay.
-pub fn timing(runs: &[RunResult], scan_s: f64, writing_s: f64, total_s: f64) -> Timing {
+/// timing.json's figures for the runs one replay computed (a resumed one: not those it
+/// read back, whose latencies are not kept).
+pub fn timing(runs: &[&RunResult], scan_s: f64, writing_s: f64, total_s: f64) -> Timing {
     let frames: usize = runs.iter().map(|r| r.steps.len()).sum();
     let inference_s: f64 = runs.iter().map(|r| r.inference_s).sum();
     let per_s = |x: f64| if total_s > 0.0 { x / total_s } else { 0.0 };
@@ -323,7 +318,7 @@ pub fn timing(runs: &[RunResult], scan_s: f64, writing_s: f64, total_s: f64) -> 
         } else {
             0.0
         },
-        runs: runs.iter().map(run_timing).collect(),
+        runs: runs.iter().map(|r| run_timing(r)).collect(),
     }
 }
 

@@ -2,7 +2,7 @@
 //! out. The node's messages (Action, ActionChunk, CacheDiagnostics), replay's steps.jsonl,
 //! output bag and plots, and the simulator's traces are all derived from it.
 
-use serde::Serialize;
+use serde::{Deserialize, Deserializer, Serialize};
 
 use super::guard::{GuardedChunk, Refusal};
 use crate::action::ACTION_DIM;
@@ -10,7 +10,7 @@ use crate::msgs::{self, Header, Time};
 use crate::policy::{Latency, StepReport};
 
 /// Where a step's camera frame came from.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct FrameStamp {
     /// The frame's header stamp, nanoseconds.
     pub stamp_ns: i64,
@@ -33,7 +33,7 @@ impl FrameStamp {
     }
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StepRecord {
     #[serde(flatten)]
     pub source: FrameStamp,
@@ -45,7 +45,7 @@ pub struct StepRecord {
     /// Values the guard's limits changed.
     pub clipped: usize,
     /// Why nothing was let out.
-    #[serde(serialize_with = "as_text")]
+    #[serde(serialize_with = "as_text", deserialize_with = "from_text")]
     pub refusal: Option<Refusal>,
 }
 
@@ -54,6 +54,12 @@ fn as_text<S: serde::Serializer>(refusal: &Option<Refusal>, s: S) -> Result<S::O
         Some(r) => s.serialize_some(&r.to_string()),
         None => s.serialize_none(),
     }
+}
+
+/// A refusal read back from a file (replay's steps.jsonl) keeps the text, all the file
+/// holds, as the one variant that is its text: it prints and serializes as it was.
+fn from_text<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Refusal>, D::Error> {
+    Ok(Option::<String>::deserialize(d)?.map(Refusal::Shape))
 }
 
 /// A record with its latency, which files that must be the same on every run (replay's)
