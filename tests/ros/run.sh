@@ -2,6 +2,7 @@
 # The ROS 2 interop tests with real rclpy from PyPI:
 #   1. a venv ($ROS_VENV, default .venv-ros) with tests/ros/requirements.txt,
 #   2. the gated_vla_msgs Python package built from msg/ (launch_scripts/build_msgs.sh),
+#      and the LIBERO venv with its own (launch_scripts/libero/bridge_venv.sh: ~2.5 min fresh),
 #   3. cargo build of gated_vla_node and gvla,
 #   4. pytest inside a private network namespace (tests/ros/netns.sh).
 # Extra arguments go to pytest, e.g. tests/ros/run.sh -k faults.
@@ -10,6 +11,8 @@ set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
 cd "$ROOT"
 . launch_scripts/ros_venv.sh
+# test_libero.py: the LIBERO venv (LIBERO + rclpy) and gated_vla_msgs built for it.
+. launch_scripts/libero/bridge_venv.sh
 
 launch_scripts/build_msgs.sh
 cargo build --bin gated_vla_node --bin gvla

@@ -1,0 +1,16 @@
+# Sourced from the repository root: the venv with LIBERO (and rclpy for the bridge) from PyPI
+# ($LIBERO_VENV, default .venv-libero), installed from launch_scripts/libero_requirements.txt
+# (which includes tests/ros/requirements.txt) when either file changed. Headless rendering on
+# EGL (Mesa's llvmpipe on a machine without a GPU).
+export LIBERO_VENV=${LIBERO_VENV:-$(pwd)/.venv-libero}
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+if [ ! -x "$LIBERO_VENV/bin/python" ]; then
+    python3 -m venv "$LIBERO_VENV"
+fi
+_libero_reqs=$(cat launch_scripts/libero_requirements.txt tests/ros/requirements.txt)
+if [ "$_libero_reqs" != "$(cat "$LIBERO_VENV/.gated_vla_requirements" 2>/dev/null)" ]; then
+    "$LIBERO_VENV/bin/pip" install --quiet --disable-pip-version-check \
+        -r launch_scripts/libero_requirements.txt
+    printf '%s' "$_libero_reqs" > "$LIBERO_VENV/.gated_vla_requirements"
+fi
+unset _libero_reqs
