@@ -386,9 +386,11 @@ impl Managed {
     /// Ends the worker (it stops the arm) and takes the engine back.
     async fn stop(&self, worker: JoinHandle<(Engine, DdsOutputs)>) -> (Engine, DdsOutputs) {
         self.shared.stop_worker();
-        smol::unblock(move || worker.join())
+        let stopped = smol::unblock(move || worker.join())
             .await
-            .unwrap_or_else(|_| panic!("the inference thread panicked"))
+            .unwrap_or_else(|_| panic!("the inference thread panicked"));
+        self.shared.drop_unclaimed();
+        stopped
     }
 
     /// Serves the lifecycle services until the node stops.

@@ -3,10 +3,12 @@
 //! counter for every frame's fate.
 //!
 //! Every camera frame received ends in exactly one counter: dropped (replaced in the slot
-//! before the worker took it), rejected (could not be decoded), stale, without an
-//! instruction, incomplete (OpenVLA-OFT's wrist image or proprio missing or out of sync),
-//! failed (the engine erred), non-finite, or planned (a chunk came of it). Once the worker
-//! is idle their sum is `frames_received`.
+//! before the worker took it, received while the robot was not active, or its step's outcome
+//! discarded: a goal started or ended meanwhile), rejected (could not be decoded), stale,
+//! without an instruction, incomplete (OpenVLA-OFT's wrist image or proprio missing or out
+//! of sync), failed (the engine erred), non-finite, refused (the step limits or the
+//! workspace box), or planned (a chunk came of it). Once the worker is idle (or stopped)
+//! their sum is `frames_received`.
 
 use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
@@ -241,12 +243,18 @@ impl Shared {
         Ok(())
     }
 
-    /// The latest frame wins: one still waiting is dropped and counted.
+    /// The latest frame wins: one still waiting is dropped and counted. While the robot is
+    /// not active no worker will take it: it is dropped at once.
     pub fn offer_frame(&self, frame: Frame) {
         let now = Instant::now();
+        let active = self.is_active();
         let mut inbox = lock(&self.inbox);
         inbox.last_frame_at = Some(now);
-        let replaced = inbox.frame.replace((frame, now)).is_some();
+        let replaced = if active {
+            inbox.frame.replace((frame, now)).is_some()
+        } else {
+            true
+        };
         drop(inbox);
         let mut status = lock(&self.status);
         status.counters.frames_received += 1;
@@ -255,6 +263,13 @@ impl Shared {
         }
         drop(status);
         self.wake.notify_one();
+    }
+
+    /// A frame whose step's outcome is thrown away, unpublished: a goal started or ended
+    /// while it ran, or (on the control clock) a reset or new instruction came between.
+    pub fn discard_step(&self, why: &str) {
+        tracing::debug!("{why}: not published");
+        lock(&self.status).counters.frames_dropped += 1;
     }
 
     /// The wrist camera does not trigger a step: the camera frame does.
@@ -362,9 +377,13 @@ impl Shared {
         self.wake.notify_one();
     }
 
-    /// The planner finished a step the worker dispatched.
+    /// The planner finished a step the worker dispatched (one the worker had not taken yet
+    /// is dropped).
     pub fn deliver_plan(&self, id: u64, outcome: StepOutcome) {
-        lock(&self.inbox).planned = Some((id, outcome));
+        let replaced = lock(&self.inbox).planned.replace((id, outcome)).is_some();
+        if replaced {
+            lock(&self.status).counters.frames_dropped += 1;
+        }
         self.wake.notify_one();
     }
 
@@ -374,11 +393,20 @@ impl Shared {
         self.wake.notify_one();
     }
 
-    /// Before a worker starts: frames that arrived while none ran are not acted on.
-    pub fn prepare_worker(&self) {
+    /// After a worker stopped, and before the next starts: the frame it left in the slot
+    /// and a plan that came back after it stopped are not acted on; dropped and counted.
+    pub fn drop_unclaimed(&self) {
         let mut inbox = lock(&self.inbox);
-        inbox.shutdown = false;
-        inbox.frame = None;
+        let frame = inbox.frame.take().is_some();
+        let plan = inbox.planned.take().is_some();
+        drop(inbox);
+        lock(&self.status).counters.frames_dropped += u64::from(frame) + u64::from(plan);
+    }
+
+    /// Before a worker starts: nothing from before it is acted on.
+    pub fn prepare_worker(&self) {
+        self.drop_unclaimed();
+        lock(&self.inbox).shutdown = false;
     }
 
     /// The settings a configured model resolved (the family's cache defaults, its depth).
@@ -525,3 +553,6 @@ impl Shared {
         }
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -466,7 +466,8 @@ impl<O: Outputs> Worker<O> {
     /// the current chunk sent meanwhile) are skipped, so the arm neither waits nor goes back.
     fn arrived(&mut self, id: u64, outcome: StepOutcome) {
         let Some(pending) = self.pending.take_if(|p| p.id == id) else {
-            return; // Planned before a reset, a new instruction or goal: dropped.
+            // Planned before a reset, a new instruction or goal.
+            return self.shared.discard_step("a stale plan");
         };
         if let Some(clock) = self.clock.as_mut() {
             clock.plan_took(pending.dispatched.elapsed());
@@ -494,8 +495,7 @@ impl<O: Outputs> Worker<O> {
             Err((fault, msg)) => return self.shared.fault(fault, msg),
         };
         if !self.task_current() {
-            tracing::debug!("a goal started or ended during the step: not published");
-            return;
+            return self.shared.discard_step("its goal changed mid-step");
         }
         let settings = self.shared.settings();
         let clock = self.shared.clock();

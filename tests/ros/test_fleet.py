@@ -15,7 +15,7 @@ ROBOTS = ["/arm_a", "/arm_b", "/arm_c", "/arm_d"]
 INSTRUCTIONS = [DEMO_INSTRUCTION, "open the drawer", "push the blue block to the left", "stack the cups"]
 FATES = [
     "frames_dropped", "frames_rejected", "frames_stale", "frames_without_instruction",
-    "frames_incomplete", "steps_failed", "actions_nonfinite", "frames_planned",
+    "frames_incomplete", "steps_failed", "actions_nonfinite", "actions_refused", "frames_planned",
 ]
 
 

@@ -81,6 +81,7 @@ fn wired() -> Settings {
 fn worker(settings: Settings) -> (Worker<Arc<Recorder>>, Arc<Shared>, Arc<Recorder>) {
     let engine = EngineSpec::default().build().unwrap();
     let shared = Arc::new(Shared::new(settings));
+    shared.set_lifecycle_state("active", true);
     let recorder = Arc::new(Recorder::default());
     let scheduler = super::super::planner::Scheduler::start().unwrap();
     let worker = Worker::new(
@@ -559,4 +560,22 @@ fn the_instruction_survives_a_deactivate_and_activate() {
         (actions[0].episode + 1, 0),
         "a new episode (the cache was dropped), its count kept"
     );
+}
+
+#[test]
+fn a_step_overtaken_by_a_goal_or_reset_is_counted_dropped_not_published() {
+    let (mut w, shared, out) = worker(enabled());
+    let (report, _) = chunk_record(1.0, 1);
+    shared.start_task("put the bowl on the plate".into());
+    let planned = Planned {
+        frame: FrameStamp::default(),
+        received: Instant::now(),
+        outcome: Ok(report),
+    };
+    w.finish(planned, 0);
+    // A plan the worker no longer waits for (a reset or new instruction came between).
+    w.arrived(7, Ok(chunk_record(2.0, 1).0));
+    assert!(out.actions.lock().unwrap().is_empty());
+    let c = shared.counters();
+    assert_eq!((c.frames_dropped, c.frames_planned), (2, 0));
 }

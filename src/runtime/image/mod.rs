@@ -212,6 +212,15 @@ fn compressed_format(format: &str) -> Result<(ImageFormat, &'static str), Decode
     }
 }
 
+/// Whether JPEG data ends with its EOI marker (FF D9), allowing a little padding after it
+/// (some cameras pad frames). Inside the entropy-coded data an FF is always followed by 00
+/// or a restart marker, so a cut-off frame has no EOI in its tail.
+fn has_jpeg_end(data: &[u8]) -> bool {
+    const PADDING: usize = 64;
+    let tail = &data[data.len().saturating_sub(PADDING + 2)..];
+    tail.windows(2).any(|w| w == [0xFF, 0xD9])
+}
+
 /// Decodes a jpeg or png CompressedImage; the size is checked before pixels are decoded.
 pub fn decode_compressed(msg: &CompressedImage, max_pixels: u64) -> Result<RgbImage, DecodeError> {
     let (format, name) = compressed_format(&msg.format)?;
@@ -222,6 +231,13 @@ pub fn decode_compressed(msg: &CompressedImage, max_pixels: u64) -> Result<RgbIm
     let reader = || ImageReader::with_format(Cursor::new(&msg.data[..]), format);
     let (width, height) = reader().into_dimensions().map_err(corrupt)?;
     check_size(width, height, max_pixels)?;
+    if format == ImageFormat::Jpeg && !has_jpeg_end(&msg.data) {
+        // The decoder would fill the rows that never came with grey.
+        return Err(DecodeError::Corrupt {
+            format: name,
+            reason: "truncated: no end-of-image marker".into(),
+        });
+    }
     let mut reader = reader();
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(width);
@@ -374,6 +390,35 @@ mod tests {
         assert_eq!(got.dimensions(), (16, 16));
         for (a, b) in got.get_pixel(8, 8).0.iter().zip([200u8, 40, 90]) {
             assert!(a.abs_diff(b) <= 4, "{:?}", got.get_pixel(8, 8));
+        }
+    }
+
+    #[test]
+    fn truncated_compressed_images_are_refused() {
+        // Noise, so that the entropy-coded data is long: a cut lands inside it.
+        let noisy = RgbImage::from_fn(64, 64, |x, y| {
+            image::Rgb([(x * 7) as u8, (y * 13) as u8, (x * y) as u8])
+        });
+        for (format, as_format) in [("jpeg", ImageFormat::Jpeg), ("png", ImageFormat::Png)] {
+            let whole = compressed(format, &noisy, as_format);
+            assert!(decode_compressed(&whole, MAX).is_ok(), "{format}");
+            let mut padded = whole.clone();
+            padded.data.extend([0; 16]);
+            assert!(
+                decode_compressed(&padded, MAX).is_ok(),
+                "{format}: padding after the end"
+            );
+            for keep in [2, 3] {
+                let mut cut = whole.clone();
+                cut.data.truncate(whole.data.len() * keep / 4);
+                match decode_compressed(&cut, MAX) {
+                    Err(DecodeError::Corrupt { .. }) => {}
+                    other => panic!(
+                        "{format} cut to {keep}/4: {:?}",
+                        other.map(|i| i.dimensions())
+                    ),
+                }
+            }
         }
     }
 
