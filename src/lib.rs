@@ -15,7 +15,7 @@ pub mod kernels;
 pub mod model;
 pub mod msgs;
 pub mod node;
-mod plots;
+pub mod plots;
 pub mod policy;
 pub mod preprocess;
 pub mod replay;

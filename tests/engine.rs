@@ -484,3 +484,70 @@ fn the_scene_gate_drops_the_cache_when_the_reused_patches_drift() {
         assert_eq!(tokens(&calm), tokens(&off));
     }
 }
+
+/// The overlay of a real step: on the frame as the engine prepared it, the reused patches
+/// (the step's `reused_patch_ids`) tinted and exactly the task-relevant ones outlined; the
+/// ids and ages the overlay reads stay out of replay's steps.jsonl.
+#[test]
+fn the_overlay_marks_the_steps_reused_and_task_relevant_patches() {
+    use gated_vla::plots::overlay::{render, OverlayStep};
+    use gated_vla::policy::step_report::reuse_age_histogram;
+    use gated_vla::preprocess::prepare_frame;
+    let reference = reference(VARIANT);
+    let frames = frames(&reference);
+    let mut engine = engine(VARIANT, mode(CacheMode::VlaCache));
+    assert!(engine.prepared_frames().is_none());
+    let mut marked = 0;
+    for frame in &frames {
+        let report = engine.step(frame, &reference.instruction).unwrap();
+        let seen = engine.prepared_frames().unwrap().to_vec();
+        let expected = prepare_frame(frame, 224, engine.preprocessing()).unwrap();
+        assert_eq!(seen, vec![expected], "step {}", report.step);
+        assert_eq!(
+            report.task_relevant_patch_ids.len(),
+            report.task_relevant_patches
+        );
+        assert_eq!(
+            report.reused_patch_ages.len(),
+            report.reused_patch_ids.len()
+        );
+        assert_eq!(
+            reuse_age_histogram(&report.reused_patch_ages),
+            report.reused_age_histogram
+        );
+        let step = OverlayStep {
+            frames: &seen,
+            patch_size: 14,
+            report: &report,
+            gating_margin: None,
+        };
+        let overlay = render(&step, 2).unwrap();
+        let (tinted, outlined) = overlay_marks(&overlay, &seen, 14, 2);
+        let mut relevant = report.task_relevant_patch_ids.clone();
+        relevant.sort_unstable();
+        assert_eq!(tinted, report.reused_patch_ids, "step {}", report.step);
+        assert_eq!(outlined, relevant, "step {}", report.step);
+        marked += usize::from(!tinted.is_empty() && !outlined.is_empty());
+        let line = serde_json::to_string(&report).unwrap();
+        assert!(!line.contains("task_relevant_patch_ids") && !line.contains("reused_patch_ages"));
+    }
+    assert!(
+        marked > 0,
+        "no step both reused and kept task-relevant patches"
+    );
+}
+
+/// Full inference keeps no cache, but its prepared frames are still there to draw on.
+#[test]
+fn full_inference_keeps_the_frame_it_saw_for_an_overlay() {
+    let reference = reference(VARIANT);
+    let frames = frames(&reference);
+    let mut engine = engine(VARIANT, mode(CacheMode::Full));
+    let report = engine.step(&frames[1], &reference.instruction).unwrap();
+    let seen = engine
+        .prepared_frames()
+        .expect("full mode's prepared frame");
+    assert_eq!(seen.len(), 1);
+    assert_eq!(seen[0].dimensions(), (224, 224));
+    assert!(report.reused_patch_ids.is_empty() && report.task_relevant_patch_ids.is_empty());
+}

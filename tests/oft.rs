@@ -227,3 +227,44 @@ fn gated_caching_per_image() {
     }
     assert_eq!(CacheConfig::oft_default().margin_threshold, 0.5);
 }
+
+/// OpenVLA-OFT's overlay: both cameras as the model saw them, side by side, each with its
+/// own reused and task-relevant patches (the wrist camera's ids follow the first's).
+#[test]
+fn the_overlay_puts_both_cameras_side_by_side_with_their_own_patches() {
+    use gated_vla::plots::overlay::{render, OverlayStep, GAP, STRIP};
+    let reference = reference();
+    let images = images(&reference);
+    let cache = CacheConfig {
+        mode: CacheMode::VlaCache,
+        ..CacheConfig::default()
+    };
+    let mut engine = engine_at(&fixtures().join("tiny-oft"), cache);
+    let mut wrist_marked = false;
+    for (i, pair) in images.iter().enumerate() {
+        let observation = Observation {
+            images: pair,
+            proprio: Some(&reference.proprio[i]),
+        };
+        let report = engine
+            .step_observation(&observation, &reference.instruction)
+            .unwrap();
+        let seen = engine.prepared_frames().unwrap().to_vec();
+        assert_eq!(seen.len(), 2);
+        let step = OverlayStep {
+            frames: &seen,
+            patch_size: 14,
+            report: &report,
+            gating_margin: None,
+        };
+        let overlay = render(&step, 1).unwrap();
+        assert_eq!(overlay.dimensions(), (2 * 224 + GAP, 224 + STRIP));
+        let (tinted, outlined) = common::overlay_marks(&overlay, &seen, 14, 1);
+        let mut relevant = report.task_relevant_patch_ids.clone();
+        relevant.sort_unstable();
+        assert_eq!(tinted, report.reused_patch_ids, "step {i}");
+        assert_eq!(outlined, relevant, "step {i}");
+        wrist_marked |= tinted.iter().chain(&outlined).any(|&id| id >= 256);
+    }
+    assert!(wrist_marked, "no step marked a wrist patch");
+}

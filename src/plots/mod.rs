@@ -1,7 +1,11 @@
 //! What the replay and simulator plots share: the embedded font, the palette, and the
-//! gating trace ([`gating_trace`]), drawn the same way from both front ends' step records.
+//! gating trace ([`gating_trace`]), drawn the same way from both front ends' step records;
+//! the cache overlay of a step ([`overlay`]) and the contact sheet of overlays
+//! ([`contact_sheet`]).
 
+pub mod contact_sheet;
 pub mod gating_trace;
+pub mod overlay;
 
 use std::sync::Once;
 

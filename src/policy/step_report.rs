@@ -90,6 +90,15 @@ pub struct StepReport {
     /// counts those reused i + 1 steps, the last bin [`REUSE_AGE_BINS`] steps or more; empty
     /// when the step reused nothing.
     pub reused_age_histogram: Vec<u32>,
+    /// How many steps in a row each of `reused_patch_ids` has been reused, this one
+    /// included (the histogram's data, for the overlay); not in replay's files.
+    #[serde(skip)]
+    pub reused_patch_ages: Vec<u32>,
+    /// Row-major indices (as `reused_patch_ids`) of the task-relevant patches stage 2 kept
+    /// out of the reusable set; empty on a step that planned no reuse. For the overlay; not
+    /// in replay's files.
+    #[serde(skip)]
+    pub task_relevant_patch_ids: Vec<usize>,
     /// Share of the image patches not computed at each LLM layer.
     pub layer_reuse: Vec<f32>,
     /// VLA-Cache convention (LLM prefill), this step and a full step.

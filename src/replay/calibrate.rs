@@ -551,7 +551,7 @@ where
                 5,
                 BLACK.stroke_width(1),
             ))?
-            .label(format!("chosen θ_m = {t}"))
+            .label(format!("chosen θ_m = {}", t as f32))
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(1)));
     }
     draw_legend(&mut chart, SeriesLabelPosition::MiddleRight)

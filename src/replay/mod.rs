@@ -15,7 +15,8 @@
 //! accuracy_compute (PNG and SVG), the output bag `bag/` (rosbag2, MCAP; its
 //! CacheDiagnostics carry the measured latency, so it is not byte-identical; a resumed
 //! replay's shows 0 for the steps it read back, whose latency is not kept), and
-//! replay-state.json (what a resume needs).
+//! replay-state.json (what a resume needs); with `--overlays` ([`overlays`]), each step's
+//! cache overlay in the output bag and a contact sheet per run.
 //!
 //! A bad bag (truncated or damaged file, no image topic, a wrong message type on a topic,
 //! an image that does not decode, e.g. an unknown compression) or a step the engine refuses
@@ -36,6 +37,8 @@
 pub mod bag;
 pub mod calibrate;
 pub mod out_bag;
+mod outputs;
+pub mod overlays;
 pub mod plots;
 pub mod report;
 pub mod resume;
@@ -50,6 +53,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use thiserror::Error;
 
 use self::bag::{choose_topics, Bag, BagError, OftTopics, Topics};
+use self::overlays::{OverlayOptions, Overlays};
 use self::report::{FaultInfo, Report, RunResult, RunSpec, Timing};
 use self::resume::{EndedRun, Session, Start, State};
 pub use self::run::RunLog;
@@ -83,6 +87,8 @@ pub struct ReplayOptions {
     pub cache: CacheConfig,
     /// The node's action guard.
     pub guard: GuardConfig,
+    /// Each step's cache overlay into the output bag, and a contact sheet per run.
+    pub overlays: Option<OverlayOptions>,
 }
 
 impl ReplayOptions {
@@ -155,30 +161,6 @@ pub struct Outcome {
     pub files: Vec<PathBuf>,
     /// Every run's steps, full first.
     pub runs: Vec<RunResult>,
-}
-
-/// Removes a previous output bag (only the files a replay writes) so the new one can be made.
-fn clear_output_bag(dir: &Path) -> Result<()> {
-    if !dir.exists() {
-        return Ok(());
-    }
-    for entry in std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))? {
-        let path = entry?.path();
-        let ours = path
-            .file_name()
-            .and_then(|n| n.to_str())
-            .is_some_and(|n| n == "metadata.yaml" || n.ends_with(".mcap"));
-        if ours {
-            std::fs::remove_file(&path)
-                .with_context(|| format!("cannot remove {}", path.display()))?;
-        }
-    }
-    std::fs::remove_dir(dir).with_context(|| {
-        format!(
-            "{} holds files a replay did not write; not replacing it",
-            dir.display()
-        )
-    })
 }
 
 /// The report of a replay that stopped at `fault` (`None`: it did not) after `runs`.
@@ -369,8 +351,8 @@ fn run_all(
     engine: &mut Engine,
     inputs: &Inputs,
     frames_in_bag: u64,
-    state: &mut State,
-    steps: &mut StepsLog,
+    (state, steps): (&mut State, &mut StepsLog),
+    mut overlays: Option<&mut Overlays>,
 ) -> Result<Replayed> {
     let specs = inputs.opts.runs();
     let depth = engine.model().config.text_config.num_hidden_layers;
@@ -393,10 +375,14 @@ fn run_all(
         let (run, log, fault, computed) = match read_back(state, steps, index, &spec)? {
             Some((run, log, fault)) => {
                 inputs.progress.inc(frames_in_bag);
+                if overlays.is_some() {
+                    tracing::warn!(run = %spec.name(), "read back: no overlays (no frames)");
+                }
                 (run, log, fault, false)
             }
             None => {
-                let (run, log, fault) = run_one(engine, inputs, spec, steps)?;
+                let drawn = overlays.as_deref_mut().map(|o| (o, done.runs.first()));
+                let (run, log, fault) = run_one(engine, inputs, spec, steps, drawn)?;
                 (run, log, fault, true)
             }
         };
@@ -441,7 +427,7 @@ pub fn replay_with(
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create {}", opts.out.display()))?;
     let bag_dir = opts.out.join("bag");
-    clear_output_bag(&bag_dir)?;
+    out_bag::clear(&bag_dir)?;
     let (mut state, mut steps) = begin(opts, engine.preprocessing(), session)?;
     let bag = match Bag::open(&opts.bag) {
         Ok(bag) => bag,
@@ -492,7 +478,12 @@ pub fn replay_with(
         progress: &progress,
         session,
     };
-    let done = run_all(engine, &inputs, frames_in_bag, &mut state, &mut steps)?;
+    let mut overlays = match opts.overlays {
+        Some(o) => Some(Overlays::new(o, &bag_dir, engine.model().patch_size())?),
+        None => None,
+    };
+    let logs = (&mut state, &mut steps);
+    let done = run_all(engine, &inputs, frames_in_bag, logs, overlays.as_mut())?;
     progress.finish_and_clear();
     let write_start = Instant::now();
     let report = report_of(
@@ -504,20 +495,22 @@ pub fn replay_with(
         &done.runs,
         done.fault.as_ref(),
     );
-    let mut files = write_outputs(opts, &bag_dir, &report, &done.runs)?;
+    let (mut files, overlay_timing) =
+        outputs::write(opts, &bag_dir, &report, &done.runs, overlays)?;
     let computed: Vec<&RunResult> = done
         .runs
         .iter()
         .zip(&done.computed)
         .filter_map(|(run, &computed)| computed.then_some(run))
         .collect();
-    let timing = report::timing(
+    let mut timing = report::timing(
         &computed,
         scan_s,
         write_start.elapsed().as_secs_f64(),
         started.elapsed().as_secs_f64(),
     );
-    files.push(write_timing(&opts.out, &timing)?);
+    timing.overlays = overlay_timing;
+    files.push(outputs::write_timing(&opts.out, &timing)?);
     if !done.fault.as_ref().is_some_and(ReplayFault::interrupted) {
         state.ended = Some(report.status.to_string());
         state.write(&opts.out)?;
@@ -529,37 +522,4 @@ pub fn replay_with(
         files,
         runs: done.runs,
     })
-}
-
-fn write_timing(out: &Path, timing: &Timing) -> Result<PathBuf> {
-    let path = out.join("timing.json");
-    std::fs::write(&path, serde_json::to_string_pretty(timing)? + "\n")
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(path)
-}
-
-/// report.json/md, the plots (when anything was replayed) and the output bag; steps.jsonl
-/// is on disk already.
-fn write_outputs(
-    opts: &ReplayOptions,
-    bag_dir: &Path,
-    report: &Report,
-    runs: &[RunResult],
-) -> Result<Vec<PathBuf>> {
-    report::write(&opts.out, report)?;
-    let mut files: Vec<PathBuf> = ["report.json", "report.md", "steps.jsonl"]
-        .iter()
-        .map(|f| opts.out.join(f))
-        .collect();
-    if report.frames_replayed > 0 {
-        files.extend(plots::write(
-            &opts.out,
-            &report.episodes,
-            runs,
-            &report.runs,
-            opts.trace_threshold,
-        )?);
-    }
-    files.push(out_bag::write(bag_dir, runs)?);
-    Ok(files)
 }

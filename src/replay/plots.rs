@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context, Result};
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -49,7 +50,8 @@ macro_rules! render {
     }};
 }
 
-/// The gated run whose θ_m is nearest to `trace_threshold`.
+/// The paper-gated run whose θ_m is nearest to `trace_threshold`; without one, the first
+/// other gated run (verify, quantile).
 pub fn trace_run(runs: &[RunResult], trace_threshold: f32) -> Option<&RunResult> {
     runs.iter()
         .filter(|r| r.spec.paper_threshold().is_some())
@@ -58,13 +60,16 @@ pub fn trace_run(runs: &[RunResult], trace_threshold: f32) -> Option<&RunResult>
                 |r: &RunResult| (r.spec.paper_threshold().unwrap_or(0.0) - trace_threshold).abs();
             d(a).total_cmp(&d(b))
         })
+        .or_else(|| runs.iter().find(|r| r.spec.gated.is_some()))
 }
 
 /// The gating trace of the gated run against full, one panel per episode.
 fn trace(episodes: &[EpisodeInfo], full: &RunResult, gated: Option<&RunResult>) -> GatingTrace {
-    let theta = gated.and_then(|g| g.spec.paper_threshold());
-    let title = match theta {
-        Some(t) => format!("Gating trace: margin per step, gated θ_m = {t}"),
+    let title = match gated.and_then(|g| g.spec.gated) {
+        Some(g) => format!(
+            "Gating trace: margin per step, {}; step t's gate reads step t-1's margin",
+            g.label()
+        ),
         None => "Margin per step (no gated run)".to_string(),
     };
     let more = episodes.len().saturating_sub(MAX_TRACE_EPISODES);
@@ -80,7 +85,7 @@ fn trace(episodes: &[EpisodeInfo], full: &RunResult, gated: Option<&RunResult>) 
             .iter()
             .map(|s| &s.record.report)
             .filter(|r| r.episode == episode)
-            .map(TracePoint::of)
+            .map(|r| TracePoint::of(r, run.spec.gated.is_some()))
             .collect(),
     };
     let panels = episodes
@@ -93,16 +98,73 @@ fn trace(episodes: &[EpisodeInfo], full: &RunResult, gated: Option<&RunResult>) 
             bands: Vec::new(),
         })
         .collect();
-    GatingTrace {
-        title,
-        theta,
-        panels,
+    GatingTrace { title, panels }
+}
+
+/// Each quantile run's θ_m over its steps: (summary, lowest, highest).
+fn quantile_thetas<'a>(
+    summaries: &'a [RunSummary],
+    runs: &[RunResult],
+) -> Vec<(&'a RunSummary, f64, f64)> {
+    summaries
+        .iter()
+        .filter(|s| matches!(s.gate, Some(GatedRun::Quantile { .. })))
+        .filter_map(|s| {
+            let run = runs.iter().find(|r| r.spec.name() == s.name)?;
+            let thetas = run
+                .steps
+                .iter()
+                .map(|st| f64::from(st.record.report.margin_threshold));
+            let lo = thetas.clone().fold(f64::INFINITY, f64::min);
+            lo.is_finite()
+                .then(|| (s, lo, thetas.fold(f64::NEG_INFINITY, f64::max)))
+        })
+        .collect()
+}
+
+/// The quantile runs, whose θ_m moves: agreement and TFLOPs at their mean θ_m, a bar over
+/// the θ_m their steps had.
+fn draw_quantile_runs<DB: DrawingBackend>(
+    chart: &mut ChartContext<DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    quantiles: &[(&RunSummary, f64, f64)],
+) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    for &(s, lo, hi) in quantiles {
+        let x = s.mean_margin_threshold;
+        let label = s.gate.map_or_else(|| s.name.clone(), |g| g.label());
+        for (y, color, what) in [
+            (100.0 * s.token_agreement, GATED_COLOR, "agreement"),
+            (
+                100.0 * s.tflops.ratio_to_full,
+                COMPUTE_COLOR,
+                "TFLOPs prefill",
+            ),
+        ] {
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(lo, y), (hi, y)],
+                color.mix(0.5).stroke_width(3),
+            )))?;
+            chart
+                .draw_series(std::iter::once(Cross::new(
+                    (x, y),
+                    7,
+                    color.stroke_width(2),
+                )))?
+                .label(format!(
+                    "{label}: {what} at its mean θ_m (bar: its θ_m's range)"
+                ))
+                .legend(move |(lx, ly)| Cross::new((lx + 10, ly), 5, color.stroke_width(2)));
+        }
     }
+    Ok(())
 }
 
 fn threshold_sensitivity<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     summaries: &[RunSummary],
+    runs: &[RunResult],
 ) -> DrawResult
 where
     DB::ErrorType: 'static,
@@ -113,10 +175,12 @@ where
         .iter()
         .filter(|s| matches!(s.gate, Some(GatedRun::Previous { .. })))
         .collect();
+    let quantiles = quantile_thetas(summaries, runs);
     let xs: Vec<f64> = gated
         .iter()
         .filter_map(|s| s.margin_threshold)
         .map(f64::from)
+        .chain(quantiles.iter().flat_map(|&(_, lo, hi)| [lo, hi]))
         .collect();
     let lo = xs.iter().copied().fold(f64::INFINITY, f64::min);
     let hi = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -126,7 +190,10 @@ where
         (0.0, 1.0)
     };
     let mut chart = ChartBuilder::on(root)
-        .caption("Threshold sensitivity: gated runs against θ_m", (SANS, 22))
+        .caption(
+            "Threshold sensitivity: gated runs against θ_m (fixed; quantile runs at their mean)",
+            (SANS, 22),
+        )
         .margin(15)
         .x_label_area_size(40)
         .y_label_area_size(60)
@@ -194,6 +261,7 @@ where
                 });
         }
     }
+    draw_quantile_runs(&mut chart, &quantiles)?;
     draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
     Ok(())
 }
@@ -295,7 +363,8 @@ pub fn write(
         "threshold_sensitivity",
         (1000, 620),
         threshold_sensitivity,
-        summaries
+        summaries,
+        runs
     )?);
     paths.extend(render!(
         out,

@@ -298,6 +298,17 @@ pub struct Timing {
     /// Bag reading, decoding and writing the outputs, as a share of the total.
     pub share_outside_inference: f64,
     pub runs: Vec<RunTiming>,
+    /// `--overlays`: the overlay renderer's cost.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub overlays: Option<OverlayTiming>,
+}
+
+/// timing.json's overlay figures: how many were drawn, and the renderer's mean time (the
+/// bag's writing apart).
+#[derive(Debug, Clone, Serialize)]
+pub struct OverlayTiming {
+    pub overlays: usize,
+    pub render_ms_mean: f64,
 }
 
 /// timing.json's figures for the runs one replay computed (a resumed one: not those it
@@ -319,6 +330,7 @@ pub fn timing(runs: &[&RunResult], scan_s: f64, writing_s: f64, total_s: f64) ->
             0.0
         },
         runs: runs.iter().map(|r| run_timing(r)).collect(),
+        overlays: None,
     }
 }
 

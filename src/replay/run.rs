@@ -10,6 +10,7 @@ use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 
 use super::bag::{self, for_each_event, Bag, Event, Topics};
+use super::overlays::Overlays;
 use super::report::{EpisodeInfo, ReplayStep, RunResult, RunSpec};
 use super::resume::Session;
 use super::steps_log::StepsLog;
@@ -137,14 +138,23 @@ impl Run<'_> {
 }
 
 /// One configuration over the whole bag (or up to its first fault, or a stop asked for),
-/// each step checked against or appended to `steps`.
+/// each step checked against or appended to `steps`, and drawn into `overlays` (with full
+/// inference's run to compare with, once it has run).
 pub fn run_one(
     engine: &mut Engine,
     inputs: &Inputs,
     spec: RunSpec,
     steps: &mut StepsLog,
+    overlays: Option<(&mut Overlays, Option<&RunResult>)>,
 ) -> Result<(RunResult, RunLog, Option<ReplayFault>)> {
     let opts = inputs.opts;
+    let mut overlays = match overlays {
+        Some((o, full)) => {
+            o.begin_run(&spec, full)?;
+            Some(o)
+        }
+        None => None,
+    };
     engine.set_cache_config(opts.cache_config(&spec))?;
     engine.restart();
     inputs.progress.set_message(spec.name());
@@ -171,7 +181,13 @@ pub fn run_one(
         match run.event(event) {
             Ok(None) => Ok(true),
             Ok(Some(step)) => {
-                if let Err(e) = steps.record(&step) {
+                let recorded = steps
+                    .record(&step)
+                    .and_then(|()| match overlays.as_deref_mut() {
+                        Some(o) => o.step(&step, run.engine.prepared_frames()),
+                        None => Ok(()),
+                    });
+                if let Err(e) = recorded {
                     log_error = Some(e);
                     return Ok(false);
                 }
@@ -193,6 +209,9 @@ pub fn run_one(
     });
     if let Some(e) = log_error {
         return Err(e);
+    }
+    if let Some(o) = overlays {
+        o.end_run(&opts.out)?;
     }
     run.result.wall_s = start.elapsed().as_secs_f64();
     let fault = step_fault.or(streamed.err().map(ReplayFault::from));

@@ -160,6 +160,8 @@ fn episode(
                 StepTrace {
                     margin: None,
                     gate_fired: false,
+                    margin_threshold: None,
+                    recomputed: false,
                     tflops: 0.0,
                     tflops_full: 0.0,
                     phase: phase.name().to_string(),

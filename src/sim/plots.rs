@@ -93,11 +93,7 @@ fn accuracy_compute(root: &Area, summaries: &[RunSummary]) -> DrawResult {
 }
 
 /// The gating trace of one episode against full on the same seed, over its phases.
-fn episode_trace(
-    shown: &EpisodeResult,
-    reference: Option<&EpisodeResult>,
-    theta: Option<f32>,
-) -> GatingTrace {
+fn episode_trace(shown: &EpisodeResult, reference: Option<&EpisodeResult>) -> GatingTrace {
     let series = |e: &EpisodeResult, label: String| Series {
         label,
         points: e
@@ -109,6 +105,8 @@ fn episode_trace(
                     step: i as f64,
                     margin: f64::from(m),
                     gate_fired: s.gate_fired,
+                    threshold: s.margin_threshold.map(f64::from),
+                    recomputed: s.recomputed,
                 })
             })
             .collect(),
@@ -132,7 +130,6 @@ fn episode_trace(
             shown.seed,
             if shown.success { "success" } else { "failure" }
         ),
-        theta,
         panels: vec![Panel {
             caption: format!("\"{}\"", shown.instruction),
             reference: reference.map(|r| series(r, format!("{} (same seed)", r.run))),
@@ -175,14 +172,7 @@ pub fn write(
         });
     let trace = out.join("gating_trace.png");
     save_png(&trace, (1100, 520), |root| {
-        draw_trace(
-            root,
-            &episode_trace(
-                shown,
-                reference,
-                traced.spec.gated.and_then(|g| g.fixed_threshold()),
-            ),
-        )
+        draw_trace(root, &episode_trace(shown, reference))
     })?;
     Ok(vec![accuracy, trace])
 }

@@ -48,6 +48,10 @@ pub struct StepTrace {
     /// None for the expert, which has no confidence.
     pub margin: Option<f32>,
     pub gate_fired: bool,
+    /// The θ_m in force, for a run with a margin gate.
+    pub margin_threshold: Option<f32>,
+    /// Verify mode ran the step again in full.
+    pub recomputed: bool,
     pub tflops: f64,
     pub tflops_full: f64,
     /// Expert phase, or for a policy what the scene shows: holding, closed, near target, open.
@@ -61,6 +65,8 @@ impl StepTrace {
         Self {
             margin: Some(step.margin),
             gate_fired: step.gate_fired,
+            margin_threshold: (step.mode == "gated").then_some(step.margin_threshold),
+            recomputed: step.recomputed,
             tflops: step.tflops,
             tflops_full: step.tflops_full,
             phase,

@@ -56,3 +56,32 @@ pub fn mode(mode: CacheMode) -> CacheConfig {
         ..CacheConfig::default()
     }
 }
+
+/// Which patches of an overlay are tinted (a pixel of the tint moved off the frame the model saw)
+/// and outlined (the corner is the outline's colour), as ids over all cameras.
+pub fn overlay_marks(
+    overlay: &RgbImage,
+    frames: &[RgbImage],
+    patch: u32,
+    scale: u32,
+) -> (Vec<usize>, Vec<usize>) {
+    use gated_vla::plots::overlay::{patch_origin, tint_probe, GAP, OUTLINE};
+    let fw = frames[0].width();
+    let per_image = (fw / patch) * (frames[0].height() / patch);
+    let (mut tinted, mut outlined) = (Vec::new(), Vec::new());
+    for (image, frame) in frames.iter().enumerate() {
+        let image = image as u32;
+        for id in 0..per_image {
+            let (cx, cy) = tint_probe(image, id, fw, patch, scale);
+            let seen = frame.get_pixel((cx - image * (fw * scale + GAP)) / scale, cy / scale);
+            if overlay.get_pixel(cx, cy) != seen {
+                tinted.push((image * per_image + id) as usize);
+            }
+            let (ox, oy) = patch_origin(image, id, fw, patch, scale);
+            if *overlay.get_pixel(ox, oy) == OUTLINE {
+                outlined.push((image * per_image + id) as usize);
+            }
+        }
+    }
+    (tinted, outlined)
+}

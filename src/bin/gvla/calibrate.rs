@@ -141,6 +141,7 @@ pub fn calibrate_cmd(args: CalibrateArgs) -> Result<()> {
         max_image_pixels: 4096 * 4096,
         cache: engine.cache_config().clone(),
         guard: gated_vla::sim::eval::default_guard(),
+        overlays: None,
     };
     let (calibration, files) = calibrate(&mut engine, &opts, &args.grid(), target, &args.out)?;
     match calibration.margin_threshold {

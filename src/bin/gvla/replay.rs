@@ -10,6 +10,7 @@ use clap::Parser;
 
 use super::common::{load_engine, CacheKnobs, GateRunArgs, GuardArgs, ModelArgs};
 use gated_vla::policy::CacheMode;
+use gated_vla::replay::overlays::OverlayOptions;
 use gated_vla::replay::resume::{Session, Start, State};
 use gated_vla::replay::ReplayFault;
 
@@ -59,6 +60,16 @@ pub struct ReplayArgs {
     max_image_pixels: u64,
     #[command(flatten)]
     guard: GuardArgs,
+    /// Draw every step's cache overlay (the frame as the model saw it, reused patches
+    /// tinted, task-relevant ones outlined, margin against θ_m, the gate's decision) into
+    /// the output bag on /replay/<run>/overlay, and a contact sheet contact_<run>.png per
+    /// run but full (where the gate fired or the tokens differed from full's). Off by
+    /// default: it costs time and bag size.
+    #[arg(long)]
+    overlays: bool,
+    /// With --overlays: each frame pixel drawn this many pixels wide.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=8))]
+    overlay_scale: u32,
     /// Output directory.
     #[arg(long, default_value = "replay-out")]
     out: PathBuf,
@@ -215,6 +226,9 @@ fn run(args: ReplayArgs, start: Start) -> Result<()> {
         max_image_pixels: args.max_image_pixels,
         cache: engine.cache_config().clone(),
         guard: args.guard.config()?,
+        overlays: args.overlays.then_some(OverlayOptions {
+            scale: args.overlay_scale,
+        }),
     };
     let session = Session { start, stop };
     let outcome = gated_vla::replay::replay_with(&mut engine, &opts, &session)?;

@@ -348,6 +348,8 @@ pub struct Engine {
     episodes_started: u64,
     /// The margins the quantile θ_m follows.
     margins: MarginHistory,
+    /// Full mode's last prepared frames (moved, not copied), for an overlay.
+    last_frames: Option<Vec<RgbImage>>,
 }
 
 impl Engine {
@@ -414,6 +416,7 @@ impl Engine {
             episode: None,
             episodes_started: 0,
             margins: MarginHistory::default(),
+            last_frames: None,
         };
         engine.set_cache_config(config.cache)?;
         Ok(engine)
@@ -524,6 +527,7 @@ impl Engine {
     /// A step up to its towers: the episode and preprocessing.
     fn prepare(&mut self, observation: &Observation, instruction: &str) -> Result<Prepared> {
         let start = Instant::now();
+        self.last_frames = None;
         self.check_observation(observation)?;
         let sizes = observation
             .images
@@ -616,6 +620,8 @@ impl Engine {
             let anchors = self.anchors_after(previous, &prepared, &pass.plan, &layout);
             let next = self.summarize(prepared, anchors, pass.margin, &pass.prefill, &layout)?;
             self.episode.as_mut().context("no episode")?.previous = Some(next);
+        } else {
+            self.last_frames = Some(prepared);
         }
         let t_summary = Instant::now();
         let mut report = self.report(&pass, &layout, theta);

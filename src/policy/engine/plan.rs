@@ -25,6 +25,8 @@ pub(super) struct Plan {
     pub reused_ages: Vec<u32>,
     pub static_patches: usize,
     pub task_relevant_patches: usize,
+    /// Stage 2's task-relevant patches, row-major over the images (as the report's ids).
+    pub task_relevant: Vec<usize>,
     /// Positions (ascending) not computed at each layer.
     pub dropped: Vec<Vec<usize>>,
 }
@@ -40,6 +42,7 @@ impl Engine {
             reused_ages: Vec::new(),
             static_patches: 0,
             task_relevant_patches: 0,
+            task_relevant: Vec::new(),
             dropped: vec![Vec::new(); depth],
         }
     }
@@ -63,14 +66,15 @@ impl Engine {
                 prev
             }
         };
-        let (mut statics, mut relevant) = (0, 0);
-        let mut reusable = Vec::new();
+        let mut statics = 0;
+        let (mut reusable, mut task_relevant) = (Vec::new(), Vec::new());
         for (image, frame) in frames.iter().enumerate() {
             let static_ids = self.static_patches_of(previous, image, frame);
             let relevant_ids =
                 task_relevant_patches(&previous.relevance[image], self.cache.task_relevant_patches);
             statics += static_ids.len();
-            relevant += relevant_ids.len();
+            let first = image * layout.patches_per_image;
+            task_relevant.extend(relevant_ids.iter().map(|&p| first + p));
             reusable.extend(
                 static_ids
                     .iter()
@@ -103,7 +107,8 @@ impl Engine {
             reused,
             reused_ages,
             static_patches: statics,
-            task_relevant_patches: relevant,
+            task_relevant_patches: task_relevant.len(),
+            task_relevant,
             dropped,
         }
     }

@@ -1,9 +1,21 @@
 //! The step report: what a pass decided, decoded and cost, as [`StepReport`].
 
+use image::RgbImage;
+
 use super::{Decoded, Engine, Pass, SequenceLayout};
 use crate::policy::step_report::{reuse_age_histogram, Latency, StepReport};
 
 impl Engine {
+    /// The last step's frames as the towers saw them (after the pipeline's resize and
+    /// crop, at the tower's input size; OFT: third-person, then wrist), without a copy:
+    /// what an overlay draws on. None before a step, or after one that failed.
+    pub fn prepared_frames(&self) -> Option<&[RgbImage]> {
+        let previous = self.episode.as_ref().and_then(|e| e.previous.as_ref());
+        previous
+            .map(|p| p.frames.as_slice())
+            .or(self.last_frames.as_deref())
+    }
+
     /// Verify mode's report: the full pass's, costing the cached pass too (all of it but the
     /// vision towers and projector, whose output both passes share).
     pub(super) fn add_verified_pass(
@@ -78,6 +90,8 @@ impl Engine {
                 .filter_map(|&p| layout.patch_of(p))
                 .map(|(image, patch)| image * layout.patches_per_image + patch)
                 .collect(),
+            reused_patch_ages: plan.reused_ages.clone(),
+            task_relevant_patch_ids: plan.task_relevant.clone(),
             layer_reuse: plan
                 .dropped
                 .iter()

@@ -20,7 +20,8 @@ pub struct Episode {
     pub frames: Vec<RgbImage>,
 }
 
-const IMAGE_DEFINITION: &str = "std_msgs/Header header\nuint32 height\nuint32 width\n\
+/// sensor_msgs/Image's definition (its Header's dependencies apart).
+pub(crate) const IMAGE_DEFINITION: &str = "std_msgs/Header header\nuint32 height\nuint32 width\n\
     string encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n";
 const STRING_DEFINITION: &str = "string data\n";
 /// The bag's control period: 10 Hz.
