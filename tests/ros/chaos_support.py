@@ -55,6 +55,7 @@ INVALID_PARAMS = [
 
 # A RunPolicy client as a user would run it: its own process and DDS participant.
 CLIENT = r"""
+import sys
 import time
 import rclpy
 from rclpy.action import ActionClient
