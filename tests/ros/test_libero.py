@@ -242,3 +242,20 @@ def test_bad_input_is_one_line_and_a_non_zero_exit(domain, tmp_path):
                            "--out", str(tmp_path / "none")], env=libero_env(domain), capture_output=True, text=True, timeout=120)
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert proc.returncode == 3 and len(lines) == 1 and "no gated_vla_node /gated_vla_node on ROS domain" in lines[0], lines
+
+
+def test_the_scripted_expert_solves_a_libero_spatial_episode(tmp_path):
+    """The expert (launch_scripts/libero/expert_eval.py) on the suite's own init state 0 of
+    task 0, with OpenVLA's conventions: the demos' source works on the real scenes."""
+    require_libero()
+    out = tmp_path / "expert"
+    env = dict(os.environ, MUJOCO_GL="egl")
+    env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
+    proc = subprocess.run(
+        [str(LIBERO_VENV / "bin" / "python"), str(ROOT / "launch_scripts" / "libero" / "expert_eval.py"),
+         *TASK, "--init-states", "0-0", "--out", str(out)],
+        capture_output=True, text=True, timeout=300, env=env,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())["libero_spatial"]
+    assert (summary["episodes"], summary["successes"]) == (1, 1), summary

@@ -1,0 +1,199 @@
+#!/usr/bin/env python3
+"""Expert demos on freshly sampled LIBERO start states, written as `gvla train`'s dataset.
+
+Start states are never the suites' 50 init states (the test set): each demo samples new
+placements with a hard reset of a physics-only env seeded with its own seed (--seed-base +
+1000 x task + index). The demo is then recorded under the evaluation's conventions: reset +
+the sampled state (fixtures put back where they were sampled), 10 wait steps, the agentview
+frame as the bridge publishes it (256x256, rotated 180 deg), the expert's action in OpenVLA's
+convention (gripper 1 open / 0 close). Only successful demos are kept.
+
+Generation is resumable per task: OUT/shards/task_NN/ holds one .npz per kept demo (256x256
+frames, actions, the start state) and log.jsonl (every attempt); a rerun continues each task
+until it has --demos-per-task. Then the merge writes OUT/demos.safetensors (frames resized to
+224 with PIL bicubic, the node's default preprocessing), episodes.json,
+dataset_statistics.json and start_states/task_NN.npy (the kept demos' start states, as
+`get_task_init_states` returns them, for the bridge's --init-file).
+
+    $LIBERO_VENV/bin/python launch_scripts/libero/make_demos.py --suite libero_spatial \\
+        --demos-per-task 50 --out out/libero-demos/spatial
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import numpy as np  # noqa: E402
+
+import dataset  # noqa: E402
+import envs  # noqa: E402
+
+
+def record(env, state, fixtures, max_steps):
+    """One expert episode with frames; returns (success, frames, policy actions, env actions)."""
+    from expert import Expert, to_policy
+    envs.reset_to(env, state, fixtures)
+    obs, done = envs.wait(env)
+    expert = Expert(env)
+    frames, actions, env_actions = [], [], []
+    while not done and len(actions) < max_steps:
+        frames.append(envs.agentview(obs))
+        a = expert.act()
+        env_actions.append(a)
+        actions.append(to_policy(a))
+        obs, _, done, _ = env.step(a)
+    return bool(done), frames, actions, env_actions
+
+
+def novel(state, init_states):
+    """The smallest max-abs difference to the suite's init states (0 = the same state)."""
+    n = min(len(state), init_states.shape[1])
+    return float(np.abs(init_states[:, 1:n] - state[1:n]).max(axis=1).min())
+
+
+def read_log(path):
+    rows = []
+    if os.path.exists(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:
+                    pass  # cut off mid-write: that attempt runs again
+    return rows
+
+
+def generate_task(suite, suite_name, t, want, shard, seed_base, max_attempts, bar):
+    os.makedirs(shard, exist_ok=True)
+    log_path = os.path.join(shard, "log.jsonl")
+    rows = read_log(log_path)
+    kept = [r for r in rows if r["success"] and os.path.exists(os.path.join(shard, r["file"]))]
+    bar.update(min(len(kept), want))
+    if len(kept) >= want:
+        return kept
+    task = suite.get_task(t)
+    init_states = suite.get_task_init_states(t)
+    max_steps = envs.MAX_STEPS.get(suite_name, 300)
+    sampler = envs.make_env(task, resolution=None, hard_reset=True)
+    recorder = envs.make_env(task, resolution=envs.RESOLUTION)
+    index = max((r["index"] for r in rows), default=-1) + 1
+    try:
+        while len(kept) < want and index < max_attempts:
+            seed = seed_base + 1000 * t + index
+            start = time.time()
+            sampler.seed(seed)  # LIBERO's placement samplers draw from numpy's global RNG
+            state, fixtures = envs.sample_start(sampler)
+            distance = novel(state, init_states)
+            row = {"index": index, "seed": seed, "novelty": round(distance, 5)}
+            if distance < 1e-4:
+                row.update(success=False, reason="equals a suite init state")
+            else:
+                t0 = time.time()
+                ok, frames, actions, env_actions = record(recorder, state, fixtures, max_steps)
+                row.update(success=ok, steps=len(actions), record_s=round(time.time() - t0, 2))
+                if ok:
+                    name = f"demo_{index:04d}.npz"
+                    tmp = os.path.join(shard, name + ".partial.npz")
+                    np.savez_compressed(tmp, frames=np.stack(frames), actions=np.array(actions),
+                                        env_actions=np.array(env_actions), state=state,
+                                        fixtures=json.dumps(fixtures))
+                    os.replace(tmp, os.path.join(shard, name))
+                    mb = os.path.getsize(os.path.join(shard, name)) / 1e6
+                    row.update(file=name, mb=round(mb, 2))
+            row["wall_s"] = round(time.time() - start, 2)
+            with open(log_path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+            if row["success"]:
+                kept.append(row)
+                bar.update(1)
+            bar.set_postfix(task=t, kept=len(kept), attempts=index + 1)
+            index += 1
+    finally:
+        sampler.close()
+        recorder.close()
+    if len(kept) < want:
+        print(f"task {t}: only {len(kept)} of {want} demos in {max_attempts} attempts")
+    return kept
+
+
+def merge(out, suite_name, suite, want):
+    """All shards' kept demos (up to `want` a task, in index order) -> the trainer's dataset."""
+    shards = os.path.join(out, "shards")
+    tasks = sorted(int(d.split("_")[1]) for d in os.listdir(shards) if d.startswith("task_"))
+    plan = []
+    for t in tasks:
+        shard = os.path.join(shards, f"task_{t:02d}")
+        rows = [r for r in read_log(os.path.join(shard, "log.jsonl"))
+                if r["success"] and os.path.exists(os.path.join(shard, r["file"]))]
+        rows.sort(key=lambda r: r["index"])
+        plan.extend((t, shard, r) for r in rows[:want])
+    if not plan:
+        raise SystemExit(f"no demos under {shards}")
+    frames = sum(r["steps"] for _, _, r in plan)
+    writer = dataset.SafetensorsWriter(os.path.join(out, "demos.safetensors"), frames)
+    episodes, states = [], {}
+    from tqdm import tqdm
+    for e, (t, shard, r) in enumerate(tqdm(plan, desc="merge", unit="demo")):
+        with np.load(os.path.join(shard, r["file"])) as z:
+            small = np.stack([dataset.resize_frame(f) for f in z["frames"]])
+            writer.add(small, z["actions"], e)
+            states.setdefault(t, []).append(z["state"])
+        episodes.append({"suite": suite_name, "seed": r["seed"],
+                         "instruction": suite.get_task(t).language,
+                         "start": sum(x["len"] for x in episodes), "len": r["steps"],
+                         "success": True, "task": t, "sample": r["index"]})
+    actions = writer.close()
+    # Read the header back: the shapes `gvla train` checks.
+    check = dataset.read_safetensors(os.path.join(out, "demos.safetensors"))
+    assert check["images"].shape == (frames, dataset.IMAGE_SIZE, dataset.IMAGE_SIZE, 3)
+    assert check["actions"].shape == (frames, 7) and check["episode"].shape == (frames,)
+    os.makedirs(os.path.join(out, "start_states"), exist_ok=True)
+    for t, s in states.items():
+        np.save(os.path.join(out, "start_states", f"task_{t:02d}.npy"), np.stack(s))
+    stats = dataset.write_metadata(out, episodes, actions, extra_keys=(f"{suite_name}_no_noops",))
+    return len(episodes), frames, stats
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--suite", default="libero_spatial")
+    p.add_argument("--tasks", help="e.g. 0,3,5 or 0-4 (default: all)")
+    p.add_argument("--demos-per-task", type=int, default=50)
+    p.add_argument("--out", default="out/libero-demos")
+    p.add_argument("--seed-base", type=int, default=100000,
+                   help="sample seeds are seed-base + 1000 x task + attempt")
+    p.add_argument("--max-attempts", type=int, default=None,
+                   help="per task (default: 2 x demos-per-task + 10)")
+    p.add_argument("--merge-only", action="store_true", help="only merge the shards there are")
+    p.add_argument("--no-merge", action="store_true",
+                   help="only generate (e.g. one task a process, merged later)")
+    args = p.parse_args(argv)
+    if args.merge_only and args.no_merge:
+        p.error("--merge-only and --no-merge exclude each other")
+
+    started = time.time()
+    suite = envs.load_suite(args.suite)
+    if not args.merge_only:
+        from tqdm import tqdm
+        tasks = envs.parse_list(args.tasks, suite.n_tasks)
+        bar = tqdm(total=len(tasks) * args.demos_per_task, unit="demo", dynamic_ncols=True)
+        attempts = args.max_attempts or 2 * args.demos_per_task + 10
+        for t in tasks:
+            shard = os.path.join(args.out, "shards", f"task_{t:02d}")
+            generate_task(suite, args.suite, t, args.demos_per_task, shard, args.seed_base,
+                          attempts, bar)
+        bar.close()
+    if not args.no_merge:
+        n, frames, _ = merge(args.out, args.suite, suite, args.demos_per_task)
+        size = os.path.getsize(os.path.join(args.out, "demos.safetensors")) / 1e6
+        print(f"{args.out}: {n} demos, {frames} frames ({frames / n:.0f} a demo), "
+              f"demos.safetensors {size:.0f} MB")
+    print(f"wall {time.time() - started:.0f} s")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
