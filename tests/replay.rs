@@ -6,7 +6,7 @@
 //! /work/venvs/replay); tests/replay/run.sh makes one and sets REPLAY_REQUIRE_VENV=1, which
 //! turns a missing venv from a loud skip into a failure.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
 use gated_vla::node::args::{read_params_file, Assignment};
@@ -16,20 +16,9 @@ use serde_json::Value;
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 const GVLA: &str = env!("CARGO_BIN_EXE_gvla");
 
-fn python() -> Option<PathBuf> {
-    let venv = std::env::var("REPLAY_VENV").unwrap_or_else(|_| "/work/venvs/replay".into());
-    let py = Path::new(&venv).join("bin/python");
-    if py.exists() {
-        return Some(py);
-    }
-    if std::env::var("REPLAY_REQUIRE_VENV").is_ok_and(|v| v == "1") {
-        panic!("REPLAY_REQUIRE_VENV=1 but {} does not exist", py.display());
-    }
-    eprintln!(
-        "\n!!!!!!!! SKIPPED: no Python venv with rosbags at {venv} (set REPLAY_VENV, or run tests/replay/run.sh) !!!!!!!!\n"
-    );
-    None
-}
+#[path = "replay/rosbags_venv.rs"]
+mod rosbags_venv;
+use rosbags_venv::python;
 
 fn run(cmd: &mut Command) -> Output {
     let out = cmd

@@ -8,7 +8,7 @@
 //! `. tests/replay/venv.sh` makes one and sets REPLAY_REQUIRE_VENV=1.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use gated_vla::plots::contact_sheet::{Layout, BACKGROUND};
@@ -23,18 +23,9 @@ const SIDE: u32 = 2 * 224;
 const RUNS: [&str; 4] = ["full", "vla_cache", "gated_0_8", "gated_1"];
 const STEPS: usize = 10;
 
-fn python() -> Option<PathBuf> {
-    let venv = std::env::var("REPLAY_VENV").unwrap_or_else(|_| "/work/venvs/replay".into());
-    let py = Path::new(&venv).join("bin/python");
-    if py.exists() {
-        return Some(py);
-    }
-    if std::env::var("REPLAY_REQUIRE_VENV").is_ok_and(|v| v == "1") {
-        panic!("REPLAY_REQUIRE_VENV=1 but {} does not exist", py.display());
-    }
-    eprintln!("\n!!!!!!!! SKIPPED: no Python venv with rosbags at {venv} !!!!!!!!\n");
-    None
-}
+#[path = "replay/rosbags_venv.rs"]
+mod rosbags_venv;
+use rosbags_venv::python;
 
 fn ok(cmd: &mut Command) -> Vec<u8> {
     let out = cmd.output().unwrap_or_else(|e| panic!("{cmd:?}: {e}"));

@@ -7,7 +7,7 @@
 //! Needs the Python venv of tests/replay.rs: $REPLAY_VENV (default /work/venvs/replay);
 //! tests/replay/run.sh makes one and sets REPLAY_REQUIRE_VENV=1.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
@@ -22,20 +22,9 @@ const FLAGS: [&str; 2] = ["--thresholds", "0.5,0.8"];
 const STEPS: usize = 240;
 const SAME: [&str; 3] = ["report.json", "report.md", "steps.jsonl"];
 
-fn python() -> Option<PathBuf> {
-    let venv = std::env::var("REPLAY_VENV").unwrap_or_else(|_| "/work/venvs/replay".into());
-    let py = Path::new(&venv).join("bin/python");
-    if py.exists() {
-        return Some(py);
-    }
-    if std::env::var("REPLAY_REQUIRE_VENV").is_ok_and(|v| v == "1") {
-        panic!("REPLAY_REQUIRE_VENV=1 but {} does not exist", py.display());
-    }
-    eprintln!(
-        "\n!!!!!!!! SKIPPED: no Python venv with rosbags at {venv} (set REPLAY_VENV, or run tests/replay/run.sh) !!!!!!!!\n"
-    );
-    None
-}
+#[path = "replay/rosbags_venv.rs"]
+mod rosbags_venv;
+use rosbags_venv::python;
 
 fn ok(out: Output, what: &str) -> Output {
     assert!(
