@@ -4,6 +4,14 @@
 # EGL (Mesa's llvmpipe on a machine without a GPU).
 export LIBERO_VENV=${LIBERO_VENV:-$(pwd)/.venv-libero}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
+# MuJoCo renders on EGL through Mesa (llvmpipe without a GPU): as root with apt-get (a fresh
+# CI machine) its libraries are installed when missing; otherwise the bridge says what is.
+if ! ldconfig -p 2>/dev/null | grep -q "libEGL.so.1"; then
+    if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
+        echo "installing libegl1 libegl-mesa0 libgl1-mesa-dri (LIBERO's headless rendering) with apt-get" >&2
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+    fi
+fi
 if [ ! -x "$LIBERO_VENV/bin/python" ]; then
     python3 -m venv "$LIBERO_VENV"
 fi
