@@ -24,7 +24,7 @@ use crate::msgs::{
 use crate::policy::StepReport;
 use crate::runtime::image::{decode_compressed, decode_image, DecodeError};
 use crate::runtime::tf::{Rigid, TfTree};
-use crate::runtime::{Clock, Companions, Stamped};
+use crate::runtime::{Clock, Companions, Refusal, Stamped};
 use glam::{DQuat, DVec3};
 
 /// A step's report, or the fault it ended in.
@@ -179,6 +179,20 @@ pub enum Fault {
     Undecodable,
     PublisherLost,
     Limited,
+}
+
+/// The counter an action the guard refused goes to.
+impl From<&Refusal> for Fault {
+    fn from(refusal: &Refusal) -> Self {
+        match refusal {
+            Refusal::Shape(_) => Self::Failed,
+            Refusal::NonFinite(_) => Self::NonFinite,
+            Refusal::Stale { .. } => Self::Stale,
+            Refusal::StepLimit { .. } | Refusal::Workspace { .. } | Refusal::NoPose => {
+                Self::Limited
+            }
+        }
+    }
 }
 
 impl Shared {

@@ -104,15 +104,6 @@ fn controller(planner: &Planner, settings: &Settings) -> StepController {
     )
 }
 
-fn fault_of(refusal: &Refusal) -> Fault {
-    match refusal {
-        Refusal::Shape(_) => Fault::Failed,
-        Refusal::NonFinite(_) => Fault::NonFinite,
-        Refusal::Stale { .. } => Fault::Stale,
-        Refusal::StepLimit { .. } | Refusal::Workspace { .. } | Refusal::NoPose => Fault::Limited,
-    }
-}
-
 impl<O: Outputs> Worker<O> {
     /// A robot's worker, its engine on `scheduler`'s thread.
     pub fn new(
@@ -540,7 +531,7 @@ impl<O: Outputs> Worker<O> {
                     _ => String::new(),
                 };
                 self.shared
-                    .fault(fault_of(&refusal), format!("{step}: {refusal}{why}"));
+                    .fault(Fault::from(&refusal), format!("{step}: {refusal}{why}"));
             }
         }
         self.publish_diagnostics(&record, enabled);
