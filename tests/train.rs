@@ -91,6 +91,7 @@ fn decoder_for(dataset: &Dataset, base_vocab: usize) -> ActionDecoder {
     let config = net::config_json(
         net::preset("micro").unwrap(),
         base_vocab,
+        &dataset.stats_key,
         &dataset.stats_json,
     );
     let config = OpenVlaConfig::from_json(&config.to_string()).unwrap();
@@ -103,7 +104,7 @@ fn decoder_for(dataset: &Dataset, base_vocab: usize) -> ActionDecoder {
 fn action_tokens_invert_the_decoder() {
     let dir = tempfile::tempdir().unwrap();
     square_dataset(dir.path(), 2, 4, true);
-    let dataset = Dataset::open(dir.path()).unwrap();
+    let dataset = Dataset::open(dir.path(), None).unwrap();
     let built = vocab::build_tokenizer(["pick up the red cube"].into_iter(), 256).unwrap();
     let base = built.base_vocab;
     assert_eq!(base % 64, 0);
@@ -194,7 +195,7 @@ fn overfitting_a_tiny_dataset_reproduces_its_targets_through_the_engine() {
         ..Default::default()
     };
     let mut engine = Engine::new(model, &ckpt, config).unwrap();
-    let dataset = Dataset::open(data.path()).unwrap();
+    let dataset = Dataset::open(data.path(), None).unwrap();
     for frame in [0, 3] {
         let image = RgbImage::from_raw(224, 224, dataset.frame(frame).unwrap().to_vec()).unwrap();
         engine.reset();
@@ -333,4 +334,45 @@ fn fine_tuning_starts_from_the_trained_weights_and_vocabulary_with_a_schedule_of
     // A directory that holds a run is resumed, not overwritten.
     let err = format!("{:#}", fine_tune(1e-3).unwrap_err());
     assert!(err.contains("already holds a training run"), "{err}");
+}
+
+/// A dataset with its statistics under two names (LIBERO's demos: the suite's OpenVLA key and the
+/// simulator's) trains on the one named, and the checkpoint's `norm_stats` carries that name alone.
+#[test]
+fn the_statistics_key_is_chosen_and_becomes_the_checkpoints_unnorm_key() {
+    let data = tempfile::tempdir().unwrap();
+    square_dataset(data.path(), 2, 2, true);
+    let stats_path = data.path().join("dataset_statistics.json");
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats_path).unwrap()).unwrap();
+    let both = serde_json::json!({STATS_KEY: stats[STATS_KEY], "libero_spatial_no_noops": stats[STATS_KEY]});
+    std::fs::write(&stats_path, both.to_string()).unwrap();
+
+    let err = format!("{:#}", Dataset::open(data.path(), None).err().unwrap());
+    assert!(
+        err.contains("--stats-key") && err.contains("libero_spatial_no_noops"),
+        "{err}"
+    );
+    let err = format!(
+        "{:#}",
+        Dataset::open(data.path(), Some("bridge_orig"))
+            .err()
+            .unwrap()
+    );
+    assert!(
+        err.contains("\"bridge_orig\"") && err.contains(STATS_KEY),
+        "{err}"
+    );
+
+    let out = tempfile::tempdir().unwrap();
+    train(&TrainOptions {
+        stats_key: Some("libero_spatial_no_noops".into()),
+        ..options(data.path(), out.path(), 1)
+    })
+    .unwrap();
+    let config =
+        OpenVlaConfig::from_json(&std::fs::read_to_string(out.path().join("config.json")).unwrap())
+            .unwrap();
+    let keys: Vec<_> = config.norm_stats.keys().cloned().collect();
+    assert_eq!(keys, ["libero_spatial_no_noops"]);
 }

@@ -5,7 +5,8 @@
 - `episodes.json`: one entry per episode (`suite`, `seed`, `instruction`, `start`, `len`,
   `success`; extra keys are ignored by the loader);
 - `dataset_statistics.json`: OpenVLA's action statistics (q01, q99, mean, std, min, max, mask;
-  the gripper is not normalized) under the key the loader looks up (`sim_tabletop`).
+  the gripper is not normalized) under OpenVLA's key for the suite (`libero_spatial_no_noops`):
+  `gvla train` trains on the file's only key and gives the checkpoint's norm_stats that name.
 
 Frames are resized from the bridge's 256x256 to the towers' 224 with PIL's bicubic resize, the
 node's default `image_pipeline` (hf_processor), which the node reproduces to the bit: the
@@ -18,7 +19,6 @@ import os
 import numpy as np
 
 IMAGE_SIZE = 224  # OPENVLA_IMAGE_SIZE: the trainer refuses any other
-STATS_KEY = "sim_tabletop"  # src/train/data.rs STATS_KEY
 ACTION_DIM = 7
 
 
@@ -93,14 +93,14 @@ class SafetensorsWriter:
         return np.concatenate(self.actions)
 
 
-def write_metadata(out, episodes, actions, extra_keys=()):
-    """`episodes.json` and `dataset_statistics.json` (the stats also under `extra_keys`,
-    e.g. OpenVLA's `libero_spatial_no_noops`, for tools that look them up by dataset name)."""
+def write_metadata(out, episodes, actions, key):
+    """`episodes.json` and `dataset_statistics.json` (the stats under `key`, OpenVLA's dataset
+    name, e.g. `libero_spatial_no_noops`: the trained checkpoint's `unnorm_key`)."""
     with open(os.path.join(out, "episodes.json"), "w") as f:
         json.dump(episodes, f, indent=1)
     stats = statistics(actions, len(episodes))
     with open(os.path.join(out, "dataset_statistics.json"), "w") as f:
-        json.dump({key: stats for key in (STATS_KEY, *extra_keys)}, f, indent=2)
+        json.dump({key: stats}, f, indent=2)
     return stats
 
 

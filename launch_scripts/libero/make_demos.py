@@ -154,7 +154,7 @@ def merge(out, suite_name, suite, want):
     os.makedirs(os.path.join(out, "start_states"), exist_ok=True)
     for t, s in states.items():
         np.save(os.path.join(out, "start_states", f"task_{t:02d}.npy"), np.stack(s))
-    stats = dataset.write_metadata(out, episodes, actions, extra_keys=(f"{suite_name}_no_noops",))
+    stats = dataset.write_metadata(out, episodes, actions, key=f"{suite_name}_no_noops")
     return len(episodes), frames, stats
 
 

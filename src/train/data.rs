@@ -11,7 +11,7 @@ use serde_json::{json, Value};
 
 use crate::model::config::{ActionStatistics, DatasetStatistics};
 
-/// The `dataset_statistics.json` (and `norm_stats`) key of the simulator's data.
+/// The `dataset_statistics.json` (and `norm_stats`) key the simulator's dataset writer uses.
 pub const STATS_KEY: &str = "sim_tabletop";
 pub use crate::action::ACTION_DIM;
 pub use crate::model::config::OPENVLA_IMAGE_SIZE as IMAGE_SIZE;
@@ -34,13 +34,17 @@ pub struct Dataset {
     pub actions: Vec<[f32; ACTION_DIM]>,
     pub episode_of: Vec<u32>,
     pub episodes: Vec<EpisodeInfo>,
-    /// `dataset_statistics.json[STATS_KEY]` verbatim: it becomes the checkpoint's `norm_stats`.
+    /// The `dataset_statistics.json` key trained on; also the checkpoint's `norm_stats` key
+    /// (the `unnorm_key` a user names, as OpenVLA's `libero_spatial_no_noops`).
+    pub stats_key: String,
+    /// `dataset_statistics.json[stats_key]` verbatim: it becomes the checkpoint's `norm_stats`.
     pub stats_json: Value,
     pub stats: ActionStatistics,
 }
 
 impl Dataset {
-    pub fn open(dir: &Path) -> Result<Self> {
+    /// `stats_key` picks the statistics; `None` takes the file's only key.
+    pub fn open(dir: &Path, stats_key: Option<&str>) -> Result<Self> {
         let demos = dir.join("demos.safetensors");
         // SAFETY: the dataset is mapped read-only and must not change while training.
         let frames = unsafe { MmapedSafetensors::new(&demos) }
@@ -86,18 +90,17 @@ impl Dataset {
                 );
             }
         }
-        let mut all_stats: BTreeMap<String, Value> =
-            read_json(&dir.join("dataset_statistics.json"))?;
-        let stats_json = all_stats
-            .remove(STATS_KEY)
-            .with_context(|| format!("dataset_statistics.json has no {STATS_KEY:?} key"))?;
+        let all_stats: BTreeMap<String, Value> = read_json(&dir.join("dataset_statistics.json"))?;
+        let (stats_key, stats_json) = pick_statistics(all_stats, stats_key)
+            .with_context(|| format!("{}/dataset_statistics.json", dir.display()))?;
         let parsed: DatasetStatistics = serde_json::from_value(stats_json.clone())
-            .with_context(|| format!("dataset_statistics.json[{STATS_KEY:?}]"))?;
+            .with_context(|| format!("dataset_statistics.json[{stats_key:?}]"))?;
         Ok(Self {
             frames,
             actions,
             episode_of,
             episodes,
+            stats_key,
             stats_json,
             stats: parsed.action,
         })
@@ -119,6 +122,25 @@ impl Dataset {
 
     pub fn instruction(&self, i: usize) -> &str {
         &self.episodes[self.episode_of[i] as usize].instruction
+    }
+}
+
+/// The statistics under `key`, or the only ones there are.
+fn pick_statistics(mut all: BTreeMap<String, Value>, key: Option<&str>) -> Result<(String, Value)> {
+    let keys = || all.keys().cloned().collect::<Vec<_>>().join(", ");
+    match key {
+        Some(k) => {
+            let known = keys();
+            let stats = all
+                .remove(k)
+                .with_context(|| format!("no statistics under {k:?}; the file has: {known}"))?;
+            Ok((k.to_string(), stats))
+        }
+        None if all.len() == 1 => Ok(all.pop_first().expect("one entry")),
+        None => bail!(
+            "statistics under several keys ({}): choose one with --stats-key",
+            keys()
+        ),
     }
 }
 

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::model::{OpenVlaConfig, PromptTokenizer};
 use crate::synthetic::SplitMix;
 use adamw::AdamW;
-use data::{Dataset, ACTION_DIM, STATS_KEY};
+use data::{Dataset, ACTION_DIM};
 use net::TrainModel;
 use samples::{EpochOrder, Samples, Split};
 
@@ -32,6 +32,8 @@ const MAX_EVAL_FRAMES: usize = 512;
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
     pub dataset: PathBuf,
+    /// The dataset's statistics key (and the checkpoint's `norm_stats` key); `None`: its only one.
+    pub stats_key: Option<String>,
     pub out: PathBuf,
     pub preset: String,
     pub steps: usize,
@@ -61,6 +63,7 @@ impl Default for TrainOptions {
     fn default() -> Self {
         Self {
             dataset: PathBuf::new(),
+            stats_key: None,
             out: PathBuf::new(),
             preset: "sim-tiny".into(),
             steps: 2000,
@@ -165,15 +168,11 @@ fn resumable_vocabulary(out: &Path, dataset_dir: &Path, dataset: &Dataset) -> Re
         .with_context(|| format!("cannot read {}", path.display()))?;
     let config = OpenVlaConfig::from_json(&text)
         .with_context(|| format!("cannot parse {}", path.display()))?;
+    let key = &dataset.stats_key;
     let trained = &config
         .norm_stats
-        .get(STATS_KEY)
-        .with_context(|| {
-            format!(
-                "{}: config.json has no norm_stats.{STATS_KEY}",
-                out.display()
-            )
-        })?
+        .get(key)
+        .with_context(|| format!("{}: config.json has no norm_stats.{key}", out.display()))?
         .action;
     let new = &dataset.stats;
     if (
@@ -222,7 +221,7 @@ fn write_vocabulary_and_config(
         std::fs::write(opts.out.join("tokenizer.json"), &built.json)?;
         built.base_vocab
     };
-    let config = net::config_json(preset, base_vocab, &dataset.stats_json);
+    let config = net::config_json(preset, base_vocab, &dataset.stats_key, &dataset.stats_json);
     let config_text = serde_json::to_string_pretty(&config)?;
     std::fs::write(opts.out.join("config.json"), &config_text)?;
     Ok((OpenVlaConfig::from_json(&config_text)?, base_vocab))
@@ -397,7 +396,7 @@ fn say_eval(bar: &indicatif::ProgressBar, entry: &EvalEntry) {
 
 pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let device = Device::Cpu;
-    let dataset = Dataset::open(&opts.dataset)?;
+    let dataset = Dataset::open(&opts.dataset, opts.stats_key.as_deref())?;
     if dataset.is_empty() {
         bail!("{}: the dataset has no frames", opts.dataset.display());
     }

@@ -14,7 +14,7 @@ use crate::model::projector::Projector;
 use crate::model::vit::VisionTransformer;
 use crate::synthetic::SplitMix;
 
-use super::data::{IMAGE_SIZE, STATS_KEY};
+use super::data::IMAGE_SIZE;
 
 pub struct Preset {
     pub name: &'static str,
@@ -61,8 +61,14 @@ pub fn preset(name: &str) -> Result<&'static Preset> {
 const TOWER_IDS: [&str; 2] = ["sim_vit_dinov2_reg4", "sim_vit_siglip"];
 const TOWER_NAMES: [&str; 2] = ["featurizer", "fused_featurizer"];
 
-/// `config.json` as `random_checkpoint` writes it, with the dataset's statistics as `norm_stats`.
-pub fn config_json(preset: &Preset, base_vocab: usize, norm_stats: &Value) -> Value {
+/// `config.json` as `random_checkpoint` writes it, with the dataset's statistics as
+/// `norm_stats[stats_key]`.
+pub fn config_json(
+    preset: &Preset,
+    base_vocab: usize,
+    stats_key: &str,
+    norm_stats: &Value,
+) -> Value {
     let t = preset;
     let tower = |registers: usize, dino: bool| {
         json!({"embed_dim": t.tower_dim, "depth": t.tower_depth, "num_heads": t.tower_heads,
@@ -79,7 +85,7 @@ pub fn config_json(preset: &Preset, base_vocab: usize, norm_stats: &Value) -> Va
         "use_fused_vision_backbone": true,
         "n_action_bins": 256,
         "pad_to_multiple_of": 64,
-        "norm_stats": {STATS_KEY: norm_stats},
+        "norm_stats": {stats_key: norm_stats},
         "text_config": {"model_type": "llama", "vocab_size": base_vocab + 64, "hidden_size": t.hidden,
                         "intermediate_size": 4 * t.hidden, "num_hidden_layers": t.layers,
                         "num_attention_heads": t.heads, "max_position_embeddings": 2048,

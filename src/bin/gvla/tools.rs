@@ -86,6 +86,10 @@ pub struct TrainArgs {
     /// Dataset directory: demos.safetensors, episodes.json, dataset_statistics.json.
     #[arg(long)]
     dataset: PathBuf,
+    /// The key of dataset_statistics.json to train on, kept as the checkpoint's norm_stats key
+    /// (the node's unnorm_key); default: the file's only key.
+    #[arg(long)]
+    stats_key: Option<String>,
     /// Checkpoint directory written every --save-every steps and at the end.
     #[arg(long)]
     out: PathBuf,
@@ -309,6 +313,7 @@ pub fn quantize(args: QuantizeArgs) -> Result<()> {
 pub fn train(args: TrainArgs) -> Result<()> {
     let opts = gated_vla::train::TrainOptions {
         dataset: args.dataset,
+        stats_key: args.stats_key,
         out: args.out,
         preset: args.preset,
         steps: args.steps,
