@@ -79,6 +79,22 @@ pub struct Image {
     pub data: Vec<u8>,
 }
 
+impl Image {
+    /// An rgb8 image of `pixels`, rows unpadded.
+    pub fn rgb8(header: Header, pixels: image::RgbImage) -> Self {
+        let (width, height) = pixels.dimensions();
+        Self {
+            header,
+            height,
+            width,
+            encoding: "rgb8".into(),
+            is_bigendian: 0,
+            step: width * 3,
+            data: pixels.into_raw(),
+        }
+    }
+}
+
 /// sensor_msgs/msg/CompressedImage.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CompressedImage {

@@ -14,6 +14,8 @@ pub const INSTRUCTION_TOPIC: &str = "/vla/instruction";
 pub const ACTION_TOPIC: &str = "/vla/action";
 pub const CHUNK_TOPIC: &str = "/vla/action_chunk";
 pub const CACHE_DIAGNOSTICS_TOPIC: &str = "/vla/cache_diagnostics";
+/// Private to the node: each robot's under its own name.
+pub const CACHE_OVERLAY_TOPIC: &str = "~/cache_overlay";
 pub const DIAGNOSTICS_TOPIC: &str = "/diagnostics";
 pub const CLOCK_TOPIC: &str = "/clock";
 pub const EE_POSE_TOPIC: &str = "/vla/ee_pose";

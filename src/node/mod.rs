@@ -23,6 +23,7 @@ pub mod lifecycle;
 pub mod logging;
 pub mod managed;
 pub mod outputs;
+pub mod overlay;
 pub mod param_services;
 pub mod params;
 pub mod planner;
@@ -214,7 +215,8 @@ async fn serve_resets(server: &ResetServer, shared: &Shared) {
     }
 }
 
-/// Publishes /diagnostics every second and watches the camera's publishers. Counted by
+/// Publishes /diagnostics every second, watches the camera's publishers and whether anyone
+/// views `~/cache_overlay` (then the planner keeps each step's frames for it). Counted by
 /// topic from DDS discovery: ros2-client's per-subscription count logs an ERROR for a
 /// subscription that has never matched (node.rs:936-947), e.g. the compressed topic when
 /// only raw images are published.
@@ -223,6 +225,7 @@ async fn watch(
     shared: &Shared,
     publisher: &Publisher<msgs::DiagnosticArray>,
     image_topics: &[String],
+    overlay_topic: &str,
     fqn: &str,
 ) {
     let mut had_publishers = false;
@@ -241,6 +244,17 @@ async fn watch(
             tracing::info!(publishers, "image publisher(s) matched");
         }
         had_publishers = publishers > 0;
+        let watched = node.borrow().subscription_count(overlay_topic) > 0;
+        if shared.overlay_wanted.swap(watched, Ordering::Relaxed) != watched {
+            tracing::info!(
+                "{overlay_topic}: {}",
+                if watched {
+                    "a viewer subscribed, overlays on"
+                } else {
+                    "no viewer, overlays off"
+                }
+            );
+        }
     }
 }
 
@@ -380,6 +394,7 @@ impl Robot<'_> {
         };
         let inputs = Inputs::subscribe(&mut w, &settings)?;
         let image_topics = inputs.image_topics.clone();
+        let overlay_topic = names.resolve(CACHE_OVERLAY_TOPIC);
         let (run_policy, step_events) = RunPolicyServer::new(&mut w)?;
         shared.set_task_events(step_events.clone());
         let (outputs, gripper_client) =
@@ -418,7 +433,14 @@ impl Robot<'_> {
             futures::join!(
                 serve_inputs(&node, names, &shared, (inputs, &kept), resubscriptions),
                 serve_resets(&resets, &shared),
-                watch(&node, &shared, &diagnostics, &image_topics, &fqn),
+                watch(
+                    &node,
+                    &shared,
+                    &diagnostics,
+                    &image_topics,
+                    &overlay_topic,
+                    &fqn
+                ),
                 parameter_services.run(&node, &shared),
                 serve_gripper((gripper_client, &kept), gripper_clients),
                 run_policy.run(&shared),

@@ -13,9 +13,10 @@ use std::time::Instant;
 
 use anyhow::{Context as _, Result};
 
-use super::shared::{Fault, Frame, Shared, StepOutcome};
+use super::overlay::PreparedFrames;
+use super::shared::{Fault, Frame, PlannedStep, Shared, StepOutcome};
 use crate::policy::engine::{step_batch, Observation, StepRequest};
-use crate::policy::{CacheConfig, Engine};
+use crate::policy::{CacheConfig, Engine, StepReport};
 use crate::runtime::{self, Admitted, Needs};
 
 /// A frame admitted to a step. The frames come still encoded: decoding a large or
@@ -186,6 +187,24 @@ struct Robot {
     shared: Arc<Shared>,
 }
 
+impl Robot {
+    /// The frames its last step saw, while someone watches its overlay (a copy of one
+    /// tower-sized frame per camera: microseconds).
+    fn overlay_frames(&self) -> Option<PreparedFrames> {
+        if !self
+            .shared
+            .overlay_wanted
+            .load(std::sync::atomic::Ordering::Relaxed)
+        {
+            return None;
+        }
+        Some(PreparedFrames {
+            images: self.engine.prepared_frames()?.to_vec(),
+            patch_size: self.engine.model().patch_size() as u32,
+        })
+    }
+}
+
 /// A robot's step, sent and waiting for the next batch.
 struct Job {
     robot: u64,
@@ -269,10 +288,12 @@ fn run_batch(robots: &mut BTreeMap<u64, Robot>, jobs: Vec<Job>) {
     for group in by_model {
         let (jobs, frames): (Vec<Job>, Vec<Frames>) = group.into_iter().unzip();
         let outcomes = step_group(robots, &jobs, frames);
-        for (job, mut outcome) in jobs.into_iter().zip(outcomes) {
-            if let Ok(report) = &mut outcome {
+        for (job, outcome) in jobs.into_iter().zip(outcomes) {
+            let outcome = outcome.map(|mut report| {
                 report.latency_ms.queue = (started - job.sent).as_secs_f64() * 1e3;
-            }
+                let frames = robots.get(&job.robot).and_then(Robot::overlay_frames);
+                PlannedStep { report, frames }
+            });
             deliver(robots, job, outcome);
         }
     }
@@ -287,7 +308,7 @@ fn step_group(
     robots: &mut BTreeMap<u64, Robot>,
     jobs: &[Job],
     frames: Vec<Frames>,
-) -> Vec<StepOutcome> {
+) -> Vec<Result<StepReport, (Fault, String)>> {
     let observations: Vec<(Vec<image::RgbImage>, Option<Vec<f64>>)> = frames
         .into_iter()
         .map(|(camera, admitted)| admitted.into_observation(camera))

@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 use image::RgbImage;
 
 use super::events::{StepEvent, StepEvents};
+use super::overlay::PreparedFrames;
 use super::params::Settings;
 use crate::msgs::{
     self, CacheDiagnostics, DiagnosticArray, DiagnosticStatus, Header, KeyValue, Time,
@@ -27,8 +28,14 @@ use crate::runtime::tf::{Rigid, TfTree};
 use crate::runtime::{Clock, Companions, Refusal, Stamped};
 use glam::{DQuat, DVec3};
 
-/// A step's report, or the fault it ended in.
-pub type StepOutcome = Result<StepReport, (Fault, String)>;
+/// A planned step: its report, and the frames the towers saw while an overlay is wanted.
+pub struct PlannedStep {
+    pub report: StepReport,
+    pub frames: Option<PreparedFrames>,
+}
+
+/// A planned step, or the fault it ended in.
+pub type StepOutcome = Result<PlannedStep, (Fault, String)>;
 
 /// A frame as it came off the wire; decoded by the worker, never in a DDS callback.
 pub enum Frame {
@@ -83,6 +90,8 @@ pub struct Counters {
     pub ticks_without_command: u64,
     /// Control ticks that passed while the worker was busy (not sent late: skipped).
     pub ticks_missed: u64,
+    /// Cache overlays handed to their thread (only while `~/cache_overlay` has a subscriber).
+    pub overlays_published: u64,
 }
 
 /// The rate commands actually leave at, smoothed over the last few.
@@ -160,6 +169,8 @@ pub struct Shared {
     sim_now_ns: Arc<AtomicI64>,
     /// The RunPolicy server, told of faults and of the end of the active state.
     task_events: Mutex<Option<StepEvents>>,
+    /// Someone subscribes to `~/cache_overlay`: the planner keeps each step's frames.
+    pub overlay_wanted: AtomicBool,
 }
 
 pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -207,6 +218,7 @@ impl Shared {
             active: AtomicBool::new(false),
             sim_now_ns: Arc::new(AtomicI64::new(0)),
             task_events: Mutex::default(),
+            overlay_wanted: AtomicBool::new(false),
         }
     }
 
@@ -502,6 +514,7 @@ impl Shared {
             ("actions_skipped", c.actions_skipped.to_string()),
             ("ticks_without_command", c.ticks_without_command.to_string()),
             ("ticks_missed", c.ticks_missed.to_string()),
+            ("overlays_published", c.overlays_published.to_string()),
             (
                 "command_rate_hz",
                 status

@@ -18,14 +18,15 @@ use ros2_client::{
 use super::args::Names;
 use super::events::{StepEvent, StepEvents};
 use super::outputs::Outputs;
+use super::overlay::{CacheOverlay, OverlayPublisher};
 use super::params::{Reliability, Settings};
 use super::shared::{Fault, Frame, Shared};
 use crate::msgs;
 use crate::ros::{
-    publisher_qos, ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CHUNK_TOPIC, CLOCK_TOPIC,
-    COMPRESSED_TOPIC, EE_POSE_TOPIC, GRIPPER_ACTION, GRIPPER_TOPIC, IMAGE_TOPIC, INSTRUCTION_TOPIC,
-    POSE_TOPIC, PROPRIO_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, TWIST_TOPIC, WRIST_COMPRESSED_TOPIC,
-    WRIST_TOPIC,
+    publisher_qos, ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CACHE_OVERLAY_TOPIC, CHUNK_TOPIC,
+    CLOCK_TOPIC, COMPRESSED_TOPIC, EE_POSE_TOPIC, GRIPPER_ACTION, GRIPPER_TOPIC, IMAGE_TOPIC,
+    INSTRUCTION_TOPIC, POSE_TOPIC, PROPRIO_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, TWIST_TOPIC,
+    WRIST_COMPRESSED_TOPIC, WRIST_TOPIC,
 };
 
 fn subscription_qos(reliability: Reliability, depth: usize, transient_local: bool) -> QosProfile {
@@ -354,6 +355,7 @@ pub struct DdsOutputs {
     gripper_goals: Option<smol::channel::Sender<msgs::GripperCommandGoal>>,
     /// Every step and action, to the RunPolicy action server.
     events: StepEvents,
+    overlay: OverlayPublisher,
 }
 
 const OURS: &str = "gated_vla_msgs";
@@ -388,6 +390,10 @@ impl DdsOutputs {
                 .transpose()?,
             gripper_goals: gripper_client.as_ref().map(|g| g.goals.0.clone()),
             events,
+            overlay: OverlayPublisher::start(
+                w.advertise(CACHE_OVERLAY_TOPIC, IMAGE)?,
+                w.names.resolve(CACHE_OVERLAY_TOPIC),
+            )?,
         };
         Ok((outputs, gripper_client))
     }
@@ -437,6 +443,10 @@ impl Outputs for DdsOutputs {
                 .map_err(|_| "the gripper action client is behind: goal dropped".to_string()),
             None => Ok(()),
         }
+    }
+
+    fn overlay(&self, overlay: CacheOverlay) -> Result<bool, String> {
+        self.overlay.offer(overlay)
     }
 }
 

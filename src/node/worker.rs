@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 use super::commands::Commander;
 use super::control_clock::ControlClock;
 pub use super::outputs::Outputs;
+use super::overlay::MarginTrail;
 use super::params::Settings;
 use super::planner::{Inputs, Planner, Scheduler};
 use super::shared::{lock, Fault, Frame, Inbox, Shared, StepOutcome};
@@ -84,6 +85,8 @@ pub struct Worker<O: Outputs> {
     pending: Option<Pending>,
     /// Actions streamed from chunks, for latency compensation.
     ticks: u64,
+    /// Each step's margin, for the gate decision the overlay shows.
+    margins: MarginTrail,
 }
 
 /// Takes the latest frame, with the latest companions beside it.
@@ -134,6 +137,7 @@ impl<O: Outputs> Worker<O> {
             task_generation: 0,
             pending: None,
             ticks: 0,
+            margins: MarginTrail::default(),
         })
     }
 
@@ -481,8 +485,8 @@ impl<O: Outputs> Worker<O> {
     /// out. Frame-driven, its first row is sent at once; on the control clock it waits for
     /// the next tick.
     fn finish(&mut self, planned: Planned, skip: usize) {
-        let report = match planned.outcome {
-            Ok(report) => report,
+        let (report, frames) = match planned.outcome {
+            Ok(step) => (step.report, step.frames),
             Err((fault, msg)) => return self.shared.fault(fault, msg),
         };
         if !self.task_current() {
@@ -535,63 +539,14 @@ impl<O: Outputs> Worker<O> {
             }
         }
         self.publish_diagnostics(&record, enabled);
+        self.publish_overlay(&record, frames);
         if enabled && skip < record.published.len() {
             let next = if send_now { skip + 1 } else { skip };
             self.chunk = Some(Chunk { record, next });
         }
     }
-
-    /// The chunk message, and row `first` (when given) as the action sent now.
-    fn publish_chunk(&mut self, record: &StepRecord, first: Option<usize>) {
-        if let Some(chunk) = record.chunk_msg() {
-            if let Err(e) = self.outputs.chunk(chunk) {
-                tracing::warn!("cannot publish the action chunk: {e}");
-            }
-        }
-        if let Some(action) = first.and_then(|row| record.action_msg(row)) {
-            self.ticks += 1;
-            self.publish_action(action, None);
-        }
-    }
-
-    /// The Action, and beside it every command configured; `covers`: the seconds until the
-    /// next command on the control clock (frame-driven: the frame interval, measured).
-    fn publish_action(&mut self, action: msgs::Action, covers: Option<f64>) {
-        let settings = self.shared.settings();
-        let ee_pose = self.shared.ee_pose().ok().flatten();
-        let now = self.now();
-        let goal_sent = self.commander.send(
-            &self.outputs,
-            &settings,
-            &action,
-            covers,
-            ee_pose.as_ref(),
-            now,
-        );
-        if let Err(e) = self.outputs.action(action) {
-            tracing::warn!("cannot publish the action: {e}");
-        }
-        let mut status = lock(&self.shared.status);
-        status.counters.actions_published += 1;
-        status.counters.gripper_goals += u64::from(goal_sent);
-        status.command_rate.sent(Instant::now());
-    }
-
-    fn publish_diagnostics(&self, record: &StepRecord, commands_enabled: bool) {
-        let mut diagnostics = record.diagnostics_msg();
-        diagnostics.commands_enabled = commands_enabled;
-        let mut status = lock(&self.shared.status);
-        let sat = |n: u64| u32::try_from(n).unwrap_or(u32::MAX);
-        diagnostics.dropped_frames = sat(status.counters.frames_dropped);
-        diagnostics.rejected_frames = sat(status.counters.frames_rejected);
-        diagnostics.last_error = status.last_error.clone();
-        status.last_step = Some(diagnostics.clone());
-        drop(status);
-        if let Err(e) = self.outputs.diagnostics(diagnostics) {
-            tracing::warn!("cannot publish cache diagnostics: {e}");
-        }
-    }
 }
 
+mod publish;
 #[cfg(test)]
 mod tests;

@@ -140,7 +140,7 @@ impl Overlays {
             let tile = tile(&drawn, step, full, &run.name, differs);
             keep(run, step.frame, tile, differs, report.gate_fired);
         }
-        let msg = image_msg(step, drawn);
+        let msg = Image::rgb8(step.record.source.header(), drawn);
         self.bag.message(run.topic, step.log_time, &to_cdr(&msg)?)
     }
 
@@ -264,19 +264,6 @@ fn tile(
                 if differs { RED_INK } else { INK },
             ),
         ],
-    }
-}
-
-fn image_msg(step: &ReplayStep, drawn: RgbImage) -> Image {
-    let (width, height) = drawn.dimensions();
-    Image {
-        header: step.record.source.header(),
-        height,
-        width,
-        encoding: "rgb8".into(),
-        is_bigendian: 0,
-        step: width * 3,
-        data: drawn.into_raw(),
     }
 }
 

@@ -58,6 +58,8 @@ pub struct Settings {
     /// Staleness by ROS time from /clock.
     pub use_sim_time: bool,
     pub max_image_pixels: u64,
+    /// `~/cache_overlay`'s pixels a side per frame pixel.
+    pub overlay_scale: u32,
     pub image_reliability: Reliability,
     pub image_depth: usize,
     pub instruction_reliability: Reliability,
@@ -330,6 +332,7 @@ impl Default for Settings {
             commands: CommandSettings::default(),
             use_sim_time: false,
             max_image_pixels: 0,
+            overlay_scale: 2,
             image_reliability: Reliability::BestEffort,
             image_depth: 1,
             instruction_reliability: Reliability::Reliable,
@@ -439,6 +442,7 @@ impl Settings {
                 self.commands.apply(name, v)?
             }
             "max_image_pixels" => self.max_image_pixels = int(name, v)? as u64,
+            "overlay_scale" => self.overlay_scale = int(name, v)? as u32,
             "image_qos_reliability" => self.image_reliability = reliability(name, v)?,
             "image_qos_depth" => self.image_depth = int(name, v)? as usize,
             "instruction_qos_reliability" => self.instruction_reliability = reliability(name, v)?,

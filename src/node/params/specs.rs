@@ -393,6 +393,14 @@ const OWN: &[Own] = &[
         default: || ParameterValue::Integer(DEFAULT_MAX_IMAGE_PIXELS),
     },
     Own {
+        name: "overlay_scale",
+        description: "in [1, 8]: each frame pixel of ~/cache_overlay is this many pixels a side \
+                      (the overlay is drawn only while someone subscribes)",
+        when: When::Live,
+        range: Range::Int(1, 8),
+        default: || ParameterValue::Integer(2),
+    },
+    Own {
         name: "image_qos_reliability",
         description: "best_effort | reliable: the image subscriptions (sensor data: best_effort)",
         when: When::Configure,

@@ -5,6 +5,7 @@ use std::sync::Mutex;
 
 use super::*;
 use crate::msgs::{CacheDiagnostics, Header, Image, Time};
+use crate::node::overlay::CacheOverlay;
 use crate::policy::StepReport;
 use crate::runtime::{EngineSpec, FrameStamp, GuardedChunk};
 
@@ -20,6 +21,7 @@ struct Recorder {
     poses: Mutex<Vec<msgs::PoseStamped>>,
     grippers: Mutex<Vec<f64>>,
     gripper_goals: Mutex<Vec<msgs::GripperCommandGoal>>,
+    overlays: Mutex<Vec<CacheOverlay>>,
 }
 
 impl Outputs for Arc<Recorder> {
@@ -56,6 +58,11 @@ impl Outputs for Arc<Recorder> {
     fn gripper_goal(&self, goal: msgs::GripperCommandGoal) -> Result<(), String> {
         self.gripper_goals.lock().unwrap().push(goal);
         Ok(())
+    }
+
+    fn overlay(&self, overlay: CacheOverlay) -> Result<bool, String> {
+        self.overlays.lock().unwrap().push(overlay);
+        Ok(true)
     }
 }
 
@@ -111,6 +118,14 @@ fn frame(stamp_ns: i64, encoding: &str, shade: u8) -> Frame {
         is_bigendian: 0,
         step: SIDE * 3,
         data,
+    })
+}
+
+/// A step planned without frames kept (no overlay viewer).
+fn planned_step(report: StepReport) -> StepOutcome {
+    Ok(super::super::shared::PlannedStep {
+        report,
+        frames: None,
     })
 }
 
@@ -372,7 +387,7 @@ fn a_chunk_planned_early_takes_over_without_a_gap_or_a_step_back() {
     // Two actions of the old chunk went out while it was planned: its rows 0 and 1 are
     // history, and row 2 follows the old chunk's row 2 on the next tick.
     let (report, _) = chunk_record(200.0, 8);
-    w.arrived(7, Ok(report));
+    w.arrived(7, planned_step(report));
     assert_eq!(w.chunk.as_ref().map(|c| c.next), Some(2));
     for _ in 0..3 {
         std::thread::sleep(Duration::from_millis(2));
@@ -393,7 +408,7 @@ fn a_chunk_planned_early_takes_over_without_a_gap_or_a_step_back() {
         "the new chunk's message"
     );
     // A plan that was overtaken (a reset, an instruction) is dropped when it comes back.
-    w.arrived(8, Ok(chunk_record(300.0, 8).0));
+    w.arrived(8, planned_step(chunk_record(300.0, 8).0));
     assert_eq!(
         w.chunk.as_ref().map(|c| c.record.published[0][0]),
         Some(200.0)
@@ -428,7 +443,7 @@ fn a_chunk_that_arrives_short_has_the_next_planned_at_once() {
     shared.offer_frame(frame(now_ns(), "rgb8", 0));
     // The planning took two actions' time: of its four rows two are left, fewer than
     // replan_remaining, so the next plan starts now rather than a tick later.
-    w.arrived(7, Ok(chunk_record(200.0, 4).0));
+    w.arrived(7, planned_step(chunk_record(200.0, 4).0));
     assert_eq!(w.chunk.as_ref().map(|c| c.next), Some(2));
     assert!(w.pending.as_ref().is_some_and(|p| p.id != 7));
     assert!(
@@ -497,7 +512,7 @@ fn a_plan_arriving_between_ticks_waits_for_the_next_tick() {
         ticks: w.ticks,
         dispatched: start,
     });
-    w.arrived(3, Ok(chunk_record(100.0, 1).0));
+    w.arrived(3, planned_step(chunk_record(100.0, 1).0));
     assert!(
         out.actions.lock().unwrap().is_empty(),
         "sent on arrival, off the beat"
@@ -570,12 +585,14 @@ fn a_step_overtaken_by_a_goal_or_reset_is_counted_dropped_not_published() {
     let planned = Planned {
         frame: FrameStamp::default(),
         received: Instant::now(),
-        outcome: Ok(report),
+        outcome: planned_step(report),
     };
     w.finish(planned, 0);
     // A plan the worker no longer waits for (a reset or new instruction came between).
-    w.arrived(7, Ok(chunk_record(2.0, 1).0));
+    w.arrived(7, planned_step(chunk_record(2.0, 1).0));
     assert!(out.actions.lock().unwrap().is_empty());
     let c = shared.counters();
     assert_eq!((c.frames_dropped, c.frames_planned), (2, 0));
 }
+
+mod overlay;
