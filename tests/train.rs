@@ -87,6 +87,14 @@ fn options(dataset: &Path, out: &Path, steps: usize) -> TrainOptions {
     }
 }
 
+/// With OpenVLA's random crops: a resumed run must draw the same crops.
+fn cropped(options: TrainOptions) -> TrainOptions {
+    TrainOptions {
+        random_crop: Some(0.9),
+        ..options
+    }
+}
+
 fn decoder_for(dataset: &Dataset, base_vocab: usize) -> ActionDecoder {
     let config = net::config_json(
         net::preset("micro").unwrap(),
@@ -210,18 +218,18 @@ fn resume_continues_the_step_count_and_the_same_losses() {
     let data = tempfile::tempdir().unwrap();
     square_dataset(data.path(), 2, 3, true);
     let straight = tempfile::tempdir().unwrap();
-    let whole = train(&options(data.path(), straight.path(), 6)).unwrap();
+    let whole = train(&cropped(options(data.path(), straight.path(), 6))).unwrap();
 
     let split = tempfile::tempdir().unwrap();
     let first = train(&TrainOptions {
         stop_at: Some(3),
-        ..options(data.path(), split.path(), 6)
+        ..cropped(options(data.path(), split.path(), 6))
     })
     .unwrap();
     assert_eq!(first.step, 3);
     let resumed = train(&TrainOptions {
         resume: true,
-        ..options(data.path(), split.path(), 6)
+        ..cropped(options(data.path(), split.path(), 6))
     })
     .unwrap();
     assert_eq!(resumed.step, 6);

@@ -10,6 +10,8 @@ pub mod jpeg;
 mod pil;
 mod tf_image;
 
+pub use tf_image::shifted_crop;
+
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use image::RgbImage;

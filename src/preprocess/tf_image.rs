@@ -154,10 +154,33 @@ fn bilinear_samples(
 /// centred box of area `crop_scale` to `size` x `size` (bilinear), clip to [0, 1], and back
 /// to uint8 (saturating).
 pub fn center_crop(image: &RgbImage, crop_scale: f32, size: u32) -> RgbImage {
-    let (lo, hi) = center_box(crop_scale);
+    let centred = center_box(crop_scale);
+    crop_and_resize(image, centred, centred, size)
+}
+
+/// The square crop of OpenVLA's training augmentation (`random_resized_crop`, area
+/// `crop_scale`, aspect 1) at `(ty, tx)` in [0, 1] across the room it has to move, resized
+/// as [`center_crop`] resizes: at (0.5, 0.5) it is the centre crop the evaluation takes.
+pub fn shifted_crop(
+    image: &RgbImage,
+    crop_scale: f32,
+    (ty, tx): (f32, f32),
+    size: u32,
+) -> RgbImage {
+    let side = crop_scale.sqrt().clamp(0.0, 1.0);
+    let span = |t: f32| {
+        let lo = (1.0 - side) * t.clamp(0.0, 1.0);
+        (lo, lo + side)
+    };
+    crop_and_resize(image, span(ty), span(tx), size)
+}
+
+/// `tf.image.crop_and_resize` of the box (rows `ys`, columns `xs`, in [0, 1]) to `size` x
+/// `size`, bilinear, in TF's arithmetic.
+fn crop_and_resize(image: &RgbImage, ys: (f32, f32), xs: (f32, f32), size: u32) -> RgbImage {
     let (w, h) = (image.width() as usize, image.height() as usize);
-    let ys = bilinear_samples(lo, hi, h, size as usize);
-    let xs = bilinear_samples(lo, hi, w, size as usize);
+    let ys = bilinear_samples(ys.0, ys.1, h, size as usize);
+    let xs = bilinear_samples(xs.0, xs.1, w, size as usize);
     let src = image.as_raw();
     let row = |y: usize| &src[3 * w * y..][..3 * w];
     let unit = |v: u8| v as f32 * U8_TO_UNIT;
@@ -182,6 +205,22 @@ pub fn center_crop(image: &RgbImage, crop_scale: f32, size: u32) -> RgbImage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_shifted_crop_centred_is_the_centre_crop_and_at_a_corner_keeps_that_corner() {
+        let img = RgbImage::from_fn(224, 224, |x, y| {
+            image::Rgb([(x * 255 / 223) as u8, (y * 255 / 223) as u8, 90])
+        });
+        assert_eq!(
+            shifted_crop(&img, 0.9, (0.5, 0.5), 224),
+            center_crop(&img, 0.9, 224)
+        );
+        // Pushed to the top-left corner, it starts at the frame's first pixel.
+        let corner = shifted_crop(&img, 0.9, (0.0, 0.0), 224);
+        assert_eq!(corner.get_pixel(0, 0), img.get_pixel(0, 0));
+        let far = shifted_crop(&img, 0.9, (1.0, 1.0), 224);
+        assert_eq!(far.get_pixel(223, 223), img.get_pixel(223, 223));
+    }
 
     #[test]
     fn lanczos_weights_are_normalized_and_symmetric() {

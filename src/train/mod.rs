@@ -23,7 +23,7 @@ use crate::synthetic::SplitMix;
 use adamw::AdamW;
 use data::{Dataset, ACTION_DIM};
 use net::TrainModel;
-use samples::{EpochOrder, Samples, Split};
+use samples::{Crops, EpochOrder, Samples, Split};
 
 const BINS: usize = 256;
 /// Held-out frames evaluated at most (evenly spread), to bound the cost of an evaluation.
@@ -56,6 +56,9 @@ pub struct TrainOptions {
     pub eval_every: usize,
     /// Share of the episodes held out for evaluation.
     pub holdout: f64,
+    /// Train on random square crops keeping this share of the area (OpenVLA's LIBERO
+    /// fine-tunes: 0.9), evaluated on the centre crop; the node then runs with `center_crop`.
+    pub random_crop: Option<f32>,
     pub progress: bool,
 }
 
@@ -80,6 +83,7 @@ impl Default for TrainOptions {
             log_every: 10,
             eval_every: 250,
             holdout: 0.05,
+            random_crop: None,
             progress: true,
         }
     }
@@ -121,6 +125,8 @@ struct TrainingLog<'a> {
     dataset: &'a Path,
     batch: usize,
     lr: f64,
+    /// The random crops' area: such a checkpoint runs with `center_crop` true.
+    random_crop: Option<f32>,
     train_frames: usize,
     eval_episodes: &'a [usize],
     #[serde(flatten)]
@@ -147,6 +153,16 @@ fn learning_rate(opts: &TrainOptions, step: usize) -> f64 {
     let progress = ((step - opts.warmup) as f64 / span).min(1.0);
     let floor = 0.1 * opts.lr;
     floor + 0.5 * (opts.lr - floor) * (1.0 + (std::f64::consts::PI * progress).cos())
+}
+
+/// Step `step`'s crop shifts, drawn from the seed and the step (a resumed run draws the same).
+fn crop_shifts(opts: &TrainOptions, step: usize) -> Crops {
+    let mut rng = SplitMix::new(opts.seed ^ (step as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
+    Crops::Shifted(
+        (0..opts.batch)
+            .map(|_| (rng.uniform(), rng.uniform()))
+            .collect(),
+    )
 }
 
 /// A permutation of `0..n` drawn from `seed`.
@@ -268,7 +284,7 @@ fn evaluate(
     }
     let (mut loss, mut hits, mut all_right) = (0f64, 0usize, 0usize);
     for chunk in frames.chunks(batch.max(1)) {
-        let batch = samples.batch(chunk, &Device::Cpu)?;
+        let batch = samples.batch(chunk, &Crops::Centre, &Device::Cpu)?;
         let (l, h) = loss_and_hits(&model.forward(&batch)?, &batch.targets)?;
         loss += l.to_scalar::<f32>()? as f64 * chunk.len() as f64;
         hits += h.iter().filter(|&&x| x).count();
@@ -355,6 +371,7 @@ fn save(
         dataset: &opts.dataset,
         batch: opts.batch,
         lr: opts.lr,
+        random_crop: opts.random_crop,
         train_frames: split.train_frames.len(),
         eval_episodes: &split.eval_episodes,
         state,
@@ -411,7 +428,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let (config, base_vocab) =
         write_vocabulary_and_config(opts, &dataset, preset, keep_vocabulary)?;
     let tokenizer = PromptTokenizer::from_file(&opts.out.join("tokenizer.json"))?;
-    let samples = Samples::new(&dataset, &tokenizer, base_vocab, &config)?;
+    let samples = Samples::new(&dataset, &tokenizer, base_vocab, &config, opts.random_crop)?;
     let split = Split::new(&dataset, opts.holdout, opts.seed);
 
     let varmap = VarMap::new();
@@ -441,7 +458,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         let picks: Vec<usize> = (0..opts.batch)
             .map(|j| order.frame(&split.train_frames, state.step * opts.batch + j))
             .collect();
-        let batch = samples.batch(&picks, &device)?;
+        let batch = samples.batch(&picks, &crop_shifts(opts, state.step), &device)?;
         let lr = learning_rate(opts, state.step);
         optimizer.params.lr = lr;
         let (loss, hits) = loss_and_hits(&model.forward(&batch)?, &batch.targets)?;

@@ -8,6 +8,7 @@ use super::data::{action_tokens, Dataset, ACTION_DIM, IMAGE_SIZE};
 use super::net::Batch;
 use super::{permutation, BINS, MAX_EVAL_FRAMES};
 use crate::model::{OpenVlaConfig, PromptTokenizer};
+use crate::preprocess::shifted_crop;
 
 /// The frames a run trains and evaluates on, with their token sequences.
 pub(super) struct Samples<'a> {
@@ -17,6 +18,15 @@ pub(super) struct Samples<'a> {
     /// Per frame: the 7 target action tokens.
     targets: Vec<Vec<u32>>,
     patches: usize,
+    /// OpenVLA's random-crop augmentation: the area each training frame's crop keeps.
+    crop_area: Option<f32>,
+}
+
+/// Where a batch's frames are cropped when training with random crops: the training frames
+/// at shifts drawn for them, the held-out ones in the centre, as the node's `center_crop`.
+pub(super) enum Crops {
+    Centre,
+    Shifted(Vec<(f32, f32)>),
 }
 
 impl<'a> Samples<'a> {
@@ -26,6 +36,7 @@ impl<'a> Samples<'a> {
         tokenizer: &PromptTokenizer,
         base_vocab: usize,
         config: &OpenVlaConfig,
+        crop_area: Option<f32>,
     ) -> Result<Self> {
         Ok(Self {
             dataset,
@@ -40,10 +51,23 @@ impl<'a> Samples<'a> {
                 .map(|a| action_tokens(a, &dataset.stats, base_vocab, BINS))
                 .collect(),
             patches: config.vision_towers()?[0].num_patches(),
+            crop_area,
         })
     }
 
-    pub(super) fn batch(&self, frames: &[usize], device: &Device) -> Result<Batch> {
+    /// Frame `i` as the towers get it: cropped (when training with crops) at `shift`.
+    fn pixels(&self, i: usize, shift: (f32, f32)) -> Result<Vec<u8>> {
+        let frame = self.dataset.frame(i)?;
+        let Some(area) = self.crop_area else {
+            return Ok(frame.to_vec());
+        };
+        let side = IMAGE_SIZE as u32;
+        let image = image::RgbImage::from_raw(side, side, frame.to_vec())
+            .expect("a dataset frame is 224 x 224 x 3");
+        Ok(shifted_crop(&image, area, shift, side).into_raw())
+    }
+
+    pub(super) fn batch(&self, frames: &[usize], crops: &Crops, device: &Device) -> Result<Batch> {
         let text: Vec<Vec<u32>> = frames
             .iter()
             .map(|&i| {
@@ -60,13 +84,17 @@ impl<'a> Samples<'a> {
         let mut targets = Vec::new();
         let mut pixels = Vec::with_capacity(frames.len() * IMAGE_SIZE * IMAGE_SIZE * 3);
         for (b, (&i, t)) in frames.iter().zip(&text).enumerate() {
+            let shift = match crops {
+                Crops::Centre => (0.5, 0.5),
+                Crops::Shifted(shifts) => shifts[b],
+            };
             ids.extend(t.iter().copied().chain(std::iter::repeat(0)).take(text_len));
             // Text id k >= 1 sits at position patches + k: the last prompt row predicts token 0.
             let prompt_len = t.len() - (ACTION_DIM - 1);
             let first = b * seq + self.patches + prompt_len - 1;
             rows.extend((0..ACTION_DIM).map(|j| (first + j) as u32));
             targets.extend_from_slice(&self.targets[i]);
-            pixels.extend_from_slice(self.dataset.frame(i)?);
+            pixels.extend(self.pixels(i, shift)?);
         }
         let n = frames.len();
         Ok(Batch {

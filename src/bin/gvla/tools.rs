@@ -126,6 +126,18 @@ pub struct TrainArgs {
     /// Share of the episodes held out for the token-accuracy evaluation.
     #[arg(long, default_value_t = 0.05)]
     holdout: f64,
+    /// Augment with random square crops keeping this share of the area (OpenVLA's LIBERO
+    /// fine-tunes: 0.9); held-out frames take the centre crop. Run the checkpoint with
+    /// center_crop true.
+    #[arg(long, value_parser = crop_area)]
+    random_crop: Option<f32>,
+}
+
+fn crop_area(text: &str) -> Result<f32, String> {
+    match text.parse::<f32>() {
+        Ok(a) if a > 0.0 && a <= 1.0 => Ok(a),
+        _ => Err(format!("{text:?}: the area kept, in (0, 1], e.g. 0.9")),
+    }
 }
 
 #[derive(clap::Args)]
@@ -328,6 +340,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         save_every: args.save_every,
         eval_every: args.eval_every,
         holdout: args.holdout,
+        random_crop: args.random_crop,
         ..Default::default()
     };
     let state = gated_vla::train::train(&opts)?;
