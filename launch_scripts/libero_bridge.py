@@ -77,6 +77,8 @@ def parse_args(argv):
     p.add_argument("--reset-timeout", type=float, default=30.0, help="s to wait for ~/reset before the node counts as gone")
     p.add_argument("--enable-output", action="store_true", help="set the node's enable_output true (it sends no Action while false)")
     p.add_argument("--retry-faults", action="store_true", help="run again episodes recorded as faults (timeouts)")
+    p.add_argument("--bag", help="also write what is sent to the node (instruction, cameras, proprio) as a rosbag2 "
+                   "bag (MCAP) at this path, for `gvla replay --episode-per-instruction`")
     p.add_argument("--check-only", action="store_true", help="check the input, LIBERO and rendering, then exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
@@ -167,6 +169,11 @@ def main(argv=None):
     results = Results(out)
     domain = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
     link = NodeLink(domain, a.node, a.prefix)
+    if a.bag:
+        from bridge_bag import BagRecorder
+        if os.path.exists(a.bag):
+            fail(2, f"--bag {a.bag} exists: a bag is written whole, give a new path")
+        link.recorder = BagRecorder(a.bag, a.prefix)
     try:
         link.connect(a.connect_timeout)
         node_params = prepare_node(a, link)
@@ -216,6 +223,7 @@ def main(argv=None):
                         f"({len(results.records)} episode(s) recorded in {out}; rerun to resume)")
             run_no += 1
             base = run_no * EPISODE_OFFSET_NS
+            link.record_episode_start(spec.language, base)
             clocked.add("reset", time.perf_counter() - t0)
             run = run_beat if a.control_rate else run_lockstep
             success, reason, t, queries = run(env, link, k, base, cfg, clocked)
@@ -240,6 +248,9 @@ def main(argv=None):
         bar.close()
         if env is not None:
             env.close()
+        if link.recorder is not None:
+            link.recorder.close()
+            print(f"{PROG}: {link.recorder.messages} message(s) in {a.bag}", file=sys.stderr)
     table()
     recs = [results.records[k] for k in keys if k in results.records]
     faults = sum(1 for r in recs if r.get("fault"))

@@ -6,8 +6,11 @@
 #   launch_scripts/libero_eval.sh [--checkpoint DIR] --suite NAME [--tasks 0,3,..]
 #       [--init-states A-B | --init-file FILE.npy] [--modes full,vla_cache,gated] [--out DIR]
 #       [-p name:=value ...] [--params-file FILE] [--node-bin PATH] [--control-rate 20]
-#       [--max-steps N] [--timeout S] [--retry-faults] [--no-progress]
+#       [--max-steps N] [--timeout S] [--retry-faults] [--no-progress] [--bag BAG]
 #
+# --bag BAG also writes what the bridge sends the node (each episode's instruction, the cameras,
+# proprio) as a rosbag2 MCAP bag, for `gvla replay --bag BAG --episode-per-instruction`; a
+# resumed run needs a new BAG.
 # Results: OUT/episodes.jsonl (one line per episode, appended as each ends: a rerun resumes),
 # OUT/traces/, OUT/table.json (`runs`: per mode episodes, successes, 95% Wilson interval,
 # tflops_per_step, ratio_to_full, gate_rate, and per task), OUT/node.log. OUT defaults to
@@ -32,7 +35,7 @@ PARAMS=() BRIDGE=()
 while (($#)); do
     case $1 in
         --checkpoint | --suite | --out | --params-file | --node-bin | --tasks | --init-states | --init-file | --modes | \
-            --control-rate | --max-steps | --timeout | --connect-timeout | --reset-timeout | --open-loop | -p)
+            --control-rate | --max-steps | --timeout | --connect-timeout | --reset-timeout | --open-loop | --bag | -p)
             (($# >= 2)) || die 2 "$1 needs a value"
             case $1 in
                 --checkpoint) CHECKPOINT=$2 ;;
@@ -41,7 +44,7 @@ while (($#)); do
                 --params-file) PARAMS_FILE=$2 ;;
                 --node-bin) NODE_BIN=$2 ;;
                 -p) [[ $2 == *:=* ]] || die 2 "-p takes name:=value, not $2"; PARAMS+=(-p "$2") ;;
-                --init-file) BRIDGE+=("$1" "$(realpath -m "$2")") ;;
+                --init-file | --bag) BRIDGE+=("$1" "$(realpath -m "$2")") ;;
                 *) BRIDGE+=("$1" "$2") ;;
             esac
             shift 2 ;;

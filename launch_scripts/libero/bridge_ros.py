@@ -79,6 +79,7 @@ class NodeLink:
         self.status = {}  # the node's latest /diagnostics key/values
         self.status_at = 0.0
         self.prefix = prefix
+        self.recorder = None  # a bridge_bag.BagRecorder when --bag is given
 
     # --- plumbing ------------------------------------------------------------------
 
@@ -209,20 +210,35 @@ class NodeLink:
         self.tick_clock(ns)
         companions = []
         if wrist is not None:
-            self.wrist_pub.publish(self.image_msg(wrist, ns, "robot0_eye_in_hand"))
+            msg = self.image_msg(wrist, ns, "robot0_eye_in_hand")
+            self.wrist_pub.publish(msg)
+            self._record("/camera/wrist/image_raw", "image", msg, ns)
             companions.append(self.wrist_pub)
         if proprio is not None:
             msg = JointState()
             set_stamp(msg.header, ns, "robot0_base")
             msg.position = [float(p) for p in proprio]
             self.proprio_pub.publish(msg)
+            self._record("/vla/proprio", "proprio", msg, ns)
             companions.append(self.proprio_pub)
         if companions:
             # Not acks: a reliable writer's first ack waits for its heartbeat (up to 3 s). A
             # companion that still comes late is seen in /diagnostics (frames_incomplete) and
             # the observation sent again (wait_answer).
             self.spin_for(0.02)
-        self.image_pub.publish(self.image_msg(rgb, ns, "agentview"))
+        msg = self.image_msg(rgb, ns, "agentview")
+        self.image_pub.publish(msg)
+        self._record("/camera/image_raw", "image", msg, ns)
+
+    def _record(self, topic, kind, msg, ns):
+        if self.recorder is not None:
+            self.recorder.write(topic, kind, msg, ns)
+
+    def record_episode_start(self, text, ns):
+        """The bag's mark of a new episode: its instruction, at its first stamp."""
+        msg = String()
+        msg.data = text
+        self._record("/vla/instruction", "instruction", msg, ns)
 
     def wait_answer(self, ns, chunk, timeout, resend):
         """The Action (chunk=False) or ActionChunk answering the frame stamped `ns`, and

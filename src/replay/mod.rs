@@ -82,6 +82,10 @@ pub struct ReplayOptions {
     pub max_sync_skew: f64,
     /// Used until the bag's first instruction message, or throughout without one.
     pub instruction: Option<String>,
+    /// Every instruction message starts a new episode (a bag the LIBERO bridge writes:
+    /// consecutive episodes of a task share their text); otherwise only a changed text
+    /// does, as in the node, which a re-published instruction does not reset.
+    pub episode_per_instruction: bool,
     pub max_image_pixels: u64,
     /// The other cache knobs, shared by all runs.
     pub cache: CacheConfig,

@@ -47,6 +47,7 @@ struct Run<'a> {
     log: RunLog,
     instruction: Option<String>,
     companions: Companions<RgbImage>,
+    episode_per_instruction: bool,
 }
 
 impl Run<'_> {
@@ -57,7 +58,12 @@ impl Run<'_> {
             Event::Instruction(text) if text.trim().is_empty() => {
                 self.log.empty_instructions_refused += 1;
             }
-            Event::Instruction(text) => self.instruction = Some(text),
+            Event::Instruction(text) => {
+                if self.episode_per_instruction {
+                    self.engine.reset();
+                }
+                self.instruction = Some(text);
+            }
             Event::Wrist(wrist) => {
                 self.companions.wrist = Some(Stamped {
                     stamp_ns: wrist.header.stamp.as_nanos(),
@@ -170,6 +176,7 @@ pub fn run_one(
         log: RunLog::default(),
         instruction: opts.instruction.clone(),
         companions: Companions::default(),
+        episode_per_instruction: opts.episode_per_instruction,
     };
     let mut step_fault = None;
     let mut log_error = None;

@@ -18,8 +18,9 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
+from rosbags.highlevel import AnyReader
 
-from conftest import INBOX, NODE_BIN, ROOT
+from conftest import GVLA_BIN, INBOX, NODE_BIN, ROOT
 from gated_vla_msgs.msg import Action, CacheDiagnostics
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
@@ -100,13 +101,39 @@ def run_eval(domain, out, observer, *args, timeout=240):
     return stderr
 
 
+def check_bag(bag, out, observer):
+    """The bridge's bag holds what the node was sent (the episode's instruction, then each
+    frame as published), and `gvla replay` of it gives the node's tokens frame by frame."""
+    counts, frames = {}, []
+    with AnyReader([bag]) as reader:
+        for conn, t, raw in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            if conn.topic == "/camera/image_raw":
+                frames.append((t, stamp(reader.deserialize(raw, conn.msgtype))))
+    assert counts == {"/vla/instruction": 1, "/camera/image_raw": len(observer.frames)}, counts
+    assert all(t == s for t, s in frames), "logged at the frames' stamps"
+    threshold = observer.cache[0].margin_threshold
+    replay = subprocess.run([str(GVLA_BIN), "replay", "--bag", str(bag), "--out", str(out), "--modes", "gated",
+                             "--thresholds", f"{threshold:g}", "--episode-per-instruction"],
+                            capture_output=True, text=True, timeout=300)
+    assert replay.returncode == 0, replay.stderr[-3000:]
+    offline = {}
+    for line in (out / "steps.jsonl").read_text().splitlines():
+        step = json.loads(line)
+        if step["run"].startswith("gated"):
+            offline[step["stamp_ns"]] = step["token_ids"]
+    online = {stamp(a): [int(t) for t in a.token_ids] for a in observer.actions}
+    assert offline == online, "replay of the bridge's bag differs from the node's actions"
+
+
 def test_one_libero_episode_in_lockstep_through_the_node(domain, tmp_path):
     require_libero()
     out = tmp_path / "eval"
     observer = Observer(domain)
     try:
         started = time.monotonic()
-        run_eval(domain, out, observer)
+        bag = tmp_path / "libero_bag"
+        run_eval(domain, out, observer, "--bag", str(bag))
         took = time.monotonic() - started
         (line,) = (out / "episodes.jsonl").read_text().splitlines()
         rec = json.loads(line)
@@ -156,6 +183,7 @@ def test_one_libero_episode_in_lockstep_through_the_node(domain, tmp_path):
         assert abs(run["tflops_per_step"] - rec["tflops"] / rec["queries"]) < 1e-12
         assert run["per_task"][0]["task"] == 0 and run["per_task"][0]["episodes"] == 1
         assert table["suite"] == "libero_spatial" and table["max_steps"] == STEPS and table["episodes_done"] == 1
+        check_bag(bag, tmp_path / "replay", observer)
         print(f"LIBERO episode: {took:.1f} s for {STEPS} steps through the node "
               f"(record: {rec['wall_s']} s, {json.dumps(rec['time_s'])})")
 

@@ -23,6 +23,9 @@ pub struct CalibrateArgs {
     /// A recorded bag (as `gvla replay --bag`).
     #[arg(long, conflicts_with = "sim")]
     bag: Option<PathBuf>,
+    /// Every instruction message of --bag starts a new episode (as `gvla replay`'s flag).
+    #[arg(long)]
+    episode_per_instruction: bool,
     /// Or the simulator's expert episodes of these suites, on the selection seeds.
     #[arg(long, value_delimiter = ',')]
     sim: Vec<Suite>,
@@ -138,6 +141,7 @@ pub fn calibrate_cmd(args: CalibrateArgs) -> Result<()> {
         proprio_topic: PROPRIO_TOPIC.into(),
         max_sync_skew: 0.1,
         instruction: None,
+        episode_per_instruction: args.episode_per_instruction,
         max_image_pixels: 4096 * 4096,
         cache: engine.cache_config().clone(),
         guard: gated_vla::sim::eval::default_guard(),

@@ -40,7 +40,8 @@ pub struct ReplayArgs {
     /// sensor_msgs Image or CompressedImage topic (default: the bag's only one).
     #[arg(long)]
     image_topic: Option<String>,
-    /// std_msgs/String topic; each change of its text starts a new episode.
+    /// std_msgs/String topic; each change of its text starts a new episode (each message,
+    /// with --episode-per-instruction).
     #[arg(long, default_value = INSTRUCTION_TOPIC)]
     instruction_topic: String,
     /// OpenVLA-OFT: the wrist camera's Image or CompressedImage topic.
@@ -56,6 +57,11 @@ pub struct ReplayArgs {
     /// Instruction for frames before the bag's first one (or for a bag without any).
     #[arg(long)]
     instruction: Option<String>,
+    /// Every instruction message starts a new episode, even one repeating the text (the
+    /// LIBERO bridge's bags: `libero_eval.sh --bag`); by default only a change does, as in
+    /// the node.
+    #[arg(long)]
+    episode_per_instruction: bool,
     #[arg(long, default_value_t = 4096 * 4096)]
     max_image_pixels: u64,
     #[command(flatten)]
@@ -223,6 +229,7 @@ fn run(args: ReplayArgs, start: Start) -> Result<()> {
         proprio_topic: args.proprio_topic,
         max_sync_skew: args.max_sync_skew,
         instruction: args.instruction,
+        episode_per_instruction: args.episode_per_instruction,
         max_image_pixels: args.max_image_pixels,
         cache: engine.cache_config().clone(),
         guard: args.guard.config()?,
