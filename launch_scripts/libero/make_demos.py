@@ -120,9 +120,10 @@ def generate_task(suite, suite_name, t, want, shard, seed_base, max_attempts, ba
     return kept
 
 
-def merge(out, suite_name, suite, want):
-    """All shards' kept demos (up to `want` a task, in index order) -> the trainer's dataset."""
-    shards = os.path.join(out, "shards")
+def merge(shards, out, suite_name, suite, want):
+    """All shards' kept demos (up to `want` a task, in index order) -> the trainer's dataset
+    in `out`."""
+    os.makedirs(out, exist_ok=True)
     tasks = sorted(int(d.split("_")[1]) for d in os.listdir(shards) if d.startswith("task_"))
     plan = []
     for t in tasks:
@@ -169,6 +170,8 @@ def main(argv=None):
     p.add_argument("--max-attempts", type=int, default=None,
                    help="per task (default: 2 x demos-per-task + 10)")
     p.add_argument("--merge-only", action="store_true", help="only merge the shards there are")
+    p.add_argument("--dataset", help="where the merged dataset goes (default: OUT); e.g. the "
+                   "first 25 demos a task merged apart while generation goes on")
     p.add_argument("--no-merge", action="store_true",
                    help="only generate (e.g. one task a process, merged later)")
     args = p.parse_args(argv)
@@ -188,9 +191,11 @@ def main(argv=None):
                           attempts, bar)
         bar.close()
     if not args.no_merge:
-        n, frames, _ = merge(args.out, args.suite, suite, args.demos_per_task)
-        size = os.path.getsize(os.path.join(args.out, "demos.safetensors")) / 1e6
-        print(f"{args.out}: {n} demos, {frames} frames ({frames / n:.0f} a demo), "
+        dataset_dir = args.dataset or args.out
+        n, frames, _ = merge(os.path.join(args.out, "shards"), dataset_dir, args.suite, suite,
+                             args.demos_per_task)
+        size = os.path.getsize(os.path.join(dataset_dir, "demos.safetensors")) / 1e6
+        print(f"{dataset_dir}: {n} demos, {frames} frames ({frames / n:.0f} a demo), "
               f"demos.safetensors {size:.0f} MB")
     print(f"wall {time.time() - started:.0f} s")
 
