@@ -319,7 +319,8 @@ fn start_state(
     }
     if !resuming {
         if opts.resume {
-            tracing::warn!(
+            // A resumable script passes --resume every time: its first run starts here.
+            tracing::info!(
                 "nothing to resume in {}: starting afresh",
                 opts.out.display()
             );
