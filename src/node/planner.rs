@@ -132,15 +132,7 @@ impl Planner {
     /// Plans one step and waits for it.
     pub fn step(&mut self, inputs: Inputs, instruction: String) -> StepOutcome {
         let (reply, outcome) = mpsc::channel();
-        self.next_id += 1;
-        self.send(Command::Step(Job {
-            robot: self.robot,
-            id: self.next_id,
-            inputs,
-            instruction,
-            reply: Some(reply),
-            sent: Instant::now(),
-        }));
+        self.send_step(inputs, instruction, Some(reply));
         outcome
             .recv()
             .unwrap_or_else(|_| Err((Fault::Failed, "the planner thread is gone".into())))
@@ -149,13 +141,23 @@ impl Planner {
     /// Starts planning one step; its outcome reaches the worker's inbox under the id
     /// returned.
     pub fn dispatch(&mut self, inputs: Inputs, instruction: String) -> u64 {
+        self.send_step(inputs, instruction, None)
+    }
+
+    /// The step under a new id; `reply`: where its outcome goes (`None`: the inbox).
+    fn send_step(
+        &mut self,
+        inputs: Inputs,
+        instruction: String,
+        reply: Option<mpsc::Sender<StepOutcome>>,
+    ) -> u64 {
         self.next_id += 1;
         self.send(Command::Step(Job {
             robot: self.robot,
             id: self.next_id,
             inputs,
             instruction,
-            reply: None,
+            reply,
             sent: Instant::now(),
         }));
         self.next_id
