@@ -2,18 +2,19 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use candle_core::DType;
 use image::RgbImage;
 
-use gated_vla::action::ACTION_DIM;
 use gated_vla::model::{LlmQuant, LoadOptions};
+use gated_vla::node::params::{GuardValues, GUARD};
 use gated_vla::policy::cache_config as knob;
 use gated_vla::policy::cache_config::KnobValue;
 use gated_vla::policy::{CacheMode, CacheOverrides, Engine, Sweep};
 use gated_vla::preprocess::{ImagePipeline, Preprocessing};
 use gated_vla::runtime::device::parse_dtype;
-use gated_vla::runtime::{ComputeDevice, EngineSpec, GuardConfig, Violation};
+use gated_vla::runtime::{ComputeDevice, EngineSpec, GuardConfig};
+use ros2_client::ParameterValue;
 
 #[derive(clap::Args)]
 pub struct ModelArgs {
@@ -201,50 +202,115 @@ pub fn read_image(path: &Path) -> Result<RgbImage> {
 }
 
 /// The node's action guard, as replay and the simulator apply it: what the node would
-/// publish.
-#[derive(clap::Args)]
+/// publish. Its flags are the node's guard parameters (`node::params::GUARD`): their names,
+/// descriptions and parsing, with gvla's defaults and ranges.
+#[derive(Clone)]
 pub struct GuardArgs {
-    /// Factor on the end-effector deltas before the limits, as the node's action_scale.
-    #[arg(long, default_value_t = 1.0)]
-    action_scale: f64,
-    /// clip | refuse: what an action past its step limits gets, as the node's
-    /// limit_violation.
-    #[arg(long, default_value = "clip")]
-    limit_violation: Violation,
-    /// Comma-separated per-axis step limits (lower bounds), as the node's action_low.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
-    action_low: Option<Vec<f64>>,
-    /// Comma-separated upper bounds, as the node's action_high.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
-    action_high: Option<Vec<f64>>,
-    /// Seconds from a frame's stamp to its action (its log time plus the step's latency)
-    /// past which the node would not publish it; 0: no limit (bags replayed out of their
-    /// time keep every step).
-    #[arg(long, default_value_t = 0.0)]
-    stale_image_timeout: f64,
+    values: GuardValues,
+}
+
+impl clap::Args for GuardArgs {
+    fn augment_args(cmd: clap::Command) -> clap::Command {
+        GUARD.iter().fold(cmd, |cmd, g| {
+            cmd.arg(
+                clap::Arg::new(g.name)
+                    .long(g.flag())
+                    .value_name(g.name.to_uppercase())
+                    .help(g.help())
+                    .allow_hyphen_values(g.is_list())
+                    .value_parser(move |text: &str| g.value(text)),
+            )
+        })
+    }
+
+    fn augment_args_for_update(cmd: clap::Command) -> clap::Command {
+        Self::augment_args(cmd)
+    }
+}
+
+impl clap::FromArgMatches for GuardArgs {
+    fn from_arg_matches(matches: &clap::ArgMatches) -> Result<Self, clap::Error> {
+        let mut args = Self {
+            values: GuardValues::gvla_default(),
+        };
+        args.update_from_arg_matches(matches)?;
+        Ok(args)
+    }
+
+    fn update_from_arg_matches(&mut self, matches: &clap::ArgMatches) -> Result<(), clap::Error> {
+        for g in GUARD {
+            if let Some(value) = matches.get_one::<ParameterValue>(g.name) {
+                // The parser checked it already.
+                self.values.set(g.name, value).map_err(|e| {
+                    clap::Error::raw(
+                        clap::error::ErrorKind::ValueValidation,
+                        format!("--{}: {e}\n", g.flag()),
+                    )
+                })?;
+            }
+        }
+        Ok(())
+    }
 }
 
 impl GuardArgs {
-    pub fn config(&self) -> Result<GuardConfig> {
-        for (name, bounds) in [("low", &self.action_low), ("high", &self.action_high)] {
-            if let Some(b) = bounds.as_ref().filter(|b| b.len() != ACTION_DIM) {
-                bail!("--action-{name} takes {ACTION_DIM} values, got {}", b.len());
-            }
-        }
-        if self.stale_image_timeout.is_nan() || self.stale_image_timeout < 0.0 {
-            bail!("--stale-image-timeout must be >= 0");
-        }
-        if !(0.0..=1.0).contains(&self.action_scale) {
-            bail!("--action-scale must be in [0, 1]");
-        }
-        Ok(GuardConfig {
-            action_dim: ACTION_DIM,
-            action_scale: self.action_scale,
-            low: self.action_low.clone(),
-            high: self.action_high.clone(),
-            on_violation: self.limit_violation,
-            stale_timeout: self.stale_image_timeout,
-            workspace: None,
-        })
+    pub fn config(&self) -> GuardConfig {
+        self.values.config(None)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::{Args, FromArgMatches};
+
+    use super::*;
+    use gated_vla::action::ACTION_DIM;
+    use gated_vla::runtime::Violation;
+
+    fn guard(args: &[&str]) -> Result<GuardArgs, clap::Error> {
+        let cmd = GuardArgs::augment_args(clap::Command::new("gvla"));
+        let matches =
+            cmd.try_get_matches_from(std::iter::once("gvla").chain(args.iter().copied()))?;
+        GuardArgs::from_arg_matches(&matches)
+    }
+
+    #[test]
+    fn with_no_flags_the_guard_takes_the_tables_gvla_defaults() {
+        let args = guard(&[]).unwrap();
+        assert_eq!(args.values, GuardValues::gvla_default());
+        let c = args.config();
+        assert_eq!(
+            (c.action_dim, c.stale_timeout, c.action_scale),
+            (ACTION_DIM, 0.0, 1.0)
+        );
+        assert_eq!(
+            (c.on_violation, c.low, c.high),
+            (Violation::Clip, None, None)
+        );
+        assert!(c.workspace.is_none());
+    }
+
+    #[test]
+    fn flags_parse_as_the_node_parses_its_parameters_in_gvlas_ranges() {
+        let args = guard(&[
+            "--stale-image-timeout",
+            "5000",
+            "--action-low",
+            "-1,-1,-1,-1,-1,-1,0",
+            "--limit-violation",
+            "refuse",
+        ])
+        .unwrap();
+        let c = args.config();
+        assert_eq!(
+            (c.stale_timeout, c.on_violation),
+            (5000.0, Violation::Refuse)
+        );
+        assert_eq!(c.low, Some(vec![-1.0, -1.0, -1.0, -1.0, -1.0, -1.0, 0.0]));
+        let refused = |args: &[&str]| guard(args).err().expect("refused").to_string();
+        assert!(refused(&["--action-scale", "2"]).contains("action_scale 2 is outside [0, 1]"));
+        assert!(refused(&["--stale-image-timeout=-1"]).contains("outside [0, inf]"));
+        assert!(refused(&["--action-high", "1,2"]).contains("must hold 7 values"));
+        assert!(refused(&["--limit-violation", "wrap"]).contains("unknown limit violation"));
     }
 }

@@ -232,7 +232,7 @@ fn run(args: ReplayArgs, start: Start) -> Result<()> {
         episode_per_instruction: args.episode_per_instruction,
         max_image_pixels: args.max_image_pixels,
         cache: engine.cache_config().clone(),
-        guard: args.guard.config()?,
+        guard: args.guard.config(),
         overlays: args.overlays.then_some(OverlayOptions {
             scale: args.overlay_scale,
         }),

@@ -183,7 +183,7 @@ pub fn sim_eval(args: Box<SimEvalArgs>) -> Result<()> {
         seed: args.seed,
         max_steps: args.max_steps,
         cache,
-        guard: args.guard.config()?,
+        guard: args.guard.config(),
         out: args.out,
         progress: true,
     };

@@ -1,7 +1,10 @@
 //! The parameters' parsing, validation and the settings they make.
 
 use super::*;
+use crate::model::LlmQuant;
 use crate::policy::CacheMode;
+use crate::runtime::{ComputeDevice, Violation};
+use candle_core::DType;
 
 #[test]
 fn values_are_shown_as_they_were_written() {
@@ -220,4 +223,72 @@ fn bounds_configure_the_guard_and_values_are_coerced() {
         ),
         ParameterValue::IntegerArray(vec![])
     );
+}
+
+#[test]
+fn every_rows_default_applies_and_round_trips() {
+    let defaults = Settings::default();
+    for spec in specs() {
+        let mut s = Settings::default();
+        s.apply(spec.name, &spec.default)
+            .unwrap_or_else(|e| panic!("{}: {e}", spec.name));
+        assert_eq!(format!("{s:?}"), format!("{defaults:?}"), "{}", spec.name);
+        // Away and back: the default is a value like any other.
+        let other = match &spec.default {
+            ParameterValue::Boolean(b) => ParameterValue::Boolean(!b),
+            _ => continue,
+        };
+        s.apply(spec.name, &other).unwrap();
+        assert_ne!(format!("{s:?}"), format!("{defaults:?}"), "{}", spec.name);
+        s.apply(spec.name, &spec.default).unwrap();
+        assert_eq!(format!("{s:?}"), format!("{defaults:?}"), "{}", spec.name);
+    }
+    let names: std::collections::BTreeSet<_> = specs().iter().map(|s| s.name).collect();
+    assert_eq!(names.len(), specs().len(), "a parameter declared twice");
+}
+
+#[test]
+fn descriptions_tell_the_declared_range() {
+    for spec in specs() {
+        assert!(!spec.description.contains("{range}"), "{}", spec.name);
+        let told = match spec.range {
+            Range::None => continue,
+            Range::Float(lo, hi) => format!("in [{lo}, {hi}]"),
+            Range::Int(lo, hi) => format!("in [{lo}, {hi}]"),
+        };
+        assert!(spec.description.contains(&told), "{}", spec.name);
+    }
+}
+
+#[test]
+fn the_guard_rows_hold_the_nodes_defaults_and_gvlas() {
+    let node = Settings::default().guard_config();
+    assert_eq!((node.stale_timeout, node.action_scale), (1.0, 1.0));
+    assert_eq!(
+        (node.on_violation, node.low, node.high),
+        (Violation::Clip, None, None)
+    );
+    // Replay runs bags out of their time: no staleness limit, and no upper bound.
+    let gvla = GuardValues::gvla_default();
+    assert_eq!((gvla.stale_image_timeout, gvla.action_scale), (0.0, 1.0));
+    assert_eq!(
+        (gvla.limit_violation, gvla.action_low, gvla.action_high),
+        (Violation::Clip, None, None)
+    );
+    for flag in GUARD {
+        let spec = spec(flag.name).expect("a guard knob is a parameter");
+        assert_eq!(spec.when, When::Live, "{}", flag.name);
+        assert!(flag.help().contains(flag.name), "{}", flag.name);
+    }
+    let flag = |name| GUARD.iter().find(|g| g.name == name).unwrap();
+    let mut values = gvla.clone();
+    let v = flag("stale_image_timeout").value("5000").unwrap();
+    values.set("stale_image_timeout", &v).unwrap();
+    assert_eq!(values.stale_image_timeout, 5000.0);
+    assert!(Settings::default()
+        .apply("stale_image_timeout", &v)
+        .unwrap_err()
+        .contains("outside [0, 3600]"));
+    let err = flag("action_low").value("1,2").unwrap_err();
+    assert!(err.starts_with("action_low must hold 7 values"), "{err}");
 }
