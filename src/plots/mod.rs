@@ -9,9 +9,14 @@ pub mod overlay;
 
 use std::sync::Once;
 
-use plotters::chart::{ChartContext, SeriesLabelPosition};
-use plotters::coord::CoordTranslate;
-use plotters::prelude::{Color, DrawingBackend, BLACK, WHITE};
+use std::ops::Range;
+
+use plotters::chart::{ChartBuilder, ChartContext, SeriesLabelPosition};
+use plotters::coord::types::RangedCoordf64;
+use plotters::coord::{CoordTranslate, Shift};
+use plotters::prelude::{
+    Cartesian2d, Color, DrawingArea, DrawingBackend, BLACK, TRANSPARENT, WHITE,
+};
 use plotters::style::{FontStyle, RGBColor};
 
 const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
@@ -33,6 +38,39 @@ pub fn register_font() {
             tracing::warn!("the embedded plot font did not load; plots will have no text");
         }
     });
+}
+
+/// An accuracy-against-compute chart: the frame replay's and the simulator's share, TFLOPs
+/// per step as a percentage of full across (`x`), `y_desc` up (`y`), on a white `root`.
+pub fn compute_chart<'a, DB: DrawingBackend>(
+    root: &'a DrawingArea<DB, Shift>,
+    caption: &str,
+    (x, y): (Range<f64>, Range<f64>),
+    y_desc: &str,
+) -> Result<
+    ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    Box<dyn std::error::Error>,
+>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(root)
+        .caption(caption, (SANS, 22))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x, y)?;
+    chart
+        .configure_mesh()
+        .x_desc("TFLOPs per step, % of full (prefill, VLA-Cache convention)")
+        .y_desc(y_desc)
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .light_line_style(TRANSPARENT)
+        .label_style((SANS, 14))
+        .draw()?;
+    Ok(chart)
 }
 
 /// The legend every plot draws: the series' labels in a white box at `position`.

@@ -12,7 +12,8 @@ use plotters::prelude::*;
 use super::report::{EpisodeInfo, RunResult, RunSummary};
 use crate::plots::gating_trace::{draw as draw_trace, GatingTrace, Panel, Series, TracePoint};
 use crate::plots::{
-    draw_legend, register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, SANS,
+    compute_chart, draw_legend, register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR,
+    SANS,
 };
 use crate::policy::{CacheMode, GatedRun};
 
@@ -273,7 +274,6 @@ fn accuracy_compute<DB: DrawingBackend>(
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE)?;
     let pts: Vec<(f64, f64, &RunSummary)> = summaries
         .iter()
         .map(|s| (100.0 * s.tflops.ratio_to_full, 100.0 * s.token_agreement, s))
@@ -282,24 +282,12 @@ where
     let y_lo = pts.iter().map(|p| p.1).fold(100.0, f64::min);
     let x_lo = (x_lo - 10.0).max(0.0);
     let y_lo = (y_lo - 10.0).max(0.0);
-    let mut chart = ChartBuilder::on(root)
-        .caption(
-            "Accuracy against compute: each run against full inference",
-            (SANS, 22),
-        )
-        .margin(15)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(x_lo..103f64, y_lo..104f64)?;
-    chart
-        .configure_mesh()
-        .x_desc("TFLOPs per step, % of full (prefill, VLA-Cache convention)")
-        .y_desc("token agreement with full, %")
-        .x_label_formatter(&|x| format!("{x:.0}"))
-        .y_label_formatter(&|y| format!("{y:.0}"))
-        .light_line_style(TRANSPARENT)
-        .label_style((SANS, 14))
-        .draw()?;
+    let mut chart = compute_chart(
+        root,
+        "Accuracy against compute: each run against full inference",
+        (x_lo..103f64, y_lo..104f64),
+        "token agreement with full, %",
+    )?;
     // Runs at the same spot (e.g. full and gated runs whose gate always fires) share one
     // point and one label.
     let mut spots: Vec<(f64, f64, CacheMode, Vec<String>)> = Vec::new();

@@ -12,7 +12,7 @@ use crate::plots::gating_trace::{
     draw as draw_trace, Band, GatingTrace, Panel, Series, TracePoint,
 };
 use crate::plots::{
-    draw_legend, register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR, SANS,
+    compute_chart, draw_legend, register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR,
 };
 use crate::policy::CacheMode;
 
@@ -52,29 +52,16 @@ fn color_of(s: &RunSummary, gated: &mut usize) -> RGBColor {
 }
 
 fn accuracy_compute(root: &Area, summaries: &[RunSummary]) -> DrawResult {
-    root.fill(&WHITE)?;
     let x_lo = summaries
         .iter()
         .map(|s| 100.0 * s.ratio_to_full)
         .fold(100.0, f64::min);
-    let mut chart = ChartBuilder::on(root)
-        .caption(
-            "Closed-loop success against compute (simulated tabletop)",
-            (SANS, 22),
-        )
-        .margin(15)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d((x_lo - 10.0).max(0.0)..105f64, -4f64..108f64)?;
-    chart
-        .configure_mesh()
-        .x_desc("TFLOPs per step, % of full (prefill, VLA-Cache convention)")
-        .y_desc("average success rate, %")
-        .x_label_formatter(&|x| format!("{x:.0}"))
-        .y_label_formatter(&|y| format!("{y:.0}"))
-        .light_line_style(TRANSPARENT)
-        .label_style((SANS, 14))
-        .draw()?;
+    let mut chart = compute_chart(
+        root,
+        "Closed-loop success against compute (simulated tabletop)",
+        ((x_lo - 10.0).max(0.0)..105f64, -4f64..108f64),
+        "average success rate, %",
+    )?;
     // A legend, not point labels: runs often sit a few per cent apart.
     let mut gated = 0;
     for s in summaries {
