@@ -161,7 +161,7 @@ impl OutBag {
                 if let Some(action) = step.record.action_msg(0) {
                     self.message_at(actions, sequence, step.log_time, &to_cdr(&action)?)?;
                 }
-                let diag = step.record.diagnostics_msg();
+                let diag = step.record.diagnostics_msg(None);
                 self.message_at(diags, sequence, step.log_time, &to_cdr(&diag)?)?;
             }
         }

@@ -23,7 +23,7 @@ pub use build::{family_defaults, EngineSpec, ModelCache};
 pub use companions::{CompanionError, Companions, Needs, Stamped};
 pub use device::{ComputeDevice, DeviceError};
 pub use guard::{ActionGuard, Clock, GuardConfig, GuardedChunk, Refusal, Violation, Workspace};
-pub use record::{FrameStamp, StepRecord};
+pub use record::{FrameStamp, NodeState, StepRecord};
 pub use step::{Admitted, Skipped, StepClock, StepController, StepError, StepInput, Stepped};
 
 use crate::policy::Engine;

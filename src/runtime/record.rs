@@ -33,6 +33,16 @@ impl FrameStamp {
     }
 }
 
+/// What a serving node adds to a step's CacheDiagnostics.
+#[derive(Debug, Clone)]
+pub struct NodeState {
+    pub dropped_frames: usize,
+    pub rejected_frames: usize,
+    /// The node's last fault (a refusal of this step among them).
+    pub last_error: String,
+    pub commands_enabled: bool,
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StepRecord {
     #[serde(flatten)]
@@ -142,11 +152,17 @@ impl StepRecord {
         })
     }
 
-    /// The step as CacheDiagnostics.msg; the node adds its frame counters, last error and
-    /// whether commands are enabled.
-    pub fn diagnostics_msg(&self) -> msgs::CacheDiagnostics {
+    /// The step as CacheDiagnostics.msg, whole: with the serving node's state, or (replay,
+    /// the simulator) none: no frames dropped, the step's own refusal as its error.
+    pub fn diagnostics_msg(&self, node: Option<&NodeState>) -> msgs::CacheDiagnostics {
         let sat = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
         let s = &self.report;
+        let own_error = || {
+            self.refusal
+                .as_ref()
+                .map(ToString::to_string)
+                .unwrap_or_default()
+        };
         msgs::CacheDiagnostics {
             header: self.source.header(),
             step: s.step,
@@ -164,14 +180,10 @@ impl StepRecord {
             tflops: s.tflops,
             tflops_full: s.tflops_full,
             latency_ms: s.latency_ms.total as f32,
-            dropped_frames: 0,
-            rejected_frames: 0,
-            last_error: self
-                .refusal
-                .as_ref()
-                .map(ToString::to_string)
-                .unwrap_or_default(),
-            commands_enabled: true,
+            dropped_frames: node.map_or(0, |n| sat(n.dropped_frames)),
+            rejected_frames: node.map_or(0, |n| sat(n.rejected_frames)),
+            last_error: node.map_or_else(own_error, |n| n.last_error.clone()),
+            commands_enabled: node.is_none_or(|n| n.commands_enabled),
             limited_values: sat(self.clipped),
             reused_age_histogram: s.reused_age_histogram.clone(),
             batch_size: sat(s.batch_size),

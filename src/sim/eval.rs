@@ -147,7 +147,7 @@ fn episode(
                     Some(action) => scene.step(action),
                     None => scene.step(&hold(&scene)),
                 }
-                StepTrace::of(&record.diagnostics_msg(), phase)
+                StepTrace::of(&record.diagnostics_msg(None), phase)
             }
             Worker::Ros(node) => {
                 let (action, diagnostics) = node.step(&frame)?;

@@ -7,7 +7,7 @@ use super::{Outputs, Worker};
 use crate::msgs;
 use crate::node::overlay::{CacheOverlay, PreparedFrames};
 use crate::node::shared::lock;
-use crate::runtime::StepRecord;
+use crate::runtime::{NodeState, StepRecord};
 
 impl<O: Outputs> Worker<O> {
     /// The chunk message, and row `first` (when given) as the action sent now.
@@ -47,13 +47,14 @@ impl<O: Outputs> Worker<O> {
     }
 
     pub(super) fn publish_diagnostics(&self, record: &StepRecord, commands_enabled: bool) {
-        let mut diagnostics = record.diagnostics_msg();
-        diagnostics.commands_enabled = commands_enabled;
         let mut status = lock(&self.shared.status);
-        let sat = |n: u64| u32::try_from(n).unwrap_or(u32::MAX);
-        diagnostics.dropped_frames = sat(status.counters.frames_dropped);
-        diagnostics.rejected_frames = sat(status.counters.frames_rejected);
-        diagnostics.last_error = status.last_error.clone();
+        let node = NodeState {
+            dropped_frames: status.counters.frames_dropped as usize,
+            rejected_frames: status.counters.frames_rejected as usize,
+            last_error: status.last_error.clone(),
+            commands_enabled,
+        };
+        let diagnostics = record.diagnostics_msg(Some(&node));
         status.last_step = Some(diagnostics.clone());
         drop(status);
         if let Err(e) = self.outputs.diagnostics(diagnostics) {
