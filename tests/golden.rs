@@ -205,13 +205,7 @@ fn f16_weights_load_and_compute_in_f32() {
         .map(|(k, v)| (k, v.to_dtype(DType::F16).unwrap()))
         .collect();
     candle_core::safetensors::save(&halved, dir.path().join("model.safetensors")).unwrap();
-    let ckpt = gated_vla::model::Checkpoint::open(dir.path()).unwrap();
-    let model = gated_vla::model::OpenVla::load(
-        &ckpt,
-        &gated_vla::model::LoadOptions::float(DType::F32),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let (_, model) = load_at(dir.path(), DType::F32);
     let reference = reference("tiny-gqa");
     let patches = model.patch_embeddings(&frames(&reference)[0]).unwrap();
     let err = relative_error(&patches, &intermediates("tiny-gqa")["projector"]);

@@ -5,10 +5,9 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor};
-use common::fixtures;
-use gated_vla::model::{Checkpoint, OpenVla};
+use common::{engine_at, fixtures, load_at};
 use gated_vla::policy::engine::Observation;
-use gated_vla::policy::{CacheConfig, CacheMode, CacheState, Engine, EngineConfig, StepReport};
+use gated_vla::policy::{CacheConfig, CacheMode, CacheState, EngineConfig, StepReport};
 use image::RgbImage;
 use serde::Deserialize;
 
@@ -46,26 +45,19 @@ fn images(reference: &Reference) -> Vec<[RgbImage; 2]> {
         .collect()
 }
 
-fn engine_at(dir: &std::path::Path, cache: CacheConfig) -> Engine {
-    let ckpt = Checkpoint::open(dir).unwrap();
-    let model = OpenVla::load(
-        &ckpt,
-        &gated_vla::model::LoadOptions::float(DType::F32),
-        &Device::Cpu,
-    )
-    .unwrap();
-    let config = EngineConfig {
+/// The engine config of the reference's runs: `cache`, with its unnorm key.
+fn config(cache: CacheConfig) -> EngineConfig {
+    EngineConfig {
         cache,
         preprocessing: Default::default(),
         unnorm_key: Some(reference().unnorm_key),
-    };
-    Engine::new(model, &ckpt, config).unwrap()
+    }
 }
 
 fn run(dir: &std::path::Path, cache: CacheConfig, frames: &[usize]) -> Vec<StepReport> {
     let reference = reference();
     let images = images(&reference);
-    let mut engine = engine_at(dir, cache);
+    let mut engine = engine_at(dir, config(cache));
     frames
         .iter()
         .map(|&i| {
@@ -158,13 +150,7 @@ fn intermediates_match_reference() {
         &Device::Cpu,
     )
     .unwrap();
-    let ckpt = Checkpoint::open(&dir).unwrap();
-    let model = OpenVla::load(
-        &ckpt,
-        &gated_vla::model::LoadOptions::float(DType::F32),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let (_, model) = load_at(&dir, DType::F32);
     let [third, wrist] = &images(&reference)[0];
     let patches = Tensor::cat(
         &[
@@ -239,7 +225,7 @@ fn the_overlay_puts_both_cameras_side_by_side_with_their_own_patches() {
         mode: CacheMode::VlaCache,
         ..CacheConfig::default()
     };
-    let mut engine = engine_at(&fixtures().join("tiny-oft"), cache);
+    let mut engine = engine_at(&fixtures().join("tiny-oft"), config(cache));
     let mut wrist_marked = false;
     for (i, pair) in images.iter().enumerate() {
         let observation = Observation {

@@ -1,9 +1,11 @@
 //! The simulated tabletop: determinism, physics, the expert, the dataset and eval plumbing.
 
+mod common;
+
 use std::path::Path;
 
 use candle_core::{DType, Device};
-use gated_vla::model::{Checkpoint, OpenVla};
+use common::{engine_at, fixtures};
 use gated_vla::policy::static_patches::patch_similarities;
 use gated_vla::policy::{CacheConfig, CacheMode, Engine, EngineConfig, StaticReference, Sweep};
 use gated_vla::sim::dataset::{record, record_perturbed, DemoWriter, EpisodeRecord};
@@ -424,29 +426,16 @@ fn the_dataset_round_trips() {
     assert_eq!((s.min[6], s.max[6]), (0.0, 1.0), "gripper open and closed");
 }
 
-/// An f32 engine on the checkpoint in `dir`.
-fn engine_on(dir: &Path, config: EngineConfig) -> Engine {
-    let ckpt = Checkpoint::open(dir).unwrap();
-    let model = OpenVla::load(
-        &ckpt,
-        &gated_vla::model::LoadOptions::float(DType::F32),
-        &Device::Cpu,
-    )
-    .unwrap();
-    Engine::new(model, &ckpt, config).unwrap()
-}
-
 /// The embedded checkpoint: the shipped simulator policy.
 fn shipped_engine(config: EngineConfig) -> Engine {
-    engine_on(
+    engine_at(
         &gated_vla::runtime::embedded::checkpoint_dir().unwrap(),
         config,
     )
 }
 
 fn tiny_engine() -> Engine {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-sharded");
-    engine_on(&dir, EngineConfig::default())
+    engine_at(&fixtures().join("tiny-sharded"), EngineConfig::default())
 }
 
 fn options(out: &Path, suites: Vec<Suite>, max_steps: Option<usize>) -> EvalOptions {

@@ -24,8 +24,9 @@ pub fn frames(reference: &Reference) -> Vec<RgbImage> {
     reference.frames(&fixtures()).unwrap()
 }
 
-pub fn load(variant: &str, dtype: DType) -> (Checkpoint, OpenVla) {
-    let ckpt = Checkpoint::open(&fixtures().join(variant)).unwrap();
+/// The checkpoint in `dir` and its model, loaded in `dtype` on the CPU.
+pub fn load_at(dir: &Path, dtype: DType) -> (Checkpoint, OpenVla) {
+    let ckpt = Checkpoint::open(dir).unwrap();
     let model = OpenVla::load(
         &ckpt,
         &gated_vla::model::LoadOptions::float(dtype),
@@ -35,19 +36,24 @@ pub fn load(variant: &str, dtype: DType) -> (Checkpoint, OpenVla) {
     (ckpt, model)
 }
 
+pub fn load(variant: &str, dtype: DType) -> (Checkpoint, OpenVla) {
+    load_at(&fixtures().join(variant), dtype)
+}
+
+/// An f32 engine on the checkpoint in `dir`.
+pub fn engine_at(dir: &Path, config: EngineConfig) -> Engine {
+    let (ckpt, model) = load_at(dir, DType::F32);
+    Engine::new(model, &ckpt, config).unwrap()
+}
+
+/// An f32 engine on a fixture, with its reference's unnorm key.
 pub fn engine(variant: &str, cache: CacheConfig) -> Engine {
-    let (ckpt, model) = load(variant, DType::F32);
-    let unnorm_key = reference(variant).unnorm_key;
-    Engine::new(
-        model,
-        &ckpt,
-        EngineConfig {
-            cache,
-            preprocessing: Default::default(),
-            unnorm_key: Some(unnorm_key),
-        },
-    )
-    .unwrap()
+    let config = EngineConfig {
+        cache,
+        preprocessing: Default::default(),
+        unnorm_key: Some(reference(variant).unnorm_key),
+    };
+    engine_at(&fixtures().join(variant), config)
 }
 
 pub fn mode(mode: CacheMode) -> CacheConfig {
