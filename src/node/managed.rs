@@ -7,24 +7,21 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
 use anyhow::{anyhow, Context as _, Result};
-use futures::{pin_mut, StreamExt};
-use ros2_client::{Message, Node, Publisher, Server, ServiceMapping, ServiceTypeName};
+use ros2_client::{Message, Node, Publisher, Server};
 
 use super::args::Names;
 use super::events::StepEvents;
 use super::lifecycle::{self, State, Transition};
 use super::params::Settings;
+use super::ros_entities::{serve, Wiring};
 use super::shared::{lock, Shared};
 use super::startup::{build_engine, StartupParameters};
-use super::wiring::{
-    ros_name, DdsOutputs, GripperClient, KeptEntities, Resubscribe, WiredSettings, Wiring,
-};
+use super::wiring::{DdsOutputs, GripperClient, KeptEntities, Resubscribe, WiredSettings};
 use super::worker::Worker;
 use super::Host;
 use crate::msgs::{self, ChangeStateRequest, ChangeStateResponse, TriggerRequest};
 use crate::policy::cache_config as knob;
 use crate::policy::Engine;
-use crate::ros::publisher_qos;
 
 impl Message for ChangeStateRequest {}
 impl Message for ChangeStateResponse {}
@@ -52,6 +49,8 @@ enum Phase {
 }
 
 type LifecycleServer<Resp> = Server<TriggerRequest, Resp>;
+
+const LIFECYCLE: &str = "lifecycle_msgs";
 
 /// What a configure needs to make the DDS entities again when their parameters changed.
 pub struct Rewiring {
@@ -86,46 +85,6 @@ pub struct Managed {
     transition_graph: LifecycleServer<msgs::GetAvailableTransitionsResponse>,
 }
 
-fn service<Req, Resp>(w: &mut Wiring, name: &str, ty: &str) -> Result<Server<Req, Resp>>
-where
-    Req: Message + Clone + 'static,
-    Resp: Message + 'static,
-{
-    let qos = publisher_qos();
-    let ros = ros_name(w.names, name)?;
-    w.node
-        .create_server(
-            ServiceMapping::Enhanced,
-            &ros,
-            &ServiceTypeName::new("lifecycle_msgs", ty),
-            qos.clone(),
-            qos,
-        )
-        .map_err(|e| anyhow!("cannot create the {name} service: {e:?}"))
-}
-
-/// Answers every request of one service until the stream ends.
-async fn serve<Req, Resp, F>(server: &Server<Req, Resp>, what: &str, answer: impl Fn(Req) -> F)
-where
-    Req: Message + Clone + 'static,
-    Resp: Message + 'static,
-    F: std::future::Future<Output = Resp>,
-{
-    let stream = server.receive_request_stream();
-    pin_mut!(stream);
-    while let Some(item) = stream.next().await {
-        match item {
-            Ok((id, request)) => {
-                let response = answer(request).await;
-                if let Err(e) = server.async_send_response(id, response).await {
-                    tracing::warn!("cannot answer {what}: {e:?}");
-                }
-            }
-            Err(e) => tracing::warn!("bad {what} request: {e:?}"),
-        }
-    }
-}
-
 impl Managed {
     pub fn new(
         w: &mut Wiring,
@@ -144,15 +103,18 @@ impl Managed {
             phase: Mutex::new(Some(Phase::Unconfigured(Box::new(outputs)))),
             state: Mutex::new(State::Unconfigured),
             events: w.advertise("~/transition_event", ("lifecycle_msgs", "TransitionEvent"))?,
-            change_state: service(w, "~/change_state", "ChangeState")?,
-            get_state: service(w, "~/get_state", "GetState")?,
-            available_states: service(w, "~/get_available_states", "GetAvailableStates")?,
-            available_transitions: service(
-                w,
+            change_state: w.service("~/change_state", (LIFECYCLE, "ChangeState"))?,
+            get_state: w.service("~/get_state", (LIFECYCLE, "GetState"))?,
+            available_states: w
+                .service("~/get_available_states", (LIFECYCLE, "GetAvailableStates"))?,
+            available_transitions: w.service(
                 "~/get_available_transitions",
-                "GetAvailableTransitions",
+                (LIFECYCLE, "GetAvailableTransitions"),
             )?,
-            transition_graph: service(w, "~/get_transition_graph", "GetAvailableTransitions")?,
+            transition_graph: w.service(
+                "~/get_transition_graph",
+                (LIFECYCLE, "GetAvailableTransitions"),
+            )?,
         })
     }
 

@@ -27,6 +27,7 @@ pub mod overlay;
 pub mod param_services;
 pub mod params;
 pub mod planner;
+pub mod ros_entities;
 pub mod run_policy;
 pub mod shared;
 pub mod startup;
@@ -39,11 +40,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{bail, Context as _, Result};
-use futures::{pin_mut, FutureExt, StreamExt};
-use ros2_client::{
-    Context, ContextOptions, Message, Node, NodeName, Publisher, Server, ServiceMapping,
-    ServiceTypeName,
-};
+use futures::FutureExt;
+use ros2_client::{Context, ContextOptions, Message, Node, NodeName, Publisher, Server};
 use tracing::Instrument;
 
 use crate::msgs;
@@ -53,12 +51,11 @@ use args::{Names, RosArgs};
 use lifecycle::Transition;
 use managed::{Managed, Rewiring};
 use planner::Scheduler;
+use ros_entities::{serve, Wiring};
 use run_policy::RunPolicyServer;
 use shared::{Fault, Shared};
 use startup::{node_options, startup_parameters};
-use wiring::{
-    ros_name, serve_gripper, serve_inputs, DdsOutputs, Inputs, KeptEntities, WiredSettings, Wiring,
-};
+use wiring::{serve_gripper, serve_inputs, DdsOutputs, Inputs, KeptEntities, WiredSettings};
 
 pub const DEFAULT_NODE_NAME: &str = "gated_vla_node";
 /// Every topic the node reads and writes: (name, type, role), for `--help`.
@@ -181,38 +178,16 @@ impl Message for msgs::TriggerResponse {}
 
 type ResetServer = Server<msgs::TriggerRequest, msgs::TriggerResponse>;
 
-fn reset_server(w: &mut Wiring) -> Result<ResetServer> {
-    let qos = publisher_qos();
-    w.node
-        .create_server::<msgs::TriggerRequest, msgs::TriggerResponse>(
-            ServiceMapping::Enhanced,
-            &ros_name(w.names, "~/reset")?,
-            &ServiceTypeName::new("std_srvs", "Trigger"),
-            qos.clone(),
-            qos,
-        )
-        .map_err(|e| anyhow::anyhow!("cannot create the reset service: {e:?}"))
-}
-
 /// Answers ~/reset: the next frame starts a new episode.
 async fn serve_resets(server: &ResetServer, shared: &Shared) {
-    let stream = server.receive_request_stream();
-    pin_mut!(stream);
-    while let Some(item) = stream.next().await {
-        match item {
-            Ok((id, _)) => {
-                shared.request_reset();
-                let response = msgs::TriggerResponse {
-                    success: true,
-                    message: "the next frame starts a new episode".into(),
-                };
-                if let Err(e) = server.async_send_response(id, response).await {
-                    tracing::warn!("cannot answer ~/reset: {e:?}");
-                }
-            }
-            Err(e) => tracing::warn!("bad ~/reset request: {e:?}"),
+    serve(server, "~/reset", |_| async {
+        shared.request_reset();
+        msgs::TriggerResponse {
+            success: true,
+            message: "the next frame starts a new episode".into(),
         }
-    }
+    })
+    .await
 }
 
 /// Publishes /diagnostics every second, watches the camera's publishers and whether anyone
@@ -400,7 +375,7 @@ impl Robot<'_> {
         let (outputs, gripper_client) =
             DdsOutputs::advertise(&mut w, &settings, step_events.clone())?;
         let diagnostics = w.advertise(DIAGNOSTICS_TOPIC, ("diagnostic_msgs", "DiagnosticArray"))?;
-        let resets = reset_server(&mut w)?;
+        let resets = w.service("~/reset", ("std_srvs", "Trigger"))?;
         let banner = format!(
             "node {fqn}, domain {}, image {}, instruction {}",
             self.domain,
@@ -416,7 +391,7 @@ impl Robot<'_> {
             (outputs, rewiring),
             banner,
         )?;
-        let parameter_services = param_services::ParameterServices::new(&mut node, &fqn)?;
+        let parameter_services = param_services::ParameterServices::new(&mut w, &fqn)?;
         let spinner = node
             .spinner()
             .map_err(|e| anyhow::anyhow!("cannot create the spinner: {e:?}"))?;

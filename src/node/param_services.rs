@@ -6,22 +6,18 @@
 
 use std::cell::RefCell;
 
-use anyhow::{anyhow, Result};
-use futures::{pin_mut, StreamExt};
+use anyhow::Result;
 use ros2_client::parameters::{raw, NumericRange, ParameterDescriptor};
-use ros2_client::qos::History;
 use ros2_client::rcl_interfaces::{
     DescribeParametersRequest, DescribeParametersResponse, GetParameterTypesRequest,
     GetParameterTypesResponse, GetParametersRequest, GetParametersResponse, ListParametersRequest,
     ListParametersResponse, ListParametersResult, SetParametersAtomicallyResponse,
     SetParametersRequest, SetParametersResponse,
 };
-use ros2_client::{
-    Message, Name, Node, Parameter, ParameterValue, QosProfile, Server, ServiceMapping,
-    ServiceTypeName,
-};
+use ros2_client::{Message, Node, Parameter, ParameterValue, Server};
 
 use super::params::{self, Range, When};
+use super::ros_entities::{self, Wiring};
 use super::shared::Shared;
 
 pub struct ParameterServices {
@@ -33,43 +29,13 @@ pub struct ParameterServices {
     describe: Server<DescribeParametersRequest, DescribeParametersResponse>,
 }
 
-fn server<Req: Message + Clone + 'static, Resp: Message + 'static>(
-    node: &mut Node,
-    fqn: &str,
-    service: &str,
-    ty: &str,
-) -> Result<Server<Req, Resp>> {
-    let qos = QosProfile::publisher_default().history(History::KeepLast { depth: 1 });
-    let name =
-        Name::new(fqn, service).map_err(|e| anyhow!("bad service name {fqn}/{service}: {e:?}"))?;
-    node.create_server(
-        ServiceMapping::Enhanced,
-        &name,
-        &ServiceTypeName::new("rcl_interfaces", ty),
-        qos.clone(),
-        qos,
-    )
-    .map_err(|e| anyhow!("cannot create the {service} service: {e:?}"))
-}
-
-/// Answers every request of one service until the stream ends.
+/// Answers every request of one service at once.
 async fn serve<Req, Resp>(server: &Server<Req, Resp>, what: &str, answer: impl Fn(Req) -> Resp)
 where
     Req: Message + Clone + 'static,
     Resp: Message + 'static,
 {
-    let stream = server.receive_request_stream();
-    pin_mut!(stream);
-    while let Some(item) = stream.next().await {
-        match item {
-            Ok((id, request)) => {
-                if let Err(e) = server.async_send_response(id, answer(request)).await {
-                    tracing::warn!("cannot answer {what}: {e:?}");
-                }
-            }
-            Err(e) => tracing::warn!("bad {what} request: {e:?}"),
-        }
-    }
+    ros_entities::serve(server, what, |r| std::future::ready(answer(r))).await
 }
 
 fn describe(node: &Node, name: &str) -> ParameterDescriptor {
@@ -163,19 +129,18 @@ fn set_one(node: &Node, shared: &Shared, p: Parameter) -> Result<(), String> {
 }
 
 impl ParameterServices {
-    pub fn new(node: &mut Node, fqn: &str) -> Result<Self> {
+    pub fn new(w: &mut Wiring, fqn: &str) -> Result<Self> {
         Ok(Self {
-            get: server(node, fqn, "get_parameters", "GetParameters")?,
-            get_types: server(node, fqn, "get_parameter_types", "GetParameterTypes")?,
-            set: server(node, fqn, "set_parameters", "SetParameters")?,
-            set_atomically: server(
-                node,
+            get: w.parameter_service(fqn, "get_parameters", "GetParameters")?,
+            get_types: w.parameter_service(fqn, "get_parameter_types", "GetParameterTypes")?,
+            set: w.parameter_service(fqn, "set_parameters", "SetParameters")?,
+            set_atomically: w.parameter_service(
                 fqn,
                 "set_parameters_atomically",
                 "SetParametersAtomically",
             )?,
-            list: server(node, fqn, "list_parameters", "ListParameters")?,
-            describe: server(node, fqn, "describe_parameters", "DescribeParameters")?,
+            list: w.parameter_service(fqn, "list_parameters", "ListParameters")?,
+            describe: w.parameter_service(fqn, "describe_parameters", "DescribeParameters")?,
         })
     }
 

@@ -10,18 +10,16 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use futures::stream::FuturesUnordered;
 use futures::{pin_mut, FutureExt, StreamExt};
-use ros2_client::action::{
-    ActionServerQosPolicies, AsyncActionServer, ExecutingGoalHandle, GoalEndStatus,
-};
-use ros2_client::qos::{Durability, History, WhenFull};
-use ros2_client::{ActionTypeName, Message, QosProfile, ServiceMapping, Subscription};
+use ros2_client::action::{AsyncActionServer, ExecutingGoalHandle, GoalEndStatus};
+use ros2_client::{Message, Subscription};
 
 use super::events::{StepEvent, StepEvents};
+use super::params::Reliability;
+use super::ros_entities::{subscription_qos, Wiring};
 use super::shared::Shared;
-use super::wiring::{ros_name, Wiring};
 use crate::action::ACTION_DIM;
 use crate::msgs::{self, RunPolicyFeedback, RunPolicyGoal, RunPolicyOutcome, RunPolicyResult};
-use crate::ros::{publisher_qos, SUCCESS_TOPIC};
+use crate::ros::SUCCESS_TOPIC;
 
 impl Message for RunPolicyGoal {}
 impl Message for RunPolicyResult {}
@@ -66,29 +64,9 @@ impl RunPolicyServer {
     /// The action server on `~/run_policy`, its success topic, and the sender the DDS
     /// outputs forward each step to.
     pub fn new(w: &mut Wiring) -> Result<(Self, StepEvents)> {
-        let name = ros_name(w.names, ACTION)?;
-        let qos = publisher_qos();
-        let policies = ActionServerQosPolicies {
-            goal_service: qos.clone(),
-            result_service: qos.clone(),
-            cancel_service: qos.clone(),
-            feedback_publisher: qos.clone(),
-            // rcl's action status QoS: a client subscribes transient-local, keep last 1,
-            // and counts the server available only once it has matched this publisher.
-            status_publisher: QosProfile::publisher_default()
-                .reliability_reliable(WhenFull::DEFAULT)
-                .durability(Durability::TransientLocal)
-                .history(History::KeepLast { depth: 1 }),
-        };
-        let server = w
-            .node
-            .create_action_server(
-                ServiceMapping::Enhanced,
-                &name,
-                &ActionTypeName::new("gated_vla_msgs", "RunPolicy"),
-                policies,
-            )
-            .map_err(|e| anyhow::anyhow!("cannot create the RunPolicy action {name}: {e:?}"))?;
+        let server = w.action_server(ACTION, ("gated_vla_msgs", "RunPolicy"))?;
+        // rclcpp's default subscription: reliable, keep last 10.
+        let qos = subscription_qos(Reliability::Reliable, 10, false);
         let success = w.subscribe(SUCCESS_TOPIC, ("std_msgs", "Bool"), &qos)?;
         let (events_tx, events) = smol::channel::unbounded();
         let server = Self {

@@ -8,45 +8,23 @@ use std::time::Duration;
 use anyhow::Result;
 
 use futures::{pin_mut, FutureExt, StreamExt};
-use ros2_client::action::{ActionClient, ActionClientQosPolicies};
-use ros2_client::qos::{Durability, History, WhenFull};
-use ros2_client::{
-    ActionTypeName, Message, MessageTypeName, Name, Node, Publisher, QosProfile, ServiceMapping,
-    Subscription,
-};
+use ros2_client::action::ActionClient;
+use ros2_client::{Message, Node, Publisher, Subscription};
 
 use super::args::Names;
 use super::events::{StepEvent, StepEvents};
 use super::outputs::Outputs;
 use super::overlay::{CacheOverlay, OverlayPublisher};
 use super::params::{Reliability, Settings};
+use super::ros_entities::{subscription_qos, Wiring};
 use super::shared::{Fault, Frame, Shared};
 use crate::msgs;
 use crate::ros::{
-    publisher_qos, ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CACHE_OVERLAY_TOPIC, CHUNK_TOPIC,
-    CLOCK_TOPIC, COMPRESSED_TOPIC, EE_POSE_TOPIC, GRIPPER_ACTION, GRIPPER_TOPIC, IMAGE_TOPIC,
-    INSTRUCTION_TOPIC, POSE_TOPIC, PROPRIO_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, TWIST_TOPIC,
-    WRIST_COMPRESSED_TOPIC, WRIST_TOPIC,
+    ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CACHE_OVERLAY_TOPIC, CHUNK_TOPIC, CLOCK_TOPIC,
+    COMPRESSED_TOPIC, EE_POSE_TOPIC, GRIPPER_ACTION, GRIPPER_TOPIC, IMAGE_TOPIC, INSTRUCTION_TOPIC,
+    POSE_TOPIC, PROPRIO_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, TWIST_TOPIC, WRIST_COMPRESSED_TOPIC,
+    WRIST_TOPIC,
 };
-
-fn subscription_qos(reliability: Reliability, depth: usize, transient_local: bool) -> QosProfile {
-    let qos = QosProfile::subscription_default().history(History::KeepLast { depth });
-    let qos = match reliability {
-        Reliability::BestEffort => qos.reliability_best_effort(),
-        Reliability::Reliable => qos.reliability_reliable(WhenFull::DEFAULT),
-    };
-    qos.durability(if transient_local {
-        Durability::TransientLocal
-    } else {
-        Durability::Volatile
-    })
-}
-
-pub fn ros_name(names: &Names, name: &str) -> Result<Name> {
-    let resolved = names.resolve(name);
-    Name::parse(&resolved)
-        .map_err(|e| anyhow::anyhow!("bad name {resolved:?} (from {name:?}): {e:?}"))
-}
 
 /// The compressed stream of an image topic: image_transport's `<raw>/compressed`, unless
 /// a rule remaps it on its own.
@@ -55,46 +33,6 @@ pub fn compressed_topic(names: &Names, raw: &str, compressed: &str) -> String {
         compressed.to_string()
     } else {
         format!("{}/compressed", names.resolve(raw))
-    }
-}
-
-/// Creates topics, subscriptions and publishers of one node under its name rules.
-pub struct Wiring<'a> {
-    pub node: &'a mut Node,
-    pub names: &'a Names,
-}
-
-impl Wiring<'_> {
-    pub fn subscribe<M: 'static>(
-        &mut self,
-        name: &str,
-        (pkg, ty): (&str, &str),
-        qos: &QosProfile,
-    ) -> Result<Subscription<M>> {
-        let ros = ros_name(self.names, name)?;
-        let topic = self
-            .node
-            .create_topic(&ros, MessageTypeName::new(pkg, ty), qos)
-            .map_err(|e| anyhow::anyhow!("cannot create topic {ros}: {e:?}"))?;
-        self.node
-            .create_subscription::<M>(&topic, Some(qos.clone()))
-            .map_err(|e| anyhow::anyhow!("cannot subscribe to {ros}: {e:?}"))
-    }
-
-    pub fn advertise<M: serde::Serialize>(
-        &mut self,
-        name: &str,
-        (pkg, ty): (&str, &str),
-    ) -> Result<Publisher<M>> {
-        let ros = ros_name(self.names, name)?;
-        let qos = publisher_qos();
-        let topic = self
-            .node
-            .create_topic(&ros, MessageTypeName::new(pkg, ty), &qos)
-            .map_err(|e| anyhow::anyhow!("cannot create topic {ros}: {e:?}"))?;
-        self.node
-            .create_publisher::<M>(&topic, None)
-            .map_err(|e| anyhow::anyhow!("cannot publish on {ros}: {e:?}"))
     }
 }
 
@@ -472,26 +410,8 @@ const GOAL_ANSWER_TIMEOUT: Duration = Duration::from_secs(2);
 
 impl GripperClient {
     fn new(w: &mut Wiring) -> Result<Self> {
-        let name = ros_name(w.names, GRIPPER_ACTION)?;
-        let qos = publisher_qos();
-        let policies = ActionClientQosPolicies {
-            goal_service: qos.clone(),
-            result_service: qos.clone(),
-            cancel_service: qos.clone(),
-            feedback_subscription: qos.clone(),
-            status_subscription: qos,
-        };
-        let client = w
-            .node
-            .create_action_client(
-                ServiceMapping::Enhanced,
-                &name,
-                &ActionTypeName::new("control_msgs", "GripperCommand"),
-                policies,
-            )
-            .map_err(|e| {
-                anyhow::anyhow!("cannot create the gripper action client {name}: {e:?}")
-            })?;
+        let name = w.name(GRIPPER_ACTION)?;
+        let client = w.action_client(GRIPPER_ACTION, ("control_msgs", "GripperCommand"))?;
         Ok(Self {
             client,
             goals: smol::channel::bounded(4),
