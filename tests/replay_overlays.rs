@@ -191,7 +191,7 @@ fn the_foxglove_layout_plots_fields_cache_diagnostics_has() {
     assert_eq!(shown, configured);
     assert_eq!(
         panels["Image!cache_overlay"]["imageMode"]["imageTopic"],
-        "/cache_overlay"
+        "/gated_vla_node/cache_overlay"
     );
     let msg = include_str!("../msg/CacheDiagnostics.msg");
     let prefix = format!("{}.", gated_vla::ros::CACHE_DIAGNOSTICS_TOPIC);
