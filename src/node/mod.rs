@@ -16,7 +16,7 @@
 //! robot's engine on the [`planner`]'s one `Scheduler` thread, which batches their steps.
 
 pub mod args;
-pub mod commands;
+pub mod commander;
 mod control_clock;
 pub mod events;
 pub mod lifecycle;
@@ -55,7 +55,7 @@ use ros_entities::{serve, Wiring};
 use run_policy::RunPolicyServer;
 use shared::{Fault, Shared};
 use startup::{node_options, startup_parameters};
-use wiring::{serve_gripper, serve_inputs, DdsOutputs, Inputs, KeptEntities, WiredSettings};
+use wiring::{serve_gripper, serve_inputs, DdsOutputs, KeptEntities, Subscriptions, WiredSettings};
 
 pub const DEFAULT_NODE_NAME: &str = "gated_vla_node";
 /// Every topic the node reads and writes: (name, type, role), for `--help`.
@@ -367,7 +367,7 @@ impl Robot<'_> {
             node: &mut node,
             names,
         };
-        let inputs = Inputs::subscribe(&mut w, &settings)?;
+        let inputs = Subscriptions::subscribe(&mut w, &settings)?;
         let image_topics = inputs.image_topics.clone();
         let overlay_topic = names.resolve(CACHE_OVERLAY_TOPIC);
         let (run_policy, step_events) = RunPolicyServer::new(&mut w)?;

@@ -22,14 +22,14 @@ use crate::runtime::{self, Admitted, Needs};
 /// A frame admitted to a step. The frames come still encoded: decoding a large or
 /// compressed frame takes milliseconds, which belong to the planner's thread, not the
 /// control clock's.
-pub struct Inputs {
+pub struct EncodedInputs {
     pub camera: Arc<Frame>,
     /// With OpenVLA-OFT's wrist frame and proprio, paired.
     pub admitted: Admitted<Arc<Frame>>,
     pub max_pixels: u64,
 }
 
-impl Inputs {
+impl EncodedInputs {
     fn decode(&self) -> Result<(image::RgbImage, Admitted<image::RgbImage>), (Fault, String)> {
         let decode = |frame: &Frame, what: &str| {
             frame
@@ -130,7 +130,7 @@ impl Planner {
     }
 
     /// Plans one step and waits for it.
-    pub fn step(&mut self, inputs: Inputs, instruction: String) -> StepOutcome {
+    pub fn step(&mut self, inputs: EncodedInputs, instruction: String) -> StepOutcome {
         let (reply, outcome) = mpsc::channel();
         self.send_step(inputs, instruction, Some(reply));
         outcome
@@ -140,14 +140,14 @@ impl Planner {
 
     /// Starts planning one step; its outcome reaches the worker's inbox under the id
     /// returned.
-    pub fn dispatch(&mut self, inputs: Inputs, instruction: String) -> u64 {
+    pub fn dispatch(&mut self, inputs: EncodedInputs, instruction: String) -> u64 {
         self.send_step(inputs, instruction, None)
     }
 
     /// The step under a new id; `reply`: where its outcome goes (`None`: the inbox).
     fn send_step(
         &mut self,
-        inputs: Inputs,
+        inputs: EncodedInputs,
         instruction: String,
         reply: Option<mpsc::Sender<StepOutcome>>,
     ) -> u64 {
@@ -211,7 +211,7 @@ impl Robot {
 struct Job {
     robot: u64,
     id: u64,
-    inputs: Inputs,
+    inputs: EncodedInputs,
     instruction: String,
     /// `None`: deliver to the robot worker's inbox.
     reply: Option<mpsc::Sender<StepOutcome>>,

@@ -104,7 +104,7 @@ pub async fn serve_inputs(
     node: &RefCell<Node>,
     names: &Names,
     shared: &Shared,
-    (mut inputs, kept): (Inputs, &KeptEntities),
+    (mut inputs, kept): (Subscriptions, &KeptEntities),
     requests: smol::channel::Receiver<Resubscribe>,
 ) {
     loop {
@@ -120,7 +120,7 @@ pub async fn serve_inputs(
         let Ok(Resubscribe { settings, done }) = request else {
             return;
         };
-        let made = Inputs::subscribe(
+        let made = Subscriptions::subscribe(
             &mut Wiring {
                 node: &mut node.borrow_mut(),
                 names,
@@ -169,7 +169,7 @@ pub async fn serve_gripper(
 }
 
 /// Every subscription of the node.
-pub struct Inputs {
+pub struct Subscriptions {
     image: Subscription<msgs::Image>,
     compressed: Subscription<msgs::CompressedImage>,
     wrist: Subscription<msgs::Image>,
@@ -189,7 +189,7 @@ const POSE_STAMPED: (&str, &str) = ("geometry_msgs", "PoseStamped");
 const COMPRESSED: (&str, &str) = ("sensor_msgs", "CompressedImage");
 const TF_MESSAGE: (&str, &str) = ("tf2_msgs", "TFMessage");
 
-impl Inputs {
+impl Subscriptions {
     pub fn subscribe(w: &mut Wiring, settings: &Settings) -> Result<Self> {
         let image_qos = subscription_qos(settings.image_reliability, settings.image_depth, false);
         let instruction_qos = subscription_qos(

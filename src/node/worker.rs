@@ -13,12 +13,12 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use super::commands::Commander;
+use super::commander::Commander;
 use super::control_clock::ControlClock;
 pub use super::outputs::Outputs;
 use super::overlay::MarginTrail;
 use super::params::Settings;
-use super::planner::{Inputs, Planner, Scheduler};
+use super::planner::{EncodedInputs, Planner, Scheduler};
 use super::shared::{lock, Fault, Frame, Inbox, Shared, StepOutcome};
 use crate::msgs;
 use crate::policy::Engine;
@@ -27,14 +27,14 @@ use crate::runtime::{
 };
 
 /// One camera frame with OpenVLA-OFT's companions as the inbox held them.
-struct Observation {
+struct InboxFrame {
     frame: Arc<Frame>,
     received: Instant,
     companions: Companions<Arc<Frame>>,
 }
 
 struct Work {
-    observation: Option<Observation>,
+    observation: Option<InboxFrame>,
     instruction: Option<String>,
     reset: bool,
     /// Frames stopped arriving after a command: stop the arm.
@@ -90,9 +90,9 @@ pub struct Worker<O: Outputs> {
 }
 
 /// Takes the latest frame, with the latest companions beside it.
-fn take_observation(inbox: &mut Inbox) -> Option<Observation> {
+fn take_observation(inbox: &mut Inbox) -> Option<InboxFrame> {
     let (frame, received) = inbox.frame.take()?;
-    Some(Observation {
+    Some(InboxFrame {
         frame: Arc::new(frame),
         received,
         companions: inbox.companions.clone(),
@@ -402,7 +402,7 @@ impl<O: Outputs> Worker<O> {
     /// Plans a chunk from one observation. Frame-driven, it waits for the step and sends
     /// the first action; rate-driven, the planner works while the ticks stream the current
     /// chunk, and [`Self::arrived`] takes it over.
-    fn plan(&mut self, observation: Observation) {
+    fn plan(&mut self, observation: InboxFrame) {
         let settings = self.shared.settings();
         let frame = FrameStamp::of(observation.frame.header());
         let clock = StepClock::Live(self.shared.clock());
@@ -418,7 +418,7 @@ impl<O: Outputs> Worker<O> {
                 return self.shared.fault(Fault::Incomplete, why.to_string())
             }
         };
-        let inputs = Inputs {
+        let inputs = EncodedInputs {
             camera: Arc::clone(&observation.frame),
             admitted,
             max_pixels: settings.max_image_pixels,
