@@ -59,39 +59,63 @@ impl Frame {
     }
 }
 
-#[derive(Debug, Clone, Default)]
-pub struct Counters {
-    pub frames_received: u64,
-    pub frames_dropped: u64,
-    pub frames_rejected: u64,
-    pub frames_stale: u64,
-    pub frames_without_instruction: u64,
-    pub frames_incomplete: u64,
-    pub frames_planned: u64,
-    pub steps_failed: u64,
-    pub actions_nonfinite: u64,
-    pub actions_published: u64,
-    pub instructions_rejected: u64,
-    pub messages_undecodable: u64,
-    pub image_publishers_lost: u64,
+/// The node's counters, declared once: from each row its `Counters` field, its key in
+/// `/diagnostics` (in this order) and, after `<=`, the [`Fault`] that bumps it.
+macro_rules! counters {
+    ($($(#[$doc:meta])* $field:ident $(<= $fault:ident)?,)+) => {
+        #[derive(Debug, Clone, Default)]
+        pub struct Counters {
+            $($(#[$doc])* pub $field: u64,)+
+        }
+
+        impl Counters {
+            /// Every counter with its `/diagnostics` key.
+            pub fn named(&self) -> Vec<(&'static str, u64)> {
+                vec![$((stringify!($field), self.$field),)+]
+            }
+
+            /// Counts `fault` where it belongs.
+            fn count(&mut self, fault: Fault) {
+                match fault {
+                    $($(Fault::$fault => self.$field += 1,)?)+
+                }
+            }
+        }
+    };
+}
+
+counters! {
+    frames_received,
+    frames_dropped,
+    frames_rejected <= Rejected,
+    frames_stale <= Stale,
+    frames_without_instruction,
+    frames_incomplete <= Incomplete,
+    frames_planned,
+    steps_failed <= Failed,
+    actions_nonfinite <= NonFinite,
+    actions_published,
+    instructions_rejected <= Instruction,
+    messages_undecodable <= Undecodable,
+    image_publishers_lost <= PublisherLost,
     /// Chunks the step limits or the workspace box refused (limit_violation refuse, or no
     /// end-effector pose for the box).
-    pub actions_refused: u64,
+    actions_refused <= Limited,
     /// Action values the step limits or the workspace box clipped.
-    pub values_clipped: u64,
+    values_clipped,
     /// Zero twists the watchdog sent.
-    pub watchdog_stops: u64,
+    watchdog_stops,
     /// GripperCommand goals sent.
-    pub gripper_goals: u64,
+    gripper_goals,
     /// Rows of new chunks skipped because their time passed while they were planned.
-    pub actions_skipped: u64,
+    actions_skipped,
     /// Control ticks with an instruction and commands on but nothing new to send (the
     /// next plan was not back yet).
-    pub ticks_without_command: u64,
+    ticks_without_command,
     /// Control ticks that passed while the worker was busy (not sent late: skipped).
-    pub ticks_missed: u64,
+    ticks_missed,
     /// Cache overlays handed to their thread (only while `~/cache_overlay` has a subscriber).
-    pub overlays_published: u64,
+    overlays_published,
 }
 
 /// The rate commands actually leave at, smoothed over the last few.
@@ -466,18 +490,7 @@ impl Shared {
             self.tell_task(StepEvent::Fault(message.clone()));
         }
         let mut status = lock(&self.status);
-        let c = &mut status.counters;
-        match fault {
-            Fault::Rejected => c.frames_rejected += 1,
-            Fault::Stale => c.frames_stale += 1,
-            Fault::Incomplete => c.frames_incomplete += 1,
-            Fault::Failed => c.steps_failed += 1,
-            Fault::NonFinite => c.actions_nonfinite += 1,
-            Fault::Instruction => c.instructions_rejected += 1,
-            Fault::Undecodable => c.messages_undecodable += 1,
-            Fault::PublisherLost => c.image_publishers_lost += 1,
-            Fault::Limited => c.actions_refused += 1,
-        }
+        status.counters.count(fault);
         status.last_error = message;
         status.last_error_at = Some(Instant::now());
     }
@@ -489,32 +502,13 @@ impl Shared {
     /// The /diagnostics view: every counter and the last step's figures as key/values.
     pub fn diagnostic_array(&self, node: &str) -> DiagnosticArray {
         let status = lock(&self.status);
-        let c = &status.counters;
-        let mut values: Vec<(&str, String)> = vec![
-            ("frames_received", c.frames_received.to_string()),
-            ("frames_dropped", c.frames_dropped.to_string()),
-            ("frames_rejected", c.frames_rejected.to_string()),
-            ("frames_stale", c.frames_stale.to_string()),
-            (
-                "frames_without_instruction",
-                c.frames_without_instruction.to_string(),
-            ),
-            ("frames_incomplete", c.frames_incomplete.to_string()),
-            ("frames_planned", c.frames_planned.to_string()),
-            ("steps_failed", c.steps_failed.to_string()),
-            ("actions_nonfinite", c.actions_nonfinite.to_string()),
-            ("actions_published", c.actions_published.to_string()),
-            ("instructions_rejected", c.instructions_rejected.to_string()),
-            ("messages_undecodable", c.messages_undecodable.to_string()),
-            ("image_publishers_lost", c.image_publishers_lost.to_string()),
-            ("actions_refused", c.actions_refused.to_string()),
-            ("values_clipped", c.values_clipped.to_string()),
-            ("watchdog_stops", c.watchdog_stops.to_string()),
-            ("gripper_goals", c.gripper_goals.to_string()),
-            ("actions_skipped", c.actions_skipped.to_string()),
-            ("ticks_without_command", c.ticks_without_command.to_string()),
-            ("ticks_missed", c.ticks_missed.to_string()),
-            ("overlays_published", c.overlays_published.to_string()),
+        let mut values: Vec<(&str, String)> = status
+            .counters
+            .named()
+            .into_iter()
+            .map(|(key, n)| (key, n.to_string()))
+            .collect();
+        values.extend([
             (
                 "command_rate_hz",
                 status
@@ -528,7 +522,7 @@ impl Shared {
             ),
             ("last_error", status.last_error.clone()),
             ("lifecycle_state", status.lifecycle_state.to_string()),
-        ];
+        ]);
         if let Some(d) = &status.last_step {
             values.extend([
                 ("episode", d.episode.to_string()),

@@ -63,3 +63,55 @@ fn what_a_stopped_worker_left_is_dropped_and_counted() {
     let inbox = lock(&shared.inbox);
     assert!(!inbox.shutdown && inbox.frame.is_none() && inbox.planned.is_none());
 }
+
+/// Each fault bumps its own counter, and /diagnostics lists every counter first, in the
+/// table's order, beside the node's state.
+#[test]
+fn every_fault_has_its_counter_and_diagnostics_list_them_all() {
+    let shared = Shared::new(Settings::default());
+    let faults = [
+        Fault::Rejected,
+        Fault::Stale,
+        Fault::Incomplete,
+        Fault::Failed,
+        Fault::NonFinite,
+        Fault::Instruction,
+        Fault::Undecodable,
+        Fault::PublisherLost,
+        Fault::Limited,
+    ];
+    let mut bumped = Vec::new();
+    for fault in faults {
+        let before = shared.counters().named();
+        shared.fault(fault, format!("{fault:?}"));
+        let after = shared.counters().named();
+        let moved: Vec<_> = before
+            .iter()
+            .zip(&after)
+            .filter(|(b, a)| b.1 != a.1)
+            .map(|(b, _)| b.0)
+            .collect();
+        assert_eq!(moved.len(), 1, "{fault:?} bumped {moved:?}");
+        bumped.push(moved[0]);
+    }
+    bumped.dedup();
+    assert_eq!(bumped.len(), faults.len(), "two faults share a counter");
+
+    let array = shared.diagnostic_array("/gated_vla_node");
+    let keys: Vec<&str> = array.status[0]
+        .values
+        .iter()
+        .map(|kv| kv.key.as_str())
+        .collect();
+    let counters: Vec<&str> = shared.counters().named().iter().map(|c| c.0).collect();
+    assert_eq!(keys[..counters.len()], counters[..]);
+    assert_eq!(counters[0], "frames_received");
+    for key in [
+        "command_rate_hz",
+        "instruction",
+        "last_error",
+        "lifecycle_state",
+    ] {
+        assert!(keys.contains(&key), "{key}");
+    }
+}
