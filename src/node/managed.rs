@@ -302,7 +302,7 @@ impl Managed {
     async fn configure(&self, node: &RefCell<Node>) -> Result<Engine> {
         // The parameters as they are now: configure-time ones may have changed since start.
         let mut startup = self.startup.clone();
-        startup.settings = self.shared.settings();
+        startup.settings = Settings::clone(&self.shared.settings());
         let models = self.host.models.clone();
         let span = tracing::Span::current();
         let (engine, startup) = smol::unblock(move || {

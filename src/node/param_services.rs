@@ -100,7 +100,7 @@ fn list(names: Vec<String>, prefixes: &[String], depth: u64) -> ListParametersRe
 /// All-or-nothing: every value is checked against the declared type and the settings they
 /// make together before any is set.
 fn set_atomically(node: &Node, shared: &Shared, params: Vec<Parameter>) -> Result<(), String> {
-    let mut settings = shared.settings();
+    let mut settings = params::Settings::clone(&shared.settings());
     for p in &params {
         let current = node
             .get_parameter(&p.name)

@@ -183,7 +183,8 @@ pub struct Shared {
     pub(super) inbox: Mutex<Inbox>,
     pub(super) wake: Condvar,
     pub(super) status: Mutex<Status>,
-    settings: Mutex<Settings>,
+    /// Shared as a snapshot: a reader holds one whole version while a parameter changes.
+    settings: Mutex<Arc<Settings>>,
     pub(super) settings_generation: AtomicU64,
     /// Bumped when a RunPolicy goal starts or ends: a step planned under an older one is
     /// not published.
@@ -236,7 +237,7 @@ impl Shared {
             inbox: Mutex::default(),
             wake: Condvar::new(),
             status: Mutex::default(),
-            settings: Mutex::new(settings),
+            settings: Mutex::new(Arc::new(settings)),
             settings_generation: AtomicU64::new(0),
             task_generation: AtomicU64::new(0),
             active: AtomicBool::new(false),
@@ -270,8 +271,9 @@ impl Shared {
             .store(clock.clock.as_nanos(), Ordering::SeqCst);
     }
 
-    pub fn settings(&self) -> Settings {
-        lock(&self.settings).clone()
+    /// The settings now, as one snapshot (an `Arc`: no copy).
+    pub fn settings(&self) -> Arc<Settings> {
+        Arc::clone(&lock(&self.settings))
     }
 
     /// Checks a value against the current settings without applying it.
@@ -280,7 +282,7 @@ impl Shared {
         name: &str,
         value: &ros2_client::ParameterValue,
     ) -> Result<(), String> {
-        lock(&self.settings).clone().apply(name, value)
+        Settings::clone(&lock(&self.settings)).apply(name, value)
     }
 
     pub fn apply_setting(
@@ -288,7 +290,11 @@ impl Shared {
         name: &str,
         value: &ros2_client::ParameterValue,
     ) -> Result<(), String> {
-        lock(&self.settings).apply(name, value)?;
+        let mut settings = lock(&self.settings);
+        let mut next = Settings::clone(&settings);
+        next.apply(name, value)?;
+        *settings = Arc::new(next);
+        drop(settings);
         self.settings_generation.fetch_add(1, Ordering::SeqCst);
         Ok(())
     }
@@ -461,7 +467,7 @@ impl Shared {
 
     /// The settings a configured model resolved (the family's cache defaults, its depth).
     pub fn replace_settings(&self, settings: Settings) {
-        *lock(&self.settings) = settings;
+        *lock(&self.settings) = Arc::new(settings);
         self.settings_generation.fetch_add(1, Ordering::SeqCst);
     }
 

@@ -87,6 +87,8 @@ pub struct Worker<O: Outputs> {
     ticks: u64,
     /// Each step's margin, for the gate decision the overlay shows.
     margins: MarginTrail,
+    /// The settings this piece of work reads, one snapshot taken as it starts.
+    settings: Arc<Settings>,
 }
 
 /// Takes the latest frame, with the latest companions beside it.
@@ -138,6 +140,7 @@ impl<O: Outputs> Worker<O> {
             pending: None,
             ticks: 0,
             margins: MarginTrail::default(),
+            settings,
         })
     }
 
@@ -221,6 +224,7 @@ impl<O: Outputs> Worker<O> {
     }
 
     fn handle(&mut self, work: Work) {
+        self.settings = self.shared.settings();
         self.task_generation = self.shared.task_generation.load(Ordering::SeqCst);
         if work.stop_task {
             self.stop_task();
@@ -256,7 +260,7 @@ impl<O: Outputs> Worker<O> {
     /// The next chunk is planned from the latest frame once `replan_remaining` actions or
     /// fewer are left (0: when it runs out).
     fn replan_when_low(&mut self) {
-        let settings = self.shared.settings();
+        let settings = Arc::clone(&self.settings);
         if self.pending.is_some() {
             return;
         }
@@ -275,7 +279,7 @@ impl<O: Outputs> Worker<O> {
     /// Frames stopped: the chunk planned from the last one is dropped and the arm told to
     /// stop, once per outage.
     fn stop_for_watchdog(&mut self) {
-        let settings = self.shared.settings();
+        let settings = Arc::clone(&self.settings);
         self.chunk = None;
         self.pending = None;
         self.commander.stop(&self.outputs, &settings, self.now());
@@ -298,7 +302,7 @@ impl<O: Outputs> Worker<O> {
     /// A RunPolicy goal ended (succeeded, canceled, preempted, out of steps or time): no
     /// instruction until the next one, the chunk dropped, the arm stopped.
     fn stop_task(&mut self) {
-        let settings = self.shared.settings();
+        let settings = Arc::clone(&self.settings);
         self.instruction = None;
         {
             let mut status = lock(&self.shared.status);
@@ -329,7 +333,7 @@ impl<O: Outputs> Worker<O> {
     }
 
     fn apply_settings(&mut self) {
-        let settings = self.shared.settings();
+        let settings = Arc::clone(&self.settings);
         if let Err(e) = self.planner.set_cache_config(settings.cache.clone()) {
             self.shared.fault(
                 Fault::Failed,
@@ -355,7 +359,7 @@ impl<O: Outputs> Worker<O> {
         else {
             return;
         };
-        let enabled = self.shared.settings().commands.enable_output;
+        let enabled = self.settings.commands.enable_output;
         if !enabled || !self.task_current() {
             self.chunk = None;
         }
@@ -403,7 +407,7 @@ impl<O: Outputs> Worker<O> {
     /// the first action; rate-driven, the planner works while the ticks stream the current
     /// chunk, and [`Self::arrived`] takes it over.
     fn plan(&mut self, observation: InboxFrame) {
-        let settings = self.shared.settings();
+        let settings = Arc::clone(&self.settings);
         let frame = FrameStamp::of(observation.frame.header());
         let clock = StepClock::Live(self.shared.clock());
         let admitted = match self
@@ -492,7 +496,7 @@ impl<O: Outputs> Worker<O> {
         if !self.task_current() {
             return self.shared.discard_step("its goal changed mid-step");
         }
-        let settings = self.shared.settings();
+        let settings = Arc::clone(&self.settings);
         let clock = self.shared.clock();
         let frame = planned.frame;
         let ee_pose = self.shared.ee_pose();

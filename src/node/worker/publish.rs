@@ -1,6 +1,7 @@
 //! What a finished step sends: the chunk, the action with its commands, the diagnostics
 //! and, while someone watches, the cache overlay (after the rest, off the control path).
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use super::{Outputs, Worker};
@@ -26,7 +27,7 @@ impl<O: Outputs> Worker<O> {
     /// The Action, and beside it every command configured; `covers`: the seconds until the
     /// next command on the control clock (frame-driven: the frame interval, measured).
     pub(super) fn publish_action(&mut self, action: msgs::Action, covers: Option<f64>) {
-        let settings = self.shared.settings();
+        let settings = Arc::clone(&self.settings);
         let ee_pose = self.shared.ee_pose().ok().flatten();
         let now = self.now();
         let goal_sent = self.commander.send(
@@ -71,7 +72,7 @@ impl<O: Outputs> Worker<O> {
             report: record.report.clone(),
             gating_margin,
             header: record.source.header(),
-            scale: self.shared.settings().overlay_scale,
+            scale: self.settings.overlay_scale,
         };
         match self.outputs.overlay(overlay) {
             Ok(sent) => lock(&self.shared.status).counters.overlays_published += u64::from(sent),
