@@ -14,24 +14,25 @@ use std::time::Instant;
 use anyhow::{Context as _, Result};
 
 use super::overlay::PreparedFrames;
-use super::shared::{Fault, Frame, PlannedStep, Shared, StepOutcome};
+use super::shared::{Fault, PlannedStep, Shared, StepOutcome};
 use crate::policy::engine::{step_batch, Observation, StepRequest};
 use crate::policy::{CacheConfig, Engine, StepReport};
+use crate::runtime::image::EncodedFrame;
 use crate::runtime::{self, Admitted, Needs};
 
 /// A frame admitted to a step. The frames come still encoded: decoding a large or
 /// compressed frame takes milliseconds, which belong to the planner's thread, not the
 /// control clock's.
 pub struct EncodedInputs {
-    pub camera: Arc<Frame>,
+    pub camera: Arc<EncodedFrame>,
     /// With OpenVLA-OFT's wrist frame and proprio, paired.
-    pub admitted: Admitted<Arc<Frame>>,
+    pub admitted: Admitted<Arc<EncodedFrame>>,
     pub max_pixels: u64,
 }
 
 impl EncodedInputs {
     fn decode(&self) -> Result<(image::RgbImage, Admitted<image::RgbImage>), (Fault, String)> {
-        let decode = |frame: &Frame, what: &str| {
+        let decode = |frame: &EncodedFrame, what: &str| {
             frame
                 .decode(self.max_pixels)
                 .map_err(|e| (Fault::Rejected, format!("{what} rejected: {e}")))

@@ -14,8 +14,6 @@ use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use image::RgbImage;
-
 use super::events::{StepEvent, StepEvents};
 use super::overlay::PreparedFrames;
 use super::params::Settings;
@@ -23,7 +21,7 @@ use crate::msgs::{
     self, CacheDiagnostics, DiagnosticArray, DiagnosticStatus, Header, KeyValue, Time,
 };
 use crate::policy::StepReport;
-use crate::runtime::image::{decode_compressed, decode_image, DecodeError};
+use crate::runtime::image::EncodedFrame;
 use crate::runtime::tf::{Rigid, TfTree};
 use crate::runtime::{Clock, Companions, Refusal, Stamped};
 use glam::{DQuat, DVec3};
@@ -36,28 +34,6 @@ pub struct PlannedStep {
 
 /// A planned step, or the fault it ended in.
 pub type StepOutcome = Result<PlannedStep, (Fault, String)>;
-
-/// A frame as it came off the wire; decoded by the worker, never in a DDS callback.
-pub enum Frame {
-    Raw(msgs::Image),
-    Compressed(msgs::CompressedImage),
-}
-
-impl Frame {
-    pub fn header(&self) -> &Header {
-        match self {
-            Self::Raw(m) => &m.header,
-            Self::Compressed(m) => &m.header,
-        }
-    }
-
-    pub fn decode(&self, max_pixels: u64) -> Result<RgbImage, DecodeError> {
-        match self {
-            Self::Raw(m) => decode_image(m, max_pixels),
-            Self::Compressed(m) => decode_compressed(m, max_pixels),
-        }
-    }
-}
 
 /// The node's counters, declared once: from each row its `Counters` field, its key in
 /// `/diagnostics` (in this order) and, after `<=`, the [`Fault`] that bumps it.
@@ -159,9 +135,9 @@ pub(super) struct Status {
 #[derive(Default)]
 pub(super) struct Inbox {
     /// The latest camera frame and when DDS delivered it.
-    pub frame: Option<(Frame, Instant)>,
+    pub frame: Option<(EncodedFrame, Instant)>,
     /// OpenVLA-OFT's inputs beside the camera: the latest of each, kept until a newer one.
-    pub companions: Companions<Arc<Frame>>,
+    pub companions: Companions<Arc<EncodedFrame>>,
     pub instruction: Option<String>,
     /// The latest end-effector pose (/vla/ee_pose): the workspace box's and the pose
     /// target's origin.
@@ -301,7 +277,7 @@ impl Shared {
 
     /// The latest frame wins: one still waiting is dropped and counted. While the robot is
     /// not active no worker will take it: it is dropped at once.
-    pub fn offer_frame(&self, frame: Frame) {
+    pub fn offer_frame(&self, frame: EncodedFrame) {
         let now = Instant::now();
         let active = self.is_active();
         let mut inbox = lock(&self.inbox);
@@ -329,7 +305,7 @@ impl Shared {
     }
 
     /// The wrist camera does not trigger a step: the camera frame does.
-    pub fn offer_wrist(&self, frame: Frame) {
+    pub fn offer_wrist(&self, frame: EncodedFrame) {
         let stamp_ns = frame.header().stamp.as_nanos();
         lock(&self.inbox).companions.wrist = Some(Stamped {
             stamp_ns,

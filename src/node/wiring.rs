@@ -17,7 +17,7 @@ use super::outputs::Outputs;
 use super::overlay::{CacheOverlay, OverlayPublisher};
 use super::params::{Reliability, Settings};
 use super::ros_entities::{subscription_qos, Wiring};
-use super::shared::{Fault, Frame, Shared};
+use super::shared::{Fault, Shared};
 use crate::msgs;
 use crate::ros::{
     ACTION_TOPIC, CACHE_DIAGNOSTICS_TOPIC, CACHE_OVERLAY_TOPIC, CHUNK_TOPIC, CLOCK_TOPIC,
@@ -25,6 +25,7 @@ use crate::ros::{
     POSE_TOPIC, PROPRIO_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, TWIST_TOPIC, WRIST_COMPRESSED_TOPIC,
     WRIST_TOPIC,
 };
+use crate::runtime::image::EncodedFrame;
 
 /// The compressed stream of an image topic: image_transport's `<raw>/compressed`, unless
 /// a rule remaps it on its own.
@@ -237,13 +238,13 @@ impl Subscriptions {
     pub async fn forward_all(&self, shared: &Shared) {
         futures::join!(
             forward(&self.image, shared, "image", |s, m| s
-                .offer_frame(Frame::Raw(m))),
+                .offer_frame(EncodedFrame::Raw(m))),
             forward(&self.compressed, shared, "image", |s, m| s
-                .offer_frame(Frame::Compressed(m))),
+                .offer_frame(EncodedFrame::Compressed(m))),
             forward(&self.wrist, shared, "wrist image", |s, m| s
-                .offer_wrist(Frame::Raw(m))),
+                .offer_wrist(EncodedFrame::Raw(m))),
             forward(&self.wrist_compressed, shared, "wrist image", |s, m| s
-                .offer_wrist(Frame::Compressed(m))),
+                .offer_wrist(EncodedFrame::Compressed(m))),
             forward(&self.proprio, shared, "proprio", Shared::offer_proprio),
             forward(
                 &self.ee_pose,

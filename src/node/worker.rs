@@ -19,18 +19,19 @@ pub use super::outputs::Outputs;
 use super::overlay::MarginTrail;
 use super::params::Settings;
 use super::planner::{EncodedInputs, Planner, Scheduler};
-use super::shared::{lock, Fault, Frame, Inbox, Shared, StepOutcome};
+use super::shared::{lock, Fault, Inbox, Shared, StepOutcome};
 use crate::msgs;
 use crate::policy::Engine;
+use crate::runtime::image::EncodedFrame;
 use crate::runtime::{
     Companions, FrameStamp, Refusal, Skipped, StepClock, StepController, StepRecord, Stepped,
 };
 
 /// One camera frame with OpenVLA-OFT's companions as the inbox held them.
 struct InboxFrame {
-    frame: Arc<Frame>,
+    frame: Arc<EncodedFrame>,
     received: Instant,
-    companions: Companions<Arc<Frame>>,
+    companions: Companions<Arc<EncodedFrame>>,
 }
 
 struct Work {

@@ -3,8 +3,8 @@
 use super::*;
 use crate::msgs::Image;
 
-fn frame(seq: i64) -> Frame {
-    Frame::Raw(Image {
+fn frame(seq: i64) -> EncodedFrame {
+    EncodedFrame::Raw(Image {
         header: Header {
             stamp: Time::from_nanos(seq),
             frame_id: "cam".into(),

@@ -105,9 +105,9 @@ fn now_ns() -> i64 {
     crate::runtime::Clock::System.now_ns().unwrap()
 }
 
-fn frame(stamp_ns: i64, encoding: &str, shade: u8) -> Frame {
+fn frame(stamp_ns: i64, encoding: &str, shade: u8) -> EncodedFrame {
     let data = (0..SIDE * SIDE * 3).map(|i| (i as u8) ^ shade).collect();
-    Frame::Raw(Image {
+    EncodedFrame::Raw(Image {
         header: Header {
             stamp: Time::from_nanos(stamp_ns),
             frame_id: "cam".into(),

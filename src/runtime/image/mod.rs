@@ -141,6 +141,29 @@ impl Layout {
     }
 }
 
+/// A camera frame as it came off the wire, still encoded: decoded where the step runs (the
+/// planner's thread), never in a DDS callback.
+pub enum EncodedFrame {
+    Raw(Image),
+    Compressed(CompressedImage),
+}
+
+impl EncodedFrame {
+    pub fn header(&self) -> &crate::msgs::Header {
+        match self {
+            Self::Raw(m) => &m.header,
+            Self::Compressed(m) => &m.header,
+        }
+    }
+
+    pub fn decode(&self, max_pixels: u64) -> Result<RgbImage, DecodeError> {
+        match self {
+            Self::Raw(m) => decode_image(m, max_pixels),
+            Self::Compressed(m) => decode_compressed(m, max_pixels),
+        }
+    }
+}
+
 /// Decodes a raw image; rows may be padded (`step` > width x bytes per pixel).
 pub fn decode_image(msg: &Image, max_pixels: u64) -> Result<RgbImage, DecodeError> {
     let (width, height) = (msg.width, msg.height);
