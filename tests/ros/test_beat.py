@@ -106,8 +106,11 @@ def figures_of(stamps, rate, steps_ms, kv):
     }
 
 
-def check(label, stamps, rate, steps_ms, kv):
-    """The beat's promises: what holds always, and what holds when the step fits."""
+def check(label, stamps, rate, steps_ms, kv, fed=True):
+    """The beat's promises: what holds always, and what holds when the step fits and every
+    tick has something new to send (`fed`: a chunk streams, or the camera brings a new frame
+    for each tick; OpenVLA's chunk of one at 30 Hz from a 15 Hz camera sends 15 commands a
+    second, on ticks: a tick with nothing new sends nothing)."""
     period = 1.0 / rate
     gaps = np.diff(stamps)
     assert len(stamps) >= 2, f"{label}: {len(stamps)} commands"
@@ -115,14 +118,14 @@ def check(label, stamps, rate, steps_ms, kv):
     off = on_grid(stamps, period)
     tolerance = min(0.010, period / 4)
     assert np.mean(off <= tolerance) >= 0.97, f"{label}: off the ticks by {np.sort(off)[-5:] * 1e3} ms"
-    fits = np.percentile(steps_ms, 95) < 0.6 * period * 1e3
+    fits = np.percentile(steps_ms, 95) < 0.6 * period * 1e3 and fed
     if fits:
         assert abs(len(stamps) - rate * SECONDS) <= 1, f"{label}: {len(stamps)} commands in {SECONDS} s"
         assert abs(np.percentile(gaps, 99) - period) <= 0.020, f"{label}: p99 gap {np.percentile(gaps, 99)}"
     return fits
 
 
-def run_matrix(beat, model, min_fitted):
+def run_matrix(beat, model, min_fitted, chunk):
     """Every control rate x camera rate measured and recorded, then checked."""
     runs = []
     for rate in RATES:
@@ -130,7 +133,8 @@ def run_matrix(beat, model, min_fitted):
             stamps, steps_ms, kv = beat.measure(rate, camera)
             label = f"beat {model} control_rate {rate:g} Hz camera {camera:g} Hz"
             record(label, figures_of(stamps, rate, steps_ms, kv))
-            runs.append((label, stamps, rate, steps_ms, kv))
+            # A frame at least every other tick, so that jitter never leaves a tick unfed.
+            runs.append((label, stamps, rate, steps_ms, kv, chunk > 1 or camera >= 2 * rate))
     fitted = sum(check(*run) for run in runs)
     # The strict promises must have been checked somewhere: the tiny fixtures' steps fit the
     # slowest rates' periods on any machine the tests run on (OpenVLA's ~40 ms at 2 and 5 Hz,
@@ -145,7 +149,7 @@ def test_openvla_one_command_a_tick(start_node, harness):
     beat = Beat(h)
     beat.matched()
     h.instruct()
-    run_matrix(beat, "openvla (chunk 1)", min_fitted=4)
+    run_matrix(beat, "openvla (chunk 1)", min_fitted=4, chunk=1)
 
 
 def test_oft_chunk_streams_on_the_beat(start_node, harness):
@@ -155,7 +159,7 @@ def test_oft_chunk_streams_on_the_beat(start_node, harness):
     beat = Beat(h, oft=True)
     beat.matched()
     h.instruct("pick up the red block")
-    run_matrix(beat, "oft (chunk 8)", min_fitted=2)
+    run_matrix(beat, "oft (chunk 8)", min_fitted=2, chunk=8)
 
 
 def test_a_step_longer_than_the_period_still_lands_on_ticks(start_node, harness):

@@ -1,6 +1,6 @@
 """~/cache_overlay: made only while someone views it, each overlay the frame the model saw
 (scaled, with its strip) stamped as the frame it shows, and the control beat the same with a
-viewer as without one (control_rate 10 Hz, the commands' stamps on the tick grid).
+viewer as without one (control_rate 10 Hz from a 30 Hz camera, the commands' stamps on the tick grid).
 
 The two beats' figures go to build/ros-figures.json ("overlay beat ...")."""
 
@@ -14,7 +14,7 @@ from test_beat import SECONDS, Beat, check, figures_of, on_grid
 from test_load import record
 
 RATE = 10.0
-CAMERA = 15.0
+CAMERA = 30.0  # at least two frames a tick: every tick has a new one to plan from
 TOPIC = "/gated_vla_node/cache_overlay"
 # The embedded policy's towers take 224 x 224; overlay_scale 2; the strip: 4 lines of 16 + 6.
 SIDE, SCALE, STRIP = 224, 2, 70
