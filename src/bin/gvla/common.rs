@@ -249,7 +249,9 @@ impl clap::FromArgMatches for GuardArgs {
                 })?;
             }
         }
-        Ok(())
+        self.values.check().map_err(|e| {
+            clap::Error::raw(clap::error::ErrorKind::ValueValidation, format!("{e}\n"))
+        })
     }
 }
 
@@ -312,5 +314,11 @@ mod tests {
         assert!(refused(&["--stale-image-timeout=-1"]).contains("outside [0, inf]"));
         assert!(refused(&["--action-high", "1,2"]).contains("must hold 7 values"));
         assert!(refused(&["--limit-violation", "wrap"]).contains("unknown limit violation"));
+        // Across flags, as the node checks its parameters.
+        let crossed = refused(&["--action-low=0,0,0,0,0,0,0", "--action-high=1,1,-1,1,1,1,1"]);
+        assert!(
+            crossed.contains("action_low[2] 0 is above action_high[2] -1"),
+            "{crossed}"
+        );
     }
 }

@@ -74,6 +74,12 @@ impl GuardFlag {
 }
 
 impl GuardValues {
+    /// The checks across knobs the node makes too: `action_low` no greater than
+    /// `action_high`, axis by axis.
+    pub fn check(&self) -> Result<(), String> {
+        super::ordered("action", self.action_low, self.action_high)
+    }
+
     /// The runtime's guard, with the workspace box (the node's; gvla has none).
     pub fn config(&self, workspace: Option<Workspace>) -> GuardConfig {
         GuardConfig {
