@@ -67,4 +67,4 @@ merged=$("$PY" -c "import json; print(len(json.load(open('$OUT/demos/episodes.js
 . launch_scripts/build_deps.sh
 cargo build --release --quiet --bin gvla
 "${CARGO_TARGET_DIR:-target}/release/gvla" train --dataset "$OUT/demos" --out "$OUT/checkpoint" \
-    --preset sim-tiny --steps "$STEPS" --random-crop 0.9 --resume "${TRAIN[@]}"
+    --preset sim-tiny --steps "$STEPS" --random-crop 0.9 --eval-every 1000 --resume "${TRAIN[@]}"
