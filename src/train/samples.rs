@@ -1,6 +1,8 @@
 //! Which frames train and which are held out, the order an epoch visits them, and their
 //! prompts and target tokens as batches.
 
+use std::borrow::Cow;
+
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 
@@ -56,15 +58,15 @@ impl<'a> Samples<'a> {
     }
 
     /// Frame `i` as the towers get it: cropped (when training with crops) at `shift`.
-    fn pixels(&self, i: usize, shift: (f32, f32)) -> Result<Vec<u8>> {
+    fn pixels(&self, i: usize, shift: (f32, f32)) -> Result<Cow<'a, [u8]>> {
         let frame = self.dataset.frame(i)?;
         let Some(area) = self.crop_area else {
-            return Ok(frame.to_vec());
+            return Ok(Cow::Borrowed(frame));
         };
         let side = IMAGE_SIZE as u32;
         let image = image::RgbImage::from_raw(side, side, frame.to_vec())
             .expect("a dataset frame is 224 x 224 x 3");
-        Ok(shifted_crop(&image, area, shift, side).into_raw())
+        Ok(Cow::Owned(shifted_crop(&image, area, shift, side).into_raw()))
     }
 
     pub(super) fn batch(&self, frames: &[usize], crops: &Crops, device: &Device) -> Result<Batch> {
@@ -94,7 +96,7 @@ impl<'a> Samples<'a> {
             let first = b * seq + self.patches + prompt_len - 1;
             rows.extend((0..ACTION_DIM).map(|j| (first + j) as u32));
             targets.extend_from_slice(&self.targets[i]);
-            pixels.extend(self.pixels(i, shift)?);
+            pixels.extend_from_slice(&self.pixels(i, shift)?);
         }
         let n = frames.len();
         Ok(Batch {
