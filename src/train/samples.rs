@@ -66,7 +66,9 @@ impl<'a> Samples<'a> {
         let side = IMAGE_SIZE as u32;
         let image = image::RgbImage::from_raw(side, side, frame.to_vec())
             .expect("a dataset frame is 224 x 224 x 3");
-        Ok(Cow::Owned(shifted_crop(&image, area, shift, side).into_raw()))
+        Ok(Cow::Owned(
+            shifted_crop(&image, area, shift, side).into_raw(),
+        ))
     }
 
     pub(super) fn batch(&self, frames: &[usize], crops: &Crops, device: &Device) -> Result<Batch> {
