@@ -163,9 +163,9 @@ def test_oft_chunk_streams_on_the_beat(start_node, harness):
 
 
 def test_a_step_longer_than_the_period_still_lands_on_ticks(start_node, harness):
-    """A 1080p camera through tf_eval: its JPEG round trip and lanczos3 take longer than a
-    30 Hz period. Commands come every few ticks, on ticks, and /diagnostics says the rate
-    the node sustains."""
+    """A 1080p camera through tf_eval: its JPEG round trip and lanczos3 take several 100 Hz
+    periods (~30 ms here; a 30 Hz beat no longer tells, as the step got faster). Commands
+    come every few ticks, on ticks, and /diagnostics says the rate the node sustains."""
     y, x = np.mgrid[0:1080, 0:1920]
     big = np.stack([(x // 15) % 256, (y // 9) % 256, ((x + y) // 24) % 256], axis=-1).astype(np.uint8)
     buf = io.BytesIO()
@@ -177,9 +177,9 @@ def test_a_step_longer_than_the_period_still_lands_on_ticks(start_node, harness)
     beat = Beat(h, frame=lambda ns: Harness.compressed(data, "jpeg", ns))
     beat.matched()
     h.instruct()
-    rate = 30.0
+    rate = 100.0
     stamps, steps_ms, kv = beat.measure(rate, 15.0)
-    label = "beat openvla 1080p tf_eval control_rate 30 Hz camera 15 Hz"
+    label = "beat openvla 1080p tf_eval control_rate 100 Hz camera 15 Hz"
     record(label, figures_of(stamps, rate, steps_ms, kv))
     assert np.median(steps_ms) > 1e3 / rate, f"the step fits ({np.median(steps_ms)} ms): not the case tested"
     assert not check(label, stamps, rate, steps_ms, kv)
