@@ -1,7 +1,8 @@
 //! Every frame received ends in one counter, with or without a worker to take it.
 
 use super::*;
-use crate::msgs::Image;
+use crate::msgs::{Header, Image, Time};
+use crate::runtime::image::EncodedFrame;
 
 fn frame(seq: i64) -> EncodedFrame {
     EncodedFrame::Raw(Image {
