@@ -4,7 +4,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
-use gated_vla::node::{self, args::split_args, params::specs};
+use gated_vla::node::{self, params::specs, ros::args::split_args};
 
 fn parameter_help() -> String {
     let mut text = String::from(
@@ -57,8 +57,8 @@ fn main() -> ExitCode {
         }
     };
     let cli = Cli::parse_from(std::iter::once("gated_vla_node".to_string()).chain(own));
-    node::logging::init(ros.log_level.as_deref());
-    node::logging::settle_ros_distro(true);
+    node::ros::logging::init(ros.log_level.as_deref());
+    node::ros::logging::settle_ros_distro(true);
     match node::run(ros, cli.autostart) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -1,6 +1,10 @@
 //! The node as a managed (lifecycle) node: what each transition does to the engine and the
-//! worker ([`lifecycle`](super::lifecycle) has the graph), the lifecycle_msgs services that
-//! request them, and `~/transition_event`.
+//! worker ([`lifecycle`] has the graph): `configure` loads the checkpoint, `activate` starts
+//! the worker, `deactivate` stops it (commands stop, the cache is dropped), `cleanup` frees
+//! the model, `shutdown` ends in finalized. Served as the standard `~/change_state`,
+//! `~/get_state`, `~/get_available_states`, `~/get_available_transitions` and
+//! `~/get_transition_graph`, with every step on `~/transition_event`. A failed transition is
+//! reported in its result and the log, and the node stays up in the state it started from.
 
 use std::cell::RefCell;
 use std::sync::{Arc, Mutex};
@@ -9,11 +13,11 @@ use std::thread::JoinHandle;
 use anyhow::{anyhow, Context as _, Result};
 use ros2_client::{Message, Node, Publisher, Server};
 
-use super::args::Names;
 use super::events::StepEvents;
-use super::lifecycle::{self, State, Transition};
 use super::params::Settings;
-use super::ros_entities::{serve, Wiring};
+use super::ros::args::Names;
+use super::ros::entities::{serve, Wiring};
+use super::ros::lifecycle::{self, State, Transition};
 use super::shared::{lock, Shared};
 use super::startup::{build_engine, StartupParameters};
 use super::wiring::{DdsOutputs, GripperClient, KeptEntities, Resubscribe, WiredSettings};

@@ -1,10 +1,16 @@
 //! `gated_vla_node`: the policy as a ROS 2 node on ros2-client / RustDDS.
 //!
-//! ROS wiring only: the control step (freshness, companions, engine step, guard, step record)
-//! is the [`runtime`](crate::runtime)'s `StepController`. DDS callbacks put the latest frame
-//! in a one-slot inbox ([`shared`]) and return; a worker thread ([`worker`]) takes it through
-//! the step, the engine running on the [`planner`]'s thread, and publishes `/vla/action`,
-//! `/vla/action_chunk` and `/vla/cache_diagnostics`; a 1 Hz task publishes `/diagnostics`.
+//! Two layers. Below, [`ros`]: general ROS 2 machinery that knows nothing of VLAs (the ROS
+//! command line, /rosout logging, the lifecycle state machine, DDS entities and their QoS,
+//! the parameter services). Above it, the serving, and no more than that: the control step
+//! (freshness, companions, engine step, guard, step record) is the
+//! [`runtime`](crate::runtime)'s `StepController`. DDS callbacks ([`wiring`]) put the latest
+//! frame in a one-slot inbox ([`shared`]) and return; a worker thread ([`worker`]) takes it
+//! through the step, the engine running on the [`planner`]'s thread, and publishes
+//! `/vla/action`, `/vla/action_chunk` and `/vla/cache_diagnostics`; a 1 Hz task publishes
+//! `/diagnostics`. [`params`] holds the parameters and the rules the parameter services
+//! follow, [`managed`] what each lifecycle transition does, [`run_policy`] the RunPolicy
+//! action.
 //!
 //! A camera frame's path: [`wiring`] (DDS callback) -> [`shared::Shared::offer_frame`] ->
 //! [`worker`] (`StepController::admit`) -> [`planner`] (decoded with `runtime::image`, the
@@ -15,19 +21,15 @@
 //! each with all of the above, on one DDS participant, the model loaded once and every
 //! robot's engine on the [`planner`]'s one `Scheduler` thread, which batches their steps.
 
-pub mod args;
 pub mod commander;
 mod control_clock;
 pub mod events;
-pub mod lifecycle;
-pub mod logging;
 pub mod managed;
 pub mod outputs;
 pub mod overlay;
-pub mod param_services;
 pub mod params;
 pub mod planner;
-pub mod ros_entities;
+pub mod ros;
 pub mod run_policy;
 pub mod shared;
 pub mod startup;
@@ -47,11 +49,12 @@ use tracing::Instrument;
 use crate::msgs;
 use crate::ros::*;
 use crate::runtime::ModelCache;
-use args::{Names, RosArgs};
-use lifecycle::Transition;
 use managed::{Managed, Rewiring};
 use planner::Scheduler;
-use ros_entities::{serve, Wiring};
+use ros::args::{Names, RosArgs};
+use ros::entities::{serve, Wiring};
+use ros::lifecycle::Transition;
+use ros::{logging, param_services};
 use run_policy::RunPolicyServer;
 use shared::{Fault, Shared};
 use startup::{node_options, startup_parameters};
@@ -416,7 +419,7 @@ impl Robot<'_> {
                     &overlay_topic,
                     &fqn
                 ),
-                parameter_services.run(&node, &shared),
+                parameter_services.run(&node, &*shared),
                 serve_gripper((gripper_client, &kept), gripper_clients),
                 run_policy.run(&shared),
                 managed.serve(&node),

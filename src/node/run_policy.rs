@@ -14,8 +14,7 @@ use ros2_client::action::{AsyncActionServer, ExecutingGoalHandle, GoalEndStatus}
 use ros2_client::{Message, Subscription};
 
 use super::events::{StepEvent, StepEvents};
-use super::params::Reliability;
-use super::ros_entities::{subscription_qos, Wiring};
+use super::ros::entities::{subscription_qos, Reliability, Wiring};
 use super::shared::Shared;
 use crate::action::ACTION_DIM;
 use crate::msgs::{self, RunPolicyFeedback, RunPolicyGoal, RunPolicyOutcome, RunPolicyResult};

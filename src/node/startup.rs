@@ -9,8 +9,8 @@ use std::sync::{Arc, Mutex};
 use anyhow::Result;
 use ros2_client::{NodeOptions, ParameterValue};
 
-use super::args::{read_params_file, ParamSource, RosArgs};
 use super::params::{self, Settings};
+use super::ros::args::{read_params_file, ParamSource, RosArgs};
 use super::shared::Shared;
 use crate::model::LoadOptions;
 use crate::policy::cache_config as knob;
@@ -118,7 +118,7 @@ pub fn build_engine(startup: &mut StartupParameters, models: &ModelCache) -> Res
 
 /// Declares every parameter with its start-up value; the validator refuses bad values and
 /// changes to start-up-only parameters, the set action hands good ones to the worker. The
-/// parameter services are ours ([`super::param_services`]), for descriptions and ranges.
+/// parameter services are ours ([`super::ros::param_services`]), for descriptions and ranges.
 pub fn node_options(
     values: &BTreeMap<String, ParameterValue>,
     shared: &Arc<Shared>,
@@ -157,7 +157,7 @@ pub fn node_options(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::node::args::ParamSource;
+    use crate::node::ros::args::ParamSource;
     use crate::runtime::ComputeDevice;
 
     /// Every file in `params/` names only parameters the node declares, with values it takes.

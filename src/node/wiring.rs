@@ -11,12 +11,12 @@ use futures::{pin_mut, FutureExt, StreamExt};
 use ros2_client::action::ActionClient;
 use ros2_client::{Message, Node, Publisher, Subscription};
 
-use super::args::Names;
 use super::events::{StepEvent, StepEvents};
 use super::outputs::Outputs;
 use super::overlay::{CacheOverlay, OverlayPublisher};
-use super::params::{Reliability, Settings};
-use super::ros_entities::{subscription_qos, Wiring};
+use super::params::Settings;
+use super::ros::args::Names;
+use super::ros::entities::{subscription_qos, Reliability, Wiring};
 use super::shared::{Fault, Shared};
 use crate::msgs;
 use crate::ros::{

@@ -4,8 +4,8 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use gated_vla::node::args::{read_params_file, Assignment};
 use gated_vla::node::params::Settings;
+use gated_vla::node::ros::args::{read_params_file, Assignment};
 use serde_json::Value;
 
 use super::cli::{json, make_bag, run, GVLA};

@@ -132,7 +132,7 @@ fn main() -> ExitCode {
     end_quietly_on_a_closed_pipe();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
-        .with_ansi(gated_vla::node::logging::colour_stderr())
+        .with_ansi(gated_vla::node::ros::logging::colour_stderr())
         .with_env_filter(
             // rustdds reports its own teardown (sim --ros) as errors.
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -144,7 +144,7 @@ fn main() -> ExitCode {
         gated_vla::kernels::use_portable_kernels();
     }
     // `sim eval --ros` speaks DDS through ros2-client, which wants ROS_DISTRO.
-    gated_vla::node::logging::settle_ros_distro(false);
+    gated_vla::node::ros::logging::settle_ros_distro(false);
     if let Err(e) = gated_vla::threads::configure(cli.threads) {
         eprintln!("error: {}", one_line(&e));
         return ExitCode::FAILURE;

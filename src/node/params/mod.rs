@@ -14,6 +14,7 @@ use crate::runtime::{GuardConfig, Workspace};
 
 mod guard;
 mod parse;
+mod rules;
 mod specs;
 mod table;
 
@@ -22,12 +23,6 @@ pub use specs::{
     changeable, parameter, spec, specs, CommandSettings, GuardValues, Settings, Spec, When,
     DEFAULT_MAX_IMAGE_PIXELS, GUARD,
 };
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Reliability {
-    BestEffort,
-    Reliable,
-}
 
 impl Default for CommandSettings {
     /// The command parameters' declared defaults.

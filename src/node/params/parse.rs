@@ -4,9 +4,10 @@
 use candle_core::DType;
 use ros2_client::ParameterValue;
 
-use super::{Range, Reliability};
+use super::Range;
 use crate::action::ACTION_DIM;
 use crate::model::LlmQuant;
+use crate::node::ros::entities::Reliability;
 use crate::policy::cache_config::{Knob, KnobKind, KnobValue};
 use crate::runtime::device::parse_dtype;
 

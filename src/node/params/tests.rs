@@ -2,6 +2,7 @@
 
 use super::*;
 use crate::model::LlmQuant;
+use crate::node::ros::entities::Reliability;
 use crate::policy::CacheMode;
 use crate::runtime::{ComputeDevice, Violation};
 use candle_core::DType;

@@ -1,9 +1,7 @@
-//! The managed-node (lifecycle_msgs) state machine: `configure` loads the checkpoint,
-//! `activate` starts the worker, `deactivate` stops it (commands stop, the cache is
-//! dropped), `cleanup` frees the model, `shutdown` ends in finalized. Served as the standard
-//! `~/change_state`, `~/get_state`, `~/get_available_states`, `~/get_available_transitions`
-//! and `~/get_transition_graph`, with every step on `~/transition_event`. A failed transition
-//! is reported in its result and the log, and the node stays up in the state it started from.
+//! The managed-node (lifecycle_msgs) state machine: the states and transitions as
+//! lifecycle_msgs numbers them, which transition a request names from a state, and the graph
+//! that `~/get_available_transitions` and `~/get_transition_graph` answer with. What each
+//! transition does is the node's.
 
 use crate::msgs::{LifecycleState, LifecycleTransition, TransitionDescription};
 

@@ -15,8 +15,14 @@ use ros2_client::{
 };
 
 use super::args::Names;
-use super::params::Reliability;
 use crate::ros::publisher_qos;
+
+/// A subscription's reliability, as the QoS parameters name it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reliability {
+    BestEffort,
+    Reliable,
+}
 
 /// A subscription's QoS: `reliability`, keep last `depth`, transient local or volatile.
 pub fn subscription_qos(

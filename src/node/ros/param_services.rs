@@ -2,7 +2,8 @@
 //! that `describe_parameters` (`ros2 param describe`) carries each parameter's
 //! description, range and read-only flag. Values still live in ros2-client's store: sets go
 //! through `Node::set_parameter`, so the validator, the set action and /parameter_events
-//! work as before.
+//! work as before. What a parameter is and whether a set may happen are the node's
+//! [`ParameterRules`].
 
 use std::cell::RefCell;
 
@@ -16,9 +17,26 @@ use ros2_client::rcl_interfaces::{
 };
 use ros2_client::{Message, Node, Parameter, ParameterValue, Server};
 
-use super::params::{self, Range, When};
-use super::ros_entities::{self, Wiring};
-use super::shared::Shared;
+use super::entities::{self, Wiring};
+
+/// What `describe_parameters` tells of a parameter beyond its name and type.
+pub struct Descriptor {
+    pub description: String,
+    pub range: NumericRange,
+    pub read_only: bool,
+}
+
+/// A node's rules for its parameters, which the services here follow; the store's own
+/// (declared names, fixed types) are checked here first.
+pub trait ParameterRules {
+    /// What a declared parameter is; `None`: one described from its value alone.
+    fn describe(&self, name: &str) -> Option<Descriptor>;
+    /// Whether these values may be set, all together, now.
+    fn check(&self, params: &[Parameter]) -> Result<(), String>;
+    /// After the store took a value: what it keeps to itself (past the validator and the set
+    /// action) handed on.
+    fn after_set(&self, p: &Parameter) -> Result<(), String>;
+}
 
 pub struct ParameterServices {
     get: Server<GetParametersRequest, GetParametersResponse>,
@@ -35,37 +53,24 @@ where
     Req: Message + Clone + 'static,
     Resp: Message + 'static,
 {
-    ros_entities::serve(server, what, |r| std::future::ready(answer(r))).await
+    entities::serve(server, what, |r| std::future::ready(answer(r))).await
 }
 
-fn describe(node: &Node, name: &str) -> ParameterDescriptor {
+fn describe(node: &Node, rules: &impl ParameterRules, name: &str) -> ParameterDescriptor {
     let Some(value) = node.get_parameter(name) else {
         return ParameterDescriptor::unknown(name);
     };
-    let Some(spec) = params::spec(name) else {
+    let Some(d) = rules.describe(name) else {
         return ParameterDescriptor::from_value(name, &value);
-    };
-    let range = match spec.range {
-        Range::None => NumericRange::NotSpecified,
-        Range::Float(from_value, to_value) => NumericRange::FloatingPointRange {
-            from_value,
-            to_value,
-            step: 0.0,
-        },
-        Range::Int(from_value, to_value) => NumericRange::IntegerRange {
-            from_value,
-            to_value,
-            step: 1,
-        },
     };
     ParameterDescriptor {
         name: name.to_string(),
         param_type: value.to_parameter_type(),
-        description: spec.description.to_string(),
+        description: d.description,
         additional_constraints: String::new(),
-        read_only: spec.when != When::Live,
+        read_only: d.read_only,
         dynamic_typing: false,
-        range,
+        range: d.range,
     }
 }
 
@@ -97,35 +102,39 @@ fn list(names: Vec<String>, prefixes: &[String], depth: u64) -> ListParametersRe
     result
 }
 
-/// All-or-nothing: every value is checked against the declared type and the settings they
-/// make together before any is set.
-fn set_atomically(node: &Node, shared: &Shared, params: Vec<Parameter>) -> Result<(), String> {
-    let mut settings = params::Settings::clone(&shared.settings());
-    for p in &params {
-        let current = node
-            .get_parameter(&p.name)
-            .ok_or_else(|| format!("parameter {} is not declared", p.name))?;
-        if current.to_parameter_type() != p.value.to_parameter_type() {
-            return Err(format!("parameter {} cannot change its type", p.name));
-        }
-        if let Some(spec) = params::spec(&p.name) {
-            params::changeable(spec, shared.is_unconfigured())?;
-            settings.apply(&p.name, &p.value)?;
-        }
-    }
-    params
-        .into_iter()
-        .try_for_each(|p| set_one(node, shared, p))
-}
-
-/// Sets one parameter. `use_sim_time` is handed to the worker here: ros2-client's store
-/// keeps it to itself, past the validator and the set action.
-fn set_one(node: &Node, shared: &Shared, p: Parameter) -> Result<(), String> {
-    node.set_parameter(&p.name, p.value.clone())?;
-    if p.name == "use_sim_time" {
-        shared.apply_setting(&p.name, &p.value)?;
+/// Declared, and of the type it was declared with: the store's rules.
+fn declared(node: &Node, p: &Parameter) -> Result<(), String> {
+    let current = node
+        .get_parameter(&p.name)
+        .ok_or_else(|| format!("parameter {} is not declared", p.name))?;
+    if current.to_parameter_type() != p.value.to_parameter_type() {
+        return Err(format!("parameter {} cannot change its type", p.name));
     }
     Ok(())
+}
+
+/// All-or-nothing: every value is checked against the store's rules and the node's, the
+/// values together, before any is set.
+fn set_atomically(
+    node: &Node,
+    rules: &impl ParameterRules,
+    params: Vec<Parameter>,
+) -> Result<(), String> {
+    for (i, p) in params.iter().enumerate() {
+        if let Err(e) = declared(node, p) {
+            // The first refusal in request order is the one reported: the rules' for a value
+            // before this one, if any.
+            rules.check(&params[..i])?;
+            return Err(e);
+        }
+    }
+    rules.check(&params)?;
+    params.into_iter().try_for_each(|p| set_one(node, rules, p))
+}
+
+fn set_one(node: &Node, rules: &impl ParameterRules, p: Parameter) -> Result<(), String> {
+    node.set_parameter(&p.name, p.value.clone())?;
+    rules.after_set(&p)
 }
 
 impl ParameterServices {
@@ -145,7 +154,7 @@ impl ParameterServices {
     }
 
     /// Serves until the node stops.
-    pub async fn run(&self, node: &RefCell<Node>, shared: &Shared) {
+    pub async fn run(&self, node: &RefCell<Node>, rules: &impl ParameterRules) {
         let value = |name: &String| {
             node.borrow()
                 .get_parameter(name)
@@ -180,7 +189,7 @@ impl ParameterServices {
                         .parameter
                         .into_iter()
                         .map(Parameter::from)
-                        .map(|p| set_one(&node.borrow(), shared, p).into())
+                        .map(|p| set_one(&node.borrow(), rules, p).into())
                         .collect(),
                 }
             }),
@@ -190,7 +199,7 @@ impl ParameterServices {
                 |r: SetParametersRequest| {
                     let params = r.parameter.into_iter().map(Parameter::from).collect();
                     SetParametersAtomicallyResponse {
-                        result: set_atomically(&node.borrow(), shared, params).into(),
+                        result: set_atomically(&node.borrow(), rules, params).into(),
                     }
                 }
             ),
@@ -207,7 +216,7 @@ impl ParameterServices {
                         values: r
                             .names
                             .iter()
-                            .map(|n| describe(&node.borrow(), n).into())
+                            .map(|n| describe(&node.borrow(), rules, n).into())
                             .collect(),
                     }
                 }
