@@ -407,7 +407,7 @@ impl Managed {
     }
 
     /// At exit: an active worker is stopped (the arm told to stop) and joined.
-    pub async fn finish(&self) {
+    pub async fn stop_at_exit(&self) {
         let phase = lock(&self.phase).take();
         if let Some(Phase::Active(worker)) = phase {
             self.stop(worker).await;

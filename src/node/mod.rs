@@ -14,8 +14,9 @@
 //!
 //! A camera frame's path: [`wiring`] (DDS callback) -> [`shared::Shared::offer_frame`] ->
 //! [`worker`] (`StepController::admit`) -> [`planner`] (decoded with `runtime::image`, the
-//! engine step by `step_batch`) -> [`worker`] (`StepController::finish`: the guard, the `StepRecord`) ->
-//! `StepRecord::action_msg` (a `msgs::Action`) -> the publisher.
+//! engine step by `step_batch`) -> [`worker`] (`Worker::send_planned`:
+//! `StepController::judge`, the guard and the `StepRecord`) -> `StepRecord::action_msg` (a
+//! `msgs::Action`) -> the publisher.
 //!
 //! With the `robots` parameter one process serves several robots: a node per robot namespace,
 //! each with all of the above, on one DDS participant, the model loaded once and every
@@ -433,7 +434,7 @@ impl Robot<'_> {
                 Ok(())
             }
         };
-        managed.finish().await;
+        managed.stop_at_exit().await;
         drop(node);
         drop(spin);
         result

@@ -126,7 +126,7 @@ pub struct Planner {
 impl Planner {
     fn send(&self, command: Command) {
         // The thread ends only when every sender is dropped (or it panicked outside a
-        // step, which `finish` reports).
+        // step, which `into_engine` reports).
         let _ = self.commands.send(command);
     }
 
@@ -175,7 +175,7 @@ impl Planner {
     }
 
     /// Leaves the scheduler and takes the engine back.
-    pub fn finish(self) -> Engine {
+    pub fn into_engine(self) -> Engine {
         let (reply, engine) = mpsc::channel();
         self.send(Command::Leave(self.robot, reply));
         engine

@@ -97,7 +97,7 @@ impl RunPolicyServer {
                 goal = self.server.receive_new_goal().fuse() => {
                     let Ok(new) = goal else { continue };
                     if let Some(old) = running.take() {
-                        results.push(self.finish(shared, old, RunPolicyOutcome::Preempted,
+                        results.push(self.end_goal(shared, old, RunPolicyOutcome::Preempted,
                             "preempted by a new goal".into()));
                     }
                     running = self.start(shared, new).await;
@@ -115,7 +115,7 @@ impl RunPolicyServer {
                     }
                     if ours.is_some() {
                         let r = running.take().expect("the goal being canceled");
-                        results.push(self.finish(shared, r, RunPolicyOutcome::Canceled,
+                        results.push(self.end_goal(shared, r, RunPolicyOutcome::Canceled,
                             "canceled".into()));
                     }
                 }
@@ -123,7 +123,7 @@ impl RunPolicyServer {
                     let (Ok(event), Some(r)) = (event, running.as_mut()) else { continue };
                     if let Some((outcome, message)) = self.on_event(r, event).await {
                         let r = running.take().expect("the goal that ended");
-                        results.push(self.finish(shared, r, outcome, message));
+                        results.push(self.end_goal(shared, r, outcome, message));
                     }
                 }
                 done = success.next() => {
@@ -135,13 +135,13 @@ impl RunPolicyServer {
                             RunPolicyOutcome::Succeeded,
                             format!("true on {SUCCESS_TOPIC}"),
                         ));
-                        results.push(self.finish(shared, r, outcome, message));
+                        results.push(self.end_goal(shared, r, outcome, message));
                     }
                 }
                 _ = timer.fuse() => {
                     if let Some(r) = running.take() {
                         let message = format!("max_duration {} s", r.goal.max_duration);
-                        results.push(self.finish(shared, r, RunPolicyOutcome::TimedOut, message));
+                        results.push(self.end_goal(shared, r, RunPolicyOutcome::TimedOut, message));
                     }
                 }
                 _ = results.select_next_some() => {}
@@ -242,7 +242,7 @@ impl RunPolicyServer {
     }
 
     /// Ends a goal: commands stop now; the result goes out when the client asks for it.
-    fn finish<'a>(
+    fn end_goal<'a>(
         &'a self,
         shared: &Shared,
         r: Running,

@@ -221,7 +221,7 @@ impl<O: Outputs> Worker<O> {
             self.commander.stop(&self.outputs, &settings, self.now());
         }
         tracing::info!("worker stopped");
-        (self.planner.finish(), self.outputs)
+        (self.planner.into_engine(), self.outputs)
     }
 
     fn handle(&mut self, work: Work) {
@@ -452,7 +452,7 @@ impl<O: Outputs> Worker<O> {
         }
         self.chunk = None;
         let outcome = self.planner.step(inputs, instruction);
-        self.finish(
+        self.send_planned(
             Planned {
                 frame,
                 received,
@@ -478,7 +478,7 @@ impl<O: Outputs> Worker<O> {
             received: pending.received,
             outcome,
         };
-        self.finish(planned, elapsed);
+        self.send_planned(planned, elapsed);
         // One that arrived late may already be short: the next is planned now, not a tick
         // later.
         if self.chunk.is_some() {
@@ -489,7 +489,7 @@ impl<O: Outputs> Worker<O> {
     /// A planned step through the guard: its chunk (from row `skip`) and its diagnostics go
     /// out. Frame-driven, its first row is sent at once; on the control clock it waits for
     /// the next tick.
-    fn finish(&mut self, planned: Planned, skip: usize) {
+    fn send_planned(&mut self, planned: Planned, skip: usize) {
         let (report, frames) = match planned.outcome {
             Ok(step) => (step.report, step.frames),
             Err((fault, msg)) => return self.shared.fault(fault, msg),
@@ -511,7 +511,7 @@ impl<O: Outputs> Worker<O> {
         };
         let record = self
             .controller
-            .finish(stepped, &StepClock::Live(clock), ee_position);
+            .judge(stepped, &StepClock::Live(clock), ee_position);
         let refused = record.refusal.clone();
         let enabled = settings.commands.enable_output;
         lock(&self.shared.status).counters.values_clipped += record.clipped as u64;

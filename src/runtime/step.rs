@@ -4,7 +4,7 @@
 //! ([`StepController::step`]); the node runs the engine on its planner thread while its
 //! control clock streams the current chunk, so it takes the same phases one by one
 //! ([`StepController::admit`], the engine step on [`Admitted::into_observation`], batched
-//! with other robots', [`StepController::finish`]).
+//! with other robots', [`StepController::judge`]).
 
 use anyhow::Result;
 use image::RgbImage;
@@ -166,7 +166,7 @@ impl StepController {
     }
 
     /// The guard on the step's chunk, judged when the step ends, and the record of it all.
-    pub fn finish(
+    pub fn judge(
         &self,
         stepped: Stepped,
         clock: &StepClock,
@@ -192,7 +192,7 @@ impl StepController {
         let stepped = admitted
             .run(engine, input.camera, input.instruction)
             .map_err(StepError::Failed)?;
-        Ok(self.finish(stepped, clock, input.ee_position))
+        Ok(self.judge(stepped, clock, input.ee_position))
     }
 }
 
@@ -287,7 +287,7 @@ mod tests {
             received_ns: SECOND / 5,
         };
         // Received at 0.2 s, done at 0.6 s: past a 0.5 s timeout only once the step ran.
-        let record = controller(0.5, Needs::default()).finish(stepped, &clock, None);
+        let record = controller(0.5, Needs::default()).judge(stepped, &clock, None);
         assert!(matches!(record.refusal, Some(Refusal::Stale { .. })));
         assert!(record.refusal.unwrap().to_string().contains("0.600 s old"));
     }

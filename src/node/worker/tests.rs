@@ -587,7 +587,7 @@ fn a_step_overtaken_by_a_goal_or_reset_is_counted_dropped_not_published() {
         received: Instant::now(),
         outcome: planned_step(report),
     };
-    w.finish(planned, 0);
+    w.send_planned(planned, 0);
     // A plan the worker no longer waits for (a reset or new instruction came between).
     w.arrived(7, planned_step(chunk_record(2.0, 1).0));
     assert!(out.actions.lock().unwrap().is_empty());

@@ -1,6 +1,6 @@
 //! The batched step: several robots' engines, which share one model, through one forward
 //! (towers, prefill and each decoding pass batched), each step in its phases: prepare ->
-//! towers -> begin (the plan) -> forward -> finish (verify, the next step's memory, report).
+//! towers -> begin (the plan) -> forward -> conclude (verify, the next step's memory, report).
 
 use std::ops::Range;
 use std::sync::Arc;
@@ -170,7 +170,7 @@ pub fn step_batch(batch: &mut [(&mut Engine, StepRequest)]) -> Vec<Result<StepRe
         .map(|((engine, _), (begun, outcome))| {
             let begun = begun.take().expect("each robot began")?;
             let pass = outcome.expect("each ready robot has a pass")?;
-            engine.finish(begun, pass)
+            engine.conclude(begun, pass)
         })
         .collect()
 }
@@ -305,7 +305,7 @@ impl Engine {
 
     /// A step after its forward: verify mode's full pass, the gate's memory, what the next
     /// step needs, and the report.
-    fn finish(&mut self, begun: Begun, mut pass: Pass) -> Result<StepReport> {
+    fn conclude(&mut self, begun: Begun, mut pass: Pass) -> Result<StepReport> {
         let Begun {
             start,
             t_pre,
