@@ -3,7 +3,7 @@
 //!
 //! Data flows one way: frame -> [`preprocess`] -> [`policy`] plan -> [`model`] forward ->
 //! [`action`] -> [`runtime`] guard and step record -> [`msgs`] message. The front ends
-//! ([`node`], [`replay`], [`sim`], [`bench`], the `gvla` CLI) sit on [`runtime`].
+//! ([`node`], [`replay`], [`sim`], [`bench`](mod@bench), the `gvla` CLI) sit on [`runtime`].
 
 #[macro_use]
 mod text_enum;

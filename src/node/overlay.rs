@@ -1,4 +1,4 @@
-//! `~/cache_overlay`: each step's cache overlay ([`plots::overlay`]) for a person watching,
+//! `~/cache_overlay`: each step's cache overlay ([`plots::overlay`](crate::plots::overlay)) for a person watching,
 //! drawn on a thread of its own once the step's commands are out, and only while someone
 //! subscribes (the planner keeps the prepared frames only then).
 

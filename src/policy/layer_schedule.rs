@@ -71,7 +71,7 @@ pub fn default_reuse_layers(depth: usize) -> Vec<usize> {
 
 /// How many of the reusable patches stop being computed at each layer.
 ///
-/// At each reuse layer k = max(1, floor(reuse[l] |R|)); the dropped set only grows, and
+/// At each reuse layer k = max(1, floor(reuse\[l\] |R|)); the dropped set only grows, and
 /// layers after the last reuse layer keep its set.
 pub fn dropped_per_layer(
     reuse: &[f32],

@@ -160,7 +160,7 @@ pub fn center_crop(image: &RgbImage, crop_scale: f32, size: u32) -> RgbImage {
 
 /// The square crop of OpenVLA's training augmentation (`random_resized_crop`, area
 /// `crop_scale`, aspect 1) at `(ty, tx)` in [0, 1] across the room it has to move, resized
-/// as [`center_crop`] resizes: at (0.5, 0.5) it is the centre crop the evaluation takes.
+/// as `center_crop` resizes: at (0.5, 0.5) it is the centre crop the evaluation takes.
 pub fn shifted_crop(
     image: &RgbImage,
     crop_scale: f32,

@@ -1,5 +1,5 @@
-//! Expert demos and their on-disk dataset: `demos.safetensors` (`images` u8 [N,224,224,3],
-//! `actions` f32 [N,7] raw, `episode` u32 [N]), `episodes.json` and OpenVLA's
+//! Expert demos and their on-disk dataset: `demos.safetensors` (`images` u8 \[N,224,224,3\],
+//! `actions` f32 \[N,7\] raw, `episode` u32 \[N\]), `episodes.json` and OpenVLA's
 //! `dataset_statistics.json`.
 
 use std::collections::BTreeMap;
