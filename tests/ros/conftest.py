@@ -69,11 +69,13 @@ def demo_frames():
 class NodeProcess:
     """gated_vla_node in a subprocess; its stderr goes to a log file."""
 
-    def __init__(self, domain, args, log_path, env=None):
+    def __init__(self, domain, args, log_path, env=None, wrap=()):
+        """`wrap`: a command the node runs under (e.g. `ip netns exec NS`)."""
         self.log_path = log_path
         self.log = open(log_path, "wb")
         full_env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RUST_LOG="info,ros2_client=warn,rustdds=error", **(env or {}))
-        self.proc = subprocess.Popen([str(NODE_BIN), *args], stdout=self.log, stderr=subprocess.STDOUT, env=full_env)
+        argv = [*wrap, str(NODE_BIN), *args]
+        self.proc = subprocess.Popen(argv, stdout=self.log, stderr=subprocess.STDOUT, env=full_env)
 
     def text(self):
         return self.log_path.read_text(errors="replace")
