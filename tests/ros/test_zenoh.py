@@ -63,7 +63,7 @@ def test_two_robot_hosts_share_one_node_under_their_namespaces(net):
     for i in (1, 2):
         # The robot's own nodes keep plain names: its bridge adds the namespace.
         net.robot_bridge(hosts, i, "--namespace", f"/robot{i}")
-        clients.append(net.client(hosts, i))
+        clients.append(net.client(hosts, i, namespace=f"/robot{i}"))
     deadline = time.monotonic() + 120
     while node.text().count(" ready") < 2:
         assert node.alive() and time.monotonic() < deadline, node.text()

@@ -125,9 +125,10 @@ class Bridge:
 class Client:
     """The test's end of a client in a robot's namespace."""
 
-    def __init__(self, ns, domain, log_path, zenoh_endpoint):
+    def __init__(self, ns, domain, log_path, zenoh_endpoint, node_key):
         self.log = open(log_path, "wb")
-        argv = [*Hosts.wrap(ns), sys.executable, __file__, "client", "--domain", str(domain), "--zenoh", zenoh_endpoint]
+        argv = [*Hosts.wrap(ns), sys.executable, __file__, "client", "--domain", str(domain), "--zenoh", zenoh_endpoint,
+                "--node-key", node_key]
         self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.log, text=True)
 
     def __call__(self, op, **args):
@@ -187,9 +188,11 @@ def net(tmp_path, domain):
             made["bridges"].append(bridge)
             return bridge
 
-        def client(self, hosts, index=1):
+        def client(self, hosts, index=1, namespace=""):
+            """`namespace`: the one the robot's bridge adds (its services' keys on the node's host)."""
             endpoint = f"tcp/{Hosts.node_address(index)}:{PORT}"
-            client = Client(hosts.robots[index - 1], domain, tmp_path / f"client{len(made['clients'])}.log", endpoint)
+            log = tmp_path / f"client{len(made['clients'])}.log"
+            client = Client(hosts.robots[index - 1], domain, log, endpoint, namespace.strip("/") + "/gated_vla_node" if namespace else "gated_vla_node")
             made["clients"].append(client)
             return client
 
@@ -248,7 +251,7 @@ class ZenohServices:
             self.session.close()
 
 
-def serve(domain, zenoh_endpoint):
+def serve(domain, zenoh_endpoint, node_key):
     sys.path.insert(0, str(Path(__file__).parent))
     import uuid
 
@@ -268,7 +271,6 @@ def serve(domain, zenoh_endpoint):
     h.node.destroy_publisher(h.instruction_pub)
     h.instruction_pub = h.node.create_publisher(String, "/vla/instruction", LATCHED)
     services = ZenohServices(zenoh_endpoint)
-    node_key = "gated_vla_node"
     frames = demo_frames()
 
     def discovered(timeout):
@@ -294,6 +296,15 @@ def serve(domain, zenoh_endpoint):
         return time.monotonic() - start if h.spin_until(step, timeout) else None
 
     def frames_op(req):
+        """The fixture frames, each to its Action, in a fresh episode: first frames until one
+        is answered (the bridges' routes settled, nothing of the episode lost), then ~/reset."""
+        from std_srvs.srv import Trigger
+
+        assert pump(lambda: bool(h.actions), 30.0) is not None, "no Action through the bridges"
+        assert services.call(f"{node_key}/reset", Trigger.Request(), Trigger.Response).success
+        h.spin_until(lambda: False, 0.3)
+        h.actions.clear()
+        h.cache.clear()
         out = []
         for i, rgb in enumerate(frames):
             msg = Harness.image(rgb, time.time_ns(), frame_id=f"cam{i}")
@@ -387,5 +398,6 @@ if __name__ == "__main__":
     parser.add_argument("role", choices=["client"])
     parser.add_argument("--domain", type=int, required=True)
     parser.add_argument("--zenoh", required=True, help="the node host's bridge, e.g. tcp/10.77.1.1:7447")
+    parser.add_argument("--node-key", required=True, help="the node's name as a Zenoh key, e.g. robot1/gated_vla_node")
     a = parser.parse_args()
-    serve(a.domain, a.zenoh)
+    serve(a.domain, a.zenoh, a.node_key)
