@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Builds gvla-zenoh-bridge (launch_scripts/zenoh_bridge: a small main around the
 # zenoh-plugin-ros2dds crate from crates.io, whose zenoh-bridge-ros2dds binary is not
-# published there) into build/zenoh-bridge/release/, and prints its path. Cyclone DDS comes
+# published there) and prints its path. Its build lives outside the clone
+# ($GVLA_ZENOH_TARGET, default ~/.cache/gvla-zenoh-bridge), so a fresh clone on a machine that
+# built it once (a CI runner that keeps its home) reuses it. Cyclone DDS comes
 # with the `cyclors` crate, built with cmake and bound with bindgen (libclang): as root with
 # apt-get they are installed, otherwise the script says what to install. A build that is
-# already there and up to date takes seconds; a fresh one about 20 minutes on 2 cores.
+# already there and up to date takes seconds; a fresh one about 16 minutes on 2 cores.
 #   launch_scripts/build_zenoh_bridge.sh
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
@@ -18,6 +20,6 @@ if ! compgen -G "/usr/lib/llvm-*/lib/libclang.so*" >/dev/null && ! compgen -G "/
         exit 1
     fi
 fi
-TARGET=${GVLA_ZENOH_TARGET:-$ROOT/build/zenoh-bridge}
+TARGET=${GVLA_ZENOH_TARGET:-${XDG_CACHE_HOME:-$HOME/.cache}/gvla-zenoh-bridge}
 cargo build --release --locked --quiet --manifest-path "$ROOT/launch_scripts/zenoh_bridge/Cargo.toml" --target-dir "$TARGET" >&2
 echo "$TARGET/release/gvla-zenoh-bridge"

@@ -39,8 +39,24 @@ def test_what_the_bridge_costs(net):
         client = net.client(hosts)
         assert client("discover", timeout=30.0)["found"]
         client("instruct")
+        listener = net.listener(hosts)
+        listener.send("listen", seconds=23.0)
         got = client("latency", n=200, width=640, height=480, hz=10.0)
-        figures[via] = {"round_trip_ms": percentiles(got["round_trip_ms"]), "sent": got["sent"]}
+        arrivals = dict(listener.receive("listen")["arrivals"])
+        round_trip = {int(s): ms for s, ms in got["round_trip_ms"].items()}
+        step = {int(s): ms for s, ms in got["step_ms"].items()}
+        # Both clocks are this machine's: a frame's way is its arrival on the node's host less
+        # its stamp; an Action's, the round trip less the frame's way and the node's step.
+        both = [s for s in round_trip if s in arrivals and s in step]
+        frame_ms = [(arrivals[s] - s) * 1e-6 for s in both]
+        action_ms = [round_trip[s] - (arrivals[s] - s) * 1e-6 - step[s] for s in both]
+        figures[via] = {
+            "round_trip_ms": percentiles(list(round_trip.values())),
+            "frame_ms": percentiles(frame_ms),
+            "action_ms": percentiles(action_ms),
+            "step_ms": percentiles(list(step.values())),
+            "sent": got["sent"],
+        }
         if bridges:
             before = [cpu_seconds(b.proc.pid) for b in bridges]
             got = client("latency", n=300, width=640, height=480, hz=30.0)
@@ -53,7 +69,8 @@ def test_what_the_bridge_costs(net):
         client.close()
         node.stop()
     figures["added_ms"] = {
-        k: round(figures["bridge"]["round_trip_ms"][k] - figures["direct"]["round_trip_ms"][k], 2) for k in ("p50", "p99")
+        way: {k: round(figures["bridge"][way][k] - figures["direct"][way][k], 2) for k in ("p50", "p99")}
+        for way in ("round_trip_ms", "frame_ms", "action_ms")
     }
     print("bridge cost:", json.dumps(figures))
     OUT.parent.mkdir(parents=True, exist_ok=True)

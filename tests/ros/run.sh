@@ -17,7 +17,8 @@ cd "$ROOT"
 
 launch_scripts/build_msgs.sh
 cargo build --bin gated_vla_node --bin gvla
-launch_scripts/build_zenoh_bridge.sh >/dev/null
+GVLA_ZENOH_BRIDGE=$(launch_scripts/build_zenoh_bridge.sh)
+export GVLA_ZENOH_BRIDGE
 
 # shellcheck disable=SC2016
 exec tests/ros/netns.sh bash -c '. launch_scripts/env.sh && exec python -m pytest tests/ros -v -p no:cacheprovider "$@"' _ "$@"

@@ -8,6 +8,7 @@ a robot's namespace as a subprocess, driven from the test by one JSON line a req
 a reply: `python tests/ros/zenoh_support.py client --domain D` is its other end."""
 
 import argparse
+import itertools
 import json
 import os
 import subprocess
@@ -18,8 +19,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-BRIDGE = Path(os.environ.get("GVLA_ZENOH_BRIDGE", ROOT / "build" / "zenoh-bridge" / "release" / "gvla-zenoh-bridge"))
+# tests/ros/run.sh sets it from launch_scripts/build_zenoh_bridge.sh.
+BRIDGE = Path(os.environ.get("GVLA_ZENOH_BRIDGE", Path.home() / ".cache" / "gvla-zenoh-bridge" / "release" / "gvla-zenoh-bridge"))
 PORT = 7447
+_hosts_made = itertools.count()
 
 if __name__ != "__main__":
     import conftest
@@ -38,7 +41,7 @@ class Hosts:
     """The node's host and `robots` robot hosts, each a network namespace."""
 
     def __init__(self, robots=1):
-        tag = os.getpid() % 100000
+        tag = f"{os.getpid() % 100000}{next(_hosts_made)}"
         self.node = f"gvla-node-{tag}"
         self.robots = [f"gvla-r{i}-{tag}" for i in range(1, robots + 1)]
         self.made = []
@@ -132,8 +135,15 @@ class Client:
         self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.log, text=True)
 
     def __call__(self, op, **args):
+        self.send(op, **args)
+        return self.receive(op)
+
+    def send(self, op, **args):
+        """A request, its reply read later with `receive` (two clients at once)."""
         self.proc.stdin.write(json.dumps({"op": op, **args}) + "\n")
         self.proc.stdin.flush()
+
+    def receive(self, op="the request"):
         line = self.proc.stdout.readline()
         assert line, f"the client died during {op}"
         reply = json.loads(line)
@@ -187,6 +197,12 @@ def net(tmp_path, domain):
             bridge = Bridge(ns, side, domain, tmp_path / f"bridge{len(made['bridges'])}-{side}.log", *args)
             made["bridges"].append(bridge)
             return bridge
+
+        def listener(self, hosts):
+            """A client on the node's host: when frames reach it (`listen`)."""
+            client = Client(hosts.node, domain, tmp_path / f"listener{len(made['clients'])}.log", "tcp/127.0.0.1:1", "-")
+            made["clients"].append(client)
+            return client
 
         def client(self, hosts, index=1, namespace=""):
             """`namespace`: the one the robot's bridge adds (its services' keys on the node's host)."""
@@ -261,7 +277,8 @@ def serve(domain, zenoh_endpoint, node_key):
     from lifecycle_msgs.srv import ChangeState, GetState
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import GetParameters, SetParameters
-    from rclpy.qos import DurabilityPolicy, QoSProfile
+    from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
+    from sensor_msgs.msg import Image
     from std_msgs.msg import String
     from unique_identifier_msgs.msg import UUID
 
@@ -320,18 +337,25 @@ def serve(domain, zenoh_endpoint, node_key):
         """`n` frames of `width` x `height` rgb8 at `hz`: each one's time to its Action."""
         y, x = np.mgrid[0 : req["height"], 0 : req["width"]]
         rgb = np.stack([x % 256, y % 256, (x + y) % 256], axis=-1).astype(np.uint8)
-        got = {}
         h.actions.clear()
+        h.cache.clear()
         for _ in range(req["n"]):
-            sent = time.time_ns()
-            h.image_pub.publish(Harness.image(rgb, sent))
+            h.image_pub.publish(Harness.image(rgb, time.time_ns()))
             h.spin_until(lambda: False, 1.0 / req["hz"])
-            for t, m in h.actions:
-                got[Harness.stamp_of(m)] = t
         h.spin_until(lambda: False, 1.0)
-        for t, m in h.actions:
-            got[Harness.stamp_of(m)] = t
-        return {"round_trip_ms": [(t - s) * 1e-6 for s, t in got.items()], "sent": req["n"]}
+        got = {Harness.stamp_of(m): t for t, m in h.actions}
+        steps = {Harness.stamp_of(m): float(m.latency_ms) for _, m in h.cache}
+        # JSON keys are strings: stamps as ints come back through `int`.
+        return {"round_trip_ms": {str(s): (t - s) * 1e-6 for s, t in got.items()},
+                "step_ms": {str(s): v for s, v in steps.items()}, "sent": req["n"]}
+
+    def listen_op(req):
+        """Each camera frame's stamp and arrival (ns) over `seconds`."""
+        arrivals = []
+        h.node.create_subscription(Image, "/camera/image_raw", lambda m: arrivals.append((Harness.stamp_of(m), time.time_ns())),
+                                   qos_profile_sensor_data)
+        h.spin_until(lambda: False, req["seconds"])
+        return {"arrivals": arrivals}
 
     def set_param_op(req):
         value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(req["value"]))
@@ -372,6 +396,7 @@ def serve(domain, zenoh_endpoint, node_key):
         "instruct": lambda r: (h.instruct(), {})[1],
         "frames": frames_op,
         "latency": latency_op,
+        "listen": listen_op,
         "until_action": lambda r: (h.actions.clear(), {"seconds": pump(lambda: bool(h.actions), r["timeout"])})[1],
         "set_param": set_param_op,
         "get_param": get_param_op,
