@@ -16,10 +16,13 @@
 # tflops_per_step, ratio_to_full, gate_rate, and per task), OUT/node.log. OUT defaults to
 # build/libero_eval/SUITE.
 #
-# Without --checkpoint the node runs its embedded default policy. With one, the node gets
-# OpenVLA's LIBERO frame preparation (image_pipeline tf_eval, center_crop true); --params-file
-# (e.g. params/openvla_7b_libero.yaml) comes first, then what LIBERO needs (enable_output
-# true, action_scale 1, use_sim_time, reliable images, no watchdog), then each -p.
+# Without --checkpoint the node runs the LIBERO policy trained here
+# (tests/fixtures/libero-policy, remade by launch_scripts/libero_policy.sh). A checkpoint
+# folder's node_params.yaml, when it has one, says how its frames were prepared; without it
+# the node gets OpenVLA's LIBERO frame preparation (image_pipeline tf_eval, center_crop true),
+# as the official fine-tunes need. --params-file (e.g. params/openvla_7b_libero.yaml) comes
+# next, then what LIBERO needs (enable_output true, action_scale 1, use_sim_time, reliable
+# images, no watchdog), then each -p.
 # A parameters file or -p naming device cuda runs build/cuda/gated_vla_node (build_cuda.sh).
 #
 # Needs the LIBERO venv ($LIBERO_VENV, default .venv-libero: launch_scripts/libero_venv.sh);
@@ -54,11 +57,10 @@ while (($#)); do
     esac
 done
 [ -n "$SUITE" ] || die 2 "--suite is required (libero_spatial, libero_object, libero_goal, libero_10, libero_90)"
-if [ -n "$CHECKPOINT" ]; then
-    [ -d "$CHECKPOINT" ] || die 2 "no checkpoint folder $CHECKPOINT"
-    CHECKPOINT=$(realpath "$CHECKPOINT")
-    BRIDGE+=(--checkpoint "$CHECKPOINT")
-fi
+CHECKPOINT=${CHECKPOINT:-$ROOT/tests/fixtures/libero-policy}
+[ -d "$CHECKPOINT" ] || die 2 "no checkpoint folder $CHECKPOINT"
+CHECKPOINT=$(realpath "$CHECKPOINT")
+BRIDGE+=(--checkpoint "$CHECKPOINT")
 [ -z "$PARAMS_FILE" ] || [ -f "$PARAMS_FILE" ] || die 2 "no parameters file $PARAMS_FILE"
 OUT=$(realpath -m "${OUT:-$ROOT/build/libero_eval/$SUITE}")
 
@@ -100,9 +102,13 @@ if [ -z "$NODE_BIN" ]; then
     fi
 fi
 [ -x "$NODE_BIN" ] || die 3 "no node binary $NODE_BIN"
-ARGS=(--autostart --ros-args)
+ARGS=(--autostart --ros-args -p "checkpoint:=$CHECKPOINT")
+if [ -f "$CHECKPOINT/node_params.yaml" ]; then
+    ARGS+=(--params-file "$CHECKPOINT/node_params.yaml")
+else
+    ARGS+=(-p image_pipeline:=tf_eval -p center_crop:=true)
+fi
 [ -z "$PARAMS_FILE" ] || ARGS+=(--params-file "$PARAMS_FILE")
-[ -z "$CHECKPOINT" ] || ARGS+=(-p "checkpoint:=$CHECKPOINT" -p image_pipeline:=tf_eval -p center_crop:=true)
 ARGS+=(-p enable_output:=true -p action_scale:=1.0 -p use_sim_time:=true -p image_qos_reliability:=reliable
     -p watchdog_timeout:=0.0 "${PARAMS[@]}")
 mkdir -p "$OUT"

@@ -28,6 +28,7 @@ from sensor_msgs.msg import Image
 LIBERO_VENV = Path(os.environ.get("LIBERO_VENV", ROOT / ".venv-libero"))
 MSGS = Path(os.environ.get("GATED_VLA_LIBERO_MSGS_DIR", ROOT / "build" / "gated_vla_msgs-libero"))
 EVAL = ROOT / "launch_scripts" / "libero_eval.sh"
+LIBERO_POLICY = ROOT / "tests" / "fixtures" / "libero-policy"
 BRIDGE = ROOT / "launch_scripts" / "libero_bridge.py"
 STEPS = 30
 SECOND = 1_000_000_000
@@ -113,7 +114,9 @@ def check_bag(bag, out, observer):
     assert counts == {"/vla/instruction": 1, "/camera/image_raw": len(observer.frames)}, counts
     assert all(t == s for t, s in frames), "logged at the frames' stamps"
     threshold = observer.cache[0].margin_threshold
+    # libero_eval.sh's default checkpoint, its frames prepared as its node_params.yaml says.
     replay = subprocess.run([str(GVLA_BIN), "replay", "--bag", str(bag), "--out", str(out), "--modes", "gated",
+                             "--checkpoint", str(LIBERO_POLICY), "--image-pipeline", "hf_processor", "--center-crop",
                              "--thresholds", f"{threshold:g}", "--episode-per-instruction"],
                             capture_output=True, text=True, timeout=300)
     assert replay.returncode == 0, replay.stderr[-3000:]
