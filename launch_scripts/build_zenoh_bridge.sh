@@ -6,7 +6,8 @@
 # built it once (a CI runner that keeps its home) reuses it. Cyclone DDS comes
 # with the `cyclors` crate, built with cmake and bound with bindgen (libclang): as root with
 # apt-get they are installed, otherwise the script says what to install. A build that is
-# already there and up to date takes seconds; a fresh one about 16 minutes on 2 cores.
+# already there and up to date takes seconds; a fresh one 7 min on 2 quiet cores (417 s from
+# a clean clone, crates already downloaded; 16 min on a loaded machine).
 #   launch_scripts/build_zenoh_bridge.sh
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)

@@ -6,7 +6,7 @@
 #                             [--namespace /robot1]
 # `node` uses params/zenoh/node_host.json5, `robot` params/zenoh/robot_host.json5 (what
 # crosses is listed there); other arguments go to the bridge (--help). ROS_DOMAIN_ID is the
-# DDS domain on this host's side. Builds the bridge first if it is not built (~16 min once).
+# DDS domain on this host's side. Builds the bridge first if it is not built (~7 min once).
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 case "${1:-}" in

@@ -4,7 +4,7 @@
 #   2. the gated_vla_msgs Python package built from msg/ (launch_scripts/build_msgs.sh),
 #      and the LIBERO venv with its own (launch_scripts/libero/bridge_venv.sh: ~2.5 min fresh),
 #   3. cargo build of gated_vla_node and gvla, and of the Zenoh bridge for test_zenoh.py
-#      (launch_scripts/build_zenoh_bridge.sh: ~16 min fresh on 2 cores, seconds once built),
+#      (launch_scripts/build_zenoh_bridge.sh: ~7 min fresh on 2 cores, seconds once built),
 #   4. pytest inside a private network namespace (tests/ros/netns.sh).
 # Extra arguments go to pytest, e.g. tests/ros/run.sh -k faults.
 # GATED_VLA_LOAD_SECONDS sets the 30 Hz load test's length (default 20 s).
