@@ -76,7 +76,6 @@ class Hosts:
 
     def close(self):
         for ns in self.made:
-            subprocess.run(["ip", "netns", "pids", ns], capture_output=True)
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 

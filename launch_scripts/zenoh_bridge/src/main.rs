@@ -111,7 +111,7 @@ fn main() -> Result<()> {
 
 async fn run(args: Args) -> Result<()> {
     let config = config(&args)?;
-    let runtime_config = config.clone();
+    let peers = config_json(&config, "connect/endpoints");
     let mut plugins = PluginsManager::static_plugins_only();
     plugins.declare_static_plugin::<zenoh_plugin_ros2dds::ROS2Plugin, &str>("ros2dds", true);
     let mut runtime = RuntimeBuilder::new(config)
@@ -120,7 +120,6 @@ async fn run(args: Args) -> Result<()> {
         .await
         .map_err(|e| anyhow!("starting Zenoh: {e}"))?;
     // A connecting side's start waits for its peer (retrying quietly): say so once.
-    let peers = config_json(&runtime_config, "connect/endpoints");
     let start = runtime.start();
     tokio::pin!(start);
     let started = tokio::select! {
