@@ -93,12 +93,17 @@ class SafetensorsWriter:
         return np.concatenate(self.actions)
 
 
-def write_metadata(out, episodes, actions, key):
+def write_metadata(out, episodes, actions, key, stats_from=None):
     """`episodes.json` and `dataset_statistics.json` (the stats under `key`, OpenVLA's dataset
-    name, e.g. `libero_spatial_no_noops`: the trained checkpoint's `unnorm_key`)."""
+    name, e.g. `libero_spatial_no_noops`: the trained checkpoint's `unnorm_key`), computed
+    from `actions`, or `stats_from`'s entry under `key` as it is."""
     with open(os.path.join(out, "episodes.json"), "w") as f:
         json.dump(episodes, f, indent=1)
-    stats = statistics(actions, len(episodes))
+    if stats_from:
+        with open(stats_from) as f:
+            stats = json.load(f)[key]
+    else:
+        stats = statistics(actions, len(episodes))
     with open(os.path.join(out, "dataset_statistics.json"), "w") as f:
         json.dump({key: stats}, f, indent=2)
     return stats

@@ -33,8 +33,38 @@ import dataset  # noqa: E402
 import envs  # noqa: E402
 
 
-def record(env, state, fixtures, max_steps):
-    """One expert episode with frames; returns (success, frames, policy actions, env actions)."""
+# DART's noise per axis, in the action's units (1 = 5 cm or 0.5 rad a step): the arm's
+# translation and yaw, where a policy's errors show; little on roll and pitch, which the
+# expert keeps near zero; none on the gripper.
+PERTURB_SCALE = np.array([1.0, 1.0, 1.0, 0.1, 0.1, 0.5])
+
+
+class Perturbation:
+    """DART (Laskey et al. 2017): bursts of 1-5 steps on which the arm executes the expert's
+    action plus a uniform offset of up to `scale` x PERTURB_SCALE per axis, covering a share
+    `share` of the steps. The demo records the expert's own action, so it shows how to come
+    back from the states a slightly wrong policy reaches."""
+
+    def __init__(self, share, scale, seed):
+        self.share, self.scale = share, scale
+        self.rng = np.random.default_rng(seed)
+        self.left, self.offset = 0, np.zeros(6)
+
+    def apply(self, action):
+        if self.left == 0 and self.share > 0 and self.rng.random() < self.share / 3:
+            self.left = int(self.rng.integers(1, 6))  # mean burst of 3 steps
+            self.offset = self.rng.uniform(-1, 1, 6) * self.scale * PERTURB_SCALE
+        if self.left == 0:
+            return action
+        self.left -= 1
+        out = action.copy()
+        out[:6] = np.clip(out[:6] + self.offset, -1.0, 1.0)
+        return out
+
+
+def record(env, state, fixtures, max_steps, perturbation=None):
+    """One expert episode with frames; returns (success, frames, policy actions, env actions)
+    (the expert's actions; the executed ones differ on a perturbation's steps)."""
     from expert import Expert, to_policy
     envs.reset_to(env, state, fixtures)
     obs, done = envs.wait(env)
@@ -45,7 +75,7 @@ def record(env, state, fixtures, max_steps):
         a = expert.act()
         env_actions.append(a)
         actions.append(to_policy(a))
-        obs, _, done, _ = env.step(a)
+        obs, _, done, _ = env.step(perturbation.apply(a) if perturbation else a)
     return bool(done), frames, actions, env_actions
 
 
@@ -67,7 +97,7 @@ def read_log(path):
     return rows
 
 
-def generate_task(suite, suite_name, t, want, shard, seed_base, max_attempts, bar):
+def generate_task(suite, suite_name, t, want, shard, seed_base, max_attempts, bar, perturb):
     os.makedirs(shard, exist_ok=True)
     log_path = os.path.join(shard, "log.jsonl")
     rows = read_log(log_path)
@@ -93,8 +123,12 @@ def generate_task(suite, suite_name, t, want, shard, seed_base, max_attempts, ba
                 row.update(success=False, reason="equals a suite init state")
             else:
                 t0 = time.time()
-                ok, frames, actions, env_actions = record(recorder, state, fixtures, max_steps)
+                noise = Perturbation(perturb[0], perturb[1], seed) if perturb[0] > 0 else None
+                ok, frames, actions, env_actions = record(recorder, state, fixtures, max_steps,
+                                                          noise)
                 row.update(success=ok, steps=len(actions), record_s=round(time.time() - t0, 2))
+                if noise:
+                    row.update(perturb=perturb[0], perturb_scale=perturb[1])
                 if ok:
                     name = f"demo_{index:04d}.npz"
                     tmp = os.path.join(shard, name + ".partial.npz")
@@ -120,18 +154,21 @@ def generate_task(suite, suite_name, t, want, shard, seed_base, max_attempts, ba
     return kept
 
 
-def merge(shards, out, suite_name, suite, want):
-    """All shards' kept demos (up to `want` a task, in index order) -> the trainer's dataset
-    in `out`."""
+def merge(roots, out, suite_name, suite, want, stats_from=None):
+    """The kept demos of every shard root (up to `want` a task from each, in index order) ->
+    the trainer's dataset in `out`; its statistics those of `stats_from` when given (to
+    fine-tune a checkpoint, whose action bins they define), else computed."""
     os.makedirs(out, exist_ok=True)
-    tasks = sorted(int(d.split("_")[1]) for d in os.listdir(shards) if d.startswith("task_"))
     plan = []
-    for t in tasks:
-        shard = os.path.join(shards, f"task_{t:02d}")
-        rows = [r for r in read_log(os.path.join(shard, "log.jsonl"))
-                if r["success"] and os.path.exists(os.path.join(shard, r["file"]))]
-        rows.sort(key=lambda r: r["index"])
-        plan.extend((t, shard, r) for r in rows[:want])
+    for shards in roots:
+        tasks = sorted(int(d.split("_")[1]) for d in os.listdir(shards) if d.startswith("task_"))
+        for t in tasks:
+            shard = os.path.join(shards, f"task_{t:02d}")
+            rows = [r for r in read_log(os.path.join(shard, "log.jsonl"))
+                    if r["success"] and os.path.exists(os.path.join(shard, r["file"]))]
+            rows.sort(key=lambda r: r["index"])
+            plan.extend((t, shard, r) for r in rows[:want])
+    plan.sort(key=lambda p: p[0])
     if not plan:
         raise SystemExit(f"no demos under {shards}")
     frames = sum(r["steps"] for _, _, r in plan)
@@ -146,7 +183,8 @@ def merge(shards, out, suite_name, suite, want):
         episodes.append({"suite": suite_name, "seed": r["seed"],
                          "instruction": suite.get_task(t).language,
                          "start": sum(x["len"] for x in episodes), "len": r["steps"],
-                         "success": True, "task": t, "sample": r["index"]})
+                         "success": True, "task": t, "sample": r["index"],
+                         "perturb": r.get("perturb", 0.0)})
     actions = writer.close()
     # Read the header back: the shapes `gvla train` checks.
     check = dataset.read_safetensors(os.path.join(out, "demos.safetensors"))
@@ -155,7 +193,8 @@ def merge(shards, out, suite_name, suite, want):
     os.makedirs(os.path.join(out, "start_states"), exist_ok=True)
     for t, s in states.items():
         np.save(os.path.join(out, "start_states", f"task_{t:02d}.npy"), np.stack(s))
-    stats = dataset.write_metadata(out, episodes, actions, key=f"{suite_name}_no_noops")
+    stats = dataset.write_metadata(out, episodes, actions, key=f"{suite_name}_no_noops",
+                                   stats_from=stats_from)
     return len(episodes), frames, stats
 
 
@@ -174,9 +213,21 @@ def main(argv=None):
                    "first 25 demos a task merged apart while generation goes on")
     p.add_argument("--no-merge", action="store_true",
                    help="only generate (e.g. one task a process, merged later)")
+    p.add_argument("--perturb", type=float, default=0.0,
+                   help="DART: the share of steps (in bursts of 1-5) on which the arm executes "
+                   "the expert's action plus noise; the demo records the expert's (default 0)")
+    p.add_argument("--perturb-scale", type=float, default=0.5,
+                   help="the noise's bound, as a share of a full step per axis (default 0.5)")
+    p.add_argument("--merge-with", nargs="*", default=[], metavar="DIR",
+                   help="other generation dirs whose shards join the merged dataset")
+    p.add_argument("--stats-from", metavar="JSON",
+                   help="the dataset_statistics.json to give the merged dataset (a checkpoint "
+                   "being fine-tuned defines its action bins by its own), instead of computing")
     args = p.parse_args(argv)
     if args.merge_only and args.no_merge:
         p.error("--merge-only and --no-merge exclude each other")
+    if not 0.0 <= args.perturb <= 1.0:
+        p.error(f"--perturb is a share of the steps, in [0, 1], not {args.perturb}")
 
     started = time.time()
     suite = envs.load_suite(args.suite)
@@ -188,12 +239,13 @@ def main(argv=None):
         for t in tasks:
             shard = os.path.join(args.out, "shards", f"task_{t:02d}")
             generate_task(suite, args.suite, t, args.demos_per_task, shard, args.seed_base,
-                          attempts, bar)
+                          attempts, bar, (args.perturb, args.perturb_scale))
         bar.close()
     if not args.no_merge:
         dataset_dir = args.dataset or args.out
-        n, frames, _ = merge(os.path.join(args.out, "shards"), dataset_dir, args.suite, suite,
-                             args.demos_per_task)
+        roots = [os.path.join(d, "shards") for d in [args.out, *args.merge_with]]
+        n, frames, _ = merge(roots, dataset_dir, args.suite, suite, args.demos_per_task,
+                             args.stats_from)
         size = os.path.getsize(os.path.join(dataset_dir, "demos.safetensors")) / 1e6
         print(f"{dataset_dir}: {n} demos, {frames} frames ({frames / n:.0f} a demo), "
               f"demos.safetensors {size:.0f} MB")

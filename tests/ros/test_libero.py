@@ -290,3 +290,55 @@ def test_the_scripted_expert_solves_a_libero_spatial_episode(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())["libero_spatial"]
     assert (summary["episodes"], summary["successes"]) == (1, 1), summary
+
+
+DART_CHECK = r"""
+import json, os, sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+import envs, make_demos
+from make_demos import PERTURB_SCALE, Perturbation
+
+# DART's noise: bursts cover about the share asked, stay within the bound, leave the
+# gripper and the expert's own action alone.
+noise, expert = Perturbation(0.3, 0.5, seed=7), np.array([0.4, -1.0, 0.2, 0.0, 0.01, -0.3, 1.0])
+executed = np.array([noise.apply(expert.copy()) for _ in range(20000)])
+moved = np.any(executed != expert, axis=1)
+assert 0.25 < moved.mean() < 0.35, moved.mean()
+assert np.all(executed[:, 6] == 1.0) and np.all(np.abs(executed[:, :6]) <= 1.0)
+bound = np.minimum(expert[:6] + 0.5 * PERTURB_SCALE, 1) - np.maximum(expert[:6] - 0.5 * PERTURB_SCALE, -1)
+assert np.all(executed[:, :6].max(0) - executed[:, :6].min(0) <= bound + 1e-9)
+assert np.all(Perturbation(0.0, 0.5, seed=7).apply(expert) == expert)
+
+# Two generation dirs merged into one dataset, with the statistics of the checkpoint it
+# fine-tunes (not recomputed): the tasks' demos from both, in task order.
+out, rng = sys.argv[2], np.random.default_rng(0)
+for root, task, perturb in (("clean", 0, None), ("dart", 0, 0.3), ("dart", 1, 0.3)):
+    shard = os.path.join(out, root, "shards", f"task_{task:02d}")
+    os.makedirs(shard, exist_ok=True)
+    np.savez(os.path.join(shard, "demo_0000.npz"), frames=rng.integers(0, 255, (3, 256, 256, 3), np.uint8),
+             actions=rng.uniform(-1, 1, (3, 7)).astype(np.float32), state=np.zeros(9))
+    row = {"index": 0, "seed": 5 + task, "success": True, "steps": 3, "file": "demo_0000.npz"}
+    row.update({"perturb": perturb} if perturb else {})
+    open(os.path.join(shard, "log.jsonl"), "w").write(json.dumps(row) + "\n")
+stats = os.path.join(out, "stats.json")
+json.dump({"libero_spatial_no_noops": {"action": {"q01": [-1] * 7, "q99": [1] * 7}}}, open(stats, "w"))
+make_demos.main(["--merge-only", "--out", os.path.join(out, "clean"), "--merge-with", os.path.join(out, "dart"),
+                 "--stats-from", stats, "--dataset", os.path.join(out, "merged"), "--demos-per-task", "1"])
+episodes = json.load(open(os.path.join(out, "merged", "episodes.json")))
+assert [(e["task"], e["perturb"], e["start"]) for e in episodes] == [(0, 0.0, 0), (0, 0.3, 3), (1, 0.3, 6)], episodes
+assert json.load(open(os.path.join(out, "merged", "dataset_statistics.json"))) == json.load(open(stats))
+print("ok")
+"""
+
+
+def test_dart_demos_perturb_the_arm_and_merge_with_the_clean_ones(tmp_path):
+    """make_demos.py --perturb: the noise the arm executes (the demo keeps the expert's action),
+    and --merge-with / --stats-from: clean and DART shards into one dataset with a fine-tuned
+    checkpoint's statistics."""
+    require_libero()
+    env = dict(os.environ, MUJOCO_GL="egl")
+    env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
+    proc = subprocess.run([str(LIBERO_VENV / "bin" / "python"), "-c", DART_CHECK, str(ROOT / "launch_scripts" / "libero"), str(tmp_path)],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stdout[-1000:] + proc.stderr[-2000:]
