@@ -25,6 +25,11 @@ const COLORS: [(&str, [u8; 3]); 3] = [
 /// Episodes of a colored square on a plain table; the square's position decides the action
 /// (`moving`), or the episode alone does.
 fn square_dataset(dir: &Path, episodes: usize, frames: usize, moving: bool) {
+    write_squares(dir, episodes, frames, moving, false);
+}
+
+/// `square_dataset`, with `with_proprio` an 8-D proprio per frame (the frame's index in it).
+fn write_squares(dir: &Path, episodes: usize, frames: usize, moving: bool, with_proprio: bool) {
     let mut bytes = Vec::new();
     let mut actions = Vec::new();
     let mut infos = Vec::new();
@@ -67,7 +72,11 @@ fn square_dataset(dir: &Path, episodes: usize, frames: usize, moving: bool) {
             ]);
         }
     }
-    write_dataset(dir, &bytes, &actions, &infos).unwrap();
+    let proprio: Vec<Vec<f32>> = (0..actions.len())
+        .map(|i| (0..8).map(|d| (i * (d + 1)) as f32 * 0.01).collect())
+        .collect();
+    let proprio = with_proprio.then_some(proprio.as_slice());
+    write_dataset(dir, &bytes, &actions, proprio, &infos).unwrap();
 }
 
 fn options(dataset: &Path, out: &Path, steps: usize) -> TrainOptions {
@@ -383,4 +392,80 @@ fn the_statistics_key_is_chosen_and_becomes_the_checkpoints_unnorm_key() {
             .unwrap();
     let keys: Vec<_> = config.norm_stats.keys().cloned().collect();
     assert_eq!(keys, ["libero_spatial_no_noops"]);
+}
+
+#[test]
+fn oft_parallel_decoding_with_proprio_trains_from_an_openvla_checkpoint_and_runs_in_the_engine() {
+    let data = tempfile::tempdir().unwrap();
+    write_squares(data.path(), 2, 2, false, true);
+    let openvla = tempfile::tempdir().unwrap();
+    train(&options(data.path(), openvla.path(), 3)).unwrap();
+
+    // Fine-tuned into OFT's layout: the VLA's weights kept, the proprio projector fresh.
+    let oft = tempfile::tempdir().unwrap();
+    let state = train(&TrainOptions {
+        init_from: Some(openvla.path().to_path_buf()),
+        oft_chunk: Some(2),
+        proprio: true,
+        batch: 4,
+        lr: 3e-3,
+        ..options(data.path(), oft.path(), 80)
+    })
+    .unwrap();
+    let (first, last) = (state.log[0].loss, state.log.last().unwrap().loss);
+    assert!(last < 0.1 * first, "loss {first} -> {last}");
+    assert_eq!(state.log.last().unwrap().token_accuracy, 1.0);
+    let oft_config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(oft.path().join("oft_config.json")).unwrap())
+            .unwrap();
+    assert_eq!(oft_config["chunk_size"], 2);
+    assert_eq!(oft_config["use_proprio"], true);
+    assert!(oft.path().join("proprio_projector.safetensors").is_file());
+
+    // The engine's OFT pass (bidirectional, zeroed placeholders, the proprio row) gives the
+    // chunk it was trained on: this frame's action and the next, the last one repeated at
+    // the episode's end.
+    let ckpt = Checkpoint::open(oft.path()).unwrap();
+    let load = gated_vla::model::LoadOptions::float(DType::F32);
+    let model = OpenVla::load(&ckpt, &load, &Device::Cpu).unwrap();
+    let base = model.config.base_vocab_size();
+    let config = EngineConfig {
+        cache: CacheConfig {
+            mode: CacheMode::Full,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let mut engine = Engine::new(model, &ckpt, config).unwrap();
+    let dataset = Dataset::open(data.path(), None).unwrap();
+    let proprio = dataset.proprio.as_ref().unwrap();
+    for frame in [0, 1, 3] {
+        let image = RgbImage::from_raw(224, 224, dataset.frame(frame).unwrap().to_vec()).unwrap();
+        let raw: Vec<f64> = proprio.rows[frame].iter().map(|&x| x as f64).collect();
+        let observation = gated_vla::policy::engine::Observation {
+            images: std::slice::from_ref(&image),
+            proprio: Some(&raw),
+        };
+        engine.reset();
+        let report = engine
+            .step_observation(&observation, dataset.instruction(frame))
+            .unwrap();
+        let next = (frame + 1).min(dataset.episode_last(frame));
+        let targets: Vec<u32> = [frame, next]
+            .iter()
+            .flat_map(|&i| action_tokens(&dataset.actions[i], &dataset.stats, base, 256))
+            .collect();
+        assert_eq!(report.token_ids, targets, "frame {frame}");
+    }
+
+    // Resuming reads the proprio projector back from its own file.
+    let resumed = train(&TrainOptions {
+        resume: true,
+        oft_chunk: Some(2),
+        proprio: true,
+        batch: 4,
+        lr: 3e-3,
+        ..options(data.path(), oft.path(), 82)
+    });
+    assert!(resumed.is_ok(), "{:?}", resumed.err());
 }

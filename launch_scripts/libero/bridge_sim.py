@@ -23,13 +23,14 @@ import contextlib
 import hashlib
 import importlib.util
 import io
-import math
 import os
 import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
+
+import envs
 
 WAIT_STEPS = 10
 WAIT_ACTION = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]
@@ -192,16 +193,6 @@ def load_init_file(path, dim, what):
     return states, f"file:{os.path.basename(path)}:{digest}"
 
 
-def quat2axisangle(quat):
-    """robosuite's (x, y, z, w) quaternion to axis-angle, as OFT's libero_utils computes it."""
-    quat = np.array(quat, dtype=np.float64)
-    quat[3] = min(max(quat[3], -1.0), 1.0)
-    den = np.sqrt(1.0 - quat[3] * quat[3])
-    if math.isclose(den, 0.0):
-        return np.zeros(3)
-    return (quat[:3] * 2.0 * math.acos(quat[3])) / den
-
-
 def env_action(policy_action):
     """The node's un-normalized action (gripper 0 close .. 1 open) as the env takes it
     (OpenVLA: normalize_gripper_action(binarize=True), then invert_gripper_action)."""
@@ -276,7 +267,7 @@ class LiberoEnv:
 
     @staticmethod
     def proprio(obs):
-        return np.concatenate([obs["robot0_eef_pos"], quat2axisangle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]])
+        return envs.proprio(obs)
 
     def close(self):
         with contextlib.suppress(Exception):

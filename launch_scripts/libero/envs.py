@@ -113,6 +113,22 @@ def agentview(obs):
     return np.ascontiguousarray(obs["agentview_image"][::-1, ::-1])
 
 
+def quat2axisangle(quat):
+    """robosuite's (x, y, z, w) quaternion to axis-angle, as OFT's libero_utils computes it."""
+    quat = np.array(quat, dtype=np.float64)
+    quat[3] = min(max(quat[3], -1.0), 1.0)
+    den = np.sqrt(1.0 - quat[3] * quat[3])
+    if np.isclose(den, 0.0):
+        return np.zeros(3)
+    return (quat[:3] * 2.0 * np.arccos(quat[3])) / den
+
+
+def proprio(obs):
+    """OFT's 8-D LIBERO proprio: eef position, eef axis-angle, the two gripper joints."""
+    return np.concatenate([obs["robot0_eef_pos"], quat2axisangle(obs["robot0_eef_quat"]),
+                           obs["robot0_gripper_qpos"]])
+
+
 def sample_start(sampler):
     """A fresh start state: a hard reset rebuilds the scene and samples new placements (a soft
     reset misplaces objects that sit on fixtures). `sampler` is a `make_env(...,

@@ -63,20 +63,73 @@ class Perturbation:
 
 
 def record(env, state, fixtures, max_steps, perturbation=None):
-    """One expert episode with frames; returns (success, frames, policy actions, env actions)
-    (the expert's actions; the executed ones differ on a perturbation's steps)."""
+    """One expert episode with frames; returns (success, frames, proprio, policy actions, env
+    actions) (the expert's actions; the executed ones differ on a perturbation's steps)."""
     from expert import Expert, to_policy
     envs.reset_to(env, state, fixtures)
     obs, done = envs.wait(env)
     expert = Expert(env)
-    frames, actions, env_actions = [], [], []
+    frames, proprio, actions, env_actions = [], [], [], []
     while not done and len(actions) < max_steps:
         frames.append(envs.agentview(obs))
+        proprio.append(envs.proprio(obs))
         a = expert.act()
         env_actions.append(a)
         actions.append(to_policy(a))
         obs, _, done, _ = env.step(perturbation.apply(a) if perturbation else a)
-    return bool(done), frames, actions, env_actions
+    return bool(done), frames, proprio, actions, env_actions
+
+
+def proprio_path(demo):
+    """Where `add_proprio` keeps a demo's proprio (beside it: rewriting its frames is slow)."""
+    return demo[:-len(".npz")] + ".proprio.npy"
+
+
+def load_proprio(demo):
+    """The demo's proprio [steps, 8], recorded with it or added after; None when it has none."""
+    with np.load(demo) as z:
+        if "proprio" in z.files:
+            return z["proprio"]
+    return np.load(proprio_path(demo)) if os.path.exists(proprio_path(demo)) else None
+
+
+def add_proprio(suite, shards, bar):
+    """Demos recorded before proprio was kept get it (a `.proprio.npy` beside each) by
+    replaying their actions from their start state in a physics-only env; the replay must
+    reach the goal within the demo's last tenth of steps, or it is refused (a DART demo,
+    whose executed actions are not kept, always has its proprio)."""
+    from tqdm import tqdm
+    for name in sorted(d for d in os.listdir(shards) if d.startswith("task_")):
+        shard, t = os.path.join(shards, name), int(name.split("_")[1])
+        files = [f for f in sorted(os.listdir(shard)) if f.startswith("demo_") and
+                 f.endswith(".npz") and ".partial" not in f]
+        todo = [f for f in files if load_proprio(os.path.join(shard, f)) is None]
+        if not todo:
+            continue
+        env = envs.make_env(suite.get_task(t), resolution=None)
+        try:
+            for f in tqdm(todo, desc=f"proprio {name}", unit="demo", disable=not bar):
+                path = os.path.join(shard, f)
+                with np.load(path) as z:  # not the frames: decompressing them is the cost
+                    state, fixtures = z["state"], json.loads(str(z["fixtures"]))
+                    env_actions = z["env_actions"]
+                envs.reset_to(env, state, fixtures)
+                obs, done = envs.wait(env)
+                proprio, succeeded = [], None
+                for i, a in enumerate(env_actions):
+                    proprio.append(envs.proprio(obs))
+                    obs, _, done, _ = env.step(a)
+                    succeeded = i + 1 if done and succeeded is None else succeeded
+                # Contacts amplify the soft reset's ~1e-9 differences: the replay may reach
+                # the goal a step or two before the demo did; it must reach it near the end.
+                if succeeded is None or succeeded < 0.9 * len(env_actions):
+                    raise SystemExit(f"{path}: the replay does not end in success near the "
+                                     f"demo's end (step {succeeded} of {len(env_actions)})")
+                tmp = proprio_path(path) + ".partial.npy"
+                np.save(tmp, np.array(proprio))
+                os.replace(tmp, proprio_path(path))
+        finally:
+            env.close()
 
 
 def novel(state, init_states):
@@ -124,15 +177,16 @@ def generate_task(suite, suite_name, t, want, shard, seed_base, max_attempts, ba
             else:
                 t0 = time.time()
                 noise = Perturbation(perturb[0], perturb[1], seed) if perturb[0] > 0 else None
-                ok, frames, actions, env_actions = record(recorder, state, fixtures, max_steps,
-                                                          noise)
+                ok, frames, proprio, actions, env_actions = record(recorder, state, fixtures,
+                                                                   max_steps, noise)
                 row.update(success=ok, steps=len(actions), record_s=round(time.time() - t0, 2))
                 if noise:
                     row.update(perturb=perturb[0], perturb_scale=perturb[1])
                 if ok:
                     name = f"demo_{index:04d}.npz"
                     tmp = os.path.join(shard, name + ".partial.npz")
-                    np.savez_compressed(tmp, frames=np.stack(frames), actions=np.array(actions),
+                    np.savez_compressed(tmp, frames=np.stack(frames), proprio=np.array(proprio),
+                                        actions=np.array(actions),
                                         env_actions=np.array(env_actions), state=state,
                                         fixtures=json.dumps(fixtures))
                     os.replace(tmp, os.path.join(shard, name))
@@ -172,29 +226,36 @@ def merge(roots, out, suite_name, suite, want, stats_from=None):
     if not plan:
         raise SystemExit(f"no demos under {shards}")
     frames = sum(r["steps"] for _, _, r in plan)
-    writer = dataset.SafetensorsWriter(os.path.join(out, "demos.safetensors"), frames)
+    proprio = [load_proprio(os.path.join(shard, r["file"])) for _, shard, r in plan]
+    with_proprio = all(p is not None for p in proprio)
+    if not with_proprio and any(p is not None for p in proprio):
+        print(f"merge: {sum(p is None for p in proprio)} demos have no proprio "
+              "(--add-proprio gives it them): the dataset has none")
+    writer = dataset.SafetensorsWriter(os.path.join(out, "demos.safetensors"), frames,
+                                       proprio_dim=proprio[0].shape[1] if with_proprio else 0)
     episodes, states = [], {}
     from tqdm import tqdm
     for e, (t, shard, r) in enumerate(tqdm(plan, desc="merge", unit="demo")):
         with np.load(os.path.join(shard, r["file"])) as z:
             small = np.stack([dataset.resize_frame(f) for f in z["frames"]])
-            writer.add(small, z["actions"], e)
+            writer.add(small, z["actions"], e, proprio[e] if with_proprio else None)
             states.setdefault(t, []).append(z["state"])
         episodes.append({"suite": suite_name, "seed": r["seed"],
                          "instruction": suite.get_task(t).language,
                          "start": sum(x["len"] for x in episodes), "len": r["steps"],
                          "success": True, "task": t, "sample": r["index"],
                          "perturb": r.get("perturb", 0.0)})
-    actions = writer.close()
+    actions, proprio = writer.close()
     # Read the header back: the shapes `gvla train` checks.
     check = dataset.read_safetensors(os.path.join(out, "demos.safetensors"))
     assert check["images"].shape == (frames, dataset.IMAGE_SIZE, dataset.IMAGE_SIZE, 3)
     assert check["actions"].shape == (frames, 7) and check["episode"].shape == (frames,)
+    assert proprio is None or check["proprio"].shape == proprio.shape
     os.makedirs(os.path.join(out, "start_states"), exist_ok=True)
     for t, s in states.items():
         np.save(os.path.join(out, "start_states", f"task_{t:02d}.npy"), np.stack(s))
     stats = dataset.write_metadata(out, episodes, actions, key=f"{suite_name}_no_noops",
-                                   stats_from=stats_from)
+                                   stats_from=stats_from, proprio=proprio)
     return len(episodes), frames, stats
 
 
@@ -218,11 +279,15 @@ def main(argv=None):
                    "the expert's action plus noise; the demo records the expert's (default 0)")
     p.add_argument("--perturb-scale", type=float, default=0.5,
                    help="the noise's bound, as a share of a full step per axis (default 0.5)")
+    p.add_argument("--add-proprio", action="store_true",
+                   help="give the demos recorded without OFT's proprio theirs (replayed "
+                   "without rendering), then merge")
     p.add_argument("--merge-with", nargs="*", default=[], metavar="DIR",
                    help="other generation dirs whose shards join the merged dataset")
     p.add_argument("--stats-from", metavar="JSON",
-                   help="the dataset_statistics.json to give the merged dataset (a checkpoint "
-                   "being fine-tuned defines its action bins by its own), instead of computing")
+                   help="the action statistics to give the merged dataset, from a "
+                   "dataset_statistics.json or a checkpoint's config.json (a checkpoint being "
+                   "fine-tuned defines its action bins by its own), instead of computing them")
     args = p.parse_args(argv)
     if args.merge_only and args.no_merge:
         p.error("--merge-only and --no-merge exclude each other")
@@ -231,7 +296,9 @@ def main(argv=None):
 
     started = time.time()
     suite = envs.load_suite(args.suite)
-    if not args.merge_only:
+    if args.add_proprio:
+        add_proprio(suite, os.path.join(args.out, "shards"), bar=True)
+    elif not args.merge_only:
         from tqdm import tqdm
         tasks = envs.parse_list(args.tasks, suite.n_tasks)
         bar = tqdm(total=len(tasks) * args.demos_per_task, unit="demo", dynamic_ncols=True)

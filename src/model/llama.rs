@@ -372,18 +372,30 @@ impl Llama {
             .forward(&hidden.index_select(&Tensor::new(picked, hidden.device())?, 0)?)
     }
 
-    /// Teacher-forced training forward: `embeddings` `[b, t, hidden]` (positions 0..t, causal),
+    /// Teacher-forced training forward: `embeddings` `[b, t, hidden]` (positions 0..t),
     /// logits `[rows, vocab]` at `rows`, flat indices into the `b * t` positions. The same
-    /// weights and math as `forward`, with differentiable kernels.
-    pub fn forward_train(&self, embeddings: &Tensor, rows: &Tensor) -> Result<Tensor> {
+    /// weights and math as `forward`, with differentiable kernels. `key_padding` `None`:
+    /// OpenVLA's causal attention; `Some([b, 1, 1, t])`: OFT's bidirectional attention, the
+    /// additive mask hiding each sequence's padding.
+    pub fn forward_train(
+        &self,
+        embeddings: &Tensor,
+        rows: &Tensor,
+        key_padding: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let (b, t, d) = embeddings.dims3()?;
         let device = embeddings.device();
         let cos = self.rotary.cos.narrow(0, 0, t)?;
         let sin = self.rotary.sin.narrow(0, 0, t)?;
-        let positions: Vec<u32> = (0..t as u32).collect();
-        let mask = causal_mask(&positions, t, true, device)?
-            .map_or_else(|| Tensor::zeros((t, t), DType::F32, device), Ok)?
-            .to_dtype(embeddings.dtype())?;
+        let mask = match key_padding {
+            Some(padding) => padding.to_dtype(embeddings.dtype())?,
+            None => {
+                let positions: Vec<u32> = (0..t as u32).collect();
+                causal_mask(&positions, t, true, device)?
+                    .map_or_else(|| Tensor::zeros((t, t), DType::F32, device), Ok)?
+                    .to_dtype(embeddings.dtype())?
+            }
+        };
         let mut hidden = embeddings.clone();
         for layer in &self.layers {
             let normed = layer.input_layernorm.forward_diff(&hidden)?;

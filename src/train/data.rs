@@ -40,6 +40,39 @@ pub struct Dataset {
     /// `dataset_statistics.json[stats_key]` verbatim: it becomes the checkpoint's `norm_stats`.
     pub stats_json: Value,
     pub stats: ActionStatistics,
+    /// OFT's proprio per frame (`proprio` `[N, D]`), with its statistics, when recorded.
+    pub proprio: Option<Proprio>,
+}
+
+/// The robot's state beside each frame, and how OFT normalizes it.
+pub struct Proprio {
+    pub rows: Vec<Vec<f32>>,
+    pub stats: ActionStatistics,
+}
+
+impl Proprio {
+    /// Row `i` as OFT's projector gets it: clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)
+    /// where the mask is set (as the engine normalizes it).
+    pub fn normalized(&self, i: usize) -> Vec<f32> {
+        let s = &self.stats;
+        self.rows[i]
+            .iter()
+            .enumerate()
+            .map(|(d, &x)| {
+                let masked = s
+                    .mask
+                    .as_ref()
+                    .is_none_or(|m| m.get(d).copied().unwrap_or(true));
+                let x = x as f64;
+                let scaled = if masked {
+                    2.0 * (x - s.q01[d]) / (s.q99[d] - s.q01[d] + 1e-8) - 1.0
+                } else {
+                    x
+                };
+                scaled.clamp(-1.0, 1.0) as f32
+            })
+            .collect()
+    }
 }
 
 impl Dataset {
@@ -95,6 +128,8 @@ impl Dataset {
             .with_context(|| format!("{}/dataset_statistics.json", dir.display()))?;
         let parsed: DatasetStatistics = serde_json::from_value(stats_json.clone())
             .with_context(|| format!("dataset_statistics.json[{stats_key:?}]"))?;
+        let proprio = read_proprio(&frames, n, parsed.proprio)
+            .with_context(|| format!("{}: proprio", demos.display()))?;
         Ok(Self {
             frames,
             actions,
@@ -103,7 +138,14 @@ impl Dataset {
             stats_key,
             stats_json,
             stats: parsed.action,
+            proprio,
         })
+    }
+
+    /// The last frame of frame `i`'s episode (an action chunk stops there).
+    pub fn episode_last(&self, i: usize) -> usize {
+        let e = &self.episodes[self.episode_of[i] as usize];
+        e.start + e.len - 1
     }
 
     pub fn len(&self) -> usize {
@@ -123,6 +165,30 @@ impl Dataset {
     pub fn instruction(&self, i: usize) -> &str {
         &self.episodes[self.episode_of[i] as usize].instruction
     }
+}
+
+/// The `proprio` tensor, when the dataset has one (then its statistics must be there too).
+fn read_proprio(
+    frames: &MmapedSafetensors,
+    n: usize,
+    stats: Option<ActionStatistics>,
+) -> Result<Option<Proprio>> {
+    if frames.get("proprio").is_err() {
+        return Ok(None);
+    }
+    let rows = frames
+        .load("proprio", &Device::Cpu)?
+        .to_dtype(candle_core::DType::F32)?
+        .to_vec2::<f32>()?;
+    let dim = rows.first().map_or(0, Vec::len);
+    if rows.len() != n {
+        bail!("{} rows for {n} frames", rows.len());
+    }
+    let stats = stats.context("dataset_statistics.json has no proprio statistics")?;
+    if stats.q01.len() != dim || stats.q99.len() != dim {
+        bail!("{dim} values a row, statistics for {}", stats.q01.len());
+    }
+    Ok(Some(Proprio { rows, stats }))
 }
 
 /// The statistics under `key`, or the only ones there are.
@@ -183,11 +249,13 @@ pub fn action_tokens(
         .collect()
 }
 
-/// Writes a dataset in the simulator's format, with its statistics computed from `actions`.
+/// Writes a dataset in the simulator's format, with its statistics computed from `actions`
+/// (and `proprio`, a row per frame, when given).
 pub fn write_dataset(
     dir: &Path,
     frames: &[u8],
     actions: &[[f32; ACTION_DIM]],
+    proprio: Option<&[Vec<f32>]>,
     episodes: &[EpisodeInfo],
 ) -> Result<()> {
     let n = actions.len();
@@ -200,7 +268,7 @@ pub fn write_dataset(
         episode[ep.start..ep.start + ep.len].fill(e as u32);
     }
     let flat: Vec<f32> = actions.iter().flatten().copied().collect();
-    let tensors = HashMap::from([
+    let mut tensors = HashMap::from([
         (
             "images".to_string(),
             Tensor::from_slice(frames, (n, IMAGE_SIZE, IMAGE_SIZE, 3), &Device::Cpu)?,
@@ -214,35 +282,54 @@ pub fn write_dataset(
             Tensor::from_vec(episode, n, &Device::Cpu)?,
         ),
     ]);
+    if let Some(rows) = proprio {
+        let dim = rows.first().map_or(0, Vec::len);
+        let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+        tensors.insert(
+            "proprio".to_string(),
+            Tensor::from_vec(flat, (n, dim), &Device::Cpu)?,
+        );
+    }
     candle_core::safetensors::save(&tensors, dir.join("demos.safetensors"))?;
     std::fs::write(
         dir.join("episodes.json"),
         serde_json::to_string_pretty(episodes)?,
     )?;
+    let action_rows: Vec<Vec<f32>> = actions.iter().map(|a| a.to_vec()).collect();
+    let mut entry = json!({
+        "action": column_statistics(&action_rows, [true, true, true, true, true, true, false].to_vec()),
+        "num_transitions": n,
+        "num_trajectories": episodes.len()});
+    if let Some(rows) = proprio {
+        let dim = rows.first().map_or(0, Vec::len);
+        entry["proprio"] = column_statistics(rows, vec![true; dim]);
+    }
+    let stats = json!({ STATS_KEY: entry });
+    std::fs::write(
+        dir.join("dataset_statistics.json"),
+        serde_json::to_string_pretty(&stats)?,
+    )?;
+    Ok(())
+}
+
+/// OpenVLA's statistics of each column: q01, q99, mean, std, min, max, and the mask.
+fn column_statistics(rows: &[Vec<f32>], mask: Vec<bool>) -> Value {
+    let dim = rows.first().map_or(0, Vec::len);
     let column = |d: usize| {
-        let mut v: Vec<f64> = actions.iter().map(|a| a[d] as f64).collect();
+        let mut v: Vec<f64> = rows.iter().map(|a| a[d] as f64).collect();
         v.sort_by(f64::total_cmp);
         v
     };
-    let stat =
-        |f: &dyn Fn(&[f64]) -> f64| (0..ACTION_DIM).map(|d| f(&column(d))).collect::<Vec<_>>();
+    let stat = |f: &dyn Fn(&[f64]) -> f64| (0..dim).map(|d| f(&column(d))).collect::<Vec<_>>();
     let quantile = |q: f64| move |v: &[f64]| v[((v.len() - 1) as f64 * q).round() as usize];
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let std = |v: &[f64]| {
         let m = mean(v);
         (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
     };
-    let stats = json!({STATS_KEY: {
-        "action": {
-            "q01": stat(&quantile(0.01)), "q99": stat(&quantile(0.99)),
-            "mean": stat(&mean), "std": stat(&std),
-            "min": stat(&|v: &[f64]| v[0]), "max": stat(&|v: &[f64]| v[v.len() - 1]),
-            "mask": [true, true, true, true, true, true, false]},
-        "num_transitions": n,
-        "num_trajectories": episodes.len()}});
-    std::fs::write(
-        dir.join("dataset_statistics.json"),
-        serde_json::to_string_pretty(&stats)?,
-    )?;
-    Ok(())
+    json!({
+        "q01": stat(&quantile(0.01)), "q99": stat(&quantile(0.99)),
+        "mean": stat(&mean), "std": stat(&std),
+        "min": stat(&|v: &[f64]| v[0]), "max": stat(&|v: &[f64]| v[v.len() - 1]),
+        "mask": mask})
 }

@@ -2,6 +2,9 @@
 //!
 //! Teacher forcing on `[BOS] + patches + prompt + 7 action tokens`, cross-entropy on the rows
 //! that predict the action tokens (as OpenVLA's labels), AdamW with warmup and cosine decay.
+//! Or OpenVLA-OFT's parallel decoding (`oft_chunk`): `[BOS] + patches (+ proprio) + prompt +
+//! zeroed placeholders + stop`, bidirectional, a chunk of actions from one pass, its discrete
+//! head (the same cross-entropy on every placeholder's row).
 
 pub mod adamw;
 pub mod data;
@@ -9,6 +12,7 @@ pub mod net;
 mod samples;
 pub mod vocab;
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -23,6 +27,7 @@ use crate::synthetic::SplitMix;
 use adamw::AdamW;
 use data::{Dataset, ACTION_DIM};
 use net::TrainModel;
+pub use samples::ActionLayout;
 use samples::{Crops, EpochOrder, Samples, Split};
 
 const BINS: usize = 256;
@@ -59,6 +64,11 @@ pub struct TrainOptions {
     /// Train on random square crops keeping this share of the area (OpenVLA's LIBERO
     /// fine-tunes: 0.9), evaluated on the centre crop; the node then runs with `center_crop`.
     pub random_crop: Option<f32>,
+    /// OFT's parallel decoding of a chunk of this many actions (`None`: OpenVLA's
+    /// autoregressive tokens); the checkpoint gets an `oft_config.json`.
+    pub oft_chunk: Option<usize>,
+    /// OFT: the dataset's proprio as a row after the patches (`proprio_projector.safetensors`).
+    pub proprio: bool,
     pub progress: bool,
 }
 
@@ -84,6 +94,8 @@ impl Default for TrainOptions {
             eval_every: 250,
             holdout: 0.05,
             random_crop: None,
+            oft_chunk: None,
+            proprio: false,
             progress: true,
         }
     }
@@ -103,7 +115,7 @@ pub struct EvalEntry {
     pub step: usize,
     pub loss: f64,
     pub token_accuracy: f64,
-    /// Share of held-out frames whose 7 tokens are all right.
+    /// Share of held-out actions (7 tokens; a chunk has several a frame) all right.
     pub action_accuracy: f64,
     pub frames: usize,
 }
@@ -283,22 +295,24 @@ fn evaluate(
         return Ok(None);
     }
     let (mut loss, mut hits, mut all_right) = (0f64, 0usize, 0usize);
+    let (mut tokens, mut actions) = (0usize, 0usize);
     for chunk in frames.chunks(batch.max(1)) {
         let batch = samples.batch(chunk, &Crops::Centre, &Device::Cpu)?;
         let (l, h) = loss_and_hits(&model.forward(&batch)?, &batch.targets)?;
         loss += l.to_scalar::<f32>()? as f64 * chunk.len() as f64;
         hits += h.iter().filter(|&&x| x).count();
-        all_right += h
-            .chunks(ACTION_DIM)
-            .filter(|a| a.iter().all(|&x| x))
-            .count();
+        tokens += h.len();
+        for action in h.chunks(ACTION_DIM) {
+            all_right += usize::from(action.iter().all(|&x| x));
+            actions += 1;
+        }
     }
     let n = frames.len();
     Ok(Some(EvalEntry {
         step,
         loss: loss / n as f64,
-        token_accuracy: hits as f64 / (n * ACTION_DIM) as f64,
-        action_accuracy: all_right as f64 / n as f64,
+        token_accuracy: hits as f64 / tokens as f64,
+        action_accuracy: all_right as f64 / actions as f64,
         frames: n,
     }))
 }
@@ -313,7 +327,13 @@ fn start_state(
 ) -> Result<TrainState> {
     let state_file = opts.out.join("train_state.json");
     if opts.init_from.is_some() {
-        varmap.clone().load(opts.out.join("model.safetensors"))?;
+        let fresh = load_weights(varmap, &opts.out)?;
+        if !fresh.is_empty() {
+            tracing::info!(
+                "the trained checkpoint has no {}: it starts from its initialization",
+                fresh.join(", ")
+            );
+        }
         tracing::info!("fine-tuning from the trained weights, optimizer moments fresh");
         return Ok(TrainState::default());
     }
@@ -329,8 +349,10 @@ fn start_state(
     }
     let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_file)?)
         .with_context(|| format!("cannot parse {}", state_file.display()))?;
-    let mut varmap = varmap.clone();
-    varmap.load(opts.out.join("model.safetensors"))?;
+    let fresh = load_weights(varmap, &opts.out)?;
+    if !fresh.is_empty() {
+        bail!("{}: no {} to resume", opts.out.display(), fresh.join(", "));
+    }
     optimizer.load(&opts.out.join("train_state.safetensors"), state.step)?;
     tracing::info!(step = state.step, "resumed");
     Ok(state)
@@ -349,7 +371,46 @@ fn copy_trained(from: &Path, out: &Path) -> Result<()> {
         std::fs::copy(from.join(file), out.join(file))
             .with_context(|| format!("cannot copy {} from {}", file, from.display()))?;
     }
+    if from.join(net::PROPRIO_FILE).is_file() {
+        std::fs::copy(from.join(net::PROPRIO_FILE), out.join(net::PROPRIO_FILE))?;
+    }
     Ok(())
+}
+
+/// Sets the var map's variables from `dir`'s `model.safetensors` (and OFT's proprio
+/// projector file); returns the proprio variables it had no value for (a checkpoint trained
+/// without proprio). A missing VLA tensor is an error.
+fn load_weights(varmap: &VarMap, dir: &Path) -> Result<Vec<String>> {
+    let read = |file: &str| -> Result<HashMap<String, Tensor>> {
+        let path = dir.join(file);
+        if !path.is_file() {
+            return Ok(HashMap::new());
+        }
+        candle_core::safetensors::load(&path, &Device::Cpu)
+            .with_context(|| format!("cannot read {}", path.display()))
+    };
+    let model = read("model.safetensors")?;
+    let proprio = read(net::PROPRIO_FILE)?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
+    let mut fresh = Vec::new();
+    for (name, var) in data.iter() {
+        let value =
+            match name.strip_prefix(net::PROPRIO_PREFIX) {
+                Some(short) => proprio.get(short),
+                None => Some(model.get(name).with_context(|| {
+                    format!("{}/model.safetensors has no {name}", dir.display())
+                })?),
+            };
+        match value {
+            Some(v) => var.set(v).with_context(|| format!("{name}: shape"))?,
+            None => fresh.push(name.clone()),
+        }
+    }
+    fresh.sort();
+    Ok(fresh)
 }
 
 /// Writes the weights, the optimizer's moments, train_state.json and training_log.json.
@@ -361,7 +422,7 @@ fn save(
     optimizer: &AdamW,
     state: &TrainState,
 ) -> Result<()> {
-    varmap.save(opts.out.join("model.safetensors"))?;
+    save_weights(varmap, &opts.out)?;
     optimizer.save(&opts.out.join("train_state.safetensors"))?;
     std::fs::write(
         opts.out.join("train_state.json"),
@@ -381,6 +442,27 @@ fn save(
         opts.out.join("training_log.json"),
         serde_json::to_string_pretty(&log)?,
     )?;
+    Ok(())
+}
+
+/// The VLA's variables to `model.safetensors`, OFT's proprio projector's (without the
+/// prefix) to its own file, as OFT's checkpoints have them.
+fn save_weights(varmap: &VarMap, dir: &Path) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
+    let (mut model, mut proprio) = (HashMap::new(), HashMap::new());
+    for (name, var) in data.iter() {
+        match name.strip_prefix(net::PROPRIO_PREFIX) {
+            Some(short) => proprio.insert(short.to_string(), var.as_tensor().clone()),
+            None => model.insert(name.clone(), var.as_tensor().clone()),
+        };
+    }
+    candle_core::safetensors::save(&model, dir.join("model.safetensors"))?;
+    if !proprio.is_empty() {
+        candle_core::safetensors::save(&proprio, dir.join(net::PROPRIO_FILE))?;
+    }
     Ok(())
 }
 
@@ -412,6 +494,40 @@ fn say_eval(bar: &indicatif::ProgressBar, entry: &EvalEntry) {
     }
 }
 
+/// The sequence the options ask for, and the proprio's width; writes OFT's
+/// `oft_config.json` (or removes a stale one).
+fn action_layout(opts: &TrainOptions, dataset: &Dataset) -> Result<(ActionLayout, Option<usize>)> {
+    let oft_file = opts.out.join("oft_config.json");
+    let Some(chunk) = opts.oft_chunk else {
+        if opts.proprio {
+            bail!("proprio is an input of OFT's parallel decoding: give a chunk size too");
+        }
+        if oft_file.is_file() {
+            std::fs::remove_file(&oft_file)?;
+        }
+        return Ok((ActionLayout::Autoregressive, None));
+    };
+    if chunk == 0 {
+        bail!("an OFT chunk holds at least one action");
+    }
+    let proprio_dim = if opts.proprio {
+        let p = dataset
+            .proprio
+            .as_ref()
+            .with_context(|| format!("{} has no proprio to train on", opts.dataset.display()))?;
+        Some(p.stats.q01.len())
+    } else {
+        None
+    };
+    let config = net::oft_config_json(chunk, proprio_dim);
+    std::fs::write(&oft_file, serde_json::to_string_pretty(&config)?)?;
+    let layout = ActionLayout::Parallel {
+        chunk,
+        proprio: opts.proprio,
+    };
+    Ok((layout, proprio_dim))
+}
+
 pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let device = Device::Cpu;
     let dataset = Dataset::open(&opts.dataset, opts.stats_key.as_deref())?;
@@ -429,11 +545,19 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let (config, base_vocab) =
         write_vocabulary_and_config(opts, &dataset, preset, keep_vocabulary)?;
     let tokenizer = PromptTokenizer::from_file(&opts.out.join("tokenizer.json"))?;
-    let samples = Samples::new(&dataset, &tokenizer, base_vocab, &config, opts.random_crop)?;
+    let (layout, proprio_dim) = action_layout(opts, &dataset)?;
+    let samples = Samples::new(
+        &dataset,
+        &tokenizer,
+        base_vocab,
+        &config,
+        layout,
+        opts.random_crop,
+    )?;
     let split = Split::new(&dataset, opts.holdout, opts.seed);
 
     let varmap = VarMap::new();
-    let model = TrainModel::new(&config, &varmap, &device)?;
+    let model = TrainModel::new(&config, proprio_dim, &varmap, &device)?;
     net::initialize(&varmap, opts.seed)?;
     let params = ParamsAdamW {
         lr: opts.lr,

@@ -10,11 +10,12 @@ use serde_json::{json, Value};
 use crate::model::config::OpenVlaConfig;
 use crate::model::linear::LlmWeights;
 use crate::model::llama::Llama;
+use crate::model::oft::ProprioProjector;
 use crate::model::projector::Projector;
 use crate::model::vit::VisionTransformer;
 use crate::synthetic::SplitMix;
 
-use super::data::IMAGE_SIZE;
+use super::data::{ACTION_DIM, IMAGE_SIZE};
 
 pub struct Preset {
     pub name: &'static str,
@@ -106,18 +107,50 @@ pub struct Batch {
     pub rows: Tensor,
     /// `[rows]` the action token each row predicts.
     pub targets: Tensor,
+    /// OFT's parallel decoding (else OpenVLA's causal teacher forcing).
+    pub parallel: Option<ParallelInputs>,
+    /// `[b, proprio_dim]` normalized proprio, one row after each sample's patches.
+    pub proprio: Option<Tensor>,
 }
+
+/// What OFT's bidirectional pass needs beside the ids.
+pub struct ParallelInputs {
+    /// `[b, text_len, 1]`: 0 at the action placeholders, whose embeddings OFT zeroes, else 1.
+    pub kept: Tensor,
+    /// `[b, 1, 1, seq]` additive attention mask: -inf at each sequence's padding.
+    pub key_padding: Tensor,
+}
+
+/// `oft_config.json` of a checkpoint trained with parallel decoding (one camera, OFT's
+/// discrete head: its L1 head is not trained here).
+pub fn oft_config_json(chunk: usize, proprio_dim: Option<usize>) -> Value {
+    json!({"num_images_in_input": 1, "chunk_size": chunk, "action_dim": ACTION_DIM,
+           "proprio_dim": proprio_dim.unwrap_or(0), "use_proprio": proprio_dim.is_some(),
+           "action_head": "discrete"})
+}
+
+/// Where the proprio projector's variables live in the var map; OFT publishes them in a
+/// file of their own ([`PROPRIO_FILE`]) without the prefix.
+pub const PROPRIO_PREFIX: &str = "proprio_projector.";
+pub const PROPRIO_FILE: &str = "proprio_projector.safetensors";
 
 /// The modules of `OpenVla` with their differentiable forwards.
 pub struct TrainModel {
     towers: Vec<(VisionTransformer, [f32; 3], [f32; 3])>,
     projector: Projector,
+    proprio: Option<ProprioProjector>,
     llm: Llama,
 }
 
 impl TrainModel {
-    /// Creates (or, when `varmap` already holds them, reuses) every published tensor.
-    pub fn new(config: &OpenVlaConfig, varmap: &VarMap, device: &Device) -> Result<Self> {
+    /// Creates (or, when `varmap` already holds them, reuses) every published tensor, and
+    /// OFT's proprio projector for `proprio_dim`.
+    pub fn new(
+        config: &OpenVlaConfig,
+        proprio_dim: Option<usize>,
+        varmap: &VarMap,
+        device: &Device,
+    ) -> Result<Self> {
         let vb = VarBuilder::from_varmap(varmap, DType::F32, device);
         let mut towers = Vec::new();
         for (cfg, name) in config.vision_towers()?.iter().zip(TOWER_NAMES) {
@@ -159,11 +192,18 @@ impl TrainModel {
             true,
             vb.pp("projector"),
         )?;
+        let hidden = config.text_config.hidden_size;
+        let proprio = proprio_dim
+            .map(|dim| {
+                ProprioProjector::new(dim, hidden, vb.pp(PROPRIO_PREFIX.trim_end_matches('.')))
+            })
+            .transpose()?;
         let weights = LlmWeights::float(vb.pp("language_model"));
         let llm = Llama::new(&config.text_config, &weights)?;
         Ok(Self {
             towers,
             projector,
+            proprio,
             llm,
         })
     }
@@ -184,14 +224,22 @@ impl TrainModel {
                 .contiguous()?;
             features.push(vit.forward_train(&normed)?);
         }
-        let patches = self.projector.forward(&Tensor::cat(&features, 2)?)?;
-        let hidden = patches.dim(2)?;
-        let text = self.llm.embed(&batch.ids)?.reshape((b, l, hidden))?;
-        let embeddings = Tensor::cat(
-            &[text.narrow(1, 0, 1)?, patches, text.narrow(1, 1, l - 1)?],
-            1,
-        )?;
-        Ok(self.llm.forward_train(&embeddings, &batch.rows)?)
+        let mut prefix = vec![self.projector.forward(&Tensor::cat(&features, 2)?)?];
+        let hidden = prefix[0].dim(2)?;
+        if let (Some(projector), Some(state)) = (&self.proprio, &batch.proprio) {
+            prefix.push(projector.forward(state)?.unsqueeze(1)?);
+        }
+        let mut text = self.llm.embed(&batch.ids)?.reshape((b, l, hidden))?;
+        if let Some(parallel) = &batch.parallel {
+            text = text.broadcast_mul(&parallel.kept)?;
+        }
+        // [BOS] + patches (+ proprio) + the rest of the text, as the engine lays it out.
+        let mut parts = vec![text.narrow(1, 0, 1)?];
+        parts.extend(prefix);
+        parts.push(text.narrow(1, 1, l - 1)?);
+        let embeddings = Tensor::cat(&parts, 1)?;
+        let padding = batch.parallel.as_ref().map(|p| &p.key_padding);
+        Ok(self.llm.forward_train(&embeddings, &batch.rows, padding)?)
     }
 }
 

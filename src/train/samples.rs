@@ -3,23 +3,46 @@
 
 use std::borrow::Cow;
 
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 
 use super::data::{action_tokens, Dataset, ACTION_DIM, IMAGE_SIZE};
-use super::net::Batch;
+use super::net::{Batch, ParallelInputs};
 use super::{permutation, BINS, MAX_EVAL_FRAMES};
+use crate::model::oft::{PLACEHOLDER_TOKEN_ID, STOP_TOKEN_ID};
 use crate::model::{OpenVlaConfig, PromptTokenizer};
 use crate::preprocess::shifted_crop;
+
+/// What a sample's sequence holds after its patches and prompt: OpenVLA's action tokens,
+/// predicted one after the other, or OFT's chunk, decoded in parallel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActionLayout {
+    /// The 7 action tokens as inputs (teacher forcing), causal attention.
+    Autoregressive,
+    /// OFT: a proprio row after the patches (when `proprio`), `chunk` x 7 zeroed placeholders
+    /// and the stop token, bidirectional attention; each placeholder's row before it predicts
+    /// its token, the actions of this frame and the next `chunk - 1` of its episode.
+    Parallel { chunk: usize, proprio: bool },
+}
+
+impl ActionLayout {
+    fn chunk(self) -> usize {
+        match self {
+            Self::Autoregressive => 1,
+            Self::Parallel { chunk, .. } => chunk,
+        }
+    }
+}
 
 /// The frames a run trains and evaluates on, with their token sequences.
 pub(super) struct Samples<'a> {
     dataset: &'a Dataset,
     /// Per episode: the prompt ids, starting with BOS and ending with "▁".
     prompts: Vec<Vec<u32>>,
-    /// Per frame: the 7 target action tokens.
-    targets: Vec<Vec<u32>>,
+    /// Per frame: its 7 target action tokens.
+    tokens: Vec<Vec<u32>>,
     patches: usize,
+    layout: ActionLayout,
     /// OpenVLA's random-crop augmentation: the area each training frame's crop keeps.
     crop_area: Option<f32>,
 }
@@ -38,8 +61,14 @@ impl<'a> Samples<'a> {
         tokenizer: &PromptTokenizer,
         base_vocab: usize,
         config: &OpenVlaConfig,
+        layout: ActionLayout,
         crop_area: Option<f32>,
     ) -> Result<Self> {
+        if matches!(layout, ActionLayout::Parallel { proprio: true, .. })
+            && dataset.proprio.is_none()
+        {
+            bail!("training with proprio, but the dataset has no proprio");
+        }
         Ok(Self {
             dataset,
             prompts: dataset
@@ -47,14 +76,39 @@ impl<'a> Samples<'a> {
                 .iter()
                 .map(|e| tokenizer.encode(&e.instruction))
                 .collect::<Result<Vec<_>>>()?,
-            targets: dataset
+            tokens: dataset
                 .actions
                 .iter()
                 .map(|a| action_tokens(a, &dataset.stats, base_vocab, BINS))
                 .collect(),
             patches: config.vision_towers()?[0].num_patches(),
+            layout,
             crop_area,
         })
+    }
+
+    /// Frame `i`'s target tokens: its action's, and in a chunk the next ones of its episode
+    /// (its last action repeated past the end).
+    fn targets(&self, i: usize) -> impl Iterator<Item = u32> + '_ {
+        let last = self.dataset.episode_last(i);
+        (0..self.layout.chunk()).flat_map(move |k| self.tokens[(i + k).min(last)].iter().copied())
+    }
+
+    /// The text after the patches (and proprio row): the prompt, then the action inputs.
+    fn text(&self, i: usize) -> Vec<u32> {
+        let prompt = &self.prompts[self.dataset.episode_of[i] as usize];
+        match self.layout {
+            // The last action token is only predicted, never an input.
+            ActionLayout::Autoregressive => {
+                let inputs = &self.tokens[i][..ACTION_DIM - 1];
+                prompt.iter().chain(inputs).copied().collect()
+            }
+            ActionLayout::Parallel { chunk, .. } => {
+                let placeholders = std::iter::repeat_n(PLACEHOLDER_TOKEN_ID, chunk * ACTION_DIM);
+                let text = prompt.iter().copied().chain(placeholders);
+                text.chain([STOP_TOKEN_ID]).collect()
+            }
+        }
     }
 
     /// Frame `i` as the towers get it: cropped (when training with crops) at `shift`.
@@ -72,35 +126,44 @@ impl<'a> Samples<'a> {
     }
 
     pub(super) fn batch(&self, frames: &[usize], crops: &Crops, device: &Device) -> Result<Batch> {
-        let text: Vec<Vec<u32>> = frames
-            .iter()
-            .map(|&i| {
-                let prompt = &self.prompts[self.dataset.episode_of[i] as usize];
-                // The last action token is only predicted, never an input.
-                let inputs = &self.targets[i][..ACTION_DIM - 1];
-                prompt.iter().chain(inputs).copied().collect()
-            })
-            .collect();
+        let text: Vec<Vec<u32>> = frames.iter().map(|&i| self.text(i)).collect();
         let text_len = text.iter().map(Vec::len).max().unwrap_or(0);
-        let seq = self.patches + text_len;
-        let mut ids = Vec::with_capacity(frames.len() * text_len);
-        let mut rows = Vec::new();
-        let mut targets = Vec::new();
-        let mut pixels = Vec::with_capacity(frames.len() * IMAGE_SIZE * IMAGE_SIZE * 3);
+        let (parallel, proprio) = match self.layout {
+            ActionLayout::Autoregressive => (false, false),
+            ActionLayout::Parallel { proprio, .. } => (true, proprio),
+        };
+        let extra = usize::from(proprio);
+        let seq = self.patches + extra + text_len;
+        let actions = self.layout.chunk() * ACTION_DIM;
+        let n = frames.len();
+        let mut ids = Vec::with_capacity(n * text_len);
+        let (mut rows, mut targets) = (Vec::new(), Vec::new());
+        let (mut kept, mut padding, mut states) = (Vec::new(), Vec::new(), Vec::new());
+        let mut pixels = Vec::with_capacity(n * IMAGE_SIZE * IMAGE_SIZE * 3);
         for (b, (&i, t)) in frames.iter().zip(&text).enumerate() {
             let shift = match crops {
                 Crops::Centre => (0.5, 0.5),
                 Crops::Shifted(shifts) => shifts[b],
             };
             ids.extend(t.iter().copied().chain(std::iter::repeat(0)).take(text_len));
-            // Text id k >= 1 sits at position patches + k: the last prompt row predicts token 0.
-            let prompt_len = t.len() - (ACTION_DIM - 1);
-            let first = b * seq + self.patches + prompt_len - 1;
-            rows.extend((0..ACTION_DIM).map(|j| (first + j) as u32));
-            targets.extend_from_slice(&self.targets[i]);
+            let prompt_len = self.prompts[self.dataset.episode_of[i] as usize].len();
+            // Text id k >= 1 sits at position patches + extra + k: the last prompt row
+            // predicts the first action token, each row the next one.
+            let first = b * seq + self.patches + extra + prompt_len - 1;
+            rows.extend((0..actions).map(|j| (first + j) as u32));
+            targets.extend(self.targets(i));
             pixels.extend_from_slice(&self.pixels(i, shift)?);
+            if parallel {
+                // OFT zeroes its placeholders' embeddings and attends over the real rows only.
+                kept.extend((0..text_len).map(|k| f32::from(k < prompt_len || k == t.len() - 1)));
+                let real = self.patches + extra + t.len();
+                padding.extend((0..seq).map(|k| if k < real { 0.0 } else { f32::NEG_INFINITY }));
+            }
+            if proprio {
+                let p = self.dataset.proprio.as_ref().context("no proprio")?;
+                states.extend(p.normalized(i));
+            }
         }
-        let n = frames.len();
         Ok(Batch {
             frames: Tensor::from_vec(pixels, (n, IMAGE_SIZE, IMAGE_SIZE, 3), device)?
                 .to_dtype(DType::F32)?,
@@ -108,6 +171,17 @@ impl<'a> Samples<'a> {
             text_len,
             rows: Tensor::new(rows, device)?,
             targets: Tensor::new(targets, device)?,
+            parallel: parallel
+                .then(|| -> Result<ParallelInputs> {
+                    Ok(ParallelInputs {
+                        kept: Tensor::from_vec(kept, (n, text_len, 1), device)?,
+                        key_padding: Tensor::from_vec(padding, (n, 1, 1, seq), device)?,
+                    })
+                })
+                .transpose()?,
+            proprio: proprio
+                .then(|| Tensor::from_vec(states.clone(), (n, states.len() / n), device))
+                .transpose()?,
         })
     }
 }

@@ -311,13 +311,19 @@ assert np.all(executed[:, :6].max(0) - executed[:, :6].min(0) <= bound + 1e-9)
 assert np.all(Perturbation(0.0, 0.5, seed=7).apply(expert) == expert)
 
 # Two generation dirs merged into one dataset, with the statistics of the checkpoint it
-# fine-tunes (not recomputed): the tasks' demos from both, in task order.
+# fine-tunes (not recomputed) and the proprio's (recorded with the demo, or added beside
+# it): the tasks' demos from both, in task order.
 out, rng = sys.argv[2], np.random.default_rng(0)
-for root, task, perturb in (("clean", 0, None), ("dart", 0, 0.3), ("dart", 1, 0.3)):
+proprio = rng.uniform(-1, 1, (9, 8))
+for k, (root, task, perturb) in enumerate((("clean", 0, None), ("dart", 0, 0.3), ("dart", 1, 0.3))):
     shard = os.path.join(out, root, "shards", f"task_{task:02d}")
     os.makedirs(shard, exist_ok=True)
-    np.savez(os.path.join(shard, "demo_0000.npz"), frames=rng.integers(0, 255, (3, 256, 256, 3), np.uint8),
-             actions=rng.uniform(-1, 1, (3, 7)).astype(np.float32), state=np.zeros(9))
+    demo = os.path.join(shard, "demo_0000.npz")
+    extra = {"proprio": proprio[3 * k:3 * k + 3]} if perturb else {}
+    np.savez(demo, frames=rng.integers(0, 255, (3, 256, 256, 3), np.uint8),
+             actions=rng.uniform(-1, 1, (3, 7)).astype(np.float32), state=np.zeros(9), **extra)
+    if not perturb:
+        np.save(make_demos.proprio_path(demo), proprio[:3])
     row = {"index": 0, "seed": 5 + task, "success": True, "steps": 3, "file": "demo_0000.npz"}
     row.update({"perturb": perturb} if perturb else {})
     open(os.path.join(shard, "log.jsonl"), "w").write(json.dumps(row) + "\n")
@@ -327,7 +333,11 @@ make_demos.main(["--merge-only", "--out", os.path.join(out, "clean"), "--merge-w
                  "--stats-from", stats, "--dataset", os.path.join(out, "merged"), "--demos-per-task", "1"])
 episodes = json.load(open(os.path.join(out, "merged", "episodes.json")))
 assert [(e["task"], e["perturb"], e["start"]) for e in episodes] == [(0, 0.0, 0), (0, 0.3, 3), (1, 0.3, 6)], episodes
-assert json.load(open(os.path.join(out, "merged", "dataset_statistics.json"))) == json.load(open(stats))
+merged = json.load(open(os.path.join(out, "merged", "dataset_statistics.json")))["libero_spatial_no_noops"]
+assert merged["action"] == json.load(open(stats))["libero_spatial_no_noops"]["action"]
+assert np.allclose(merged["proprio"]["q99"], np.quantile(proprio, 0.99, axis=0)) and merged["proprio"]["mask"] == [True] * 8
+import dataset
+assert np.allclose(dataset.read_safetensors(os.path.join(out, "merged", "demos.safetensors"))["proprio"], proprio)
 print("ok")
 """
 
@@ -335,7 +345,7 @@ print("ok")
 def test_dart_demos_perturb_the_arm_and_merge_with_the_clean_ones(tmp_path):
     """make_demos.py --perturb: the noise the arm executes (the demo keeps the expert's action),
     and --merge-with / --stats-from: clean and DART shards into one dataset with a fine-tuned
-    checkpoint's statistics."""
+    checkpoint's action statistics and the proprio's."""
     require_libero()
     env = dict(os.environ, MUJOCO_GL="egl")
     env.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)

@@ -131,6 +131,14 @@ pub struct TrainArgs {
     /// center_crop true.
     #[arg(long, value_parser = crop_area)]
     random_crop: Option<f32>,
+    /// OpenVLA-OFT's architecture: parallel decoding of a chunk of this many actions
+    /// (bidirectional, zeroed placeholders, its discrete head); writes oft_config.json.
+    /// LIBERO's OFT runs 8 open loop
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=64))]
+    oft_chunk: Option<u64>,
+    /// With --oft-chunk: the dataset's proprio as a row after the patches (OFT's proprio projector)
+    #[arg(long, requires = "oft_chunk")]
+    proprio: bool,
 }
 
 fn crop_area(text: &str) -> Result<f32, String> {
@@ -341,6 +349,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
         eval_every: args.eval_every,
         holdout: args.holdout,
         random_crop: args.random_crop,
+        oft_chunk: args.oft_chunk.map(|k| k as usize),
+        proprio: args.proprio,
         ..Default::default()
     };
     let state = gated_vla::train::train(&opts)?;
