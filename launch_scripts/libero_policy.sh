@@ -60,9 +60,11 @@ done
 VENV=${LIBERO_VENV:-$ROOT/.venv-libero}
 [[ -x $VENV/bin/python ]] || die "no LIBERO venv at $VENV: run launch_scripts/libero_venv.sh"
 PY=$VENV/bin/python
+# The count is the last line: LIBERO prints its own [info] lines on import.
 TASKS=$("$PY" -c "
 import sys; sys.path.insert(0, 'launch_scripts/libero')
-import envs; print(envs.load_suite('$SUITE').n_tasks)" 2>/dev/null) || die "no LIBERO suite $SUITE"
+import envs; print(envs.load_suite('$SUITE').n_tasks)" 2>/dev/null | tail -n 1) || die "no LIBERO suite $SUITE"
+[[ $TASKS =~ ^[0-9]+$ ]] || die "no LIBERO suite $SUITE"
 
 # Demos into DIR, one process per slice of the tasks (the simulator is single-threaded).
 generate() {
@@ -105,10 +107,10 @@ fi
 . launch_scripts/build_deps.sh
 cargo build --release --quiet --bin gvla
 ARGS=(--dataset "$DATASET" --out "$OUT/$NAME" --preset sim-tiny --steps "$STEPS" --random-crop 0.9
-    --eval-every 1000 --resume)
+    --eval-every 1000)
 [[ -z $OFT ]] || ARGS+=(--oft-chunk "$OFT" --proprio)
 # Fine-tuning starts once; after that the run resumes.
-[[ -z $INIT || -f $OUT/$NAME/train_state.json ]] || ARGS+=(--init-from "$INIT")
+if [[ -n $INIT && ! -f $OUT/$NAME/train_state.json ]]; then ARGS+=(--init-from "$INIT"); else ARGS+=(--resume); fi
 "${CARGO_TARGET_DIR:-target}/release/gvla" train "${ARGS[@]}" "${TRAIN[@]}"
 cat >"$OUT/$NAME/node_params.yaml" <<'EOF'
 # How this checkpoint's frames were prepared in training (launch_scripts/libero_policy.sh:
