@@ -16,8 +16,9 @@
 # tflops_per_step, ratio_to_full, gate_rate, and per task), OUT/node.log. OUT defaults to
 # build/libero_eval/SUITE.
 #
-# Without --checkpoint the node runs the LIBERO policy trained here
-# (tests/fixtures/libero-policy, remade by launch_scripts/libero_policy.sh). A checkpoint
+# Without --checkpoint the node runs the LIBERO policy trained here, OpenVLA-OFT's architecture
+# with proprio and chunks of 4 (tests/fixtures/libero-policy-oft, remade by
+# launch_scripts/libero_policy.sh; tests/fixtures/libero-policy is its OpenVLA start). A checkpoint
 # folder's node_params.yaml, when it has one, says how its frames were prepared; without it
 # the node gets OpenVLA's LIBERO frame preparation (image_pipeline tf_eval, center_crop true),
 # as the official fine-tunes need. --params-file (e.g. params/openvla_7b_libero.yaml) comes
@@ -57,7 +58,7 @@ while (($#)); do
     esac
 done
 [ -n "$SUITE" ] || die 2 "--suite is required (libero_spatial, libero_object, libero_goal, libero_10, libero_90)"
-CHECKPOINT=${CHECKPOINT:-$ROOT/tests/fixtures/libero-policy}
+CHECKPOINT=${CHECKPOINT:-$ROOT/tests/fixtures/libero-policy-oft}
 [ -d "$CHECKPOINT" ] || die 2 "no checkpoint folder $CHECKPOINT"
 CHECKPOINT=$(realpath "$CHECKPOINT")
 BRIDGE+=(--checkpoint "$CHECKPOINT")

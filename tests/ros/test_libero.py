@@ -21,14 +21,15 @@ from rclpy.parameter_client import AsyncParameterClient
 from rosbags.highlevel import AnyReader
 
 from conftest import GVLA_BIN, INBOX, NODE_BIN, ROOT
-from gated_vla_msgs.msg import Action, CacheDiagnostics
+from gated_vla_msgs.msg import Action, ActionChunk, CacheDiagnostics
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import Image, JointState
 
 LIBERO_VENV = Path(os.environ.get("LIBERO_VENV", ROOT / ".venv-libero"))
 MSGS = Path(os.environ.get("GATED_VLA_LIBERO_MSGS_DIR", ROOT / "build" / "gated_vla_msgs-libero"))
 EVAL = ROOT / "launch_scripts" / "libero_eval.sh"
 LIBERO_POLICY = ROOT / "tests" / "fixtures" / "libero-policy"
+LIBERO_OFT_POLICY = ROOT / "tests" / "fixtures" / "libero-policy-oft"
 BRIDGE = ROOT / "launch_scripts" / "libero_bridge.py"
 STEPS = 30
 SECOND = 1_000_000_000
@@ -67,8 +68,10 @@ class Observer:
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self.frames, self.actions, self.cache, self.clock = [], [], [], []
+        self.chunks, self.proprio = [], []
         for kind, topic, inbox in [(Image, "/camera/image_raw", self.frames), (Action, "/vla/action", self.actions),
-                                   (CacheDiagnostics, "/vla/cache_diagnostics", self.cache), (Clock, "/clock", self.clock)]:
+                                   (CacheDiagnostics, "/vla/cache_diagnostics", self.cache), (Clock, "/clock", self.clock),
+                                   (ActionChunk, "/vla/action_chunk", self.chunks), (JointState, "/vla/proprio", self.proprio)]:
             self.node.create_subscription(kind, topic, lambda m, box=inbox: box.append(m), INBOX)
 
     def spin_while(self, proc, timeout, hook=None):
@@ -91,9 +94,11 @@ def stamp(msg):
     return msg.header.stamp.sec * SECOND + msg.header.stamp.nanosec
 
 
-def run_eval(domain, out, observer, *args, timeout=240):
+def run_eval(domain, out, observer, *args, timeout=240, checkpoint=LIBERO_POLICY):
+    """libero_eval.sh on the first start state; the OpenVLA policy unless told (the default
+    checkpoint is the OFT one, whose chunks have their own test)."""
     proc = subprocess.Popen([str(EVAL), *TASK, "--init-states", "0", "--modes", "gated", "--max-steps", str(STEPS),
-                             "--out", str(out), "--no-progress", *args],
+                             "--checkpoint", str(checkpoint), "--out", str(out), "--no-progress", *args],
                             env=libero_env(domain), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     observer.spin_while(proc, timeout)
     stdout, stderr = proc.communicate()
@@ -114,7 +119,7 @@ def check_bag(bag, out, observer):
     assert counts == {"/vla/instruction": 1, "/camera/image_raw": len(observer.frames)}, counts
     assert all(t == s for t, s in frames), "logged at the frames' stamps"
     threshold = observer.cache[0].margin_threshold
-    # libero_eval.sh's default checkpoint, its frames prepared as its node_params.yaml says.
+    # The OpenVLA policy the episode ran, its frames prepared as its node_params.yaml says.
     replay = subprocess.run([str(GVLA_BIN), "replay", "--bag", str(bag), "--out", str(out), "--modes", "gated",
                              "--checkpoint", str(LIBERO_POLICY), "--image-pipeline", "hf_processor", "--center-crop",
                              "--thresholds", f"{threshold:g}", "--episode-per-instruction"],
@@ -195,6 +200,30 @@ def test_one_libero_episode_in_lockstep_through_the_node(domain, tmp_path):
         run_eval(domain, out, observer)
         assert len((out / "episodes.jsonl").read_text().splitlines()) == 1
         assert len(observer.frames) == before
+    finally:
+        observer.close()
+
+
+def test_the_oft_policy_sends_proprio_and_runs_each_chunk_open_loop(domain, tmp_path):
+    """The shipped OFT policy (libero_eval.sh's default): OFT's 8-D proprio beside each frame,
+    one chunk of 4 answering it, its rows applied open loop before the next frame."""
+    require_libero()
+    out = tmp_path / "oft"
+    observer = Observer(domain)
+    try:
+        run_eval(domain, out, observer, checkpoint=LIBERO_OFT_POLICY)
+        (rec,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+        assert rec["fault"] is False and rec["reason"] in ("success", "max_steps")
+        queries = -(-rec["steps"] // 4)
+        assert rec["queries"] == queries == len(observer.frames) == len(observer.chunks), (rec, len(observer.frames))
+        stamps = [stamp(f) for f in observer.frames]
+        # Four env steps (50 ms each) between frames: the chunk's rows, open loop.
+        assert np.all(np.diff(stamps) == 4 * SECOND // 20), np.diff(stamps)
+        assert sorted(stamp(c) for c in observer.chunks) == stamps
+        assert sorted(stamp(p) for p in observer.proprio) == stamps
+        assert all(len(p.position) == 8 for p in observer.proprio)
+        trace = json.loads((out / rec["trace"]).read_text())
+        assert [t["rows"] for t in trace] == [4] * queries
     finally:
         observer.close()
 
