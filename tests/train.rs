@@ -117,6 +117,22 @@ fn decoder_for(dataset: &Dataset, base_vocab: usize) -> ActionDecoder {
     ActionDecoder::new(&config, &norm_stats, None).unwrap()
 }
 
+/// The trained checkpoint in `dir` in a full-mode engine, with its base vocabulary size.
+fn full_engine(dir: &Path) -> (Engine, usize) {
+    let ckpt = Checkpoint::open(dir).unwrap();
+    let load = gated_vla::model::LoadOptions::float(DType::F32);
+    let model = OpenVla::load(&ckpt, &load, &Device::Cpu).unwrap();
+    let base = model.config.base_vocab_size();
+    let config = EngineConfig {
+        cache: CacheConfig {
+            mode: CacheMode::Full,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    (Engine::new(model, &ckpt, config).unwrap(), base)
+}
+
 #[test]
 fn action_tokens_invert_the_decoder() {
     let dir = tempfile::tempdir().unwrap();
@@ -196,22 +212,7 @@ fn overfitting_a_tiny_dataset_reproduces_its_targets_through_the_engine() {
     assert!(last < 0.1 * first, "loss {first} -> {last}");
     assert_eq!(state.log.last().unwrap().token_accuracy, 1.0);
 
-    let ckpt = Checkpoint::open(out.path()).unwrap();
-    let model = OpenVla::load(
-        &ckpt,
-        &gated_vla::model::LoadOptions::float(DType::F32),
-        &Device::Cpu,
-    )
-    .unwrap();
-    let base = model.config.base_vocab_size();
-    let config = EngineConfig {
-        cache: CacheConfig {
-            mode: CacheMode::Full,
-            ..Default::default()
-        },
-        ..Default::default()
-    };
-    let mut engine = Engine::new(model, &ckpt, config).unwrap();
+    let (mut engine, base) = full_engine(out.path());
     let dataset = Dataset::open(data.path(), None).unwrap();
     for frame in [0, 3] {
         let image = RgbImage::from_raw(224, 224, dataset.frame(frame).unwrap().to_vec()).unwrap();
@@ -425,18 +426,7 @@ fn oft_parallel_decoding_with_proprio_trains_from_an_openvla_checkpoint_and_runs
     // The engine's OFT pass (bidirectional, zeroed placeholders, the proprio row) gives the
     // chunk it was trained on: this frame's action and the next, the last one repeated at
     // the episode's end.
-    let ckpt = Checkpoint::open(oft.path()).unwrap();
-    let load = gated_vla::model::LoadOptions::float(DType::F32);
-    let model = OpenVla::load(&ckpt, &load, &Device::Cpu).unwrap();
-    let base = model.config.base_vocab_size();
-    let config = EngineConfig {
-        cache: CacheConfig {
-            mode: CacheMode::Full,
-            ..Default::default()
-        },
-        ..Default::default()
-    };
-    let mut engine = Engine::new(model, &ckpt, config).unwrap();
+    let (mut engine, base) = full_engine(oft.path());
     let dataset = Dataset::open(data.path(), None).unwrap();
     let proprio = dataset.proprio.as_ref().unwrap();
     for frame in [0, 1, 3] {

@@ -180,7 +180,10 @@ impl<'a> Samples<'a> {
                 })
                 .transpose()?,
             proprio: proprio
-                .then(|| Tensor::from_vec(states.clone(), (n, states.len() / n), device))
+                .then(|| {
+                    let dim = states.len() / n;
+                    Tensor::from_vec(states, (n, dim), device)
+                })
                 .transpose()?,
         })
     }
