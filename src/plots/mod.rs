@@ -5,17 +5,21 @@
 
 pub mod contact_sheet;
 pub mod gating_trace;
+pub mod libero;
 pub mod overlay;
 
+use std::ops::Range;
+use std::path::Path;
 use std::sync::Once;
 
-use std::ops::Range;
+use anyhow::{anyhow, Context, Result};
 
 use plotters::chart::{ChartBuilder, ChartContext, SeriesLabelPosition};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::{CoordTranslate, Shift};
 use plotters::prelude::{
-    Cartesian2d, Color, DrawingArea, DrawingBackend, BLACK, TRANSPARENT, WHITE,
+    BitMapBackend, Cartesian2d, Color, DrawingArea, DrawingBackend, IntoDrawingArea, BLACK,
+    TRANSPARENT, WHITE,
 };
 use plotters::style::{FontStyle, RGBColor};
 
@@ -28,6 +32,22 @@ pub const GATE_COLOR: RGBColor = RGBColor(214, 39, 40);
 pub const CACHE_COLOR: RGBColor = RGBColor(148, 103, 189);
 
 pub type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
+pub type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+
+/// Draws a `w` x `h` picture with `draw` and writes it as a PNG at `path`.
+pub fn save_png(path: &Path, (w, h): (u32, u32), draw: impl Fn(&Area) -> DrawResult) -> Result<()> {
+    let mut buf = vec![0u8; w as usize * h as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        draw(&root).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        root.present()
+            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    }
+    image::RgbImage::from_raw(w, h, buf)
+        .context("plot buffer size")?
+        .save(path)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
 
 /// Registers the embedded font once, so plots have text without a system font.
 pub fn register_font() {

@@ -3,8 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, Context, Result};
-use plotters::coord::Shift;
+use anyhow::{Context, Result};
 use plotters::prelude::*;
 
 use super::results::{EpisodeResult, RunSummary};
@@ -12,7 +11,8 @@ use crate::plots::gating_trace::{
     draw as draw_trace, Band, GatingTrace, Panel, Series, TracePoint,
 };
 use crate::plots::{
-    compute_chart, draw_legend, register_font, DrawResult, CACHE_COLOR, FULL_COLOR, GATED_COLOR,
+    compute_chart, draw_legend, register_font, save_png, Area, DrawResult, CACHE_COLOR, FULL_COLOR,
+    GATED_COLOR,
 };
 use crate::policy::CacheMode;
 
@@ -23,22 +23,6 @@ const GATED_COLORS: [RGBColor; 5] = [
     RGBColor(23, 190, 207),
     RGBColor(188, 189, 34),
 ];
-type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
-
-fn save_png(path: &Path, (w, h): (u32, u32), draw: impl Fn(&Area) -> DrawResult) -> Result<()> {
-    let mut buf = vec![0u8; w as usize * h as usize * 3];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        draw(&root).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-        root.present()
-            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
-    }
-    image::RgbImage::from_raw(w, h, buf)
-        .context("plot buffer size")?
-        .save(path)
-        .with_context(|| format!("cannot write {}", path.display()))
-}
-
 /// Full grey, VLA-Cache purple, each gated θ_m its own colour.
 fn color_of(s: &RunSummary, gated: &mut usize) -> RGBColor {
     match s.spec.mode {

@@ -2,6 +2,7 @@
 
 mod calibrate;
 mod common;
+mod libero;
 mod predict;
 mod replay;
 mod sim;
@@ -13,6 +14,7 @@ use clap::{Parser, Subcommand};
 use gated_vla::runtime::DeviceError;
 
 use calibrate::{calibrate_cmd, CalibrateArgs};
+use libero::{libero_plots, LiberoPlotsArgs};
 use predict::{predict, PredictArgs};
 use replay::{replay, ReplayArgs};
 use sim::{sim_demos, sim_eval, sim_render, SimDemosArgs, SimEvalArgs, SimRenderArgs};
@@ -64,6 +66,10 @@ pub enum Command {
     /// The simulated tabletop: expert demos, rendered episodes, closed-loop evaluation.
     #[command(subcommand)]
     Sim(SimCommand),
+    /// The pictures of LIBERO evaluations (launch_scripts/libero_eval.sh's folders): success
+    /// against compute with 95% intervals, and the gating trace of a gated episode against
+    /// full from the same start state.
+    LiberoPlots(LiberoPlotsArgs),
     /// Train a small OpenVLA on a simulator demo dataset; writes a checkpoint in the published
     /// layout (config.json, model.safetensors, tokenizer.json) plus the state to resume from.
     Train(TrainArgs),
@@ -159,6 +165,7 @@ fn main() -> ExitCode {
         Command::Sim(SimCommand::Demos(args)) => sim_demos(args),
         Command::Sim(SimCommand::Render(args)) => sim_render(args),
         Command::Sim(SimCommand::Eval(args)) => sim_eval(args),
+        Command::LiberoPlots(args) => libero_plots(args),
         Command::Train(args) => train(args),
         Command::Quantize(args) => quantize(args),
         Command::RandomCheckpoint(args) => random_checkpoint_cmd(args),

@@ -8,7 +8,9 @@ use anyhow::{Context, Result};
 use plotters::prelude::*;
 
 use super::{Calibration, CurvePoint, HISTOGRAM_BINS};
-use crate::plots::{draw_legend, register_font, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS};
+use crate::plots::{
+    draw_legend, register_font, save_png, FULL_COLOR, GATED_COLOR, GATE_COLOR, SANS,
+};
 
 /// The node's parameters for the chosen θ_m, with the patch selection it was chosen under.
 /// Floats are written with a decimal point (`1.0`, not `1`): ROS refuses an integer for a
@@ -126,18 +128,7 @@ pub(super) fn write(out: &Path, c: &Calibration) -> Result<Vec<PathBuf>> {
 /// The curve against θ_m over the histogram of full inference's margins.
 fn plot(path: &Path, c: &Calibration) -> Result<()> {
     register_font();
-    let (w, h) = (1000u32, 620u32);
-    let mut buf = vec![0u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        draw(&root, c).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        root.present()
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    }
-    image::RgbImage::from_raw(w, h, buf)
-        .context("plot buffer size")?
-        .save(path)
-        .with_context(|| format!("cannot write {}", path.display()))
+    save_png(path, (1000, 620), |root| draw(root, c))
 }
 
 fn draw<DB: DrawingBackend>(
