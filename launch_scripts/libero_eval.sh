@@ -13,7 +13,8 @@
 # resumed run needs a new BAG.
 # Results: OUT/episodes.jsonl (one line per episode, appended as each ends: a rerun resumes),
 # OUT/traces/, OUT/table.json (`runs`: per mode episodes, successes, 95% Wilson interval,
-# tflops_per_step, ratio_to_full, gate_rate, and per task), OUT/node.log. OUT defaults to
+# tflops_per_step, ratio_to_full, gate_rate, and per task), OUT/node.log, and the plots
+# (`gvla libero-plots`: OUT/accuracy_compute.png, OUT/gating_trace.png). OUT defaults to
 # build/libero_eval/SUITE.
 #
 # Without --checkpoint the node runs the LIBERO policy trained here, OpenVLA-OFT's architecture
@@ -144,5 +145,14 @@ rc=$?
 set -e
 if ((rc == 3)) && ! kill -0 "$NODE_PID" 2>/dev/null; then
     echo "libero_eval: the node exited during the run (see $LOG); rerun to resume" >&2
+fi
+# The pictures: success against compute, and a gated episode's gating trace.
+if ((rc == 0)); then
+    GVLA=$(dirname "$NODE_BIN")/gvla
+    if [ -x "$GVLA" ]; then
+        "$GVLA" libero-plots "$OUT" >/dev/null || echo "libero_eval: the plots failed (the table stands)" >&2
+    else
+        echo "libero_eval: plots: no $GVLA beside the node; cargo build --release --bin gvla, then target/release/gvla libero-plots $OUT" >&2
+    fi
 fi
 exit $rc

@@ -191,6 +191,8 @@ def test_one_libero_episode_in_lockstep_through_the_node(domain, tmp_path):
         assert abs(run["tflops_per_step"] - rec["tflops"] / rec["queries"]) < 1e-12
         assert run["per_task"][0]["task"] == 0 and run["per_task"][0]["episodes"] == 1
         assert table["suite"] == "libero_spatial" and table["max_steps"] == STEPS and table["episodes_done"] == 1
+        # The pictures (gvla libero-plots): success against compute, the gated episode's trace.
+        assert all((out / png).stat().st_size > 10_000 for png in ("accuracy_compute.png", "gating_trace.png"))
         check_bag(bag, tmp_path / "replay", observer)
         print(f"LIBERO episode: {took:.1f} s for {STEPS} steps through the node "
               f"(record: {rec['wall_s']} s, {json.dumps(rec['time_s'])})")
