@@ -30,6 +30,14 @@ pub const FULL_COLOR: RGBColor = RGBColor(150, 150, 150);
 pub const GATED_COLOR: RGBColor = RGBColor(31, 119, 180);
 pub const GATE_COLOR: RGBColor = RGBColor(214, 39, 40);
 pub const CACHE_COLOR: RGBColor = RGBColor(148, 103, 189);
+/// Gated runs side by side (one per θ_m), the first in the gated colour.
+pub const GATED_COLORS: [RGBColor; 5] = [
+    GATED_COLOR,
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(23, 190, 207),
+    RGBColor(188, 189, 34),
+];
 
 pub type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
 pub type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;

@@ -12,17 +12,10 @@ use crate::plots::gating_trace::{
 };
 use crate::plots::{
     compute_chart, draw_legend, register_font, save_png, Area, DrawResult, CACHE_COLOR, FULL_COLOR,
-    GATED_COLOR,
+    GATED_COLORS,
 };
 use crate::policy::CacheMode;
 
-const GATED_COLORS: [RGBColor; 5] = [
-    GATED_COLOR,
-    RGBColor(44, 160, 44),
-    RGBColor(255, 127, 14),
-    RGBColor(23, 190, 207),
-    RGBColor(188, 189, 34),
-];
 /// Full grey, VLA-Cache purple, each gated θ_m its own colour.
 fn color_of(s: &RunSummary, gated: &mut usize) -> RGBColor {
     match s.spec.mode {

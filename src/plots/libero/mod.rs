@@ -14,7 +14,7 @@ use serde::Deserialize;
 use super::gating_trace::{draw as draw_trace, Band, GatingTrace, Panel, Series, TracePoint};
 use super::{
     compute_chart, draw_legend, register_font, save_png, Area, DrawResult, CACHE_COLOR, FULL_COLOR,
-    GATED_COLOR,
+    GATED_COLORS,
 };
 
 /// `table.json`: the evaluation's settings and one run per mode.
@@ -22,6 +22,14 @@ use super::{
 pub struct EvalTable {
     pub suite: String,
     pub runs: Vec<ModeRun>,
+    #[serde(default)]
+    pub node_params: NodeParams,
+}
+
+/// What the node was told beyond its defaults, of what the plots name.
+#[derive(Debug, Default, Deserialize)]
+pub struct NodeParams {
+    pub margin_threshold: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -131,11 +139,15 @@ impl Evaluation {
     }
 }
 
-fn mode_color(mode: &str) -> RGBColor {
+/// Full grey, VLA-Cache purple, each gated run its own colour.
+fn mode_color(mode: &str, gated: &mut usize) -> RGBColor {
     match mode {
         "full" => FULL_COLOR,
         "vla_cache" => CACHE_COLOR,
-        _ => GATED_COLOR,
+        _ => {
+            *gated += 1;
+            GATED_COLORS[(*gated - 1) % GATED_COLORS.len()]
+        }
     }
 }
 
@@ -148,7 +160,7 @@ fn accuracy_compute(root: &Area, evals: &[Evaluation]) -> DrawResult {
                 .runs
                 .iter()
                 .filter(|r| r.episodes > 0)
-                .map(move |r| (e.table.suite.as_str(), r))
+                .map(move |r| (&e.table, r))
         })
     };
     let x = |r: &ModeRun| 100.0 * r.ratio_to_full.unwrap_or(1.0);
@@ -163,24 +175,31 @@ fn accuracy_compute(root: &Area, evals: &[Evaluation]) -> DrawResult {
         ((x_lo - 10.0).max(0.0)..105f64, -4f64..108f64),
         "success rate, % (bars: 95% interval)",
     )?;
-    for (suite, r) in runs() {
-        let (x, color) = (x(r), mode_color(&r.mode));
+    let mut gated = 0;
+    for (table, r) in runs() {
+        let (x, color) = (x(r), mode_color(&r.mode, &mut gated));
         let (lo, hi) = (100.0 * r.ci95[0], 100.0 * r.ci95[1]);
         let y = 100.0 * r.successes as f64 / r.episodes as f64;
         chart.draw_series(std::iter::once(PathElement::new(
             vec![(x, lo), (x, hi)],
             color.stroke_width(2),
         )))?;
-        let gate = r
-            .gate_rate
-            .filter(|_| r.mode == "gated")
-            .map(|g| format!(", gate rate {:.0}%", 100.0 * g))
-            .unwrap_or_default();
+        let (theta, gate) = match (r.mode.as_str(), r.gate_rate) {
+            ("gated", Some(g)) => (
+                table
+                    .node_params
+                    .margin_threshold
+                    .map(|t| format!(" θ_m {t}"))
+                    .unwrap_or_default(),
+                format!(", gate rate {:.0}%", 100.0 * g),
+            ),
+            _ => Default::default(),
+        };
         chart
             .draw_series(std::iter::once(Circle::new((x, y), 6, color.filled())))?
             .label(format!(
-                "{suite} {}: {}/{} ({y:.0}%), {x:.1}% TFLOPs{gate}",
-                r.mode, r.successes, r.episodes
+                "{} {}{theta}: {}/{} ({y:.0}%), {x:.1}% TFLOPs{gate}",
+                table.suite, r.mode, r.successes, r.episodes
             ))
             .legend(move |(lx, ly)| Circle::new((lx + 10, ly), 5, color.filled()));
     }
