@@ -88,9 +88,13 @@ impl Evaluation {
         })?;
         let table: EvalTable = serde_json::from_str(&text)
             .with_context(|| format!("{} is not libero_eval.sh's table", table_path.display()))?;
+        // A table kept without its folder (docs/libero/table_*.json) still plots its
+        // accuracy; only the gating trace needs the episodes.
         let episodes_path = dir.join("episodes.jsonl");
-        let text = fs::read_to_string(&episodes_path)
-            .with_context(|| format!("cannot read {}", episodes_path.display()))?;
+        let text = match fs::read_to_string(&episodes_path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+            read => read.with_context(|| format!("cannot read {}", episodes_path.display()))?,
+        };
         // A line cut short by a kill is rerun by the bridge; skip it here as it does.
         let episodes = text
             .lines()
@@ -272,7 +276,10 @@ fn outcome(success: bool) -> &'static str {
 /// Writes `accuracy_compute.png` over every evaluation and `gating_trace.png` of the first
 /// evaluation with a gated episode; returns the files written.
 pub fn write(evals: &[Evaluation], out: &Path) -> Result<Vec<PathBuf>> {
-    if evals.iter().all(|e| e.episodes.is_empty()) {
+    if evals
+        .iter()
+        .all(|e| e.table.runs.iter().all(|r| r.episodes == 0))
+    {
         bail!("no episodes to plot");
     }
     register_font();

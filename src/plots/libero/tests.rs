@@ -90,3 +90,14 @@ fn a_folder_without_a_table_says_what_it_expected() {
         "{err}"
     );
 }
+
+#[test]
+fn a_table_without_its_episodes_plots_accuracy_alone() {
+    let dir = evaluation();
+    fs::remove_file(dir.path().join("episodes.jsonl")).unwrap();
+    let eval = Evaluation::load(dir.path()).unwrap();
+    assert!(eval.episodes.is_empty());
+    let files = write(&[eval], &dir.path().join("plots")).unwrap();
+    let names: Vec<_> = files.iter().map(|f| f.file_name().unwrap()).collect();
+    assert_eq!(names, ["accuracy_compute.png"]);
+}
