@@ -75,11 +75,16 @@ MSGS=$(realpath -m "${GATED_VLA_LIBERO_MSGS_DIR:-$ROOT/build/gated_vla_msgs-libe
 [ -x "$LIBERO_VENV/bin/python" ] || die 4 "no LIBERO venv at $LIBERO_VENV: make it with . launch_scripts/libero/bridge_venv.sh (LIBERO + rclpy; or set LIBERO_VENV)"
 "$LIBERO_VENV/bin/python" -c 'import rclpy' 2>/dev/null ||
     die 4 "rclpy is not installed in $LIBERO_VENV: run . launch_scripts/libero/bridge_venv.sh"
+# Evaluations started side by side share the build: the first makes it, the others wait.
+mkdir -p "$(dirname "$MSGS")"
+exec 9>"$MSGS.lock"
+flock 9
 if ! compgen -G "$MSGS/install/lib/python3*/site-packages/gated_vla_msgs" >/dev/null; then
     echo "libero_eval: building gated_vla_msgs for $LIBERO_VENV in $MSGS" >&2
     ROS_VENV=$LIBERO_VENV "$ROOT/launch_scripts/build_msgs.sh" "$MSGS" >&2 || die 4 "cannot build gated_vla_msgs for $LIBERO_VENV"
     touch "$MSGS/.built"
 fi
+exec 9>&-
 # shellcheck disable=SC1091
 ROS_VENV=$LIBERO_VENV GATED_VLA_MSGS_DIR=$MSGS . "$ROOT/launch_scripts/env.sh"
 export MUJOCO_GL=${MUJOCO_GL:-egl}
