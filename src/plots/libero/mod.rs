@@ -155,6 +155,17 @@ fn mode_color(mode: &str, gated: &mut usize) -> RGBColor {
     }
 }
 
+/// The suites plotted, each once (several evaluations of one suite are one suite's runs).
+fn suite_names(evals: &[Evaluation]) -> String {
+    let mut suites: Vec<&str> = Vec::new();
+    for e in evals {
+        if !suites.contains(&e.table.suite.as_str()) {
+            suites.push(&e.table.suite);
+        }
+    }
+    suites.join(", ")
+}
+
 /// Each mode of each evaluation: its success with the 95% interval as a bar, at its TFLOPs
 /// per step as a share of full's.
 fn accuracy_compute(root: &Area, evals: &[Evaluation]) -> DrawResult {
@@ -169,12 +180,11 @@ fn accuracy_compute(root: &Area, evals: &[Evaluation]) -> DrawResult {
     };
     let x = |r: &ModeRun| 100.0 * r.ratio_to_full.unwrap_or(1.0);
     let x_lo = runs().map(|(_, r)| x(r)).fold(100.0, f64::min);
-    let suites: Vec<&str> = evals.iter().map(|e| e.table.suite.as_str()).collect();
     let mut chart = compute_chart(
         root,
         &format!(
             "LIBERO through the node: success against compute ({})",
-            suites.join(", ")
+            suite_names(evals)
         ),
         ((x_lo - 10.0).max(0.0)..105f64, -4f64..108f64),
         "success rate, % (bars: 95% interval)",

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use serde_json::json;
 
-use super::{write, Evaluation};
+use super::{suite_names, write, Evaluation};
 use crate::plots::GATE_COLOR;
 
 fn episode(dir: &Path, mode: &str, init: usize, success: bool, margins: &[f64], gated: bool) {
@@ -100,4 +100,14 @@ fn a_table_without_its_episodes_plots_accuracy_alone() {
     let files = write(&[eval], &dir.path().join("plots")).unwrap();
     let names: Vec<_> = files.iter().map(|f| f.file_name().unwrap()).collect();
     assert_eq!(names, ["accuracy_compute.png"]);
+}
+
+#[test]
+fn two_evaluations_of_one_suite_name_it_once() {
+    let dir = evaluation();
+    let evals = [
+        Evaluation::load(dir.path()).unwrap(),
+        Evaluation::load(dir.path()).unwrap(),
+    ];
+    assert_eq!(suite_names(&evals), "libero_spatial");
 }
