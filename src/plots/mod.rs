@@ -23,6 +23,8 @@ use plotters::prelude::{
 };
 use plotters::style::{FontStyle, RGBColor};
 
+use crate::policy::CacheMode;
+
 const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 pub const SANS: &str = "sans-serif";
 
@@ -38,6 +40,18 @@ pub const GATED_COLORS: [RGBColor; 5] = [
     RGBColor(23, 190, 207),
     RGBColor(188, 189, 34),
 ];
+
+/// Full grey, VLA-Cache purple, each gated run its own colour (`gated` counts those drawn).
+pub fn mode_color(mode: Option<CacheMode>, gated: &mut usize) -> RGBColor {
+    match mode {
+        Some(CacheMode::Full) | None => FULL_COLOR,
+        Some(CacheMode::VlaCache) => CACHE_COLOR,
+        Some(CacheMode::Gated) => {
+            *gated += 1;
+            GATED_COLORS[(*gated - 1) % GATED_COLORS.len()]
+        }
+    }
+}
 
 pub type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
 pub type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;

@@ -11,22 +11,9 @@ use crate::plots::gating_trace::{
     draw as draw_trace, Band, GatingTrace, Panel, Series, TracePoint,
 };
 use crate::plots::{
-    compute_chart, draw_legend, register_font, save_png, Area, DrawResult, CACHE_COLOR, FULL_COLOR,
-    GATED_COLORS,
+    compute_chart, draw_legend, mode_color, register_font, save_png, Area, DrawResult,
 };
 use crate::policy::CacheMode;
-
-/// Full grey, VLA-Cache purple, each gated θ_m its own colour.
-fn color_of(s: &RunSummary, gated: &mut usize) -> RGBColor {
-    match s.spec.mode {
-        Some(CacheMode::Full) | None => FULL_COLOR,
-        Some(CacheMode::VlaCache) => CACHE_COLOR,
-        Some(CacheMode::Gated) => {
-            *gated += 1;
-            GATED_COLORS[(*gated - 1) % GATED_COLORS.len()]
-        }
-    }
-}
 
 fn accuracy_compute(root: &Area, summaries: &[RunSummary]) -> DrawResult {
     let x_lo = summaries
@@ -43,7 +30,7 @@ fn accuracy_compute(root: &Area, summaries: &[RunSummary]) -> DrawResult {
     let mut gated = 0;
     for s in summaries {
         let (x, y) = (100.0 * s.ratio_to_full, 100.0 * s.average_success);
-        let color = color_of(s, &mut gated);
+        let color = mode_color(s.spec.mode, &mut gated);
         chart
             .draw_series(std::iter::once(Circle::new((x, y), 6, color.filled())))?
             .label(format!(

@@ -12,10 +12,8 @@ use plotters::prelude::*;
 use serde::Deserialize;
 
 use super::gating_trace::{draw as draw_trace, Band, GatingTrace, Panel, Series, TracePoint};
-use super::{
-    compute_chart, draw_legend, register_font, save_png, Area, DrawResult, CACHE_COLOR, FULL_COLOR,
-    GATED_COLORS,
-};
+use super::{compute_chart, draw_legend, mode_color, register_font, save_png, Area, DrawResult};
+use crate::policy::CacheMode;
 
 /// `table.json`: the evaluation's settings and one run per mode.
 #[derive(Debug, Deserialize)]
@@ -34,7 +32,7 @@ pub struct NodeParams {
 
 #[derive(Debug, Deserialize)]
 pub struct ModeRun {
-    pub mode: String,
+    pub mode: CacheMode,
     pub episodes: usize,
     pub successes: usize,
     pub ci95: [f64; 2],
@@ -46,8 +44,7 @@ pub struct ModeRun {
 /// A line of `episodes.jsonl`.
 #[derive(Debug, Deserialize)]
 pub struct EpisodeRecord {
-    pub key: String,
-    pub mode: String,
+    pub mode: CacheMode,
     pub task: usize,
     pub init: usize,
     pub init_source: String,
@@ -119,7 +116,7 @@ impl Evaluation {
     }
 
     /// The same start state in another mode.
-    fn twin(&self, episode: &EpisodeRecord, mode: &str) -> Option<&EpisodeRecord> {
+    fn twin(&self, episode: &EpisodeRecord, mode: CacheMode) -> Option<&EpisodeRecord> {
         self.episodes.iter().find(|e| {
             e.mode == mode
                 && e.task == episode.task
@@ -134,24 +131,17 @@ impl Evaluation {
         let gated = || {
             self.episodes
                 .iter()
-                .filter(|e| e.mode == "gated" && e.trace.is_some())
+                .filter(|e| e.mode == CacheMode::Gated && e.trace.is_some())
         };
-        let score =
-            |e: &EpisodeRecord| (e.success, self.twin(e, "full").is_some(), e.gate_fired > 0);
+        let score = |e: &EpisodeRecord| {
+            (
+                e.success,
+                self.twin(e, CacheMode::Full).is_some(),
+                e.gate_fired > 0,
+            )
+        };
         let best = gated().map(score).max()?;
         gated().find(|e| score(e) == best)
-    }
-}
-
-/// Full grey, VLA-Cache purple, each gated run its own colour.
-fn mode_color(mode: &str, gated: &mut usize) -> RGBColor {
-    match mode {
-        "full" => FULL_COLOR,
-        "vla_cache" => CACHE_COLOR,
-        _ => {
-            *gated += 1;
-            GATED_COLORS[(*gated - 1) % GATED_COLORS.len()]
-        }
     }
 }
 
@@ -191,15 +181,15 @@ fn accuracy_compute(root: &Area, evals: &[Evaluation]) -> DrawResult {
     )?;
     let mut gated = 0;
     for (table, r) in runs() {
-        let (x, color) = (x(r), mode_color(&r.mode, &mut gated));
+        let (x, color) = (x(r), mode_color(Some(r.mode), &mut gated));
         let (lo, hi) = (100.0 * r.ci95[0], 100.0 * r.ci95[1]);
         let y = 100.0 * r.successes as f64 / r.episodes as f64;
         chart.draw_series(std::iter::once(PathElement::new(
             vec![(x, lo), (x, hi)],
             color.stroke_width(2),
         )))?;
-        let (theta, gate) = match (r.mode.as_str(), r.gate_rate) {
-            ("gated", Some(g)) => (
+        let (theta, gate) = match (r.mode, r.gate_rate) {
+            (CacheMode::Gated, Some(g)) => (
                 table
                     .node_params
                     .margin_threshold
@@ -213,7 +203,10 @@ fn accuracy_compute(root: &Area, evals: &[Evaluation]) -> DrawResult {
             .draw_series(std::iter::once(Circle::new((x, y), 6, color.filled())))?
             .label(format!(
                 "{} {}{theta}: {}/{} ({y:.0}%), {x:.1}% TFLOPs{gate}",
-                table.suite, r.mode, r.successes, r.episodes
+                table.suite,
+                r.mode.as_str(),
+                r.successes,
+                r.episodes
             ))
             .legend(move |(lx, ly)| Circle::new((lx + 10, ly), 5, color.filled()));
     }
@@ -241,7 +234,7 @@ fn series(label: String, trace: &[TraceStep], gated: bool) -> Series {
 /// The gated episode's margins and gate events over full's from the same start state.
 fn episode_trace(eval: &Evaluation, shown: &EpisodeRecord) -> Result<GatingTrace> {
     let steps = eval.trace(shown)?;
-    let reference = match eval.twin(shown, "full") {
+    let reference = match eval.twin(shown, CacheMode::Full) {
         Some(full) => Some(series(
             format!("full (same start state, {})", outcome(full.success)),
             &eval.trace(full)?,
