@@ -12,7 +12,18 @@
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 . "$ROOT/launch_scripts/build_deps.sh"
-if ! compgen -G "/usr/lib/llvm-*/lib/libclang.so*" >/dev/null && ! compgen -G "/usr/lib/*/libclang*.so*" >/dev/null; then
+# What bindgen loads: libclang.so[.N] or libclang-N.so[.N]. libclang-cpp (the C++ API, which
+# Debian machines often carry without libclang itself) is not it.
+libclang_found() {
+    local dir
+    [[ -n ${LIBCLANG_PATH:-} ]] && compgen -G "$LIBCLANG_PATH/libclang*.so*" >/dev/null && return 0
+    for dir in /usr/lib/llvm-*/lib /usr/lib/*-linux-gnu /usr/lib /usr/local/lib; do
+        compgen -G "$dir/libclang.so*" >/dev/null && return 0
+        compgen -G "$dir/libclang-[0-9]*.so*" >/dev/null && return 0
+    done
+    return 1
+}
+if ! libclang_found; then
     if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
         echo "installing libclang-dev (bindgen for Cyclone DDS) with apt-get" >&2
         apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libclang-dev >/dev/null
