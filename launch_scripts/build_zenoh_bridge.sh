@@ -26,7 +26,7 @@ libclang_found() {
 if ! libclang_found; then
     if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
         echo "installing libclang-dev (bindgen for Cyclone DDS) with apt-get" >&2
-        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libclang-dev >/dev/null
+        apt-get -o DPkg::Lock::Timeout=600 update -qq && DEBIAN_FRONTEND=noninteractive apt-get -o DPkg::Lock::Timeout=600 install -y -qq libclang-dev >/dev/null
     else
         echo "error: the bridge's build needs libclang: install it (Debian/Ubuntu: sudo apt-get install libclang-dev)" >&2
         exit 1

@@ -8,6 +8,14 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . launch_scripts/build_deps.sh
+# The Zenoh bridge (test_zenoh.py; ~7 min fresh on 2 cores) builds meanwhile at the lowest
+# priority, on the cores the rest leaves idle: pip's downloads, one-threaded tests. Its log is
+# build/zenoh-bridge-build.log; tests/ros/run.sh runs the same build, which waits on this one's
+# cargo lock and then takes seconds (or fails there with the error in view).
+mkdir -p build
+nice -n 19 launch_scripts/build_zenoh_bridge.sh >/dev/null 2>build/zenoh-bridge-build.log &
+bridge_build=$!
+trap 'pkill -P "$bridge_build" 2>/dev/null; kill "$bridge_build" 2>/dev/null; true' EXIT
 . tests/replay/venv.sh
 cargo test --all-targets
 tests/ros/run.sh
