@@ -15,7 +15,9 @@ cd "$(dirname "$0")/.."
 mkdir -p build
 nice -n 19 launch_scripts/build_zenoh_bridge.sh >/dev/null 2>build/zenoh-bridge-build.log &
 bridge_build=$!
-trap 'pkill -P "$bridge_build" 2>/dev/null; kill "$bridge_build" 2>/dev/null; true' EXIT
+# Stopped early, the tests leave no build behind (errexit is off here: pkill finds none on a
+# normal exit, and under set -e the trap would turn the run's status into its own).
+trap 'set +e; pkill -P "$bridge_build" 2>/dev/null; kill "$bridge_build" 2>/dev/null' EXIT
 . tests/replay/venv.sh
 cargo test --all-targets
 tests/ros/run.sh
