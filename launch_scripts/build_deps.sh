@@ -10,7 +10,7 @@ done
 if ((${#_gv_missing[@]})); then
     if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
         echo "installing ${_gv_missing[*]} (libjpeg-turbo's build) with apt-get" >&2
-        apt-get -o DPkg::Lock::Timeout=600 update -qq && DEBIAN_FRONTEND=noninteractive apt-get -o DPkg::Lock::Timeout=600 install -y -qq "${_gv_missing[@]}" >/dev/null
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${_gv_missing[@]}" >/dev/null
     else
         echo "error: the build needs ${_gv_missing[*]}: install them (Debian/Ubuntu: sudo apt-get install ${_gv_missing[*]})" >&2
         return 1 2>/dev/null || exit 1

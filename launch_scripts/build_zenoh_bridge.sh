@@ -15,9 +15,9 @@ ROOT=$(cd "$(dirname "$0")/.." && pwd)
 # What bindgen loads: libclang.so[.N] or libclang-N.so[.N]. libclang-cpp (the C++ API, which
 # Debian machines often carry without libclang itself) is not it.
 libclang_found() {
-    local dir
-    [[ -n ${LIBCLANG_PATH:-} ]] && compgen -G "$LIBCLANG_PATH/libclang*.so*" >/dev/null && return 0
-    for dir in /usr/lib/llvm-*/lib /usr/lib/*-linux-gnu /usr/lib /usr/local/lib; do
+    local dir dirs=(/usr/lib/llvm-*/lib /usr/lib/*-linux-gnu /usr/lib /usr/local/lib)
+    [[ -n ${LIBCLANG_PATH:-} ]] && dirs=("$LIBCLANG_PATH" "${dirs[@]}")
+    for dir in "${dirs[@]}"; do
         compgen -G "$dir/libclang.so*" >/dev/null && return 0
         compgen -G "$dir/libclang-[0-9]*.so*" >/dev/null && return 0
     done
@@ -26,7 +26,7 @@ libclang_found() {
 if ! libclang_found; then
     if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
         echo "installing libclang-dev (bindgen for Cyclone DDS) with apt-get" >&2
-        apt-get -o DPkg::Lock::Timeout=600 update -qq && DEBIAN_FRONTEND=noninteractive apt-get -o DPkg::Lock::Timeout=600 install -y -qq libclang-dev >/dev/null
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libclang-dev >/dev/null
     else
         echo "error: the bridge's build needs libclang: install it (Debian/Ubuntu: sudo apt-get install libclang-dev)" >&2
         exit 1

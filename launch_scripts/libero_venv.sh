@@ -9,7 +9,7 @@ export MUJOCO_GL=${MUJOCO_GL:-egl}
 if ! ldconfig -p 2>/dev/null | grep -q "libEGL.so.1"; then
     if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
         echo "installing libegl1 libegl-mesa0 libgl1-mesa-dri (LIBERO's headless rendering) with apt-get" >&2
-        apt-get -o DPkg::Lock::Timeout=600 update -qq && DEBIAN_FRONTEND=noninteractive apt-get -o DPkg::Lock::Timeout=600 install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
     fi
 fi
 if [ ! -x "$LIBERO_VENV/bin/python" ]; then
